@@ -116,6 +116,90 @@ def inspect(
     _out.print(f"scene pairs: {info['scene_pairs']}")
 
 
+def _refuse_existing(paths: list[Path], force: bool) -> None:
+    from .errors import OutputExistsError
+
+    for p in paths:
+        if p.exists() and not force:
+            raise OutputExistsError("already exists (use --force to replace it)", p)
+
+
+@app.command()
+def intrinsics(
+    capture: Annotated[Path, typer.Argument(help="Capture folder.")],
+    camera: Annotated[str, typer.Option(help="narrow or wide.")] = "narrow",
+    out: Annotated[Path, typer.Option(help="Camera block YAML to write (JSON data beside it).")] = Path(
+        "camera.yaml"),
+    model: Annotated[str, typer.Option(help="Override rig.yaml: auto, opencv-radtan, "
+                                            "opencv-rational, opencv-fisheye.")] = "",
+    cache: Annotated[Path | None, typer.Option(help="Detection cache folder "
+                                                    "(default $DUALCAM_CACHE or ~/.cache).")] = None,
+    no_cache: Annotated[bool, typer.Option("--no-cache", help="Do not read or write the cache.")] = False,
+    force: Annotated[bool, typer.Option("--force", help="Replace existing outputs.")] = False,
+) -> None:
+    """Calibrate one camera's intrinsics and distortion from boards/<camera>/."""
+    import json
+
+    from .capture import load_capture
+    from .detect import default_cache_dir
+    from .errors import CaptureError
+    from .fileio import atomic_write_text, dump_yaml
+    from .intrinsics import IntrinsicsOptions
+    from .pipeline import run_intrinsics
+
+    try:
+        if camera not in ("narrow", "wide"):
+            raise CaptureError(f"--camera must be narrow or wide, got {camera!r}")
+        report_path = out.with_suffix(".json")
+        _refuse_existing([out, report_path], force)
+        cap = load_capture(capture)
+        hint = model or cap.rig.cameras[camera].model
+        cache_dir = None if no_cache else (cache or default_cache_dir())
+        with _progress() as bar:
+            task = bar.add_task(f"detecting ({camera})", total=len(cap.boards[camera]), item="")
+            result = run_intrinsics(
+                cap, camera, cache_dir,
+                lambda p, cached: bar.update(task, advance=1,
+                                             item=p.name + (" (cached)" if cached else "")),
+                IntrinsicsOptions(model=hint))
+        block = result.summary()
+        atomic_write_text(report_path, json.dumps(result.report(), indent=1, allow_nan=False))
+        atomic_write_text(out, dump_yaml(block))
+    except DualcamError as exc:
+        _fail(exc)
+    for w in result.warnings:
+        _err.print(f"[yellow]warning:[/] {w}", highlight=False)
+    table = Table("model", "rms px", "held-out px", "views", "outliers", "uncertainty px")
+    table.add_row(block["model"], f"{block['rms_px']:.4f}", f"{block['heldout_rms_px']:.4f}",
+                  f"{block['views_used']}/{block['views_total']}", f"{block['outlier_share']:.2%}",
+                  f"{block['projection_uncertainty_rms_px']:.4f}")
+    _out.print(table)
+    _out.print(f"wrote {out} and {report_path}")
+
+
+@app.command("make-target")
+def make_target(
+    spec: Annotated[Path, typer.Argument(help="Target spec YAML (e.g. targets/charuco_14x10_50mm.yaml).")],
+    out: Annotated[Path, typer.Option(help="PDF to write.")] = Path("target.pdf"),
+    page: Annotated[str, typer.Option(help="auto, A0..A4, letter, tabloid (optionally "
+                                           "'A1 landscape').")] = "auto",
+    margin_mm: Annotated[float, typer.Option(help="Page margin, mm.")] = 10.0,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing PDF.")] = False,
+) -> None:
+    """Write a printable target at exact 1:1 scale, with its dimensions and a scale bar."""
+    from .printable import write_target_pdf
+    from .targets import load_target
+
+    try:
+        layout = write_target_pdf(load_target(spec), out, page=page, margin_mm=margin_mm,
+                                  force=force)
+    except DualcamError as exc:
+        _fail(exc)
+    bw, bh = layout.board_mm
+    _out.print(f"wrote {out}: {layout.page_name}, board {bw:g} x {bh:g} mm; print at 100% "
+               f"(actual size) and check the 100 mm scale bar")
+
+
 def main() -> None:
     """Console-script entry point."""
     app(prog_name="dualcam-calib")

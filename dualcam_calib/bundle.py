@@ -1,0 +1,192 @@
+"""Bundle adjustment of one camera's intrinsics and board poses (scipy least squares).
+
+The residual is the reprojection error in pixels of every observed board corner,
+``camera.project(R_v @ X + t_v) - observed`` for view ``v``; its Jacobian is taken by finite
+differences grouped by structure (intrinsics touch every row, a pose only its own view's), which keeps
+one Jacobian at ``2 * (n_intrinsics + 6)`` residual evaluations whatever the number of views.
+
+Parameters are ``[fx, fy, cx, cy, distortion...]`` followed by ``[rvec, tvec]`` per view
+(Rodrigues vectors, metres). Skew is fixed at zero.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from .camera import MODEL_N_COEFFS, CameraModel
+from .errors import CalibrationError
+
+#: residual given to a point that cannot be projected (behind a perspective camera)
+_INVALID_RESIDUAL_PX = 1e3
+
+
+def intrinsic_names(model: str) -> tuple[str, ...]:
+    """Names of the intrinsic parameters in solver order."""
+    dist = ("k1", "k2", "k3", "k4") if model == "opencv-fisheye" else (
+        ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")[: MODEL_N_COEFFS[model]])
+    return ("fx", "fy", "cx", "cy", *dist)
+
+
+def camera_from_params(model: str, size: tuple[int, int], theta: np.ndarray) -> CameraModel:
+    """CameraModel from the solver's intrinsic vector ``[fx, fy, cx, cy, D...]``."""
+    K = np.array([[theta[0], 0.0, theta[2]], [0.0, theta[1], theta[3]], [0.0, 0.0, 1.0]])
+    return CameraModel(model, size[0], size[1], K, theta[4:])
+
+
+def params_from_camera(camera: CameraModel) -> np.ndarray:
+    return np.concatenate([[camera.fx, camera.fy, camera.cx, camera.cy], camera.distortion])
+
+
+def rotation_matrices(rvecs: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula for (V, 3) rotation vectors -> (V, 3, 3)."""
+    rvecs = np.asarray(rvecs, dtype=np.float64).reshape(-1, 3)
+    theta = np.linalg.norm(rvecs, axis=1)
+    small = theta < 1e-12
+    safe = np.where(small, 1.0, theta)
+    k = rvecs / safe[:, None]
+    Kx = np.zeros((rvecs.shape[0], 3, 3))
+    Kx[:, 0, 1], Kx[:, 0, 2] = -k[:, 2], k[:, 1]
+    Kx[:, 1, 0], Kx[:, 1, 2] = k[:, 2], -k[:, 0]
+    Kx[:, 2, 0], Kx[:, 2, 1] = -k[:, 1], k[:, 0]
+    s = np.where(small, 0.0, np.sin(theta))[:, None, None]
+    c = np.where(small, 0.0, 1.0 - np.cos(theta))[:, None, None]
+    R = np.eye(3)[None] + s * Kx + c * (Kx @ Kx)
+    # first order for tiny angles keeps the finite-difference Jacobian right near zero
+    if small.any():
+        r = rvecs[small]
+        W = np.zeros((r.shape[0], 3, 3))
+        W[:, 0, 1], W[:, 0, 2], W[:, 1, 0] = -r[:, 2], r[:, 1], r[:, 2]
+        W[:, 1, 2], W[:, 2, 0], W[:, 2, 1] = -r[:, 0], -r[:, 1], r[:, 0]
+        R[small] = np.eye(3)[None] + W
+    return R
+
+
+@dataclass(frozen=True, eq=False)
+class Observations:
+    """All corners of all views of one camera, flattened.
+
+    ``view`` (M,) view index of each corner; ``object_points`` (M, 3) board coordinates (m);
+    ``image_points`` (M, 2) detected pixels; ``corner_id`` (M,) target corner ids.
+    """
+
+    view: np.ndarray
+    object_points: np.ndarray
+    image_points: np.ndarray
+    corner_id: np.ndarray
+    n_views: int
+
+    @classmethod
+    def from_views(cls, object_points: Sequence[np.ndarray], image_points: Sequence[np.ndarray],
+                   corner_ids: Sequence[np.ndarray] | None = None) -> Observations:
+        if len(object_points) != len(image_points):
+            raise CalibrationError("object and image point lists differ in length")
+        views = [np.full(len(p), i) for i, p in enumerate(image_points)]
+        ids = corner_ids if corner_ids is not None else [np.arange(len(p)) for p in image_points]
+        return cls(
+            np.concatenate(views).astype(np.int64),
+            np.concatenate([np.asarray(o, np.float64).reshape(-1, 3) for o in object_points]),
+            np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for p in image_points]),
+            np.concatenate([np.asarray(i).reshape(-1) for i in ids]).astype(np.int64),
+            len(image_points),
+        )
+
+    def subset(self, keep: np.ndarray) -> Observations:
+        """Corners where ``keep`` (M,) is true; views are renumbered 0..V'-1 in order."""
+        used = np.unique(self.view[keep])
+        remap = np.full(self.n_views, -1)
+        remap[used] = np.arange(used.size)
+        return Observations(remap[self.view[keep]], self.object_points[keep],
+                            self.image_points[keep], self.corner_id[keep], used.size)
+
+
+def project_views(camera: CameraModel, rvecs: np.ndarray, tvecs: np.ndarray,
+                  obs: Observations) -> np.ndarray:
+    """Projected pixels (M, 2) of every observed corner."""
+    R = rotation_matrices(rvecs)
+    X = np.einsum("mij,mj->mi", R[obs.view], obs.object_points) + tvecs[obs.view]
+    return camera.project(X)
+
+
+@dataclass(frozen=True, eq=False)
+class BundleResult:
+    """Solution of :func:`bundle_adjust`; ``jac`` is the (2M, n) Jacobian at the solution."""
+
+    camera: CameraModel
+    rvecs: np.ndarray
+    tvecs: np.ndarray
+    residuals: np.ndarray  # (M, 2) projected - observed, px
+    jac: np.ndarray
+    n_intrinsics: int
+    cost: float
+    success: bool
+
+
+def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
+                  obs: Observations, fix_intrinsics: bool = False, max_nfev: int = 200,
+                  ) -> BundleResult:
+    """Minimise the squared reprojection error over intrinsics (unless fixed) and poses."""
+    model, size = camera0.model, camera0.image_size
+    theta0 = params_from_camera(camera0)
+    n_int = 0 if fix_intrinsics else theta0.size
+    V, M = obs.n_views, obs.view.size
+    if M < 4 * V:
+        raise CalibrationError(f"too few corners ({M}) for {V} views")
+    x0 = np.concatenate([theta0[:n_int], np.asarray(rvecs0).ravel(), np.asarray(tvecs0).ravel()])
+
+    def unpack(x: np.ndarray) -> tuple[CameraModel, np.ndarray, np.ndarray]:
+        cam = camera0 if fix_intrinsics else camera_from_params(model, size, x[:n_int])
+        rv = x[n_int:n_int + 3 * V].reshape(V, 3)
+        tv = x[n_int + 3 * V:].reshape(V, 3)
+        return cam, rv, tv
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        try:
+            cam, rv, tv = unpack(x)
+        except Exception:  # an invalid step (e.g. negative focal): make it expensive
+            return np.full(2 * M, _INVALID_RESIDUAL_PX)
+        r = project_views(cam, rv, tv, obs) - obs.image_points
+        r[~np.isfinite(r)] = _INVALID_RESIDUAL_PX
+        return r.ravel()
+
+    rows = np.arange(M)
+
+    def jac(x: np.ndarray) -> np.ndarray:
+        # central differences; a pose component is perturbed in all views at once, since a
+        # corner depends on its own view's pose only
+        J = np.zeros((2 * M, x.size))
+        for j in range(n_int):
+            h = 1e-6 * max(abs(x[j]), 1e-2)
+            e = np.zeros_like(x)
+            e[j] = h
+            J[:, j] = (fun(x + e) - fun(x - e)) / (2 * h)
+        for k in range(6):
+            cols = n_int + (3 * np.arange(V) + k if k < 3 else 3 * V + 3 * np.arange(V) + k - 3)
+            h = 1e-7 if k < 3 else 1e-7 * max(float(np.abs(x[cols]).mean()), 1e-2)
+            e = np.zeros_like(x)
+            e[cols] = h
+            d = (fun(x + e) - fun(x - e)) / (2 * h)
+            col_of_row = cols[obs.view]
+            J[2 * rows, col_of_row] = d[2 * rows]
+            J[2 * rows + 1, col_of_row] = d[2 * rows + 1]
+        return J
+
+    res = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", max_nfev=max_nfev,
+                        xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    cam, rv, tv = unpack(res.x)
+    return BundleResult(cam, rv, tv, res.fun.reshape(-1, 2), res.jac, n_int, float(res.cost),
+                        bool(res.success))
+
+
+def intrinsics_covariance(result: BundleResult, sigma_px: float) -> np.ndarray:
+    """Covariance of the intrinsics, ``sigma^2 (J^T J)^-1`` marginalised over the poses."""
+    J = result.jac
+    JtJ = J.T @ J
+    n = result.n_intrinsics
+    # Schur complement of the pose block: marginal information of the intrinsics
+    A, B, C = JtJ[:n, :n], JtJ[:n, n:], JtJ[n:, n:]
+    info = A - B @ np.linalg.solve(C, B.T)
+    return sigma_px**2 * np.linalg.inv(info)

@@ -1,0 +1,159 @@
+"""Target detection: sub-pixel corners with ids, in parallel, cached by image content.
+
+ChArUco boards are found with OpenCV's ``CharucoDetector`` (markers first, so partial views at
+the edges of a 125 deg image work), chessboards with ``findChessboardCornersSB`` (exhaustive +
+accuracy flags; whole board only). ChArUco corners are then refined once more with
+``cornerSubPix`` in a window scaled to the local square size: OpenCV's fixed window is too
+small for large squares and too large for the small, curved squares at a fisheye's edge.
+
+The cache key is the SHA-256 of the image bytes plus the target spec and the detector version,
+so a rerun on the same images skips detection and any change to either recomputes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .errors import CaptureError
+from .fileio import atomic_write_bytes
+from .targets import CharucoSpec, ChessboardSpec, TargetSpec, target_to_dict
+
+DETECTOR_VERSION = "1"
+MIN_CORNERS = 6
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    """Corners found in one image.
+
+    ``ids`` (N,) target corner ids; ``image_points`` (N, 2) float64 pixels; ``object_points``
+    (N, 3) board coordinates in metres. ``N == 0`` when the target was not found.
+    """
+
+    path: Path
+    image_size: tuple[int, int]
+    ids: np.ndarray
+    image_points: np.ndarray
+    object_points: np.ndarray
+
+    @property
+    def found(self) -> bool:
+        return self.ids.size >= MIN_CORNERS
+
+
+def _local_spacing(points: np.ndarray) -> np.ndarray:
+    """Distance from each corner to its nearest neighbour, px (the local square size)."""
+    if points.shape[0] < 2:
+        return np.full(points.shape[0], 10.0)
+    d = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=2)
+    np.fill_diagonal(d, np.inf)
+    return d.min(axis=1)
+
+
+def refine_corners(image: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``cornerSubPix`` per corner with a half-window of 20% of the local square size (2..8 px)."""
+    spacing = _local_spacing(points)
+    half = np.clip(np.round(0.1 * spacing), 2, 8).astype(int)
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
+    out = points.astype(np.float32).copy()
+    for w in np.unique(half):
+        sel = np.nonzero(half == w)[0]
+        q = out[sel].reshape(-1, 1, 2).copy()
+        cv2.cornerSubPix(image, q, (int(w), int(w)), (-1, -1), crit)
+        out[sel] = q.reshape(-1, 2)
+    # a refinement that wandered off (to a marker edge, say) is not a refinement
+    moved = np.linalg.norm(out - points, axis=1)
+    keep = moved <= np.maximum(0.5 * half, 1.0)
+    return np.where(keep[:, None], out.astype(np.float64), points)
+
+
+def detect_in_image(image: np.ndarray, spec: TargetSpec, refine: bool = True
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(ids (N,), pixels (N, 2)) of the target's corners in a grey image; empty if not found."""
+    if isinstance(spec, CharucoSpec):
+        detector = cv2.aruco.CharucoDetector(spec.board())
+        corners, ids, _, _ = detector.detectBoard(image)
+        if ids is None or len(ids) == 0:
+            return np.zeros(0, np.int64), np.zeros((0, 2))
+        ids = ids.reshape(-1).astype(np.int64)
+        pts = corners.reshape(-1, 2).astype(np.float64)
+        if refine:
+            pts = refine_corners(image, pts)
+        order = np.argsort(ids)
+        return ids[order], pts[order]
+    if isinstance(spec, ChessboardSpec):
+        flags = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE
+        ok, corners = cv2.findChessboardCornersSB(image, spec.inner_corners, flags=flags)
+        if not ok:
+            return np.zeros(0, np.int64), np.zeros((0, 2))
+        pts = corners.reshape(-1, 2).astype(np.float64)
+        return np.arange(pts.shape[0], dtype=np.int64), pts
+    raise CaptureError(f"no detector for target type {type(spec).__name__}")
+
+
+def _cache_key(data: bytes, spec: TargetSpec, refine: bool) -> str:
+    h = hashlib.sha256(data)
+    h.update(json.dumps([target_to_dict(spec), refine, DETECTOR_VERSION, cv2.__version__],
+                        sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def default_cache_dir() -> Path:
+    """``$DUALCAM_CACHE`` or ``~/.cache/dualcam-calib``."""
+    env = os.environ.get("DUALCAM_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "dualcam-calib"
+
+
+def detect_file(path: Path, spec: TargetSpec, cache_dir: Path | None, refine: bool = True
+                ) -> tuple[Detection, bool]:
+    """Detect in one file, via the cache; returns (detection, came_from_cache)."""
+    data = Path(path).read_bytes()
+    key = _cache_key(data, spec, refine)
+    cache_file = cache_dir / "detections" / key[:2] / f"{key}.npz" if cache_dir else None
+    if cache_file is not None and cache_file.exists():
+        try:
+            with np.load(cache_file) as z:
+                ids, pts, size = z["ids"], z["points"], tuple(int(v) for v in z["size"])
+            return Detection(Path(path), size, ids, pts, spec.corner_points_m()[ids]), True
+        except (OSError, KeyError, ValueError):
+            pass  # a damaged cache entry is recomputed
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE) if data else None
+    if image is None:
+        raise CaptureError("unreadable image (cannot decode)", path)
+    ids, pts = detect_in_image(image, spec, refine)
+    size = (image.shape[1], image.shape[0])
+    if cache_file is not None:
+        buf = io.BytesIO()
+        np.savez(buf, ids=ids, points=pts, size=np.array(size))
+        atomic_write_bytes(cache_file, buf.getvalue())
+    return Detection(Path(path), size, ids, pts, spec.corner_points_m()[ids]), False
+
+
+def detect_images(paths: Sequence[Path], spec: TargetSpec, cache_dir: Path | None = None,
+                  workers: int | None = None, refine: bool = True,
+                  progress: Callable[[Path, bool], None] | None = None) -> list[Detection]:
+    """Detect the target in every image, in parallel threads (OpenCV releases the GIL).
+
+    ``progress(path, cached)`` is called as each image finishes. The result keeps the order of
+    ``paths``.
+    """
+    workers = workers or min(os.cpu_count() or 1, 8)
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(detect_file, Path(p), spec, cache_dir, refine) for p in paths]
+        out = []
+        for p, fut in zip(paths, futures, strict=True):
+            det, cached = fut.result()
+            if progress is not None:
+                progress(Path(p), cached)
+            out.append(det)
+    return out

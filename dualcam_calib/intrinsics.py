@@ -1,0 +1,602 @@
+"""Intrinsic calibration of one camera from board detections.
+
+OpenCV's calibration is the engine that starts each lens model (``cv2.calibrateCamera`` for
+radtan and rational, ``cv2.fisheye.calibrate`` for Kannala-Brandt, seeded from a range of
+fields of view because the fisheye solver diverges from a poor start); our bundle adjustment
+(:mod:`.bundle`) then refines it with the same lens-model code the rest of the tool uses, and
+supplies what OpenCV does not: iterative outlier rejection, the full covariance, and held-out
+model selection.
+
+The model ``auto`` is chosen by k-fold cross-validation over views (held-out reprojection
+error with the intrinsics fixed and only the pose fitted), not by training RMS, which always
+favours the model with more parameters.
+
+Projection uncertainty follows mrcal's reasoning: a calibration is free to trade a small
+rotation of the camera against its intrinsics, and a rotation changes nothing that matters, so
+the covariance is propagated to pixels *after* removing the best-fit rotation (the same
+measure :func:`projection_diff` applies to two models).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from .bundle import (
+    BundleResult,
+    Observations,
+    bundle_adjust,
+    camera_from_params,
+    intrinsic_names,
+    intrinsics_covariance,
+    params_from_camera,
+    project_views,
+    rotation_matrices,
+)
+from .camera import MODEL_N_COEFFS, CameraModel
+from .detect import Detection
+from .errors import CalibrationError
+
+#: Candidate models of ``auto``, simplest first (the tie-break order).
+AUTO_MODELS = ("opencv-radtan", "opencv-fisheye", "opencv-rational")
+_FOV_SEEDS_DEG = (90.0, 125.0, 60.0, 160.0, 40.0, 190.0)
+_COVERAGE_GRID = (9, 16)  # rows, cols
+
+
+@dataclass(frozen=True)
+class IntrinsicsOptions:
+    """Options of :func:`calibrate_intrinsics` (defaults suit a 1-2 px detector noise floor)."""
+
+    model: str = "auto"
+    outlier_sigma: float = 4.0  # corners beyond this many robust sigmas are outliers
+    view_rms_factor: float = 3.0  # views whose RMS exceeds this times the median are dropped
+    max_outlier_rounds: int = 6
+    folds: int = 5
+    min_corners_per_view: int = 8
+    min_views: int = 4
+    seed: int = 0
+    parsimony: float = 0.02  # a simpler model within 2% of the best held-out error wins
+
+    def __post_init__(self) -> None:
+        if self.model != "auto" and self.model not in MODEL_N_COEFFS:
+            raise CalibrationError(f"unknown lens model {self.model!r}")
+        if self.outlier_sigma <= 1 or self.view_rms_factor <= 1:
+            raise CalibrationError("outlier_sigma and view_rms_factor must be > 1")
+        if self.folds < 2:
+            raise CalibrationError("folds must be >= 2")
+
+
+@dataclass(frozen=True, eq=False)
+class Fit:
+    """One model fitted with outlier rejection."""
+
+    camera: CameraModel
+    rvecs: np.ndarray  # (V, 3) for every view; NaN for views that were dropped
+    tvecs: np.ndarray
+    inlier: np.ndarray  # (M,) corner mask over all observations
+    view_used: np.ndarray  # (V,)
+    residuals: np.ndarray  # (M, 2) px, every corner (dropped views: NaN)
+    sigma_px: float  # per-axis noise estimate from the inliers
+    bundle: BundleResult
+
+
+@dataclass(frozen=True, eq=False)
+class IntrinsicsResult:
+    """Everything the intrinsics stage found; plain data via :meth:`summary` and :meth:`report`."""
+
+    camera: CameraModel
+    fit: Fit
+    observations: Observations
+    view_names: tuple[str, ...]
+    covariance: np.ndarray
+    param_names: tuple[str, ...]
+    model_selection: dict[str, dict[str, float]]
+    coverage: np.ndarray  # (rows, cols) inlier corner counts
+    corners_covered: bool
+    monotonic: dict[str, Any]
+    uncertainty: dict[str, Any]
+    undetected: tuple[str, ...]
+    warnings: tuple[str, ...] = field(default=())
+
+    @property
+    def rms_px(self) -> float:
+        r = self.fit.residuals[self.fit.inlier]
+        return float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+
+    @property
+    def outlier_share(self) -> float:
+        return float(1.0 - self.fit.inlier.mean())
+
+    def std(self) -> dict[str, float]:
+        return {n: float(s) for n, s in zip(self.param_names, np.sqrt(np.diag(self.covariance)),
+                                            strict=True)}
+
+    def summary(self) -> dict[str, Any]:
+        """The camera block of the calibration file."""
+        block = self.camera.to_dict()
+        block.update({
+            "rms_px": self.rms_px,
+            "sigma_px": float(self.fit.sigma_px),
+            "views_used": int(self.fit.view_used.sum()),
+            "views_total": len(self.view_names) + len(self.undetected),
+            "corners_used": int(self.fit.inlier.sum()),
+            "outlier_share": self.outlier_share,
+            "std": self.std(),
+            "heldout_rms_px": float(self.model_selection[self.camera.model]["heldout_rms_px"]),
+            "projection_uncertainty_rms_px": float(self.uncertainty["rms_px"]),
+            "corners_covered": bool(self.corners_covered),
+            "distortion_monotonic": bool(self.monotonic["ok"]),
+            "warnings": list(self.warnings),
+        })
+        return block
+
+    def report(self) -> dict[str, Any]:
+        """Per-view and per-corner data for plots and the report (JSON-ready)."""
+        obs, fit = self.observations, self.fit
+        views = []
+        for v, name in enumerate(self.view_names):
+            sel = obs.view == v
+            inl = sel & fit.inlier
+            r = fit.residuals[inl]
+            views.append({
+                "name": name, "corners": int(sel.sum()), "inliers": int(inl.sum()),
+                "used": bool(fit.view_used[v]),
+                "rms_px": float(np.sqrt(np.mean(np.sum(r * r, 1)))) if r.size else None,
+                "cam_from_board": None if not fit.view_used[v] else {
+                    "rvec": [float(x) for x in fit.rvecs[v]],
+                    "t_m": [float(x) for x in fit.tvecs[v]]},
+            })
+        corners = {
+            "view": [int(v) for v in obs.view],
+            "id": [int(i) for i in obs.corner_id],
+            "observed_px": np.round(obs.image_points, 4).tolist(),
+            "residual_px": np.round(np.nan_to_num(fit.residuals, nan=0.0), 5).tolist(),
+            "inlier": [bool(b) for b in fit.inlier],
+        }
+        return {
+            "camera": self.summary(),
+            "model_selection": self.model_selection,
+            "views": views,
+            "undetected": list(self.undetected),
+            "corners": corners,
+            "coverage": {"grid": self.coverage.tolist(), "corners_covered": self.corners_covered},
+            "monotonic": self.monotonic,
+            "uncertainty": self.uncertainty,
+            "covariance": {"names": list(self.param_names), "matrix": self.covariance.tolist()},
+        }
+
+
+# ------------------------------------------------------------------ initialisation
+def _pnp_poses(camera: CameraModel, obs: Observations) -> tuple[np.ndarray, np.ndarray]:
+    """Per-view board poses for a given camera: rays -> normalized points -> planar PnP."""
+    rv = np.zeros((obs.n_views, 3))
+    tv = np.zeros((obs.n_views, 3))
+    rays = camera.unproject(obs.image_points)
+    for v in range(obs.n_views):
+        sel = (obs.view == v) & (rays[:, 2] > 0.05)
+        if sel.sum() < 4:
+            tv[v] = [0.0, 0.0, 1.0]
+            continue
+        xy = rays[sel, :2] / rays[sel, 2:3]
+        ok, r, t = cv2.solvePnP(obs.object_points[sel], xy, np.eye(3), None,
+                                flags=cv2.SOLVEPNP_IPPE)
+        if not ok:
+            ok, r, t = cv2.solvePnP(obs.object_points[sel], xy, np.eye(3), None)
+        rv[v], tv[v] = r.ravel(), t.ravel()
+    return rv, tv
+
+
+def _opencv_start(model: str, obs: Observations, size: tuple[int, int],
+                  guess: CameraModel | None) -> CameraModel | None:
+    """A first estimate from OpenCV's own calibration, or None when it fails."""
+    objs = [obs.object_points[obs.view == v].astype(np.float32) for v in range(obs.n_views)]
+    imgs = [obs.image_points[obs.view == v].astype(np.float32) for v in range(obs.n_views)]
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 60, 1e-9)
+    try:
+        if model == "opencv-fisheye":
+            K0 = guess.camera_matrix.copy() if guess is not None else None
+            flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
+            if K0 is not None:
+                flags |= cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
+            _, K, D, _, _ = cv2.fisheye.calibrate(
+                [o.reshape(-1, 1, 3).astype(np.float64) for o in objs],
+                [i.reshape(-1, 1, 2).astype(np.float64) for i in imgs],
+                size, K0, np.zeros(4), flags=flags, criteria=crit)
+            D = D.ravel()
+        else:
+            flags = cv2.CALIB_RATIONAL_MODEL if model == "opencv-rational" else 0
+            K0 = None
+            if guess is not None:
+                K0 = guess.camera_matrix.copy()
+                flags |= cv2.CALIB_USE_INTRINSIC_GUESS
+            _, K, D, _, _ = cv2.calibrateCamera(objs, imgs, size, K0, None, flags=flags,
+                                                criteria=crit)
+            D = D.ravel()[: MODEL_N_COEFFS[model]]
+        K[0, 1] = 0.0
+        return CameraModel(model, size[0], size[1], K, D)
+    except (cv2.error, ValueError, Exception):
+        return None
+
+
+def convert_model(camera: CameraModel, model: str, max_angle_deg: float | None = None
+                  ) -> CameraModel:
+    """The ``model`` camera closest to ``camera`` in projection over its image (least squares)."""
+    grid = camera.pixel_grid(max(camera.width, camera.height) / 40.0)
+    rays = camera.unproject(grid)
+    if max_angle_deg is not None:
+        rays = rays[rays[:, 2] > np.cos(np.radians(max_angle_deg))]
+    if model != "opencv-fisheye":
+        rays = rays[rays[:, 2] > 0.2]
+    target = camera.project(rays)
+    theta0 = np.concatenate([[camera.fx, camera.fy, camera.cx, camera.cy],
+                             np.zeros(MODEL_N_COEFFS[model])])
+
+    def fun(th: np.ndarray) -> np.ndarray:
+        try:
+            cam = camera_from_params(model, camera.image_size, th)
+        except Exception:
+            return np.full(target.size, 1e3)
+        r = cam.project(rays) - target
+        r[~np.isfinite(r)] = 1e3
+        return r.ravel()
+
+    sol = least_squares(fun, theta0, method="lm", x_scale="jac", max_nfev=400)
+    return camera_from_params(model, camera.image_size, sol.x)
+
+
+def _fov_seed(size: tuple[int, int], hfov_deg: float, model: str) -> CameraModel:
+    half = np.radians(hfov_deg) / 2
+    w, h = size
+    f = (w / 2) / half if model == "opencv-fisheye" else (w / 2) / np.tan(min(half, 1.4))
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    return CameraModel(model, w, h, K, np.zeros(MODEL_N_COEFFS[model]))
+
+
+def _starts(model: str, obs: Observations, size: tuple[int, int],
+            others: Sequence[CameraModel]) -> list[CameraModel]:
+    """Candidate starting cameras for ``model``, best guesses first."""
+    starts: list[CameraModel] = []
+    if model == "opencv-fisheye":
+        for hfov in _FOV_SEEDS_DEG:
+            cam = _opencv_start(model, obs, size, _fov_seed(size, hfov, model))
+            if cam is not None:
+                starts.append(cam)
+            starts.append(_fov_seed(size, hfov, model))
+    else:
+        cam = _opencv_start(model, obs, size, None)
+        if cam is not None:
+            starts.append(cam)
+    for other in others:  # a fitted camera of another model, converted
+        with contextlib.suppress(CalibrationError, ValueError):
+            starts.append(convert_model(other, model))
+    return starts
+
+
+# ------------------------------------------------------------------ robust fitting
+def _rms(r: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(r * r, axis=1)))) if r.size else float("nan")
+
+
+def _quick_cost(camera: CameraModel, obs: Observations) -> tuple[float, BundleResult | None]:
+    """Median reprojection error after a short bundle adjustment from ``camera``."""
+    try:
+        rv, tv = _pnp_poses(camera, obs)
+        res = bundle_adjust(camera, rv, tv, obs, max_nfev=30)
+    except (CalibrationError, ValueError, np.linalg.LinAlgError):
+        return float("inf"), None
+    return float(np.median(np.linalg.norm(res.residuals, axis=1))), res
+
+
+def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: IntrinsicsOptions,
+              others: Sequence[CameraModel] = (), start: CameraModel | None = None) -> Fit:
+    """Fit ``model`` to all views with iterative outlier rejection.
+
+    Without ``start``, OpenCV's solvers and converted ``others`` are tried as starting points
+    and the one with the lowest median error after a short bundle adjustment is kept.
+    """
+    best: tuple[float, BundleResult | None] = (float("inf"), None)
+    for cand in [start] if start is not None else _starts(model, obs, size, others):
+        cost, res = _quick_cost(cand, obs)
+        if cost < best[0]:
+            best = (cost, res)
+        if best[0] < 0.5:  # converged to the detector's noise level: no better start needed
+            break
+    if best[1] is None or not np.isfinite(best[0]):
+        raise CalibrationError(f"{model}: no starting point converged")
+    camera, rvecs, tvecs = best[1].camera, best[1].rvecs.copy(), best[1].tvecs.copy()
+
+    V, M = obs.n_views, obs.view.size
+    inlier = np.ones(M, dtype=bool)
+    view_used = np.ones(V, dtype=bool)
+    result = None
+    for _round in range(opt.max_outlier_rounds):
+        keep = inlier & view_used[obs.view]
+        sub = obs.subset(keep)
+        used = np.nonzero(view_used)[0]
+        result = bundle_adjust(camera, rvecs[used], tvecs[used], sub)
+        camera = result.camera
+        rvecs[used], tvecs[used] = result.rvecs, result.tvecs
+        resid = project_views(camera, rvecs, tvecs, obs) - obs.image_points
+        resid[~view_used[obs.view]] = np.nan
+        norm = np.linalg.norm(resid, axis=1)
+        # per-axis robust sigma of the current inliers (MAD of the components)
+        comp = resid[keep].ravel()
+        sigma = 1.4826 * float(np.median(np.abs(comp - np.median(comp))))
+        new_inlier = np.isfinite(norm) & (norm <= opt.outlier_sigma * max(sigma, 1e-6))
+        view_rms = np.array([_rms(resid[(obs.view == v) & new_inlier]) for v in range(V)])
+        n_in = np.bincount(obs.view[new_inlier], minlength=V)
+        med = float(np.nanmedian(view_rms[view_used]))
+        new_used = view_used & (n_in >= opt.min_corners_per_view) & ~(
+            view_rms > opt.view_rms_factor * med)
+        if new_used.sum() < opt.min_views:
+            raise CalibrationError(
+                f"{model}: only {int(new_used.sum())} usable views after outlier rejection "
+                f"(need {opt.min_views}); capture more views of the target")
+        if np.array_equal(new_inlier, inlier) and np.array_equal(new_used, view_used):
+            break
+        inlier, view_used = new_inlier, new_used
+    resid = project_views(camera, rvecs, tvecs, obs) - obs.image_points
+    resid[~view_used[obs.view]] = np.nan
+    final = inlier & view_used[obs.view]
+    m, n = 2 * int(final.sum()), result.jac.shape[1]
+    sigma_px = float(np.sqrt(np.sum(resid[final] ** 2) / max(m - n, 1)))
+    rvecs[~view_used], tvecs[~view_used] = np.nan, np.nan
+    return Fit(camera, rvecs, tvecs, final, view_used, resid, sigma_px, result)
+
+
+def heldout_error(obs: Observations, opt: IntrinsicsOptions, full_fit: Fit) -> float:
+    """RMS reprojection error of held-out views (k-fold over views, intrinsics fixed).
+
+    Each fold refits the model on the other views (one bundle adjustment from the full fit,
+    on the full fit's inliers), then fits only the pose of each held-out view.
+    """
+    V = obs.n_views
+    used = np.nonzero(full_fit.view_used)[0]
+    order = np.random.default_rng(opt.seed).permutation(used)
+    k = min(opt.folds, used.size // 2)
+    errors = []
+    for fold in range(k):
+        test_views = order[fold::k]
+        is_test = np.isin(obs.view, test_views)
+        train_keep = ~is_test & full_fit.inlier
+        train_views = np.unique(obs.view[train_keep])
+        try:
+            res = bundle_adjust(full_fit.camera, full_fit.rvecs[train_views],
+                                full_fit.tvecs[train_views], obs.subset(train_keep))
+            test_keep = is_test & full_fit.inlier
+            test = obs.subset(test_keep)
+            rv, tv = _pnp_poses(res.camera, test)
+            held = bundle_adjust(res.camera, rv, tv, test, fix_intrinsics=True)
+        except (CalibrationError, np.linalg.LinAlgError, ValueError):
+            return float("inf")
+        errors.append(held.residuals)
+    del V
+    return _rms(np.concatenate(errors)) if errors else float("inf")
+
+
+# ------------------------------------------------------------------ diagnostics
+def coverage_grid(camera: CameraModel, points: np.ndarray,
+                  grid: tuple[int, int] = _COVERAGE_GRID) -> np.ndarray:
+    """Counts of points per cell of a (rows, cols) grid over the image."""
+    rows, cols = grid
+    c = np.clip((points[:, 0] + 0.5) / camera.width * cols, 0, cols - 1e-9).astype(int)
+    r = np.clip((points[:, 1] + 0.5) / camera.height * rows, 0, rows - 1e-9).astype(int)
+    counts = np.zeros(grid, dtype=int)
+    np.add.at(counts, (r, c), 1)
+    return counts
+
+
+def corners_covered(counts: np.ndarray) -> bool:
+    """Whether each image corner (its 2 x 2 block of cells) holds observations."""
+    blocks = [counts[:2, :2], counts[:2, -2:], counts[-2:, :2], counts[-2:, -2:]]
+    return all(b.sum() > 0 for b in blocks)
+
+
+def check_monotonic(camera: CameraModel, n_dirs: int = 180, n_samples: int = 4000
+                    ) -> dict[str, Any]:
+    """Is the distortion monotonic along every ray from the principal point to the image edge?
+
+    Along each of ``n_dirs`` directions the undistorted radius (or the angle from the axis for
+    the fisheye) is swept outwards; the distorted pixel must move outwards until it leaves the
+    image. A fold inside the image means two scene directions land on one pixel, which no lens
+    does and which breaks undistortion.
+    """
+    phis = np.linspace(0, 2 * np.pi, n_dirs, endpoint=False)
+    if camera.is_fisheye:
+        s = np.linspace(0.0, np.radians(179.0), n_samples)
+    else:
+        s = np.tan(np.linspace(0.0, np.radians(88.0), n_samples))
+    worst = np.inf
+    fold_at_px: list[float] | None = None
+    w, h = camera.width, camera.height
+    for phi in phis:
+        d = np.array([np.cos(phi), np.sin(phi)])
+        if camera.is_fisheye:
+            pts = np.stack([np.sin(s) * d[0], np.sin(s) * d[1], np.cos(s)], axis=1)
+        else:
+            pts = np.stack([s * d[0], s * d[1], np.ones_like(s)], axis=1)
+        px = camera.project(pts)
+        radial = (px - [camera.cx, camera.cy]) @ d
+        inside = (px[:, 0] >= -0.5) & (px[:, 0] <= w - 0.5) & (px[:, 1] >= -0.5) & (
+            px[:, 1] <= h - 0.5)
+        out = np.nonzero(~inside)[0]
+        end = out[0] if out.size else s.size
+        steps = np.diff(radial[: end + 1 if end < s.size else end])
+        if steps.size:
+            m = float(steps.min())
+            if m < worst:
+                worst = m
+                if m <= 0:
+                    fold_at_px = [float(v) for v in px[int(np.argmin(steps))]]
+    return {"ok": bool(worst > 0), "min_step_px": float(worst), "fold_at_px": fold_at_px}
+
+
+def _rotation_jacobian(camera: CameraModel, rays: np.ndarray) -> np.ndarray:
+    """d project(R(w) ray)/dw at w = 0, (2G, 3), by central differences."""
+    cols = []
+    for k in range(3):
+        w = np.zeros(3)
+        w[k] = 1e-6
+        a = camera.project(rays @ rotation_matrices(w)[0].T)
+        b = camera.project(rays @ rotation_matrices(-w)[0].T)
+        cols.append(((a - b) / 2e-6).ravel())
+    return np.stack(cols, axis=1)
+
+
+def projection_uncertainty(camera: CameraModel, covariance: np.ndarray, pixels: np.ndarray
+                           ) -> np.ndarray:
+    """Predicted RMS projection error (px) at each pixel, after the best-fit rotation is removed.
+
+    A ray fixed in the camera frame is projected with intrinsics ``theta + d``; the error map
+    ``J d`` is projected off the space a rotation of the camera can explain (the rotation is fit
+    over all ``pixels`` at once, as :func:`projection_diff` does), and its covariance is
+    propagated from ``covariance`` [Hartley & Zisserman, 2nd ed., sec. 5.2].
+    """
+    rays = camera.unproject(pixels)
+    theta = params_from_camera(camera)
+    cols = []
+    for j in range(theta.size):
+        h = 1e-6 * max(abs(theta[j]), 1e-2)
+        e = np.zeros_like(theta)
+        e[j] = h
+        a = camera_from_params(camera.model, camera.image_size, theta + e).project(rays)
+        b = camera_from_params(camera.model, camera.image_size, theta - e).project(rays)
+        cols.append(((a - b) / (2 * h)).ravel())
+    J = np.stack(cols, axis=1)
+    Jr = _rotation_jacobian(camera, rays)
+    Q, _ = np.linalg.qr(Jr)
+    A = J - Q @ (Q.T @ J)
+    var = np.sum((A @ covariance) * A, axis=1).reshape(-1, 2).sum(axis=1)
+    return np.sqrt(np.maximum(var, 0.0))
+
+
+def projection_diff(camera: CameraModel, reference: CameraModel, pixels: np.ndarray,
+                    fit_rotation: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """How far ``reference`` moves the pixels ``camera`` sees, after the best-fit rotation.
+
+    Each pixel is unprojected with ``camera``, rotated by R and projected with ``reference``;
+    R minimises the squared differences over ``pixels`` (mrcal's projection diff). Returns
+    (differences (N, 2) px, R (3, 3)).
+    """
+    rays = camera.unproject(pixels)
+
+    def fun(w: np.ndarray) -> np.ndarray:
+        r = reference.project(rays @ rotation_matrices(w)[0].T) - pixels
+        r[~np.isfinite(r)] = 1e3
+        return r.ravel()
+
+    w = least_squares(fun, np.zeros(3), method="lm").x if fit_rotation else np.zeros(3)
+    return fun(w).reshape(-1, 2), rotation_matrices(w)[0]
+
+
+def observed_pixels(camera: CameraModel, counts: np.ndarray, step_px: float = 40.0) -> np.ndarray:
+    """A regular pixel grid restricted to the coverage cells that hold observations."""
+    g = camera.pixel_grid(step_px)
+    rows, cols = counts.shape
+    c = np.clip((g[:, 0] + 0.5) / camera.width * cols, 0, cols - 1e-9).astype(int)
+    r = np.clip((g[:, 1] + 0.5) / camera.height * rows, 0, rows - 1e-9).astype(int)
+    return g[counts[r, c] > 0]
+
+
+# ------------------------------------------------------------------ the stage
+def _spans_plane(object_points: np.ndarray, min_corners: int) -> bool:
+    """Enough corners, and not all on one line of the board (a homography needs a 2-D spread)."""
+    if object_points.shape[0] < min_corners:
+        return False
+    xy = object_points[:, :2] - object_points[:, :2].mean(axis=0)
+    s = np.linalg.svd(xy, compute_uv=False)
+    extent = float(np.ptp(object_points[:, :2], axis=0).max())
+    return bool(s[-1] / np.sqrt(xy.shape[0]) > 0.1 * extent)
+
+
+def observations_from_detections(detections: Sequence[Detection], min_corners: int = 8
+                                 ) -> tuple[Observations, tuple[str, ...], tuple[str, ...]]:
+    """Observations of the views where the target was found; (obs, view names, unused).
+
+    A view is unused when the target was not found, or found with fewer than ``min_corners``
+    corners, or with its corners on a line.
+    """
+    found = [d for d in detections if d.found and _spans_plane(d.object_points, min_corners)]
+    undetected = tuple(d.path.name for d in detections if d not in found)
+    if not found:
+        raise CalibrationError("the target was found in no image")
+    obs = Observations.from_views([d.object_points for d in found],
+                                  [d.image_points for d in found], [d.ids for d in found])
+    return obs, tuple(d.path.name for d in found), undetected
+
+
+def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int, int],
+                         opt: IntrinsicsOptions | None = None) -> IntrinsicsResult:
+    """Calibrate one camera from its detections (see the module docstring)."""
+    opt = opt or IntrinsicsOptions()
+    obs, names, undetected = observations_from_detections(detections, opt.min_corners_per_view)
+    if obs.n_views < opt.min_views:
+        raise CalibrationError(
+            f"the target was found in only {obs.n_views} images (need {opt.min_views}); "
+            "capture more views covering the whole image, tilted up to ~45 deg")
+    models = AUTO_MODELS if opt.model == "auto" else (opt.model,)
+    fits: dict[str, Fit] = {}
+    selection: dict[str, dict[str, Any]] = {}
+    for model in models:
+        try:
+            fits[model] = fit_model(model, obs, image_size, opt,
+                                    others=tuple(f.camera for f in fits.values()))
+        except CalibrationError as exc:
+            if len(models) == 1:
+                raise
+            selection[model] = {"error": str(exc)}  # type: ignore[dict-item]
+    if not fits:
+        raise CalibrationError("no lens model could be fitted: " + "; ".join(
+            str(v.get("error")) for v in selection.values()))
+    # cross-validate the best-fitting model first; a model whose *training* error already
+    # exceeds that held-out error cannot win (held-out error is not below training error)
+    ranked = sorted(fits, key=lambda m: _rms(fits[m].residuals[fits[m].inlier]))
+    best_held = float("inf")
+    for model in ranked:
+        fit = fits[model]
+        train = _rms(fit.residuals[fit.inlier])
+        entry: dict[str, Any] = {"train_rms_px": train, "n_params": 4 + MODEL_N_COEFFS[model],
+                                 "outlier_share": float(1 - fit.inlier.mean())}
+        if train > best_held * (1 + opt.parsimony):
+            entry["heldout_rms_px"] = None
+            entry["skipped"] = "training error above the best held-out error"
+        else:
+            entry["heldout_rms_px"] = heldout_error(obs, opt, fit)
+            best_held = min(best_held, entry["heldout_rms_px"])
+        selection[model] = entry
+    fitted = [m for m in models if m in fits and selection[m]["heldout_rms_px"] is not None
+              and np.isfinite(selection[m]["heldout_rms_px"])]
+    if not fitted:
+        raise CalibrationError("held-out validation failed for every model")
+    best = min(selection[m]["heldout_rms_px"] for m in fitted)
+    # parsimony: among models within (1 + parsimony) of the best, the fewest parameters
+    chosen = min((m for m in fitted if selection[m]["heldout_rms_px"] <= best * (1 + opt.parsimony)),
+                 key=lambda m: (selection[m]["n_params"], selection[m]["heldout_rms_px"]))
+    fit = fits[chosen]
+    cam = fit.camera
+    cov = intrinsics_covariance(fit.bundle, fit.sigma_px)
+    counts = coverage_grid(cam, obs.image_points[fit.inlier])
+    covered = corners_covered(counts)
+    mono = check_monotonic(cam)
+    pix = observed_pixels(cam, counts)
+    sig = projection_uncertainty(cam, cov, pix)
+    uncertainty = {"pixels": np.round(pix, 2).tolist(), "sigma_px": np.round(sig, 5).tolist(),
+                   "rms_px": float(np.sqrt(np.mean(sig**2))), "max_px": float(sig.max())}
+    warnings = []
+    share = float(1 - fit.inlier.mean())
+    if share > 0.03:
+        warnings.append(f"{share:.1%} of corners rejected as outliers (more than 3%)")
+    if not covered:
+        warnings.append("image corners not covered by observations: add views with the board "
+                        "in each corner of the image")
+    if not mono["ok"]:
+        warnings.append(f"fitted distortion is not monotonic over the image (folds near "
+                        f"{mono['fold_at_px']}); capture views closer to the image edges")
+    return IntrinsicsResult(cam, fit, obs, names, cov, intrinsic_names(chosen), selection,
+                            counts, covered, mono, uncertainty, undetected, tuple(warnings))
