@@ -190,3 +190,109 @@ def intrinsics_covariance(result: BundleResult, sigma_px: float) -> np.ndarray:
     A, B, C = JtJ[:n, :n], JtJ[:n, n:], JtJ[n:, n:]
     info = A - B @ np.linalg.solve(C, B.T)
     return sigma_px**2 * np.linalg.inv(info)
+
+
+@dataclass(frozen=True, eq=False)
+class RigBundleResult:
+    """Solution of :func:`rig_bundle_adjust`.
+
+    ``pose_rvecs``/``pose_tvecs`` (I, 3) are ``ref_from_board`` per instant; ``rig_rvec``,
+    ``rig_t`` give ``cam1_from_ref``; ``residuals[c]`` (M_c, 2) px (unweighted);
+    ``covariance`` is the full parameter covariance in the order of ``layout``.
+    """
+
+    cameras: tuple[CameraModel, CameraModel]
+    rig_rvec: np.ndarray
+    rig_t: np.ndarray
+    pose_rvecs: np.ndarray
+    pose_tvecs: np.ndarray
+    residuals: tuple[np.ndarray, np.ndarray]
+    covariance: np.ndarray
+    layout: dict[str, slice]
+    success: bool
+
+
+def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
+                      obs: tuple[Observations, Observations],
+                      instant_of_view: tuple[np.ndarray, np.ndarray],
+                      pose_rvecs0: np.ndarray, pose_tvecs0: np.ndarray,
+                      rig_rvec0: np.ndarray, rig_t0: np.ndarray,
+                      sigma_px: tuple[float, float], max_nfev: int = 100) -> RigBundleResult:
+    """Joint bundle adjustment of two rigidly mounted cameras that see the same boards.
+
+    A board at instant i has one pose ``ref_from_board`` (the reference is camera 0); camera 1
+    sees it through the rig, ``X_1 = R_rig (R_i X + t_i) + t_rig``. Both cameras' intrinsics,
+    the rig and every instant pose are refined; each camera's residuals are weighted by
+    ``1 / sigma_px[c]`` so that the covariance is the maximum-likelihood one for independent
+    corner noise of those sizes.
+    """
+    n0, n1 = (params_from_camera(c).size for c in cameras)
+    n_inst = pose_rvecs0.shape[0]
+    layout = {"cam0": slice(0, n0), "cam1": slice(n0, n0 + n1),
+              "rig": slice(n0 + n1, n0 + n1 + 6),
+              "pose_r": slice(n0 + n1 + 6, n0 + n1 + 6 + 3 * n_inst),
+              "pose_t": slice(n0 + n1 + 6 + 3 * n_inst, n0 + n1 + 6 + 6 * n_inst)}
+    x0 = np.concatenate([params_from_camera(cameras[0]), params_from_camera(cameras[1]),
+                         rig_rvec0, rig_t0, pose_rvecs0.ravel(), pose_tvecs0.ravel()])
+    inst = [np.asarray(instant_of_view[c])[obs[c].view] for c in (0, 1)]
+    M = [o.view.size for o in obs]
+    weights = [1.0 / s for s in sigma_px]
+
+    def residuals(x: np.ndarray) -> list[np.ndarray]:
+        cams = [camera_from_params(cameras[c].model, cameras[c].image_size,
+                                   x[layout[f"cam{c}"]]) for c in (0, 1)]
+        R = rotation_matrices(x[layout["pose_r"]].reshape(-1, 3))
+        t = x[layout["pose_t"]].reshape(-1, 3)
+        rig = x[layout["rig"]]
+        R_rig = rotation_matrices(rig[:3])[0]
+        out = []
+        for c in (0, 1):
+            X = np.einsum("mij,mj->mi", R[inst[c]], obs[c].object_points) + t[inst[c]]
+            if c == 1:
+                X = X @ R_rig.T + rig[3:]
+            out.append(cams[c].project(X) - obs[c].image_points)
+        return out
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        try:
+            r = residuals(x)
+        except Exception:  # an invalid step: make it expensive
+            return np.full(2 * sum(M), _INVALID_RESIDUAL_PX)
+        flat = np.concatenate([(r[c] * weights[c]).ravel() for c in (0, 1)])
+        flat[~np.isfinite(flat)] = _INVALID_RESIDUAL_PX
+        return flat
+
+    inst_all = np.concatenate(inst)
+    rows = np.arange(inst_all.size)
+    n_global = n0 + n1 + 6
+
+    def jac(x: np.ndarray) -> np.ndarray:
+        J = np.zeros((2 * sum(M), x.size))
+        for j in range(n_global):
+            h = 1e-6 * max(abs(x[j]), 1e-2) if j < n0 + n1 else 1e-7
+            e = np.zeros_like(x)
+            e[j] = h
+            J[:, j] = (fun(x + e) - fun(x - e)) / (2 * h)
+        for k in range(6):  # a pose component of every instant at once
+            base = layout["pose_r"].start if k < 3 else layout["pose_t"].start
+            cols = base + 3 * np.arange(n_inst) + (k % 3)
+            h = 1e-7 if k < 3 else 1e-7 * max(float(np.abs(x[cols]).mean()), 1e-2)
+            e = np.zeros_like(x)
+            e[cols] = h
+            d = (fun(x + e) - fun(x - e)) / (2 * h)
+            col = cols[inst_all]
+            J[2 * rows, col] = d[2 * rows]
+            J[2 * rows + 1, col] = d[2 * rows + 1]
+        return J
+
+    res = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", max_nfev=max_nfev,
+                        xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    x = res.x
+    J = res.jac
+    cov = np.linalg.pinv(J.T @ J)  # weighted residuals have unit variance
+    cams = tuple(camera_from_params(cameras[c].model, cameras[c].image_size, x[layout[f"cam{c}"]])
+                 for c in (0, 1))
+    r = residuals(x)
+    return RigBundleResult(cams, x[layout["rig"]][:3].copy(), x[layout["rig"]][3:].copy(),
+                           x[layout["pose_r"]].reshape(-1, 3), x[layout["pose_t"]].reshape(-1, 3),
+                           (r[0], r[1]), cov, layout, bool(res.success))

@@ -135,9 +135,15 @@ def intrinsics(
     cache: Annotated[Path | None, typer.Option(help="Detection cache folder "
                                                     "(default $DUALCAM_CACHE or ~/.cache).")] = None,
     no_cache: Annotated[bool, typer.Option("--no-cache", help="Do not read or write the cache.")] = False,
+    joint: Annotated[bool, typer.Option(help="Refine jointly with the other camera through the rig "
+                                             "(boards with the same stem in both cameras).")] = True,
     force: Annotated[bool, typer.Option("--force", help="Replace existing outputs.")] = False,
 ) -> None:
-    """Calibrate one camera's intrinsics and distortion from boards/<camera>/."""
+    """Calibrate one camera's intrinsics and distortion from boards/<camera>/.
+
+    With --joint (default) the other camera is calibrated too and both are refined together,
+    since a board seen by both cameras at one instant has one pose through the rig.
+    """
     import json
 
     from .capture import load_capture
@@ -145,7 +151,7 @@ def intrinsics(
     from .errors import CaptureError
     from .fileio import atomic_write_text, dump_yaml
     from .intrinsics import IntrinsicsOptions
-    from .pipeline import run_intrinsics
+    from .pipeline import run_intrinsics, run_rig_intrinsics
 
     try:
         if camera not in ("narrow", "wide"):
@@ -155,13 +161,23 @@ def intrinsics(
         cap = load_capture(capture)
         hint = model or cap.rig.cameras[camera].model
         cache_dir = None if no_cache else (cache or default_cache_dir())
+        models = {camera: hint}
         with _progress() as bar:
-            task = bar.add_task(f"detecting ({camera})", total=len(cap.boards[camera]), item="")
-            result = run_intrinsics(
-                cap, camera, cache_dir,
-                lambda p, cached: bar.update(task, advance=1,
-                                             item=p.name + (" (cached)" if cached else "")),
-                IntrinsicsOptions(model=hint))
+            tasks = {}
+            cams = ("narrow", "wide") if joint else (camera,)
+            for cam in cams:
+                tasks[cam] = bar.add_task(f"detecting ({cam})", total=len(cap.boards[cam]), item="")
+
+            def report(cam: str, p: Path, cached: bool) -> None:
+                bar.update(tasks[cam], advance=1, item=p.name + (" (cached)" if cached else ""))
+
+            if joint:
+                results, _ = run_rig_intrinsics(cap, cache_dir, report, models)
+                result = results[camera]
+            else:
+                result = run_intrinsics(cap, camera, cache_dir,
+                                        lambda p, cached: report(camera, p, cached),
+                                        IntrinsicsOptions(model=hint))
         block = result.summary()
         atomic_write_text(report_path, json.dumps(result.report(), indent=1, allow_nan=False))
         atomic_write_text(out, dump_yaml(block))

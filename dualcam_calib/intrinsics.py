@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -37,13 +37,14 @@ from .bundle import (
     intrinsics_covariance,
     params_from_camera,
     project_views,
+    rig_bundle_adjust,
     rotation_matrices,
 )
 from .camera import MODEL_N_COEFFS, CameraModel
 from .detect import Detection
 from .errors import CalibrationError
 
-#: Candidate models of ``auto``, simplest first (the tie-break order).
+#: Candidate models of ``auto``, in tie-break order (see ``parsimony``).
 AUTO_MODELS = ("opencv-radtan", "opencv-fisheye", "opencv-rational")
 _FOV_SEEDS_DEG = (90.0, 125.0, 60.0, 160.0, 40.0, 190.0)
 _COVERAGE_GRID = (9, 16)  # rows, cols
@@ -103,6 +104,7 @@ class IntrinsicsResult:
     uncertainty: dict[str, Any]
     undetected: tuple[str, ...]
     warnings: tuple[str, ...] = field(default=())
+    joint: dict[str, Any] | None = None  # set when refined jointly with the other camera
 
     @property
     def rms_px(self) -> float:
@@ -132,6 +134,7 @@ class IntrinsicsResult:
             "projection_uncertainty_rms_px": float(self.uncertainty["rms_px"]),
             "corners_covered": bool(self.corners_covered),
             "distortion_monotonic": bool(self.monotonic["ok"]),
+            "joint_refinement": self.joint,
             "warnings": list(self.warnings),
         })
         return block
@@ -272,6 +275,8 @@ def _starts(model: str, obs: Observations, size: tuple[int, int],
         cam = _opencv_start(model, obs, size, None)
         if cam is not None:
             starts.append(cam)
+        # OpenCV's closed-form start fails on near-degenerate views: pinhole guesses as backup
+        starts.extend(_fov_seed(size, hfov, model) for hfov in _FOV_SEEDS_DEG if hfov < 150)
     for other in others:  # a fitted camera of another model, converted
         with contextlib.suppress(CalibrationError, ValueError):
             starts.append(convert_model(other, model))
@@ -291,6 +296,25 @@ def _quick_cost(camera: CameraModel, obs: Observations) -> tuple[float, BundleRe
     except (CalibrationError, ValueError, np.linalg.LinAlgError):
         return float("inf"), None
     return float(np.median(np.linalg.norm(res.residuals, axis=1))), res
+
+
+def _refresh_dropped_poses(camera: CameraModel, obs: Observations, view_used: np.ndarray,
+                           rvecs: np.ndarray, tvecs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Poses of the views not in the last solve, fitted with the intrinsics fixed."""
+    dropped = np.nonzero(~view_used)[0]
+    if dropped.size == 0:
+        return rvecs, tvecs
+    sel = np.isin(obs.view, dropped)
+    sub = obs.subset(sel)
+    order = np.unique(obs.view[sel])
+    rvecs, tvecs = rvecs.copy(), tvecs.copy()
+    try:
+        rv, tv = _pnp_poses(camera, sub)
+        res = bundle_adjust(camera, rv, tv, sub, fix_intrinsics=True, max_nfev=50)
+        rvecs[order], tvecs[order] = res.rvecs, res.tvecs
+    except (CalibrationError, np.linalg.LinAlgError, ValueError):
+        pass  # they stay set aside
+    return rvecs, tvecs
 
 
 def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: IntrinsicsOptions,
@@ -314,32 +338,36 @@ def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: Intrins
     V, M = obs.n_views, obs.view.size
     inlier = np.ones(M, dtype=bool)
     view_used = np.ones(V, dtype=bool)
-    result = None
-    for _round in range(opt.max_outlier_rounds):
+    converged = False
+    for _round in range(opt.max_outlier_rounds + 1):
         keep = inlier & view_used[obs.view]
-        sub = obs.subset(keep)
         used = np.nonzero(view_used)[0]
-        result = bundle_adjust(camera, rvecs[used], tvecs[used], sub)
+        result = bundle_adjust(camera, rvecs[used], tvecs[used], obs.subset(keep))
         camera = result.camera
         rvecs[used], tvecs[used] = result.rvecs, result.tvecs
+        if converged or _round == opt.max_outlier_rounds:
+            break
+        # views set aside get a fresh pose from the current intrinsics, so that a view dropped
+        # for a bad start (a flipped planar pose, say) can come back
+        rvecs, tvecs = _refresh_dropped_poses(camera, obs, view_used, rvecs, tvecs)
         resid = project_views(camera, rvecs, tvecs, obs) - obs.image_points
-        resid[~view_used[obs.view]] = np.nan
         norm = np.linalg.norm(resid, axis=1)
         # per-axis robust sigma of the current inliers (MAD of the components)
-        comp = resid[keep].ravel()
+        comp = resid[keep & np.isfinite(norm)].ravel()  # non-finite: behind the camera
+        if comp.size < 8:
+            raise CalibrationError(f"{model}: the solve diverged (no corner projects)")
         sigma = 1.4826 * float(np.median(np.abs(comp - np.median(comp))))
         new_inlier = np.isfinite(norm) & (norm <= opt.outlier_sigma * max(sigma, 1e-6))
         view_rms = np.array([_rms(resid[(obs.view == v) & new_inlier]) for v in range(V)])
         n_in = np.bincount(obs.view[new_inlier], minlength=V)
         med = float(np.nanmedian(view_rms[view_used]))
-        new_used = view_used & (n_in >= opt.min_corners_per_view) & ~(
-            view_rms > opt.view_rms_factor * med)
+        with np.errstate(invalid="ignore"):
+            new_used = (n_in >= opt.min_corners_per_view) & ~(view_rms > opt.view_rms_factor * med)
         if new_used.sum() < opt.min_views:
             raise CalibrationError(
                 f"{model}: only {int(new_used.sum())} usable views after outlier rejection "
                 f"(need {opt.min_views}); capture more views of the target")
-        if np.array_equal(new_inlier, inlier) and np.array_equal(new_used, view_used):
-            break
+        converged = np.array_equal(new_inlier, inlier) and np.array_equal(new_used, view_used)
         inlier, view_used = new_inlier, new_used
     resid = project_views(camera, rvecs, tvecs, obs) - obs.image_points
     resid[~view_used[obs.view]] = np.nan
@@ -511,8 +539,12 @@ def _spans_plane(object_points: np.ndarray, min_corners: int) -> bool:
         return False
     xy = object_points[:, :2] - object_points[:, :2].mean(axis=0)
     s = np.linalg.svd(xy, compute_uv=False)
-    extent = float(np.ptp(object_points[:, :2], axis=0).max())
-    return bool(s[-1] / np.sqrt(xy.shape[0]) > 0.1 * extent)
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    spacing = float(np.median(d.min(axis=1)))  # the board's corner pitch
+    # spread across the best-fit line: two equal rows give half a pitch, one row 0, a row with
+    # a single corner beside it ~0.3 pitch (its pose is then barely determined)
+    return bool(s[-1] / np.sqrt(xy.shape[0]) > 0.35 * spacing)
 
 
 def observations_from_detections(detections: Sequence[Detection], min_corners: int = 8
@@ -575,9 +607,10 @@ def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int,
     if not fitted:
         raise CalibrationError("held-out validation failed for every model")
     best = min(selection[m]["heldout_rms_px"] for m in fitted)
-    # parsimony: among models within (1 + parsimony) of the best, the fewest parameters
-    chosen = min((m for m in fitted if selection[m]["heldout_rms_px"] <= best * (1 + opt.parsimony)),
-                 key=lambda m: (selection[m]["n_params"], selection[m]["heldout_rms_px"]))
+    # parsimony: among models within (1 + parsimony) of the best, the first of AUTO_MODELS
+    # (radtan, the conventional model of a perspective lens; then fisheye; then rational)
+    chosen = next(m for m in models if m in fitted
+                  and selection[m]["heldout_rms_px"] <= best * (1 + opt.parsimony))
     fit = fits[chosen]
     cam = fit.camera
     cov = intrinsics_covariance(fit.bundle, fit.sigma_px)
@@ -600,3 +633,118 @@ def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int,
                         f"{mono['fold_at_px']}); capture views closer to the image edges")
     return IntrinsicsResult(cam, fit, obs, names, cov, intrinsic_names(chosen), selection,
                             counts, covered, mono, uncertainty, undetected, tuple(warnings))
+
+
+# ------------------------------------------------------------------ joint refinement
+@dataclass(frozen=True, eq=False)
+class JointRefinement:
+    """Outcome of :func:`refine_jointly`: the rig found on the way, and how well it fits."""
+
+    R_wide_from_narrow: np.ndarray
+    t_wide_from_narrow_m: np.ndarray
+    rig_covariance: np.ndarray  # (6, 6): rotation vector (rad), translation (m)
+    shared_instants: int
+    rms_px: dict[str, float]  # joint RMS per camera
+    individual_rms_px: dict[str, float]
+
+
+def _stem(name: str) -> str:
+    return name.rsplit(".", 1)[0]
+
+
+def _mean_rotation(Rs: np.ndarray) -> np.ndarray:
+    """Chordal L2 mean of rotations (the rotation nearest to their sum)."""
+    U, _, Vt = np.linalg.svd(Rs.sum(axis=0))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    return U @ D @ Vt
+
+
+def _with_camera(result: IntrinsicsResult, camera: CameraModel, rvecs: np.ndarray,
+                 tvecs: np.ndarray, covariance: np.ndarray, extra_warnings: Sequence[str]
+                 ) -> IntrinsicsResult:
+    """``result`` with a new camera, poses and covariance; residuals and maps recomputed."""
+    fit, obs = result.fit, result.observations
+    resid = project_views(camera, np.nan_to_num(rvecs), np.nan_to_num(tvecs), obs) - obs.image_points
+    resid[~fit.view_used[obs.view]] = np.nan
+    m = 2 * int(fit.inlier.sum())
+    sigma = float(np.sqrt(np.sum(resid[fit.inlier] ** 2) / max(m - fit.bundle.jac.shape[1], 1)))
+    new_fit = Fit(camera, rvecs, tvecs, fit.inlier, fit.view_used, resid, sigma, fit.bundle)
+    pix = observed_pixels(camera, result.coverage)
+    sig = projection_uncertainty(camera, covariance, pix)
+    unc = {"pixels": np.round(pix, 2).tolist(), "sigma_px": np.round(sig, 5).tolist(),
+           "rms_px": float(np.sqrt(np.mean(sig**2))), "max_px": float(sig.max())}
+    mono = check_monotonic(camera)
+    return IntrinsicsResult(camera, new_fit, obs, result.view_names, covariance,
+                            result.param_names, result.model_selection, result.coverage,
+                            result.corners_covered, mono, unc, result.undetected,
+                            tuple(result.warnings) + tuple(extra_warnings))
+
+
+def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared: int = 3
+                   ) -> tuple[IntrinsicsResult, IntrinsicsResult, JointRefinement] | None:
+    """Refine both cameras together: a board seen at one instant has one pose through the rig.
+
+    Views with the same file stem in ``boards/narrow`` and ``boards/wide`` are one instant.
+    A board pose that one camera sees well (the wide camera often sees the whole board where
+    the narrow one sees a corner of it) then constrains the other camera's intrinsics. Returns
+    None when fewer than ``min_shared`` instants are used by both cameras, or when the joint
+    solution fits clearly worse than the separate ones (unsynchronised images or a non-rigid
+    mount), in which case the separate calibrations stand.
+    """
+    results = (narrow, wide)
+    stems = [[_stem(n) for n in r.view_names] for r in results]
+    used = [{stems[c][v] for v in np.nonzero(r.fit.view_used)[0]} for c, r in enumerate(results)]
+    shared = sorted(used[0] & used[1])
+    if len(shared) < min_shared:
+        return None
+    instants = sorted(used[0] | used[1])
+    index = {s: i for i, s in enumerate(instants)}
+    poses = [{stems[c][v]: (rotation_matrices(r.fit.rvecs[v])[0], r.fit.tvecs[v])
+              for v in np.nonzero(r.fit.view_used)[0]} for c, r in enumerate(results)]
+    R_rig = _mean_rotation(np.stack([poses[1][s][0] @ poses[0][s][0].T for s in shared]))
+    t_rig = np.median(np.stack([poses[1][s][1] - R_rig @ poses[0][s][1] for s in shared]), axis=0)
+    pose_r = np.zeros((len(instants), 3))
+    pose_t = np.zeros((len(instants), 3))
+    for s, i in index.items():
+        if s in poses[0]:
+            R, t = poses[0][s]
+        else:
+            Rw, tw = poses[1][s]
+            R, t = R_rig.T @ Rw, R_rig.T @ (tw - t_rig)
+        pose_r[i] = cv2.Rodrigues(R)[0].ravel()
+        pose_t[i] = t
+    subs, inst_of_view = [], []
+    for c, r in enumerate(results):
+        keep = r.fit.inlier & r.fit.view_used[r.observations.view]
+        subs.append(r.observations.subset(keep))
+        kept_views = np.unique(r.observations.view[keep])
+        inst_of_view.append(np.array([index[stems[c][v]] for v in kept_views]))
+    sol = rig_bundle_adjust((narrow.camera, wide.camera), (subs[0], subs[1]),
+                            (inst_of_view[0], inst_of_view[1]), pose_r, pose_t,
+                            cv2.Rodrigues(R_rig)[0].ravel(), t_rig,
+                            (narrow.fit.sigma_px, wide.fit.sigma_px))
+    joint_rms = {n: _rms(sol.residuals[c]) for c, n in enumerate(("narrow", "wide"))}
+    indiv_rms = {n: r.rms_px for n, r in zip(("narrow", "wide"), results, strict=True)}
+    if any(joint_rms[n] > 1.25 * indiv_rms[n] + 0.01 for n in joint_rms):
+        return None
+    R_rig = rotation_matrices(sol.rig_rvec)[0]
+    out = []
+    for c, r in enumerate(results):
+        rv = np.full_like(r.fit.rvecs, np.nan)
+        tv = np.full_like(r.fit.tvecs, np.nan)
+        for v in np.nonzero(r.fit.view_used)[0]:
+            i = index[stems[c][v]]
+            R = rotation_matrices(sol.pose_rvecs[i])[0]
+            t = sol.pose_tvecs[i]
+            if c == 1:
+                R, t = R_rig @ R, R_rig @ t + sol.rig_t
+            rv[v] = cv2.Rodrigues(R)[0].ravel()
+            tv[v] = t
+        cov = sol.covariance[sol.layout[f"cam{c}"], sol.layout[f"cam{c}"]]
+        joint = {"with": ("wide", "narrow")[c], "shared_instants": len(shared),
+                 "separate_rms_px": float(r.rms_px),
+                 "separate_projection_uncertainty_rms_px": float(r.uncertainty["rms_px"])}
+        out.append(replace(_with_camera(r, sol.cameras[c], rv, tv, cov, ()), joint=joint))
+    info = JointRefinement(R_rig, sol.rig_t.copy(), sol.covariance[sol.layout["rig"], sol.layout["rig"]],
+                           len(shared), joint_rms, indiv_rms)
+    return out[0], out[1], info

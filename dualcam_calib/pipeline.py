@@ -12,7 +12,13 @@ from pathlib import Path
 from .capture import Capture
 from .detect import Detection, detect_images
 from .errors import CalibrationError
-from .intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
+from .intrinsics import (
+    IntrinsicsOptions,
+    IntrinsicsResult,
+    JointRefinement,
+    calibrate_intrinsics,
+    refine_jointly,
+)
 
 
 def detect_boards(capture: Capture, camera: str, cache_dir: Path | None,
@@ -36,3 +42,25 @@ def run_intrinsics(capture: Capture, camera: str, cache_dir: Path | None,
         return calibrate_intrinsics(dets, size, opt)
     except CalibrationError as exc:
         raise CalibrationError(f"{camera}: {exc.detail}", capture.root / "boards" / camera) from None
+
+
+def run_rig_intrinsics(capture: Capture, cache_dir: Path | None,
+                       progress: Callable[[str, Path, bool], None] | None = None,
+                       models: dict[str, str] | None = None, joint: bool = True,
+                       ) -> tuple[dict[str, IntrinsicsResult], JointRefinement | None]:
+    """Both cameras' intrinsics; refined jointly through the rig when boards are shared.
+
+    ``progress(camera, path, cached)`` reports detection. ``models`` overrides rig.yaml's hints.
+    """
+    results = {}
+    for cam in ("narrow", "wide"):
+        model = (models or {}).get(cam) or capture.rig.cameras[cam].model
+        cb = (lambda p, c, cam=cam: progress(cam, p, c)) if progress is not None else None
+        results[cam] = run_intrinsics(capture, cam, cache_dir, cb, IntrinsicsOptions(model=model))
+    info = None
+    if joint:
+        out = refine_jointly(results["narrow"], results["wide"])
+        if out is not None:
+            results = {"narrow": out[0], "wide": out[1]}
+            info = out[2]
+    return results, info
