@@ -2,9 +2,11 @@
 
 ChArUco boards are found with OpenCV's ``CharucoDetector`` (markers first, so partial views at
 the edges of a 125 deg image work), chessboards with ``findChessboardCornersSB`` (exhaustive +
-accuracy flags; whole board only). ChArUco corners are then refined once more with
-``cornerSubPix`` in a window scaled to the local square size: OpenCV's fixed window is too
-small for large squares and too large for the small, curved squares at a fisheye's edge.
+accuracy flags; whole board only). Corners are then refined once more with ``cornerSubPix``
+in windows scaled to the local square size, several sizes kept side by side (see
+``REFINE_FACTORS``): OpenCV's fixed window is too small for large, blurred squares and too
+large for the small, curved squares at a fisheye's edge, and which is best depends on the
+images, so the intrinsics stage chooses per camera.
 
 The cache key is the SHA-256 of the image bytes plus the target spec and the detector version,
 so a rerun on the same images skips detection and any change to either recomputes.
@@ -18,7 +20,7 @@ import json
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -28,8 +30,13 @@ from .errors import CaptureError
 from .fileio import atomic_write_bytes
 from .targets import CharucoSpec, ChessboardSpec, TargetSpec, target_to_dict
 
-DETECTOR_VERSION = "1"
+DETECTOR_VERSION = "2"
 MIN_CORNERS = 6
+#: Half-windows of the extra cornerSubPix, as fractions of the local square size; 0 keeps the
+#: detector's own corners. The best one depends on blur, lens curvature and the square size in
+#: pixels, so the intrinsics stage picks it per camera by the calibration residual.
+REFINE_FACTORS = (0.0, 0.08, 0.12, 0.16, 0.2)
+DEFAULT_REFINEMENT = 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -45,10 +52,18 @@ class Detection:
     ids: np.ndarray
     image_points: np.ndarray
     object_points: np.ndarray
+    #: (F, N, 2): the corners refined with each of REFINE_FACTORS (index 0: the detector's own)
+    candidates: np.ndarray | None = None
 
     @property
     def found(self) -> bool:
         return self.ids.size >= MIN_CORNERS
+
+    def refined(self, k: int) -> Detection:
+        """This detection with the corners of refinement candidate ``k``."""
+        if self.candidates is None or self.ids.size == 0:
+            return self
+        return replace(self, image_points=self.candidates[k])
 
 
 def _local_spacing(points: np.ndarray) -> np.ndarray:
@@ -60,10 +75,12 @@ def _local_spacing(points: np.ndarray) -> np.ndarray:
     return d.min(axis=1)
 
 
-def refine_corners(image: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """``cornerSubPix`` per corner with a half-window of 20% of the local square size (2..8 px)."""
+def refine_corners(image: np.ndarray, points: np.ndarray, factor: float) -> np.ndarray:
+    """``cornerSubPix`` per corner, half-window ``factor`` x the local square size (2..8 px)."""
+    if factor <= 0:
+        return points.copy()
     spacing = _local_spacing(points)
-    half = np.clip(np.round(0.1 * spacing), 2, 8).astype(int)
+    half = np.clip(np.round(factor * spacing), 2, 8).astype(int)
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
     out = points.astype(np.float32).copy()
     for w in np.unique(half):
@@ -77,9 +94,7 @@ def refine_corners(image: np.ndarray, points: np.ndarray) -> np.ndarray:
     return np.where(keep[:, None], out.astype(np.float64), points)
 
 
-def detect_in_image(image: np.ndarray, spec: TargetSpec, refine: bool = True
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """(ids (N,), pixels (N, 2)) of the target's corners in a grey image; empty if not found."""
+def _detect_raw(image: np.ndarray, spec: TargetSpec) -> tuple[np.ndarray, np.ndarray]:
     if isinstance(spec, CharucoSpec):
         detector = cv2.aruco.CharucoDetector(spec.board())
         corners, ids, _, _ = detector.detectBoard(image)
@@ -87,8 +102,6 @@ def detect_in_image(image: np.ndarray, spec: TargetSpec, refine: bool = True
             return np.zeros(0, np.int64), np.zeros((0, 2))
         ids = ids.reshape(-1).astype(np.int64)
         pts = corners.reshape(-1, 2).astype(np.float64)
-        if refine:
-            pts = refine_corners(image, pts)
         order = np.argsort(ids)
         return ids[order], pts[order]
     if isinstance(spec, ChessboardSpec):
@@ -99,6 +112,24 @@ def detect_in_image(image: np.ndarray, spec: TargetSpec, refine: bool = True
         pts = corners.reshape(-1, 2).astype(np.float64)
         return np.arange(pts.shape[0], dtype=np.int64), pts
     raise CaptureError(f"no detector for target type {type(spec).__name__}")
+
+
+def detect_candidates(image: np.ndarray, spec: TargetSpec, refine: bool = True
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """(ids (N,), candidates (F, N, 2)): corners with every refinement of REFINE_FACTORS.
+
+    Without ``refine``, F = 1 (the detector's own corners).
+    """
+    ids, pts = _detect_raw(image, spec)
+    factors = REFINE_FACTORS if refine and ids.size else REFINE_FACTORS[:1]
+    return ids, np.stack([refine_corners(image, pts, f) for f in factors])
+
+
+def detect_in_image(image: np.ndarray, spec: TargetSpec, refine: bool = True
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """(ids (N,), pixels (N, 2)) of the target's corners in a grey image; empty if not found."""
+    ids, cands = detect_candidates(image, spec, refine)
+    return ids, cands[min(DEFAULT_REFINEMENT, cands.shape[0] - 1)]
 
 
 def _cache_key(data: bytes, spec: TargetSpec, refine: bool) -> str:
@@ -120,23 +151,30 @@ def detect_file(path: Path, spec: TargetSpec, cache_dir: Path | None, refine: bo
     data = Path(path).read_bytes()
     key = _cache_key(data, spec, refine)
     cache_file = cache_dir / "detections" / key[:2] / f"{key}.npz" if cache_dir else None
+    obj = spec.corner_points_m()
     if cache_file is not None and cache_file.exists():
         try:
             with np.load(cache_file) as z:
-                ids, pts, size = z["ids"], z["points"], tuple(int(v) for v in z["size"])
-            return Detection(Path(path), size, ids, pts, spec.corner_points_m()[ids]), True
+                ids, cands, size = z["ids"], z["candidates"], tuple(int(v) for v in z["size"])
+            return _detection(Path(path), size, ids, cands, obj), True
         except (OSError, KeyError, ValueError):
             pass  # a damaged cache entry is recomputed
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE) if data else None
     if image is None:
         raise CaptureError("unreadable image (cannot decode)", path)
-    ids, pts = detect_in_image(image, spec, refine)
+    ids, cands = detect_candidates(image, spec, refine)
     size = (image.shape[1], image.shape[0])
     if cache_file is not None:
         buf = io.BytesIO()
-        np.savez(buf, ids=ids, points=pts, size=np.array(size))
+        np.savez(buf, ids=ids, candidates=cands, size=np.array(size))
         atomic_write_bytes(cache_file, buf.getvalue())
-    return Detection(Path(path), size, ids, pts, spec.corner_points_m()[ids]), False
+    return _detection(Path(path), size, ids, cands, obj), False
+
+
+def _detection(path: Path, size: tuple[int, int], ids: np.ndarray, cands: np.ndarray,
+               obj: np.ndarray) -> Detection:
+    k = min(DEFAULT_REFINEMENT, cands.shape[0] - 1)
+    return Detection(path, size, ids, cands[k], obj[ids], cands if cands.shape[0] > 1 else None)
 
 
 def detect_images(paths: Sequence[Path], spec: TargetSpec, cache_dir: Path | None = None,

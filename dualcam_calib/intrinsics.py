@@ -40,8 +40,8 @@ from .bundle import (
     rig_bundle_adjust,
     rotation_matrices,
 )
-from .camera import MODEL_N_COEFFS, CameraModel
-from .detect import Detection
+from .camera import MODEL_N_COEFFS, CameraModel, check_monotonic
+from .detect import DEFAULT_REFINEMENT, REFINE_FACTORS, Detection
 from .errors import CalibrationError
 
 #: Candidate models of ``auto``, in tie-break order (see ``parsimony``).
@@ -105,6 +105,7 @@ class IntrinsicsResult:
     undetected: tuple[str, ...]
     warnings: tuple[str, ...] = field(default=())
     joint: dict[str, Any] | None = None  # set when refined jointly with the other camera
+    refinement: dict[str, Any] | None = None  # the corner refinement chosen (choose_refinement)
 
     @property
     def rms_px(self) -> float:
@@ -135,6 +136,7 @@ class IntrinsicsResult:
             "corners_covered": bool(self.corners_covered),
             "distortion_monotonic": bool(self.monotonic["ok"]),
             "joint_refinement": self.joint,
+            "corner_refinement": self.refinement,
             "warnings": list(self.warnings),
         })
         return block
@@ -426,45 +428,6 @@ def corners_covered(counts: np.ndarray) -> bool:
     return all(b.sum() > 0 for b in blocks)
 
 
-def check_monotonic(camera: CameraModel, n_dirs: int = 180, n_samples: int = 4000
-                    ) -> dict[str, Any]:
-    """Is the distortion monotonic along every ray from the principal point to the image edge?
-
-    Along each of ``n_dirs`` directions the undistorted radius (or the angle from the axis for
-    the fisheye) is swept outwards; the distorted pixel must move outwards until it leaves the
-    image. A fold inside the image means two scene directions land on one pixel, which no lens
-    does and which breaks undistortion.
-    """
-    phis = np.linspace(0, 2 * np.pi, n_dirs, endpoint=False)
-    if camera.is_fisheye:
-        s = np.linspace(0.0, np.radians(179.0), n_samples)
-    else:
-        s = np.tan(np.linspace(0.0, np.radians(88.0), n_samples))
-    worst = np.inf
-    fold_at_px: list[float] | None = None
-    w, h = camera.width, camera.height
-    for phi in phis:
-        d = np.array([np.cos(phi), np.sin(phi)])
-        if camera.is_fisheye:
-            pts = np.stack([np.sin(s) * d[0], np.sin(s) * d[1], np.cos(s)], axis=1)
-        else:
-            pts = np.stack([s * d[0], s * d[1], np.ones_like(s)], axis=1)
-        px = camera.project(pts)
-        radial = (px - [camera.cx, camera.cy]) @ d
-        inside = (px[:, 0] >= -0.5) & (px[:, 0] <= w - 0.5) & (px[:, 1] >= -0.5) & (
-            px[:, 1] <= h - 0.5)
-        out = np.nonzero(~inside)[0]
-        end = out[0] if out.size else s.size
-        steps = np.diff(radial[: end + 1 if end < s.size else end])
-        if steps.size:
-            m = float(steps.min())
-            if m < worst:
-                worst = m
-                if m <= 0:
-                    fold_at_px = [float(v) for v in px[int(np.argmin(steps))]]
-    return {"ok": bool(worst > 0), "min_step_px": float(worst), "fold_at_px": fold_at_px}
-
-
 def _rotation_jacobian(camera: CameraModel, rays: np.ndarray) -> np.ndarray:
     """d project(R(w) ray)/dw at w = 0, (2G, 3), by central differences."""
     cols = []
@@ -563,11 +526,54 @@ def observations_from_detections(detections: Sequence[Detection], min_corners: i
     return obs, tuple(d.path.name for d in found), undetected
 
 
+def choose_refinement(detections: Sequence[Detection], image_size: tuple[int, int],
+                      opt: IntrinsicsOptions) -> tuple[list[Detection], dict[str, Any]]:
+    """Pick the corner refinement (see ``detect.REFINE_FACTORS``) that the calibration fits best.
+
+    One lens model (the requested one; the fisheye model for ``auto``, which fits both
+    perspective and wide lenses closely) is fitted to the default refinement; then each
+    candidate set of corners is bundle-adjusted on the same inlier corners and the one with the
+    lowest residual RMS wins. Corner noise that no camera model can absorb is what the residual
+    measures, so this compares how consistently each window size locates the corners.
+    """
+    if not any(d.candidates is not None for d in detections):
+        return list(detections), {"factor": None}
+    model = opt.model if opt.model != "auto" else "opencv-fisheye"
+    k0 = DEFAULT_REFINEMENT
+    obs, _, _ = observations_from_detections([d.refined(k0) for d in detections],
+                                             opt.min_corners_per_view)
+    try:
+        fit = fit_model(model, obs, image_size, opt)
+    except CalibrationError:
+        return [d.refined(k0) for d in detections], {"factor": REFINE_FACTORS[k0]}
+    keep = fit.inlier & fit.view_used[obs.view]
+    used = np.nonzero(fit.view_used)[0]
+    scores = {}
+    for k, factor in enumerate(REFINE_FACTORS):
+        obs_k, _, _ = observations_from_detections([d.refined(k) for d in detections],
+                                                   opt.min_corners_per_view)
+        try:
+            res = bundle_adjust(fit.camera, fit.rvecs[used], fit.tvecs[used], obs_k.subset(keep),
+                                max_nfev=60)
+            scores[factor] = _rms(res.residuals)
+        except (CalibrationError, np.linalg.LinAlgError, ValueError):
+            continue
+    best = min(scores, key=scores.get)
+    k_best = REFINE_FACTORS.index(best)
+    return [d.refined(k_best) for d in detections], {
+        "factor": best, "rms_px_by_factor": {str(f): float(v) for f, v in scores.items()}}
+
+
 def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int, int],
                          opt: IntrinsicsOptions | None = None) -> IntrinsicsResult:
     """Calibrate one camera from its detections (see the module docstring)."""
     opt = opt or IntrinsicsOptions()
     obs, names, undetected = observations_from_detections(detections, opt.min_corners_per_view)
+    if obs.n_views >= opt.min_views:
+        detections, refinement = choose_refinement(detections, image_size, opt)
+        obs, names, undetected = observations_from_detections(detections, opt.min_corners_per_view)
+    else:
+        refinement = {"factor": None}
     if obs.n_views < opt.min_views:
         raise CalibrationError(
             f"the target was found in only {obs.n_views} images (need {opt.min_views}); "
@@ -632,7 +638,8 @@ def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int,
         warnings.append(f"fitted distortion is not monotonic over the image (folds near "
                         f"{mono['fold_at_px']}); capture views closer to the image edges")
     return IntrinsicsResult(cam, fit, obs, names, cov, intrinsic_names(chosen), selection,
-                            counts, covered, mono, uncertainty, undetected, tuple(warnings))
+                            counts, covered, mono, uncertainty, undetected, tuple(warnings),
+                            refinement=refinement)
 
 
 # ------------------------------------------------------------------ joint refinement
@@ -677,7 +684,8 @@ def _with_camera(result: IntrinsicsResult, camera: CameraModel, rvecs: np.ndarra
     return IntrinsicsResult(camera, new_fit, obs, result.view_names, covariance,
                             result.param_names, result.model_selection, result.coverage,
                             result.corners_covered, mono, unc, result.undetected,
-                            tuple(result.warnings) + tuple(extra_warnings))
+                            tuple(result.warnings) + tuple(extra_warnings),
+                            refinement=result.refinement)
 
 
 def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared: int = 3

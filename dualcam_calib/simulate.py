@@ -24,7 +24,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .camera import CameraModel
+from .camera import CameraModel, check_monotonic
 from .errors import DualcamError
 from .targets import CharucoSpec, TargetSpec, target_to_dict
 
@@ -114,13 +114,19 @@ def make_rig(
     hfov_w = wide_hfov_deg + rng.uniform(-1.0, 1.0)
     if wide_model == "opencv-fisheye":
         scale = 2.5 if strong_distortion else 1.0
-        D_w = np.array([
-            rng.uniform(-0.06, 0.02) * scale,
-            rng.uniform(-0.02, 0.02) * scale,
-            rng.uniform(-0.005, 0.005) * scale,
-            rng.uniform(-0.002, 0.002) * scale,
-        ])
-        f_w = _fisheye_focal_for_hfov(D_w, half_w, hfov_w)
+        for _ in range(1000):  # a real lens never folds: redraw until monotonic in the image
+            D_w = np.array([
+                rng.uniform(-0.06, 0.02) * scale,
+                rng.uniform(-0.02, 0.02) * scale,
+                rng.uniform(-0.005, 0.005) * scale,
+                rng.uniform(-0.002, 0.002) * scale,
+            ])
+            f_w = _fisheye_focal_for_hfov(D_w, half_w, hfov_w)
+            probe = CameraModel(wide_model, width, height,
+                                np.array([[f_w, 0, half_w - 0.5], [0, f_w, height / 2 - 0.5],
+                                          [0, 0, 1.0]]), D_w)
+            if check_monotonic(probe, n_dirs=16, n_samples=2000, margin_px=40.0)["ok"]:
+                break
     elif wide_model == "opencv-rational":
         # the rational model a careful user would fit to a near-equidistant 125 deg lens:
         # r_d (1 + k4 r^2 + k5 r^4 + k6 r^6) = r (1 + k1 r^2 + k2 r^4 + k3 r^6), linear in k,

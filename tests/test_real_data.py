@@ -39,6 +39,7 @@ from dualcam_calib.intrinsics import (
     _pnp_poses,
     calibrate_intrinsics,
     fit_model,
+    observed_pixels,
     projection_diff,
 )
 from dualcam_calib.targets import CharucoSpec, ChessboardSpec
@@ -163,15 +164,17 @@ def test_stereo_left_our_detector_against_opencv_reference(left_default, left_pl
     std = left_default.std()
     assert max(std["fx"], std["fy"], std["cx"], std["cy"]) < 0.6
     # RMS: it measures the detector's noise, not the solver (which the previous test checks to
-    # 1e-5 px). Our findChessboardCornersSB corners, which the package does not refine further,
-    # fit these images with a plain-solve RMS of ~0.256 px instead of the reference corners'
-    # 0.196 px, so the reference's 0.01 tolerance cannot apply; 0.075 px covers that
-    # detector difference.
+    # 1e-5 px). Raw findChessboardCornersSB corners fit these images at ~0.256 px; the package
+    # refines them with cornerSubPix and keeps the window size whose corners the calibration
+    # fits best (here 20% of the square, ~0.183 px: below the reference procedure's 0.196 px).
     assert left_plain.outlier_share == 0.0
-    assert abs(left_plain.rms_px - OPENCV_RMS) < 0.075
-    # the default solve rejects ~5% of the corners (those > 4 robust sigma) and reports the RMS of
-    # the inliers, ~0.187 px
-    assert 0.0 < left_default.outlier_share < 0.06
+    assert left_plain.refinement["factor"] is not None
+    by_factor = left_plain.refinement["rms_px_by_factor"]
+    assert by_factor["0.0"] > 0.24  # the unrefined SB corners
+    assert left_plain.rms_px == pytest.approx(min(by_factor.values()), abs=0.01)
+    assert left_plain.rms_px < OPENCV_RMS
+    # the default solve rejects at most a few corners (> 4 robust sigma)
+    assert 0.0 <= left_default.outlier_share < 0.06
     assert abs(left_default.rms_px - OPENCV_RMS) < 0.03
     assert left_default.fit.view_used.all()
 
@@ -373,6 +376,8 @@ CHARUCO_SPEC = CharucoSpec(5, 7, 0.04, 0.02, "DICT_6X6_250")
 # reference/tutorial_camera_charuco.yml
 TUTORIAL_K = np.array([[452.51072219637672, 0, 317.70297317353277],
                        [0, 456.76707935146891, 277.75155919135995], [0, 0, 1]])
+TUTORIAL_D = np.array([1.2136925618707872e-01, -1.0854664722560681e+00, 1.1786843796668460e-04,
+                       -4.6240686046485508e-04, 2.9542589406810080e+00])
 TUTORIAL_RMS = 0.18234905535936044
 # SOURCE.md: OpenCV 5.1 CharucoDetector + plain calibrateCamera on the same 4 photos
 OPENCV51_RMS, OPENCV51_FX, OPENCV51_FY = 0.188, 457.3, 461.3
@@ -443,6 +448,13 @@ def test_charuco_occluded_board_gives_partial_detection():
     assert _homography_residual(ids, pixels).max() < 1.0
 
 
+def _tutorial_diff_px(res) -> float:
+    """RMS projection difference (px) of ``res.camera`` to the tutorial's camera, rotation fitted."""
+    ref = CameraModel("opencv-radtan", *CHARUCO_SIZE, TUTORIAL_K, TUTORIAL_D)
+    diff, _ = projection_diff(res.camera, ref, observed_pixels(res.camera, res.coverage))
+    return float(np.sqrt(np.mean(np.sum(diff**2, axis=1))))
+
+
 def test_charuco_calibration_against_tutorial(charuco_detections):
     # 4 views only: our standard errors are sigma_f ~ 20 px (4.4%), sigma_cx ~ 1.5 px,
     # sigma_cy ~ 15 px, so f within 3% is already ~0.7 sigma, and k2, k3 are not comparable
@@ -451,21 +463,28 @@ def test_charuco_calibration_against_tutorial(charuco_detections):
     assert plain.outlier_share == 0.0
     std = plain.std()
     assert 10 < std["fx"] < 30  # weakly constrained, as expected
-    assert plain.camera.fx == pytest.approx(TUTORIAL_K[0, 0], rel=0.03)
-    assert plain.camera.fy == pytest.approx(TUTORIAL_K[1, 1], rel=0.03)
+    # f depends on which corner refinement the solve keeps (4 views: f trades against the free
+    # k3, by ~1-2 sigma between window sizes), so f is compared in sigmas, and the whole camera
+    # by its projection difference to the tutorial's (after the best-fit rotation): two
+    # independent 4-view estimates differ by ~sqrt(2) x our predicted uncertainty
+    assert abs(plain.camera.fx - TUTORIAL_K[0, 0]) < 3 * std["fx"]
+    assert abs(plain.camera.fy - TUTORIAL_K[1, 1]) < 3 * std["fy"]
     assert abs(plain.camera.cx - TUTORIAL_K[0, 2]) < 3 * std["cx"]
     assert abs(plain.camera.cy - TUTORIAL_K[1, 2]) < 2 * std["cy"]
-    # our detector re-refines OpenCV's ChArUco corners with cornerSubPix; on these photos that
-    # raises the plain-solve RMS from 0.188 px (OpenCV's corners) to ~0.226 px
-    assert abs(plain.rms_px - TUTORIAL_RMS) < 0.05
-    # with the default options 2 of the 96 corners are rejected, and with 4 views that moves f by
-    # ~13 px (fx 435 = tutorial - 3.8%): within 2 sigma, but not within 3%
+    assert _tutorial_diff_px(plain) < 2 * np.sqrt(2) * plain.uncertainty["rms_px"]
+    # our detector re-refines OpenCV's ChArUco corners with cornerSubPix and keeps the window
+    # size the calibration fits best: ~0.181 px, against 0.188 px with OpenCV's own corners
+    assert plain.rms_px <= plain.refinement["rms_px_by_factor"]["0.0"] + 1e-9
+    assert abs(plain.rms_px - TUTORIAL_RMS) < 0.02
+    # with the default options a few of the 96 corners are rejected, and with 4 views that moves f
+    # by ~1 sigma
     default = calibrate_intrinsics(charuco_detections, CHARUCO_SIZE,
                                    IntrinsicsOptions(model="opencv-radtan"))
     dstd = default.std()
     assert default.outlier_share < 0.05
-    assert abs(default.camera.fx - TUTORIAL_K[0, 0]) < 2 * dstd["fx"]
-    assert abs(default.camera.fy - TUTORIAL_K[1, 1]) < 2 * dstd["fy"]
+    assert abs(default.camera.fx - TUTORIAL_K[0, 0]) < 3 * dstd["fx"]
+    assert abs(default.camera.fy - TUTORIAL_K[1, 1]) < 3 * dstd["fy"]
+    assert _tutorial_diff_px(default) < 2 * np.sqrt(2) * default.uncertainty["rms_px"]
     assert abs(default.rms_px - TUTORIAL_RMS) < 0.05
 
 
