@@ -13,9 +13,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-from scipy.optimize import least_squares
+from threadpoolctl import threadpool_limits
 
 from .camera import MODEL_N_COEFFS, CameraModel
 from .errors import CalibrationError
@@ -125,6 +126,69 @@ class BundleResult:
     success: bool
 
 
+@dataclass(frozen=True, eq=False)
+class _LMResult:
+    x: np.ndarray
+    fun: np.ndarray
+    jac: np.ndarray
+    cost: float
+    success: bool
+
+
+def levenberg_marquardt(fun: Any, jac: Any, x0: np.ndarray, max_iter: int = 100,
+                        rtol: float = 1e-12) -> _LMResult:
+    """Levenberg-Marquardt on the normal equations with Marquardt's diagonal scaling.
+
+    Bundle adjustment Jacobians are tall (thousands of residuals, hundreds of parameters):
+    forming ``J^T J`` with BLAS costs a few milliseconds where MINPACK's unblocked QR of ``J``
+    costs a few hundred (Marquardt 1963; Triggs et al., "Bundle adjustment - a modern
+    synthesis", 2000, sec. 4).
+    """
+    # a few-hundred-parameter system: one BLAS thread is ~100x faster than several threads
+    # fighting over two cores with the detection threads and OpenCV's own
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _lm(fun, jac, x0, max_iter, rtol)
+
+
+def _lm(fun: Any, jac: Any, x0: np.ndarray, max_iter: int, rtol: float) -> _LMResult:
+    x = np.asarray(x0, dtype=np.float64).copy()
+    r = fun(x)
+    cost = float(r @ r)
+    lam = 1e-4
+    J = jac(x)
+    success = False
+    for _ in range(max_iter):
+        JtJ = J.T @ J
+        g = J.T @ r
+        d = np.maximum(np.diag(JtJ).copy(), 1e-12 * max(float(np.diag(JtJ).max()), 1e-300))
+        improved = False
+        while lam < 1e16:
+            try:
+                dx = -np.linalg.solve(JtJ + lam * np.diag(d), g)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            x_new = x + dx
+            r_new = fun(x_new)
+            c_new = float(r_new @ r_new)
+            if c_new < cost:
+                improved = True
+                break
+            lam *= 10
+        if not improved:
+            success = True  # no step decreases the cost: at the minimum to float precision
+            break
+        rel = (cost - c_new) / max(cost, 1e-300)
+        step_small = float(np.linalg.norm(dx)) <= rtol * (float(np.linalg.norm(x)) + rtol)
+        x, r, cost = x_new, r_new, c_new
+        lam = max(lam / 10, 1e-12)
+        J = jac(x)
+        if rel < rtol or step_small:
+            success = True
+            break
+    return _LMResult(x, r, J, 0.5 * cost, success)
+
+
 def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
                   obs: Observations, fix_intrinsics: bool = False, max_nfev: int = 200,
                   ) -> BundleResult:
@@ -174,8 +238,7 @@ def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
             J[2 * rows + 1, col_of_row] = d[2 * rows + 1]
         return J
 
-    res = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", max_nfev=max_nfev,
-                        xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    res = levenberg_marquardt(fun, jac, x0, max_iter=max_nfev)
     cam, rv, tv = unpack(res.x)
     return BundleResult(cam, rv, tv, res.fun.reshape(-1, 2), res.jac, n_int, float(res.cost),
                         bool(res.success))
@@ -217,30 +280,37 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
                       instant_of_view: tuple[np.ndarray, np.ndarray],
                       pose_rvecs0: np.ndarray, pose_tvecs0: np.ndarray,
                       rig_rvec0: np.ndarray, rig_t0: np.ndarray,
-                      sigma_px: tuple[float, float], max_nfev: int = 100) -> RigBundleResult:
+                      sigma_px: tuple[float, float], max_nfev: int = 100,
+                      fix_intrinsics: bool = False) -> RigBundleResult:
     """Joint bundle adjustment of two rigidly mounted cameras that see the same boards.
 
     A board at instant i has one pose ``ref_from_board`` (the reference is camera 0); camera 1
     sees it through the rig, ``X_1 = R_rig (R_i X + t_i) + t_rig``. Both cameras' intrinsics,
     the rig and every instant pose are refined; each camera's residuals are weighted by
     ``1 / sigma_px[c]`` so that the covariance is the maximum-likelihood one for independent
-    corner noise of those sizes.
+    corner noise of those sizes. With ``fix_intrinsics`` only the rig and the poses move (the
+    ``cam0``/``cam1`` blocks of ``layout`` are then empty).
     """
-    n0, n1 = (params_from_camera(c).size for c in cameras)
+    n0, n1 = (0, 0) if fix_intrinsics else (params_from_camera(c).size for c in cameras)
     n_inst = pose_rvecs0.shape[0]
     layout = {"cam0": slice(0, n0), "cam1": slice(n0, n0 + n1),
               "rig": slice(n0 + n1, n0 + n1 + 6),
               "pose_r": slice(n0 + n1 + 6, n0 + n1 + 6 + 3 * n_inst),
               "pose_t": slice(n0 + n1 + 6 + 3 * n_inst, n0 + n1 + 6 + 6 * n_inst)}
-    x0 = np.concatenate([params_from_camera(cameras[0]), params_from_camera(cameras[1]),
+    x0 = np.concatenate([params_from_camera(cameras[0])[:n0], params_from_camera(cameras[1])[:n1],
                          rig_rvec0, rig_t0, pose_rvecs0.ravel(), pose_tvecs0.ravel()])
+
+    def cams_of(x: np.ndarray) -> list[CameraModel]:
+        if fix_intrinsics:
+            return list(cameras)
+        return [camera_from_params(cameras[c].model, cameras[c].image_size, x[layout[f"cam{c}"]])
+                for c in (0, 1)]
     inst = [np.asarray(instant_of_view[c])[obs[c].view] for c in (0, 1)]
     M = [o.view.size for o in obs]
     weights = [1.0 / s for s in sigma_px]
 
     def residuals(x: np.ndarray) -> list[np.ndarray]:
-        cams = [camera_from_params(cameras[c].model, cameras[c].image_size,
-                                   x[layout[f"cam{c}"]]) for c in (0, 1)]
+        cams = cams_of(x)
         R = rotation_matrices(x[layout["pose_r"]].reshape(-1, 3))
         t = x[layout["pose_t"]].reshape(-1, 3)
         rig = x[layout["rig"]]
@@ -285,13 +355,11 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
             J[2 * rows + 1, col] = d[2 * rows + 1]
         return J
 
-    res = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", max_nfev=max_nfev,
-                        xtol=1e-12, ftol=1e-12, gtol=1e-12)
+    res = levenberg_marquardt(fun, jac, x0, max_iter=max_nfev)
     x = res.x
     J = res.jac
     cov = np.linalg.pinv(J.T @ J)  # weighted residuals have unit variance
-    cams = tuple(camera_from_params(cameras[c].model, cameras[c].image_size, x[layout[f"cam{c}"]])
-                 for c in (0, 1))
+    cams = tuple(cams_of(x))
     r = residuals(x)
     return RigBundleResult(cams, x[layout["rig"]][:3].copy(), x[layout["rig"]][3:].copy(),
                            x[layout["pose_r"]].reshape(-1, 3), x[layout["pose_t"]].reshape(-1, 3),

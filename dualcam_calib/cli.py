@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -70,6 +71,10 @@ def simulate(
     jpeg_quality: Annotated[int, typer.Option(help="JPEG quality; 0 writes PNG.")] = 92,
     wide_model: Annotated[str, typer.Option(help="opencv-fisheye or opencv-rational.")] = "opencv-fisheye",
     strong_distortion: Annotated[bool, typer.Option(help="Stronger lens distortion.")] = False,
+    scene_facade: Annotated[bool, typer.Option(help="Repetitive window grid on the scene.")] = False,
+    scene_pole: Annotated[bool, typer.Option(help="A pole off the scene plane, in front.")] = False,
+    scene_lighting: Annotated[float, typer.Option(help="Lighting difference between the cameras "
+                                                       "on the scene (0 off, 1 strong).")] = 0.0,
     name: Annotated[str, typer.Option(help="Rig name written to rig.yaml.")] = "dualcam-sim",
     force: Annotated[bool, typer.Option("--force", help="Replace a non-empty OUT_DIR.")] = False,
 ) -> None:
@@ -82,7 +87,8 @@ def simulate(
                          scene_depth_m=scene_depth_m, supersample=supersample, noise_dn=noise_dn,
                          blur_px=blur_px, exposure_ratio=exposure_ratio, vignetting=vignetting,
                          jpeg_quality=jpeg_quality, wide_model=wide_model,
-                         strong_distortion=strong_distortion)
+                         strong_distortion=strong_distortion, scene_facade=scene_facade,
+                         scene_pole=scene_pole, scene_lighting=scene_lighting)
         total = 2 * (opt.n_boards + opt.n_scenes) + 2
         with atomic_directory(out_dir, force=force) as tmp, _progress() as bar:
             task = bar.add_task("rendering", total=total, item="rays")
@@ -191,6 +197,104 @@ def intrinsics(
                   f"{block['projection_uncertainty_rms_px']:.4f}")
     _out.print(table)
     _out.print(f"wrote {out} and {report_path}")
+
+
+def _load_camera(path: Path):
+    from .camera import CameraModel
+    from .errors import CameraModelError, SchemaError
+    from .fileio import load_yaml
+
+    data = load_yaml(path, SchemaError)
+    try:
+        return CameraModel.from_dict(data)
+    except CameraModelError as exc:
+        raise SchemaError(f"not a camera block: {exc.detail}", path) from None
+
+
+@app.command()
+def homography(
+    capture: Annotated[Path, typer.Argument(help="Capture folder with scene/ pairs.")],
+    narrow: Annotated[Path, typer.Option(help="Narrow camera block (from `intrinsics`).")],
+    wide: Annotated[Path, typer.Option(help="Wide camera block (from `intrinsics`).")],
+    out: Annotated[Path, typer.Option(help="YAML to write (JSON with every match beside it).")] = Path(
+        "H.yaml"),
+    estimator: Annotated[str, typer.Option(help="magsac (OpenCV USAC) or pycolmap (LO-RANSAC).")] = "magsac",
+    threshold_px: Annotated[float, typer.Option(help="Inlier threshold, px.")] = 1.0,
+    depth_min_m: Annotated[float, typer.Option(help="Nearest depth of interest, m.")] = 20.0,
+    depth_max_m: Annotated[float, typer.Option(help="Farthest depth of interest, m.")] = 200.0,
+    cache: Annotated[Path | None, typer.Option(help="Detection cache folder.")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace existing outputs.")] = False,
+) -> None:
+    """Fit H_wide_from_narrow to SIFT matches of the scene pairs; R0, extrinsics, depth budget."""
+    import json
+
+    from .capture import load_capture
+    from .detect import default_cache_dir
+    from .fileio import atomic_write_text, dump_yaml
+    from .homography import HomographyOptions
+    from .pipeline import run_homography
+
+    try:
+        data_path = out.with_suffix(".json")
+        _refuse_existing([out, data_path], force)
+        cap = load_capture(capture, require_boards=False, require_scene=True)
+        cams = _load_camera(narrow), _load_camera(wide)
+        opt = HomographyOptions(estimator=estimator, threshold_px=threshold_px)
+        with _err.status("homography") as status:
+            stage = run_homography(cap, cams[0], cams[1], cache or default_cache_dir(), opt,
+                                   (depth_min_m, depth_max_m),
+                                   progress=lambda msg: status.update(f"homography: {msg}"))
+        res = stage.result
+        matches = {"narrow_px": np.round(res.narrow_px, 3).tolist(),
+                   "wide_px": np.round(res.wide_px, 3).tolist(),
+                   "pair": [res.stems[k] for k in res.pair], "inlier": res.inlier.tolist(),
+                   "transfer_px": np.round(res.transfer_px, 4).tolist()}
+        atomic_write_text(data_path, json.dumps({**stage.summary, "matches": matches},
+                                                allow_nan=False))
+        atomic_write_text(out, dump_yaml(stage.summary))
+    except DualcamError as exc:
+        _fail(exc)
+    m = stage.summary["matching"]
+    table = Table("matches", "inliers", "inlier rms px", "mapping uncertainty px", "R0 bbox px")
+    table.add_row(str(m["matches"]), str(m["inliers"]), f"{m['inlier_rms_px']:.3f}",
+                  f"{stage.summary['mapping_uncertainty']['rms_px']:.4f}",
+                  " ".join(f"{v:.1f}" for v in stage.summary["R0"]["bbox_px"]))
+    _out.print(table)
+    if "depth_budget" in stage.summary:
+        b = stage.summary["depth_budget"]
+        _out.print(f"plane fitted at {stage.summary['plane']['distance_m']:.1f} m; best plane for "
+                   f"{b['depth_range_m'][0]:g}-{b['depth_range_m'][1]:g} m is at "
+                   f"{b['best_plane_depth_m']:.1f} m, worst-case parallax "
+                   f"{max(r['max_px'] for r in b['best']['rows']):.2f} px")
+    _out.print(f"wrote {out} and {data_path}")
+
+
+@app.command("match-plane")
+def match_plane(
+    image_a: Annotated[Path, typer.Argument(help="First image of a plane.")],
+    image_b: Annotated[Path, typer.Argument(help="Second image of the same plane.")],
+    out: Annotated[Path, typer.Option(help="YAML to write: H_b_from_a and inlier statistics.")] = Path(
+        "H_ab.yaml"),
+    estimator: Annotated[str, typer.Option(help="magsac or pycolmap.")] = "magsac",
+    threshold_px: Annotated[float, typer.Option(help="Inlier threshold, px.")] = 2.0,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing output.")] = False,
+) -> None:
+    """Homography between two images of a plane (pixels of A to pixels of B), no intrinsics."""
+    from .features import read_grey
+    from .fileio import atomic_write_text, dump_yaml
+    from .homography import HomographyOptions, fit_plane_pair
+
+    try:
+        _refuse_existing([out], force)
+        opt = HomographyOptions(estimator=estimator, threshold_px=threshold_px, min_inliers=15)
+        H, stats = fit_plane_pair(read_grey(str(image_a)), read_grey(str(image_b)), opt,
+                                  what=f"{image_a.name} / {image_b.name}")
+        atomic_write_text(out, dump_yaml({"H_b_from_a": [[float(v) for v in row] for row in H],
+                                          "a": str(image_a), "b": str(image_b), **stats}))
+    except DualcamError as exc:
+        _fail(exc)
+    _out.print(f"{stats['inliers']} inliers of {stats['matches']} matches, rms "
+               f"{stats['inlier_rms_px']:.3f} px; wrote {out}")
 
 
 @app.command("make-target")

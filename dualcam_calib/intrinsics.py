@@ -20,7 +20,7 @@ measure :func:`projection_diff` applies to two models).
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -43,6 +43,7 @@ from .bundle import (
 from .camera import MODEL_N_COEFFS, CameraModel, check_monotonic
 from .detect import DEFAULT_REFINEMENT, REFINE_FACTORS, Detection
 from .errors import CalibrationError
+from .extrinsics import initial_rig, instant_poses
 
 #: Candidate models of ``auto``, in tie-break order (see ``parsimony``).
 AUTO_MODELS = ("opencv-radtan", "opencv-fisheye", "opencv-rational")
@@ -264,25 +265,24 @@ def _fov_seed(size: tuple[int, int], hfov_deg: float, model: str) -> CameraModel
 
 
 def _starts(model: str, obs: Observations, size: tuple[int, int],
-            others: Sequence[CameraModel]) -> list[CameraModel]:
-    """Candidate starting cameras for ``model``, best guesses first."""
-    starts: list[CameraModel] = []
+            others: Sequence[CameraModel]) -> Iterator[CameraModel]:
+    """Candidate starting cameras for ``model``, best guesses first (lazily: the caller stops
+    at the first that converges, and each OpenCV start costs a solve)."""
     if model == "opencv-fisheye":
         for hfov in _FOV_SEEDS_DEG:
             cam = _opencv_start(model, obs, size, _fov_seed(size, hfov, model))
             if cam is not None:
-                starts.append(cam)
-            starts.append(_fov_seed(size, hfov, model))
+                yield cam
+            yield _fov_seed(size, hfov, model)
     else:
         cam = _opencv_start(model, obs, size, None)
         if cam is not None:
-            starts.append(cam)
+            yield cam
         # OpenCV's closed-form start fails on near-degenerate views: pinhole guesses as backup
-        starts.extend(_fov_seed(size, hfov, model) for hfov in _FOV_SEEDS_DEG if hfov < 150)
+        yield from (_fov_seed(size, hfov, model) for hfov in _FOV_SEEDS_DEG if hfov < 150)
     for other in others:  # a fitted camera of another model, converted
         with contextlib.suppress(CalibrationError, ValueError):
-            starts.append(convert_model(other, model))
-    return starts
+            yield convert_model(other, model)
 
 
 # ------------------------------------------------------------------ robust fitting
@@ -659,13 +659,6 @@ def _stem(name: str) -> str:
     return name.rsplit(".", 1)[0]
 
 
-def _mean_rotation(Rs: np.ndarray) -> np.ndarray:
-    """Chordal L2 mean of rotations (the rotation nearest to their sum)."""
-    U, _, Vt = np.linalg.svd(Rs.sum(axis=0))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    return U @ D @ Vt
-
-
 def _with_camera(result: IntrinsicsResult, camera: CameraModel, rvecs: np.ndarray,
                  tvecs: np.ndarray, covariance: np.ndarray, extra_warnings: Sequence[str]
                  ) -> IntrinsicsResult:
@@ -709,18 +702,8 @@ def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared:
     index = {s: i for i, s in enumerate(instants)}
     poses = [{stems[c][v]: (rotation_matrices(r.fit.rvecs[v])[0], r.fit.tvecs[v])
               for v in np.nonzero(r.fit.view_used)[0]} for c, r in enumerate(results)]
-    R_rig = _mean_rotation(np.stack([poses[1][s][0] @ poses[0][s][0].T for s in shared]))
-    t_rig = np.median(np.stack([poses[1][s][1] - R_rig @ poses[0][s][1] for s in shared]), axis=0)
-    pose_r = np.zeros((len(instants), 3))
-    pose_t = np.zeros((len(instants), 3))
-    for s, i in index.items():
-        if s in poses[0]:
-            R, t = poses[0][s]
-        else:
-            Rw, tw = poses[1][s]
-            R, t = R_rig.T @ Rw, R_rig.T @ (tw - t_rig)
-        pose_r[i] = cv2.Rodrigues(R)[0].ravel()
-        pose_t[i] = t
+    (R_rig, t_rig), _ = initial_rig(poses[0], poses[1])
+    pose_r, pose_t = instant_poses(poses[0], poses[1], (R_rig, t_rig), instants)
     subs, inst_of_view = [], []
     for c, r in enumerate(results):
         keep = r.fit.inlier & r.fit.view_used[r.observations.view]

@@ -7,11 +7,29 @@ caller (the CLI), which is what keeps the stages testable without a file system.
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
+import numpy as np
+
+from .camera import CameraModel
 from .capture import Capture
 from .detect import Detection, detect_images
-from .errors import CalibrationError
+from .errors import CalibrationError, EstimationError
+from .extrinsics import Extrinsics, solve_extrinsics
+from .features import read_grey
+from .homography import (
+    HomographyOptions,
+    HomographyResult,
+    PairImages,
+    best_plane_depth,
+    depth_budget,
+    fit_rig_homography,
+    mapping_uncertainty,
+    plane_from_homography,
+    plane_homography,
+)
 from .intrinsics import (
     IntrinsicsOptions,
     IntrinsicsResult,
@@ -19,6 +37,8 @@ from .intrinsics import (
     calibrate_intrinsics,
     refine_jointly,
 )
+from .mapping import map_narrow_to_wide
+from .region import Region, region_r0
 
 
 def detect_boards(capture: Capture, camera: str, cache_dir: Path | None,
@@ -64,3 +84,92 @@ def run_rig_intrinsics(capture: Capture, cache_dir: Path | None,
             results = {"narrow": out[0], "wide": out[1]}
             info = out[2]
     return results, info
+
+
+@dataclass(frozen=True, eq=False)
+class HomographyStage:
+    """Everything the homography stage produced (see :func:`run_homography`)."""
+
+    result: HomographyResult
+    region: Region
+    extrinsics: Extrinsics | None
+    summary: dict[str, Any]
+
+
+def _rms_max(v: np.ndarray) -> dict[str, float]:
+    n = np.linalg.norm(v, axis=1) if v.ndim == 2 else np.abs(v)
+    return {"rms_px": float(np.sqrt(np.nanmean(n**2))), "max_px": float(np.nanmax(n))}
+
+
+def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
+                   cache_dir: Path | None, opt: HomographyOptions | None = None,
+                   depth_range_m: tuple[float, float] = (20.0, 200.0),
+                   extrinsics: Extrinsics | None = None,
+                   progress: Callable[[str], None] | None = None) -> HomographyStage:
+    """SIFT homography over the capture's scene pairs, R0, extrinsics, plane and depth budget.
+
+    Extrinsics are solved from the board views both cameras saw (intrinsics fixed) unless
+    given; without shared boards the stage still fits H but reports no plane or depth budget.
+    """
+    opt = opt or HomographyOptions()
+    say = progress or (lambda _msg: None)
+    if not capture.scene:
+        raise EstimationError("no scene pairs (scene/narrow, scene/wide)", capture.root / "scene")
+    for cam, model in (("narrow", narrow), ("wide", wide)):
+        if capture.image_size(cam) != model.image_size:
+            raise EstimationError(
+                f"{cam} images are {capture.image_size(cam)} but the {cam} calibration is for "
+                f"{model.image_size}", capture.root)
+    if extrinsics is None and capture.board_pairs():
+        say("extrinsics from shared board views")
+        try:
+            dn = detect_boards(capture, "narrow", cache_dir)
+            dw = detect_boards(capture, "wide", cache_dir)
+            extrinsics = solve_extrinsics(narrow, wide, dn, dw)
+        except CalibrationError as exc:
+            say(f"no extrinsics: {exc.detail}")
+    prior = None
+    if extrinsics is not None:
+        prior = plane_homography(narrow, wide, extrinsics.R_wide_from_narrow,
+                                 extrinsics.t_wide_from_narrow_m, None, np.inf)
+    say(f"SIFT on {len(capture.scene)} scene pairs")
+    pairs = [PairImages(p.stem, read_grey(str(p.narrow)), read_grey(str(p.wide)))
+             for p in capture.scene]
+    res = fit_rig_homography(narrow, wide, pairs, opt, prior_H=prior)
+    H = res.H_wide_from_narrow
+    region = region_r0(narrow, wide, H)
+    grid = narrow.pixel_grid(40.0, margin_px=0.5)
+    unc = mapping_uncertainty(narrow, wide, res.refinement, grid)
+    summary: dict[str, Any] = {
+        "H_wide_from_narrow": [[float(v) for v in row] for row in H],
+        "R0": region.to_dict(),
+        "matching": res.stats(),
+        "mapping_uncertainty": {"rms_px": float(np.sqrt(np.mean(unc**2))), "max_px": float(unc.max())},
+    }
+    if extrinsics is not None:
+        R, t = extrinsics.R_wide_from_narrow, extrinsics.t_wide_from_narrow_m
+        plane = plane_from_homography(H, narrow, wide, R, t)
+        d = plane["distance_m"]
+        n = np.array(plane["normal"]) if plane["normal"] is not None else None
+        H_plane = plane_homography(narrow, wide, R, t, n, d)
+        H_inf = plane_homography(narrow, wide, R, t, None, np.inf)
+        diff = map_narrow_to_wide(narrow, wide, H_plane, grid) - map_narrow_to_wide(
+            narrow, wide, H, grid)
+        zmin, zmax = depth_range_m
+        d_best = best_plane_depth(zmin, zmax)
+        H_best = plane_homography(narrow, wide, R, t, np.array([0.0, 0.0, 1.0]), d_best)
+        depths = np.geomspace(zmin, zmax, 9)
+        summary.update({
+            "wide_from_narrow": extrinsics.to_dict(),
+            "plane": plane,
+            "sift_vs_extrinsics_plane": _rms_max(diff),
+            "H_wide_from_narrow_at_infinity": [[float(v) for v in row] for row in H_inf],
+            "depth_budget": {
+                "depth_range_m": [float(zmin), float(zmax)],
+                "fitted": depth_budget(narrow, wide, R, t, H, d, depths) if np.isfinite(d) else None,
+                "best_plane_depth_m": float(d_best),
+                "best": depth_budget(narrow, wide, R, t, H_best, d_best, depths),
+            },
+            "H_wide_from_narrow_best_depth": [[float(v) for v in row] for row in H_best],
+        })
+    return HomographyStage(res, region, extrinsics, summary)

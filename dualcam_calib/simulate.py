@@ -11,13 +11,20 @@ ChArUco generator, so detections can be compared with the true corner projection
 After the geometry, a simple sensor: vignetting, exposure gain per camera, optical blur,
 signal-dependent noise, 8-bit quantisation and optional JPEG compression.
 
+The scene pair can be made harder, as real scenes are (all off by default, and then the images
+are exactly those of the plain scene): a facade's grid of identical windows painted on the scene
+plane (repetitive texture), a textured pole standing in front of the plane (parallax: its points
+do not follow the plane's homography; rendered with a per-sample depth test), and a lighting
+difference (an illumination gradient on the plane, a tone curve and veiling-glare offset in the
+wide camera).
+
 Everything is a pure function of the seed.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -284,9 +291,80 @@ class SceneTexture:
         return w * a + (1 - w) * b
 
 
+def _periodic_cover(edges: np.ndarray, centre: float, width: float, pitch: float) -> np.ndarray:
+    """Fraction of each cell ``[edges[i], edges[i + 1]]`` covered by the intervals
+    ``centre + k * pitch +- width / 2`` (all integers k): an exact box filter."""
+
+    def covered_up_to(x: np.ndarray) -> np.ndarray:  # measure of the covered set below x, + const
+        y = x - (centre - width / 2)
+        n = np.floor(y / pitch)
+        return n * width + np.clip(y - n * pitch, 0.0, width)
+
+    return np.diff(covered_up_to(edges)) / np.diff(edges)
+
+
+@dataclass(frozen=True)
+class FacadeGrid:
+    """A regular grid of identical windows on the scene plane (plane metres, +v down).
+
+    Each window: a light frame around dark glass (darker at the top, the same gradient in every
+    window), a vertical mullion, a transom and a sill. ``centre_m`` is the centre of one window's
+    glass; the others follow at ``pitch_m``. The wall between windows keeps its random texture.
+    """
+
+    centre_m: tuple[float, float]
+    pitch_m: tuple[float, float] = (3.0, 3.5)
+    window_m: tuple[float, float] = (1.2, 1.5)
+    frame_m: float = 0.10
+    mullion_m: float = 0.07
+    frame_value: float = 0.88
+    glass_values: tuple[float, float] = (0.07, 0.20)  # top, bottom
+
+    def paint(self, img: np.ndarray, texel_m: float, origin_m: tuple[float, float]) -> None:
+        """Paint the windows in place on ``img`` whose texel (0, 0) starts at ``origin_m``."""
+        h, w = img.shape
+        eu = origin_m[0] + np.arange(w + 1) * texel_m
+        ev = origin_m[1] + np.arange(h + 1) * texel_m
+        (cu, cv), (pu, pv) = self.centre_m, self.pitch_m
+        ww, wh = self.window_m
+        f = self.frame_m
+        # local v of the texel centres within their window row: 0 at the top of the glass, 1 at its bottom
+        vc = 0.5 * (ev[:-1] + ev[1:])
+        local = np.mod(vc - cv + pv / 2, pv) - pv / 2
+        glass = self.glass_values[0] + (self.glass_values[1] - self.glass_values[0]) * np.clip(
+            local / wh + 0.5, 0.0, 1.0)
+        transom_v = cv - wh / 2 + 0.3 * wh
+        # (centre u, width u, centre v, width v, value): painted in this order
+        parts = [
+            (cu, ww + 2 * f, cv, wh + 2 * f, self.frame_value),
+            (cu, ww, cv, wh, glass[:, None]),
+            (cu, self.mullion_m, cv, wh, self.frame_value),
+            (cu, ww, transom_v, self.mullion_m, self.frame_value),
+            (cu, ww + 0.3, cv + wh / 2 + f + 0.04, 0.08, 0.75),
+        ]
+        for pcu, pwu, pcv, pwv, value in parts:
+            cov = (_periodic_cover(ev, pcv, pwv, pv)[:, None]
+                   * _periodic_cover(eu, pcu, pwu, pu)[None, :]).astype(np.float32)
+            img *= 1.0 - cov
+            img += cov * np.asarray(value, dtype=np.float32)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "frame": "scene plane (narrow x, y at z = scene_plane.distance_m), metres",
+            "window_centre_m": [float(v) for v in self.centre_m],
+            "pitch_m": [float(v) for v in self.pitch_m],
+            "window_m": [float(v) for v in self.window_m],
+            "frame_m": float(self.frame_m),
+        }
+
+
 def scene_texture(rng: np.random.Generator, rig: RigTruth, depth_m: float,
-                  fine_px: int = 4800) -> SceneTexture:
-    """Random multi-scale texture on the plane z = depth_m of the narrow camera."""
+                  fine_px: int = 4800, facade: FacadeGrid | None = None) -> SceneTexture:
+    """Random multi-scale texture on the plane z = depth_m of the narrow camera.
+
+    ``facade`` paints its window grid over both layers (same plane positions, so both cameras
+    see the same windows); it draws no random numbers from ``rng``.
+    """
     cam = rig.narrow
     corners = np.array([[-0.5, -0.5], [cam.width - 0.5, cam.height - 0.5]])
     xy = cam.normalized_from_ideal(cam.undistort_points(corners))
@@ -295,19 +373,138 @@ def scene_texture(rng: np.random.Generator, rig: RigTruth, depth_m: float,
     texel = 2 * float(half[0]) / fine_px
     fine_shape = (int(np.ceil(2 * half[1] / texel)), fine_px)
     fine = _random_shapes(rng, fine_shape, texel, (6 * texel, 0.08 * half[0]), coverage=2.5)
+    fine_origin = (-fine_px * texel / 2, -fine_shape[0] * texel / 2)
+    if facade is not None:
+        facade.paint(fine, texel, fine_origin)
     fine = cv2.GaussianBlur(fine, (0, 0), 0.7)
     coarse_half = depth_m * 6.0  # rays out to ~80 deg off the axis
     coarse_px = 4096
     ctexel = 2 * coarse_half / coarse_px
     coarse = _random_shapes(rng, (coarse_px, coarse_px), ctexel, (4 * ctexel, 0.012 * coarse_half),
                             coverage=2.5)
+    if facade is not None:
+        facade.paint(coarse, ctexel, (-coarse_half, -coarse_half))
     coarse = cv2.GaussianBlur(coarse, (0, 0), 0.7)
     return SceneTexture(
-        MipTexture.from_image(fine, texel, (-fine_px * texel / 2, -fine_shape[0] * texel / 2)),
+        MipTexture.from_image(fine, texel, fine_origin),
         MipTexture.from_image(coarse, ctexel, (-coarse_half, -coarse_half)),
         (float(half[0]), float(half[1])),
         blend,
     )
+
+
+@dataclass(frozen=True, eq=False)
+class Pole:
+    """A textured vertical strip in front of the scene plane, facing the narrow camera.
+
+    In the narrow frame it is the rectangle ``z = depth_m``, ``|x - centre_x_m| <= width_m / 2``,
+    ``y_range_m[0] <= y <= y_range_m[1]``. Its texture's plane frame is the narrow frame moved
+    to ``(centre_x_m, 0, depth_m)``: texture ``u = x - centre_x_m``, ``v = y``.
+    """
+
+    centre_x_m: float
+    depth_m: float
+    width_m: float
+    y_range_m: tuple[float, float]
+    texture: MipTexture
+
+    @property
+    def narrow_from_plane(self) -> Pose:
+        return np.eye(3), np.array([self.centre_x_m, 0.0, self.depth_m])
+
+    def to_dict(self, scene: str) -> dict[str, Any]:
+        x0, x1 = self.centre_x_m - self.width_m / 2, self.centre_x_m + self.width_m / 2
+        return {
+            "type": "pole",
+            "scene": scene,
+            "frame": "narrow",
+            "shape": "rectangle z = depth_m, x_range_m[0] <= x <= x_range_m[1], "
+                     "y_range_m[0] <= y <= y_range_m[1] (narrow frame, metres, +y down)",
+            "normal_narrow": [0.0, 0.0, 1.0],
+            "depth_m": float(self.depth_m),
+            "centre_x_m": float(self.centre_x_m),
+            "width_m": float(self.width_m),
+            "x_range_m": [float(x0), float(x1)],
+            "y_range_m": [float(v) for v in self.y_range_m],
+        }
+
+
+def make_pole(rng: np.random.Generator, scene_depth_m: float, width_m: float = 0.4,
+              texel_m: float = 0.0025) -> Pole:
+    """A 0.4 m pole at 8-10 m depth (capped at 0.6 of the scene depth), 1-2.5 m left or right of
+    the narrow axis (inside the narrow image), from 12 m above to 12 m below the axis."""
+    depth = min(float(rng.uniform(8.0, 10.0)), 0.6 * scene_depth_m)
+    x = float(rng.choice([-1.0, 1.0]) * rng.uniform(1.0, 2.5)) * depth / 9.0
+    y0, y1 = -12.0, 12.0
+    cols = round(width_m / texel_m)
+    rows = round((y1 - y0) / texel_m)
+    img = _random_shapes(rng, (rows, cols), texel_m, (4 * texel_m, 0.12), coverage=2.5)
+    img = cv2.GaussianBlur(img, (0, 0), 0.7)
+    tex = MipTexture.from_image(img, texel_m, (-width_m / 2, y0))
+    return Pole(x, depth, width_m, (y0, y1), tex)
+
+
+@dataclass(frozen=True)
+class SceneLighting:
+    """Lighting of one scene pair, from ``SimOptions.scene_lighting`` (``strength``).
+
+    Illumination on the plane (and the pole), at narrow-frame ``(x, y)``:
+    ``L = 1 - amplitude * (1 + tanh((direction . (x, y) - offset_m) / width_m))``, a smooth
+    falloff from 1 to ``1 - 2 amplitude``. The wide camera adds ``wide_offset_dn`` (veiling glare,
+    after the gain) and applies the tone curve ``255 (x / 255) ** wide_gamma`` (after the noise,
+    before the quantisation).
+    """
+
+    strength: float
+    amplitude: float
+    direction: tuple[float, float]
+    offset_m: float
+    width_m: float
+    wide_gamma: float
+    wide_offset_dn: float
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, strength: float, scene_depth_m: float) -> SceneLighting:
+        phi = float(rng.uniform(0.0, 2 * np.pi))
+        width = 0.6 * scene_depth_m
+        return cls(
+            strength=float(strength),
+            amplitude=0.2 * strength,
+            direction=(float(np.cos(phi)), float(np.sin(phi))),
+            offset_m=float(rng.uniform(-0.3, 0.3)) * width,
+            width_m=width,
+            wide_gamma=1.0 - strength * float(rng.uniform(0.15, 0.3)),
+            wide_offset_dn=strength * float(rng.uniform(8.0, 16.0)),
+        )
+
+    def illumination(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        s = (self.direction[0] * x + self.direction[1] * y - self.offset_m) / self.width_m
+        return (1.0 - self.amplitude * (1.0 + np.tanh(s))).astype(np.float32)
+
+    def lit(self, sampler: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+            x_offset_m: float = 0.0) -> Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
+        """``sampler`` with its intensity (channel 0) scaled by the illumination; the sampler's
+        plane coordinates are narrow ``(x - x_offset_m, y)``."""
+
+        def sample(u: np.ndarray, v: np.ndarray, footprint_m: np.ndarray) -> np.ndarray:
+            out = sampler(u, v, footprint_m)
+            out[..., 0] *= self.illumination(u + np.float32(x_offset_m), v)
+            return out
+
+        return sample
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "strength": self.strength,
+            "illumination": "1 - amplitude * (1 + tanh((direction . (x, y) - offset_m) / width_m)), "
+                            "narrow-frame x, y in metres",
+            "amplitude": self.amplitude,
+            "direction": list(self.direction),
+            "offset_m": self.offset_m,
+            "width_m": self.width_m,
+            "wide_gamma": self.wide_gamma,
+            "wide_offset_dn": self.wide_offset_dn,
+        }
 
 
 # --------------------------------------------------------------------- rendering
@@ -320,6 +517,8 @@ class SensorOptions:
     gain: float = 1.0
     vignetting: float = 0.25
     jpeg_quality: int = 92  # 0 writes PNG
+    offset_dn: float = 0.0  # veiling glare added after the gain
+    gamma: float = 1.0  # tone curve 255 (x / 255) ** gamma after the noise
 
 
 class RayGrid:
@@ -340,15 +539,73 @@ class RayGrid:
             self.rays[r0:r0 + block] = camera.unproject(pix).reshape((*gy.shape, 3))
 
 
-def _render_plane(grid: RayGrid, plane_from_cam: Pose,
-                  sampler: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
-                  background: np.ndarray,
+Sampler = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+PlaneLayer = tuple[Pose, Sampler, "tuple[float, float, float, float] | None"]  # plane_from_cam, ...
+
+
+def _render_plane(grid: RayGrid, plane_from_cam: Pose, sampler: Sampler, background: np.ndarray,
                   extent_m: tuple[float, float, float, float] | None = None) -> np.ndarray:
     """Average irradiance per pixel (H, W) float32 of the textured plane z = 0 of the plane frame.
 
     ``extent_m = (u0, v0, u1, v1)`` bounds the texture on the plane, when it has bounds; rays
     outside it see ``background``.
     """
+    tex, _ = _sample_plane(grid, plane_from_cam, sampler, extent_m)
+    return _composite_background(grid, tex, background)
+
+
+def _render_planes(grid: RayGrid, layers: list[PlaneLayer], background: np.ndarray) -> np.ndarray:
+    """Like ``_render_plane`` for several textured planes ``(plane_from_cam, sampler, extent_m)``.
+
+    Per sample, the planes are composited front to back in the order of their hit distance along
+    the ray (a z-buffer that keeps the texture coverage as alpha, so bounded planes keep their
+    anti-aliased edges), then over the background. One layer is exactly ``_render_plane``.
+    """
+    if len(layers) == 1:
+        return _render_plane(grid, layers[0][0], layers[0][1], background, layers[0][2])
+    texs, lams = [], []
+    for plane_from_cam, sampler, extent_m in layers:
+        # bounded planes (objects) may be narrow in the image: a finer coarse pass
+        tex, lam = _sample_plane(grid, plane_from_cam, sampler, extent_m, coarse_step=2,
+                                 with_depth=True)
+        texs.append(tex)
+        lams.append(lam)
+    # rank of each layer per sample (a stable sort by distance; int8 keeps memory small)
+    ranks = []
+    for i, lam_i in enumerate(lams):
+        rank = np.zeros(lam_i.shape, dtype=np.int8)
+        for j, lam_j in enumerate(lams):
+            if j != i:
+                rank += (lam_j < lam_i) | ((lam_j == lam_i) & (j < i))
+        ranks.append(rank)
+    del lams
+    acc = np.zeros_like(texs[0])
+    for r in range(len(layers)):
+        layer = np.zeros_like(acc)
+        for rank, tex in zip(ranks, texs, strict=True):
+            sel = rank == r
+            layer[sel] = tex[sel]
+        # premultiplied "over": C = C_front + (1 - alpha_front) C_back, alpha likewise
+        acc = acc + (1.0 - np.clip(acc[..., 1:2], 0.0, 1.0)) * layer
+    return _composite_background(grid, acc, background)
+
+
+def _composite_background(grid: RayGrid, tex: np.ndarray, background: np.ndarray) -> np.ndarray:
+    """Premultiplied (value, coverage) per sample over the background, averaged per pixel."""
+    bg = cv2.resize(background, (tex.shape[1], tex.shape[0]), interpolation=cv2.INTER_LINEAR)
+    value = tex[..., 0] + bg * (1.0 - np.clip(tex[..., 1], 0.0, 1.0))
+    s = grid.s
+    h, w = grid.camera.height, grid.camera.width
+    return value.reshape(h, s, w, s).mean(axis=(1, 3))
+
+
+def _sample_plane(grid: RayGrid, plane_from_cam: Pose, sampler: Sampler,
+                  extent_m: tuple[float, float, float, float] | None = None, coarse_step: int = 8,
+                  with_depth: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """Premultiplied texture (value, coverage) per sample (H*s, W*s, 2) of the plane z = 0 of
+    the plane frame, and with ``with_depth`` the distance along each ray to the plane (inf where
+    the ray misses it or its extent). ``coarse_step``: sampling of the extent pre-pass; a
+    bounded texture must be at least this many samples wide in the image to be found."""
     R, t = plane_from_cam
     o = t.astype(np.float32)  # camera centre in the plane frame
     # hit test on the ray z components first, then work only inside the hit bounding box
@@ -357,8 +614,8 @@ def _render_plane(grid: RayGrid, plane_from_cam: Pose,
         lam = -o[2] / dz
     hit = np.isfinite(lam) & (lam > 0)
     if extent_m is not None:
-        # coarse pass (every 8th sample) to find where the texture itself is hit
-        step = 8
+        # coarse pass (every 8th sample by default) to find where the texture itself is hit
+        step = coarse_step
         dc = grid.rays[::step, ::step] @ R[:2].T.astype(np.float32)
         lc = np.where(hit[::step, ::step], lam[::step, ::step], np.nan)
         uc, vc = o[0] + lc * dc[..., 0], o[1] + lc * dc[..., 1]
@@ -387,26 +644,28 @@ def _render_plane(grid: RayGrid, plane_from_cam: Pose,
         u = np.where(h, u, np.float32(1e9))
         v = np.where(h, v, np.float32(1e9))
         tex[r0:r1, c0:c1] = sampler(u, v, footprint)
-    bg = cv2.resize(background, (hit.shape[1], hit.shape[0]), interpolation=cv2.INTER_LINEAR)
-    value = tex[..., 0] + bg * (1.0 - np.clip(tex[..., 1], 0.0, 1.0))
-    s = grid.s
-    h, w = grid.camera.height, grid.camera.width
-    return value.reshape(h, s, w, s).mean(axis=(1, 3))
+    if not with_depth:
+        return tex, None
+    return tex, np.where(hit, lam, np.float32(np.inf)).astype(np.float32)
 
 
 def _sensor(irradiance: np.ndarray, camera: CameraModel, opt: SensorOptions,
             rng: np.random.Generator) -> np.ndarray:
-    """Vignetting, gain, blur, noise, quantisation -> uint8 image."""
+    """Vignetting, gain, (glare offset), blur, noise, (tone curve), quantisation -> uint8 image."""
     h, w = irradiance.shape
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     rho2 = ((xx - camera.cx) ** 2 + (yy - camera.cy) ** 2) / ((w / 2) ** 2 + (h / 2) ** 2)
     img = irradiance * (1.0 - opt.vignetting * rho2) * opt.gain * 255.0
+    if opt.offset_dn != 0:
+        img = img + np.float32(opt.offset_dn)
     if opt.blur_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), opt.blur_px)
     if opt.noise_dn > 0:
         # shot noise grows with signal (variance ~ signal), read noise is constant
         sigma = opt.noise_dn * np.sqrt(0.3 + 0.7 * np.clip(img, 0, 255) / 128.0)
         img = img + sigma * rng.standard_normal(img.shape).astype(np.float32)
+    if opt.gamma != 1:
+        img = 255.0 * (np.clip(img, 0, 255) / np.float32(255.0)) ** np.float32(opt.gamma)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
@@ -501,6 +760,10 @@ class SimOptions:
     wide_model: str = "opencv-fisheye"
     strong_distortion: bool = False
     max_tilt_deg: float = 45.0
+    # harder scene pairs (all off by default; off, the images are exactly the plain scene's)
+    scene_facade: bool = False  # a grid of identical windows painted on the scene plane
+    scene_pole: bool = False  # a textured vertical pole at 8-10 m, in front of the scene plane
+    scene_lighting: float = 0.0  # illumination gradient + wide tone curve/offset; 1 = strong
 
     def __post_init__(self) -> None:
         checks = [
@@ -514,6 +777,13 @@ class SimOptions:
             (self.jpeg_quality == 0 or 1 <= self.jpeg_quality <= 100,
              "jpeg_quality must be 0 (PNG) or 1..100"),
             (0 <= self.max_tilt_deg <= 70, "max_tilt_deg must be in [0, 70]"),
+            (isinstance(self.scene_facade, (bool, np.bool_)),
+             f"scene_facade must be true or false, not {self.scene_facade!r}"),
+            (isinstance(self.scene_pole, (bool, np.bool_)),
+             f"scene_pole must be true or false, not {self.scene_pole!r}"),
+            (isinstance(self.scene_lighting, (int, float)) and not isinstance(self.scene_lighting, bool)
+             and 0 <= self.scene_lighting <= 2,
+             f"scene_lighting must be a number in [0, 2] (0 = off, 1 = strong), not {self.scene_lighting!r}"),
         ]
         for ok, message in checks:
             if not ok:
@@ -521,6 +791,8 @@ class SimOptions:
 
 
 DEFAULT_TARGET = CharucoSpec(14, 10, 0.05, 0.037, "DICT_5X5_250")
+# seeds of the optional scene effects' generators: default_rng([seed, stream, scene index])
+_FACADE_STREAM, _POLE_STREAM, _LIGHTING_STREAM = 0xFACADE, 0x901E, 0x11647
 
 
 def _pose_dict(pose: Pose) -> dict[str, Any]:
@@ -568,16 +840,46 @@ def render_capture(
                 yield f"boards/{cam}/{stem}{ext}", _sensor(irr, rig.camera(cam), sensors[cam], rng)
             truth_boards[stem] = entry
     normal = np.array([0.0, 0.0, 1.0])
+    scene_objects: list[dict[str, Any]] = []
+    scene_appearance: dict[str, Any] = {}
     for k in range(opt.n_scenes):
         stem = f"{k:04d}"
+        # the optional effects draw from their own generators: the plain scene's are untouched
+        facade = None
+        if opt.scene_facade:
+            frng = np.random.default_rng([opt.seed, _FACADE_STREAM, k])
+            facade = FacadeGrid((float(frng.uniform(0, 3.0)), float(frng.uniform(0, 3.5))))
         scene = scene_texture(np.random.default_rng([opt.seed, 0x5CE7E, k]), rig,
-                              opt.scene_depth_m)
+                              opt.scene_depth_m, facade=facade)
+        lighting = (SceneLighting.draw(np.random.default_rng([opt.seed, _LIGHTING_STREAM, k]),
+                                       opt.scene_lighting, opt.scene_depth_m)
+                    if opt.scene_lighting > 0 else None)
         pose_n = (np.eye(3), np.array([0.0, 0.0, opt.scene_depth_m]))  # narrow_from_plane
+        layers_n: list[tuple[Pose, Sampler, Any]] = [
+            (pose_n, scene.sample if lighting is None else lighting.lit(scene.sample), None)]
+        if opt.scene_pole:
+            pole = make_pole(np.random.default_rng([opt.seed, _POLE_STREAM, k]), opt.scene_depth_m)
+            sampler = pole.texture.sample if lighting is None else lighting.lit(
+                pole.texture.sample, pole.centre_x_m)
+            layers_n.append((pole.narrow_from_plane, sampler, pole.texture.extent_m))
+            scene_objects.append(pole.to_dict(stem))
+        appearance: dict[str, Any] = {}
+        if facade is not None:
+            appearance["facade"] = facade.to_dict()
+        if lighting is not None:
+            appearance["lighting"] = lighting.to_dict()
+        if appearance:
+            scene_appearance[stem] = appearance
         for cam in ("narrow", "wide"):
-            R, t = pose_n if cam == "narrow" else rig.wide_from_narrow(pose_n)
-            irr = _render_plane(grids[cam], (R.T, -R.T @ t), scene.sample,
-                                np.full((2, 2), 0.5, np.float32))
-            yield f"scene/{cam}/{stem}{ext}", _sensor(irr, rig.camera(cam), sensors[cam], rng)
+            layers = []
+            for pose, sampler, extent in layers_n:
+                R, t = pose if cam == "narrow" else rig.wide_from_narrow(pose)
+                layers.append(((R.T, -R.T @ t), sampler, extent))
+            irr = _render_planes(grids[cam], layers, np.full((2, 2), 0.5, np.float32))
+            sensor = sensors[cam]
+            if lighting is not None and cam == "wide":
+                sensor = replace(sensor, gamma=lighting.wide_gamma, offset_dn=lighting.wide_offset_dn)
+            yield f"scene/{cam}/{stem}{ext}", _sensor(irr, rig.camera(cam), sensor, rng)
     rig_yaml = {
         "name": name,
         "target": target_to_dict(target),
@@ -593,6 +895,10 @@ def render_capture(
         "scene_plane": {"normal_narrow": [0.0, 0.0, 1.0], "distance_m": opt.scene_depth_m},
         "H_wide_from_narrow": [[float(v) for v in row] for row in H],
         "boards": truth_boards,
+        # off-plane objects of the scene pairs (pixels seeing them break the plane homography)
+        "scene_objects": scene_objects,
+        # per scene pair: facade window grid and lighting parameters, when enabled
+        "scene_appearance": scene_appearance,
     }
     yield "rig.yaml", rig_yaml
     yield "ground_truth.yaml", truth
