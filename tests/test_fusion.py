@@ -1,0 +1,472 @@
+"""Box mapping into the wide frame, the mapping LUT and box fusion, against independent references.
+
+References: the mapping chain rebuilt from OpenCV calls; the fusion rule rebuilt with shapely
+(GEOS, exact predicates) box by box.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from shapely.geometry import LineString, Point, Polygon, box
+
+from dualcam_calib.errors import CameraModelError
+from dualcam_calib.fusion import (
+    NARROW,
+    WIDE,
+    FusionResult,
+    MappingLUT,
+    box_outline,
+    boxes_inside_region,
+    fuse,
+    map_boxes,
+    rect_polygon_areas,
+    region_ious,
+    validate_boxes,
+)
+from dualcam_calib.mapping import map_narrow_to_wide
+from dualcam_calib.region import Region, region_r0
+from dualcam_calib.simulate import RigTruth, make_rig
+
+NORMAL = np.array([0.0, 0.0, 1.0])
+DEPTH_M = 25.0
+AMBIGUOUS = 1e-9  # reference IoUs this close to zeta are float-rounding ties: not compared
+
+
+@pytest.fixture(scope="module")
+def rig() -> RigTruth:
+    return make_rig(0)
+
+
+@pytest.fixture(scope="module")
+def H(rig: RigTruth) -> np.ndarray:
+    return rig.plane_homography(NORMAL, DEPTH_M)
+
+
+@pytest.fixture(scope="module")
+def lut(rig: RigTruth, H: np.ndarray) -> MappingLUT:
+    return MappingLUT.build(rig.narrow, rig.wide, H, step_px=4.0)
+
+
+R0_RIG = make_rig(0)
+R0 = region_r0(R0_RIG.narrow, R0_RIG.wide, R0_RIG.plane_homography(NORMAL, DEPTH_M))
+# a non-convex region with integer vertices: a notch with slanted sides; (55, 70) and (45, 70)
+# lie exactly on the slanted edges, so the coordinate pools below hit the boundary exactly
+NOTCH = Region.from_polygon([(0, 0), (100, 0), (100, 100), (60, 100), (50, 40), (40, 100), (0, 100)])
+
+
+def _random_boxes(rng: np.random.Generator, n: int, w: int, h: int, max_size: float = 400.0) -> np.ndarray:
+    p0 = rng.uniform([-0.5, -0.5], [w - 0.5, h - 0.5], (n, 2))
+    size = rng.uniform(0.0, max_size, (n, 2))
+    p1 = np.minimum(p0 + size, [w - 0.5, h - 0.5])
+    return np.concatenate([p0, p1], axis=1)
+
+
+# ------------------------------------------------------------------ validation
+def test_validate_boxes_accepts_and_returns_float64() -> None:
+    out = validate_boxes([[0, 0, 1, 2], [3, 3, 3, 3]])
+    assert out.dtype == np.float64 and out.shape == (2, 4)
+    assert validate_boxes([]).shape == (0, 4)
+    assert validate_boxes(np.empty((0, 4))).shape == (0, 4)
+
+
+@pytest.mark.parametrize(("boxes", "message"), [
+    ([[0, 0, 1, 1], [0, 0, 1, 1], [5, 0, 4, 1]], r"boxes\[2\] has x1 < x0 \(4.0 < 5.0\)"),
+    ([[0, 0, 1, 1], [0, 3, 1, 2]], r"boxes\[1\] has y1 < y0"),
+    ([[0, 0, 1, 1], [0, np.nan, 1, 1]], r"boxes\[1\] is not finite"),
+    ([[0, 0, np.inf, 1]], r"boxes\[0\] is not finite"),
+    ([[0, 0, 1]], r"shape \(N, 4\).*\(1, 3\)"),
+    ([0, 0, 1, 1], r"shape \(N, 4\).*\(4,\)"),
+    (np.zeros((2, 4, 1)), r"shape \(N, 4\)"),
+    ([["a", 0, 1, 1]], r"not a numeric array"),
+])
+def test_validate_boxes_names_the_problem(boxes: object, message: str) -> None:
+    with pytest.raises(CameraModelError, match=message) as info:
+        validate_boxes(boxes)
+    assert "\n" not in str(info.value)
+
+
+def test_mapped_boxes_allow_only_whole_nan_rows() -> None:
+    ok = validate_boxes([[np.nan] * 4, [0, 0, 1, 1]], "m", allow_nan_rows=True)
+    assert np.isnan(ok[0]).all()
+    with pytest.raises(CameraModelError, match=r"m\[1\] is not finite \(a mapped box is all finite or all"):
+        validate_boxes([[0, 0, 1, 1], [np.nan, 0, 1, 1]], "m", allow_nan_rows=True)
+
+
+def test_fuse_rejects_bad_arguments() -> None:
+    nb, wb = np.array([[10.0, 10, 20, 20]]), np.array([[0.0, 0, 5, 5], [1, 1, 2, 2]])
+    with pytest.raises(CameraModelError, match=r"wide_boxes\[1\] has x1 < x0"):
+        fuse(nb, [[0, 0, 5, 5], [2, 1, 1, 2]], NOTCH)
+    with pytest.raises(CameraModelError, match=r"narrow_boxes_mapped\[0\] is not finite"):
+        fuse([[np.nan, 0, 1, 1]], wb, NOTCH)
+    for zeta in (0.0, -0.1, 1.5, np.nan, True, "0.5"):
+        with pytest.raises(CameraModelError, match="zeta must be a number in"):
+            fuse(nb, wb, NOTCH, zeta=zeta)  # type: ignore[arg-type]
+    with pytest.raises(CameraModelError, match=r"region must be a dualcam_calib\.region\.Region"):
+        fuse(nb, wb, NOTCH.polygon_px)  # type: ignore[arg-type]
+    with pytest.raises(CameraModelError, match="give both narrow_scores and wide_scores"):
+        fuse(nb, wb, NOTCH, narrow_scores=[0.5])
+    with pytest.raises(CameraModelError, match=r"wide_classes must have shape \(2,\)"):
+        fuse(nb, wb, NOTCH, narrow_classes=[1], wide_classes=[1, 2, 3])
+
+
+# ------------------------------------------------------------------ outline and mapping
+def test_box_outline_runs_clockwise_through_exact_corners() -> None:
+    b = np.array([[1.0, 2.0, 9.0, 6.0], [3.0, 3.0, 3.0, 3.0]])
+    out = box_outline(b, samples_per_edge=4)
+    assert out.shape == (2, 16, 2)
+    np.testing.assert_array_equal(out[0, ::4], [[1, 2], [9, 2], [9, 6], [1, 6]])
+    np.testing.assert_allclose(out[0, :4, 0], [1, 3, 5, 7])
+    assert np.all(out[0, :4, 1] == 2) and np.all(out[0, 4:8, 0] == 9)
+    np.testing.assert_array_equal(out[1], np.full((16, 2), 3.0))
+    assert box_outline(np.empty((0, 4))).shape == (0, 32, 2)
+    with pytest.raises(CameraModelError, match="samples_per_edge must be a positive integer"):
+        box_outline(b, samples_per_edge=0)
+
+
+def _opencv_map(rig: RigTruth, H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """The chain from OpenCV calls alone: undistortPoints (P = K, iterated to convergence),
+    perspectiveTransform by H, K_wide^-1, and fisheye.distortPoints, which takes *undistorted
+    normalized* points (it assumes an identity camera matrix for its input) with K, D."""
+    n, w = rig.narrow, rig.wide
+    criteria = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-14)
+    ideal_n = cv2.undistortPoints(pts.reshape(-1, 1, 2), n.camera_matrix, n.opencv_distortion(),
+                                  P=n.camera_matrix, criteria=criteria)
+    ideal_w = cv2.perspectiveTransform(ideal_n, H)
+    normalized_w = cv2.perspectiveTransform(ideal_w, np.linalg.inv(w.camera_matrix))
+    return cv2.fisheye.distortPoints(normalized_w, w.camera_matrix, w.opencv_distortion()).reshape(-1, 2)
+
+
+def _opencv_map_boxes(rig: RigTruth, H: np.ndarray, boxes: np.ndarray, s: int) -> np.ndarray:
+    out = []
+    for x0, y0, x1, y1 in boxes:
+        t = np.arange(s) / s
+        xs = np.concatenate([x0 + t * (x1 - x0), np.full(s, x1), x1 - t * (x1 - x0), np.full(s, x0)])
+        ys = np.concatenate([np.full(s, y0), y0 + t * (y1 - y0), np.full(s, y1), y1 - t * (y1 - y0)])
+        m = _opencv_map(rig, H, np.stack([xs, ys], axis=1))
+        out.append([m[:, 0].min(), m[:, 1].min(), m[:, 0].max(), m[:, 1].max()])
+    return np.array(out)
+
+
+@pytest.mark.parametrize("seed", [0, 7])
+def test_map_boxes_matches_opencv_chain(seed: int) -> None:
+    rig = make_rig(seed)
+    H = rig.plane_homography(NORMAL, DEPTH_M)
+    assert rig.wide.is_fisheye and rig.narrow.model == "opencv-radtan"
+    boxes = _random_boxes(np.random.default_rng(seed), 300, rig.narrow.width, rig.narrow.height)
+    ours = map_boxes(rig.narrow, rig.wide, H, boxes, samples_per_edge=8)
+    ref = _opencv_map_boxes(rig, H, boxes, 8)
+    err = np.abs(ours - ref).max()
+    assert err < 1e-3, err
+
+
+def test_outline_bbox_contains_two_corner_mapping_near_edges(rig: RigTruth, H: np.ndarray) -> None:
+    w, h = rig.narrow.width - 0.5, rig.narrow.height - 0.5
+    boxes = np.array([[100, -0.5, 1800, 30], [-0.5, 100, 30, 1000], [-0.5, -0.5, 900, 500],
+                      [1000, 1050, w, h], [1500, 200, w, 900], [300, 900, 1200, h]])
+    full = map_boxes(rig.narrow, rig.wide, H, boxes)
+    corners = map_narrow_to_wide(rig.narrow, rig.wide, H, boxes.reshape(-1, 2)).reshape(-1, 2, 2)
+    two = np.concatenate([corners.min(axis=1), corners.max(axis=1)], axis=1)
+    assert np.all(full[:, :2] <= two[:, :2]) and np.all(full[:, 2:] >= two[:, 2:])
+    grow = np.concatenate([two[:, :2] - full[:, :2], full[:, 2:] - two[:, 2:]], axis=1).max(axis=1)
+    assert np.all(grow > 0.1), grow  # the edges bend: corners alone miss part of every edge box
+
+
+def test_map_boxes_nan_row_for_unmappable_box(rig: RigTruth) -> None:
+    # H sends ideal narrow x = cx to infinity; the principal point undistorts to itself exactly
+    cx, cy = rig.narrow.cx, rig.narrow.cy
+    H_bad = np.array([[1.0, 0, 0], [0, 1, 0], [1, 0, -cx]])
+    boxes = np.array([[cx, cy, cx + 50, cy + 50], [10, 10, 60, 60]])
+    out = map_boxes(rig.narrow, rig.wide, H_bad, boxes)
+    assert np.isnan(out[0]).all() and np.isfinite(out[1]).all()
+    res = fuse(out, np.empty((0, 4)), NOTCH)
+    np.testing.assert_array_equal(res.dropped_unmappable, [0])
+    np.testing.assert_array_equal(res.index, [1])
+
+
+# ------------------------------------------------------------------ LUT
+def test_lut_error_below_reported_bound(rig: RigTruth, H: np.ndarray, lut: MappingLUT) -> None:
+    assert 0 < lut.max_error_px < 0.01
+    rng = np.random.default_rng(3)
+    pts = rng.uniform([-0.5, -0.5], [rig.narrow.width - 0.5, rig.narrow.height - 0.5], (200_000, 2))
+    err = np.hypot(*(lut.map_points(pts) - map_narrow_to_wide(rig.narrow, rig.wide, H, pts)).T)
+    assert err.max() <= lut.max_error_px, (err.max(), lut.max_error_px)
+
+
+def test_lut_falls_back_to_exact_outside_grid(rig: RigTruth, H: np.ndarray, lut: MappingLUT) -> None:
+    pts = np.array([[-100.0, 50.0], [500.0, 5000.0], [np.nan, 3.0], [960.0, 540.0]])
+    got = lut.map_points(pts)
+    exact = map_narrow_to_wide(rig.narrow, rig.wide, H, pts)
+    np.testing.assert_array_equal(got[:3], exact[:3])
+    assert np.hypot(*(got[3] - exact[3])) <= lut.max_error_px
+    # the last node row/column is inside the grid
+    ny, nx = lut.shape
+    corner = np.array([lut.origin_px]) + lut.step_px * np.array([[nx - 1, ny - 1]])
+    np.testing.assert_allclose(lut.map_points(corner), lut.table[-1:, -1], atol=1e-9)
+
+
+def test_map_boxes_with_lut(rig: RigTruth, H: np.ndarray, lut: MappingLUT) -> None:
+    boxes = _random_boxes(np.random.default_rng(4), 500, rig.narrow.width, rig.narrow.height)
+    exact = map_boxes(rig.narrow, rig.wide, H, boxes)
+    fast = map_boxes(rig.narrow, rig.wide, H, boxes, lut=lut)
+    assert np.abs(fast - exact).max() <= lut.max_error_px
+    with pytest.raises(CameraModelError, match="lut was built for other cameras"):
+        map_boxes(rig.narrow, rig.wide, H * 1.001, boxes, lut=lut)
+    assert map_boxes(rig.narrow, rig.wide, H, np.empty((0, 4)), lut=lut).shape == (0, 4)
+
+
+# ------------------------------------------------------------------ fusion: shapely reference
+def _geom(b: np.ndarray) -> object:
+    x0, y0, x1, y1 = (float(v) for v in b)
+    if x0 == x1 and y0 == y1:
+        return Point(x0, y0)
+    if x0 == x1 or y0 == y1:
+        return LineString([(x0, y0), (x1, y1)])
+    return box(x0, y0, x1, y1)
+
+
+def _reference(nb: np.ndarray, wb: np.ndarray, region: Region, zeta: float):
+    """The fusion rule with shapely: kept wide, kept narrow, ambiguous narrow, IoU, IoU tolerance.
+
+    Both sides compute areas to float64 rounding: each vertex is good to ~ulp(coordinate), so
+    an area to ~100 ulp x perimeter and an IoU to that over the union; for well-shaped boxes
+    that is 1e-12, for the 1e-9 px boxes the strategy draws it is percent. Reference IoUs
+    within that tolerance (or AMBIGUOUS) of zeta are ties that rounding may break either way.
+    """
+    P = Polygon(region.polygon_px)
+    inside = np.array([P.covers(_geom(b)) for b in wb], dtype=bool)
+    iou = np.zeros((nb.shape[0], wb.shape[0]))
+    tol = np.full(iou.shape, AMBIGUOUS)
+    finite = ~np.isnan(nb[:, 0])
+    iou[~finite] = np.nan
+    ulp = np.spacing(max(1.0, float(np.abs(region.polygon_px).max()), *np.abs(wb).ravel().tolist(),
+                         *np.abs(nb[finite]).ravel().tolist()))
+    for j, bj in enumerate(wb):
+        if bj[2] == bj[0] or bj[3] == bj[1]:
+            continue  # G has zero area: every IoU is 0 (zero-area unions included)
+        G = P.intersection(box(*bj))
+        for i in np.nonzero(finite)[0]:
+            bi = nb[i]
+            if bi[2] == bi[0] or bi[3] == bi[1]:
+                continue
+            b = box(*bi)
+            union = b.union(G).area
+            iou[i, j] = b.intersection(G).area / union if union > 0 else 0.0
+            if union > 0:
+                tol[i, j] += 100 * ulp * (b.length + G.length) / union
+    live, live_tol = iou[:, ~inside], tol[:, ~inside]
+    drop = np.any(live >= zeta, axis=1)
+    ambiguous = np.any(np.abs(live - zeta) <= live_tol, axis=1)
+    keep_n = finite & ~drop
+    return ~inside, keep_n, ambiguous, iou, tol
+
+
+def _check_against_reference(nb: np.ndarray, wb: np.ndarray, region: Region, zeta: float) -> None:
+    res = fuse(nb, wb, region, zeta=zeta)
+    keep_w, keep_n, ambiguous, iou, tol = _reference(nb, wb, region, zeta)
+    got_w = res.index[res.source == WIDE]
+    got_n = res.index[res.source == NARROW]
+    np.testing.assert_array_equal(got_w, np.nonzero(keep_w)[0])
+    ours_keep_n = np.zeros(nb.shape[0], dtype=bool)
+    ours_keep_n[got_n] = True
+    clear = ~ambiguous
+    np.testing.assert_array_equal(ours_keep_n[clear], keep_n[clear])
+    # exact ties (shapely's IoU == zeta) of well-conditioned pairs drop
+    live = (iou[:, keep_w] == zeta) & (tol[:, keep_w] <= 2 * AMBIGUOUS)
+    assert not np.any(ours_keep_n & live.any(axis=1))
+    np.testing.assert_array_equal(res.dropped_unmappable, np.nonzero(np.isnan(nb[:, 0]))[0])
+    ours_iou = region_ious(nb, wb, region)
+    assert np.array_equal(np.isnan(ours_iou), np.isnan(iou))
+    assert not np.any(ours_iou < 0) and not np.any(ours_iou > 1)
+    with np.errstate(invalid="ignore"):
+        assert not np.any(np.abs(ours_iou - iou) > tol), np.nanmax(np.abs(ours_iou - iou) - tol)
+    np.testing.assert_array_equal(res.boxes, np.concatenate([nb[got_n], wb[got_w]]))
+
+
+def _pools(region: Region) -> tuple[list[float], list[float], float, float, float, float]:
+    p = region.polygon_px
+    x0, y0, x1, y1 = region.bbox_px
+    mx, my = 0.15 * (x1 - x0), 0.15 * (y1 - y0)
+    xs = sorted({*p[:, 0].tolist(), float(x0), float(x1), float(0.5 * (x0 + x1)), -0.5, 1919.5})
+    ys = sorted({*p[:, 1].tolist(), float(y0), float(y1), float(0.5 * (y0 + y1)), -0.5, 1079.5})
+    return xs, ys, float(x0 - mx), float(x1 + mx), float(y0 - my), float(y1 + my)
+
+
+@st.composite
+def _box_sets(draw: st.DrawFn, region: Region, extra: tuple[list[float], list[float]] = ([], [])):
+    xs, ys, lx, hx, ly, hy = _pools(region)
+    xs, ys = sorted({*xs, *extra[0]}), sorted({*ys, *extra[1]})
+    poly = region.polygon_px
+    k = poly.shape[0]
+
+    def coord(pool: list[float], lo: float, hi: float) -> float:
+        return draw(st.one_of(st.sampled_from(pool), st.floats(lo, hi, allow_nan=False)))
+
+    def one_box() -> list[float]:
+        kind = draw(st.sampled_from(["free", "free", "vertices", "at_vertex", "flat", "far"]))
+        if kind == "vertices":  # corners at two polygon vertices: edges through the boundary
+            a, d = draw(st.integers(0, k - 1)), draw(st.integers(1, 3))
+            q = poly[[a, (a + d) % k]]
+            return [*q.min(axis=0).tolist(), *q.max(axis=0).tolist()]
+        if kind == "at_vertex":  # one corner exactly on a vertex, growing into one quadrant
+            v = poly[draw(st.integers(0, k - 1))]
+            sx, sy = draw(st.sampled_from([-1.0, 1.0])), draw(st.sampled_from([-1.0, 1.0]))
+            size = draw(st.sampled_from([0.0, 1e-9, 0.5, 3.0, 40.0]))
+            q = np.array([v, v + np.array([sx, sy]) * size])
+            return [*q.min(axis=0).tolist(), *q.max(axis=0).tolist()]
+        if kind == "far":  # partly outside the wide image
+            a, b = coord(xs, -300.0, 2200.0), coord(xs, -300.0, 2200.0)
+            c, d = coord(ys, -300.0, 1400.0), coord(ys, -300.0, 1400.0)
+        else:
+            a, b = coord(xs, lx, hx), coord(xs, lx, hx)
+            c, d = coord(ys, ly, hy), coord(ys, ly, hy)
+            if kind == "flat":
+                b = a if draw(st.booleans()) else b
+                d = c if b != a or draw(st.booleans()) else d
+        return [min(a, b), min(c, d), max(a, b), max(c, d)]
+
+    wb = np.array([one_box() for _ in range(draw(st.integers(0, 7)))]).reshape(-1, 4)
+    nb = []
+    for _ in range(draw(st.integers(0, 7))):
+        how = draw(st.sampled_from(["free", "free", "from_wide", "from_wide", "nan"]))
+        if how == "nan":
+            nb.append([np.nan] * 4)
+        elif how == "from_wide" and wb.shape[0]:
+            # a narrow detection of a wide object, clipped to R0's bbox and jittered
+            b = wb[draw(st.integers(0, wb.shape[0] - 1))].copy()
+            b[:2] = np.maximum(b[:2], region.bbox_px[:2])
+            b[2:] = np.minimum(b[2:], region.bbox_px[2:])
+            b = b + np.array([draw(st.sampled_from([0.0, 0.0, 0.3, -2.0, 5.0])) for _ in range(4)])
+            nb.append([min(b[0], b[2]), min(b[1], b[3]), max(b[0], b[2]), max(b[1], b[3])])
+        else:
+            nb.append(one_box())
+    zeta = draw(st.one_of(st.sampled_from([0.25, 0.5, 0.75, 1.0]), st.floats(0.01, 1.0)))
+    return np.array(nb).reshape(-1, 4), wb, zeta
+
+
+@settings(max_examples=100, deadline=None)
+@given(_box_sets(R0))
+def test_fuse_matches_shapely_on_r0(case: tuple[np.ndarray, np.ndarray, float]) -> None:
+    nb, wb, zeta = case
+    _check_against_reference(nb, wb, R0, zeta)
+
+
+@settings(max_examples=100, deadline=None)
+@given(_box_sets(NOTCH, ([20.0, 45.0, 50.0, 55.0, 70.0], [20.0, 40.0, 70.0])))
+def test_fuse_matches_shapely_on_nonconvex_region(case: tuple[np.ndarray, np.ndarray, float]) -> None:
+    nb, wb, zeta = case
+    _check_against_reference(nb, wb, NOTCH, zeta)
+
+
+def test_containment_matches_shapely_at_every_r0_vertex() -> None:
+    """Boxes and segments with a corner exactly on each vertex, in all four quadrants."""
+    boxes = []
+    for v in R0.polygon_px:
+        for sx in (-1.0, 1.0):
+            for sy in (-1.0, 1.0):
+                for size in (0.0, 1e-9, 1.0, 25.0):
+                    for fx, fy in ((1, 1), (1, 0), (0, 1)):
+                        q = np.array([v, v + np.array([sx * fx, sy * fy]) * size])
+                        boxes.append([*q.min(axis=0), *q.max(axis=0)])
+    boxes = np.array(boxes)
+    P = Polygon(R0.polygon_px)
+    ref = np.array([P.covers(_geom(b)) for b in boxes])
+    np.testing.assert_array_equal(boxes_inside_region(boxes, R0), ref)
+    assert 0 < ref.sum() < ref.size
+
+
+def test_rect_areas_match_shapely() -> None:
+    rng = np.random.default_rng(5)
+    x0, y0, x1, y1 = R0.bbox_px
+    p = rng.uniform([x0 - 50, y0 - 50], [x1 + 50, y1 + 50], (3000, 2))
+    rects = np.concatenate([p, p + rng.uniform(0, 300, (3000, 2))], axis=1)
+    P = Polygon(R0.polygon_px)
+    ref = np.array([P.intersection(box(*r)).area for r in rects])
+    np.testing.assert_allclose(rect_polygon_areas(rects, R0), ref, rtol=0, atol=1e-8)
+    q = rng.uniform(-20, 120, (500, 2))
+    small = np.concatenate([q, q + rng.uniform(0, 60, (500, 2))], axis=1)
+    ref_notch = np.array([Polygon(NOTCH.polygon_px).intersection(box(*r)).area for r in small])
+    got_notch = rect_polygon_areas(small, NOTCH.polygon_px[::-1])  # either orientation
+    np.testing.assert_allclose(got_notch, ref_notch, rtol=0, atol=1e-10)
+
+
+# ------------------------------------------------------------------ fusion: exact cases
+SQUARE = Region.from_polygon([(0, 0), (100, 0), (100, 100), (0, 100)])
+
+
+def test_tie_at_zeta_drops() -> None:
+    wide = np.array([[50.0, 0, 150, 100]])  # G = [50, 100] x [0, 100], area 5000
+    narrow = np.array([[50.0, 0, 100, 50]])  # inside G, area 2500: IoU exactly 0.5
+    np.testing.assert_array_equal(region_ious(narrow, wide, SQUARE), [[0.5]])
+    assert fuse(narrow, wide, SQUARE, zeta=0.5).index.tolist() == [0]  # only the wide box
+    kept = fuse(narrow, wide, SQUARE, zeta=0.5 + 1e-6)
+    assert kept.source.tolist() == [NARROW, WIDE]
+
+
+def test_boxes_on_the_border() -> None:
+    boxes = np.array([
+        [0, 0, 100, 100],  # the region itself: inside (closed sets)
+        [0, 0, 100, 30],  # three edges on the border
+        [0, 0, 100 + 1e-9, 30],  # a hair outside
+        [100, 0, 120, 10],  # outside, touching along an edge
+        [0, 0, 0, 100],  # a segment on the border
+        [50, 50, 50, 50],  # a point inside
+        [100, 100, 100, 100],  # a corner point
+        [100, 50, 100.5, 50],  # a segment leaving the region
+    ])
+    np.testing.assert_array_equal(boxes_inside_region(boxes, SQUARE),
+                                  [True, True, False, False, True, True, True, False])
+    notch = np.array([[40, 40, 60, 60], [0, 0, 100, 40], [45, 40, 55, 70], [45, 70, 55, 70], [0, 95, 100, 95],
+                      [50, 40, 50, 40], [40, 100, 60, 100]])
+    P = Polygon(NOTCH.polygon_px)
+    np.testing.assert_array_equal(boxes_inside_region(notch, NOTCH), [P.covers(_geom(b)) for b in notch])
+    assert boxes_inside_region(notch, NOTCH).tolist() == [False, True, False, False, False, True, False]
+
+
+def test_zero_area_boxes_and_empty_inputs() -> None:
+    # a zero-area narrow box has IoU 0 with everything (zero-area unions too): always kept;
+    # a zero-area wide box outside the region never drops anything
+    narrow = np.array([[120, 10, 120, 40], [110, 10, 130, 40]])
+    wide = np.array([[120, 10, 120, 40], [105, 5, 135, 45]])
+    iou = region_ious(narrow, wide, SQUARE)
+    np.testing.assert_array_equal(iou, np.zeros((2, 2)))  # both wide boxes miss the square
+    assert fuse(narrow, wide, SQUARE).index.tolist() == [0, 1, 0, 1]
+    empty = np.empty((0, 4))
+    r = fuse(empty, empty, SQUARE)
+    assert r.boxes.shape == (0, 4) and r.source.shape == (0,) and r.index.shape == (0,)
+    assert r.scores is None and r.classes is None and r.dropped_unmappable.shape == (0,)
+    r = fuse(narrow, empty, SQUARE)
+    assert r.index.tolist() == [0, 1] and r.source.tolist() == [NARROW, NARROW]
+    r = fuse(empty, [[10, 10, 20, 20], [90, 90, 120, 120]], SQUARE)
+    assert r.index.tolist() == [1] and r.source.tolist() == [WIDE]
+
+
+def test_scores_and_classes_are_carried() -> None:
+    narrow = np.array([[10.0, 10, 20, 20], [60, 10, 99, 40], [np.nan] * 4])
+    wide = np.array([[10.0, 10, 20, 20], [60, 10, 130, 40], [200, 200, 220, 220]])
+    r = fuse(narrow, wide, SQUARE, zeta=0.5, narrow_scores=[0.9, 0.8, 0.7], wide_scores=[0.6, 0.5, 0.4],
+             narrow_classes=["red", "green", "amber"], wide_classes=["r", "g", "a"])
+    assert isinstance(r, FusionResult)
+    # wide 0 is inside the square: dropped; wide 1 straddles it and matches narrow 1 (IoU 39/40)
+    assert list(zip(r.source.tolist(), r.index.tolist(), strict=True)) == [(0, 0), (1, 1), (1, 2)]
+    np.testing.assert_array_equal(r.scores, [0.9, 0.5, 0.4])
+    assert r.classes.tolist() == ["red", "g", "a"]
+    assert r.dropped_unmappable.tolist() == [2]
+    with pytest.raises(AttributeError):
+        r.boxes = np.empty((0, 4))  # type: ignore[misc]
+
+
+def test_realistic_frame(rig: RigTruth, H: np.ndarray, lut: MappingLUT) -> None:
+    """Mapped narrow boxes vs jittered copies in the wide frame: the copies inside R0 go, the
+    narrow boxes survive; a wide box straddling R0's edge replaces the narrow box it contains."""
+    rng = np.random.default_rng(6)
+    narrow = _random_boxes(rng, 30, rig.narrow.width, rig.narrow.height, max_size=150.0)
+    region = region_r0(rig.narrow, rig.wide, H)
+    mapped = map_boxes(rig.narrow, rig.wide, H, narrow, lut=lut)
+    wide = mapped + rng.normal(0, 1.0, mapped.shape)
+    wide = np.concatenate([np.minimum(wide[:, :2], wide[:, 2:]), np.maximum(wide[:, :2], wide[:, 2:])],
+                          axis=1)
+    _check_against_reference(mapped, wide, region, 0.5)
