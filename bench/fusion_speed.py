@@ -66,8 +66,8 @@ def make_frame(seed: int = 0):
     q0 = rng.uniform([0, 0], [rig.wide.width - 100, rig.wide.height - 100], (10, 2))
     other = np.concatenate([q0, q0 + rng.uniform(15, 90, (10, 2))], axis=1)
     wide = np.concatenate([inside, grown, other])
-    wide = np.concatenate([np.minimum(wide[:, :2], wide[:, 2:]), np.maximum(wide[:, :2], wide[:, 2:])], axis=1)
-    return rig, H, narrow, wide
+    lo, hi = np.minimum(wide[:, :2], wide[:, 2:]), np.maximum(wide[:, :2], wide[:, 2:])
+    return rig, H, narrow, np.concatenate([lo, hi], axis=1)
 
 
 # ------------------------------------------------------------------ plain-Python baseline
@@ -211,29 +211,22 @@ def main() -> None:
               f"max_error_px {lut.max_error_px:.2e}")
         print(f"mapped boxes: |ours - baseline| max {np.abs(mapped - base_mapped).max():.1e} px, "
               f"|LUT - exact| max {np.abs(mapped_lut - mapped).max():.1e} px")
-        print(f"kept: narrow {len(base_n)}/30, wide {len(base_w)}/30; ours (exact and LUT) == baseline: {agree}")
+        print(f"kept: narrow {len(base_n)}/30, wide {len(base_w)}/30; "
+              f"ours (exact and LUT) == baseline: {agree}")
 
-        rows = [
-            ("map (exact)", lambda: map_boxes(rig.narrow, rig.wide, H, narrow, SAMPLES), None),
-            ("map (LUT)", lambda: map_boxes(rig.narrow, rig.wide, H, narrow, SAMPLES, lut=lut), None),
-            ("fuse", lambda: fuse(mapped, wide, region, ZETA), lambda: baseline_fuse(mapped, wide, region.polygon_px)),
-            ("map + fuse (exact)", ours_exact, None),
-            ("map + fuse (LUT)", ours_lut, None),
-        ]
         t_base_map = median_s(lambda: baseline_map(rig, H, narrow), repeats)
         t_base_fuse = median_s(lambda: baseline_fuse(mapped, wide, region.polygon_px), repeats)
-        t_base = t_base_map + t_base_fuse
+        rows = [
+            ("map (exact)", lambda: map_boxes(rig.narrow, rig.wide, H, narrow, SAMPLES), t_base_map),
+            ("map (LUT)", lambda: map_boxes(rig.narrow, rig.wide, H, narrow, SAMPLES, lut=lut), t_base_map),
+            ("fuse", lambda: fuse(mapped, wide, region, ZETA), t_base_fuse),
+            ("map + fuse (exact)", ours_exact, t_base_map + t_base_fuse),
+            ("map + fuse (LUT)", ours_lut, t_base_map + t_base_fuse),
+        ]
         print(f"{'step':20} {'ours us':>10} {'baseline us':>12} {'ratio':>8}")
-        for name, fn, base in rows:
+        for name, fn, tb in rows:
             t = median_s(fn, repeats)
-            if base is not None:
-                tb = t_base_fuse
-            elif name.startswith("map +"):
-                tb = t_base
-            else:
-                tb = t_base_map
             print(f"{name:20} {t * 1e6:10.1f} {tb * 1e6:12.1f} {tb / t:8.1f}")
-
 
 if __name__ == "__main__":
     main()

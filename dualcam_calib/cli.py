@@ -322,6 +322,11 @@ def make_target(
 
 def main() -> None:
     """Console-script entry point."""
+    import cv2
+
+    # a bad image is reported once, by us, as one line naming the file; OpenCV's own decoder
+    # warnings would add lines of their own
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     app(prog_name="dualcam-calib")
 
 

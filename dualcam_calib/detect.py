@@ -148,7 +148,11 @@ def default_cache_dir() -> Path:
 def detect_file(path: Path, spec: TargetSpec, cache_dir: Path | None, refine: bool = True
                 ) -> tuple[Detection, bool]:
     """Detect in one file, via the cache; returns (detection, came_from_cache)."""
-    data = Path(path).read_bytes()
+    try:
+        data = Path(path).read_bytes()
+    except OSError as exc:
+        raise CaptureError(f"cannot read image ({exc.strerror or exc.__class__.__name__})",
+                           path) from None
     key = _cache_key(data, spec, refine)
     cache_file = cache_dir / "detections" / key[:2] / f"{key}.npz" if cache_dir else None
     obj = spec.corner_points_m()

@@ -140,7 +140,13 @@ def match_features(a: Features, b: Features, opt: SiftOptions | None = None,
 
 def read_grey(path: str) -> np.ndarray:
     """An image file as 8-bit grey; an unreadable file raises EstimationError naming it."""
-    data = np.fromfile(path, dtype=np.uint8)
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except FileNotFoundError:
+        raise EstimationError("image not found", path) from None
+    except OSError as exc:
+        raise EstimationError(f"cannot read image ({exc.strerror or exc.__class__.__name__})",
+                              path) from None
     image = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE) if data.size else None
     if image is None:
         raise EstimationError("unreadable image (cannot decode)", path)

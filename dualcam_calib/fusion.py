@@ -12,7 +12,7 @@ bend straight edges, so the middle of an edge can stick out beyond its mapped co
 Fusion (:func:`fuse`), with R0 the narrow frame's outline in the wide image
 (:func:`~dualcam_calib.region.region_r0`):
     1. every wide box lying wholly inside R0 (box subset of the closed polygon) is dropped: the
-       narrow camera sees that part of the scene with about 2.6x the resolution;
+       narrow camera sees that part of the scene with about 2.5 times the resolution;
     2. for every remaining wide box B, its part inside R0, ``G = B & R0``, is what the narrow
        camera saw of that object; every mapped narrow box b with ``IoU(b, G) =
        area(b & G) / area(b | G) >= zeta`` is dropped (the wide box is the complete view of an
@@ -22,14 +22,16 @@ Fusion (:func:`fuse`), with R0 the narrow frame's outline in the wide image
 Geometry is exact up to float64 rounding and does not assume R0 convex (R0 is nearly convex,
 but any simple polygon works):
     * containment ``B subset R0`` of a box with positive area holds iff no edge of R0 meets the
-      open box and the box centre is inside R0 (the open box is connected and misses the
-      boundary, so it lies wholly inside or wholly outside); a polygon edge meets the open box
-      iff no separating axis exists among x, y and the edge's normal. All of it uses the sign of
-      2-D orientation determinants, evaluated exactly (a float filter with Shewchuk's error
-      bound [Shewchuk, "Adaptive precision floating-point arithmetic", DCG 18(3), 1997], exact
+      open box and the box is not wholly outside: an open box that misses the boundary is
+      connected, so it lies wholly inside or wholly outside, and ``area(B & R0)`` (below) is
+      then either ``area(B)`` or 0, which float rounding cannot confuse (for boxes so small that
+      it could, the centre's even-odd test decides). A polygon edge meets the open box iff no
+      separating axis exists among x, y and the edge's normal. The tests use the sign of 2-D
+      orientation determinants, evaluated exactly (a float filter with Shewchuk's error bound
+      [Shewchuk, "Adaptive precision floating-point arithmetic", DCG 18(3), 1997], exact
       rationals for the few undecided cases), so boxes touching R0's boundary, with corners on
-      its vertices or edges along its edges, are decided exactly. A zero-area box (a segment or
-      a point) is cut where R0's boundary meets it and each piece is tested.
+      its vertices or edges along its edges, are decided exactly. A zero-area box (a segment
+      or a point) is cut where R0's boundary meets it and each piece is tested.
     * ``area(rect & R0)`` for any axis-aligned rectangle is the Green's-theorem integral
       ``-contour(g(x) H(y) dx)`` over R0's boundary, with g the rectangle's x indicator and
       ``H(y) = clamp(y, y0, y1) - y0``: per polygon edge a piecewise-linear integral, exact, and
@@ -56,9 +58,9 @@ from .region import Region
 #: ``FusionResult.source`` values.
 NARROW, WIDE = 0, 1
 
-#: IoU ties: an IoU within this (absolute) distance below ``zeta`` counts as equal to it, so
-#: ties that float64 rounding of the areas (~1e-16 relative) would break still drop.
-TIE_TOL = 1e-12
+#: IoU ties: an IoU less than ``zeta * TIE_RTOL`` below ``zeta`` counts as equal to it, so ties
+#: that float64 rounding of the areas (~1e-16 relative) would break still drop.
+TIE_RTOL = 1e-12
 
 _EPS = 2.0**-53
 _CCW_ERRBOUND = (3.0 + 16.0 * _EPS) * _EPS  # Shewchuk's ccwerrboundA for orient2d
@@ -89,9 +91,8 @@ def validate_boxes(boxes: Any, name: str = "boxes", *, allow_nan_rows: bool = Fa
             i = int(np.argmax(bad))
             rule = " (a mapped box is all finite or all NaN)" if allow_nan_rows else ""
             raise CameraModelError(f"{name}[{i}] is not finite{rule}: {arr[i].tolist()}")
-    with np.errstate(invalid="ignore"):
-        bad_x = arr[:, 2] < arr[:, 0]
-        bad_y = arr[:, 3] < arr[:, 1]
+    bad_x = arr[:, 2] < arr[:, 0]  # False for NaN rows
+    bad_y = arr[:, 3] < arr[:, 1]
     if bad_x.any() or bad_y.any():
         i = int(np.argmax(bad_x | bad_y))
         x0, y0, x1, y1 = arr[i].tolist()
@@ -222,8 +223,9 @@ class MappingLUT:
         """Tabulate the mapping over the narrow image grown by ``margin_px`` (default: one step).
 
         The grid spans ``-0.5 - margin_px .. size - 0.5 + margin_px`` (the image's outer edge,
-        see :mod:`dualcam_calib.camera`). Costs two exact mappings of ``(size / step_px)^2``
-        and four times as many points (about a second at 4 px on a 1920 x 1080 image).
+        see :mod:`dualcam_calib.camera`). Costs one exact mapping of the ``(size / step_px)^2``
+        nodes and one of three times as many mid-points (about a second at 4 px on a
+        1920 x 1080 image). Build tables with this, not with the constructor.
         """
         if not (isinstance(step_px, (int, float, np.floating)) and np.isfinite(step_px) and step_px > 0):
             raise CameraModelError(f"step_px must be a positive number, got {step_px!r}")
@@ -433,7 +435,7 @@ def _misses_boundary(f: np.ndarray, e: _Edges) -> np.ndarray:
     """
     apart = (e.xmax <= f[:, 0:1]) | (e.xmin >= f[:, 2:3]) | (e.ymax <= f[:, 1:2]) | (e.ymin >= f[:, 3:4])
     clear = np.ones(f.shape[0], dtype=bool)
-    fi, ki = np.nonzero(~apart)
+    fi, ki = (~apart).nonzero()
     if fi.size:
         s = _orient(e.ax[ki, None], e.ay[ki, None], e.bx[ki, None], e.by[ki, None],
                     f[fi][:, [0, 2, 2, 0]], f[fi][:, [1, 1, 3, 3]])  # the 4 corners, (P, 4)
@@ -454,23 +456,28 @@ def boxes_inside_region(boxes: Any, region: Region) -> np.ndarray:
 
 # ------------------------------------------------------------------------ areas
 def _rect_areas(r: np.ndarray, e: _Edges) -> np.ndarray:
-    x0, y0, x1, y1 = r[:, 0:1], r[:, 1:2], r[:, 2:3], r[:, 3:4]
-    u0 = np.maximum(e.xl, x0)
-    length = np.maximum(np.minimum(e.xr, x1) - u0, 0.0)
-    p = e.yl + (u0 - e.xl) * e.slope - y0  # y at the piece's left end, relative to y0
-    d = length * e.slope  # y rises by d over the piece
+    # only (rectangle, edge) pairs overlapping in x contribute
+    ri, ei = ((e.xl < r[:, 2:3]) & (e.xr > r[:, 0:1])).nonzero()
+    x0, y0, x1, y1 = r[ri, 0], r[ri, 1], r[ri, 2], r[ri, 3]
+    xl, sl = e.xl[ei], e.slope[ei]
+    u0 = np.maximum(xl, x0)
+    length = np.minimum(e.xr[ei], x1) - u0  # > 0
+    p = (u0 - xl) * sl + (e.yl[ei] - y0)  # the edge's y at the piece's left end, relative to y0
+    d = length * sl  # and its rise over the piece
     span = y1 - y0
+    # the piece in t = 0..1 splits where y crosses y0 and y1: constant (clamped) on [0, t1] and
+    # [t2, 1], linear in between. d == 0 gives t1 = t2 in {0, 1}, or 0 and 1 for 0 < p < span:
+    # the right answer either way; 0 / 0 only for span == 0, zeroed below
     with np.errstate(divide="ignore", invalid="ignore"):
-        ta = -p / d
+        ta = -(p / d)
         tb = (span - p) / d
-    flat = d == 0  # constant on the piece (or no piece): no split, t1 = t2 = 0
-    t1 = np.where(flat, 0.0, np.clip(np.minimum(ta, tb), 0.0, 1.0))
-    t2 = np.where(flat, 0.0, np.clip(np.maximum(ta, tb), 0.0, 1.0))
-    # on each of [0, t1], [t1, t2], [t2, 1] the clamped function is linear: width * value at the middle
-    mean = t1 * np.clip(p + (0.5 * t1) * d, 0.0, span) \
-        + (t2 - t1) * np.clip(p + (0.5 * (t1 + t2)) * d, 0.0, span) \
-        + (1.0 - t2) * np.clip(p + (0.5 * (1.0 + t2)) * d, 0.0, span)
-    return np.abs((length * mean) @ e.sgn)
+    t1 = np.minimum(np.maximum(np.fmin(ta, tb), 0.0), 1.0)
+    t2 = np.minimum(np.maximum(np.fmax(ta, tb), 0.0), 1.0)
+    cp = np.minimum(np.maximum(p, 0.0), span)
+    cq = np.minimum(np.maximum(p + d, 0.0), span)
+    val = (t1 * cp + (t2 - t1) * (p + 0.5 * (t1 + t2) * d) + (1.0 - t2) * cq) * length * e.sgn[ei]
+    val[span == 0] = 0.0
+    return np.abs(np.bincount(ri, weights=val, minlength=r.shape[0]))
 
 
 def rect_polygon_areas(rects: Any, polygon: Any) -> np.ndarray:
@@ -500,20 +507,20 @@ def _geometry(nb: np.ndarray, wb: np.ndarray, e: _Edges, rbox: np.ndarray
     m = wb.shape[0]
     # wide boxes meeting R0's bbox with positive area (G is empty for the others), and the
     # narrow-wide pairs overlapping with positive area there
-    wj = np.nonzero((wb[:, 2] > rbox[0]) & (wb[:, 0] < rbox[2]) & (wb[:, 3] > rbox[1])
-                    & (wb[:, 1] < rbox[3]))[0]
+    meets_bbox = (wb[:, 2] > rbox[0]) & (wb[:, 0] < rbox[2]) & (wb[:, 3] > rbox[1]) & (wb[:, 1] < rbox[3])
+    wj = meets_bbox.nonzero()[0]
     pi = pk = np.empty(0, np.intp)
-    rects = wb[wj]
+    # clipped to R0's bbox, which changes no area inside R0
+    rects = np.concatenate([np.maximum(wb[wj, :2], rbox[:2]), np.minimum(wb[wj, 2:], rbox[2:])], axis=1)
     if nb.shape[0] and wj.size:
-        w = rects
-        ix0 = np.maximum(nb[:, None, 0], w[None, :, 0])
-        iy0 = np.maximum(nb[:, None, 1], w[None, :, 1])
-        ix1 = np.minimum(nb[:, None, 2], w[None, :, 2])
-        iy1 = np.minimum(nb[:, None, 3], w[None, :, 3])
-        ok = (ix1 > ix0) & (iy1 > iy0) & (ix1 > rbox[0]) & (ix0 < rbox[2]) & (iy1 > rbox[1]) & (iy0 < rbox[3])
-        pi, pk = np.nonzero(ok)
+        ix0 = np.maximum(nb[:, None, 0], rects[None, :, 0])
+        iy0 = np.maximum(nb[:, None, 1], rects[None, :, 1])
+        ix1 = np.minimum(nb[:, None, 2], rects[None, :, 2])
+        iy1 = np.minimum(nb[:, None, 3], rects[None, :, 3])
+        ok = (ix1 > ix0) & (iy1 > iy0)
+        pi, pk = ok.nonzero()
         if pi.size:
-            rects = np.concatenate([w, np.stack([ix0[ok], iy0[ok], ix1[ok], iy1[ok]], axis=1)])
+            rects = np.concatenate([rects, np.stack([ix0[ok], iy0[ok], ix1[ok], iy1[ok]], axis=1)])
     areas = _rect_areas(rects, e)
     g, inter = areas[:wj.size], areas[wj.size:]
 
@@ -522,9 +529,9 @@ def _geometry(nb: np.ndarray, wb: np.ndarray, e: _Edges, rbox: np.ndarray
     cand = (wb[:, 0] >= rbox[0]) & (wb[:, 1] >= rbox[1]) & (wb[:, 2] <= rbox[2]) & (wb[:, 3] <= rbox[3])
     if cand.any():
         flat = (wb[:, 2] == wb[:, 0]) | (wb[:, 3] == wb[:, 1])
-        for k in np.nonzero(cand & flat)[0]:
+        for k in (cand & flat).nonzero()[0]:
             inside[k] = _segment_in_polygon(*wb[k].tolist(), e)
-        full = np.nonzero(cand & ~flat)[0]  # a subset of wj
+        full = (cand & ~flat).nonzero()[0]  # a subset of wj
         if full.size:
             f = wb[full]
             clear = _misses_boundary(f, e)
@@ -619,8 +626,8 @@ def fuse(narrow_boxes_mapped: Any, wide_boxes: Any, region: Region, zeta: float 
         1. drop every wide box B with ``B subset R0``;
         2. for each remaining wide box B, with ``G = B & R0``, drop every narrow box b with
            ``area(b & G) / area(b | G) >= zeta`` (a zero-area union gives IoU 0, so a zero-area
-           box never drops or is dropped in this step); ties drop, and an IoU within
-           :data:`TIE_TOL` below zeta counts as a tie;
+           box never drops or is dropped in this step); ties drop, and an IoU less than
+           ``zeta *`` :data:`TIE_RTOL` below zeta counts as a tie;
         3. return the kept narrow boxes, then the kept wide boxes.
     Classes play no part in the rule; scores and classes are only carried along.
 
@@ -649,17 +656,17 @@ def fuse(narrow_boxes_mapped: Any, wide_boxes: Any, region: Region, zeta: float 
     cn, cw = _carried(narrow_classes, wide_classes, n, m, "classes", False)
 
     mappable = ~np.isnan(nb[:, 0])
-    valid = np.nonzero(mappable)[0]
-    inside, pi, pj, iou = _geometry(nb[valid], wb, e, region.bbox_px)
+    valid = mappable.nonzero()[0]
+    inside, pi, pj, iou = _geometry(nb if valid.size == n else nb[valid], wb, e, region.bbox_px)
     keep_n = mappable.copy()
-    keep_n[valid[pi[(iou >= zeta - TIE_TOL) & ~inside[pj]]]] = False
+    keep_n[valid[pi[(iou >= zeta * (1.0 - TIE_RTOL)) & ~inside[pj]]]] = False
 
-    kn, kw = np.nonzero(keep_n)[0], np.nonzero(~inside)[0]
+    kn, kw = keep_n.nonzero()[0], (~inside).nonzero()[0]
     return FusionResult(
         boxes=np.concatenate([nb[kn], wb[kw]]),
         source=np.concatenate([np.full(kn.size, NARROW, np.int8), np.full(kw.size, WIDE, np.int8)]),
         index=np.concatenate([kn, kw]).astype(np.intp),
         scores=None if sn is None else np.concatenate([sn[kn], sw[kw]]),
         classes=None if cn is None else np.concatenate([cn[kn], cw[kw]]),
-        dropped_unmappable=np.nonzero(~mappable)[0].astype(np.intp),
+        dropped_unmappable=(~mappable).nonzero()[0].astype(np.intp),
     )

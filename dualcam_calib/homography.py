@@ -148,7 +148,8 @@ def refine_homography(H0: np.ndarray, src: np.ndarray, dst: np.ndarray, loss_sca
 
 def mapping_uncertainty(narrow: CameraModel, wide: CameraModel, ref: Refinement,
                         pixels: np.ndarray) -> np.ndarray:
-    """Standard deviation (px, RMS of both axes) of the mapped wide pixel at each narrow pixel."""
+    """RMS length (px) of the mapped wide pixel's error at each narrow pixel:
+    ``sqrt(var_x + var_y)`` from the covariance of H."""
     Hn = ref.T_dst @ ref.H @ np.linalg.inv(ref.T_src)
     p = (Hn / Hn[2, 2]).ravel()[:8]
     cols = []

@@ -444,6 +444,15 @@ def test_zero_area_boxes_and_empty_inputs() -> None:
     assert r.index.tolist() == [1] and r.source.tolist() == [WIDE]
 
 
+def test_zero_iou_never_drops_even_for_tiny_zeta() -> None:
+    wide = np.array([[45.0, 60, 110, 110]])  # straddles NOTCH's border
+    narrow = np.array([[48.0, 80, 52, 90], [60, 60, 100, 100]])  # in the notch (outside), inside
+    iou = region_ious(narrow, wide, NOTCH)
+    assert iou[0, 0] == 0 and iou[1, 0] > 0
+    r = fuse(narrow, wide, NOTCH, zeta=1e-15)
+    assert list(zip(r.source.tolist(), r.index.tolist(), strict=True)) == [(NARROW, 0), (WIDE, 0)]
+
+
 def test_scores_and_classes_are_carried() -> None:
     narrow = np.array([[10.0, 10, 20, 20], [60, 10, 99, 40], [np.nan] * 4])
     wide = np.array([[10.0, 10, 20, 20], [60, 10, 130, 40], [200, 200, 220, 220]])

@@ -258,15 +258,11 @@ def test_cli_match_plane_writes_h_and_statistics(photo: np.ndarray, canvas: np.n
     assert result.exit_code == 2 and "already exists" in result.output
 
 
-BUG_READ_GREY = ("package bug: features.read_grey calls np.fromfile without catching OSError, so a "
-                 "missing file or a folder escapes as FileNotFoundError/IsADirectoryError (exit 1, "
-                 "traceback) instead of EstimationError naming it (exit 2, one line)")
-
 
 @pytest.mark.parametrize("kind", [
     "not_an_image", "empty",
-    pytest.param("missing", marks=pytest.mark.xfail(strict=True, reason=BUG_READ_GREY)),
-    pytest.param("folder", marks=pytest.mark.xfail(strict=True, reason=BUG_READ_GREY)),
+    "missing",
+    "folder",
 ])
 def test_cli_match_plane_unreadable_image_is_one_line(photo: np.ndarray, tmp_path: Path, kind: str) -> None:
     good = tmp_path / "good.png"
@@ -286,9 +282,6 @@ def test_cli_match_plane_unreadable_image_is_one_line(photo: np.ndarray, tmp_pat
     assert not out.exists()
 
 
-@pytest.mark.xfail(strict=True, reason="package bug: cv2.imdecode logs libpng/OpenCV WARN and ERROR lines "
-                   "to the process's stderr for a corrupt PNG, so a real terminal shows three lines; "
-                   "CliRunner does not see them")
 def test_cli_corrupt_png_is_one_line_in_a_real_process(photo: np.ndarray, tmp_path: Path) -> None:
     good, bad = tmp_path / "good.png", tmp_path / "bad.png"
     assert cv2.imwrite(str(good), photo)
