@@ -297,6 +297,95 @@ def match_plane(
                f"{stats['inlier_rms_px']:.3f} px; wrote {out}")
 
 
+def _default_capture() -> Path:
+    rel = Path("sample_captures") / "dualcam-sim"
+    if rel.exists():
+        return rel
+    return Path(__file__).resolve().parents[1] / rel  # a source checkout's own sample
+
+
+@app.command()
+def calibrate(
+    capture: Annotated[Path | None, typer.Argument(
+        help="Capture folder (default: sample_captures/dualcam-sim).")] = None,
+    out: Annotated[Path | None, typer.Option(
+        help="Output folder (default: outputs/<rig>/<UTC time>/, with outputs/<rig>/latest).")] = None,
+    zeta: Annotated[float, typer.Option(help="Fusion IoU threshold written to calib.yaml.")] = 0.5,
+    cache: Annotated[Path | None, typer.Option(help="Detection cache folder.")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace calib.yaml in --out.")] = False,
+) -> None:
+    """Calibrate the whole rig: intrinsics, extrinsics, homography, R0 -> calib.yaml."""
+    import datetime as dt
+    import json
+    import os
+    import tempfile
+
+    from .capture import load_capture
+    from .detect import default_cache_dir
+    from .errors import OutputExistsError
+    from .fileio import atomic_write_text
+    from .pipeline import run_calibration
+
+    try:
+        cap_path = capture if capture is not None else _default_capture()
+        cap = load_capture(cap_path, require_scene=True)
+        now = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
+        stamp = now.strftime("%Y%m%dT%H%M%SZ")
+        target = out if out is not None else Path("outputs") / cap.rig.name / stamp
+        if (target / "calib.yaml").exists() and not force:
+            raise OutputExistsError("already exists (use --force to replace it)", target / "calib.yaml")
+        with _progress() as bar:
+            task = bar.add_task("calibrate", total=1.0, item="")
+
+            def report(stage: str, msg: str, frac: float) -> None:
+                bar.update(task, description=stage, completed=frac, item=msg)
+
+            run = run_calibration(cap, cache or default_cache_dir(), now.isoformat(), report,
+                                  zeta=zeta)
+        res = run.homography.result
+        files = {
+            "intrinsics_narrow.json": json.dumps(run.intrinsics["narrow"].report(), allow_nan=False),
+            "intrinsics_wide.json": json.dumps(run.intrinsics["wide"].report(), allow_nan=False),
+            "homography.json": json.dumps({**run.homography.summary, "matches": {
+                "narrow_px": np.round(res.narrow_px, 3).tolist(),
+                "wide_px": np.round(res.wide_px, 3).tolist(),
+                "pair": [res.stems[k] for k in res.pair], "inlier": res.inlier.tolist(),
+                "transfer_px": np.round(res.transfer_px, 4).tolist()}}, allow_nan=False),
+            "calib.yaml": run.calibration.dumps(),  # last: its presence means "complete"
+        }
+        target.mkdir(parents=True, exist_ok=True)
+        for name, text in files.items():
+            atomic_write_text(target / name, text)
+        if out is None:
+            latest = target.parent / "latest"
+            tmp = Path(tempfile.mktemp(prefix=".latest.", dir=target.parent))
+            os.symlink(target.name, tmp)
+            os.replace(tmp, latest)
+    except DualcamError as exc:
+        _fail(exc)
+    q = run.calibration.quality
+    table = Table("stage", "result")
+    for cam in ("narrow", "wide"):
+        c = run.intrinsics[cam]
+        table.add_row(f"{cam} intrinsics", f"{c.camera.model}, rms {c.rms_px:.4f} px, "
+                      f"uncertainty {c.uncertainty['rms_px']:.4f} px, {len(c.view_names)} views")
+    if run.homography.extrinsics is not None:
+        e = run.homography.extrinsics.to_dict()
+        table.add_row("extrinsics", f"baseline {1000 * e['baseline_m']:.2f} mm from "
+                      f"{e['shared_instants']} shared board views")
+    table.add_row("homography", f"{q['homography_inliers']} inliers, rms "
+                  f"{q['homography_inlier_rms_px']:.3f} px, mapping uncertainty "
+                  f"{q['mapping_uncertainty_rms_px']:.4f} px")
+    if "best_plane_depth_m" in q:
+        table.add_row("depth budget", f"plane {q['plane_distance_m']:.1f} m; best plane "
+                      f"{q['best_plane_depth_m']:.1f} m, worst parallax "
+                      f"{q['parallax_worst_px_at_best_plane']:.2f} px")
+    bbox = run.calibration.region.bbox_px
+    table.add_row("R0", "bbox " + " ".join(f"{v:.1f}" for v in bbox))
+    _out.print(table)
+    _out.print(f"wrote {target / 'calib.yaml'}")
+
+
 @app.command("make-target")
 def make_target(
     spec: Annotated[Path, typer.Argument(help="Target spec YAML (e.g. targets/charuco_14x10_50mm.yaml).")],

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from .calibfile import CalibrationFile
 from .camera import CameraModel
 from .capture import Capture
 from .detect import Detection, detect_images
@@ -173,3 +174,77 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
             "H_wide_from_narrow_best_depth": [[float(v) for v in row] for row in H_best],
         })
     return HomographyStage(res, region, extrinsics, summary)
+
+
+@dataclass(frozen=True, eq=False)
+class RigCalibrationRun:
+    """The whole-rig calibration: every stage's result and the calibration file."""
+
+    intrinsics: dict[str, IntrinsicsResult]
+    joint: JointRefinement | None
+    homography: HomographyStage
+    calibration: CalibrationFile
+
+
+def _extrinsics_from_joint(joint: JointRefinement) -> Extrinsics:
+    return Extrinsics(joint.R_wide_from_narrow, joint.t_wide_from_narrow_m, joint.rig_covariance,
+                      joint.shared_instants, joint.rms_px)
+
+
+def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
+                    progress: Callable[[str, str, float], None] | None = None,
+                    zeta: float = 0.5, depth_range_m: tuple[float, float] = (20.0, 200.0),
+                    homography_options: HomographyOptions | None = None) -> RigCalibrationRun:
+    """Intrinsics of both cameras (joint), extrinsics, homography, R0: the calibration file.
+
+    ``progress(stage, message, fraction)`` reports what is running.
+    """
+    from . import __version__
+
+    say = progress or (lambda _s, _m, _f: None)
+    n_boards = {cam: len(capture.boards[cam]) for cam in ("narrow", "wide")}
+    done = {"narrow": 0, "wide": 0}
+
+    def detected(cam: str, path: Path, cached: bool) -> None:
+        done[cam] += 1
+        say("detect", f"{cam} {path.name}{' (cached)' if cached else ''}",
+            done[cam] / max(n_boards[cam], 1))
+
+    say("intrinsics", "detecting and solving both cameras", 0.0)
+    intr, joint = run_rig_intrinsics(capture, cache_dir, detected)
+    say("homography", "SIFT matching and robust fit", 0.0)
+    ext = _extrinsics_from_joint(joint) if joint is not None else None
+    stage = run_homography(capture, intr["narrow"].camera, intr["wide"].camera, cache_dir,
+                           homography_options, depth_range_m, extrinsics=ext,
+                           progress=lambda msg: say("homography", msg, 0.5))
+    summary = stage.summary
+    extra = {}
+    for cam, res in intr.items():
+        s = res.summary()
+        extra[cam] = {"rms_px": s["rms_px"], "heldout_rms_px": s["heldout_rms_px"],
+                      "projection_uncertainty_rms_px": s["projection_uncertainty_rms_px"],
+                      "views_used": s["views_used"], "outlier_share": s["outlier_share"]}
+    budget = summary.get("depth_budget")
+    quality: dict[str, Any] = {
+        "narrow_rms_px": extra["narrow"]["rms_px"], "wide_rms_px": extra["wide"]["rms_px"],
+        "homography_inliers": summary["matching"]["inliers"],
+        "homography_inlier_rms_px": summary["matching"]["inlier_rms_px"],
+        "mapping_uncertainty_rms_px": summary["mapping_uncertainty"]["rms_px"],
+        "mapping_uncertainty_max_px": summary["mapping_uncertainty"]["max_px"],
+    }
+    if budget is not None:
+        quality["plane_distance_m"] = summary["plane"]["distance_m"]
+        quality["parallax_worst_px_at_fitted_plane"] = (
+            max(r["max_px"] for r in budget["fitted"]["rows"]) if budget["fitted"] else None)
+        quality["best_plane_depth_m"] = budget["best_plane_depth_m"]
+        quality["parallax_worst_px_at_best_plane"] = max(r["max_px"] for r in budget["best"]["rows"])
+    ext_final = stage.extrinsics
+    cal = CalibrationFile(
+        capture.rig.name, created_utc, f"dualcam-calib {__version__}",
+        intr["narrow"].camera, intr["wide"].camera, stage.result.H_wide_from_narrow, stage.region,
+        zeta,
+        ext_final.R_wide_from_narrow if ext_final is not None else None,
+        ext_final.t_wide_from_narrow_m if ext_final is not None else None,
+        extra, quality)
+    say("done", "calibration complete", 1.0)
+    return RigCalibrationRun(intr, joint, stage, cal)
