@@ -386,6 +386,44 @@ def calibrate(
     _out.print(f"wrote {target / 'calib.yaml'}")
 
 
+@app.command("map-labels")
+def map_labels_cmd(
+    calib: Annotated[Path, typer.Argument(help="calib.yaml")],
+    labels: Annotated[Path, typer.Option(help="Folder of YOLO label files of narrow images.")],
+    out: Annotated[Path, typer.Option(help="Folder for the labels in the wide frame.")],
+    force: Annotated[bool, typer.Option("--force", help="Replace existing files in OUT.")] = False,
+) -> None:
+    """Map YOLO labels (class cx cy w h) from the narrow frame into the wide frame."""
+    from .datasets import map_labels
+    from .runtime import RigCalibration
+
+    try:
+        n = map_labels(RigCalibration.load(calib, lookup_table=True), labels, out, force)
+    except DualcamError as exc:
+        _fail(exc)
+    _out.print(f"mapped {n} label files into {out}")
+
+
+@app.command("fuse")
+def fuse_cmd(
+    calib: Annotated[Path, typer.Argument(help="calib.yaml")],
+    narrow: Annotated[Path, typer.Option(help="Folder of YOLO detections (with confidence) "
+                                              "on narrow images.")],
+    wide: Annotated[Path, typer.Option(help="Folder of YOLO detections on wide images.")],
+    out: Annotated[Path, typer.Option(help="Folder for the fused detections (wide frame).")],
+    force: Annotated[bool, typer.Option("--force", help="Replace existing files in OUT.")] = False,
+) -> None:
+    """Fuse narrow and wide YOLO detections per synchronised pair (same file stem)."""
+    from .datasets import fuse_detections
+    from .runtime import RigCalibration
+
+    try:
+        n = fuse_detections(RigCalibration.load(calib, lookup_table=True), narrow, wide, out, force)
+    except DualcamError as exc:
+        _fail(exc)
+    _out.print(f"fused {n} pairs into {out}")
+
+
 @app.command("make-target")
 def make_target(
     spec: Annotated[Path, typer.Argument(help="Target spec YAML (e.g. targets/charuco_14x10_50mm.yaml).")],

@@ -1,0 +1,150 @@
+"""YOLO-format label and detection files, mapped and fused with a calibration.
+
+A YOLO line is ``class cx cy w h [confidence]`` with the box centre and size normalised by the
+image width and height, the image's left/top edge at 0 and right/bottom edge at 1. In this
+package's pixel convention (pixel centres at integers) the left edge is x = -0.5, so
+``x_px = cx * W - 0.5``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DualcamError
+from .fileio import atomic_write_text
+from .runtime import RigCalibration
+
+
+class LabelError(DualcamError):
+    """A label or detection file that is not valid YOLO format."""
+
+
+@dataclass(frozen=True, eq=False)
+class YoloBoxes:
+    """Boxes of one file: ``classes`` (N,) int, ``boxes`` (N, 4) px xyxy, ``scores`` (N,) or None."""
+
+    classes: np.ndarray
+    boxes: np.ndarray
+    scores: np.ndarray | None
+
+
+def read_yolo(path: Path, image_size: tuple[int, int], with_scores: bool) -> YoloBoxes:
+    """Read a YOLO file into pixel boxes; any malformed line is a LabelError naming the line."""
+    w, h = image_size
+    classes, boxes, scores = [], [], []
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise LabelError(f"cannot read labels ({exc.__class__.__name__})", path) from None
+    n_fields = 6 if with_scores else 5
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        parts = line.split()
+        if not parts:
+            continue
+        if len(parts) != n_fields:
+            raise LabelError(f"line {lineno}: expected {n_fields} fields "
+                             f"(class cx cy w h{' confidence' if with_scores else ''}), got "
+                             f"{len(parts)}", path)
+        try:
+            cls = int(parts[0])
+            cx, cy, bw, bh = (float(v) for v in parts[1:5])
+            conf = float(parts[5]) if with_scores else None
+        except ValueError:
+            raise LabelError(f"line {lineno}: not numbers: {line.strip()[:60]!r}", path) from None
+        vals = [cx, cy, bw, bh] + ([conf] if conf is not None else [])
+        if not all(np.isfinite(vals)) or bw < 0 or bh < 0 or cls < 0:
+            raise LabelError(f"line {lineno}: invalid box {line.strip()[:60]!r}", path)
+        classes.append(cls)
+        boxes.append([(cx - bw / 2) * w - 0.5, (cy - bh / 2) * h - 0.5,
+                      (cx + bw / 2) * w - 0.5, (cy + bh / 2) * h - 0.5])
+        if with_scores:
+            scores.append(conf)
+    return YoloBoxes(np.array(classes, dtype=np.int64), np.array(boxes, dtype=np.float64).reshape(-1, 4),
+                     np.array(scores, dtype=np.float64) if with_scores else None)
+
+
+def yolo_lines(classes: np.ndarray, boxes: np.ndarray, image_size: tuple[int, int],
+               scores: np.ndarray | None = None) -> str:
+    """YOLO text for pixel boxes, clipped to the image; boxes left empty by the clip are dropped."""
+    w, h = image_size
+    out = []
+    for k in range(boxes.shape[0]):
+        x0, y0, x1, y1 = boxes[k]
+        if not np.all(np.isfinite(boxes[k])):
+            continue
+        x0, x1 = np.clip([x0, x1], -0.5, w - 0.5)
+        y0, y1 = np.clip([y0, y1], -0.5, h - 0.5)
+        if x1 <= x0 or y1 <= y0:
+            continue
+        cx, cy = ((x0 + x1) / 2 + 0.5) / w, ((y0 + y1) / 2 + 0.5) / h
+        line = f"{int(classes[k])} {cx:.6f} {cy:.6f} {(x1 - x0) / w:.6f} {(y1 - y0) / h:.6f}"
+        if scores is not None:
+            line += f" {float(scores[k]):.6f}"
+        out.append(line)
+    return "\n".join(out) + ("\n" if out else "")
+
+
+def _label_files(folder: Path) -> dict[str, Path]:
+    if not folder.is_dir():
+        raise LabelError("not a folder", folder)
+    return {p.stem: p for p in sorted(folder.glob("*.txt"))}
+
+
+def _fresh_output(out: Path, names: list[str], force: bool) -> None:
+    from .errors import OutputExistsError
+
+    if not force:
+        for n in names:
+            if (out / n).exists():
+                raise OutputExistsError("already exists (use --force to replace it)", out / n)
+
+
+def map_labels(cal: RigCalibration, labels: Path, out: Path, force: bool = False,
+               progress: Callable[[str], None] | None = None) -> int:
+    """Map every narrow-frame YOLO label file in ``labels`` into the wide frame; returns count."""
+    files = _label_files(labels)
+    _fresh_output(out, [p.name for p in files.values()], force)
+    c = cal.calibration
+    texts = {}
+    for stem, path in files.items():
+        lab = read_yolo(path, c.narrow.image_size, with_scores=False)
+        mapped = cal.map_boxes(lab.boxes) if lab.boxes.size else lab.boxes
+        texts[path.name] = yolo_lines(lab.classes, mapped, c.wide.image_size)
+        if progress is not None:
+            progress(stem)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, text in texts.items():
+        atomic_write_text(out / name, text)
+    return len(texts)
+
+
+def fuse_detections(cal: RigCalibration, narrow: Path, wide: Path, out: Path, force: bool = False,
+                    progress: Callable[[str], None] | None = None) -> int:
+    """Fuse YOLO detections (with confidence) per synchronised pair into the wide frame.
+
+    Pairs are files with the same stem in both folders; the output line carries the class, the
+    fused box in the wide frame and the confidence.
+    """
+    n_files, w_files = _label_files(narrow), _label_files(wide)
+    stems = sorted(n_files.keys() & w_files.keys())
+    if not stems:
+        raise LabelError("no detection file has a partner with the same stem in the wide folder",
+                         narrow)
+    _fresh_output(out, [f"{s}.txt" for s in stems], force)
+    c = cal.calibration
+    texts = {}
+    for stem in stems:
+        dn = read_yolo(n_files[stem], c.narrow.image_size, with_scores=True)
+        dw = read_yolo(w_files[stem], c.wide.image_size, with_scores=True)
+        res = cal.fuse(dn.boxes, dw.boxes, dn.scores, dw.scores, dn.classes, dw.classes)
+        texts[f"{stem}.txt"] = yolo_lines(res.classes, res.boxes, c.wide.image_size, res.scores)
+        if progress is not None:
+            progress(stem)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, text in texts.items():
+        atomic_write_text(out / name, text)
+    return len(texts)
