@@ -323,6 +323,7 @@ def calibrate(
     from .capture import load_capture
     from .detect import default_cache_dir
     from .errors import OutputExistsError
+    from .exports import export_files
     from .fileio import atomic_write_text
     from .pipeline import run_calibration
 
@@ -351,8 +352,10 @@ def calibrate(
                 "wide_px": np.round(res.wide_px, 3).tolist(),
                 "pair": [res.stems[k] for k in res.pair], "inlier": res.inlier.tolist(),
                 "transfer_px": np.round(res.transfer_px, 4).tolist()}}, allow_nan=False),
-            "calib.yaml": run.calibration.dumps(),  # last: its presence means "complete"
         }
+        exported = export_files(run.calibration)
+        files.update(exported.files)
+        files["calib.yaml"] = run.calibration.dumps()  # last: its presence means "complete"
         target.mkdir(parents=True, exist_ok=True)
         for name, text in files.items():
             atomic_write_text(target / name, text)
@@ -363,6 +366,8 @@ def calibrate(
             os.replace(tmp, latest)
     except DualcamError as exc:
         _fail(exc)
+    for w in exported.warnings:
+        _err.print(f"[yellow]warning:[/] {w}", highlight=False)
     q = run.calibration.quality
     table = Table("stage", "result")
     for cam in ("narrow", "wide"):
