@@ -68,6 +68,27 @@ def _plain(value: Any) -> Any:
     raise SchemaError(f"cannot write a value of type {type(value).__name__}")
 
 
+def _json(value: Any) -> str:
+    """JSON text of plain data, with every float spelled as a YAML 1.1 float too.
+
+    ``json.dumps(5e-05)`` gives ``5e-05``, which YAML 1.1 (PyYAML) reads as a string: a
+    mantissa without a dot gets ``.0`` (``5.0e-05``), which both read as the same float.
+    """
+    if isinstance(value, bool) or value is None or isinstance(value, (int, str)):
+        return json.dumps(value)
+    if isinstance(value, float):
+        r = repr(value)
+        if "e" in r and "." not in r.split("e")[0]:
+            mantissa, exponent = r.split("e")
+            r = f"{mantissa}.0e{exponent}"
+        return r
+    if isinstance(value, list):
+        return "[" + ", ".join(_json(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{json.dumps(str(k))}: {_json(v)}" for k, v in value.items()) + "}"
+    raise SchemaError(f"cannot write a value of type {type(value).__name__}")
+
+
 def _is_leaf(value: Any) -> bool:
     """Written on one line as JSON: scalars, lists, and mappings of scalars (e.g. image_size)."""
     if not isinstance(value, dict):
@@ -84,7 +105,7 @@ def dump_text(data: dict[str, Any]) -> str:
             if not key.replace("_", "").replace("-", "").isalnum():
                 raise SchemaError(f"key {key!r} is not a plain name")
             if _is_leaf(value):
-                lines.append(f"{' ' * indent}{key}: {json.dumps(value, allow_nan=False)}")
+                lines.append(f"{' ' * indent}{key}: {_json(value)}")
             else:
                 lines.append(f"{' ' * indent}{key}:")
                 emit(value, indent + 2)
@@ -174,7 +195,7 @@ class CalibrationFile:
 def _matrix(value: Any, shape: tuple[int, ...], key: str, source: Any) -> np.ndarray:
     try:
         arr = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise SchemaError(f"{key} must be numbers of shape {shape}", source) from None
     if arr.shape != shape:
         raise SchemaError(f"{key} must have shape {shape}, got {arr.shape}", source)
@@ -206,10 +227,32 @@ def _camera(data: Any, name: str, source: Any) -> tuple[CameraModel, dict[str, A
     return cam, extra
 
 
+def _check_plain(value: Any, key: str, source: Any) -> None:
+    """Plain data only: string keys, finite numbers, strings, booleans, None, lists, mappings."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise SchemaError(f"{key}: key {k!r} is not a string", source)
+            _check_plain(v, f"{key}.{k}" if key else k, source)
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            _check_plain(v, f"{key}[{i}]", source)
+    elif isinstance(value, float):
+        if not math.isfinite(value):
+            raise SchemaError(f"{key} contains NaN or infinity", source)
+    elif isinstance(value, int) and not isinstance(value, bool):
+        if abs(value) > 2**63:
+            raise SchemaError(f"{key} is out of range", source)
+    elif not (value is None or isinstance(value, (str, bool))):
+        raise SchemaError(f"{key} has a value of type {type(value).__name__}", source)
+
+
 def from_data(data: Any, source: str | Path | None = None) -> CalibrationFile:
     """Validate parsed data strictly and build the CalibrationFile."""
     if not isinstance(data, dict):
-        raise SchemaError("not a calibration file (expected a mapping)", source)
+        kind = "empty" if data is None else type(data).__name__
+        raise SchemaError(f"not a calibration file (expected a mapping, got {kind})", source)
+    _check_plain(data, "", source)
     schema = data.get("schema")
     if schema != SCHEMA:
         raise SchemaError(f"unsupported schema {schema!r} (this version reads {SCHEMA!r})", source)
@@ -267,15 +310,32 @@ def read_calibration(path: str | Path) -> CalibrationFile:
         raise SchemaError(f"cannot read file ({exc.__class__.__name__})", path) from None
     try:
         data = parse_text(text, path)
-    except SchemaError:
+    except SchemaError as strict_error:
         # not the regular form this tool writes (edited by hand?): any YAML parser will do
         # when one is installed; the runtime alone has none and keeps the strict error
         try:
             import yaml
         except ImportError:
-            raise
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            raise SchemaError(f"not valid YAML ({exc.__class__.__name__})", path) from None
+            raise strict_error from None
+        data = _yaml_load_unique(yaml, text, path)
     return from_data(data, path)
+
+
+def _yaml_load_unique(yaml: Any, text: str, path: Path) -> Any:
+    """``yaml.safe_load`` that refuses duplicate keys (PyYAML silently keeps the last one)."""
+
+    class UniqueKeyLoader(yaml.SafeLoader):
+        pass
+
+    def construct_mapping(loader: Any, node: Any, deep: bool = False) -> dict[Any, Any]:
+        keys = [loader.construct_object(k, deep=deep) for k, _ in node.value]
+        for i, k in enumerate(keys):
+            if isinstance(k, (str, int, float, bool)) and k in keys[:i]:
+                raise SchemaError(f"line {node.start_mark.line + 1}: key {k!r} appears twice", path)
+        return loader.construct_mapping(node, deep=deep)
+
+    UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, construct_mapping)
+    try:
+        return yaml.load(text, Loader=UniqueKeyLoader)
+    except yaml.YAMLError as exc:
+        raise SchemaError(f"not valid YAML ({exc.__class__.__name__})", path) from None

@@ -375,7 +375,7 @@ class CameraModel:
         try:
             K = np.array(data["camera_matrix"], dtype=np.float64)
             D = np.array(data["distortion"], dtype=np.float64)
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:
             raise CameraModelError(f"camera_matrix/distortion are not numeric: {exc}") from None
         return cls(data["model"], size["width"], size["height"], K, D)
 
