@@ -31,7 +31,9 @@ Files:
       k4``). ``cam1.T_cn_cnm1`` is Kalibr's ``T_cam1_cam0``, the 4x4 ``[R t; 0 0 0 1]`` mapping
       cam0 (narrow) coordinates to cam1 (wide) coordinates, i.e. exactly ``wide_from_narrow``.
       Kalibr has no rational model, no ``k3`` in its radtan and no skew in its pinhole
-      projection: a rational camera, a radtan with ``|k3| >= 1e-12`` or a camera with
+      projection: a radtan with ``|k3| >= 1e-12`` is refitted without k3 and written when the refit
+      stays within ``KALIBR_REFIT_MAX_PX`` of the calibrated model (with a warning giving the
+      deviation); a rational camera, a radtan whose refit deviates more, or a camera with
       ``|skew| >= 1e-12`` px is a warning and **no** ``camchain.yaml`` at all (a chain with one
       camera, or with approximated intrinsics, would silently mislead the extrinsics that are
       its point). A radtan with ``|k3| < 1e-12`` is written with ``k3`` dropped. ``rostopic``
@@ -131,9 +133,51 @@ def camera_info_data(cam: CameraModel, camera_name: str) -> dict[str, Any]:
     }
 
 
+#: A 4-coefficient radtan refit for Kalibr is written only if it stays this close to the
+#: calibrated model everywhere in the image (px): about the calibration's own uncertainty.
+KALIBR_REFIT_MAX_PX = 0.05
+
+
+def radtan4_refit(cam: CameraModel, step_px: float = 20.0) -> tuple[CameraModel, float]:
+    """The radtan camera with k3 = 0 closest to ``cam`` in projection over its image.
+
+    Least squares over fx, fy, cx, cy, k1, k2, p1, p2 on the rays of a pixel grid; returns the
+    refit and its largest pixel deviation from ``cam`` on that grid.
+    """
+    from scipy.optimize import least_squares
+
+    grid = cam.pixel_grid(step_px, margin_px=0.5)
+    rays = cam.unproject(grid)
+
+    def model(p: np.ndarray) -> CameraModel:
+        K = np.array([[p[0], 0.0, p[2]], [0.0, p[1], p[3]], [0.0, 0.0, 1.0]])
+        return CameraModel("opencv-radtan", cam.width, cam.height, K, [*p[4:8], 0.0])
+
+    def fun(p: np.ndarray) -> np.ndarray:
+        return (model(p).project(rays) - grid).ravel()
+
+    p0 = np.array([cam.fx, cam.fy, cam.cx, cam.cy, *cam.distortion[:4]])
+    sol = least_squares(fun, p0, method="lm", x_scale="jac")
+    refit = model(sol.x)
+    return refit, float(np.max(np.linalg.norm(refit.project(rays) - grid, axis=1)))
+
+
 def _kalibr_camera(cam: CameraModel, name: str) -> tuple[dict[str, Any] | None, list[str]]:
-    """Kalibr's block for one camera, or None and the reasons it cannot be represented."""
+    """Kalibr's block for one camera, or None and the reasons it cannot be represented.
+
+    A radtan with k3 is refitted without it (:func:`radtan4_refit`); the block is written when
+    the refit stays within KALIBR_REFIT_MAX_PX, with a note among the returned messages.
+    """
     problems: list[str] = []
+    notes: list[str] = []
+    if cam.model == "opencv-radtan" and abs(cam.distortion[4]) >= KALIBR_ZERO_TOL \
+            and abs(cam.camera_matrix[0, 1]) < KALIBR_ZERO_TOL:
+        refit, dev = radtan4_refit(cam)
+        if dev <= KALIBR_REFIT_MAX_PX:
+            notes.append(f"the {name} camera (radtan k3 = {cam.distortion[4]:.6g}) is written as "
+                         f"Kalibr's 4-coefficient radtan refitted without k3, within {dev:.4f} px "
+                         "of the calibrated model over the image")
+            cam = refit
     K, D = cam.camera_matrix, cam.distortion
     if abs(K[0, 1]) >= KALIBR_ZERO_TOL:
         problems.append(f"the {name} camera has skew {K[0, 1]:.6g} px; Kalibr's pinhole model has none")
@@ -149,7 +193,7 @@ def _kalibr_camera(cam: CameraModel, name: str) -> tuple[dict[str, Any] | None, 
         dist_model, coeffs = "equidistant", _floats(D)
     if problems:
         return None, problems
-    block = {
+    block: dict[str, Any] = {
         "camera_model": "pinhole",
         "intrinsics": [float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])],
         "distortion_model": dist_model,
@@ -157,23 +201,25 @@ def _kalibr_camera(cam: CameraModel, name: str) -> tuple[dict[str, Any] | None, 
         "resolution": [int(cam.width), int(cam.height)],
         "rostopic": f"/{name}/image_raw",
     }
-    return block, []
+    return block, notes
 
 
 def kalibr_text(cal: CalibrationFile) -> tuple[str | None, list[str]]:
-    """``camchain.yaml`` text (None when it cannot be written) and the warnings why not."""
+    """``camchain.yaml`` text (None when it cannot be written) and the warnings: why not, or
+    what had to be approximated."""
     if cal.R_wide_from_narrow is None or cal.t_wide_from_narrow_m is None:
         return None, [f"{KALIBR_FILE} not written: the calibration has no extrinsics (wide_from_narrow)"]
     cam0, w0 = _kalibr_camera(cal.narrow, "narrow")
     cam1, w1 = _kalibr_camera(cal.wide, "wide")
     if cam0 is None or cam1 is None:
         return None, [f"{KALIBR_FILE} not written: {w}" for w in w0 + w1]
+    notes = [f"{KALIBR_FILE}: {w}" for w in w0 + w1]
     T = np.eye(4)
     T[:3, :3] = cal.R_wide_from_narrow
     T[:3, 3] = np.asarray(cal.t_wide_from_narrow_m, dtype=np.float64).reshape(3)
     cam0["cam_overlaps"] = [1]
     cam1 = {"T_cn_cnm1": [_floats(row) for row in T], **cam1, "cam_overlaps": [0]}
-    return _dump({"cam0": cam0, "cam1": cam1}), []
+    return _dump({"cam0": cam0, "cam1": cam1}), notes
 
 
 def export_files(cal: CalibrationFile) -> Exports:

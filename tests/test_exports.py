@@ -16,6 +16,7 @@ from dualcam_calib.camera import CameraModel
 from dualcam_calib.exports import (
     CAMERA_INFO_FILES,
     KALIBR_FILE,
+    KALIBR_REFIT_MAX_PX,
     OPENCV_FILE,
     Exports,
     export_files,
@@ -223,13 +224,35 @@ def test_camchain_tiny_k3_is_dropped() -> None:
     assert chain["cam0"]["distortion_coeffs"] == list(cal.narrow.distortion[:4])
 
 
-def test_camchain_radtan_k3_warns_and_skips() -> None:
+def test_camchain_radtan_k3_is_refitted_without_it() -> None:
     cal = calibration()  # make_rig draws a non-zero k3
     assert abs(cal.narrow.distortion[4]) > 1e-6
     files, warnings = export_files(cal)
+    assert KALIBR_FILE in files
+    assert len(warnings) == 1 and "refitted without k3" in warnings[0]
+    chain = yaml.safe_load(files[KALIBR_FILE])
+    fu, fv, pu, pv = chain["cam0"]["intrinsics"]
+    k1, k2, p1, p2 = chain["cam0"]["distortion_coeffs"]
+    refit = CameraModel("opencv-radtan", cal.narrow.width, cal.narrow.height,
+                        [[fu, 0, pu], [0, fv, pv], [0, 0, 1]], [k1, k2, p1, p2, 0.0])
+    # the written model projects like the calibrated one to within the stated bound
+    grid = cal.narrow.pixel_grid(7.0, margin_px=0.5)
+    dev = np.linalg.norm(refit.project(cal.narrow.unproject(grid)) - grid, axis=1)
+    assert dev.max() <= KALIBR_REFIT_MAX_PX
+    stated = float(warnings[0].split("within ")[1].split(" px")[0])
+    assert dev.max() == pytest.approx(stated, abs=0.005)
+
+
+def test_camchain_radtan_k3_that_cannot_be_refitted_is_skipped() -> None:
+    base = calibration()
+    D = base.narrow.distortion.copy()
+    D[4] = 2.0  # a k3 no 4-coefficient model can imitate over the image
+    strong = CameraModel("opencv-radtan", base.narrow.width, base.narrow.height,
+                         base.narrow.camera_matrix, D)
+    cal = dataclasses.replace(base, narrow=strong)
+    files, warnings = export_files(cal)
     assert KALIBR_FILE not in files
     assert len(warnings) == 1 and KALIBR_FILE in warnings[0] and "k3" in warnings[0]
-    assert set(files) == {OPENCV_FILE, *CAMERA_INFO_FILES.values()}
 
 
 def test_camchain_rational_warns_and_skips() -> None:
