@@ -103,6 +103,14 @@ def _fresh_output(out: Path, names: list[str], force: bool) -> None:
                 raise OutputExistsError("already exists (use --force to replace it)", out / n)
 
 
+def _write_all(out: Path, texts: dict[str, str]) -> int:
+    """Write every file atomically, after all were computed (a bad input writes nothing)."""
+    out.mkdir(parents=True, exist_ok=True)
+    for name, text in texts.items():
+        atomic_write_text(out / name, text)
+    return len(texts)
+
+
 def map_labels(cal: RigCalibration, labels: Path, out: Path, force: bool = False,
                progress: Callable[[str], None] | None = None) -> int:
     """Map every narrow-frame YOLO label file in ``labels`` into the wide frame; returns count."""
@@ -116,10 +124,7 @@ def map_labels(cal: RigCalibration, labels: Path, out: Path, force: bool = False
         texts[path.name] = yolo_lines(lab.classes, mapped, c.wide.image_size)
         if progress is not None:
             progress(stem)
-    out.mkdir(parents=True, exist_ok=True)
-    for name, text in texts.items():
-        atomic_write_text(out / name, text)
-    return len(texts)
+    return _write_all(out, texts)
 
 
 def fuse_detections(cal: RigCalibration, narrow: Path, wide: Path, out: Path, force: bool = False,
@@ -144,7 +149,4 @@ def fuse_detections(cal: RigCalibration, narrow: Path, wide: Path, out: Path, fo
         texts[f"{stem}.txt"] = yolo_lines(res.classes, res.boxes, c.wide.image_size, res.scores)
         if progress is not None:
             progress(stem)
-    out.mkdir(parents=True, exist_ok=True)
-    for name, text in texts.items():
-        atomic_write_text(out / name, text)
-    return len(texts)
+    return _write_all(out, texts)
