@@ -352,6 +352,7 @@ class _Edges:
     yl: np.ndarray
     slope: np.ndarray
     sgn: np.ndarray
+    tab: np.ndarray  # (5, K') rows xl, xr, yl, slope, sgn: one gather per batch of areas
 
     @classmethod
     def of(cls, poly: np.ndarray) -> _Edges:
@@ -363,8 +364,9 @@ class _Edges:
         xr = np.where(fwd, bx[keep], ax[keep])
         yl = np.where(fwd, ay[keep], by[keep])
         yr = np.where(fwd, by[keep], ay[keep])
+        slope, sgn = (yr - yl) / (xr - xl), np.where(fwd, 1.0, -1.0)
         return cls(ax.copy(), ay.copy(), bx, by, np.minimum(ax, bx), np.maximum(ax, bx), np.minimum(ay, by),
-                   np.maximum(ay, by), by > ay, xl, xr, yl, (yr - yl) / (xr - xl), np.where(fwd, 1.0, -1.0))
+                   np.maximum(ay, by), by > ay, xl, xr, yl, slope, sgn, np.stack([xl, xr, yl, slope, sgn]))
 
 
 _PREPARED: weakref.WeakKeyDictionary[Region, _Edges] = weakref.WeakKeyDictionary()
@@ -458,11 +460,11 @@ def boxes_inside_region(boxes: Any, region: Region) -> np.ndarray:
 def _rect_areas(r: np.ndarray, e: _Edges) -> np.ndarray:
     # only (rectangle, edge) pairs overlapping in x contribute
     ri, ei = ((e.xl < r[:, 2:3]) & (e.xr > r[:, 0:1])).nonzero()
-    x0, y0, x1, y1 = r[ri, 0], r[ri, 1], r[ri, 2], r[ri, 3]
-    xl, sl = e.xl[ei], e.slope[ei]
+    x0, y0, x1, y1 = r.take(ri, axis=0).T
+    xl, xr, yl, sl, sg = e.tab.take(ei, axis=1)
     u0 = np.maximum(xl, x0)
-    length = np.minimum(e.xr[ei], x1) - u0  # > 0
-    p = (u0 - xl) * sl + (e.yl[ei] - y0)  # the edge's y at the piece's left end, relative to y0
+    length = np.minimum(xr, x1) - u0  # > 0
+    p = (u0 - xl) * sl + (yl - y0)  # the edge's y at the piece's left end, relative to y0
     d = length * sl  # and its rise over the piece
     span = y1 - y0
     # the piece in t = 0..1 splits where y crosses y0 and y1: constant (clamped) on [0, t1] and
@@ -475,7 +477,7 @@ def _rect_areas(r: np.ndarray, e: _Edges) -> np.ndarray:
     t2 = np.minimum(np.maximum(np.fmax(ta, tb), 0.0), 1.0)
     cp = np.minimum(np.maximum(p, 0.0), span)
     cq = np.minimum(np.maximum(p + d, 0.0), span)
-    val = (t1 * cp + (t2 - t1) * (p + 0.5 * (t1 + t2) * d) + (1.0 - t2) * cq) * length * e.sgn[ei]
+    val = (t1 * cp + (t2 - t1) * (p + 0.5 * (t1 + t2) * d) + (1.0 - t2) * cq) * length * sg
     val[span == 0] = 0.0
     return np.abs(np.bincount(ri, weights=val, minlength=r.shape[0]))
 
@@ -496,65 +498,107 @@ def rect_polygon_areas(rects: Any, polygon: Any) -> np.ndarray:
     return _rect_areas(r, e)
 
 
-def _geometry(nb: np.ndarray, wb: np.ndarray, e: _Edges, rbox: np.ndarray
+def _pair_rects(nb: np.ndarray, rects: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The narrow-rect pairs overlapping with positive area: ``(i, k, nb[i] & rects[k])``."""
+    lo = np.maximum(nb[:, None, :2], rects[None, :, :2])
+    hi = np.minimum(nb[:, None, 2:], rects[None, :, 2:])
+    ok = hi > lo
+    ok = ok[..., 0] & ok[..., 1]
+    pi, pk = ok.nonzero()
+    return pi, pk, np.concatenate([lo[ok], hi[ok]], axis=1)
+
+
+def _inside(wb: np.ndarray, wj: np.ndarray, g: np.ndarray, e: _Edges, rbox: np.ndarray) -> np.ndarray:
+    """Step 1 of :func:`fuse`: (M,) bool, ``wb[k]`` subset of the closed polygon.
+
+    ``wj``: the rows of ``wb`` meeting ``rbox`` with positive area, ``g`` their areas inside
+    the polygon.
+    """
+    inside = np.zeros(wb.shape[0], dtype=bool)
+    # only boxes within R0's bbox can lie inside R0
+    cand = (wb[:, 0] >= rbox[0]) & (wb[:, 1] >= rbox[1]) & (wb[:, 2] <= rbox[2]) & (wb[:, 3] <= rbox[3])
+    if not cand.any():
+        return inside
+    flat = (wb[:, 2] == wb[:, 0]) | (wb[:, 3] == wb[:, 1])
+    for k in (cand & flat).nonzero()[0]:
+        inside[k] = _segment_in_polygon(*wb[k].tolist(), e)
+    full = (cand & ~flat).nonzero()[0]  # a subset of wj
+    if full.size:
+        f = wb[full]
+        # the open box misses the boundary: it lies wholly inside or wholly outside, so
+        # area(B & R0) is area(B) or 0 and the computed area (error ~1e-15 relative) tells
+        # which; where it cannot (sub-ulp boxes), the centre's exact even-odd test does
+        a = (f[:, 2] - f[:, 0]) * (f[:, 3] - f[:, 1])
+        ratio = g[np.searchsorted(wj, full)] / np.where(a > 0, a, 1.0)
+        tiny = a < 1e-250
+        # a box with ratio <= 0.25 (and not tiny) is outside whether or not it misses the
+        # boundary: test only the others
+        need = tiny | (ratio > 0.25)
+        if need.any():
+            nk = need.nonzero()[0]
+            clear = _misses_boundary(f[nk], e)
+            verdict = ratio[nk] > 0.5
+            r = ratio[nk]
+            unsure = clear & (tiny[nk] | ((r > 0.25) & (r < 0.75)))
+            if unsure.any():
+                c = f[nk[unsure]]
+                verdict[unsure] = _inside_even_odd(0.5 * (c[:, 0] + c[:, 2]), 0.5 * (c[:, 1] + c[:, 3]), e)
+            inside[full[nk]] = clear & verdict
+    return inside
+
+
+def _ious(nb: np.ndarray, pi: np.ndarray, gp: np.ndarray, inter: np.ndarray) -> np.ndarray:
+    b = nb[pi]
+    a = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    inter = np.minimum(inter, np.minimum(a, gp))  # rounding must not push the IoU past 1
+    union = a + gp - inter
+    return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+
+
+def _geometry(nb: np.ndarray, wb: np.ndarray, e: _Edges, rbox: np.ndarray, live_only: bool = False
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Step 1 and the IoUs of step 2 of :func:`fuse`, sharing one batch of areas.
+    """Step 1 and the IoUs of step 2 of :func:`fuse`.
 
     ``nb`` (N, 4) finite narrow boxes, ``wb`` (M, 4) wide boxes. Returns ``inside`` (M,) (box
     subset of the closed polygon) and the pairs ``(i, j, iou)`` with positive IoU between
-    ``nb[i]`` and ``G_j = wb[j] & polygon``, for every j; all other pairs have IoU 0.
+    ``nb[i]`` and ``G_j = wb[j] & polygon``, for every j (``live_only``: only for the j with
+    ``inside[j]`` False, what :func:`fuse` needs); all other pairs have IoU 0.
     """
-    m = wb.shape[0]
     # wide boxes meeting R0's bbox with positive area (G is empty for the others), and the
     # narrow-wide pairs overlapping with positive area there
     meets_bbox = (wb[:, 2] > rbox[0]) & (wb[:, 0] < rbox[2]) & (wb[:, 3] > rbox[1]) & (wb[:, 1] < rbox[3])
     wj = meets_bbox.nonzero()[0]
-    pi = pk = np.empty(0, np.intp)
+    empty = np.empty(0, np.intp)
     # clipped to R0's bbox, which changes no area inside R0
     rects = np.concatenate([np.maximum(wb[wj, :2], rbox[:2]), np.minimum(wb[wj, 2:], rbox[2:])], axis=1)
-    if nb.shape[0] and wj.size:
-        ix0 = np.maximum(nb[:, None, 0], rects[None, :, 0])
-        iy0 = np.maximum(nb[:, None, 1], rects[None, :, 1])
-        ix1 = np.minimum(nb[:, None, 2], rects[None, :, 2])
-        iy1 = np.minimum(nb[:, None, 3], rects[None, :, 3])
-        ok = (ix1 > ix0) & (iy1 > iy0)
-        pi, pk = ok.nonzero()
+    pairs = bool(nb.shape[0] and wj.size)
+    if live_only:
+        # areas of G first, then only the pairs with the wide boxes step 1 keeps
+        g = _rect_areas(rects, e)
+        inside = _inside(wb, wj, g, e, rbox)
+        if pairs:
+            live = ~inside[wj]
+            if not live.all():
+                wj, rects, g = wj[live], rects[live], g[live]
+            pairs = bool(wj.size)
+        if not pairs:
+            return inside, empty, empty, np.empty(0)
+        pi, pk, pr = _pair_rects(nb, rects)
+        if pi.size == 0:
+            return inside, empty, empty, np.empty(0)
+        return inside, pi, wj[pk], _ious(nb, pi, g[pk], _rect_areas(pr, e))
+
+    pi = pk = empty
+    if pairs:
+        pi, pk, pr = _pair_rects(nb, rects)
         if pi.size:
-            rects = np.concatenate([rects, np.stack([ix0[ok], iy0[ok], ix1[ok], iy1[ok]], axis=1)])
+            rects = np.concatenate([rects, pr])
     areas = _rect_areas(rects, e)
     g, inter = areas[:wj.size], areas[wj.size:]
-
-    # step 1: only boxes within R0's bbox can lie inside R0
-    inside = np.zeros(m, dtype=bool)
-    cand = (wb[:, 0] >= rbox[0]) & (wb[:, 1] >= rbox[1]) & (wb[:, 2] <= rbox[2]) & (wb[:, 3] <= rbox[3])
-    if cand.any():
-        flat = (wb[:, 2] == wb[:, 0]) | (wb[:, 3] == wb[:, 1])
-        for k in (cand & flat).nonzero()[0]:
-            inside[k] = _segment_in_polygon(*wb[k].tolist(), e)
-        full = (cand & ~flat).nonzero()[0]  # a subset of wj
-        if full.size:
-            f = wb[full]
-            clear = _misses_boundary(f, e)
-            # the open box misses the boundary: it lies wholly inside or wholly outside, so
-            # area(B & R0) is area(B) or 0 and the computed area (error ~1e-15 relative) tells
-            # which; where it cannot (sub-ulp boxes), the centre's exact even-odd test does
-            a = (f[:, 2] - f[:, 0]) * (f[:, 3] - f[:, 1])
-            ratio = g[np.searchsorted(wj, full)] / np.where(a > 0, a, 1.0)
-            verdict = ratio > 0.5
-            unsure = clear & ((a < 1e-250) | ((ratio > 0.25) & (ratio < 0.75)))
-            if unsure.any():
-                c = f[unsure]
-                verdict[unsure] = _inside_even_odd(0.5 * (c[:, 0] + c[:, 2]), 0.5 * (c[:, 1] + c[:, 3]), e)
-            inside[full] = clear & verdict
-
+    inside = _inside(wb, wj, g, e, rbox)
     if pi.size == 0:
         return inside, pi, pk, np.empty(0)
-    gp = g[pk]
-    a = (nb[pi, 2] - nb[pi, 0]) * (nb[pi, 3] - nb[pi, 1])
-    inter = np.minimum(inter, np.minimum(a, gp))  # rounding must not push the IoU past 1
-    union = a + gp - inter
-    iou = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
-    return inside, pi, wj[pk], iou
+    return inside, pi, wj[pk], _ious(nb, pi, g[pk], inter)
 
 
 def region_ious(narrow_boxes_mapped: Any, wide_boxes: Any, region: Region) -> np.ndarray:
@@ -657,9 +701,9 @@ def fuse(narrow_boxes_mapped: Any, wide_boxes: Any, region: Region, zeta: float 
 
     mappable = ~np.isnan(nb[:, 0])
     valid = mappable.nonzero()[0]
-    inside, pi, pj, iou = _geometry(nb if valid.size == n else nb[valid], wb, e, region.bbox_px)
+    inside, pi, pj, iou = _geometry(nb if valid.size == n else nb[valid], wb, e, region.bbox_px, True)
     keep_n = mappable.copy()
-    keep_n[valid[pi[(iou >= zeta * (1.0 - TIE_RTOL)) & ~inside[pj]]]] = False
+    keep_n[valid[pi[iou >= zeta * (1.0 - TIE_RTOL)]]] = False
 
     kn, kw = keep_n.nonzero()[0], (~inside).nonzero()[0]
     return FusionResult(
