@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import functools
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from fractions import Fraction
 from typing import Any
 
@@ -99,6 +99,16 @@ def validate_boxes(boxes: Any, name: str = "boxes", *, allow_nan_rows: bool = Fa
         what = f"x1 < x0 ({x1!r} < {x0!r})" if bad_x[i] else f"y1 < y0 ({y1!r} < {y0!r})"
         raise CameraModelError(f"{name}[{i}] has {what}; boxes are x0, y0, x1, y1")
     return arr
+
+
+def _boxes_fast(boxes: Any, name: str, allow_nan_rows: bool) -> tuple[np.ndarray, bool]:
+    """:func:`validate_boxes`, with a shortcut for a finite float64 (N, 4) array; also whether
+    every value is finite (no NaN rows)."""
+    if type(boxes) is np.ndarray and boxes.dtype == np.float64 and boxes.ndim == 2 and boxes.shape[1] == 4 \
+            and np.isfinite(boxes).all() and not (boxes[:, 2:] < boxes[:, :2]).any():
+        return boxes, True
+    arr = validate_boxes(boxes, name, allow_nan_rows=allow_nan_rows)
+    return arr, bool(np.isfinite(arr).all())
 
 
 def _check_samples(samples_per_edge: Any) -> int:
@@ -353,6 +363,14 @@ class _Edges:
     slope: np.ndarray
     sgn: np.ndarray
     tab: np.ndarray  # (5, K') rows xl, xr, yl, slope, sgn: one gather per batch of areas
+    seg: np.ndarray  # (4, K) rows ax, ay, bx, by
+    # for the float filter of "edge meets open box" (see _rect_areas_t): the vertical edges
+    # (x, ymin, ymax), rows (3, V), and the filter's tolerance per unit of coordinate size;
+    # ``tol_scale`` 0 when slopes are too steep for the filter (then only the exact test runs)
+    vert: np.ndarray
+    tol_scale: float
+    cmax: float
+    memo: dict = field(default_factory=dict, repr=False)  # _bbox_consts
 
     @classmethod
     def of(cls, poly: np.ndarray) -> _Edges:
@@ -365,8 +383,12 @@ class _Edges:
         yl = np.where(fwd, ay[keep], by[keep])
         yr = np.where(fwd, by[keep], ay[keep])
         slope, sgn = (yr - yl) / (xr - xl), np.where(fwd, 1.0, -1.0)
+        smax = float(np.abs(slope).max()) if slope.size else 0.0
+        tol_scale = 1e-12 * (1.0 + smax) if np.isfinite(smax) and smax < 1e12 else 0.0
+        vert = np.stack([ax[~keep], np.minimum(ay, by)[~keep], np.maximum(ay, by)[~keep]])
         return cls(ax.copy(), ay.copy(), bx, by, np.minimum(ax, bx), np.maximum(ax, bx), np.minimum(ay, by),
-                   np.maximum(ay, by), by > ay, xl, xr, yl, slope, sgn, np.stack([xl, xr, yl, slope, sgn]))
+                   np.maximum(ay, by), by > ay, xl, xr, yl, slope, sgn, np.stack([xl, xr, yl, slope, sgn]),
+                   np.stack([ax, ay, bx, by]), vert, tol_scale, float(np.abs(poly).max()))
 
 
 _PREPARED: weakref.WeakKeyDictionary[Region, _Edges] = weakref.WeakKeyDictionary()
@@ -430,18 +452,21 @@ def _segment_in_polygon(x0: float, y0: float, x1: float, y1: float, e: _Edges) -
 
 
 def _misses_boundary(f: np.ndarray, e: _Edges) -> np.ndarray:
-    """(F,) bool: no polygon edge meets the open box, for boxes (F, 4) with positive area.
+    """(F,) bool: no polygon edge meets the open box, for boxes (4, F) (rows x0, y0, x1, y1)
+    with positive area.
 
     An edge misses the open box iff an axis separates them: x, y, or the edge's normal (the
     separating-axis theorem; with ``<=`` it is exact for sets that touch, too).
     """
-    apart = (e.xmax <= f[:, 0:1]) | (e.xmin >= f[:, 2:3]) | (e.ymax <= f[:, 1:2]) | (e.ymin >= f[:, 3:4])
-    clear = np.ones(f.shape[0], dtype=bool)
-    fi, ki = (~apart).nonzero()
+    x0, y0, x1, y1 = f[:, :, None]
+    near = (e.xmax > x0) & (e.xmin < x1) & (e.ymax > y0) & (e.ymin < y1)  # no x or y separation
+    clear = np.ones(f.shape[1], dtype=bool)
+    fi, ki = near.nonzero()
     if fi.size:
-        s = _orient(e.ax[ki, None], e.ay[ki, None], e.bx[ki, None], e.by[ki, None],
-                    f[fi][:, [0, 2, 2, 0]], f[fi][:, [1, 1, 3, 3]])  # the 4 corners, (P, 4)
-        meets = ~(np.all(s >= 0, axis=1) | np.all(s <= 0, axis=1))
+        c = f.take(fi, axis=1)
+        ax, ay, bx, by = e.seg.take(ki, axis=1)
+        s = _orient(ax, ay, bx, by, c[[0, 2, 2, 0]], c[[1, 1, 3, 3]])  # the 4 corners, (4, P)
+        meets = (s.max(axis=0) > 0) & (s.min(axis=0) < 0)
         clear[fi[meets]] = False
     return clear
 
@@ -458,9 +483,20 @@ def boxes_inside_region(boxes: Any, region: Region) -> np.ndarray:
 
 # ------------------------------------------------------------------------ areas
 def _rect_areas(r: np.ndarray, e: _Edges) -> np.ndarray:
+    return _rect_areas_t(np.ascontiguousarray(r.T), e)
+
+
+def _rect_areas_t(r: np.ndarray, e: _Edges, tol: float = 0.0) -> Any:
+    """Areas (R,) of ``rect & polygon`` for rectangles (4, R), rows x0, y0, x1, y1.
+
+    ``tol > 0``: also a float filter for "a non-vertical polygon edge meets the open rect",
+    per rect ``>= 1`` where one surely does, ``0`` where none does, in between where the
+    float values cannot tell (the edge's y within ``tol`` of touching); ``tol`` must exceed
+    the rounding error of the edge's y over its piece (``p``, ``p + d`` below).
+    """
     # only (rectangle, edge) pairs overlapping in x contribute
-    ri, ei = ((e.xl < r[:, 2:3]) & (e.xr > r[:, 0:1])).nonzero()
-    x0, y0, x1, y1 = r.take(ri, axis=0).T
+    ri, ei = ((e.xl < r[2, :, None]) & (e.xr > r[0, :, None])).nonzero()
+    x0, y0, x1, y1 = r.take(ri, axis=1)
     xl, xr, yl, sl, sg = e.tab.take(ei, axis=1)
     u0 = np.maximum(xl, x0)
     length = np.minimum(xr, x1) - u0  # > 0
@@ -476,10 +512,20 @@ def _rect_areas(r: np.ndarray, e: _Edges) -> np.ndarray:
     t1 = np.minimum(np.maximum(np.fmin(ta, tb), 0.0), 1.0)
     t2 = np.minimum(np.maximum(np.fmax(ta, tb), 0.0), 1.0)
     cp = np.minimum(np.maximum(p, 0.0), span)
-    cq = np.minimum(np.maximum(p + d, 0.0), span)
+    q = p + d
+    cq = np.minimum(np.maximum(q, 0.0), span)
     val = (t1 * cp + (t2 - t1) * (p + 0.5 * (t1 + t2) * d) + (1.0 - t2) * cq) * length * sg
     val[span == 0] = 0.0
-    return np.abs(np.bincount(ri, weights=val, minlength=r.shape[0]))
+    areas = np.abs(np.bincount(ri, weights=val, minlength=r.shape[1]))
+    if tol <= 0.0:
+        return areas
+    # the edge meets the open rect iff over its piece (open in x) its y, from p to q, takes a
+    # value in (0, span): iff min(p, q) < span and max(p, q) > 0
+    lo, hi = np.minimum(p, q) - span, np.maximum(p, q)
+    meet = (lo < -tol) & (hi > tol)
+    miss = (lo >= tol) | (hi <= -tol)
+    return areas, np.bincount(ri, weights=np.where(meet, 1.0, np.where(miss, 0.0, 1e-300)),
+                              minlength=r.shape[1])
 
 
 def rect_polygon_areas(rects: Any, polygon: Any) -> np.ndarray:
@@ -498,104 +544,131 @@ def rect_polygon_areas(rects: Any, polygon: Any) -> np.ndarray:
     return _rect_areas(r, e)
 
 
+_SIGNS = np.array([[-1.0], [-1.0], [1.0], [1.0]])
+_all_rows = functools.partial(np.logical_and.reduce, axis=0)
+_any_rows = functools.partial(np.logical_or.reduce, axis=0)
+_any_cols = functools.partial(np.logical_or.reduce, axis=1)
+
+
 def _pair_rects(nb: np.ndarray, rects: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The narrow-rect pairs overlapping with positive area: ``(i, k, nb[i] & rects[k])``."""
-    lo = np.maximum(nb[:, None, :2], rects[None, :, :2])
-    hi = np.minimum(nb[:, None, 2:], rects[None, :, 2:])
-    ok = hi > lo
-    ok = ok[..., 0] & ok[..., 1]
+    """Narrow boxes (4, N) and rects (4, R), rows x0, y0, x1, y1: the pairs overlapping with
+    positive area, ``(i, k, nb[i] & rects[k])`` (the last (4, P))."""
+    both = np.empty((4, nb.shape[1], rects.shape[1]))
+    np.maximum(nb[:2, :, None], rects[:2, None, :], out=both[:2])
+    np.minimum(nb[2:, :, None], rects[2:, None, :], out=both[2:])
+    ok = both[2:] > both[:2]
+    ok = ok[0] & ok[1]
     pi, pk = ok.nonzero()
-    return pi, pk, np.concatenate([lo[ok], hi[ok]], axis=1)
+    return pi, pk, both[:, ok]
 
 
-def _inside(wb: np.ndarray, wj: np.ndarray, g: np.ndarray, e: _Edges, rbox: np.ndarray) -> np.ndarray:
-    """Step 1 of :func:`fuse`: (M,) bool, ``wb[k]`` subset of the closed polygon.
+def _inside(wb: np.ndarray, wj: np.ndarray, g: np.ndarray, e: _Edges, cand: np.ndarray,
+            touch: np.ndarray | None = None) -> np.ndarray:
+    """Step 1 of :func:`fuse`: (M,) bool, box ``k`` of ``wb`` (4, M) subset of the closed polygon.
 
-    ``wj``: the rows of ``wb`` meeting ``rbox`` with positive area, ``g`` their areas inside
-    the polygon.
+    ``wj``: the boxes meeting R0's bbox with positive area, ``g`` their areas inside the
+    polygon; ``cand``: the boxes within R0's bbox (only those can lie inside R0); ``touch``:
+    the float filter of :func:`_rect_areas_t` for the ``wj`` boxes, or None.
     """
-    inside = np.zeros(wb.shape[0], dtype=bool)
-    # only boxes within R0's bbox can lie inside R0
-    cand = (wb[:, 0] >= rbox[0]) & (wb[:, 1] >= rbox[1]) & (wb[:, 2] <= rbox[2]) & (wb[:, 3] <= rbox[3])
+    inside = np.zeros(wb.shape[1], dtype=bool)
     if not cand.any():
         return inside
-    flat = (wb[:, 2] == wb[:, 0]) | (wb[:, 3] == wb[:, 1])
+    flat = _any_rows(wb[2:] == wb[:2])
     for k in (cand & flat).nonzero()[0]:
-        inside[k] = _segment_in_polygon(*wb[k].tolist(), e)
+        inside[k] = _segment_in_polygon(*wb[:, k].tolist(), e)
     full = (cand & ~flat).nonzero()[0]  # a subset of wj
     if full.size:
-        f = wb[full]
+        f = wb.take(full, axis=1)
         # the open box misses the boundary: it lies wholly inside or wholly outside, so
         # area(B & R0) is area(B) or 0 and the computed area (error ~1e-15 relative) tells
         # which; where it cannot (sub-ulp boxes), the centre's exact even-odd test does
-        a = (f[:, 2] - f[:, 0]) * (f[:, 3] - f[:, 1])
-        ratio = g[np.searchsorted(wj, full)] / np.where(a > 0, a, 1.0)
+        a = (f[2] - f[0]) * (f[3] - f[1])
+        at = np.searchsorted(wj, full)
+        ratio = g[at] / np.where(a > 0, a, 1.0)
         tiny = a < 1e-250
-        # a box with ratio <= 0.25 (and not tiny) is outside whether or not it misses the
-        # boundary: test only the others
-        need = tiny | (ratio > 0.25)
-        if need.any():
-            nk = need.nonzero()[0]
-            clear = _misses_boundary(f[nk], e)
-            verdict = ratio[nk] > 0.5
-            r = ratio[nk]
-            unsure = clear & (tiny[nk] | ((r > 0.25) & (r < 0.75)))
+        if touch is None:
+            # a box with ratio <= 0.25 (and not tiny) is outside whether or not it misses the
+            # boundary: only the others need the test
+            nk = (tiny | (ratio > 0.25)).nonzero()[0]
+            if nk.size == 0:
+                return inside
+            if nk.size < full.size:
+                f, ratio, tiny, full = f.take(nk, axis=1), ratio[nk], tiny[nk], full[nk]
+            clear = _misses_boundary(f, e)
+        else:
+            t = touch[at]
+            clear = t < 1.0
+            if e.vert.shape[1]:  # vertical edges, exactly
+                vx, vy0, vy1 = e.vert[:, None, :]
+                x0, y0, x1, y1 = f[:, :, None]
+                clear &= ~_any_cols((vx > x0) & (vx < x1) & (vy0 < y1) & (vy1 > y0))
+            unsure = clear & (t > 0.0)
             if unsure.any():
-                c = f[nk[unsure]]
-                verdict[unsure] = _inside_even_odd(0.5 * (c[:, 0] + c[:, 2]), 0.5 * (c[:, 1] + c[:, 3]), e)
-            inside[full[nk]] = clear & verdict
+                clear[unsure] = _misses_boundary(f[:, unsure], e)
+        verdict = ratio > 0.5
+        unsure = clear & (tiny | ((ratio > 0.25) & (ratio < 0.75)))
+        if unsure.any():
+            c = f[:, unsure]
+            verdict[unsure] = _inside_even_odd(0.5 * (c[0] + c[2]), 0.5 * (c[1] + c[3]), e)
+        inside[full] = clear & verdict
     return inside
 
 
 def _ious(nb: np.ndarray, pi: np.ndarray, gp: np.ndarray, inter: np.ndarray) -> np.ndarray:
-    b = nb[pi]
-    a = (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1])
+    x0, y0, x1, y1 = nb.take(pi, axis=1)
+    a = (x1 - x0) * (y1 - y0)
     inter = np.minimum(inter, np.minimum(a, gp))  # rounding must not push the IoU past 1
     union = a + gp - inter
     return np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
 
 
+def _bbox_consts(e: _Edges, rbox: np.ndarray) -> tuple[Any, ...]:
+    """What :func:`_geometry` derives from R0's bbox (read-only), kept with ``e``."""
+    c = e.memo.get("bbox")
+    if c is None or c[0] is not rbox:
+        sg = _SIGNS[:, 0]
+        c = e.memo["bbox"] = (rbox, (rbox[[2, 3, 0, 1]] * sg)[:, None], (rbox * sg)[:, None], rbox[:2, None],
+                              rbox[2:, None], e.tol_scale * (1.0 + max(e.cmax, *map(abs, rbox.tolist()))))
+    return c[1:]
+
+
 def _geometry(nb: np.ndarray, wb: np.ndarray, e: _Edges, rbox: np.ndarray, live_only: bool = False
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Step 1 and the IoUs of step 2 of :func:`fuse`.
+    """Step 1 and the IoUs of step 2 of :func:`fuse`, sharing one batch of areas.
 
     ``nb`` (N, 4) finite narrow boxes, ``wb`` (M, 4) wide boxes. Returns ``inside`` (M,) (box
     subset of the closed polygon) and the pairs ``(i, j, iou)`` with positive IoU between
-    ``nb[i]`` and ``G_j = wb[j] & polygon``, for every j (``live_only``: only for the j with
-    ``inside[j]`` False, what :func:`fuse` needs); all other pairs have IoU 0.
+    ``nb[i]`` and ``G_j = wb[j] & polygon``, for every j (``live_only``: only the j with
+    ``inside[j]`` False, all :func:`fuse` needs); all other pairs have IoU 0.
     """
+    nb, wb = np.ascontiguousarray(nb.T), np.ascontiguousarray(wb.T)  # rows x0, y0, x1, y1
     # wide boxes meeting R0's bbox with positive area (G is empty for the others), and the
     # narrow-wide pairs overlapping with positive area there
-    meets_bbox = (wb[:, 2] > rbox[0]) & (wb[:, 0] < rbox[2]) & (wb[:, 3] > rbox[1]) & (wb[:, 1] < rbox[3])
+    # rows -x0, -y0, x1, y1 (negation is exact): both bbox tests are one comparison per row
+    meets_lim, cand_lim, lo, hi, tol = _bbox_consts(e, rbox)
+    ws = wb * _SIGNS
+    meets_bbox = _all_rows(ws > meets_lim)
+    cand = _all_rows(ws <= cand_lim)  # wholly within R0's bbox
     wj = meets_bbox.nonzero()[0]
-    empty = np.empty(0, np.intp)
     # clipped to R0's bbox, which changes no area inside R0
-    rects = np.concatenate([np.maximum(wb[wj, :2], rbox[:2]), np.minimum(wb[wj, 2:], rbox[2:])], axis=1)
-    pairs = bool(nb.shape[0] and wj.size)
-    if live_only:
-        # areas of G first, then only the pairs with the wide boxes step 1 keeps
-        g = _rect_areas(rects, e)
-        inside = _inside(wb, wj, g, e, rbox)
-        if pairs:
-            live = ~inside[wj]
-            if not live.all():
-                wj, rects, g = wj[live], rects[live], g[live]
-            pairs = bool(wj.size)
-        if not pairs:
-            return inside, empty, empty, np.empty(0)
-        pi, pk, pr = _pair_rects(nb, rects)
-        if pi.size == 0:
-            return inside, empty, empty, np.empty(0)
-        return inside, pi, wj[pk], _ious(nb, pi, g[pk], _rect_areas(pr, e))
-
-    pi = pk = empty
-    if pairs:
+    w = wb.take(wj, axis=1)
+    rects = np.concatenate([np.maximum(w[:2], lo), np.minimum(w[2:], hi)])
+    pi = pk = np.empty(0, np.intp)
+    if nb.shape[1] and wj.size:
         pi, pk, pr = _pair_rects(nb, rects)
         if pi.size:
-            rects = np.concatenate([rects, pr])
-    areas = _rect_areas(rects, e)
+            rects = np.concatenate([rects, pr], axis=1)
+    if tol > 0.0:
+        areas, touch = _rect_areas_t(rects, e, tol)
+        touch = touch[:wj.size]
+    else:
+        areas, touch = _rect_areas_t(rects, e), None
     g, inter = areas[:wj.size], areas[wj.size:]
-    inside = _inside(wb, wj, g, e, rbox)
+    inside = _inside(wb, wj, g, e, cand, touch)
+    if live_only and pi.size:
+        live = ~inside[wj[pk]]
+        if not live.all():
+            pi, pk, inter = pi[live], pk[live], inter[live]
     if pi.size == 0:
         return inside, pi, pk, np.empty(0)
     return inside, pi, wj[pk], _ious(nb, pi, g[pk], inter)
@@ -689,8 +762,8 @@ def fuse(narrow_boxes_mapped: Any, wide_boxes: Any, region: Region, zeta: float 
     Raises:
         CameraModelError: on malformed boxes, scores, classes, region or zeta.
     """
-    nb = validate_boxes(narrow_boxes_mapped, "narrow_boxes_mapped", allow_nan_rows=True)
-    wb = validate_boxes(wide_boxes, "wide_boxes")
+    nb, all_mappable = _boxes_fast(narrow_boxes_mapped, "narrow_boxes_mapped", True)
+    wb = _boxes_fast(wide_boxes, "wide_boxes", False)[0]
     e = _region_edges(region)
     if isinstance(zeta, bool) or not isinstance(zeta, (int, float, np.floating, np.integer)) \
             or not (0.0 < zeta <= 1.0):
@@ -699,18 +772,27 @@ def fuse(narrow_boxes_mapped: Any, wide_boxes: Any, region: Region, zeta: float 
     sn, sw = _carried(narrow_scores, wide_scores, n, m, "scores", True)
     cn, cw = _carried(narrow_classes, wide_classes, n, m, "classes", False)
 
-    mappable = ~np.isnan(nb[:, 0])
-    valid = mappable.nonzero()[0]
-    inside, pi, pj, iou = _geometry(nb if valid.size == n else nb[valid], wb, e, region.bbox_px, True)
-    keep_n = mappable.copy()
-    keep_n[valid[pi[iou >= zeta * (1.0 - TIE_RTOL)]]] = False
+    if all_mappable:
+        inside, pi, _, iou = _geometry(nb, wb, e, region.bbox_px, True)
+        keep_n = np.ones(n, dtype=bool)
+        keep_n[pi[iou >= zeta * (1.0 - TIE_RTOL)]] = False
+        unmappable = np.empty(0, np.intp)
+    else:
+        mappable = ~np.isnan(nb[:, 0])
+        valid = mappable.nonzero()[0]
+        inside, pi, _, iou = _geometry(nb if valid.size == n else nb[valid], wb, e, region.bbox_px, True)
+        keep_n = mappable.copy()
+        keep_n[valid[pi[iou >= zeta * (1.0 - TIE_RTOL)]]] = False
+        unmappable = (~mappable).nonzero()[0].astype(np.intp)
 
     kn, kw = keep_n.nonzero()[0], (~inside).nonzero()[0]
+    source = np.ones(kn.size + kw.size, np.int8)  # WIDE
+    source[:kn.size] = NARROW
     return FusionResult(
         boxes=np.concatenate([nb[kn], wb[kw]]),
-        source=np.concatenate([np.full(kn.size, NARROW, np.int8), np.full(kw.size, WIDE, np.int8)]),
-        index=np.concatenate([kn, kw]).astype(np.intp),
+        source=source,
+        index=np.concatenate([kn, kw]).astype(np.intp, copy=False),
         scores=None if sn is None else np.concatenate([sn[kn], sw[kw]]),
         classes=None if cn is None else np.concatenate([cn[kn], cw[kw]]),
-        dropped_unmappable=(~mappable).nonzero()[0].astype(np.intp),
+        dropped_unmappable=unmappable,
     )
