@@ -36,6 +36,7 @@ import numpy as np
 
 from .camera import CameraModel
 from .errors import CameraModelError, EstimationError, SchemaError
+from .fileio import read_text
 from .region import Region
 
 SCHEMA = "dualcam-calib/1"
@@ -302,12 +303,7 @@ def from_data(data: Any, source: str | Path | None = None) -> CalibrationFile:
 def read_calibration(path: str | Path) -> CalibrationFile:
     """Read and validate ``calib.yaml`` (standard library + numpy only)."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise SchemaError("file not found", path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SchemaError(f"cannot read file ({exc.__class__.__name__})", path) from None
+    text = read_text(path, SchemaError)
     try:
         data = parse_text(text, path)
     except SchemaError as strict_error:

@@ -6,7 +6,6 @@ import sys
 from pathlib import Path
 from typing import Annotated
 
-import numpy as np
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -245,11 +244,7 @@ def homography(
                                    (depth_min_m, depth_max_m),
                                    progress=lambda msg: status.update(f"homography: {msg}"))
         res = stage.result
-        matches = {"narrow_px": np.round(res.narrow_px, 3).tolist(),
-                   "wide_px": np.round(res.wide_px, 3).tolist(),
-                   "pair": [res.stems[k] for k in res.pair], "inlier": res.inlier.tolist(),
-                   "transfer_px": np.round(res.transfer_px, 4).tolist()}
-        atomic_write_text(data_path, json.dumps({**stage.summary, "matches": matches},
+        atomic_write_text(data_path, json.dumps({**stage.summary, "matches": res.matches_data()},
                                                 allow_nan=False))
         atomic_write_text(out, dump_yaml(stage.summary))
     except DualcamError as exc:
@@ -347,11 +342,8 @@ def calibrate(
         files = {
             "intrinsics_narrow.json": json.dumps(run.intrinsics["narrow"].report(), allow_nan=False),
             "intrinsics_wide.json": json.dumps(run.intrinsics["wide"].report(), allow_nan=False),
-            "homography.json": json.dumps({**run.homography.summary, "matches": {
-                "narrow_px": np.round(res.narrow_px, 3).tolist(),
-                "wide_px": np.round(res.wide_px, 3).tolist(),
-                "pair": [res.stems[k] for k in res.pair], "inlier": res.inlier.tolist(),
-                "transfer_px": np.round(res.transfer_px, 4).tolist()}}, allow_nan=False),
+            "homography.json": json.dumps({**run.homography.summary, "matches": res.matches_data()},
+                                          allow_nan=False),
         }
         exported = export_files(run.calibration)
         files.update(exported.files)

@@ -14,20 +14,27 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from .errors import DualcamError, OutputExistsError
+
+
+def read_text(path: str | Path, error: type[DualcamError] = DualcamError) -> str:
+    """A UTF-8 text file; a missing or unreadable file is raised as ``error`` naming ``path``."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise error("file not found", path) from None
+    except UnicodeDecodeError:
+        raise error("cannot read file (UnicodeDecodeError)", path) from None
+    except OSError as exc:
+        raise error(f"cannot read file ({exc.__class__.__name__}: {exc.strerror})", path) from None
 
 
 def load_yaml(path: str | Path, error: type[DualcamError] = DualcamError) -> Any:
     """Read a YAML file with ``yaml.safe_load``; any failure is raised as ``error`` naming ``path``."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise error("file not found", path) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise error(f"cannot read file ({exc.__class__.__name__}: {exc})", path) from None
+    import yaml  # here, not at import: the runtime reads calib.yaml without PyYAML
+
+    text = read_text(path, error)
     try:
         return yaml.safe_load(text)
     except yaml.YAMLError as exc:
@@ -39,6 +46,8 @@ def load_yaml(path: str | Path, error: type[DualcamError] = DualcamError) -> Any
 
 def dump_yaml(data: Any) -> str:
     """YAML text for plain Python data (dicts keep their order)."""
+    import yaml
+
     return yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=100)
 
 

@@ -198,6 +198,13 @@ class HomographyResult:
         r = self.transfer_px[self.inlier]
         return float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
 
+    def matches_data(self) -> dict[str, Any]:
+        """Every pooled match as plain data (for the JSON beside the outputs, and plots)."""
+        return {"narrow_px": np.round(self.narrow_px, 3).tolist(),
+                "wide_px": np.round(self.wide_px, 3).tolist(),
+                "pair": [self.stems[k] for k in self.pair], "inlier": self.inlier.tolist(),
+                "transfer_px": np.round(self.transfer_px, 4).tolist()}
+
     def stats(self) -> dict[str, Any]:
         per_pair = {}
         for k, stem in enumerate(self.stems):
