@@ -74,6 +74,11 @@ def simulate(
     scene_pole: Annotated[bool, typer.Option(help="A pole off the scene plane, in front.")] = False,
     scene_lighting: Annotated[float, typer.Option(help="Lighting difference between the cameras "
                                                        "on the scene (0 off, 1 strong).")] = 0.0,
+    rig_seed: Annotated[int | None, typer.Option(
+        help="Seed of the rig alone (default: --seed): other captures of the same rig.")] = None,
+    wide_rotation_deg: Annotated[tuple[float, float, float], typer.Option(
+        help="Turn the wide camera about its centre by this rotation vector (deg, wide frame).")
+    ] = (0.0, 0.0, 0.0),
     name: Annotated[str, typer.Option(help="Rig name written to rig.yaml.")] = "dualcam-sim",
     force: Annotated[bool, typer.Option("--force", help="Replace a non-empty OUT_DIR.")] = False,
 ) -> None:
@@ -87,7 +92,8 @@ def simulate(
                          blur_px=blur_px, exposure_ratio=exposure_ratio, vignetting=vignetting,
                          jpeg_quality=jpeg_quality, wide_model=wide_model,
                          strong_distortion=strong_distortion, scene_facade=scene_facade,
-                         scene_pole=scene_pole, scene_lighting=scene_lighting)
+                         scene_pole=scene_pole, scene_lighting=scene_lighting, rig_seed=rig_seed,
+                         wide_rotation_deg=tuple(wide_rotation_deg))
         total = 2 * (opt.n_boards + opt.n_scenes) + 2
         with atomic_directory(out_dir, force=force) as tmp, _progress() as bar:
             task = bar.add_task("rendering", total=total, item="rays")

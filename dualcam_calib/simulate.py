@@ -73,6 +73,19 @@ def rotation_from_rotvec(rotvec: Any) -> np.ndarray:
     return R
 
 
+def turn_wide(rig: RigTruth, rotvec_deg: Any) -> RigTruth:
+    """The rig with the wide camera turned about its own centre by ``rotvec_deg`` (wide frame).
+
+    ``X_wide' = R_d X_wide``: R and t are both premultiplied, the camera centre stays put.
+    """
+    w = np.radians(np.asarray(rotvec_deg, dtype=np.float64).reshape(3))
+    if not np.any(w):
+        return rig
+    Rd = rotation_from_rotvec(w)
+    return replace(rig, R_wide_from_narrow=Rd @ rig.R_wide_from_narrow,
+                   t_wide_from_narrow_m=Rd @ rig.t_wide_from_narrow_m)
+
+
 def _fisheye_focal_for_hfov(k: np.ndarray, half_width_px: float, hfov_deg: float) -> float:
     theta = np.radians(hfov_deg) / 2
     t2 = theta * theta
@@ -764,6 +777,11 @@ class SimOptions:
     scene_facade: bool = False  # a grid of identical windows painted on the scene plane
     scene_pole: bool = False  # a textured vertical pole at 8-10 m, in front of the scene plane
     scene_lighting: float = 0.0  # illumination gradient + wide tone curve/offset; 1 = strong
+    # the rig: drawn from ``rig_seed`` (default: ``seed``), so that captures of one rig can
+    # differ in poses and noise; the wide camera can be turned about its own centre by a
+    # rotation vector in degrees (a knocked camera, for validation tests)
+    rig_seed: int | None = None
+    wide_rotation_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         checks = [
@@ -777,6 +795,9 @@ class SimOptions:
             (self.jpeg_quality == 0 or 1 <= self.jpeg_quality <= 100,
              "jpeg_quality must be 0 (PNG) or 1..100"),
             (0 <= self.max_tilt_deg <= 70, "max_tilt_deg must be in [0, 70]"),
+            (len(self.wide_rotation_deg) == 3 and all(
+                isinstance(v, (int, float)) and np.isfinite(v) for v in self.wide_rotation_deg),
+             f"wide_rotation_deg must be 3 finite numbers, not {self.wide_rotation_deg!r}"),
             (isinstance(self.scene_facade, (bool, np.bool_)),
              f"scene_facade must be true or false, not {self.scene_facade!r}"),
             (isinstance(self.scene_pole, (bool, np.bool_)),
@@ -812,8 +833,10 @@ def render_capture(
     ``ground_truth.yaml`` (yielded last). The caller writes them; yielding keeps memory flat and
     lets it show progress. ``len`` of the work is ``2 * (n_boards + n_scenes)`` images.
     """
-    rig = rig if rig is not None else make_rig(opt.seed, wide_model=opt.wide_model,
-                                              strong_distortion=opt.strong_distortion)
+    if rig is None:
+        rig = make_rig(opt.seed if opt.rig_seed is None else opt.rig_seed,
+                       wide_model=opt.wide_model, strong_distortion=opt.strong_distortion)
+        rig = turn_wide(rig, opt.wide_rotation_deg)
     rng = np.random.default_rng([opt.seed, 0xB0A2D])
     ext = ".png" if opt.jpeg_quality == 0 else ".jpg"
     grids = {cam: RayGrid(rig.camera(cam), opt.supersample) for cam in ("narrow", "wide")}
@@ -889,7 +912,9 @@ def render_capture(
     truth = {
         "schema": "dualcam-calib-ground-truth/1",
         "seed": opt.seed,
-        "options": {k: (float(v) if isinstance(v, float) else v) for k, v in vars(opt).items()},
+        "options": {k: (float(v) if isinstance(v, float) else
+                        [float(x) for x in v] if isinstance(v, tuple) else v)
+                    for k, v in vars(opt).items()},
         "cameras": {"narrow": rig.narrow.to_dict(), "wide": rig.wide.to_dict()},
         "wide_from_narrow": _pose_dict((rig.R_wide_from_narrow, rig.t_wide_from_narrow_m)),
         "scene_plane": {"normal_narrow": [0.0, 0.0, 1.0], "distance_m": opt.scene_depth_m},

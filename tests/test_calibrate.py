@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 import yaml
+from conftest import Calibrated
 from typer.testing import CliRunner
 
 from dualcam_calib import pipeline
@@ -41,39 +42,9 @@ def _outputs(folder: Path) -> list[str]:
 runner = CliRunner()
 
 
-@dataclasses.dataclass
-class Calibrated:
-    cwd: Path
-    result: Any
-    run: pipeline.RigCalibrationRun
-    seconds: float
-
-
 @pytest.fixture(scope="module")
-def calibrated(small_capture: Path, tmp_path_factory: pytest.TempPathFactory) -> Calibrated:
-    """`calibrate CAPTURE --cache TMP` from an empty temporary CWD (default output layout)."""
-    cwd = tmp_path_factory.mktemp("calibrate_cwd")
-    cache = tmp_path_factory.mktemp("calibrate_cache")
-    runs: list[pipeline.RigCalibrationRun] = []
-    real = pipeline.run_calibration
-
-    def recording(*args: Any, **kwargs: Any) -> pipeline.RigCalibrationRun:
-        runs.append(real(*args, **kwargs))
-        return runs[-1]
-
-    old = Path.cwd()
-    os.chdir(cwd)
-    try:
-        with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(pipeline, "run_calibration", recording)
-            t0 = time.perf_counter()
-            result = runner.invoke(app, ["calibrate", str(small_capture), "--cache", str(cache)])
-            seconds = time.perf_counter() - t0
-    finally:
-        os.chdir(old)
-    assert result.exit_code == 0, (result.output, result.exception)
-    assert len(runs) == 1
-    return Calibrated(cwd, result, runs[0], seconds)
+def calibrated(small_calibrated: Calibrated) -> Calibrated:
+    return small_calibrated
 
 
 @pytest.fixture(scope="module")
