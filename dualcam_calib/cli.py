@@ -327,6 +327,7 @@ def calibrate(
     from .exports import export_files
     from .fileio import atomic_write_text
     from .pipeline import run_calibration
+    from .report import build_metrics, overall_status, render_report
 
     try:
         cap_path = capture if capture is not None else _default_capture()
@@ -353,6 +354,12 @@ def calibrate(
         }
         exported = export_files(run.calibration)
         files.update(exported.files)
+        with _progress() as bar:
+            task = bar.add_task("report", total=None, item="")
+            metrics = build_metrics(run, cap, files=_file_notes([*files, "calib.yaml"]))
+            page = render_report(metrics, lambda what: bar.update(task, item=what))
+        files["metrics.json"] = json.dumps(metrics, allow_nan=False)
+        files["report.html"] = page
         files["calib.yaml"] = run.calibration.dumps()  # last: its presence means "complete"
         target.mkdir(parents=True, exist_ok=True)
         for name, text in files.items():
@@ -386,7 +393,123 @@ def calibrate(
     bbox = run.calibration.region.bbox_px
     table.add_row("R0", "bbox " + " ".join(f"{v:.1f}" for v in bbox))
     _out.print(table)
+    _out.print(f"verdict: {overall_status(metrics).upper()} (report: {target / 'report.html'})")
     _out.print(f"wrote {target / 'calib.yaml'}")
+
+
+@app.command()
+def validate(
+    calib: Annotated[Path, typer.Argument(help="calib.yaml to check.")],
+    capture: Annotated[Path, typer.Argument(help="Held-out capture of the rig (boards/ and/or scene/).")],
+    max_error_px: Annotated[float, typer.Option(
+        help="Pass threshold for the board RMS and the scene transfer RMS, px.")] = 1.0,
+    out: Annotated[Path | None, typer.Option(
+        help="Output folder (default: outputs/<rig>/validate-<UTC time>/).")] = None,
+    cache: Annotated[Path | None, typer.Option(help="Detection cache folder.")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace validation.json in --out.")] = False,
+) -> None:
+    """Check a calibration on a held-out capture: board reprojection and scene transfer error.
+
+    Writes validation.json and validation.html; exits 0 on pass, 1 on fail, 2 on errors.
+    """
+    import datetime as dt
+    import json
+
+    from rich.markup import escape
+
+    from .calibfile import read_calibration
+    from .capture import load_capture
+    from .detect import default_cache_dir
+    from .fileio import atomic_write_text
+    from .validate import check_capture, check_max_error_px, render_validation_html, validate_calibration
+
+    try:
+        max_error_px = check_max_error_px(max_error_px)
+        cal = read_calibration(calib)
+        cap = load_capture(capture, require_boards=False)
+        check_capture(cal, cap)  # before the progress bar: an error stays one line
+        stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        target = out if out is not None else Path("outputs") / cal.rig / f"validate-{stamp}"
+        _refuse_existing([target / "validation.json"], force)
+        with _progress() as bar:
+            task = bar.add_task("validate", total=1.0, item="")
+
+            def progress(stage: str, msg: str, frac: float) -> None:
+                bar.update(task, description=stage, completed=frac, item=msg)
+
+            result = validate_calibration(cal, cap, cache or default_cache_dir(), max_error_px,
+                                          progress)
+        data = result.data()
+        data["calibration"]["file"] = str(calib)
+        page = render_validation_html(data)
+        atomic_write_text(target / "validation.html", page)
+        # last: its presence means "complete", and it is what --force guards
+        atomic_write_text(target / "validation.json", json.dumps(data, allow_nan=False))
+    except DualcamError as exc:
+        _fail(exc)
+    table = Table("check", "value", "threshold", "status", "note")
+    colour = {"pass": "green", "warn": "yellow", "fail": "red", "info": "blue"}
+    for c in result.checks:
+        value = "-" if c.value is None else (f"{c.value:.4g}" if isinstance(c.value, float)
+                                             else str(c.value))
+        table.add_row(c.name, f"{value} {c.unit}".strip(), c.threshold,
+                      f"[{colour[c.status]}]{c.status.upper()}[/]", escape(c.note))
+    _out.print(table)
+    _out.print(f"verdict: [bold {colour[result.verdict]}]{result.verdict.upper()}[/]; wrote "
+               f"{target / 'validation.json'} and validation.html", highlight=False)
+    if not result.passed:
+        raise typer.Exit(1)
+
+
+_FILE_NOTES = {
+    "calib.yaml": "the calibration the detector runtime loads (schema dualcam-calib/1)",
+    "calib.opencv.yaml": "the same in OpenCV FileStorage form",
+    "camera_info_narrow.yaml": "ROS camera_info of the narrow camera",
+    "camera_info_wide.yaml": "ROS camera_info of the wide camera",
+    "camchain.yaml": "Kalibr camchain",
+    "intrinsics_narrow.json": "every view and corner of the narrow solve",
+    "intrinsics_wide.json": "every view and corner of the wide solve",
+    "homography.json": "the homography stage and every SIFT match",
+    "metrics.json": "every number of this report (dualcam-calib report OUT re-renders it)",
+    "report.html": "this report",
+}
+
+
+def _file_notes(names: list[str]) -> dict[str, str]:
+    return {n: _FILE_NOTES.get(n, "") for n in [*names, "metrics.json", "report.html"]}
+
+
+@app.command()
+def report(
+    out: Annotated[Path, typer.Argument(help="Output folder of calibrate (holds metrics.json).")],
+    html: Annotated[Path | None, typer.Option(help="HTML file to write (default OUT/report.html).")
+                    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing HTML file.")] = False,
+) -> None:
+    """Re-render the HTML report of a calibration from its metrics.json."""
+    import json
+
+    from .errors import SchemaError
+    from .fileio import atomic_write_text, read_text
+    from .report import check_metrics, overall_status, render_report
+
+    try:
+        source = out / "metrics.json"
+        target = html if html is not None else out / "report.html"
+        _refuse_existing([target], force)
+        try:
+            data = json.loads(read_text(source, SchemaError))
+        except json.JSONDecodeError as exc:
+            raise SchemaError(f"not JSON: {exc.msg} at line {exc.lineno}", source) from None
+        metrics = check_metrics(data, source)
+        with _progress() as bar:
+            task = bar.add_task("report", total=None, item="")
+            page = render_report(metrics, lambda what: bar.update(task, item=what))
+        atomic_write_text(target, page)
+    except DualcamError as exc:
+        _fail(exc)
+    _out.print(f"verdict: {overall_status(metrics).upper()}")
+    _out.print(f"wrote {target}")
 
 
 @app.command("map-labels")
@@ -448,6 +571,62 @@ def make_target(
     bw, bh = layout.board_mm
     _out.print(f"wrote {out}: {layout.page_name}, board {bw:g} x {bh:g} mm; print at 100% "
                f"(actual size) and check the 100 mm scale bar")
+
+
+@app.command("diff")
+def diff_cmd(
+    calib_a: Annotated[Path, typer.Argument(help="calib.yaml A (the reference).")],
+    calib_b: Annotated[Path, typer.Argument(help="calib.yaml B (e.g. the recalibration).")],
+    out: Annotated[Path | None, typer.Option(
+        help="Folder for diff.json, diff.png, diff.html (default: outputs/diff/<UTC time>/).")] = None,
+    step_px: Annotated[float, typer.Option(help="Grid spacing over each image, px.")] = 40.0,
+    max_diff_px: Annotated[float | None, typer.Option(
+        help="Exit 1 when the mapping difference's maximum exceeds this (px).")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace existing outputs in --out.")] = False,
+) -> None:
+    """Compare two calibrations: mapping and projection differences against their uncertainty."""
+    import datetime as dt
+    import json
+
+    from .compare import compare_calibrations, diff_figure, render_diff_html, summary_rows
+    from .fileio import atomic_write_bytes, atomic_write_text
+    from .htmlpage import figure_png
+
+    try:
+        stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+        target = out if out is not None else Path("outputs") / "diff" / stamp
+        paths = [target / n for n in ("diff.json", "diff.png", "diff.html")]
+        _refuse_existing(paths, force)
+        result = compare_calibrations(calib_a, calib_b, step_px=step_px)
+        data = result.data()
+        png = figure_png(diff_figure(data))
+        atomic_write_text(paths[0], json.dumps(data, indent=1, allow_nan=False))
+        atomic_write_bytes(paths[1], png)
+        atomic_write_text(paths[2], render_diff_html(data, png, max_diff_px))
+    except DualcamError as exc:
+        _fail(exc)
+
+    def fmt(v: float | None, spec: str = ".4f") -> str:
+        return "-" if v is None else format(v, spec)
+
+    table = Table("difference", "rms px", "p95 px", "max px", "predicted", "ratio", "rot deg", "excl")
+    for r in summary_rows(data):
+        table.add_row(r["quantity"], fmt(r["rms_px"]), fmt(r["p95_px"]), fmt(r["max_px"]),
+                      fmt(r["predicted_rms_px"]), fmt(r["ratio"], ".2f"), fmt(r["rotation_deg"]),
+                      str(r["excluded"]))
+    _out.print(table)
+    e = data["extrinsics"]
+    if e is not None:
+        _out.print(f"extrinsics: rotation {e['rotation_deg']:.4f} deg, translation "
+                   f"{e['translation_mm']:.3f} mm")
+    for note in data["notes"]:
+        _err.print(f"[yellow]note:[/] {note}", highlight=False)
+    _out.print(f"wrote {paths[0]}, {paths[1].name}, {paths[2].name}")
+    worst_px = result.mapping.max_px
+    if max_diff_px is not None and (worst_px is None or worst_px > max_diff_px):
+        _err.print(f"mapping difference max {fmt(worst_px)} px exceeds --max-diff-px {max_diff_px:g}",
+                   highlight=False)
+        raise typer.Exit(1)
 
 
 def main() -> None:

@@ -84,25 +84,53 @@ def _stem(path: Any) -> str:
     return str(getattr(path, "stem", path))
 
 
+@dataclass(frozen=True, eq=False)
+class FixedViewFit:
+    """One board view fitted with the camera's intrinsics fixed.
+
+    ``R_cam_from_board`` (3, 3) and ``t_cam_from_board_m`` (3,) the board pose; ``residuals_px``
+    (N, 2) projected minus detected pixel of each corner, in the order of the detection's ``ids``.
+    """
+
+    R_cam_from_board: np.ndarray
+    t_cam_from_board_m: np.ndarray
+    residuals_px: np.ndarray
+
+
+def fit_view_fixed(camera: CameraModel, detection: Detection, max_nfev: int = 50) -> FixedViewFit:
+    """Board pose and reprojection residuals of one view, intrinsics fixed (planar PnP + LM).
+
+    Raises CalibrationError naming the image when the target was not found or no pose fits.
+    """
+    from .intrinsics import _pnp_poses  # the same planar PnP start as the intrinsics stage
+
+    if not detection.found:
+        raise CalibrationError("target not found", detection.path)
+    obs = Observations.from_views([detection.object_points], [detection.image_points],
+                                  [detection.ids])
+    try:
+        rv, tv = _pnp_poses(camera, obs)
+        res = bundle_adjust(camera, rv, tv, obs, fix_intrinsics=True, max_nfev=max_nfev)
+    except (CalibrationError, np.linalg.LinAlgError, ValueError) as exc:
+        reason = exc.detail if isinstance(exc, CalibrationError) else exc.__class__.__name__
+        raise CalibrationError(f"no board pose fits the corners ({reason})", detection.path) from None
+    return FixedViewFit(rotation_matrices(res.rvecs[0])[0], res.tvecs[0].copy(), res.residuals)
+
+
 def _poses_fixed(camera: CameraModel, detections: Sequence[Detection], outlier_px: float
                  ) -> tuple[dict[str, Pose], dict[str, Detection]]:
     """Board pose per detection with the intrinsics fixed; views that fit badly are left out."""
-    from .intrinsics import _pnp_poses  # the same planar PnP start as the intrinsics stage
-
     poses, kept = {}, {}
     for d in detections:
         if not d.found:
             continue
-        obs = Observations.from_views([d.object_points], [d.image_points], [d.ids])
         try:
-            rv, tv = _pnp_poses(camera, obs)
-            res = bundle_adjust(camera, rv, tv, obs, fix_intrinsics=True, max_nfev=50)
-        except (CalibrationError, np.linalg.LinAlgError, ValueError):
+            fit = fit_view_fixed(camera, d)
+        except CalibrationError:
             continue
-        err = np.linalg.norm(res.residuals, axis=1)
-        if np.median(err) > outlier_px:
+        if np.median(np.linalg.norm(fit.residuals_px, axis=1)) > outlier_px:
             continue
-        poses[_stem(d.path)] = (rotation_matrices(res.rvecs[0])[0], res.tvecs[0])
+        poses[_stem(d.path)] = (fit.R_cam_from_board, fit.t_cam_from_board_m)
         kept[_stem(d.path)] = d
     return poses, kept
 

@@ -159,7 +159,9 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
         zmin, zmax = depth_range_m
         d_best = best_plane_depth(zmin, zmax)
         H_best = plane_homography(narrow, wide, R, t, np.array([0.0, 0.0, 1.0]), d_best)
-        depths = np.geomspace(zmin, zmax, 9)
+        # dense enough to show the zero at each plane's own depth
+        planes = [z for z in (d, d_best) if zmin < z < zmax]
+        depths = np.unique(np.concatenate([np.geomspace(zmin, zmax, 25), planes]))
         summary.update({
             "wide_from_narrow": extrinsics.to_dict(),
             "plane": plane,
