@@ -47,14 +47,18 @@ _CAMERA_KEYS = ("model", "image_size", "camera_matrix", "distortion", "rms_px")
 
 
 # ------------------------------------------------------------------ text form
-def _plain(value: Any) -> Any:
-    """Plain JSON-able data: numpy scalars and arrays become floats, ints and lists."""
+def plain_data(value: Any, non_finite: str = "error") -> Any:
+    """Plain JSON-able data: numpy scalars and arrays become floats, ints and lists.
+
+    A non-finite float is refused (``non_finite="error"``: the calibration file never holds
+    one) or written as None (``"null"``: JSON has no NaN, e.g. for report data).
+    """
     if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
+        return {str(k): plain_data(v, non_finite) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
+        return [plain_data(v, non_finite) for v in value]
     if isinstance(value, np.ndarray):
-        return _plain(value.tolist())
+        return plain_data(value.tolist(), non_finite)
     if isinstance(value, (bool, np.bool_)):
         return bool(value)
     if isinstance(value, (int, np.integer)):
@@ -62,6 +66,8 @@ def _plain(value: Any) -> Any:
     if isinstance(value, (float, np.floating)):
         v = float(value)
         if not math.isfinite(v):
+            if non_finite == "null":
+                return None
             raise SchemaError(f"refusing to write a non-finite number ({v})")
         return v
     if value is None or isinstance(value, str):
@@ -111,7 +117,7 @@ def dump_text(data: dict[str, Any]) -> str:
                 lines.append(f"{' ' * indent}{key}:")
                 emit(value, indent + 2)
 
-    emit(_plain(data), 0)
+    emit(plain_data(data), 0)
     return "\n".join(lines) + "\n"
 
 
@@ -187,7 +193,7 @@ class CalibrationFile:
             data["wide_from_narrow"] = {"R": self.R_wide_from_narrow, "t_m": self.t_wide_from_narrow_m}
         if self.quality:
             data["quality"] = self.quality
-        return _plain(data)
+        return plain_data(data)
 
     def dumps(self) -> str:
         return dump_text(self.to_data())

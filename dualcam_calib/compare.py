@@ -352,23 +352,13 @@ def _grid_stats(grid: dict[str, Any]) -> dict[str, Any]:
     return {k: grid[k] for k in ("rms_px", "p95_px", "max_px", "n_points", "excluded")}
 
 
-def _array(rows: list[list[float | None]]) -> np.ndarray:
-    return np.array([[np.nan if v is None else v for v in row] for row in rows], dtype=np.float64)
-
-
 def _heat_map(fig: Any, ax: Any, grid: dict[str, Any], title: str, xlabel: str,
               bbox: list[float] | None = None) -> None:
-    mag = _array(grid["magnitude_px"])
-    xs, ys = np.asarray(grid["xs"], dtype=float), np.asarray(grid["ys"], dtype=float)
-    # cell edges half a step either side of the grid points
-    dx = float(xs[1] - xs[0]) if xs.size > 1 else 1.0
-    dy = float(ys[1] - ys[0]) if ys.size > 1 else 1.0
-    extent = (xs[0] - dx / 2, xs[-1] + dx / 2, ys[-1] + dy / 2, ys[0] - dy / 2)
-    finite = mag[np.isfinite(mag)]
-    vmax = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
-    im = ax.imshow(np.ma.masked_invalid(mag), extent=extent, origin="upper", cmap="viridis",
-                   vmin=0.0, vmax=vmax, interpolation="nearest", aspect="equal")
-    fig.colorbar(im, ax=ax, label="difference (px)", shrink=0.85)
+    from .plotting import heat_map, nan_array
+
+    heat_map(fig, ax, grid["xs"], grid["ys"], nan_array(grid["magnitude_px"]), "difference (px)",
+             contours=False, vmin=0.0)
+    ax.set_aspect("equal")
     if bbox is not None:
         x0, y0, x1, y1 = bbox
         ax.plot([x0, x1, x1, x0, x0], [y0, y0, y1, y1, y0], color="white", lw=1.2, ls="--")

@@ -10,7 +10,6 @@ plotting functions.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -18,9 +17,11 @@ from typing import Any
 
 import numpy as np
 
+from .calibfile import plain_data
 from .camera import CameraModel
 from .errors import SchemaError
 from .htmlpage import Check, grade, worst
+from .plotting import heat_map, image_axes, nan_array
 
 METRICS_SCHEMA = "dualcam-calib-metrics/1"
 MAP_STEP_PX = 40.0  # grid of the uncertainty, distortion and homography-difference maps
@@ -56,24 +57,6 @@ class ReportThresholds:
 
 
 # ------------------------------------------------------------------ data
-def _finite(value: Any) -> Any:
-    """JSON-ready copy: numpy to Python, non-finite floats to None (JSON has no NaN)."""
-    if isinstance(value, dict):
-        return {str(k): _finite(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_finite(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _finite(value.tolist())
-    if isinstance(value, (np.floating, float)):
-        v = float(value)
-        return v if math.isfinite(v) else None
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.bool_):
-        return bool(value)
-    return value
-
-
 def _axis(n: int, step_px: float) -> np.ndarray:
     """Cell centres every ``step_px`` over ``0 .. n - 1``, centred in the image."""
     a = np.arange(0.0, n, step_px)
@@ -152,7 +135,7 @@ def build_metrics(run: Any, capture: Any, thresholds: ReportThresholds | None = 
         "thresholds": asdict(th),
         "files": dict(files or {}),
     }
-    metrics = _finite(metrics)
+    metrics = plain_data(metrics, non_finite="null")
     metrics["checks"] = [c.to_dict() for c in evaluate(metrics, th)]
     return metrics
 
@@ -255,18 +238,6 @@ def _figure(w: float = 7.0, h: float = 4.2) -> Any:
     return Figure(figsize=(w, h), layout="constrained")
 
 
-def _image_axes(ax: Any, width: int, height: int) -> None:
-    ax.set_xlim(-0.5, width - 0.5)
-    ax.set_ylim(height - 0.5, -0.5)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (px)")
-    ax.set_ylabel("y (px)")
-
-
-def _arr(rows: Any) -> np.ndarray:
-    return np.array([[np.nan if v is None else v for v in r] for r in rows], dtype=np.float64)
-
-
 def plot_view_rms(cam: str, data: dict[str, Any]) -> Any:
     fig = _figure(7.0, 3.2)
     ax = fig.add_subplot()
@@ -311,7 +282,7 @@ def plot_residual_vectors(cam: str, data: dict[str, Any]) -> Any:
     if (~inl).any():
         ax.plot(p[~inl, 0], p[~inl, 1], "x", color="tab:red", ms=4, label=f"outliers ({(~inl).sum()})")
         ax.legend(fontsize=8, loc="lower right")
-    _image_axes(ax, size["width"], size["height"])
+    image_axes(ax, size["width"], size["height"])
     ax.set_title(f"{cam}: residual vectors, x{gain:.0f} (60 px arrow = {scale_px:.3f} px)")
     return fig
 
@@ -362,7 +333,7 @@ def plot_coverage(cam: str, data: dict[str, Any]) -> Any:
         ax.text(cx, cy, f"{int(v)}", ha="center", va="center", fontsize=6,
                 color="w" if v < grid.max() / 2 else "k")
     fig.colorbar(im, ax=ax, label="inlier corners per cell")
-    _image_axes(ax, size["width"], size["height"])
+    image_axes(ax, size["width"], size["height"])
     ok = data["coverage"]["corners_covered"]
     ax.set_title(f"{cam}: coverage (image corners {'covered' if ok else 'NOT covered'})")
     return fig
@@ -370,28 +341,8 @@ def plot_coverage(cam: str, data: dict[str, Any]) -> Any:
 
 def _heat(ax: Any, fig: Any, maps: dict[str, Any], key: str, size: dict[str, int], label: str,
           log: bool = False, cmap: str = "magma") -> None:
-    from matplotlib.colors import LogNorm
-
-    z = _arr(maps[key])
-    xs, ys = np.array(maps["x_px"]), np.array(maps["y_px"])
-    step = float(maps["step_px"])
-    extent = (xs[0] - step / 2, xs[-1] + step / 2, ys[-1] + step / 2, ys[0] - step / 2)
-    norm = None
-    if log:
-        pos = z[np.isfinite(z) & (z > 0)]
-        if pos.size:
-            norm = LogNorm(vmin=max(pos.min(), pos.max() * 1e-4), vmax=pos.max(), clip=True)
-            z = np.where(np.isfinite(z), np.maximum(z, norm.vmin), z)  # zero at the centre
-    im = ax.imshow(z, extent=extent, cmap=cmap, norm=norm, interpolation="nearest")
-    finite = np.isfinite(z)
-    if finite.sum() > 4 and np.nanmax(z) > np.nanmin(z):
-        levels = (np.geomspace(norm.vmin, norm.vmax, 6)[1:-1] if norm is not None
-                  else np.linspace(np.nanmin(z), np.nanmax(z), 6)[1:-1])
-        cs = ax.contour(xs, ys, np.where(finite, z, np.nanmax(z)), levels=levels, colors="w",
-                        linewidths=0.6)
-        ax.clabel(cs, fontsize=6, fmt="%.3g")
-    fig.colorbar(im, ax=ax, label=label)
-    _image_axes(ax, size["width"], size["height"])
+    heat_map(fig, ax, maps["x_px"], maps["y_px"], nan_array(maps[key]), label, log=log, cmap=cmap)
+    image_axes(ax, size["width"], size["height"])
 
 
 def plot_uncertainty(cam: str, data: dict[str, Any]) -> Any:
@@ -454,7 +405,7 @@ def plot_matches(h: dict[str, Any], stem: str, img_n: np.ndarray | None, img_w: 
     for ax, img, cam in ((axes[0], img_n, "narrow"), (axes[1], img_w, "wide")):
         if img is not None:
             ax.imshow(img, extent=(-0.5, img.shape[1] - 0.5, img.shape[0] - 0.5, -0.5))
-        _image_axes(ax, sizes[cam]["width"], sizes[cam]["height"])
+        image_axes(ax, sizes[cam]["width"], sizes[cam]["height"])
         ax.set_title(f"{cam} {stem}", fontsize=9)
     from matplotlib.patches import ConnectionPatch
 
@@ -507,7 +458,7 @@ def plot_transfer(h: dict[str, Any], size: dict[str, int]) -> Any:
                    scale=1.0, color="tab:purple", width=0.004)
         ax2.set_title(f"mean residual per cell (longest arrow {longest:.3f} px)", fontsize=9)
     for a_ in (ax, ax2):
-        _image_axes(a_, size["width"], size["height"])
+        image_axes(a_, size["width"], size["height"])
     return fig
 
 
@@ -554,7 +505,7 @@ def plot_r0(metrics: dict[str, Any], img_n: np.ndarray | None, img_w: np.ndarray
     axes[0].plot(closed[:, 0], closed[:, 1], "-", color="yellow", lw=1.2)
     axes[0].set_title(f"R0 on the wide image ({len(poly)} vertices)", fontsize=9)
     for ax in axes:
-        _image_axes(ax, size["width"], size["height"])
+        image_axes(ax, size["width"], size["height"])
     if img_w is not None and img_n is not None:
         # full resolution over R0's box, as an anaglyph: red = the narrow image warped by the
         # calibration, green + blue = the wide image; aligned detail is grey, a misalignment
