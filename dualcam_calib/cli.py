@@ -512,6 +512,115 @@ def report(
     _out.print(f"wrote {target}")
 
 
+@app.command()
+def extract(
+    narrow_video: Annotated[Path, typer.Argument(help="The narrow camera's recording.")],
+    wide_video: Annotated[Path, typer.Argument(help="The wide camera's recording.")],
+    out: Annotated[Path, typer.Option(help="Capture folder to write into (see the layout).")],
+    kind: Annotated[str, typer.Option(help="boards (target views) or scene (pairs for SIFT).")
+                    ] = "boards",
+    rig: Annotated[Path | None, typer.Option(
+        help="rig.yaml to write into OUT (default: OUT/rig.yaml must exist).")] = None,
+    pair_by: Annotated[str, typer.Option(help="Pair frames by 'index' or 'timestamp'.")] = "index",
+    offset_frames: Annotated[int, typer.Option(
+        help="By index: wide frame i + N pairs narrow frame i.")] = 0,
+    offset_ms: Annotated[float, typer.Option(help="By timestamp: wide time = narrow time + X.")
+                         ] = 0.0,
+    stride: Annotated[int, typer.Option(help="Boards: look at every n-th pair.")] = 3,
+    max_views: Annotated[int, typer.Option(help="Boards: at most this many views per camera.")] = 100,
+    novelty: Annotated[float, typer.Option(help="Boards: how different a kept view must be "
+                                                "(L1 over x, y, size, skew, tilt).")] = 0.2,
+    max_blur_px: Annotated[float, typer.Option(help="Boards: widest edge accepted (px).")] = 4.0,
+    max_motion_px: Annotated[float, typer.Option(help="Boards: fastest corner motion accepted "
+                                                      "(px per frame).")] = 2.0,
+    max_scenes: Annotated[int, typer.Option(help="Scene: at most this many pairs.")] = 10,
+    force: Annotated[bool, typer.Option("--force", help="Replace OUT's boards/ (or scene/) and "
+                                                        "rig.yaml.")] = False,
+) -> None:
+    """Extract synchronised, selected frame pairs from two videos into a capture folder."""
+    import json
+
+    import cv2
+
+    from .capture import RIG_FILE, load_rig
+    from .errors import CaptureError, OutputExistsError
+    from .fileio import atomic_directory, atomic_write_bytes, atomic_write_text, dump_yaml
+    from .targets import target_to_dict
+    from .video import (
+        BoardSelection,
+        Pairing,
+        SceneSelection,
+        check_streams,
+        probe_video,
+        select_board_frames,
+        select_scene_frames,
+    )
+
+    try:
+        if kind not in ("boards", "scene"):
+            raise CaptureError(f"--kind must be 'boards' or 'scene', not {kind!r}")
+        pairing = Pairing(pair_by, offset_frames, offset_ms)
+        infos = probe_video(narrow_video), probe_video(wide_video)
+        check_streams(*infos, pairing)  # before anything is written
+        rig_path = rig if rig is not None else out / RIG_FILE
+        if not rig_path.is_file():
+            raise CaptureError("no rig.yaml: give --rig (the rig's name and target)", rig_path)
+        rig_cfg = load_rig(rig_path)
+        rig_text = dump_yaml({"name": rig_cfg.name, "target": target_to_dict(rig_cfg.target),
+                              "cameras": {c: {"model": h.model} for c, h in rig_cfg.cameras.items()}})
+        existing = out / RIG_FILE
+        if rig is not None and existing.is_file() and not force and \
+                load_rig(existing) != rig_cfg:
+            raise OutputExistsError("a different rig.yaml is already there (use --force to "
+                                    "replace it)", existing)
+        with atomic_directory(out / kind, force=force) as tmp, _progress() as bar:
+            task = bar.add_task(f"extract {kind}", total=infos[0].frames, item="")
+            written = {"narrow": 0, "wide": 0}
+
+            def write(cam: str, frame: int, image: object) -> None:
+                ok, buf = cv2.imencode(".png", image)
+                if not ok:
+                    raise CaptureError(f"could not encode frame {frame}", narrow_video)
+                (tmp / cam).mkdir(exist_ok=True)
+                atomic_write_bytes(tmp / cam / f"{frame:06d}.png", buf.tobytes())
+                written[cam] += 1
+                bar.update(task, item=f"{written['narrow']} narrow, {written['wide']} wide kept")
+
+            def seen(n: int) -> None:
+                bar.update(task, completed=n)
+
+            if kind == "boards":
+                sel = BoardSelection(stride=stride, max_blur_px=max_blur_px,
+                                     max_motion_px=max_motion_px, novelty=novelty,
+                                     max_views=max_views)
+                rep = select_board_frames(*infos, rig_cfg.target, write, pairing, sel, seen)
+            else:
+                rep = select_scene_frames(*infos, write, pairing, SceneSelection(max_pairs=max_scenes),
+                                          seen)
+            for cam in ("narrow", "wide"):
+                (tmp / cam).mkdir(exist_ok=True)
+            if not any(rep.kept.values()):
+                raise CaptureError(f"no frame passed the {kind} selection "
+                                   f"({json.dumps(rep.reasons)})", narrow_video)
+        atomic_write_text(out / f"extract_{kind}.json", json.dumps(rep.data(), indent=1))
+        if rig is not None or not existing.is_file():
+            atomic_write_text(existing, rig_text)
+    except DualcamError as exc:
+        _fail(exc)
+    table = Table("camera", "views kept", "dropped (reason: frames)", "coverage")
+    for cam in ("narrow", "wide"):
+        dropped = ", ".join(f"{k}: {v}" for k, v in sorted(rep.reasons[cam].items())
+                            if not k.startswith("kept"))
+        cov = rep.coverage[cam]
+        cov_text = (f"{cov['cells_covered']:.0%} of cells, corners "
+                    f"{'covered' if cov['corners_covered'] else 'NOT covered'}"
+                    if "cells_covered" in cov else f"{cov['slots_filled']} of {cov['slots']} slots")
+        table.add_row(cam, str(len(rep.kept[cam])), dropped or "-", cov_text)
+    _out.print(table)
+    _out.print(f"read {rep.frames_read} frame pairs, looked at {rep.frames_processed}; "
+               f"wrote {out / kind}")
+
+
 @app.command("map-labels")
 def map_labels_cmd(
     calib: Annotated[Path, typer.Argument(help="calib.yaml")],
