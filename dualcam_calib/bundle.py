@@ -4,6 +4,10 @@ The residual is the reprojection error in pixels of every observed board corner,
 ``camera.project(R_v @ X + t_v) - observed`` for view ``v``; its Jacobian is taken by finite
 differences grouped by structure (intrinsics touch every row, a pose only its own view's), which keeps
 one Jacobian at ``2 * (n_intrinsics + 6)`` residual evaluations whatever the number of views.
+The Jacobian is kept in that block form (:class:`BlockJacobian`) and the normal equations are
+solved by eliminating the poses (the Schur complement; Triggs et al., "Bundle adjustment - a
+modern synthesis", 2000, sec. 6.1), so memory and time grow linearly with the number of views:
+a dense Jacobian of 500 views is ~2.4 GB and its ``J^T J`` minutes per iteration.
 
 Parameters are ``[fx, fy, cx, cy, distortion...]`` followed by ``[rvec, tvec]`` per view
 (Rodrigues vectors, metres). Skew is fixed at zero.
@@ -11,7 +15,7 @@ Parameters are ``[fx, fy, cx, cy, distortion...]`` followed by ``[rvec, tvec]`` 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -114,23 +118,102 @@ def project_views(camera: CameraModel, rvecs: np.ndarray, tvecs: np.ndarray,
 
 @dataclass(frozen=True, eq=False)
 class BundleResult:
-    """Solution of :func:`bundle_adjust`; ``jac`` is the (2M, n) Jacobian at the solution."""
+    """Solution of :func:`bundle_adjust`; ``jac`` is the (2M, n) Jacobian at the solution (block form)."""
 
     camera: CameraModel
     rvecs: np.ndarray
     tvecs: np.ndarray
     residuals: np.ndarray  # (M, 2) projected - observed, px
-    jac: np.ndarray
+    jac: BlockJacobian
     n_intrinsics: int
     cost: float
     success: bool
 
 
 @dataclass(frozen=True, eq=False)
+class BlockJacobian:
+    """A bundle-adjustment Jacobian: dense global columns, one 6-column pose block per row.
+
+    ``globals_`` (R, G): derivatives of every residual row by the G global parameters (the
+    first G entries of the parameter vector: intrinsics, rig); ``blocks`` (R, 6): by the six
+    pose parameters of the row's own block ``row_block[i]`` (a view or an instant), whose
+    columns in the parameter vector are ``cols[b]``; every other entry of J is zero.
+    """
+
+    globals_: np.ndarray
+    blocks: np.ndarray
+    row_block: np.ndarray
+    cols: np.ndarray  # (B, 6) int
+    n_params: int
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.globals_.shape[0], self.n_params
+
+    def _sorted(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        order = np.argsort(self.row_block, kind="stable")
+        bounds = np.searchsorted(self.row_block[order], np.arange(self.cols.shape[0] + 1))
+        return order, bounds[:-1], bounds[1:]
+
+    def normal_equations(self, r: np.ndarray) -> _BlockSystem:
+        """The blocks of ``J^T J`` and ``J^T r``."""
+        order, lo, hi = self._sorted()
+        G, P, rs = self.globals_[order], self.blocks[order], r[order]
+        n_b, n_g = self.cols.shape[0], G.shape[1]
+        W = np.zeros((n_b, n_g, 6))
+        V = np.zeros((n_b, 6, 6))
+        g_b = np.zeros((n_b, 6))
+        for b in range(n_b):  # a few matrix products per view: linear in the views
+            sl = slice(lo[b], hi[b])
+            W[b] = G[sl].T @ P[sl]
+            V[b] = P[sl].T @ P[sl]
+            g_b[b] = P[sl].T @ rs[sl]
+        return _BlockSystem(G.T @ G, W, V, G.T @ rs, g_b, self.cols)
+
+    def marginal_information(self) -> np.ndarray:
+        """``J^T J`` of the global parameters with the poses marginalised (Schur complement)."""
+        sys_ = self.normal_equations(np.zeros(self.globals_.shape[0]))
+        return sys_.U - np.einsum("bij,bkj->ik", sys_.W @ np.linalg.inv(sys_.V), sys_.W)
+
+
+@dataclass(frozen=True, eq=False)
+class _BlockSystem:
+    """``J^T J = [[U, W], [W^T, diag(V_b)]]`` and ``J^T r = [g_g, g_b]`` of a BlockJacobian."""
+
+    U: np.ndarray
+    W: np.ndarray
+    V: np.ndarray
+    g_g: np.ndarray
+    g_b: np.ndarray
+    cols: np.ndarray
+
+    def diagonal(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.diag(self.U).copy(), np.diagonal(self.V, axis1=1, axis2=2).copy()
+
+    def step(self, lam: float, d_g: np.ndarray, d_b: np.ndarray, n: int) -> np.ndarray:
+        """``dx`` solving ``(J^T J + lam diag(d)) dx = -J^T r``, the poses eliminated first."""
+        Vd = self.V + lam * (d_b[:, :, None] * np.eye(6)[None])
+        Vi = np.linalg.inv(Vd)  # LinAlgError for a singular block, as np.linalg.solve
+        dx = np.zeros(n)
+        n_g = self.U.shape[0]
+        if n_g:
+            WVi = self.W @ Vi
+            S = self.U + lam * np.diag(d_g) - np.einsum("bij,bkj->ik", WVi, self.W)
+            rhs = -self.g_g + np.einsum("bij,bj->i", WVi, self.g_b)
+            dg = np.linalg.solve(S, rhs)
+            dx[:n_g] = dg
+            dp = -np.einsum("bij,bj->bi", Vi, self.g_b + np.einsum("bij,i->bj", self.W, dg))
+        else:
+            dp = -np.einsum("bij,bj->bi", Vi, self.g_b)
+        dx[self.cols] = dp
+        return dx
+
+
+@dataclass(frozen=True, eq=False)
 class _LMResult:
     x: np.ndarray
     fun: np.ndarray
-    jac: np.ndarray
+    jac: Any
     cost: float
     success: bool
 
@@ -150,6 +233,20 @@ def levenberg_marquardt(fun: Any, jac: Any, x0: np.ndarray, max_iter: int = 100,
         return _lm(fun, jac, x0, max_iter, rtol)
 
 
+def _damped_solver(J: Any, r: np.ndarray) -> Callable[[float], np.ndarray]:
+    """``lam -> dx`` solving ``(J^T J + lam diag(d)) dx = -J^T r``, ``d = diag(J^T J)``."""
+    if isinstance(J, BlockJacobian):
+        system = J.normal_equations(r)
+        d_g, d_b = system.diagonal()
+        floor = 1e-12 * max(float(max(d_g.max(initial=0.0), d_b.max(initial=0.0))), 1e-300)
+        d_g, d_b = np.maximum(d_g, floor), np.maximum(d_b, floor)
+        return lambda lam: system.step(lam, d_g, d_b, J.n_params)
+    JtJ = J.T @ J
+    g = J.T @ r
+    d = np.maximum(np.diag(JtJ).copy(), 1e-12 * max(float(np.diag(JtJ).max()), 1e-300))
+    return lambda lam: -np.linalg.solve(JtJ + lam * np.diag(d), g)
+
+
 def _lm(fun: Any, jac: Any, x0: np.ndarray, max_iter: int, rtol: float) -> _LMResult:
     x = np.asarray(x0, dtype=np.float64).copy()
     r = fun(x)
@@ -158,13 +255,11 @@ def _lm(fun: Any, jac: Any, x0: np.ndarray, max_iter: int, rtol: float) -> _LMRe
     J = jac(x)
     success = False
     for _ in range(max_iter):
-        JtJ = J.T @ J
-        g = J.T @ r
-        d = np.maximum(np.diag(JtJ).copy(), 1e-12 * max(float(np.diag(JtJ).max()), 1e-300))
+        solve = _damped_solver(J, r)
         improved = False
         while lam < 1e16:
             try:
-                dx = -np.linalg.solve(JtJ + lam * np.diag(d), g)
+                dx = solve(lam)
             except np.linalg.LinAlgError:
                 lam *= 10
                 continue
@@ -216,27 +311,28 @@ def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
         r[~np.isfinite(r)] = _INVALID_RESIDUAL_PX
         return r.ravel()
 
-    rows = np.arange(M)
+    views = np.arange(V)
+    pose_cols = n_int + np.stack([3 * views, 3 * views + 1, 3 * views + 2, 3 * V + 3 * views,
+                                  3 * V + 3 * views + 1, 3 * V + 3 * views + 2], axis=1)
+    row_view = np.repeat(obs.view, 2)
 
-    def jac(x: np.ndarray) -> np.ndarray:
+    def jac(x: np.ndarray) -> BlockJacobian:
         # central differences; a pose component is perturbed in all views at once, since a
         # corner depends on its own view's pose only
-        J = np.zeros((2 * M, x.size))
+        G = np.zeros((2 * M, n_int))
         for j in range(n_int):
             h = 1e-6 * max(abs(x[j]), 1e-2)
             e = np.zeros_like(x)
             e[j] = h
-            J[:, j] = (fun(x + e) - fun(x - e)) / (2 * h)
+            G[:, j] = (fun(x + e) - fun(x - e)) / (2 * h)
+        P = np.zeros((2 * M, 6))
         for k in range(6):
-            cols = n_int + (3 * np.arange(V) + k if k < 3 else 3 * V + 3 * np.arange(V) + k - 3)
+            cols = pose_cols[:, k]
             h = 1e-7 if k < 3 else 1e-7 * max(float(np.abs(x[cols]).mean()), 1e-2)
             e = np.zeros_like(x)
             e[cols] = h
-            d = (fun(x + e) - fun(x - e)) / (2 * h)
-            col_of_row = cols[obs.view]
-            J[2 * rows, col_of_row] = d[2 * rows]
-            J[2 * rows + 1, col_of_row] = d[2 * rows + 1]
-        return J
+            P[:, k] = (fun(x + e) - fun(x - e)) / (2 * h)
+        return BlockJacobian(G, P, row_view, pose_cols, x.size)
 
     res = levenberg_marquardt(fun, jac, x0, max_iter=max_nfev)
     cam, rv, tv = unpack(res.x)
@@ -246,12 +342,8 @@ def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
 
 def intrinsics_covariance(result: BundleResult, sigma_px: float) -> np.ndarray:
     """Covariance of the intrinsics, ``sigma^2 (J^T J)^-1`` marginalised over the poses."""
-    J = result.jac
-    JtJ = J.T @ J
-    n = result.n_intrinsics
     # Schur complement of the pose block: marginal information of the intrinsics
-    A, B, C = JtJ[:n, :n], JtJ[:n, n:], JtJ[n:, n:]
-    info = A - B @ np.linalg.solve(C, B.T)
+    info = result.jac.marginal_information()
     return sigma_px**2 * np.linalg.inv(info)
 
 
@@ -261,7 +353,8 @@ class RigBundleResult:
 
     ``pose_rvecs``/``pose_tvecs`` (I, 3) are ``ref_from_board`` per instant; ``rig_rvec``,
     ``rig_t`` give ``cam1_from_ref``; ``residuals[c]`` (M_c, 2) px (unweighted);
-    ``covariance`` is the full parameter covariance in the order of ``layout``.
+    ``covariance`` is the covariance of the global parameters (``layout``'s ``cam0``, ``cam1``
+    and ``rig``) with the poses marginalised; ``n_params`` counts every parameter.
     """
 
     cameras: tuple[CameraModel, CameraModel]
@@ -273,6 +366,7 @@ class RigBundleResult:
     covariance: np.ndarray
     layout: dict[str, slice]
     success: bool
+    n_params: int
 
 
 def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
@@ -332,35 +426,33 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
         flat[~np.isfinite(flat)] = _INVALID_RESIDUAL_PX
         return flat
 
-    inst_all = np.concatenate(inst)
-    rows = np.arange(inst_all.size)
+    row_inst = np.repeat(np.concatenate(inst), 2)
     n_global = n0 + n1 + 6
+    pose_cols = np.stack([(layout["pose_r"].start if k < 3 else layout["pose_t"].start)
+                          + 3 * np.arange(n_inst) + (k % 3) for k in range(6)], axis=1)
 
-    def jac(x: np.ndarray) -> np.ndarray:
-        J = np.zeros((2 * sum(M), x.size))
+    def jac(x: np.ndarray) -> BlockJacobian:
+        G = np.zeros((2 * sum(M), n_global))
         for j in range(n_global):
             h = 1e-6 * max(abs(x[j]), 1e-2) if j < n0 + n1 else 1e-7
             e = np.zeros_like(x)
             e[j] = h
-            J[:, j] = (fun(x + e) - fun(x - e)) / (2 * h)
+            G[:, j] = (fun(x + e) - fun(x - e)) / (2 * h)
+        P = np.zeros((2 * sum(M), 6))
         for k in range(6):  # a pose component of every instant at once
-            base = layout["pose_r"].start if k < 3 else layout["pose_t"].start
-            cols = base + 3 * np.arange(n_inst) + (k % 3)
+            cols = pose_cols[:, k]
             h = 1e-7 if k < 3 else 1e-7 * max(float(np.abs(x[cols]).mean()), 1e-2)
             e = np.zeros_like(x)
             e[cols] = h
-            d = (fun(x + e) - fun(x - e)) / (2 * h)
-            col = cols[inst_all]
-            J[2 * rows, col] = d[2 * rows]
-            J[2 * rows + 1, col] = d[2 * rows + 1]
-        return J
+            P[:, k] = (fun(x + e) - fun(x - e)) / (2 * h)
+        return BlockJacobian(G, P, row_inst, pose_cols, x.size)
 
     res = levenberg_marquardt(fun, jac, x0, max_iter=max_nfev)
     x = res.x
-    J = res.jac
-    cov = np.linalg.pinv(J.T @ J)  # weighted residuals have unit variance
+    # weighted residuals have unit variance; the poses' block is marginalised
+    cov = np.linalg.pinv(res.jac.marginal_information())
     cams = tuple(cams_of(x))
     r = residuals(x)
     return RigBundleResult(cams, x[layout["rig"]][:3].copy(), x[layout["rig"]][3:].copy(),
                            x[layout["pose_r"]].reshape(-1, 3), x[layout["pose_t"]].reshape(-1, 3),
-                           (r[0], r[1]), cov, layout, bool(res.success))
+                           (r[0], r[1]), cov, layout, bool(res.success), x.size)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -48,8 +48,17 @@ def _fail(exc: DualcamError) -> None:
     raise typer.Exit(2)
 
 
+class _Progress(Progress):
+    """A progress display that erases itself when its block fails: the error stays one line."""
+
+    def __exit__(self, exc_type: Any, exc_val: Any, exc_tb: Any) -> None:
+        if exc_type is not None:
+            self.live.transient = True
+        super().__exit__(exc_type, exc_val, exc_tb)
+
+
 def _progress() -> Progress:
-    return Progress(
+    return _Progress(
         TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
         TextColumn("{task.fields[item]}"), console=_err, transient=False,
     )
@@ -160,7 +169,7 @@ def intrinsics(
     from .capture import load_capture
     from .detect import default_cache_dir
     from .errors import CaptureError
-    from .fileio import atomic_write_text, dump_yaml
+    from .fileio import atomic_write_files, dump_yaml
     from .intrinsics import IntrinsicsOptions
     from .pipeline import run_intrinsics, run_rig_intrinsics
 
@@ -190,8 +199,8 @@ def intrinsics(
                                         lambda p, cached: report(camera, p, cached),
                                         IntrinsicsOptions(model=hint))
         block = result.summary()
-        atomic_write_text(report_path, json.dumps(result.report(), indent=1, allow_nan=False))
-        atomic_write_text(out, dump_yaml(block))
+        atomic_write_files({report_path: json.dumps(result.report(), indent=1, allow_nan=False),
+                            out: dump_yaml(block)})
     except DualcamError as exc:
         _fail(exc)
     for w in result.warnings:
@@ -235,7 +244,7 @@ def homography(
 
     from .capture import load_capture
     from .detect import default_cache_dir
-    from .fileio import atomic_write_text, dump_yaml
+    from .fileio import atomic_write_files, dump_yaml
     from .homography import HomographyOptions
     from .pipeline import run_homography
 
@@ -250,9 +259,9 @@ def homography(
                                    (depth_min_m, depth_max_m),
                                    progress=lambda msg: status.update(f"homography: {msg}"))
         res = stage.result
-        atomic_write_text(data_path, json.dumps({**stage.summary, "matches": res.matches_data()},
-                                                allow_nan=False))
-        atomic_write_text(out, dump_yaml(stage.summary))
+        atomic_write_files({data_path: json.dumps({**stage.summary, "matches": res.matches_data()},
+                                                  allow_nan=False),
+                            out: dump_yaml(stage.summary)})
     except DualcamError as exc:
         _fail(exc)
     m = stage.summary["matching"]
@@ -318,14 +327,12 @@ def calibrate(
     """Calibrate the whole rig: intrinsics, extrinsics, homography, R0 -> calib.yaml."""
     import datetime as dt
     import json
-    import os
-    import tempfile
 
     from .capture import load_capture
     from .detect import default_cache_dir
     from .errors import OutputExistsError
     from .exports import export_files
-    from .fileio import atomic_write_text
+    from .fileio import atomic_directory, atomic_symlink, atomic_write_text
     from .pipeline import run_calibration
     from .report import build_metrics, overall_status, render_report
 
@@ -337,6 +344,9 @@ def calibrate(
         target = out if out is not None else Path("outputs") / cap.rig.name / stamp
         if (target / "calib.yaml").exists() and not force:
             raise OutputExistsError("already exists (use --force to replace it)", target / "calib.yaml")
+        _refuse_foreign(target)
+        for cam in ("narrow", "wide"):
+            cap.image_size(cam)  # a bad image header: one line now, not after a progress bar
         with _progress() as bar:
             task = bar.add_task("calibrate", total=1.0, item="")
 
@@ -361,14 +371,13 @@ def calibrate(
         files["metrics.json"] = json.dumps(metrics, allow_nan=False)
         files["report.html"] = page
         files["calib.yaml"] = run.calibration.dumps()  # last: its presence means "complete"
-        target.mkdir(parents=True, exist_ok=True)
-        for name, text in files.items():
-            atomic_write_text(target / name, text)
+        # the set is built in a sibling folder and swapped in whole: an interruption leaves the
+        # previous result (or none), never files of two runs side by side
+        with atomic_directory(target, force=True) as tmp:
+            for name, text in files.items():
+                atomic_write_text(tmp / name, text)
         if out is None:
-            latest = target.parent / "latest"
-            tmp = Path(tempfile.mktemp(prefix=".latest.", dir=target.parent))
-            os.symlink(target.name, tmp)
-            os.replace(tmp, latest)
+            atomic_symlink(target.parent / "latest", target.name)
     except DualcamError as exc:
         _fail(exc)
     for w in exported.warnings:
@@ -397,6 +406,24 @@ def calibrate(
     _out.print(f"wrote {target / 'calib.yaml'}")
 
 
+def _refuse_foreign(target: Path) -> None:
+    """calibrate replaces its output folder as a whole: never one holding other people's files."""
+    from .errors import OutputExistsError
+
+    if not target.exists():
+        return
+    if not target.is_dir():
+        raise OutputExistsError("exists and is not a folder", target)
+    # our own names, and temporaries an older version may have left there
+    foreign = sorted(p.name for p in target.iterdir() if p.name not in _FILE_NOTES
+                     and not (p.name.startswith(".") and p.name.endswith(".tmp")))
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+        raise OutputExistsError(f"holds files calibrate did not write ({shown}); calibrate "
+                                "replaces its output folder as a whole: give a new or empty one",
+                                target)
+
+
 @app.command()
 def validate(
     calib: Annotated[Path, typer.Argument(help="calib.yaml to check.")],
@@ -420,7 +447,7 @@ def validate(
     from .calibfile import read_calibration
     from .capture import load_capture
     from .detect import default_cache_dir
-    from .fileio import atomic_write_text
+    from .fileio import atomic_write_files
     from .validate import check_capture, check_max_error_px, render_validation_html, validate_calibration
 
     try:
@@ -442,9 +469,9 @@ def validate(
         data = result.data()
         data["calibration"]["file"] = str(calib)
         page = render_validation_html(data)
-        atomic_write_text(target / "validation.html", page)
-        # last: its presence means "complete", and it is what --force guards
-        atomic_write_text(target / "validation.json", json.dumps(data, allow_nan=False))
+        # together; validation.json last: its presence means "complete", and --force guards it
+        atomic_write_files({target / "validation.html": page,
+                            target / "validation.json": json.dumps(data, allow_nan=False)})
     except DualcamError as exc:
         _fail(exc)
     table = Table("check", "value", "threshold", "status", "note")
@@ -698,7 +725,7 @@ def diff_cmd(
     import json
 
     from .compare import compare_calibrations, diff_figure, render_diff_html, summary_rows
-    from .fileio import atomic_write_bytes, atomic_write_text
+    from .fileio import atomic_write_files
     from .htmlpage import figure_png
 
     try:
@@ -709,9 +736,8 @@ def diff_cmd(
         result = compare_calibrations(calib_a, calib_b, step_px=step_px)
         data = result.data()
         png = figure_png(diff_figure(data))
-        atomic_write_text(paths[0], json.dumps(data, indent=1, allow_nan=False))
-        atomic_write_bytes(paths[1], png)
-        atomic_write_text(paths[2], render_diff_html(data, png, max_diff_px))
+        atomic_write_files({paths[0]: json.dumps(data, indent=1, allow_nan=False), paths[1]: png,
+                            paths[2]: render_diff_html(data, png, max_diff_px)})
     except DualcamError as exc:
         _fail(exc)
 
@@ -738,13 +764,23 @@ def diff_cmd(
         raise typer.Exit(1)
 
 
+def _terminated(signum: int, _frame: Any) -> None:
+    # SIGTERM's default ends the process on the spot; as an exception it unwinds like Ctrl-C,
+    # so temporary files and folders are removed and the previous outputs stay as they were
+    raise SystemExit(128 + signum)
+
+
 def main() -> None:
     """Console-script entry point."""
+    import signal
+
     import cv2
 
     # a bad image is reported once, by us, as one line naming the file; OpenCV's own decoder
     # warnings would add lines of their own
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+    if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:  # an ignored SIGTERM stays ignored
+        signal.signal(signal.SIGTERM, _terminated)
     app(prog_name="dualcam-calib")
 
 

@@ -14,9 +14,14 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DualcamError
-from .fileio import atomic_write_text
+from .errors import CameraModelError, DualcamError
+from .fileio import atomic_write_files
 from .runtime import RigCalibration
+
+#: how far a normalised coordinate may stray outside [0, 1] (rounding of the writer); beyond
+#: it a box is not in the image, and mapping it would extrapolate the lens model
+_EDGE_SLACK = 0.01
+_MAX_CLASS = 2**31 - 1
 
 
 class LabelError(DualcamError):
@@ -56,8 +61,21 @@ def read_yolo(path: Path, image_size: tuple[int, int], with_scores: bool) -> Yol
         except ValueError:
             raise LabelError(f"line {lineno}: not numbers: {line.strip()[:60]!r}", path) from None
         vals = [cx, cy, bw, bh] + ([conf] if conf is not None else [])
-        if not all(np.isfinite(vals)) or bw < 0 or bh < 0 or cls < 0:
-            raise LabelError(f"line {lineno}: invalid box {line.strip()[:60]!r}", path)
+        shown = line.strip()[:60]
+        if not all(np.isfinite(vals)):
+            raise LabelError(f"line {lineno}: invalid box (not finite): {shown!r}", path)
+        if not 0 <= cls <= _MAX_CLASS:
+            raise LabelError(f"line {lineno}: class must be an integer in 0..{_MAX_CLASS}: {shown!r}",
+                             path)
+        if bw < 0 or bh < 0:
+            raise LabelError(f"line {lineno}: invalid box (negative width or height: x1 < x0 or "
+                             f"y1 < y0): {shown!r}", path)
+        lo, hi = -_EDGE_SLACK, 1 + _EDGE_SLACK
+        if not (lo <= cx - bw / 2 and cx + bw / 2 <= hi and lo <= cy - bh / 2 and cy + bh / 2 <= hi):
+            raise LabelError(f"line {lineno}: invalid box (outside the image; normalised "
+                             f"coordinates are 0..1): {shown!r}", path)
+        if conf is not None and not 0 <= conf <= 1:
+            raise LabelError(f"line {lineno}: confidence must be in 0..1: {shown!r}", path)
         classes.append(cls)
         boxes.append([(cx - bw / 2) * w - 0.5, (cy - bh / 2) * h - 0.5,
                       (cx + bw / 2) * w - 0.5, (cy + bh / 2) * h - 0.5])
@@ -104,23 +122,31 @@ def _fresh_output(out: Path, names: list[str], force: bool) -> None:
 
 
 def _write_all(out: Path, texts: dict[str, str]) -> int:
-    """Write every file atomically, after all were computed (a bad input writes nothing)."""
-    out.mkdir(parents=True, exist_ok=True)
-    for name, text in texts.items():
-        atomic_write_text(out / name, text)
+    """Write every file at once, after all were computed (a bad input writes nothing)."""
+    atomic_write_files({out / name: text for name, text in texts.items()})
     return len(texts)
+
+
+def _named(path: Path, exc: CameraModelError) -> LabelError:
+    """A box-geometry error of the runtime, as a one-line error naming the file it came from."""
+    return LabelError(exc.detail, path)
 
 
 def map_labels(cal: RigCalibration, labels: Path, out: Path, force: bool = False,
                progress: Callable[[str], None] | None = None) -> int:
     """Map every narrow-frame YOLO label file in ``labels`` into the wide frame; returns count."""
     files = _label_files(labels)
+    if not files:
+        raise LabelError("no label files (.txt)", labels)
     _fresh_output(out, [p.name for p in files.values()], force)
     c = cal.calibration
     texts = {}
     for stem, path in files.items():
         lab = read_yolo(path, c.narrow.image_size, with_scores=False)
-        mapped = cal.map_boxes(lab.boxes) if lab.boxes.size else lab.boxes
+        try:
+            mapped = cal.map_boxes(lab.boxes) if lab.boxes.size else lab.boxes
+        except CameraModelError as exc:
+            raise _named(path, exc) from None
         texts[path.name] = yolo_lines(lab.classes, mapped, c.wide.image_size)
         if progress is not None:
             progress(stem)
@@ -145,7 +171,10 @@ def fuse_detections(cal: RigCalibration, narrow: Path, wide: Path, out: Path, fo
     for stem in stems:
         dn = read_yolo(n_files[stem], c.narrow.image_size, with_scores=True)
         dw = read_yolo(w_files[stem], c.wide.image_size, with_scores=True)
-        res = cal.fuse(dn.boxes, dw.boxes, dn.scores, dw.scores, dn.classes, dw.classes)
+        try:
+            res = cal.fuse(dn.boxes, dw.boxes, dn.scores, dw.scores, dn.classes, dw.classes)
+        except CameraModelError as exc:
+            raise LabelError(f"{exc.detail} (fused with {w_files[stem]})", n_files[stem]) from None
         texts[f"{stem}.txt"] = yolo_lines(res.classes, res.boxes, c.wide.image_size, res.scores)
         if progress is not None:
             progress(stem)

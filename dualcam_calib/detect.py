@@ -32,6 +32,9 @@ from .targets import CharucoSpec, ChessboardSpec, TargetSpec, target_to_dict
 
 DETECTOR_VERSION = "2"
 MIN_CORNERS = 6
+#: Below this local contrast (8-bit DN; see :func:`local_contrast`) an image shows nothing at
+#: all: sensor noise of 8 DN measures ~25, the faintest board or scene photo seen ~700.
+BLANK_CONTRAST_DN = 40.0
 #: Half-windows of the extra cornerSubPix, as fractions of the local square size; 0 keeps the
 #: detector's own corners. The best one depends on blur, lens curvature and the square size in
 #: pixels, so the intrinsics stage picks it per camera by the calibration residual.
@@ -132,6 +135,20 @@ def detect_in_image(image: np.ndarray, spec: TargetSpec, refine: bool = True
     return ids, cands[min(DEFAULT_REFINEMENT, cands.shape[0] - 1)]
 
 
+def local_contrast(image: np.ndarray) -> float:
+    """99.9th percentile of the gradient magnitude (Sobel) of the 4x-reduced image, DN.
+
+    Reducing first averages sensor noise away while every printed edge survives, and the high
+    percentile ignores a few hot pixels; vignetting and smooth shading barely register.
+    """
+    f = 4 if min(image.shape[:2]) >= 32 else 1
+    small = cv2.resize(image, (image.shape[1] // f, image.shape[0] // f),
+                       interpolation=cv2.INTER_AREA).astype(np.float32)
+    gx = cv2.Sobel(small, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(small, cv2.CV_32F, 0, 1, ksize=3)
+    return float(np.percentile(np.hypot(gx, gy), 99.9))
+
+
 def _cache_key(data: bytes, spec: TargetSpec, refine: bool) -> str:
     h = hashlib.sha256(data)
     h.update(json.dumps([target_to_dict(spec), refine, DETECTOR_VERSION, cv2.__version__],
@@ -167,6 +184,11 @@ def detect_file(path: Path, spec: TargetSpec, cache_dir: Path | None, refine: bo
     if image is None:
         raise CaptureError("unreadable image (cannot decode)", path)
     ids, cands = detect_candidates(image, spec, refine)
+    if ids.size == 0 and (contrast := local_contrast(image)) < BLANK_CONTRAST_DN:
+        # not "target not found" but a frame that shows nothing (lens cap, failed exposure):
+        # the capture went wrong there, and a silent drop would hide it
+        raise CaptureError(f"blank image (no contrast: {contrast:.0f} DN edges); a board view "
+                           "must show the target: remove it or capture it again", path)
     size = (image.shape[1], image.shape[0])
     if cache_file is not None:
         buf = io.BytesIO()
@@ -187,10 +209,13 @@ def detect_images(paths: Sequence[Path], spec: TargetSpec, cache_dir: Path | Non
     """Detect the target in every image, in parallel threads (OpenCV releases the GIL).
 
     ``progress(path, cached)`` is called as each image finishes. The result keeps the order of
-    ``paths``.
+    ``paths``. Each worker decodes one image at a time and keeps only its corners, so memory
+    does not grow with the number of images. A failure (a bad image, an interruption) cancels
+    the images not started yet instead of waiting for all of them.
     """
     workers = workers or min(os.cpu_count() or 1, 8)
-    with ThreadPoolExecutor(max_workers=workers) as pool:
+    pool = ThreadPoolExecutor(max_workers=workers)
+    try:
         futures = [pool.submit(detect_file, Path(p), spec, cache_dir, refine) for p in paths]
         out = []
         for p, fut in zip(paths, futures, strict=True):
@@ -198,4 +223,6 @@ def detect_images(paths: Sequence[Path], spec: TargetSpec, cache_dir: Path | Non
             if progress is not None:
                 progress(Path(p), cached)
             out.append(det)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
     return out

@@ -160,7 +160,7 @@ def solve_extrinsics(narrow: CameraModel, wide: CameraModel, narrow_dets: Sequen
                             fix_intrinsics=True)
     # the solve used unit weights: scale the covariance by the residual variance
     r = np.concatenate([sol.residuals[0].ravel(), sol.residuals[1].ravel()])
-    dof = max(r.size - sol.covariance.shape[0], 1)
+    dof = max(r.size - sol.n_params, 1)
     cov = sol.covariance[sol.layout["rig"], sol.layout["rig"]] * float(r @ r) / dof
     rms = {n: float(np.sqrt(np.mean(np.sum(sol.residuals[c] ** 2, axis=1))))
            for c, n in enumerate(("narrow", "wide"))}

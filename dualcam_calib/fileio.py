@@ -2,19 +2,30 @@
 
 Outputs are written to a temporary sibling and renamed into place (``os.replace`` is atomic on
 POSIX within one filesystem), so an interrupted run never leaves a half-written file behind.
+A set of files (:func:`atomic_write_files`) or a whole folder (:func:`atomic_directory`) is
+swapped in with SIGINT and SIGTERM held back, so an interruption leaves the old set or the new
+one, never a mix.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import errno
 import os
+import secrets
 import shutil
+import signal
+import sys
 import tempfile
-from collections.abc import Iterator
+import threading
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 from .errors import DualcamError, OutputExistsError
+
+_HELD_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 
 def read_text(path: str | Path, error: type[DualcamError] = DualcamError) -> str:
@@ -74,26 +85,132 @@ def atomic_write_text(path: str | Path, text: str) -> None:
 
 
 @contextlib.contextmanager
+def signals_held() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM until the block ends, then deliver them as usual.
+
+    For the few renames that swap outputs in: an exception raised between two of them would
+    leave half of a set in place. The Python handlers are swapped for one that only notes the
+    signal (a thread signal mask would not do: the kernel hands a process's signal to any
+    thread that does not block it, OpenCV's and BLAS's included). Only the main thread can set
+    handlers, and only it runs them, so elsewhere this does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list[int] = []
+    previous = {}
+    for sig in _HELD_SIGNALS:
+        handler = signal.getsignal(sig)
+        if handler is not None:  # None: set outside Python, and not restorable from here
+            previous[sig] = signal.signal(sig, lambda signum, _frame: pending.append(signum))
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        for sig in pending:
+            signal.raise_signal(sig)
+
+
+def atomic_write_files(files: Mapping[str | Path, str | bytes]) -> None:
+    """Write several files so that they appear together: all temporaries first, then the renames.
+
+    Text is written as UTF-8. A failure or an interruption before the renames leaves every
+    target as it was and no temporary behind.
+    """
+    staged: list[tuple[str, Path]] = []
+    try:
+        for path, data in files.items():
+            path = Path(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+            staged.append((tmp, path))
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(data.encode("utf-8") if isinstance(data, str) else data)
+                fh.flush()
+                os.fsync(fh.fileno())
+        with signals_held():
+            for tmp, path in staged:
+                os.replace(tmp, path)
+    except BaseException:
+        for tmp, _ in staged:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+        raise
+
+
+def atomic_symlink(path: str | Path, target: str) -> None:
+    """Point the symlink ``path`` at ``target`` (created or replaced in one rename)."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+    with signals_held():
+        os.symlink(target, tmp)
+        try:
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
+            raise
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one step (Linux ``renameat2(RENAME_EXCHANGE)``); False if unsupported."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):  # a C library without it (glibc < 2.28, musl)
+        return False
+    at_fdcwd, rename_exchange = -100, 2
+    if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):  # old kernel, or a filesystem without it
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _swap_in(tmp: Path, path: Path) -> None:
+    """Move the finished folder ``tmp`` to ``path``, replacing what is there, and clean up."""
+    with signals_held():
+        if not os.path.lexists(path):
+            os.replace(tmp, path)
+            return
+        if path.is_dir() and _exchange(tmp, path):
+            shutil.rmtree(tmp, ignore_errors=True)  # now the old folder
+            return
+        old = path.with_name(f".{path.name}.old-{secrets.token_hex(4)}")
+        os.replace(path, old)
+        try:
+            os.replace(tmp, path)
+        except BaseException:
+            os.replace(old, path)
+            raise
+        if old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            old.unlink()
+
+
+@contextlib.contextmanager
 def atomic_directory(path: str | Path, force: bool = False) -> Iterator[Path]:
     """Build a directory in a temporary sibling and move it to ``path`` only on success.
 
     An existing non-empty ``path`` is an error unless ``force``; with ``force`` it is replaced
-    only after the new one is complete.
+    only after the new one is complete, in one step where the system can exchange two paths
+    atomically (Linux), else by two renames that no SIGINT or SIGTERM can come between. A
+    symlink to a folder is followed: the folder it points at is replaced, the link kept.
     """
     path = Path(path)
+    if path.is_symlink() and path.is_dir():
+        path = path.resolve()
     if path.exists() and not force and (not path.is_dir() or any(path.iterdir())):
         raise OutputExistsError("already exists and is not empty (use --force to replace it)", path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
     try:
         yield tmp
-        if path.exists():
-            old = path.with_name(f".{path.name}.old-{os.getpid()}")
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
+        _swap_in(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

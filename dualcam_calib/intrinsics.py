@@ -49,6 +49,7 @@ from .extrinsics import initial_rig, instant_poses
 AUTO_MODELS = ("opencv-radtan", "opencv-fisheye", "opencv-rational")
 _FOV_SEEDS_DEG = (90.0, 125.0, 60.0, 160.0, 40.0, 190.0)
 _COVERAGE_GRID = (9, 16)  # rows, cols
+_START_MAX_VIEWS = 60
 
 
 @dataclass(frozen=True)
@@ -64,6 +65,9 @@ class IntrinsicsOptions:
     min_views: int = 4
     seed: int = 0
     parsimony: float = 0.02  # a simpler model within 2% of the best held-out error wins
+    # degenerate captures are refused, not fitted (see check_coverage, check_tilt)
+    min_tilt_deg: float = 5.0
+    min_coverage: float = 0.08
 
     def __post_init__(self) -> None:
         if self.model != "auto" and self.model not in MODEL_N_COEFFS:
@@ -72,6 +76,8 @@ class IntrinsicsOptions:
             raise CalibrationError("outlier_sigma and view_rms_factor must be > 1")
         if self.folds < 2:
             raise CalibrationError("folds must be >= 2")
+        if not (0 <= self.min_tilt_deg < 90 and 0 <= self.min_coverage < 1):
+            raise CalibrationError("min_tilt_deg must be in [0, 90) and min_coverage in [0, 1)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,9 +206,17 @@ def _pnp_poses(camera: CameraModel, obs: Observations) -> tuple[np.ndarray, np.n
 
 def _opencv_start(model: str, obs: Observations, size: tuple[int, int],
                   guess: CameraModel | None) -> CameraModel | None:
-    """A first estimate from OpenCV's own calibration, or None when it fails."""
-    objs = [obs.object_points[obs.view == v].astype(np.float32) for v in range(obs.n_views)]
-    imgs = [obs.image_points[obs.view == v].astype(np.float32) for v in range(obs.n_views)]
+    """A first estimate from OpenCV's own calibration, or None when it fails.
+
+    At most ``_START_MAX_VIEWS`` views, spread over the capture, are given to OpenCV: this is
+    only the start of the bundle adjustment over all views, and OpenCV's solvers grow faster
+    than linearly with the views (``cv2.fisheye.calibrate``: ~10 s on 450 views).
+    """
+    views = np.arange(obs.n_views)
+    if views.size > _START_MAX_VIEWS:
+        views = np.unique(np.round(np.linspace(0, obs.n_views - 1, _START_MAX_VIEWS)).astype(int))
+    objs = [obs.object_points[obs.view == v].astype(np.float32) for v in views]
+    imgs = [obs.image_points[obs.view == v].astype(np.float32) for v in views]
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 60, 1e-9)
     try:
         if model == "opencv-fisheye":
@@ -495,6 +509,42 @@ def observed_pixels(camera: CameraModel, counts: np.ndarray, step_px: float = 40
     return g[counts[r, c] > 0]
 
 
+# ------------------------------------------------------------------ degenerate captures
+def check_coverage(obs: Observations, image_size: tuple[int, int], min_share: float) -> float:
+    """Share of the image inside the convex hull of every observed corner; refuse below ``min_share``.
+
+    Boards seen only near the image centre leave the distortion, which grows with the radius,
+    unmeasured: a fit would extrapolate it to the edges. The share is returned.
+    """
+    w, h = image_size
+    hull = cv2.convexHull(obs.image_points.astype(np.float32))
+    share = float(cv2.contourArea(hull)) / (w * h)
+    if share < min_share:
+        raise CalibrationError(
+            f"the board corners cover only {share:.1%} of the image (below {min_share:.0%}): the "
+            "lens distortion cannot be measured; capture views with the board near every edge "
+            "and corner of the image")
+    return share
+
+
+def check_tilt(fit: Fit, min_tilt_deg: float) -> float:
+    """Largest angle between a board's normal and the optical axis; refuse below ``min_tilt_deg``.
+
+    A board parallel to the image plane shows no perspective, so its image fixes only the ratio
+    of focal length to distance (Zhang 2000, sec. 3.3): with every view head-on the focal length
+    is unobservable and a fit returns whatever the start was. The largest tilt is returned.
+    """
+    rv = fit.rvecs[fit.view_used]
+    normals_z = rotation_matrices(rv)[:, 2, 2]
+    tilt = float(np.degrees(np.arccos(np.clip(np.abs(normals_z), 0.0, 1.0))).max())
+    if tilt < min_tilt_deg:
+        raise CalibrationError(
+            f"all {rv.shape[0]} board views are head-on (largest tilt {tilt:.1f} deg, below "
+            f"{min_tilt_deg:g} deg): the focal length cannot be told from the distance; capture "
+            "views with the board tilted 20-45 deg towards different sides")
+    return tilt
+
+
 # ------------------------------------------------------------------ the stage
 def _spans_plane(object_points: np.ndarray, min_corners: int) -> bool:
     """Enough corners, and not all on one line of the board (a homography needs a 2-D spread)."""
@@ -570,6 +620,7 @@ def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int,
     opt = opt or IntrinsicsOptions()
     obs, names, undetected = observations_from_detections(detections, opt.min_corners_per_view)
     if obs.n_views >= opt.min_views:
+        check_coverage(obs, image_size, opt.min_coverage)
         detections, refinement = choose_refinement(detections, image_size, opt)
         obs, names, undetected = observations_from_detections(detections, opt.min_corners_per_view)
     else:
@@ -589,6 +640,9 @@ def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int,
             if len(models) == 1:
                 raise
             selection[model] = {"error": str(exc)}  # type: ignore[dict-item]
+            continue
+        if len(fits) == 1:  # the poses of the first fit tell; the other models would agree
+            check_tilt(fits[model], opt.min_tilt_deg)
     if not fits:
         raise CalibrationError("no lens model could be fitted: " + "; ".join(
             str(v.get("error")) for v in selection.values()))

@@ -703,13 +703,16 @@ def _look_rotation(forward: np.ndarray, rng: np.random.Generator, roll_deg: floa
 
 
 def board_poses(rig: RigTruth, spec: TargetSpec, n: int, rng: np.random.Generator,
-                max_tilt_deg: float = 45.0) -> list[tuple[str, Pose]]:
+                max_tilt_deg: float = 45.0, facing: str = "camera") -> list[tuple[str, Pose]]:
     """Board poses (narrow_from_board) that cover both images, corners included.
 
     Views alternate between the cameras they are aimed at; each aims the board centre at a
     stratified position of that camera's image (a 4 x 3 grid plus the four corners, jittered),
-    at a distance giving 35-95% image-width fill, tilted 10 to ``max_tilt_deg`` degrees about a
-    random in-plane axis (tilt makes the focal length observable; Zhang 2000, sec. 3.3).
+    at a distance giving 35-95% image-width fill, facing the camera (``facing="camera"``) or
+    parallel to its image plane (``"axis"``), then tilted 10 (or ``max_tilt_deg`` if less) to
+    ``max_tilt_deg`` degrees about a random in-plane axis (tilt makes the focal length
+    observable; Zhang 2000, sec. 3.3). ``facing="axis"`` with ``max_tilt_deg=0`` gives head-on
+    views, the degenerate capture.
     """
     w_m, h_m = spec.size_m
     centre_b = np.array([w_m / 2, h_m / 2, 0.0])
@@ -733,8 +736,9 @@ def board_poses(rig: RigTruth, spec: TargetSpec, n: int, rng: np.random.Generato
             dist = w_m * cam.fx / (fill * cam.width)
             if aim == "wide":
                 dist *= np.clip(ray[2], 0.45, 1.0) ** 0.5
-            R_face = _look_rotation(ray, rng, roll_deg=25.0)
-            tilt = np.radians(rng.uniform(10.0, max_tilt_deg))
+            forward = ray if facing == "camera" else np.array([0.0, 0.0, 1.0])
+            R_face = _look_rotation(forward, rng, roll_deg=25.0)
+            tilt = np.radians(rng.uniform(min(10.0, max_tilt_deg), max_tilt_deg))
             phi = rng.uniform(0, 2 * np.pi)
             R_tilt = rotation_from_rotvec(tilt * np.array([np.cos(phi), np.sin(phi), 0.0]))
             R_cb = R_face @ R_tilt
@@ -773,6 +777,7 @@ class SimOptions:
     wide_model: str = "opencv-fisheye"
     strong_distortion: bool = False
     max_tilt_deg: float = 45.0
+    board_facing: str = "camera"  # or "axis": boards parallel to the image plane before the tilt
     # harder scene pairs (all off by default; off, the images are exactly the plain scene's)
     scene_facade: bool = False  # a grid of identical windows painted on the scene plane
     scene_pole: bool = False  # a textured vertical pole at 8-10 m, in front of the scene plane
@@ -795,6 +800,8 @@ class SimOptions:
             (self.jpeg_quality == 0 or 1 <= self.jpeg_quality <= 100,
              "jpeg_quality must be 0 (PNG) or 1..100"),
             (0 <= self.max_tilt_deg <= 70, "max_tilt_deg must be in [0, 70]"),
+            (self.board_facing in ("camera", "axis"),
+             f"board_facing must be 'camera' or 'axis', not {self.board_facing!r}"),
             (len(self.wide_rotation_deg) == 3 and all(
                 isinstance(v, (int, float)) and np.isfinite(v) for v in self.wide_rotation_deg),
              f"wide_rotation_deg must be 3 finite numbers, not {self.wide_rotation_deg!r}"),
@@ -848,7 +855,7 @@ def render_capture(
     truth_boards: dict[str, Any] = {}
     if opt.n_boards:
         tex = board_texture(target)
-        poses = board_poses(rig, target, opt.n_boards, rng, opt.max_tilt_deg)
+        poses = board_poses(rig, target, opt.n_boards, rng, opt.max_tilt_deg, opt.board_facing)
         for k, (aim, pose_n) in enumerate(poses):
             stem = f"{k:04d}"
             entry: dict[str, Any] = {"aimed_at": aim}

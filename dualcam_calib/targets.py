@@ -9,6 +9,7 @@ all in metres.
 
 from __future__ import annotations
 
+import math
 from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,7 @@ from .errors import TargetError
 from .fileio import load_yaml
 
 ARUCO_DICTIONARIES = tuple(name for name in dir(cv2.aruco) if name.startswith("DICT_"))
+MAX_SQUARES = 200
 
 
 @dataclass(frozen=True)
@@ -81,12 +83,24 @@ TargetSpec = CharucoSpec | ChessboardSpec
 _SPEC_TYPES: dict[str, type] = {"charuco": CharucoSpec, "chessboard": ChessboardSpec}
 
 
+def _finite(value: float) -> bool:
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:  # an integer beyond float range
+        return False
+
+
+def _dictionary_size(name: str) -> int:
+    """Number of markers in the predefined ArUco dictionary ``name``."""
+    return int(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)).bytesList.shape[0])
+
+
 def target_from_dict(data: Any, source: str | Path | None = None) -> TargetSpec:
     """Build a target spec from parsed YAML, rejecting unknown keys and bad values."""
     if not isinstance(data, dict):
         raise TargetError("target spec must be a mapping", source)
     kind = data.get("type")
-    if kind not in _SPEC_TYPES:
+    if not isinstance(kind, str) or kind not in _SPEC_TYPES:
         raise TargetError(
             f"target type must be one of {sorted(_SPEC_TYPES)}, got {kind!r}", source
         )
@@ -106,11 +120,14 @@ def target_from_dict(data: Any, source: str | Path | None = None) -> TargetSpec:
     values: dict[str, Any] = {}
     for name, value in data.items():
         if name in ("squares_x", "squares_y"):
-            if isinstance(value, bool) or not isinstance(value, int) or value < 2:
-                raise TargetError(f"{name} must be an integer >= 2, got {value!r}", source)
+            # more than a few hundred squares a side is no printable board, and would make
+            # arrays of corners (and OpenCV boards) of any size
+            if isinstance(value, bool) or not isinstance(value, int) or not 2 <= value <= MAX_SQUARES:
+                raise TargetError(f"{name} must be an integer from 2 to {MAX_SQUARES}, got {value!r}",
+                                  source)
         elif name.endswith("_m"):
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not (
-                np.isfinite(value) and value > 0
+                _finite(value) and value > 0
             ):
                 raise TargetError(f"{name} must be a positive number of metres, got {value!r}",
                                   source)
@@ -126,8 +143,9 @@ def target_from_dict(data: Any, source: str | Path | None = None) -> TargetSpec:
                 f"({spec.square_size_m})", source
             )
         n_markers = (spec.squares_x * spec.squares_y) // 2
-        dict_size = int(spec.dictionary.rsplit("_", 1)[-1]) if spec.dictionary[-1].isdigit() else 0
-        if dict_size and n_markers > dict_size:
+        # the dictionary's own count: names do not say it (DICT_APRILTAG_36h11 has 587)
+        dict_size = _dictionary_size(spec.dictionary)
+        if n_markers > dict_size:
             raise TargetError(
                 f"{n_markers} markers needed but {spec.dictionary} has only {dict_size}", source
             )

@@ -509,6 +509,84 @@ def test_fuzzed_files_raise_only_schema_errors(fuzz_dir: Path, text: str, data: 
     assert isinstance(cal, CalibrationFile)
 
 
+def _leaves(value: Any, path: tuple = ()) -> list[tuple]:
+    """Paths (key/index tuples) to every value of parsed calib.yaml, containers included."""
+    out = [path]
+    if isinstance(value, dict):
+        for k, v in value.items():
+            out += _leaves(v, (*path, k))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            out += _leaves(v, (*path, i))
+    return out
+
+
+_ADVERSARIAL = st.one_of(
+    st.none(), st.booleans(), st.integers(-(10**40), 10**40), st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([0.0, -0.0, 1e-320, 1e308, -1e308, 0.5, 1.0, 1920, 1080, "opencv-fisheye",
+                     "dualcam-calib/1", [], {}, [[]], [0.0] * 3, [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 0]],
+                     [[0.0, 0.0]] * 3, [[0.0, 0.0], [1.0, 1.0]], {"width": 0, "height": 1080}]),
+    st.text(max_size=8), st.lists(st.floats(allow_nan=True), max_size=4),
+)
+
+
+@st.composite
+def _value_edits(draw: st.DrawFn) -> list[tuple[int, str, Any]]:
+    return [(draw(st.integers(0, 10**6)), draw(st.sampled_from(["set", "set", "delete"])),
+             draw(_ADVERSARIAL)) for _ in range(draw(st.integers(1, 3)))]
+
+
+def _apply(data: dict[str, Any], edits: list[tuple[int, str, Any]]) -> dict[str, Any]:
+    data = copy.deepcopy(data)
+    for pick, kind, value in edits:
+        paths = [p for p in _leaves(data) if p]
+        path = paths[pick % len(paths)]
+        parent = data
+        for k in path[:-1]:
+            parent = parent[k]
+        if kind == "delete":
+            del parent[path[-1]]
+        else:
+            parent[path[-1]] = copy.deepcopy(value)  # the strategy's objects are shared
+    return data
+
+
+@settings(max_examples=250, deadline=None, database=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(edits=_value_edits(), regular=st.booleans())
+def test_fuzzed_values_raise_only_schema_errors(fuzz_dir: Path, data: dict[str, Any],
+                                               edits: list[tuple[int, str, Any]], regular: bool) -> None:
+    """Any value anywhere replaced (wrong types, NaN, huge numbers, broken shapes) or removed:
+    a SchemaError naming the file, or a calibration the runtime can map points with."""
+    bad = _apply(data, edits)
+    try:
+        text = dump_text(bad) if regular else yaml.safe_dump(bad, sort_keys=False)
+    except (SchemaError, ValueError, TypeError, OverflowError):
+        text = yaml.safe_dump(bad, sort_keys=False)  # the regular writer refuses what it cannot
+    path = fuzz_dir / "calib.yaml"
+    path.write_text(text, encoding="utf-8")
+    try:
+        cal = read_calibration(path)
+    except SchemaError as exc:
+        assert str(exc).startswith(f"{path}: ") and "\n" not in str(exc)
+        return
+    rig = RigCalibration(cal)
+    with np.errstate(all="ignore"):
+        rig.map_points([[0.0, 0.0], [960.0, 540.0], [1919.0, 1079.0]])
+        rig.map_boxes([[100.0, 100.0, 200.0, 150.0]])
+
+
+@settings(max_examples=100, deadline=None, database=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.binary(max_size=300))
+def test_random_bytes_raise_only_schema_errors(fuzz_dir: Path, content: bytes) -> None:
+    path = fuzz_dir / "calib.yaml"
+    path.write_bytes(content)
+    with pytest.raises(SchemaError) as info:
+        read_calibration(path)
+    assert str(info.value).startswith(f"{path}: ")
+
+
 # ------------------------------------------------------------------ runtime
 _RUNTIME_ONLY = """
 import sys

@@ -13,7 +13,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from shapely.geometry import LineString, Point, Polygon, box
 
-from dualcam_calib.errors import CameraModelError
+from dualcam_calib.calibfile import CalibrationFile
+from dualcam_calib.errors import CameraModelError, DualcamError
 from dualcam_calib.fusion import (
     NARROW,
     WIDE,
@@ -29,6 +30,7 @@ from dualcam_calib.fusion import (
 )
 from dualcam_calib.mapping import map_narrow_to_wide
 from dualcam_calib.region import Region, region_r0
+from dualcam_calib.runtime import RigCalibration
 from dualcam_calib.simulate import RigTruth, make_rig
 
 NORMAL = np.array([0.0, 0.0, 1.0])
@@ -479,3 +481,90 @@ def test_realistic_frame(rig: RigTruth, H: np.ndarray, lut: MappingLUT) -> None:
     wide = np.concatenate([np.minimum(wide[:, :2], wide[:, 2:]), np.maximum(wide[:, :2], wide[:, 2:])],
                           axis=1)
     _check_against_reference(mapped, wide, region, 0.5)
+
+
+# ------------------------------------------------------------------ adversarial inputs (runtime)
+@pytest.fixture(scope="module")
+def runtime(rig: RigTruth, H: np.ndarray, lut: MappingLUT) -> tuple[RigCalibration, RigCalibration]:
+    """The detector runtime on this rig, exact and with the lookup table."""
+    cal = CalibrationFile("fuzz", "2024-05-01T12:00:00+00:00", "test", rig.narrow, rig.wide, H,
+                          region_r0(rig.narrow, rig.wide, H), 0.5, None, None, {}, {})
+    return RigCalibration(cal), RigCalibration(cal, lut)
+
+
+_WILD = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64),
+                  st.sampled_from([0.0, -0.5, 1919.5, 1e308, -1e308, 5e-324, 1e15, np.nan]))
+
+
+@st.composite
+def _box_like(draw: st.DrawFn) -> object:
+    """Anything a caller might pass as boxes: good, broken and absurd."""
+    kind = draw(st.sampled_from(["finite", "finite", "wild", "shape", "dtype", "python", "scalar"]))
+    n = draw(st.integers(0, 6))
+    if kind == "finite":  # in and far outside the narrow image, sorted or not
+        vals = draw(st.lists(st.floats(-5000, 7000, allow_nan=False), min_size=4 * n, max_size=4 * n))
+        arr = np.array(vals, dtype=np.float64).reshape(n, 4)
+        if draw(st.booleans()):
+            arr = np.concatenate([np.minimum(arr[:, :2], arr[:, 2:]), np.maximum(arr[:, :2], arr[:, 2:])], 1)
+        return arr
+    if kind == "wild":
+        return np.array(draw(st.lists(_WILD, min_size=4 * n, max_size=4 * n)), np.float64).reshape(n, 4)
+    if kind == "shape":
+        shape = draw(st.lists(st.integers(0, 5), min_size=0, max_size=3))
+        return np.zeros(shape)
+    if kind == "dtype":
+        base = np.arange(4 * n).reshape(n, 4)
+        return base.astype(draw(st.sampled_from([np.int8, np.int64, np.uint16, np.float32, bool,
+                                                 np.complex128, object, "U3"])))
+    if kind == "python":
+        return draw(st.lists(st.lists(st.one_of(st.integers(-10, 2000), st.floats(), st.none(),
+                                                st.text(max_size=2)), max_size=5), max_size=4))
+    return draw(st.one_of(st.none(), st.integers(), st.floats(), st.text(max_size=3)))
+
+
+def _check_mapped(out: np.ndarray, n: int) -> None:
+    assert out.dtype == np.float64 and out.shape == (n, 4)
+    rows_nan = np.isnan(out).any(axis=1)
+    assert np.isnan(out[rows_nan]).all()  # a box maps whole, or is a NaN row
+    ok = out[~rows_nan]
+    assert np.isfinite(ok).all() and (ok[:, 2:] >= ok[:, :2]).all()
+
+
+@settings(max_examples=150, deadline=None, database=None)
+@given(boxes=_box_like(), use_lut=st.booleans())
+def test_map_boxes_raises_only_its_own_error(runtime: tuple[RigCalibration, RigCalibration],
+                                             boxes: object, use_lut: bool) -> None:
+    cal = runtime[use_lut]
+    with np.errstate(all="ignore"):
+        try:
+            out = cal.map_boxes(boxes)
+        except DualcamError as exc:
+            assert "\n" not in str(exc)
+            return
+    _check_mapped(out, np.asarray(boxes).shape[0])
+
+
+@settings(max_examples=150, deadline=None, database=None)
+@given(narrow=_box_like(), wide=_box_like(), zeta=st.one_of(st.floats(), st.sampled_from([0.5, 1.0, 1e-9])),
+       scores=st.booleans())
+def test_fuse_raises_only_its_own_error(runtime: tuple[RigCalibration, RigCalibration], narrow: object,
+                                        wide: object, zeta: float, scores: bool) -> None:
+    cal = runtime[1]
+
+    def rows(x: object) -> int:
+        try:
+            return len(x) if isinstance(x, (list, np.ndarray)) and np.ndim(x) else 0
+        except ValueError:  # a ragged list: the runtime must refuse it anyway
+            return 0
+
+    s = (np.linspace(0, 1, rows(narrow)), np.linspace(1, 0, rows(wide))) if scores else (None, None)
+    with np.errstate(all="ignore"):
+        try:
+            res = cal.fuse(narrow, wide, narrow_scores=s[0], wide_scores=s[1], zeta=zeta)
+        except DualcamError as exc:
+            assert "\n" not in str(exc)
+            return
+    assert res.boxes.shape == (res.source.size, 4) and np.isfinite(res.boxes).all()
+    assert set(res.source.tolist()) <= {NARROW, WIDE}
+    if scores:
+        assert res.scores is not None and res.scores.shape == (res.source.size,)

@@ -1,0 +1,372 @@
+"""Bad input through the CLI in a real process: exit 2, one line naming the file, nothing written.
+
+Static inputs live in ``tests/corpus/`` (one README line per file); the rest is made here, tiny
+(64 x 48 images). Every case runs ``python -m dualcam_calib ...`` (the user's path, with the
+entry point's signal handler and OpenCV's logging silenced) and checks the same three things:
+a non-zero exit; exactly one line of output, naming the offending file and the problem, and no
+traceback; and a snapshot (paths and bytes) of the case's folder, detection cache aside, equal
+before and after: nothing written, nothing changed. Where a command replaces outputs, the case
+gives ``--force`` over a previous result, which must survive the failed run.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+CORPUS = Path(__file__).resolve().parent / "corpus"
+TARGET = {"type": "charuco", "squares_x": 5, "squares_y": 4, "square_size_m": 0.04,
+          "marker_size_m": 0.03, "dictionary": "DICT_4X4_50"}
+SIZE = (64, 48)
+
+
+@dataclass(frozen=True)
+class Case:
+    """A command line, the file its error must name, and the problem (a regex) it must state."""
+
+    args: list[str]
+    names: Path
+    problem: str
+
+
+# ------------------------------------------------------------------ inputs made at test time
+def _texture(path: Path, seed: int, size: tuple[int, int] = SIZE) -> Path:
+    """A small image with texture everywhere (never blank) and no target in it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (size[1], size[0]), dtype=np.uint8), (0, 0), 1.0)
+    assert cv2.imwrite(str(path), img)
+    return path
+
+
+def _capture(root: Path, boards: tuple[str, ...] = ("000", "001", "002"),
+             scene: tuple[str, ...] = ("s0",), target: object = None) -> Path:
+    """A capture of textured images, ``.jpg``, boards in both cameras and scene pairs."""
+    root.mkdir(parents=True)
+    rig = {"name": "corpus", "target": TARGET if target is None else target}
+    (root / "rig.yaml").write_text(yaml.safe_dump(rig, sort_keys=False))
+    for k, stem in enumerate(boards):
+        for cam in ("narrow", "wide"):
+            _texture(root / "boards" / cam / f"{stem}.jpg", 10 * k + (cam == "wide"))
+    for k, stem in enumerate(scene):
+        for cam in ("narrow", "wide"):
+            _texture(root / "scene" / cam / f"{stem}.jpg", 100 + 10 * k + (cam == "wide"))
+    return root
+
+
+def _previous_result(out: Path) -> Path:
+    """A folder holding an earlier calibrate result (what ``--force`` would replace)."""
+    out.mkdir(parents=True)
+    for name in ("calib.yaml", "metrics.json", "report.html", "intrinsics_narrow.json"):
+        (out / name).write_text(f"previous {name}\n")
+    return out
+
+
+def _good_calibration(path: Path) -> Path:
+    from test_calibfile import _calibration
+
+    path.write_text(_calibration().dumps(), encoding="utf-8")
+    return path
+
+
+def _detections(root: Path, narrow_line: str, wide_line: str = "0 0.5 0.5 0.1 0.1 0.5"
+                ) -> tuple[Path, Path, Path]:
+    n, w = root / "det_narrow", root / "det_wide"
+    n.mkdir()
+    w.mkdir()
+    (n / "p.txt").write_text(narrow_line + "\n")
+    (w / "p.txt").write_text(wide_line + "\n")
+    out = root / "fused"
+    out.mkdir()
+    (out / "p.txt").write_text("previous fused boxes\n")
+    return n, w, out
+
+
+def _calibrate(root: Path, cap: Path) -> list[str]:
+    out = _previous_result(root / "out")
+    return ["calibrate", str(cap), "--out", str(out), "--force", "--cache", str(root / "cache")]
+
+
+def _intrinsics(root: Path, cap: Path) -> list[str]:
+    out = root / "out"
+    out.mkdir()
+    (out / "narrow.yaml").write_text("previous camera block\n")
+    return ["intrinsics", str(cap), "--camera", "narrow", "--no-joint", "--model", "opencv-radtan",
+            "--out", str(out / "narrow.yaml"), "--force", "--cache", str(root / "cache")]
+
+
+# ------------------------------------------------------------------ the cases
+def empty_capture(root: Path) -> Case:
+    cap = root / "cap"
+    cap.mkdir()
+    return Case(_calibrate(root, cap), cap / "rig.yaml", "missing rig.yaml")
+
+
+def empty_boards_folder(root: Path) -> Case:
+    cap = _capture(root / "cap")
+    shutil.rmtree(cap / "boards" / "narrow")
+    (cap / "boards" / "narrow").mkdir()
+    return Case(_intrinsics(root, cap), cap / "boards" / "narrow", re.escape("no images (.png, .jpg)"))
+
+
+def empty_scene_folders(root: Path) -> Case:
+    cap = _capture(root / "cap", scene=())
+    for cam in ("narrow", "wide"):
+        (cap / "scene" / cam).mkdir(parents=True)
+    return Case(_calibrate(root, cap), cap / "scene" / "narrow", re.escape("no images (.png, .jpg)"))
+
+
+def zero_byte_jpg(root: Path) -> Case:
+    cap = _capture(root / "cap")
+    bad = cap / "boards" / "narrow" / "001.jpg"
+    shutil.copyfile(CORPUS / "zero_byte.jpg", bad)
+    return Case(_calibrate(root, cap), bad, re.escape("unreadable image (empty file)"))
+
+
+def zero_byte_jpg_default_layout(root: Path) -> Case:
+    # no --out: nothing may appear under the CWD's outputs/ either
+    cap = _capture(root / "cap")
+    bad = cap / "scene" / "wide" / "s0.jpg"
+    shutil.copyfile(CORPUS / "zero_byte.jpg", bad)
+    return Case(["calibrate", str(cap), "--cache", str(root / "cache")], bad,
+                re.escape("unreadable image (empty file)"))
+
+
+def truncated_jpg(root: Path) -> Case:
+    # the header is intact (64 x 48, like the others): the decoder is what finds it
+    cap = _capture(root / "cap")
+    bad = cap / "boards" / "narrow" / "001.jpg"
+    shutil.copyfile(CORPUS / "truncated.jpg", bad)
+    return Case(_calibrate(root, cap), bad, re.escape("unreadable image (cannot decode)"))
+
+
+def truncated_jpg_intrinsics(root: Path) -> Case:
+    cap = _capture(root / "cap")
+    bad = cap / "boards" / "narrow" / "002.jpg"
+    shutil.copyfile(CORPUS / "truncated.jpg", bad)
+    return Case(_intrinsics(root, cap), bad, re.escape("unreadable image (cannot decode)"))
+
+
+def text_named_png(root: Path) -> Case:
+    cap = _capture(root / "cap")
+    bad = cap / "boards" / "narrow" / "003.png"
+    shutil.copyfile(CORPUS / "text_named.png", bad)
+    return Case(_intrinsics(root, cap), bad, "unreadable image .*not a recognised image format")
+
+
+def two_image_sizes(root: Path) -> Case:
+    cap = _capture(root / "cap")
+    bad = _texture(cap / "boards" / "wide" / "002.jpg", 7, (80, 60))
+    return Case(_calibrate(root, cap), bad,
+                re.escape("image size 80x60 differs from 64x48 of boards/wide/000.jpg"))
+
+
+def grey_board_image(root: Path) -> Case:
+    cap = _capture(root / "cap")
+    bad = cap / "boards" / "narrow" / "001.png"
+    (cap / "boards" / "narrow" / "001.jpg").unlink()
+    rng = np.random.default_rng(3)
+    grey = np.clip(128 + rng.normal(0, 2, (SIZE[1], SIZE[0])), 0, 255).astype(np.uint8)
+    assert cv2.imwrite(str(bad), grey)
+    return Case(_intrinsics(root, cap), bad, "blank image .*must show the target")
+
+
+def scene_stem_in_one_camera(root: Path) -> Case:
+    cap = _capture(root / "cap", scene=("s0", "s1"))
+    (cap / "scene" / "wide" / "s1.jpg").unlink()
+    return Case(_calibrate(root, cap), cap / "scene" / "narrow" / "s1.jpg",
+                re.escape("scene stem 's1' has no partner in scene/wide"))
+
+
+def target_typo_in_rig(root: Path) -> Case:
+    cap = _capture(root / "cap", target="target.yaml")
+    shutil.copyfile(CORPUS / "target_typo.yaml", cap / "target.yaml")
+    return Case(_calibrate(root, cap), cap / "target.yaml", re.escape("unknown key(s) ['sqaure_size_m']"))
+
+
+def target_typo_make_target(root: Path) -> Case:
+    return Case(["make-target", str(CORPUS / "target_typo.yaml"), "--out", str(root / "t.pdf")],
+                CORPUS / "target_typo.yaml", re.escape("unknown key(s) ['sqaure_size_m']"))
+
+
+def target_negative(root: Path) -> Case:
+    (root / "t.pdf").write_bytes(b"%PDF previous\n")
+    return Case(["make-target", str(CORPUS / "target_negative.yaml"), "--out", str(root / "t.pdf"),
+                 "--force"], CORPUS / "target_negative.yaml",
+                "square_size_m must be a positive number of metres, got -0.05")
+
+
+def target_negative_inline(root: Path) -> Case:
+    cap = _capture(root / "cap", target={**TARGET, "marker_size_m": -0.03})
+    return Case(_intrinsics(root, cap), cap / "rig.yaml", "marker_size_m must be a positive number")
+
+
+def rig_not_yaml(root: Path) -> Case:
+    cap = _capture(root / "cap")
+    shutil.copyfile(CORPUS / "rig_not_yaml.yaml", cap / "rig.yaml")
+    return Case(_calibrate(root, cap), cap / "rig.yaml", "not valid YAML at line 3")
+
+
+def _fuse_with(calib: Path, root: Path) -> list[str]:
+    n, w, out = _detections(root, "0 0.5 0.5 0.1 0.1 0.9")
+    return ["fuse", str(calib), "--narrow", str(n), "--wide", str(w), "--out", str(out), "--force"]
+
+
+def calib_missing_key(root: Path) -> Case:
+    calib = CORPUS / "calib_missing_key.yaml"
+    return Case(_fuse_with(calib, root), calib, re.escape("missing key(s) ['R0']"))
+
+
+def calib_wrong_schema(root: Path) -> Case:
+    calib = CORPUS / "calib_wrong_schema.yaml"
+    labels = root / "labels"
+    labels.mkdir()
+    (labels / "a.txt").write_text("0 0.5 0.5 0.1 0.1\n")
+    return Case(["map-labels", str(calib), "--labels", str(labels), "--out", str(root / "mapped")],
+                calib, re.escape("unsupported schema 'dualcam-calib/2'"))
+
+
+def calib_nan(root: Path) -> Case:
+    calib = CORPUS / "calib_nan.yaml"
+    good = _good_calibration(root / "good.yaml")
+    return Case(["diff", str(good), str(calib), "--out", str(root / "diff")], calib,
+                "camera_matrix must be a finite 3x3 matrix")
+
+
+def calib_singular_h(root: Path) -> Case:
+    calib = CORPUS / "calib_singular_h.yaml"
+    return Case(_fuse_with(calib, root), calib, "H_wide_from_narrow is singular")
+
+
+def calib_nan_validate(root: Path) -> Case:
+    calib = CORPUS / "calib_nan.yaml"
+    cap = _capture(root / "cap")
+    return Case(["validate", str(calib), str(cap), "--out", str(root / "val"), "--cache",
+                 str(root / "cache")], calib, "camera_matrix must be a finite 3x3 matrix")
+
+
+def _fuse_boxes(root: Path, narrow_line: str) -> Case:
+    good = _good_calibration(root / "calib.yaml")
+    n, w, out = _detections(root, narrow_line)
+    return Case(["fuse", str(good), "--narrow", str(n), "--wide", str(w), "--out", str(out),
+                 "--force"], n / "p.txt", "")
+
+
+def box_x1_before_x0(root: Path) -> Case:
+    case = _fuse_boxes(root, "0 0.5 0.5 -0.1 0.1 0.9")
+    return Case(case.args, case.names, re.escape("line 1: invalid box (negative width or height: x1 < x0"))
+
+
+def box_nan(root: Path) -> Case:
+    case = _fuse_boxes(root, "0 nan 0.5 0.1 0.1 0.9")
+    return Case(case.args, case.names, re.escape("line 1: invalid box (not finite)"))
+
+
+def box_overflowing(root: Path) -> Case:
+    # finite as text, infinite in pixels: found by fuzzing (was an error without the file name)
+    case = _fuse_boxes(root, "0 1e308 0.5 0.1 0.1 0.9")
+    return Case(case.args, case.names, re.escape("line 1: invalid box (outside the image"))
+
+
+def box_huge_class(root: Path) -> Case:
+    # found by fuzzing: was an OverflowError traceback
+    case = _fuse_boxes(root, "99999999999999999999999 0.5 0.5 0.1 0.1 0.9")
+    return Case(case.args, case.names, "line 1: class must be an integer")
+
+
+def labels_nan_map(root: Path) -> Case:
+    good = _good_calibration(root / "calib.yaml")
+    labels = root / "labels"
+    labels.mkdir()
+    (labels / "a.txt").write_text("0 0.5 0.5 0.1 0.1\n1 0.5 0.5 nan 0.1\n")
+    return Case(["map-labels", str(good), "--labels", str(labels), "--out", str(root / "mapped")],
+                labels / "a.txt", re.escape("line 2: invalid box (not finite)"))
+
+
+def labels_empty_folder(root: Path) -> Case:
+    good = _good_calibration(root / "calib.yaml")
+    (root / "labels").mkdir()
+    return Case(["map-labels", str(good), "--labels", str(root / "labels"), "--out",
+                 str(root / "mapped")], root / "labels", re.escape("no label files (.txt)"))
+
+
+def detections_empty_folder(root: Path) -> Case:
+    good = _good_calibration(root / "calib.yaml")
+    _, w, out = _detections(root, "0 0.5 0.5 0.1 0.1 0.9")
+    (root / "empty").mkdir()
+    return Case(["fuse", str(good), "--narrow", str(root / "empty"), "--wide", str(w), "--out",
+                 str(out), "--force"], root / "empty", "no detection file has a partner")
+
+
+CASES: list[Callable[[Path], Case]] = [
+    empty_capture, empty_boards_folder, empty_scene_folders, zero_byte_jpg,
+    zero_byte_jpg_default_layout, truncated_jpg,
+    truncated_jpg_intrinsics, text_named_png, two_image_sizes, grey_board_image,
+    scene_stem_in_one_camera, target_typo_in_rig, target_typo_make_target, target_negative,
+    target_negative_inline, rig_not_yaml, calib_missing_key, calib_wrong_schema, calib_nan,
+    calib_singular_h, calib_nan_validate, box_x1_before_x0, box_nan, box_overflowing,
+    box_huge_class, labels_nan_map, labels_empty_folder, detections_empty_folder,
+]
+
+
+# ------------------------------------------------------------------ the three properties
+def snapshot(root: Path) -> dict[str, bytes]:
+    """Every path under ``root`` (folders, links, file bytes), the detection cache aside."""
+    out: dict[str, bytes] = {}
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root).as_posix()
+        if rel.split("/")[0] == "cache":
+            continue
+        if p.is_symlink():
+            out[rel] = b"-> " + os.fsencode(os.readlink(p))
+        elif p.is_dir():
+            out[rel + "/"] = b""
+        else:
+            out[rel] = p.read_bytes()
+    return out
+
+
+def run_cli(args: list[str], cwd: Path) -> subprocess.CompletedProcess[str]:
+    env = {**os.environ, "DUALCAM_CACHE": str(cwd / "cache"), "PYTHONPATH": str(Path(__file__).parents[1])}
+    return subprocess.run([sys.executable, "-m", "dualcam_calib", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.parametrize("make", CASES, ids=[c.__name__ for c in CASES])
+def test_bad_input_is_one_line_and_writes_nothing(make: Callable[[Path], Case], tmp_path: Path) -> None:
+    case = make(tmp_path)
+    before = snapshot(tmp_path)
+    proc = run_cli(case.args, tmp_path)
+    output = proc.stdout + proc.stderr
+    lines = [line for line in output.splitlines() if line.strip()]
+    assert proc.returncode == 2, (proc.returncode, output)
+    assert "Traceback" not in output, output
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(f"error: {case.names}: "), (lines[0], str(case.names))
+    assert re.search(case.problem, lines[0]), (case.problem, lines[0])
+    after = snapshot(tmp_path)
+    assert sorted(after) == sorted(before), sorted(set(after) ^ set(before))
+    assert after == before, [k for k in before if after[k] != before[k]]
+
+
+def test_debug_shows_the_traceback(tmp_path: Path) -> None:
+    case = rig_not_yaml(tmp_path)
+    proc = run_cli(["--debug", *case.args], tmp_path)
+    assert proc.returncode != 0
+    assert "Traceback" in proc.stderr and "CaptureError" in proc.stderr, proc.stderr
+
+
+def test_corpus_readme_lists_every_file() -> None:
+    listed = set(re.findall(r"^- `([^`]+)`", (CORPUS / "README.md").read_text(), re.MULTILINE))
+    assert listed == {p.name for p in CORPUS.iterdir() if p.name != "README.md"}
