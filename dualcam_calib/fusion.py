@@ -550,16 +550,69 @@ _any_rows = functools.partial(np.logical_or.reduce, axis=0)
 _any_cols = functools.partial(np.logical_or.reduce, axis=1)
 
 
+_DENSE_PAIRS = 65536  # up to this many box x rect pairs (2 MB), test them all: no grid set-up cost
+
+
 def _pair_rects(nb: np.ndarray, rects: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Narrow boxes (4, N) and rects (4, R), rows x0, y0, x1, y1: the pairs overlapping with
-    positive area, ``(i, k, nb[i] & rects[k])`` (the last (4, P))."""
-    both = np.empty((4, nb.shape[1], rects.shape[1]))
-    np.maximum(nb[:2, :, None], rects[:2, None, :], out=both[:2])
-    np.minimum(nb[2:, :, None], rects[2:, None, :], out=both[2:])
-    ok = both[2:] > both[:2]
-    ok = ok[0] & ok[1]
-    pi, pk = ok.nonzero()
-    return pi, pk, both[:, ok]
+    positive area, ``(i, k, nb[i] & rects[k])`` (the last (4, P)), ordered by (i, k).
+
+    Candidates come from a uniform grid of cells at least as large as the largest rect, so a
+    rect sits in at most 2 x 2 cells and a box meets only the rects of the cells it covers
+    [broad phase of collision detection; Ericson, Real-Time Collision Detection, ch. 7]: the
+    work grows with the boxes and their overlaps, not with N x R. The exact test follows.
+    Small sets are tested pair by pair at once (the same pairs in the same order).
+    """
+    n, r = nb.shape[1], rects.shape[1]
+    if n * r <= _DENSE_PAIRS:  # a frame's worth of boxes: all pairs at once is quicker
+        both = np.empty((4, n, r))
+        np.maximum(nb[:2, :, None], rects[:2, None, :], out=both[:2])
+        np.minimum(nb[2:, :, None], rects[2:, None, :], out=both[2:])
+        ok = (both[2] > both[0]) & (both[3] > both[1])
+        pi, pk = ok.nonzero()
+        return pi, pk, both[:, ok]
+    ox, oy = float(rects[0].min()), float(rects[1].min())
+    span = max(float(rects[2].max()) - ox, float(rects[3].max()) - oy, 1e-300)
+    # cells no smaller than the largest rect, and no more of them than ~4 per rect
+    cell = max(float(np.max(rects[2] - rects[0])), float(np.max(rects[3] - rects[1])),
+               span / max(np.sqrt(4.0 * r), 1.0), 1e-300) * (1 + 1e-9)
+    ncol = int(span / cell) + 2
+
+    def cells(x: np.ndarray, o: float) -> np.ndarray:
+        return np.clip(np.floor((x - o) / cell), -1, ncol).astype(np.int64) + 1
+
+    # rects into cells: each covers columns c0..c1 and rows r0..r1 (at most 2 of each)
+    rc0, rc1, rr0, rr1 = cells(rects[0], ox), cells(rects[2], ox), cells(rects[1], oy), cells(rects[3], oy)
+    keys, owners = [], []
+    for dc in (0, 1):
+        for dr in (0, 1):
+            sel = (rc0 + dc <= rc1) & (rr0 + dr <= rr1)
+            k = np.nonzero(sel)[0]
+            keys.append((rr0[k] + dr) * (ncol + 2) + rc0[k] + dc)
+            owners.append(k)
+    key, owner = np.concatenate(keys), np.concatenate(owners)
+    order = np.argsort(key, kind="stable")
+    key, owner = key.take(order), owner.take(order)
+    # boxes: the cells they cover (outside the grid clipped to its border cells)
+    bc0, bc1, br0, br1 = cells(nb[0], ox), cells(nb[2], ox), cells(nb[1], oy), cells(nb[3], oy)
+    nc, nr = np.maximum(bc1 - bc0 + 1, 0), np.maximum(br1 - br0 + 1, 0)
+    per = nc * nr
+    bi = np.repeat(np.arange(n), per)
+    local = np.arange(bi.size) - np.repeat(np.cumsum(per) - per, per)
+    cell_key = ((br0.take(bi) + local // nc.take(bi)) * (ncol + 2) + bc0.take(bi)
+                + local % nc.take(bi))
+    lo, hi = np.searchsorted(key, cell_key, "left"), np.searchsorted(key, cell_key, "right")
+    cnt = hi - lo
+    pi = np.repeat(bi, cnt)
+    pk = owner.take(np.repeat(lo - (np.cumsum(cnt) - cnt), cnt) + np.arange(pi.size))
+    # a rect in several cells a box covers is met several times: once is enough
+    pair = np.unique(pi * r + pk)
+    pi, pk = pair // r, pair % r
+    both = np.empty((4, pi.size))
+    np.maximum(nb[:2].take(pi, axis=1), rects[:2].take(pk, axis=1), out=both[:2])
+    np.minimum(nb[2:].take(pi, axis=1), rects[2:].take(pk, axis=1), out=both[2:])
+    ok = (both[2] > both[0]) & (both[3] > both[1])
+    return pi[ok], pk[ok], both[:, ok]
 
 
 def _inside(wb: np.ndarray, wj: np.ndarray, g: np.ndarray, e: _Edges, cand: np.ndarray,

@@ -568,3 +568,31 @@ def test_fuse_raises_only_its_own_error(runtime: tuple[RigCalibration, RigCalibr
     assert set(res.source.tolist()) <= {NARROW, WIDE}
     if scores:
         assert res.scores is not None and res.scores.shape == (res.source.size,)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_pair_candidates_from_the_grid_are_all_pairs(seed: int) -> None:
+    """The grid broad phase of _pair_rects finds exactly the overlapping pairs, in order."""
+    from dualcam_calib import fusion
+
+    rng = np.random.default_rng(seed)
+    n, r = 400, 300  # 120,000 pairs: above the dense limit, so the grid path runs
+    assert n * r > fusion._DENSE_PAIRS
+
+    def boxes(m: int) -> np.ndarray:
+        xy = rng.uniform(-50, 1950, (m, 2))
+        wh = rng.exponential(30, (m, 2)) * (rng.random((m, 1)) > 0.05)  # some zero-size
+        b = np.concatenate([xy, xy + wh], axis=1)
+        if seed == 0:  # adversarial: huge, degenerate and whole-image boxes (a coarse grid)
+            b[:3] = [[-1e4, -1e4, 1e4, 1e4], [5, 5, 5, 400], [0, 0, 1920, 1080]]
+        return b.T.copy()
+
+    nb, rects = boxes(n), boxes(r)
+    rects[:, 0] = [100, 100, 100.5, 100.5]  # a tiny rect among the large ones
+    pi, pk, both = fusion._pair_rects(nb, rects)
+    lo = np.maximum(nb[:2, :, None], rects[:2, None, :])
+    hi = np.minimum(nb[2:, :, None], rects[2:, None, :])
+    ok = (hi[0] > lo[0]) & (hi[1] > lo[1])
+    ei, ek = ok.nonzero()
+    assert np.array_equal(pi, ei) and np.array_equal(pk, ek)
+    assert np.array_equal(both, np.concatenate([lo, hi])[:, ok])
