@@ -34,7 +34,7 @@ from pathlib import Path
 import cv2
 import fusion_speed
 import numpy as np
-from common import plain_opencv
+from common import median_s, plain_opencv
 from threadpoolctl import threadpool_limits
 
 import dualcam_calib.pipeline as pipeline
@@ -91,13 +91,7 @@ def after_calibration(run, cap) -> dict[str, float]:
 
     out: dict[str, float] = {}
     t0 = time.perf_counter()
-    res = run.homography.result
-    files = {
-        "intrinsics_narrow.json": json.dumps(run.intrinsics["narrow"].report(), allow_nan=False),
-        "intrinsics_wide.json": json.dumps(run.intrinsics["wide"].report(), allow_nan=False),
-        "homography.json": json.dumps({**run.homography.summary, "matches": res.matches_data()},
-                                      allow_nan=False),
-    }
+    files = run.stage_files()
     files.update(export_files(run.calibration).files)
     out["stage JSON + exports"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -135,16 +129,6 @@ def bare_pair_s(pair) -> float:
     dst = np.float32([kb[m.trainIdx].pt for m in good])
     cv2.findHomography(src, dst, cv2.RANSAC, 1.0)
     return time.perf_counter() - t0
-
-
-def median_s(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def main() -> None:

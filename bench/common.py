@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import statistics
+import time
 from pathlib import Path
 
 import cv2
@@ -52,3 +54,14 @@ def plain_opencv(detections: list[Detection], model: str, size: tuple[int, int])
     _, K, D, _, _ = cv2.calibrateCamera(objs, imgs, size, None, None, flags=flags)
     n = 8 if model == "opencv-rational" else 5
     return CameraModel(model, w, h, K, D.ravel()[:n])
+
+
+def median_s(fn, repeats: int) -> float:
+    """Median wall time of ``fn()`` over ``repeats`` calls, after one warm-up call."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)

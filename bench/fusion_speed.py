@@ -16,12 +16,12 @@ own with ``map_narrow_to_wide``, containment by point-in-polygon and segment-box
 
 from __future__ import annotations
 
-import statistics
 import sys
 import time
 
 import cv2
 import numpy as np
+from common import median_s
 from threadpoolctl import threadpool_limits
 
 from dualcam_calib.fusion import MappingLUT, fuse, map_boxes
@@ -170,16 +170,6 @@ def baseline_fuse(mapped, wide, poly):
 
 
 # ------------------------------------------------------------------ timing
-def median_s(fn, repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
-
-
 def main() -> None:
     repeats = int(sys.argv[1]) if len(sys.argv) > 1 else 200
     cv2.setNumThreads(1)

@@ -355,13 +355,7 @@ def calibrate(
 
             run = run_calibration(cap, cache or default_cache_dir(), now.isoformat(), report,
                                   zeta=zeta)
-        res = run.homography.result
-        files = {
-            "intrinsics_narrow.json": json.dumps(run.intrinsics["narrow"].report(), allow_nan=False),
-            "intrinsics_wide.json": json.dumps(run.intrinsics["wide"].report(), allow_nan=False),
-            "homography.json": json.dumps({**run.homography.summary, "matches": res.matches_data()},
-                                          allow_nan=False),
-        }
+        files = run.stage_files()
         exported = export_files(run.calibration)
         files.update(exported.files)
         with _progress() as bar:

@@ -187,6 +187,18 @@ class RigCalibrationRun:
     homography: HomographyStage
     calibration: CalibrationFile
 
+    def stage_files(self) -> dict[str, str]:
+        """The per-stage JSON written beside calib.yaml: every view, corner and match."""
+        import json
+
+        res = self.homography.result
+        return {
+            "intrinsics_narrow.json": json.dumps(self.intrinsics["narrow"].report(), allow_nan=False),
+            "intrinsics_wide.json": json.dumps(self.intrinsics["wide"].report(), allow_nan=False),
+            "homography.json": json.dumps({**self.homography.summary, "matches": res.matches_data()},
+                                          allow_nan=False),
+        }
+
 
 def _extrinsics_from_joint(joint: JointRefinement) -> Extrinsics:
     return Extrinsics(joint.R_wide_from_narrow, joint.t_wide_from_narrow_m, joint.rig_covariance,
