@@ -59,30 +59,40 @@ class Calibrated:
         return (self.cwd / "outputs" / "dualcam-sim" / "latest").resolve()
 
 
-def calibrate_via_cli(capture: Path, tmp_path_factory: pytest.TempPathFactory) -> Calibrated:
-    """`calibrate CAPTURE --cache TMP` from an empty temporary CWD (default output layout)."""
-    from dualcam_calib import pipeline
+def invoke_recorded(module: Any, name: str, args: list[str], cwd: Path | None = None
+                    ) -> tuple[Any, list[Any], float]:
+    """The CLI with ``module.name`` (a stage function) recorded: (CLI result, its results, s)."""
     from dualcam_calib.cli import app
 
-    cwd = tmp_path_factory.mktemp("calibrate_cwd")
-    cache = tmp_path_factory.mktemp("calibrate_cache")
-    runs: list[Any] = []
-    real = pipeline.run_calibration
+    results: list[Any] = []
+    real = getattr(module, name)
 
-    def recording(*args: Any, **kwargs: Any) -> Any:
-        runs.append(real(*args, **kwargs))
-        return runs[-1]
+    def recording(*a: Any, **k: Any) -> Any:
+        results.append(real(*a, **k))
+        return results[-1]
 
     old = Path.cwd()
-    os.chdir(cwd)
+    if cwd is not None:
+        os.chdir(cwd)
     try:
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(pipeline, "run_calibration", recording)
+            mp.setattr(module, name, recording)
             t0 = time.perf_counter()
-            result = CliRunner().invoke(app, ["calibrate", str(capture), "--cache", str(cache)])
+            res = CliRunner().invoke(app, args)
             seconds = time.perf_counter() - t0
     finally:
         os.chdir(old)
+    return res, results, seconds
+
+
+def calibrate_via_cli(capture: Path, tmp_path_factory: pytest.TempPathFactory) -> Calibrated:
+    """`calibrate CAPTURE --cache TMP` from an empty temporary CWD (default output layout)."""
+    from dualcam_calib import pipeline
+
+    cwd = tmp_path_factory.mktemp("calibrate_cwd")
+    cache = tmp_path_factory.mktemp("calibrate_cache")
+    result, runs, seconds = invoke_recorded(pipeline, "run_calibration",
+                                            ["calibrate", str(capture), "--cache", str(cache)], cwd)
     assert result.exit_code == 0, (result.output, result.exception)
     assert len(runs) == 1
     return Calibrated(cwd, result, runs[0], seconds)

@@ -11,17 +11,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import re
 import shutil
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 from browser import images_in_browser
-from conftest import Calibrated
+from conftest import Calibrated, invoke_recorded
 from typer.testing import CliRunner
 
 from dualcam_calib import validate as validate_mod
@@ -61,25 +59,7 @@ def calib(small_calibrated: Calibrated) -> Path:
 
 def _run(args: list[str], cwd: Path | None = None) -> tuple[Any, list[Any], float]:
     """The CLI with ``validate_calibration`` recorded; (CLI result, stage results, seconds)."""
-    results: list[Any] = []
-    real = validate_mod.validate_calibration
-
-    def recording(*a: Any, **k: Any) -> Any:
-        results.append(real(*a, **k))
-        return results[-1]
-
-    old = Path.cwd()
-    if cwd is not None:
-        os.chdir(cwd)
-    try:
-        with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(validate_mod, "validate_calibration", recording)
-            t0 = time.perf_counter()
-            res = runner.invoke(app, args)
-            seconds = time.perf_counter() - t0
-    finally:
-        os.chdir(old)
-    return res, results, seconds
+    return invoke_recorded(validate_mod, "validate_calibration", args, cwd)
 
 
 @pytest.fixture(scope="module")
