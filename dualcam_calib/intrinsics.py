@@ -425,15 +425,22 @@ def heldout_error(obs: Observations, opt: IntrinsicsOptions, full_fit: Fit) -> f
 
 
 # ------------------------------------------------------------------ diagnostics
-def coverage_grid(camera: CameraModel, points: np.ndarray,
-                  grid: tuple[int, int] = _COVERAGE_GRID) -> np.ndarray:
-    """Counts of points per cell of a (rows, cols) grid over the image."""
+def count_cells(points: np.ndarray, image_size: tuple[int, int],
+                grid: tuple[int, int] = _COVERAGE_GRID) -> np.ndarray:
+    """Counts of points (N, 2) per cell of a (rows, cols) grid over a (width, height) image."""
     rows, cols = grid
-    c = np.clip((points[:, 0] + 0.5) / camera.width * cols, 0, cols - 1e-9).astype(int)
-    r = np.clip((points[:, 1] + 0.5) / camera.height * rows, 0, rows - 1e-9).astype(int)
+    width, height = image_size
+    c = np.clip((points[:, 0] + 0.5) / width * cols, 0, cols - 1e-9).astype(int)
+    r = np.clip((points[:, 1] + 0.5) / height * rows, 0, rows - 1e-9).astype(int)
     counts = np.zeros(grid, dtype=int)
     np.add.at(counts, (r, c), 1)
     return counts
+
+
+def coverage_grid(camera: CameraModel, points: np.ndarray,
+                  grid: tuple[int, int] = _COVERAGE_GRID) -> np.ndarray:
+    """Counts of points per cell of a (rows, cols) grid over the camera's image."""
+    return count_cells(points, (camera.width, camera.height), grid)
 
 
 def corners_covered(counts: np.ndarray) -> bool:

@@ -325,15 +325,10 @@ class ExtractionReport:
 
 def _coverage(points: list[np.ndarray], size: tuple[int, int], grid: tuple[int, int] = (6, 8)
               ) -> dict[str, Any]:
-    rows, cols = grid
-    counts = np.zeros(grid, dtype=int)
-    if points:
-        p = np.concatenate(points)
-        c = np.clip((p[:, 0] + 0.5) / size[0] * cols, 0, cols - 1e-9).astype(int)
-        r = np.clip((p[:, 1] + 0.5) / size[1] * rows, 0, rows - 1e-9).astype(int)
-        np.add.at(counts, (r, c), 1)
-    blocks = [counts[:2, :2], counts[:2, -2:], counts[-2:, :2], counts[-2:, -2:]]
-    return {"grid": counts.tolist(), "corners_covered": all(b.sum() > 0 for b in blocks),
+    from .intrinsics import corners_covered, count_cells
+
+    counts = count_cells(np.concatenate(points) if points else np.zeros((0, 2)), size, grid)
+    return {"grid": counts.tolist(), "corners_covered": corners_covered(counts),
             "cells_covered": float((counts > 0).mean())}
 
 
