@@ -6,8 +6,6 @@ rendering exactly the images they rendered before the effects existed.
 
 from __future__ import annotations
 
-import hashlib
-
 import cv2
 import numpy as np
 import pytest
@@ -16,9 +14,25 @@ from dualcam_calib.errors import DualcamError
 from dualcam_calib.simulate import SimOptions, load_ground_truth, render_capture
 
 BASE = {"seed": 5, "n_boards": 0, "n_scenes": 1, "supersample": 1}
-# sha256 (first 16 hex digits) of the images of SimOptions(**BASE), recorded with the renderer
-# as it was before the scene options were added (opencv 5.1.0, numpy 2.4.6)
-PLAIN_SHA = {"narrow": "7674a5506d3ea349", "wide": "c2df6f1641a5fae6"}
+# Mean grey of each of 6 x 8 blocks of the images of SimOptions(**BASE), as the renderer made
+# them before the scene options were added (opencv 5.1.0, numpy 2.4.6). Not a hash of the bytes:
+# the float rounding of numpy's and OpenCV's SIMD kernels differs between CPUs (one machine's
+# wide image hashed c2df6f..., another's c21a5a...), which flips a few pixels by 1 DN and moves
+# a block mean by ~1e-4 DN; any real change of the render moves them by far more than 0.02 DN.
+PLAIN_BLOCK_MEANS = {
+    "narrow": [[117.375, 110.456, 126.491, 120.798, 128.761, 105.845, 115.772, 105.432],
+               [105.548, 107.262, 121.031, 122.475, 127.818, 120.484, 109.734, 114.33],
+               [115.043, 117.092, 123.252, 129.126, 133.553, 137.463, 125.212, 111.777],
+               [99.514, 136.733, 141.579, 137.134, 134.891, 123.884, 127.083, 103.567],
+               [96.133, 105.173, 138.478, 118.365, 130.601, 127.362, 119.3, 108.1],
+               [108.595, 95.957, 128.866, 138.686, 135.69, 128.438, 115.491, 107.33]],
+    "wide": [[84.721, 92.364, 96.76, 97.807, 93.993, 88.627, 88.11, 80.859],
+             [86.514, 90.773, 99.523, 95.77, 101.257, 101.536, 87.637, 86.194],
+             [85.934, 93.125, 100.23, 101.395, 103.669, 101.594, 91.214, 84.301],
+             [85.224, 94.375, 94.163, 109.238, 108.751, 97.211, 91.526, 82.0],
+             [86.602, 89.103, 100.759, 102.107, 107.815, 99.62, 96.744, 83.57],
+             [85.503, 92.863, 91.741, 99.776, 99.436, 99.997, 85.106, 85.687]],
+}
 
 
 def _render(**changes: object) -> dict:
@@ -46,8 +60,9 @@ def lit() -> dict:
     return _render(scene_lighting=1.0)
 
 
-def _sha(image: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(image).tobytes()).hexdigest()[:16]
+def _block_means(image: np.ndarray) -> np.ndarray:
+    h, w = image.shape
+    return image.astype(np.float64).reshape(6, h // 6, 8, w // 8).mean(axis=(1, 3))
 
 
 def _img(capture: dict, cam: str) -> np.ndarray:
@@ -59,7 +74,8 @@ def test_default_options_render_the_images_of_before(plain: dict) -> None:
     assert SimOptions(**BASE) == SimOptions(**BASE, scene_facade=False, scene_pole=False,
                                             scene_lighting=0.0)
     for cam in ("narrow", "wide"):
-        assert _sha(_img(plain, cam)) == PLAIN_SHA[cam], f"{cam} scene image changed"
+        diff = np.abs(_block_means(_img(plain, cam)) - PLAIN_BLOCK_MEANS[cam]).max()
+        assert diff < 0.02, f"{cam} scene image changed: block means differ by {diff:.4f} DN"
     truth = plain["ground_truth.yaml"]
     assert truth["scene_objects"] == [] and truth["scene_appearance"] == {}
     assert truth["options"]["scene_lighting"] == 0.0 and truth["options"]["scene_pole"] is False
