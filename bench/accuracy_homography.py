@@ -22,7 +22,7 @@ import numpy as np
 from common import WORK, truth
 
 from dualcam_calib.capture import load_capture
-from dualcam_calib.features import read_grey
+from dualcam_calib.images import read_grey
 from dualcam_calib.mapping import apply_homography, map_narrow_to_wide
 from dualcam_calib.pipeline import run_homography, run_rig_intrinsics
 from dualcam_calib.region import polygon_iou, region_r0

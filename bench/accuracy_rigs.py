@@ -64,8 +64,8 @@ from common import plain_opencv, truth
 
 from dualcam_calib.capture import load_capture
 from dualcam_calib.detect import detect_images
-from dualcam_calib.features import read_grey
 from dualcam_calib.homography import refine_homography
+from dualcam_calib.images import read_grey
 from dualcam_calib.intrinsics import observations_from_detections, observed_pixels, projection_diff
 from dualcam_calib.mapping import apply_homography, image_border, map_narrow_to_wide
 from dualcam_calib.pipeline import run_calibration

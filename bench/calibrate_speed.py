@@ -39,8 +39,8 @@ from threadpoolctl import threadpool_limits
 
 import dualcam_calib.pipeline as pipeline
 from dualcam_calib.capture import load_capture
-from dualcam_calib.features import read_grey
 from dualcam_calib.fusion import MappingLUT, fuse, map_boxes
+from dualcam_calib.images import read_grey
 from dualcam_calib.intrinsics import observations_from_detections
 from dualcam_calib.region import region_r0
 

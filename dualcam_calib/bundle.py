@@ -123,7 +123,7 @@ class BundleResult:
     camera: CameraModel
     rvecs: np.ndarray
     tvecs: np.ndarray
-    residuals: np.ndarray  # (M, 2) projected - observed, px
+    residuals: np.ndarray  # (M, 2) projected - observed, px; NaN where a corner cannot project
     jac: BlockJacobian
     n_intrinsics: int
     cost: float
@@ -336,8 +336,11 @@ def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
 
     res = levenberg_marquardt(fun, jac, x0, max_iter=max_nfev)
     cam, rv, tv = unpack(res.x)
-    return BundleResult(cam, rv, tv, res.fun.reshape(-1, 2), res.jac, n_int, float(res.cost),
-                        bool(res.success))
+    # the solver's stand-in for an unprojectable corner is not a residual: NaN, so that it
+    # can never enter an RMS unnoticed
+    resid = res.fun.reshape(-1, 2).copy()
+    resid[np.any(resid == _INVALID_RESIDUAL_PX, axis=1)] = np.nan
+    return BundleResult(cam, rv, tv, resid, res.jac, n_int, float(res.cost), bool(res.success))
 
 
 def intrinsics_covariance(result: BundleResult, sigma_px: float) -> np.ndarray:

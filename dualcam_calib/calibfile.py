@@ -37,6 +37,7 @@ import numpy as np
 from .camera import CameraModel
 from .errors import CameraModelError, EstimationError, SchemaError
 from .fileio import read_text
+from .fusion import DEFAULT_ZETA, zeta_problem
 from .region import Region
 
 SCHEMA = "dualcam-calib/1"
@@ -169,7 +170,7 @@ class CalibrationFile:
     wide: CameraModel
     H_wide_from_narrow: np.ndarray
     region: Region
-    zeta: float = 0.5
+    zeta: float = DEFAULT_ZETA
     R_wide_from_narrow: np.ndarray | None = None
     t_wide_from_narrow_m: np.ndarray | None = None
     camera_extra: dict[str, dict[str, Any]] = field(default_factory=dict)
@@ -288,8 +289,8 @@ def from_data(data: Any, source: str | Path | None = None) -> CalibrationFile:
     if not isinstance(fusion, dict) or set(fusion) != {"zeta"}:
         raise SchemaError("fusion must be {zeta: value}", source)
     zeta = fusion["zeta"]
-    if isinstance(zeta, bool) or not isinstance(zeta, (int, float)) or not 0 < zeta <= 1:
-        raise SchemaError(f"fusion.zeta must be in (0, 1], got {zeta!r}", source)
+    if problem := zeta_problem(zeta):
+        raise SchemaError(f"fusion.zeta {problem}", source)
     R = t = None
     if "wide_from_narrow" in data:
         ext = data["wide_from_narrow"]

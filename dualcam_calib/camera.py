@@ -55,6 +55,8 @@ def as_points(points: Any, dim: int, name: str = "points") -> np.ndarray:
     arr = np.asarray(points, dtype=np.float64)
     if arr.ndim == 1 and arr.shape[0] == dim:
         arr = arr[None, :]
+    if arr.size == 0 and arr.ndim <= 2:  # no points: (0,), (0, dim) and [] alike
+        arr = arr.reshape(0, dim)
     if arr.ndim != 2 or arr.shape[1] != dim:
         raise CameraModelError(f"{name} must have shape (N, {dim}), got {np.shape(points)}")
     return arr
@@ -113,7 +115,7 @@ class CameraModel:
     distortion: np.ndarray
 
     def __post_init__(self) -> None:
-        if self.model not in MODEL_N_COEFFS:
+        if not isinstance(self.model, str) or self.model not in MODEL_N_COEFFS:
             raise CameraModelError(f"unknown lens model {self.model!r} (expected one of {MODELS})")
         for name in ("width", "height"):
             value = getattr(self, name)

@@ -27,7 +27,7 @@ from typing import Any
 from PIL import Image, UnidentifiedImageError
 
 from .errors import CaptureError, TargetError
-from .fileio import load_yaml
+from .fileio import load_yaml, path_component_problem
 from .targets import TargetSpec, load_target, target_from_dict, target_to_dict
 
 CAMERAS: tuple[str, ...] = ("narrow", "wide")
@@ -116,7 +116,8 @@ class Capture:
         """Image size of ``camera`` as (width, height) in pixels.
 
         Read lazily from the image headers (no pixel decoding) on the first call and cached.
-        Every image of the camera (boards and scene) must have the same size.
+        Every readable image of the camera (boards and scene) must have the same size; an
+        unreadable one is left to the stage that reads it, which skips and reports it.
         """
         _check_camera(camera)
         cached = self._sizes.get(camera)
@@ -125,10 +126,19 @@ class Capture:
         paths = self.images(camera)
         if not paths:
             raise CaptureError(f"no images for camera '{camera}'", self.root)
-        reference = paths[0]
-        size = _read_size(reference)
-        for path in paths[1:]:
-            other = _read_size(path)
+        sizes: dict[Path, tuple[int, int]] = {}
+        first_error: CaptureError | None = None
+        for path in paths:
+            try:
+                sizes[path] = _read_size(path)
+            except CaptureError as exc:
+                first_error = first_error or exc
+        if not sizes:
+            raise CaptureError(f"no readable image for camera '{camera}' (first: "
+                               f"{first_error.detail if first_error else '?'})",
+                               first_error.path if first_error else self.root)
+        reference, size = next(iter(sizes.items()))
+        for path, other in sizes.items():
             if other != size:
                 raise CaptureError(
                     f"image size {other[0]}x{other[1]} differs from {size[0]}x{size[1]} of "
@@ -141,7 +151,7 @@ class Capture:
 
 def _check_camera(camera: str) -> None:
     if camera not in CAMERAS:
-        raise ValueError(f"unknown camera {camera!r} (expected one of {list(CAMERAS)})")
+        raise CaptureError(f"unknown camera {camera!r} (expected one of {list(CAMERAS)})")
 
 
 def _rel(path: Path, root: Path) -> str:
@@ -235,8 +245,9 @@ def load_rig(path: str | Path) -> RigConfig:
     if missing:
         raise CaptureError(f"missing key(s) {missing}", path)
     name = data["name"]
-    if not isinstance(name, str) or not name.strip():
-        raise CaptureError(f"'name' must be a non-empty string, got {name!r}", path)
+    if problem := path_component_problem(name):
+        # the name becomes outputs/<name>/: a calibration tool must never write elsewhere
+        raise CaptureError(f"'name' {problem}", path)
     target = _parse_target(data["target"], path)
     cameras = _parse_cameras(data["cameras"], path) if "cameras" in data else {
         cam: CameraHint() for cam in CAMERAS
@@ -272,19 +283,20 @@ def _require_dir(folder: Path) -> None:
         raise CaptureError("not a folder", folder)
 
 
-def _load_boards(root: Path, required: bool) -> dict[str, tuple[Path, ...]]:
+def _load_boards(root: Path, required: tuple[str, ...]) -> dict[str, tuple[Path, ...]]:
     boards_dir = root / "boards"
     if required and not boards_dir.exists():
-        raise CaptureError("missing folder (expected boards/narrow and boards/wide)", boards_dir)
+        raise CaptureError("missing folder (expected boards/" + " and boards/".join(required) + ")",
+                           boards_dir)
     boards: dict[str, tuple[Path, ...]] = {}
     for cam in CAMERAS:
         folder = boards_dir / cam
-        if not required and not folder.exists():
+        if cam not in required and not folder.is_dir():
             boards[cam] = ()
             continue
         _require_dir(folder)
         images = tuple(_scan_images(folder).values())
-        if required and not images:
+        if cam in required and not images:
             raise CaptureError(_NO_IMAGES, folder)
         boards[cam] = images
     return boards
@@ -313,14 +325,15 @@ def _load_scene(root: Path, required: bool) -> tuple[ImagePair, ...]:
 
 
 def load_capture(
-    root: str | Path, require_boards: bool = True, require_scene: bool = False
+    root: str | Path, require_boards: bool | tuple[str, ...] = True, require_scene: bool = False
 ) -> Capture:
     """Load and validate a capture folder (see the module docstring for the layout).
 
-    ``require_boards``: boards/narrow and boards/wide must exist and hold images (otherwise
-    missing board folders give empty lists). ``require_scene``: scene/ must exist with at least
-    one pair (otherwise it is optional, but if present both camera folders must exist).
-    Image sizes are checked lazily by :meth:`Capture.image_size`.
+    ``require_boards``: boards/narrow and boards/wide must exist and hold images (or only the
+    cameras named, e.g. ``("narrow",)`` to calibrate one camera alone; otherwise missing board
+    folders give empty lists). ``require_scene``: scene/ must exist with at least one pair
+    (otherwise it is optional, but if present both camera folders must exist). Image sizes are
+    checked lazily by :meth:`Capture.image_size`.
     """
     root = Path(root)
     if not root.exists():
@@ -333,7 +346,10 @@ def load_capture(
     if not rig_path.is_file():
         raise CaptureError("rig.yaml is not a file", rig_path)
     rig = load_rig(rig_path)
-    boards = _load_boards(root, require_boards)
+    required = CAMERAS if require_boards is True else tuple(require_boards or ())
+    for cam in required:
+        _check_camera(cam)
+    boards = _load_boards(root, required)
     scene = _load_scene(root, require_scene)
     return Capture(root=root, rig=rig, boards=boards, scene=scene)
 

@@ -12,7 +12,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from . import __version__
-from .errors import DualcamError
+from .errors import DualcamError, OutputExistsError
 
 app = typer.Typer(
     name="dualcam-calib",
@@ -64,6 +64,37 @@ def _progress() -> Progress:
     )
 
 
+def _warn(message: str) -> None:
+    _err.print(f"[yellow]warning:[/] {message}", highlight=False, soft_wrap=True)
+
+
+def _cache_dir(cache: Path | None, no_cache: bool = False) -> Path | None:
+    """The detection cache to use: checked now; an unwritable one is a warning, not an error."""
+    from .cache import default_cache_dir, open_cache
+
+    path, warning = open_cache(None if no_cache else (cache or default_cache_dir()))
+    if warning:
+        _warn(warning)
+    return path
+
+
+def _print_skipped(cam: str, skipped: dict[str, str] | Any, limit: int = 20) -> None:
+    """Every image a stage did not use, with the reason (the first ``limit``, then a count)."""
+    items = list(skipped.items())
+    if not items:
+        return
+    shown = "; ".join(f"{n}: {r}" for n, r in items[:limit])
+    more = f"; and {len(items) - limit} more (see the JSON)" if len(items) > limit else ""
+    _err.print(f"[yellow]skipped[/] {cam}: {len(items)} image(s): {shown}{more}", highlight=False,
+               soft_wrap=True)
+
+
+def _print_set_aside(cam: str, names: tuple[str, ...]) -> None:
+    if names:
+        _err.print(f"[yellow]set aside[/] {cam}: {len(names)} view(s) that fit far worse than the "
+                   f"others (outliers): {', '.join(names)}", highlight=False, soft_wrap=True)
+
+
 @app.command()
 def simulate(
     out_dir: Annotated[Path, typer.Argument(help="Folder to write the capture into (new or empty).")],
@@ -92,7 +123,7 @@ def simulate(
     force: Annotated[bool, typer.Option("--force", help="Replace a non-empty OUT_DIR.")] = False,
 ) -> None:
     """Render a synthetic capture with ground truth (rig.yaml, boards/, scene/, ground_truth.yaml)."""
-    from .fileio import atomic_directory
+    from .fileio import atomic_directory, lock_outputs
     from .simulate import SimOptions, write_capture
 
     try:
@@ -104,7 +135,8 @@ def simulate(
                          scene_pole=scene_pole, scene_lighting=scene_lighting, rig_seed=rig_seed,
                          wide_rotation_deg=tuple(wide_rotation_deg))
         total = 2 * (opt.n_boards + opt.n_scenes) + 2
-        with atomic_directory(out_dir, force=force) as tmp, _progress() as bar:
+        with lock_outputs([out_dir]) as locks, atomic_directory(out_dir, force=force, locks=locks) as tmp, \
+                _progress() as bar:
             task = bar.add_task("rendering", total=total, item="rays")
             write_capture(tmp, opt, lambda rel: bar.update(task, advance=1, item=rel), name=name)
     except DualcamError as exc:
@@ -137,8 +169,6 @@ def inspect(
 
 
 def _refuse_existing(paths: list[Path], force: bool) -> None:
-    from .errors import OutputExistsError
-
     for p in paths:
         if p.exists() and not force:
             raise OutputExistsError("already exists (use --force to replace it)", p)
@@ -166,45 +196,58 @@ def intrinsics(
     """
     import json
 
-    from .capture import load_capture
-    from .detect import default_cache_dir
-    from .errors import CaptureError
-    from .fileio import atomic_write_files, dump_yaml
+    from .capture import LENS_MODELS, load_capture
+    from .errors import CalibrationError, CaptureError
+    from .fileio import atomic_write_files, dump_yaml, lock_outputs
     from .intrinsics import IntrinsicsOptions
     from .pipeline import run_intrinsics, run_rig_intrinsics
 
     try:
         if camera not in ("narrow", "wide"):
             raise CaptureError(f"--camera must be narrow or wide, got {camera!r}")
+        if model and model not in LENS_MODELS:
+            raise CaptureError(f"--model must be one of {list(LENS_MODELS)}, got {model!r}")
         report_path = out.with_suffix(".json")
-        _refuse_existing([out, report_path], force)
-        cap = load_capture(capture)
-        hint = model or cap.rig.cameras[camera].model
-        cache_dir = None if no_cache else (cache or default_cache_dir())
-        models = {camera: hint}
-        with _progress() as bar:
-            tasks = {}
-            cams = ("narrow", "wide") if joint else (camera,)
-            for cam in cams:
-                tasks[cam] = bar.add_task(f"detecting ({cam})", total=len(cap.boards[cam]), item="")
+        with lock_outputs([out, report_path]) as locks:
+            _refuse_existing([out, report_path], force)
+            # one camera needs only its own board folder; joint refinement adds the other's
+            cap = load_capture(capture, require_boards=(camera,))
+            other = "wide" if camera == "narrow" else "narrow"
+            if joint and not cap.boards[other]:
+                _warn(f"no board images in boards/{other}: {camera} calibrated alone")
+                joint = False
+            hint = model or cap.rig.cameras[camera].model
+            cache_dir = _cache_dir(cache, no_cache)
+            with _progress() as bar:
+                cams = ("narrow", "wide") if joint else (camera,)
+                tasks = {cam: bar.add_task(f"detecting ({cam})", total=len(cap.boards[cam]), item="")
+                         for cam in cams}
 
-            def report(cam: str, p: Path, cached: bool) -> None:
-                bar.update(tasks[cam], advance=1, item=p.name + (" (cached)" if cached else ""))
+                def report(cam: str, p: Path, cached: bool) -> None:
+                    bar.update(tasks[cam], advance=1, item=p.name + (" (cached)" if cached else ""))
 
-            if joint:
-                results, _ = run_rig_intrinsics(cap, cache_dir, report, models)
-                result = results[camera]
-            else:
-                result = run_intrinsics(cap, camera, cache_dir,
-                                        lambda p, cached: report(camera, p, cached),
-                                        IntrinsicsOptions(model=hint))
-        block = result.summary()
-        atomic_write_files({report_path: json.dumps(result.report(), indent=1, allow_nan=False),
-                            out: dump_yaml(block)})
+                result = None
+                if joint:
+                    try:
+                        result = run_rig_intrinsics(cap, cache_dir, report, {camera: hint})[0][camera]
+                    except CalibrationError as exc:
+                        if exc.path is None or exc.path.name != other:
+                            raise
+                        # the other camera cannot be calibrated: this one still can, alone
+                        _warn(f"{exc}; {camera} calibrated alone")
+                if result is None:
+                    result = run_intrinsics(cap, camera, cache_dir,
+                                            lambda p, cached: report(camera, p, cached),
+                                            IntrinsicsOptions(model=hint))
+            block = result.summary()
+            atomic_write_files({report_path: json.dumps(result.report(), indent=1, allow_nan=False),
+                                out: dump_yaml(block)}, locks=locks)
     except DualcamError as exc:
         _fail(exc)
+    _print_skipped(camera, result.skipped)
+    _print_set_aside(camera, result.views_set_aside)
     for w in result.warnings:
-        _err.print(f"[yellow]warning:[/] {w}", highlight=False)
+        _warn(w)
     table = Table("model", "rms px", "held-out px", "views", "outliers", "uncertainty px")
     table.add_row(block["model"], f"{block['rms_px']:.4f}", f"{block['heldout_rms_px']:.4f}",
                   f"{block['views_used']}/{block['views_total']}", f"{block['outlier_share']:.2%}",
@@ -243,27 +286,30 @@ def homography(
     import json
 
     from .capture import load_capture
-    from .detect import default_cache_dir
-    from .fileio import atomic_write_files, dump_yaml
-    from .homography import HomographyOptions
+    from .fileio import atomic_write_files, dump_yaml, lock_outputs
+    from .homography import HomographyOptions, best_plane_depth
     from .pipeline import run_homography
 
     try:
-        data_path = out.with_suffix(".json")
-        _refuse_existing([out, data_path], force)
-        cap = load_capture(capture, require_boards=False, require_scene=True)
-        cams = _load_camera(narrow), _load_camera(wide)
         opt = HomographyOptions(estimator=estimator, threshold_px=threshold_px)
-        with _err.status("homography") as status:
-            stage = run_homography(cap, cams[0], cams[1], cache or default_cache_dir(), opt,
-                                   (depth_min_m, depth_max_m),
-                                   progress=lambda msg: status.update(f"homography: {msg}"))
-        res = stage.result
-        atomic_write_files({data_path: json.dumps({**stage.summary, "matches": res.matches_data()},
-                                                  allow_nan=False),
-                            out: dump_yaml(stage.summary)})
+        best_plane_depth(depth_min_m, depth_max_m)  # the depth range's own check, before work
+        data_path = out.with_suffix(".json")
+        with lock_outputs([out, data_path]) as locks:
+            _refuse_existing([out, data_path], force)
+            cap = load_capture(capture, require_boards=False, require_scene=True)
+            cams = _load_camera(narrow), _load_camera(wide)
+            cache_dir = _cache_dir(cache)
+            with _err.status("homography") as status:
+                stage = run_homography(cap, cams[0], cams[1], cache_dir, opt,
+                                       (depth_min_m, depth_max_m),
+                                       progress=lambda msg: status.update(f"homography: {msg}"))
+            res = stage.result
+            atomic_write_files({data_path: json.dumps({**stage.summary, "matches": res.matches_data()},
+                                                      allow_nan=False),
+                                out: dump_yaml(stage.summary)}, locks=locks)
     except DualcamError as exc:
         _fail(exc)
+    _print_skipped("scene", {s["name"]: s["reason"] for s in stage.summary["skipped_pairs"]})
     m = stage.summary["matching"]
     table = Table("matches", "inliers", "inlier rms px", "mapping uncertainty px", "R0 bbox px")
     table.add_row(str(m["matches"]), str(m["inliers"]), f"{m['inlier_rms_px']:.3f}",
@@ -290,17 +336,19 @@ def match_plane(
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output.")] = False,
 ) -> None:
     """Homography between two images of a plane (pixels of A to pixels of B), no intrinsics."""
-    from .features import read_grey
-    from .fileio import atomic_write_text, dump_yaml
+    from .fileio import atomic_write_files, dump_yaml, lock_outputs
     from .homography import HomographyOptions, fit_plane_pair
+    from .images import read_grey
 
     try:
-        _refuse_existing([out], force)
         opt = HomographyOptions(estimator=estimator, threshold_px=threshold_px, min_inliers=15)
-        H, stats = fit_plane_pair(read_grey(str(image_a)), read_grey(str(image_b)), opt,
-                                  what=f"{image_a.name} / {image_b.name}")
-        atomic_write_text(out, dump_yaml({"H_b_from_a": [[float(v) for v in row] for row in H],
-                                          "a": str(image_a), "b": str(image_b), **stats}))
+        with lock_outputs([out]) as locks:
+            _refuse_existing([out], force)
+            H, stats = fit_plane_pair(read_grey(image_a), read_grey(image_b), opt,
+                                      what=f"{image_a.name} / {image_b.name}")
+            atomic_write_files({out: dump_yaml({"H_b_from_a": [[float(v) for v in row] for row in H],
+                                                "a": str(image_a), "b": str(image_b), **stats})},
+                               locks=locks)
     except DualcamError as exc:
         _fail(exc)
     _out.print(f"{stats['inliers']} inliers of {stats['matches']} matches, rms "
@@ -311,7 +359,27 @@ def _default_capture() -> Path:
     rel = Path("sample_captures") / "dualcam-sim"
     if rel.exists():
         return rel
-    return Path(__file__).resolve().parents[1] / rel  # a source checkout's own sample
+    bundled = Path(__file__).resolve().parents[1] / rel  # a source checkout's own sample
+    _warn(f"no CAPTURE given and no {rel} here: calibrating the bundled sample capture {bundled}")
+    return bundled
+
+
+def _utc_stamp() -> tuple[str, str]:
+    """(ISO time, folder stamp) of now, UTC, to the second."""
+    import datetime as dt
+
+    now = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
+    return now.isoformat(), now.strftime("%Y%m%dT%H%M%SZ")
+
+
+def _default_output(parent: Path, rig: str, stamp: str, source: Path) -> tuple[Path, Any]:
+    """``parent/<rig>/<stamp>`` (``-2``, ``-3`` ... when taken), locked for this run."""
+    from .errors import OutputError
+    from .fileio import lock_new_folder, path_component_problem
+
+    if problem := path_component_problem(rig):
+        raise OutputError(f"rig name {problem}: give --out", source)
+    return lock_new_folder(parent / rig, stamp)
 
 
 @app.command()
@@ -324,64 +392,80 @@ def calibrate(
     cache: Annotated[Path | None, typer.Option(help="Detection cache folder.")] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace calib.yaml in --out.")] = False,
 ) -> None:
-    """Calibrate the whole rig: intrinsics, extrinsics, homography, R0 -> calib.yaml."""
-    import datetime as dt
+    """Calibrate the whole rig: intrinsics, extrinsics, homography, R0 -> calib.yaml.
+
+    Exits 0 when the verdict is PASS or WARN, 1 when it is FAIL (the files are written all the
+    same, to be looked at), 2 on bad input.
+    """
     import json
 
     from .capture import load_capture
-    from .detect import default_cache_dir
-    from .errors import OutputExistsError
+    from .errors import OptionError
     from .exports import export_files
-    from .fileio import atomic_directory, atomic_symlink, atomic_write_text
+    from .fileio import atomic_directory, atomic_symlink, atomic_write_text, lock_outputs
+    from .fusion import zeta_problem
     from .pipeline import run_calibration
     from .report import build_metrics, overall_status, render_report
 
     try:
+        if problem := zeta_problem(zeta):  # the rule calib.yaml's reader applies
+            raise OptionError(problem, "--zeta")
         cap_path = capture if capture is not None else _default_capture()
         cap = load_capture(cap_path, require_scene=True)
-        now = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
-        stamp = now.strftime("%Y%m%dT%H%M%SZ")
-        target = out if out is not None else Path("outputs") / cap.rig.name / stamp
-        if (target / "calib.yaml").exists() and not force:
-            raise OutputExistsError("already exists (use --force to replace it)", target / "calib.yaml")
-        _refuse_foreign(target)
         for cam in ("narrow", "wide"):
             cap.image_size(cam)  # a bad image header: one line now, not after a progress bar
-        with _progress() as bar:
-            task = bar.add_task("calibrate", total=1.0, item="")
-
-            def report(stage: str, msg: str, frac: float) -> None:
-                bar.update(task, description=stage, completed=frac, item=msg)
-
-            run = run_calibration(cap, cache or default_cache_dir(), now.isoformat(), report,
-                                  zeta=zeta)
-        files = run.stage_files()
-        exported = export_files(run.calibration)
-        files.update(exported.files)
-        with _progress() as bar:
-            task = bar.add_task("report", total=None, item="")
-            metrics = build_metrics(run, cap, files=_file_notes([*files, "calib.yaml"]))
-            page = render_report(metrics, lambda what: bar.update(task, item=what))
-        files["metrics.json"] = json.dumps(metrics, allow_nan=False)
-        files["report.html"] = page
-        files["calib.yaml"] = run.calibration.dumps()  # last: its presence means "complete"
-        # the set is built in a sibling folder and swapped in whole: an interruption leaves the
-        # previous result (or none), never files of two runs side by side
-        with atomic_directory(target, force=True) as tmp:
-            for name, text in files.items():
-                atomic_write_text(tmp / name, text)
+        created, stamp = _utc_stamp()
         if out is None:
-            atomic_symlink(target.parent / "latest", target.name)
+            target, locks = _default_output(Path("outputs"), cap.rig.name, stamp,
+                                            cap.root / "rig.yaml")
+        else:
+            target, locks = out, lock_outputs([out])
+        with locks:
+            if (target / "calib.yaml").exists() and not force:
+                raise OutputExistsError("already exists (use --force to replace it)",
+                                        target / "calib.yaml")
+            _refuse_foreign(target)
+            cache_dir = _cache_dir(cache)
+            with _progress() as bar:
+                task = bar.add_task("calibrate", total=1.0, item="")
+
+                def report(stage: str, msg: str, frac: float) -> None:
+                    bar.update(task, description=stage, completed=frac, item=msg)
+
+                run = run_calibration(cap, cache_dir, created, report, zeta=zeta)
+            files = run.stage_files()
+            exported = export_files(run.calibration)
+            files.update(exported.files)
+            with _progress() as bar:
+                task = bar.add_task("report", total=None, item="")
+                metrics = build_metrics(run, cap, files=_file_notes([*files, "calib.yaml"]))
+                page = render_report(metrics, lambda what: bar.update(task, item=what))
+            files["metrics.json"] = json.dumps(metrics, allow_nan=False)
+            files["report.html"] = page
+            files["calib.yaml"] = run.calibration.dumps()  # last: its presence means "complete"
+            # the set is built in a sibling folder and swapped in whole: an interruption leaves
+            # the previous result (or none), never files of two runs side by side
+            with atomic_directory(target, force=True, locks=locks) as tmp:
+                for name, text in files.items():
+                    atomic_write_text(tmp / name, text)
+            if out is None:
+                atomic_symlink(target.parent / "latest", target.name)
     except DualcamError as exc:
         _fail(exc)
+    for cam in ("narrow", "wide"):
+        _print_skipped(f"boards/{cam}", run.intrinsics[cam].skipped)
+        _print_set_aside(f"boards/{cam}", run.intrinsics[cam].views_set_aside)
+    _print_skipped("scene", {s["name"]: s["reason"] for s in run.homography.summary["skipped_pairs"]})
     for w in exported.warnings:
-        _err.print(f"[yellow]warning:[/] {w}", highlight=False)
+        _warn(w)
     q = run.calibration.quality
     table = Table("stage", "result")
     for cam in ("narrow", "wide"):
         c = run.intrinsics[cam]
+        s = c.summary()
         table.add_row(f"{cam} intrinsics", f"{c.camera.model}, rms {c.rms_px:.4f} px, "
-                      f"uncertainty {c.uncertainty['rms_px']:.4f} px, {len(c.view_names)} views")
+                      f"uncertainty {c.uncertainty['rms_px']:.4f} px, {s['views_used']} of "
+                      f"{s['views_total']} views used")
     if run.homography.extrinsics is not None:
         e = run.homography.extrinsics.to_dict()
         table.add_row("extrinsics", f"baseline {1000 * e['baseline_m']:.2f} mm from "
@@ -396,13 +480,21 @@ def calibrate(
     bbox = run.calibration.region.bbox_px
     table.add_row("R0", "bbox " + " ".join(f"{v:.1f}" for v in bbox))
     _out.print(table)
-    _out.print(f"verdict: {overall_status(metrics).upper()} (report: {target / 'report.html'})")
-    _out.print(f"wrote {target / 'calib.yaml'}")
+    verdict = overall_status(metrics)
+    failed = [c for c in metrics["checks"] if c["status"] == "fail"]
+    for c in failed:
+        _err.print(f"[red]FAIL[/] {c['name']}: {c['value']} {c['unit']} ({c['threshold']}) "
+                   f"{c['note']}".rstrip(), highlight=False, soft_wrap=True)
+    _out.print(f"verdict: {verdict.upper()} (report: {target / 'report.html'})")
+    _out.print(f"wrote {target / 'calib.yaml'}"
+               + (" - the verdict is FAIL: do not use it before you have read the report"
+                  if verdict == "fail" else ""))
+    if verdict == "fail":
+        raise typer.Exit(1)
 
 
 def _refuse_foreign(target: Path) -> None:
     """calibrate replaces its output folder as a whole: never one holding other people's files."""
-    from .errors import OutputExistsError
 
     if not target.exists():
         return
@@ -433,41 +525,46 @@ def validate(
 
     Writes validation.json and validation.html; exits 0 on pass, 1 on fail, 2 on errors.
     """
-    import datetime as dt
     import json
 
     from rich.markup import escape
 
     from .calibfile import read_calibration
     from .capture import load_capture
-    from .detect import default_cache_dir
-    from .fileio import atomic_write_files
+    from .fileio import atomic_write_files, lock_outputs
     from .validate import check_capture, check_max_error_px, render_validation_html, validate_calibration
 
     try:
         max_error_px = check_max_error_px(max_error_px)
         cal = read_calibration(calib)
         cap = load_capture(capture, require_boards=False)
-        check_capture(cal, cap)  # before the progress bar: an error stays one line
-        stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-        target = out if out is not None else Path("outputs") / cal.rig / f"validate-{stamp}"
-        _refuse_existing([target / "validation.json"], force)
-        with _progress() as bar:
-            task = bar.add_task("validate", total=1.0, item="")
+        _, stamp = _utc_stamp()
+        if out is None:
+            target, locks = _default_output(Path("outputs"), cal.rig, f"validate-{stamp}", calib)
+        else:
+            target, locks = out, lock_outputs([out / "validation.json", out / "validation.html"])
+        with locks:
+            check_capture(cal, cap)  # before the progress bar: an error stays one line
+            _refuse_existing([target / "validation.json"], force)
+            cache_dir = _cache_dir(cache)
+            with _progress() as bar:
+                task = bar.add_task("validate", total=1.0, item="")
 
-            def progress(stage: str, msg: str, frac: float) -> None:
-                bar.update(task, description=stage, completed=frac, item=msg)
+                def progress(stage: str, msg: str, frac: float) -> None:
+                    bar.update(task, description=stage, completed=frac, item=msg)
 
-            result = validate_calibration(cal, cap, cache or default_cache_dir(), max_error_px,
-                                          progress)
-        data = result.data()
-        data["calibration"]["file"] = str(calib)
-        page = render_validation_html(data)
-        # together; validation.json last: its presence means "complete", and --force guards it
-        atomic_write_files({target / "validation.html": page,
-                            target / "validation.json": json.dumps(data, allow_nan=False)})
+                result = validate_calibration(cal, cap, cache_dir, max_error_px, progress)
+            data = result.data()
+            data["calibration"]["file"] = str(calib)
+            page = render_validation_html(data)
+            # together; validation.json last: its presence means "complete", --force guards it
+            atomic_write_files({target / "validation.html": page,
+                                target / "validation.json": json.dumps(data, allow_nan=False)},
+                               locks=locks)
     except DualcamError as exc:
         _fail(exc)
+    for cam, board in result.boards.items():
+        _print_skipped(f"boards/{cam}", board.skipped)
     table = Table("check", "value", "threshold", "status", "note")
     colour = {"pass": "green", "warn": "yellow", "fail": "red", "info": "blue"}
     for c in result.checks:
@@ -511,22 +608,23 @@ def report(
     import json
 
     from .errors import SchemaError
-    from .fileio import atomic_write_text, read_text
+    from .fileio import atomic_write_files, lock_outputs, read_text
     from .report import check_metrics, overall_status, render_report
 
     try:
         source = out / "metrics.json"
         target = html if html is not None else out / "report.html"
-        _refuse_existing([target], force)
-        try:
-            data = json.loads(read_text(source, SchemaError))
-        except json.JSONDecodeError as exc:
-            raise SchemaError(f"not JSON: {exc.msg} at line {exc.lineno}", source) from None
-        metrics = check_metrics(data, source)
-        with _progress() as bar:
-            task = bar.add_task("report", total=None, item="")
-            page = render_report(metrics, lambda what: bar.update(task, item=what))
-        atomic_write_text(target, page)
+        with lock_outputs([target]) as locks:
+            _refuse_existing([target], force)
+            try:
+                data = json.loads(read_text(source, SchemaError))
+            except json.JSONDecodeError as exc:
+                raise SchemaError(f"not JSON: {exc.msg} at line {exc.lineno}", source) from None
+            metrics = check_metrics(data, source)
+            with _progress() as bar:
+                task = bar.add_task("report", total=None, item="")
+                page = render_report(metrics, lambda what: bar.update(task, item=what))
+            atomic_write_files({target: page}, locks=locks)
     except DualcamError as exc:
         _fail(exc)
     _out.print(f"verdict: {overall_status(metrics).upper()}")
@@ -565,7 +663,7 @@ def extract(
 
     from .capture import RIG_FILE, load_rig
     from .errors import CaptureError, OutputExistsError
-    from .fileio import atomic_directory, atomic_write_bytes, atomic_write_text, dump_yaml
+    from .fileio import atomic_directory, atomic_write_bytes, atomic_write_files, dump_yaml, lock_outputs
     from .targets import target_to_dict
     from .video import (
         BoardSelection,
@@ -581,51 +679,53 @@ def extract(
         if kind not in ("boards", "scene"):
             raise CaptureError(f"--kind must be 'boards' or 'scene', not {kind!r}")
         pairing = Pairing(pair_by, offset_frames, offset_ms)
-        infos = probe_video(narrow_video), probe_video(wide_video)
-        check_streams(*infos, pairing)  # before anything is written
-        rig_path = rig if rig is not None else out / RIG_FILE
-        if not rig_path.is_file():
-            raise CaptureError("no rig.yaml: give --rig (the rig's name and target)", rig_path)
-        rig_cfg = load_rig(rig_path)
-        rig_text = dump_yaml({"name": rig_cfg.name, "target": target_to_dict(rig_cfg.target),
-                              "cameras": {c: {"model": h.model} for c, h in rig_cfg.cameras.items()}})
-        existing = out / RIG_FILE
-        if rig is not None and existing.is_file() and not force and \
-                load_rig(existing) != rig_cfg:
-            raise OutputExistsError("a different rig.yaml is already there (use --force to "
-                                    "replace it)", existing)
-        with atomic_directory(out / kind, force=force) as tmp, _progress() as bar:
-            task = bar.add_task(f"extract {kind}", total=infos[0].frames, item="")
-            written = {"narrow": 0, "wide": 0}
+        board_sel = BoardSelection(stride=stride, max_blur_px=max_blur_px,
+                                   max_motion_px=max_motion_px, novelty=novelty,
+                                   max_views=max_views)
+        scene_sel = SceneSelection(max_pairs=max_scenes)
+        with lock_outputs([out / kind, out / f"extract_{kind}.json", out / RIG_FILE]) as locks:
+            infos = probe_video(narrow_video), probe_video(wide_video)
+            check_streams(*infos, pairing)  # before anything is written
+            rig_path = rig if rig is not None else out / RIG_FILE
+            if not rig_path.is_file():
+                raise CaptureError("no rig.yaml: give --rig (the rig's name and target)", rig_path)
+            rig_cfg = load_rig(rig_path)
+            rig_text = dump_yaml({"name": rig_cfg.name, "target": target_to_dict(rig_cfg.target),
+                                  "cameras": {c: {"model": h.model} for c, h in rig_cfg.cameras.items()}})
+            existing = out / RIG_FILE
+            if rig is not None and existing.is_file() and not force and \
+                    load_rig(existing) != rig_cfg:
+                raise OutputExistsError("a different rig.yaml is already there (use --force to "
+                                        "replace it)", existing)
+            with atomic_directory(out / kind, force=force, locks=locks) as tmp, _progress() as bar:
+                task = bar.add_task(f"extract {kind}", total=infos[0].frames, item="")
+                written = {"narrow": 0, "wide": 0}
 
-            def write(cam: str, frame: int, image: object) -> None:
-                ok, buf = cv2.imencode(".png", image)
-                if not ok:
-                    raise CaptureError(f"could not encode frame {frame}", narrow_video)
-                (tmp / cam).mkdir(exist_ok=True)
-                atomic_write_bytes(tmp / cam / f"{frame:06d}.png", buf.tobytes())
-                written[cam] += 1
-                bar.update(task, item=f"{written['narrow']} narrow, {written['wide']} wide kept")
+                def write(cam: str, frame: int, image: object) -> None:
+                    ok, buf = cv2.imencode(".png", image)
+                    if not ok:
+                        raise CaptureError(f"could not encode frame {frame}", narrow_video)
+                    (tmp / cam).mkdir(exist_ok=True)
+                    atomic_write_bytes(tmp / cam / f"{frame:06d}.png", buf.tobytes())
+                    written[cam] += 1
+                    bar.update(task, item=f"{written['narrow']} narrow, {written['wide']} wide kept")
 
-            def seen(n: int) -> None:
-                bar.update(task, completed=n)
+                def seen(n: int) -> None:
+                    bar.update(task, completed=n)
 
-            if kind == "boards":
-                sel = BoardSelection(stride=stride, max_blur_px=max_blur_px,
-                                     max_motion_px=max_motion_px, novelty=novelty,
-                                     max_views=max_views)
-                rep = select_board_frames(*infos, rig_cfg.target, write, pairing, sel, seen)
-            else:
-                rep = select_scene_frames(*infos, write, pairing, SceneSelection(max_pairs=max_scenes),
-                                          seen)
-            for cam in ("narrow", "wide"):
-                (tmp / cam).mkdir(exist_ok=True)
-            if not any(rep.kept.values()):
-                raise CaptureError(f"no frame passed the {kind} selection "
-                                   f"({json.dumps(rep.reasons)})", narrow_video)
-        atomic_write_text(out / f"extract_{kind}.json", json.dumps(rep.data(), indent=1))
-        if rig is not None or not existing.is_file():
-            atomic_write_text(existing, rig_text)
+                if kind == "boards":
+                    rep = select_board_frames(*infos, rig_cfg.target, write, pairing, board_sel, seen)
+                else:
+                    rep = select_scene_frames(*infos, write, pairing, scene_sel, seen)
+                for cam in ("narrow", "wide"):
+                    (tmp / cam).mkdir(exist_ok=True)
+                if not any(rep.kept.values()):
+                    raise CaptureError(f"no frame passed the {kind} selection "
+                                       f"({json.dumps(rep.reasons)})", narrow_video)
+            files = {out / f"extract_{kind}.json": json.dumps(rep.data(), indent=1)}
+            if rig is not None or not existing.is_file():
+                files[existing] = rig_text
+            atomic_write_files(files, locks=locks)
     except DualcamError as exc:
         _fail(exc)
     table = Table("camera", "views kept", "dropped (reason: frames)", "coverage")
@@ -651,13 +751,16 @@ def map_labels_cmd(
 ) -> None:
     """Map YOLO labels (class cx cy w h) from the narrow frame into the wide frame."""
     from .datasets import map_labels
+    from .fileio import lock_outputs
     from .runtime import RigCalibration
 
     try:
-        n = map_labels(RigCalibration.load(calib, lookup_table=True), labels, out, force)
+        rig = RigCalibration.load(calib, lookup_table=True)
+        with lock_outputs([out]) as locks:
+            run = map_labels(rig, labels, out, force, locks=locks)
     except DualcamError as exc:
         _fail(exc)
-    _out.print(f"mapped {n} label files into {out}")
+    _out.print(f"mapped {run.files} label files into {out}")
 
 
 @app.command("fuse")
@@ -671,13 +774,18 @@ def fuse_cmd(
 ) -> None:
     """Fuse narrow and wide YOLO detections per synchronised pair (same file stem)."""
     from .datasets import fuse_detections
+    from .fileio import lock_outputs
     from .runtime import RigCalibration
 
     try:
-        n = fuse_detections(RigCalibration.load(calib, lookup_table=True), narrow, wide, out, force)
+        rig = RigCalibration.load(calib, lookup_table=True)
+        with lock_outputs([out]) as locks:
+            run = fuse_detections(rig, narrow, wide, out, force, locks=locks)
     except DualcamError as exc:
         _fail(exc)
-    _out.print(f"fused {n} pairs into {out}")
+    for note in run.notes:
+        _warn(note)
+    _out.print(f"fused {run.files} pairs into {out}")
 
 
 @app.command("make-target")
@@ -690,12 +798,14 @@ def make_target(
     force: Annotated[bool, typer.Option("--force", help="Replace an existing PDF.")] = False,
 ) -> None:
     """Write a printable target at exact 1:1 scale, with its dimensions and a scale bar."""
+    from .fileio import lock_outputs
     from .printable import write_target_pdf
     from .targets import load_target
 
     try:
-        layout = write_target_pdf(load_target(spec), out, page=page, margin_mm=margin_mm,
-                                  force=force)
+        target = load_target(spec)
+        with lock_outputs([out]):
+            layout = write_target_pdf(target, out, page=page, margin_mm=margin_mm, force=force)
     except DualcamError as exc:
         _fail(exc)
     bw, bh = layout.board_mm
@@ -715,23 +825,27 @@ def diff_cmd(
     force: Annotated[bool, typer.Option("--force", help="Replace existing outputs in --out.")] = False,
 ) -> None:
     """Compare two calibrations: mapping and projection differences against their uncertainty."""
-    import datetime as dt
     import json
 
     from .compare import compare_calibrations, diff_figure, render_diff_html, summary_rows
-    from .fileio import atomic_write_files
+    from .fileio import atomic_write_files, lock_new_folder, lock_outputs
     from .htmlpage import figure_png
 
     try:
-        stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-        target = out if out is not None else Path("outputs") / "diff" / stamp
+        _, stamp = _utc_stamp()
+        if out is None:
+            target, locks = lock_new_folder(Path("outputs") / "diff", stamp)
+        else:
+            target = out
+            locks = lock_outputs([out / n for n in ("diff.json", "diff.png", "diff.html")])
         paths = [target / n for n in ("diff.json", "diff.png", "diff.html")]
-        _refuse_existing(paths, force)
-        result = compare_calibrations(calib_a, calib_b, step_px=step_px)
-        data = result.data()
-        png = figure_png(diff_figure(data))
-        atomic_write_files({paths[0]: json.dumps(data, indent=1, allow_nan=False), paths[1]: png,
-                            paths[2]: render_diff_html(data, png, max_diff_px)})
+        with locks:
+            _refuse_existing(paths, force)
+            result = compare_calibrations(calib_a, calib_b, step_px=step_px)
+            data = result.data()
+            png = figure_png(diff_figure(data))
+            atomic_write_files({paths[0]: json.dumps(data, indent=1, allow_nan=False), paths[1]: png,
+                                paths[2]: render_diff_html(data, png, max_diff_px)}, locks=locks)
     except DualcamError as exc:
         _fail(exc)
 
@@ -775,7 +889,17 @@ def main() -> None:
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
     if signal.getsignal(signal.SIGTERM) == signal.SIG_DFL:  # an ignored SIGTERM stays ignored
         signal.signal(signal.SIGTERM, _terminated)
-    app(prog_name="dualcam-calib")
+    try:
+        app(prog_name="dualcam-calib")
+    except OSError as exc:
+        # a file system failure no check could foresee (a disk filling up mid-run): one line
+        # naming the path, like every other error; the atomic writers left nothing behind
+        if _state["debug"]:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        _err.print(f"[bold red]error:[/] {where}{exc.strerror or exc}", markup=True, highlight=False,
+                   soft_wrap=True)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

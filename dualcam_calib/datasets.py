@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CameraModelError, DualcamError
-from .fileio import atomic_write_files
+from .fileio import OutputLocks, atomic_write_files
 from .runtime import RigCalibration
 
 #: how far a normalised coordinate may stray outside [0, 1] (rounding of the writer); beyond
@@ -37,19 +37,25 @@ class YoloBoxes:
     scores: np.ndarray | None
 
 
-def read_yolo(path: Path, image_size: tuple[int, int], with_scores: bool) -> YoloBoxes:
-    """Read a YOLO file into pixel boxes; any malformed line is a LabelError naming the line."""
+def read_yolo(path: Path, image_size: tuple[int, int], with_scores: bool | None) -> YoloBoxes:
+    """Read a YOLO file into pixel boxes; any malformed line is a LabelError naming the line.
+
+    ``with_scores``: True requires the confidence column, False forbids it, None accepts label
+    files with or without it (one or the other for the whole file; ``scores`` then None when
+    absent). A UTF-8 byte-order mark is accepted (Windows tools write one).
+    """
     w, h = image_size
     classes, boxes, scores = [], [], []
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise LabelError(f"cannot read labels ({exc.__class__.__name__})", path) from None
+    lines = [(k, line) for k, line in enumerate(text.splitlines(), start=1) if line.split()]
+    if with_scores is None:
+        with_scores = bool(lines) and len(lines[0][1].split()) == 6
     n_fields = 6 if with_scores else 5
-    for lineno, line in enumerate(text.splitlines(), start=1):
+    for lineno, line in lines:
         parts = line.split()
-        if not parts:
-            continue
         if len(parts) != n_fields:
             raise LabelError(f"line {lineno}: expected {n_fields} fields "
                              f"(class cx cy w h{' confidence' if with_scores else ''}), got "
@@ -112,6 +118,22 @@ def _label_files(folder: Path) -> dict[str, Path]:
     return {p.stem: p for p in sorted(folder.glob("*.txt"))}
 
 
+def _not_an_input(out: Path, inputs: dict[str, Path]) -> None:
+    """Refuse an output folder that is one of the input folders: it would overwrite them."""
+    for option, folder in inputs.items():
+        if out.exists() and folder.exists() and out.resolve() == folder.resolve():
+            raise LabelError(f"--out is the {option} folder: the outputs would overwrite the "
+                             "inputs; give another folder", out)
+
+
+@dataclass(frozen=True)
+class DatasetRun:
+    """What a dataset tool wrote: ``files`` written, ``notes`` for the user (one line each)."""
+
+    files: int
+    notes: tuple[str, ...] = ()
+
+
 def _fresh_output(out: Path, names: list[str], force: bool) -> None:
     from .errors import OutputExistsError
 
@@ -121,9 +143,9 @@ def _fresh_output(out: Path, names: list[str], force: bool) -> None:
                 raise OutputExistsError("already exists (use --force to replace it)", out / n)
 
 
-def _write_all(out: Path, texts: dict[str, str]) -> int:
+def _write_all(out: Path, texts: dict[str, str], locks: OutputLocks | None = None) -> int:
     """Write every file at once, after all were computed (a bad input writes nothing)."""
-    atomic_write_files({out / name: text for name, text in texts.items()})
+    atomic_write_files({out / name: text for name, text in texts.items()}, locks=locks)
     return len(texts)
 
 
@@ -133,8 +155,13 @@ def _named(path: Path, exc: CameraModelError) -> LabelError:
 
 
 def map_labels(cal: RigCalibration, labels: Path, out: Path, force: bool = False,
-               progress: Callable[[str], None] | None = None) -> int:
-    """Map every narrow-frame YOLO label file in ``labels`` into the wide frame; returns count."""
+               progress: Callable[[str], None] | None = None, locks: OutputLocks | None = None
+               ) -> DatasetRun:
+    """Map every narrow-frame YOLO label file in ``labels`` into the wide frame.
+
+    A sixth (confidence) column is carried over unchanged.
+    """
+    _not_an_input(out, {"--labels": labels})
     files = _label_files(labels)
     if not files:
         raise LabelError("no label files (.txt)", labels)
@@ -142,40 +169,54 @@ def map_labels(cal: RigCalibration, labels: Path, out: Path, force: bool = False
     c = cal.calibration
     texts = {}
     for stem, path in files.items():
-        lab = read_yolo(path, c.narrow.image_size, with_scores=False)
+        lab = read_yolo(path, c.narrow.image_size, with_scores=None)
         try:
             mapped = cal.map_boxes(lab.boxes) if lab.boxes.size else lab.boxes
         except CameraModelError as exc:
             raise _named(path, exc) from None
-        texts[path.name] = yolo_lines(lab.classes, mapped, c.wide.image_size)
+        texts[path.name] = yolo_lines(lab.classes, mapped, c.wide.image_size, lab.scores)
         if progress is not None:
             progress(stem)
-    return _write_all(out, texts)
+    return DatasetRun(_write_all(out, texts, locks))
 
 
 def fuse_detections(cal: RigCalibration, narrow: Path, wide: Path, out: Path, force: bool = False,
-                    progress: Callable[[str], None] | None = None) -> int:
+                    progress: Callable[[str], None] | None = None, locks: OutputLocks | None = None
+                    ) -> DatasetRun:
     """Fuse YOLO detections (with confidence) per synchronised pair into the wide frame.
 
     Pairs are files with the same stem in both folders; the output line carries the class, the
-    fused box in the wide frame and the confidence.
+    fused box in the wide frame and the confidence. A stem in one folder only is a frame whose
+    other detector found nothing (YOLO tools write no file then): it is fused with no boxes
+    from the other camera, and the notes say how many there were.
     """
+    _not_an_input(out, {"--narrow": narrow, "--wide": wide})
     n_files, w_files = _label_files(narrow), _label_files(wide)
-    stems = sorted(n_files.keys() & w_files.keys())
-    if not stems:
+    stems = sorted(n_files.keys() | w_files.keys())
+    if not (n_files.keys() & w_files.keys()):
         raise LabelError("no detection file has a partner with the same stem in the wide folder",
                          narrow)
     _fresh_output(out, [f"{s}.txt" for s in stems], force)
     c = cal.calibration
     texts = {}
+    none = YoloBoxes(np.zeros(0, np.int64), np.zeros((0, 4)), np.zeros(0))
     for stem in stems:
-        dn = read_yolo(n_files[stem], c.narrow.image_size, with_scores=True)
-        dw = read_yolo(w_files[stem], c.wide.image_size, with_scores=True)
+        dn = read_yolo(n_files[stem], c.narrow.image_size, with_scores=True) if stem in n_files else none
+        dw = read_yolo(w_files[stem], c.wide.image_size, with_scores=True) if stem in w_files else none
         try:
             res = cal.fuse(dn.boxes, dw.boxes, dn.scores, dw.scores, dn.classes, dw.classes)
         except CameraModelError as exc:
-            raise LabelError(f"{exc.detail} (fused with {w_files[stem]})", n_files[stem]) from None
+            where = n_files.get(stem) or w_files[stem]
+            raise LabelError(f"{exc.detail} (fused with {w_files.get(stem, 'no wide file')})",
+                             where) from None
         texts[f"{stem}.txt"] = yolo_lines(res.classes, res.boxes, c.wide.image_size, res.scores)
         if progress is not None:
             progress(stem)
-    return _write_all(out, texts)
+    notes = []
+    for folder, only in ((narrow, sorted(n_files.keys() - w_files.keys())),
+                         (wide, sorted(w_files.keys() - n_files.keys()))):
+        if only:
+            other = "wide" if folder == narrow else "narrow"
+            notes.append(f"{len(only)} stem(s) only in {folder} (e.g. {only[0]}): fused as frames "
+                         f"without {other} detections")
+    return DatasetRun(_write_all(out, texts, locks), tuple(notes))

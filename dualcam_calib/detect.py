@@ -18,7 +18,7 @@ import hashlib
 import io
 import json
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -26,12 +26,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .cache import write_cache
 from .errors import CaptureError
-from .fileio import atomic_write_bytes
+from .images import decode_grey, read_bytes
 from .targets import CharucoSpec, ChessboardSpec, TargetSpec, target_to_dict
 
-DETECTOR_VERSION = "2"
+DETECTOR_VERSION = "3"
 MIN_CORNERS = 6
+#: corners a view needs to be calibrated from (and validated on): fewer fix no pose well
+MIN_VIEW_CORNERS = 8
 #: Below this local contrast (8-bit DN; see :func:`local_contrast`) an image shows nothing at
 #: all: sensor noise of 8 DN measures ~25, the faintest board or scene photo seen ~700.
 BLANK_CONTRAST_DN = 40.0
@@ -57,6 +60,9 @@ class Detection:
     object_points: np.ndarray
     #: (F, N, 2): the corners refined with each of REFINE_FACTORS (index 0: the detector's own)
     candidates: np.ndarray | None = None
+    #: why the image holds no corners, when it is not simply "target not found": an
+    #: unreadable file, a blank frame (see :func:`view_problem`)
+    problem: str = ""
 
     @property
     def found(self) -> bool:
@@ -67,6 +73,80 @@ class Detection:
         if self.candidates is None or self.ids.size == 0:
             return self
         return replace(self, image_points=self.candidates[k])
+
+
+def spans_plane(object_points: np.ndarray) -> bool:
+    """Whether board points (N, 3) spread in two directions (a homography needs a 2-D spread)."""
+    if object_points.shape[0] < 3:
+        return False
+    xy = object_points[:, :2] - object_points[:, :2].mean(axis=0)
+    s = np.linalg.svd(xy, compute_uv=False)
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    spacing = float(np.median(d.min(axis=1)))  # the board's corner pitch
+    # spread across the best-fit line: two equal rows give half a pitch, one row 0, a row with
+    # a single corner beside it ~0.3 pitch (its pose is then barely determined)
+    return bool(s[-1] / np.sqrt(xy.shape[0]) > 0.35 * spacing)
+
+
+def view_problem(detection: Detection, min_corners: int = MIN_VIEW_CORNERS) -> str:
+    """Why a board view cannot be used, or "" when it can: the one view filter of the package.
+
+    Calibration, validation and the extrinsics all use it, so a view one of them skips is
+    never fitted by another.
+    """
+    if detection.problem:
+        return detection.problem
+    n = int(detection.ids.size)
+    if n == 0:
+        return "target not found"
+    if n < min_corners:
+        return f"too few corners ({n}, need {min_corners})"
+    if not spans_plane(detection.object_points):
+        return f"corners on one line ({n} corners: no pose from them)"
+    return ""
+
+
+def is_blank(reason: str) -> bool:
+    """Whether a skip reason (of :func:`view_problem` or a scene pair) is a blank frame."""
+    return reason.startswith("blank image")
+
+
+def _by_reason(skipped: Mapping[str, str]) -> dict[str, list[str]]:
+    """Skipped names grouped by the kind of reason (its text before any parenthesis)."""
+    groups: dict[str, list[str]] = {}
+    for name, reason in skipped.items():
+        key = "blank image" if is_blank(reason) else reason.split(" (")[0]
+        groups.setdefault(key, []).append(name)
+    return dict(sorted(groups.items(), key=lambda kv: -len(kv[1])))
+
+
+def skipped_summary(skipped: Mapping[str, str]) -> str:
+    """"3 target not found (e.g. 0007.png); 1 blank image (e.g. 0001.png)": counts per reason."""
+    return "; ".join(f"{len(v)} {k} (e.g. {v[0]})" for k, v in _by_reason(skipped).items())
+
+
+def refuse_unusable(what: str, total: int, skipped: Mapping[str, str], need: int,
+                    path: str | Path | None = None, hint: str = "") -> None:
+    """The one rule for refusing a camera's frames (board views or scene pairs).
+
+    Unusable frames are skipped and reported; the run is refused only when fewer than ``need``
+    are usable, or when most are blank (a lens cap, a failed exposure: the capture itself went
+    wrong, and a calibration from the rest would hide it). The message says which, with counts
+    per reason and an example of each.
+    """
+    usable = total - len(skipped)
+    by_reason = _by_reason(skipped)
+    detail = skipped_summary(skipped)
+    blank = len(by_reason.get("blank image", ()))
+    if total and blank > total / 2:
+        raise CaptureError(f"most {what} are blank ({blank} of {total}, e.g. "
+                           f"{by_reason['blank image'][0]}): a lens cap or a failed exposure? "
+                           "capture them again", path)
+    if usable < need:
+        raise CaptureError(f"only {usable} of {total} {what} usable (need {need})"
+                           + (f"; skipped: {detail}" if detail else "") + (f"; {hint}" if hint else ""),
+                           path)
 
 
 def _local_spacing(points: np.ndarray) -> np.ndarray:
@@ -156,51 +236,58 @@ def _cache_key(data: bytes, spec: TargetSpec, refine: bool) -> str:
     return h.hexdigest()
 
 
-def default_cache_dir() -> Path:
-    """``$DUALCAM_CACHE`` or ``~/.cache/dualcam-calib``."""
-    env = os.environ.get("DUALCAM_CACHE")
-    return Path(env) if env else Path.home() / ".cache" / "dualcam-calib"
-
-
 def detect_file(path: Path, spec: TargetSpec, cache_dir: Path | None, refine: bool = True
                 ) -> tuple[Detection, bool]:
-    """Detect in one file, via the cache; returns (detection, came_from_cache)."""
+    """Detect in one file, via the cache; returns (detection, came_from_cache).
+
+    A file that cannot be read or decoded, or a blank frame, is not an error here: it comes
+    back as a detection without corners whose ``problem`` says why (the caller skips and
+    reports it, and refuses a camera only when too few views remain).
+    """
+    path = Path(path)
+    obj = spec.corner_points_m()
     try:
-        data = Path(path).read_bytes()
-    except OSError as exc:
-        raise CaptureError(f"cannot read image ({exc.strerror or exc.__class__.__name__})",
-                           path) from None
+        data = read_bytes(path)
+    except CaptureError as exc:
+        return _empty(path, exc.detail, obj), False
     key = _cache_key(data, spec, refine)
     cache_file = cache_dir / "detections" / key[:2] / f"{key}.npz" if cache_dir else None
-    obj = spec.corner_points_m()
     if cache_file is not None and cache_file.exists():
         try:
             with np.load(cache_file) as z:
                 ids, cands, size = z["ids"], z["candidates"], tuple(int(v) for v in z["size"])
-            return _detection(Path(path), size, ids, cands, obj), True
+                problem = str(z["problem"])
+            return _detection(path, size, ids, cands, obj, problem), True
         except (OSError, KeyError, ValueError):
             pass  # a damaged cache entry is recomputed
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE) if data else None
-    if image is None:
-        raise CaptureError("unreadable image (cannot decode)", path)
+    try:
+        image = decode_grey(data, path)
+    except CaptureError as exc:
+        return _empty(path, exc.detail, obj), False
     ids, cands = detect_candidates(image, spec, refine)
+    problem = ""
     if ids.size == 0 and (contrast := local_contrast(image)) < BLANK_CONTRAST_DN:
-        # not "target not found" but a frame that shows nothing (lens cap, failed exposure):
-        # the capture went wrong there, and a silent drop would hide it
-        raise CaptureError(f"blank image (no contrast: {contrast:.0f} DN edges); a board view "
-                           "must show the target: remove it or capture it again", path)
+        # not "target not found" but a frame that shows nothing (lens cap, failed exposure,
+        # a plain wall): said so, since many of them mean the capture itself went wrong
+        problem = f"blank image (no contrast: {contrast:.0f} DN edges)"
     size = (image.shape[1], image.shape[0])
     if cache_file is not None:
         buf = io.BytesIO()
-        np.savez(buf, ids=ids, candidates=cands, size=np.array(size))
-        atomic_write_bytes(cache_file, buf.getvalue())
-    return _detection(Path(path), size, ids, cands, obj), False
+        np.savez(buf, ids=ids, candidates=cands, size=np.array(size), problem=np.array(problem))
+        write_cache(cache_file, buf.getvalue())
+    return _detection(path, size, ids, cands, obj, problem), False
+
+
+def _empty(path: Path, problem: str, obj: np.ndarray) -> Detection:
+    z = np.zeros(0, np.int64)
+    return Detection(path, (0, 0), z, np.zeros((0, 2)), obj[z], None, problem)
 
 
 def _detection(path: Path, size: tuple[int, int], ids: np.ndarray, cands: np.ndarray,
-               obj: np.ndarray) -> Detection:
+               obj: np.ndarray, problem: str = "") -> Detection:
     k = min(DEFAULT_REFINEMENT, cands.shape[0] - 1)
-    return Detection(path, size, ids, cands[k], obj[ids], cands if cands.shape[0] > 1 else None)
+    return Detection(path, size, ids, cands[k], obj[ids], cands if cands.shape[0] > 1 else None,
+                     problem)
 
 
 def detect_images(paths: Sequence[Path], spec: TargetSpec, cache_dir: Path | None = None,

@@ -19,6 +19,10 @@ class DualcamError(Exception):
         super().__init__(f"{self.path}: {message}" if self.path is not None else message)
 
 
+class OptionError(DualcamError):
+    """A command-line option with a value the command cannot use (named as the "path")."""
+
+
 class CameraModelError(DualcamError):
     """Invalid lens-model name, parameters or point arrays."""
 
@@ -43,5 +47,13 @@ class SchemaError(DualcamError):
     """A calibration or ground-truth file that does not follow its schema."""
 
 
-class OutputExistsError(DualcamError):
+class OutputError(DualcamError):
+    """An output location that cannot be written: not a folder, not writable, or in use."""
+
+
+class OutputExistsError(OutputError):
     """An output that already exists and would be overwritten without --force."""
+
+
+class OutputBusyError(OutputError):
+    """An output another running dualcam-calib process is writing (it holds the lock)."""

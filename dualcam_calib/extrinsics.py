@@ -18,7 +18,7 @@ import numpy as np
 
 from .bundle import Observations, bundle_adjust, rig_bundle_adjust, rotation_matrices
 from .camera import CameraModel
-from .detect import Detection
+from .detect import Detection, view_problem
 from .errors import CalibrationError
 
 Pose = tuple[np.ndarray, np.ndarray]
@@ -104,8 +104,9 @@ def fit_view_fixed(camera: CameraModel, detection: Detection, max_nfev: int = 50
     """
     from .intrinsics import _pnp_poses  # the same planar PnP start as the intrinsics stage
 
-    if not detection.found:
-        raise CalibrationError("target not found", detection.path)
+    problem = view_problem(detection)
+    if problem:
+        raise CalibrationError(problem, detection.path)
     obs = Observations.from_views([detection.object_points], [detection.image_points],
                                   [detection.ids])
     try:
@@ -114,6 +115,10 @@ def fit_view_fixed(camera: CameraModel, detection: Detection, max_nfev: int = 50
     except (CalibrationError, np.linalg.LinAlgError, ValueError) as exc:
         reason = exc.detail if isinstance(exc, CalibrationError) else exc.__class__.__name__
         raise CalibrationError(f"no board pose fits the corners ({reason})", detection.path) from None
+    lost = int((~np.all(np.isfinite(res.residuals), axis=1)).sum())
+    if lost:
+        raise CalibrationError(f"no board pose fits the corners ({lost} of them cannot project)",
+                               detection.path)
     return FixedViewFit(rotation_matrices(res.rvecs[0])[0], res.tvecs[0].copy(), res.residuals)
 
 
@@ -122,7 +127,7 @@ def _poses_fixed(camera: CameraModel, detections: Sequence[Detection], outlier_p
     """Board pose per detection with the intrinsics fixed; views that fit badly are left out."""
     poses, kept = {}, {}
     for d in detections:
-        if not d.found:
+        if view_problem(d):
             continue
         try:
             fit = fit_view_fixed(camera, d)

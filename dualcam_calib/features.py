@@ -21,8 +21,6 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .errors import EstimationError
-
 
 @dataclass(frozen=True)
 class SiftOptions:
@@ -136,18 +134,3 @@ def match_features(a: Features, b: Features, opt: SiftOptions | None = None,
             keep[k] = cand[int(np.argmin(d))] == i
         arr = arr[keep]
     return arr.reshape(-1, 2)
-
-
-def read_grey(path: str) -> np.ndarray:
-    """An image file as 8-bit grey; an unreadable file raises EstimationError naming it."""
-    try:
-        data = np.fromfile(path, dtype=np.uint8)
-    except FileNotFoundError:
-        raise EstimationError("image not found", path) from None
-    except OSError as exc:
-        raise EstimationError(f"cannot read image ({exc.strerror or exc.__class__.__name__})",
-                              path) from None
-    image = cv2.imdecode(data, cv2.IMREAD_GRAYSCALE) if data.size else None
-    if image is None:
-        raise EstimationError("unreadable image (cannot decode)", path)
-    return image

@@ -787,6 +787,19 @@ def _carried(narrow: Any, wide: Any, n: int, m: int, what: str, numeric: bool) -
     return out[0], out[1]
 
 
+#: the fusion IoU threshold of Algorithm 1 when a calibration does not set one
+DEFAULT_ZETA = 0.5
+
+
+def zeta_problem(zeta: Any) -> str:
+    """Why ``zeta`` is not a fusion IoU threshold, or "": the one rule for the CLI option, the
+    calib.yaml reader and :func:`fuse`."""
+    if isinstance(zeta, bool) or not isinstance(zeta, (int, float, np.floating, np.integer)) \
+            or not (0.0 < zeta <= 1.0):
+        return f"must be a number in (0, 1], got {zeta!r}"
+    return ""
+
+
 def fuse(narrow_boxes_mapped: Any, wide_boxes: Any, region: Region, zeta: float = 0.5,
          narrow_scores: Any = None, wide_scores: Any = None, narrow_classes: Any = None,
          wide_classes: Any = None) -> FusionResult:
@@ -818,9 +831,8 @@ def fuse(narrow_boxes_mapped: Any, wide_boxes: Any, region: Region, zeta: float 
     nb, all_mappable = _boxes_fast(narrow_boxes_mapped, "narrow_boxes_mapped", True)
     wb = _boxes_fast(wide_boxes, "wide_boxes", False)[0]
     e = _region_edges(region)
-    if isinstance(zeta, bool) or not isinstance(zeta, (int, float, np.floating, np.integer)) \
-            or not (0.0 < zeta <= 1.0):
-        raise CameraModelError(f"zeta must be a number in (0, 1], got {zeta!r}")
+    if problem := zeta_problem(zeta):
+        raise CameraModelError(f"zeta {problem}")
     n, m = nb.shape[0], wb.shape[0]
     sn, sw = _carried(narrow_scores, wide_scores, n, m, "scores", True)
     cn, cw = _carried(narrow_classes, wide_classes, n, m, "classes", False)

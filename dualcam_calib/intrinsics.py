@@ -20,7 +20,7 @@ measure :func:`projection_diff` applies to two models).
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -41,8 +41,15 @@ from .bundle import (
     rotation_matrices,
 )
 from .camera import MODEL_N_COEFFS, CameraModel, check_monotonic
-from .detect import DEFAULT_REFINEMENT, REFINE_FACTORS, Detection
-from .errors import CalibrationError
+from .detect import (
+    DEFAULT_REFINEMENT,
+    MIN_VIEW_CORNERS,
+    REFINE_FACTORS,
+    Detection,
+    refuse_unusable,
+    view_problem,
+)
+from .errors import CalibrationError, CaptureError
 from .extrinsics import initial_rig, instant_poses
 
 #: Candidate models of ``auto``, in tie-break order (see ``parsimony``).
@@ -109,10 +116,20 @@ class IntrinsicsResult:
     corners_covered: bool
     monotonic: dict[str, Any]
     uncertainty: dict[str, Any]
-    undetected: tuple[str, ...]
+    skipped: Mapping[str, str]  # image name -> why it was not used (see detect.view_problem)
     warnings: tuple[str, ...] = field(default=())
     joint: dict[str, Any] | None = None  # set when refined jointly with the other camera
     refinement: dict[str, Any] | None = None  # the corner refinement chosen (choose_refinement)
+
+    @property
+    def views_set_aside(self) -> tuple[str, ...]:
+        """Usable views the robust solve left out (their RMS far above the others')."""
+        return tuple(n for n, used in zip(self.view_names, self.fit.view_used, strict=True) if not used)
+
+    @property
+    def undetected(self) -> tuple[str, ...]:
+        """Names of the images not used (see ``skipped`` for why)."""
+        return tuple(self.skipped)
 
     @property
     def rms_px(self) -> float:
@@ -176,6 +193,7 @@ class IntrinsicsResult:
             "model_selection": self.model_selection,
             "views": views,
             "undetected": list(self.undetected),
+            "skipped": [{"name": n, "reason": r} for n, r in self.skipped.items()],
             "corners": corners,
             "coverage": {"grid": self.coverage.tolist(), "corners_covered": self.corners_covered},
             "monotonic": self.monotonic,
@@ -311,7 +329,8 @@ def _quick_cost(camera: CameraModel, obs: Observations) -> tuple[float, BundleRe
         res = bundle_adjust(camera, rv, tv, obs, max_nfev=30)
     except (CalibrationError, ValueError, np.linalg.LinAlgError):
         return float("inf"), None
-    return float(np.median(np.linalg.norm(res.residuals, axis=1))), res
+    norm = np.linalg.norm(res.residuals, axis=1)
+    return float(np.median(np.where(np.isfinite(norm), norm, np.inf))), res
 
 
 def _refresh_dropped_poses(camera: CameraModel, obs: Observations, view_used: np.ndarray,
@@ -553,34 +572,26 @@ def check_tilt(fit: Fit, min_tilt_deg: float) -> float:
 
 
 # ------------------------------------------------------------------ the stage
-def _spans_plane(object_points: np.ndarray, min_corners: int) -> bool:
-    """Enough corners, and not all on one line of the board (a homography needs a 2-D spread)."""
-    if object_points.shape[0] < min_corners:
-        return False
-    xy = object_points[:, :2] - object_points[:, :2].mean(axis=0)
-    s = np.linalg.svd(xy, compute_uv=False)
-    d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
-    np.fill_diagonal(d, np.inf)
-    spacing = float(np.median(d.min(axis=1)))  # the board's corner pitch
-    # spread across the best-fit line: two equal rows give half a pitch, one row 0, a row with
-    # a single corner beside it ~0.3 pitch (its pose is then barely determined)
-    return bool(s[-1] / np.sqrt(xy.shape[0]) > 0.35 * spacing)
+def observations_from_detections(detections: Sequence[Detection],
+                                 min_corners: int = MIN_VIEW_CORNERS
+                                 ) -> tuple[Observations, tuple[str, ...], dict[str, str]]:
+    """Observations of the usable views; (obs, view names, skipped: name -> reason).
 
-
-def observations_from_detections(detections: Sequence[Detection], min_corners: int = 8
-                                 ) -> tuple[Observations, tuple[str, ...], tuple[str, ...]]:
-    """Observations of the views where the target was found; (obs, view names, unused).
-
-    A view is unused when the target was not found, or found with fewer than ``min_corners``
-    corners, or with its corners on a line.
+    Usable is decided by :func:`.detect.view_problem`, the package's one view filter.
     """
-    found = [d for d in detections if d.found and _spans_plane(d.object_points, min_corners)]
-    undetected = tuple(d.path.name for d in detections if d not in found)
+    found, skipped = [], {}
+    for d in detections:
+        reason = view_problem(d, min_corners)
+        if reason:
+            skipped[d.path.name] = reason
+        else:
+            found.append(d)
     if not found:
-        raise CalibrationError("the target was found in no image")
+        raise CalibrationError(f"the target is usable in none of the {len(detections)} images"
+                               + (f" ({next(iter(skipped.values()))}, ...)" if skipped else ""))
     obs = Observations.from_views([d.object_points for d in found],
                                   [d.image_points for d in found], [d.ids for d in found])
-    return obs, tuple(d.path.name for d in found), undetected
+    return obs, tuple(d.path.name for d in found), skipped
 
 
 def choose_refinement(detections: Sequence[Detection], image_size: tuple[int, int],
@@ -625,17 +636,16 @@ def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int,
                          opt: IntrinsicsOptions | None = None) -> IntrinsicsResult:
     """Calibrate one camera from its detections (see the module docstring)."""
     opt = opt or IntrinsicsOptions()
-    obs, names, undetected = observations_from_detections(detections, opt.min_corners_per_view)
-    if obs.n_views >= opt.min_views:
-        check_coverage(obs, image_size, opt.min_coverage)
-        detections, refinement = choose_refinement(detections, image_size, opt)
-        obs, names, undetected = observations_from_detections(detections, opt.min_corners_per_view)
-    else:
-        refinement = {"factor": None}
-    if obs.n_views < opt.min_views:
-        raise CalibrationError(
-            f"the target was found in only {obs.n_views} images (need {opt.min_views}); "
-            "capture more views covering the whole image, tilted up to ~45 deg")
+    skipped = {d.path.name: r for d in detections if (r := view_problem(d, opt.min_corners_per_view))}
+    try:
+        refuse_unusable("images", len(detections), skipped, opt.min_views,
+                        hint="capture more views covering the whole image, tilted up to ~45 deg")
+    except CaptureError as exc:
+        raise CalibrationError(exc.detail) from None
+    obs, names, skipped = observations_from_detections(detections, opt.min_corners_per_view)
+    check_coverage(obs, image_size, opt.min_coverage)
+    detections, refinement = choose_refinement(detections, image_size, opt)
+    obs, names, skipped = observations_from_detections(detections, opt.min_corners_per_view)
     models = AUTO_MODELS if opt.model == "auto" else (opt.model,)
     fits: dict[str, Fit] = {}
     selection: dict[str, dict[str, Any]] = {}
@@ -699,7 +709,7 @@ def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int,
         warnings.append(f"fitted distortion is not monotonic over the image (folds near "
                         f"{mono['fold_at_px']}); capture views closer to the image edges")
     return IntrinsicsResult(cam, fit, obs, names, cov, intrinsic_names(chosen), selection,
-                            counts, covered, mono, uncertainty, undetected, tuple(warnings),
+                            counts, covered, mono, uncertainty, skipped, tuple(warnings),
                             refinement=refinement)
 
 
@@ -737,7 +747,7 @@ def _with_camera(result: IntrinsicsResult, camera: CameraModel, rvecs: np.ndarra
     mono = check_monotonic(camera)
     return IntrinsicsResult(camera, new_fit, obs, result.view_names, covariance,
                             result.param_names, result.model_selection, result.coverage,
-                            result.corners_covered, mono, unc, result.undetected,
+                            result.corners_covered, mono, unc, result.skipped,
                             tuple(result.warnings) + tuple(extra_warnings),
                             refinement=result.refinement)
 

@@ -27,12 +27,22 @@ def apply_homography(H: np.ndarray, points: Any) -> np.ndarray:
 
 def map_narrow_to_wide(narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: np.ndarray,
                        points_narrow: Any) -> np.ndarray:
-    """Distorted narrow pixels (N, 2) -> distorted wide pixels (N, 2)."""
+    """Distorted narrow pixels (N, 2) -> distorted wide pixels (N, 2).
+
+    Empty input (shape (0,) or (0, 2)) gives (0, 2). A point that is not finite (NaN, inf), or
+    that the chain cannot map, comes back as a NaN row; no floating-point warning is raised.
+    """
     H = np.asarray(H_wide_from_narrow, dtype=np.float64)
     if H.shape != (3, 3) or not np.all(np.isfinite(H)):
         raise CameraModelError("H_wide_from_narrow must be a finite 3x3 matrix")
-    ideal_n = narrow.undistort_points(points_narrow)
-    return wide.distort_points(apply_homography(H, ideal_n))
+    pts = as_points(points_narrow, 2)
+    finite = np.all(np.isfinite(pts), axis=1)
+    out = np.full(pts.shape, np.nan)
+    if finite.any():
+        with np.errstate(all="ignore"):
+            sel = pts if finite.all() else pts[finite]
+            out[finite] = wide.distort_points(apply_homography(H, narrow.undistort_points(sel)))
+    return out
 
 
 def image_border(camera: CameraModel, step_px: float = 1.0) -> np.ndarray:

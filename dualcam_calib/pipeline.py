@@ -16,10 +16,9 @@ import numpy as np
 from .calibfile import CalibrationFile
 from .camera import CameraModel
 from .capture import Capture
-from .detect import Detection, detect_images
-from .errors import CalibrationError, EstimationError
+from .detect import BLANK_CONTRAST_DN, Detection, detect_images, local_contrast, refuse_unusable
+from .errors import CalibrationError, CaptureError, EstimationError
 from .extrinsics import Extrinsics, solve_extrinsics
-from .features import read_grey
 from .homography import (
     HomographyOptions,
     HomographyResult,
@@ -31,6 +30,7 @@ from .homography import (
     plane_from_homography,
     plane_homography,
 )
+from .images import read_grey
 from .intrinsics import (
     IntrinsicsOptions,
     IntrinsicsResult,
@@ -61,8 +61,8 @@ def run_intrinsics(capture: Capture, camera: str, cache_dir: Path | None,
     opt = options or IntrinsicsOptions(model=hint)
     try:
         return calibrate_intrinsics(dets, size, opt)
-    except CalibrationError as exc:
-        raise CalibrationError(f"{camera}: {exc.detail}", capture.root / "boards" / camera) from None
+    except CalibrationError as exc:  # named by its folder, boards/<camera>
+        raise CalibrationError(exc.detail, capture.root / "boards" / camera) from None
 
 
 def run_rig_intrinsics(capture: Capture, cache_dir: Path | None,
@@ -85,6 +85,35 @@ def run_rig_intrinsics(capture: Capture, cache_dir: Path | None,
             results = {"narrow": out[0], "wide": out[1]}
             info = out[2]
     return results, info
+
+
+def scene_pair_problem(narrow: np.ndarray, wide: np.ndarray) -> str:
+    """Why a scene pair cannot be matched, or "": the blank-frame rule of the board views."""
+    for cam, image in (("narrow", narrow), ("wide", wide)):
+        if (contrast := local_contrast(image)) < BLANK_CONTRAST_DN:
+            return f"blank image ({cam}; no contrast: {contrast:.0f} DN edges)"
+    return ""
+
+
+def read_scene_pairs(capture: Capture) -> tuple[list[PairImages], dict[str, str]]:
+    """The capture's usable scene pairs, decoded, and the skipped ones (stem -> reason).
+
+    An unreadable or blank image skips its pair (reported); the stage is refused by
+    :func:`.detect.refuse_unusable`'s rule: no usable pair, or most of them blank.
+    """
+    pairs, skipped = [], {}
+    for p in capture.scene:
+        try:
+            n, w = read_grey(p.narrow), read_grey(p.wide)
+        except CaptureError as exc:
+            skipped[p.stem] = f"{exc.detail} ({exc.path.name})"
+            continue
+        if problem := scene_pair_problem(n, w):
+            skipped[p.stem] = problem
+            continue
+        pairs.append(PairImages(p.stem, n, w))
+    refuse_unusable("scene pairs", len(capture.scene), skipped, 1, capture.root / "scene")
+    return pairs, skipped
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,9 +162,8 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
     if extrinsics is not None:
         prior = plane_homography(narrow, wide, extrinsics.R_wide_from_narrow,
                                  extrinsics.t_wide_from_narrow_m, None, np.inf)
-    say(f"SIFT on {len(capture.scene)} scene pairs")
-    pairs = [PairImages(p.stem, read_grey(str(p.narrow)), read_grey(str(p.wide)))
-             for p in capture.scene]
+    pairs, skipped = read_scene_pairs(capture)
+    say(f"SIFT on {len(pairs)} scene pairs")
     res = fit_rig_homography(narrow, wide, pairs, opt, prior_H=prior)
     H = res.H_wide_from_narrow
     region = region_r0(narrow, wide, H)
@@ -145,6 +173,7 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
         "H_wide_from_narrow": [[float(v) for v in row] for row in H],
         "R0": region.to_dict(),
         "matching": res.stats(),
+        "skipped_pairs": [{"name": k, "reason": v} for k, v in skipped.items()],
         "mapping_uncertainty": {"rms_px": float(np.sqrt(np.mean(unc**2))), "max_px": float(unc.max())},
     }
     if extrinsics is not None:

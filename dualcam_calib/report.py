@@ -11,7 +11,7 @@ plotting functions.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +22,7 @@ from .camera import CameraModel
 from .errors import SchemaError
 from .htmlpage import Check, grade, worst
 from .plotting import heat_map, image_axes, nan_array
+from .targets import target_to_dict
 
 METRICS_SCHEMA = "dualcam-calib-metrics/1"
 MAP_STEP_PX = 40.0  # grid of the uncertainty, distortion and homography-difference maps
@@ -46,6 +47,10 @@ class ReportThresholds:
     mapping_uncertainty_max_px: tuple[float, float] = (0.5, 1.0)
     sift_vs_extrinsics_plane_max_px: tuple[float, float] = (1.0, 3.0)
     parallax_worst_px: tuple[float, float] = (1.0, 3.0)
+    # plausible ranges (min, max): outside, the units are wrong (a target spec in mm given as
+    # metres makes the baseline 1000x), not the calibration
+    baseline_m: tuple[float, float] = (0.002, 2.0)
+    board_size_m: tuple[float, float] = (0.02, 5.0)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ReportThresholds:
@@ -132,6 +137,7 @@ def build_metrics(run: Any, capture: Any, thresholds: ReportThresholds | None = 
         "cameras": {cam: _camera_metrics(res, step_px) for cam, res in run.intrinsics.items()},
         "joint_refinement": run.intrinsics["narrow"].joint,
         "homography": _homography_metrics(run, capture, step_px),
+        "target": target_to_dict(capture.rig.target),
         "thresholds": asdict(th),
         "files": dict(files or {}),
     }
@@ -145,9 +151,22 @@ def _rule(limits: tuple[float, float], unit: str, at_least: bool = False) -> str
     return f"{op} {limits[0]:g} {unit} (warn {op} {limits[1]:g})".replace("  ", " ")
 
 
+def _plausible(name: str, value: float, limits: tuple[float, float], unit: str, scale: float,
+               note: str) -> Check:
+    lo, hi = limits
+    ok = lo <= value <= hi
+    return Check(name, value * scale, unit, f"{lo * scale:g}-{hi * scale:g} {unit}",
+                 "pass" if ok else "fail", "" if ok else note)
+
+
 def evaluate(metrics: dict[str, Any], th: ReportThresholds) -> list[Check]:
     """The verdict table: each check, its number, its threshold and pass / warn / fail."""
     checks: list[Check] = []
+    target = metrics.get("target")
+    if target:
+        side = max(target["squares_x"], target["squares_y"]) * target["square_size_m"]
+        checks.append(_plausible("target: board size", side, th.board_size_m, "m", 1.0,
+                                 "implausible for a printed target: is square_size_m in metres?"))
     for cam in ("narrow", "wide"):
         s = metrics["cameras"][cam]["camera"]
         rms, held = s["rms_px"], s.get("heldout_rms_px")
@@ -210,9 +229,11 @@ def evaluate(metrics: dict[str, Any], th: ReportThresholds) -> list[Check]:
                                 f"scene plane at {h['plane']['distance_m']:.1f} m; calib.yaml uses "
                                 "the SIFT homography of that plane"))
         e = h["wide_from_narrow"]
-        checks.append(Check("extrinsics: baseline", 1000 * e["baseline_m"], "mm", "reported", "info",
-                            f"+- {e['std_translation_mm']:.2f} mm, rotation +- "
-                            f"{e['std_rotation_deg']:.3f} deg, {e['shared_instants']} shared views"))
+        base = _plausible("extrinsics: baseline", e["baseline_m"], th.baseline_m, "mm", 1000.0,
+                          "implausible for a two-camera rig: check the target's size units")
+        spread = (f"+- {e['std_translation_mm']:.2f} mm, rotation +- {e['std_rotation_deg']:.3f} "
+                  f"deg, {e['shared_instants']} shared views")
+        checks.append(replace(base, note="; ".join(n for n in (base.note, spread) if n)))
     return checks
 
 
@@ -595,10 +616,13 @@ def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | Non
         sel = data["model_selection"]
         models = [[m, e.get("train_rms_px"), e.get("heldout_rms_px"), e.get("n_params"),
                    e.get("error") or e.get("skipped") or ""] for m, e in sel.items()]
+        skipped = [[v["name"], v["reason"]] for v in data.get("skipped", [])]
         body.append(hp.section(
             f"{cam} camera",
             hp.table(["quantity", "value"], _camera_rows(data["camera"])),
             hp.table(["model", "train RMS (px)", "held-out RMS (px)", "parameters", "note"], models),
+            (hp.paragraph(f"{len(skipped)} board image(s) skipped:")
+             + hp.table(["image", "reason"], skipped)) if skipped else "",
             fig(plot_view_rms(cam, data), f"{cam} per-view RMS"),
             fig(plot_residual_vectors(cam, data), f"{cam} residual vectors"),
             fig(plot_residual_radius(cam, data), f"{cam} residual against radius"),
@@ -617,6 +641,7 @@ def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | Non
             ["mapping uncertainty RMS / max (px)",
              f"{h['mapping_uncertainty']['rms_px']:.4f} / {h['mapping_uncertainty']['max_px']:.4f}"]]
     rows += [[f"pair {k}", f"{v['inliers']} of {v['matches']}"] for k, v in m["pairs"].items()]
+    rows += [[f"pair {v['name']}", f"skipped: {v['reason']}"] for v in h.get("skipped_pairs", [])]
     parts = [missing, hp.table(["quantity", "value"], rows)]
     if stem:
         parts.append(fig(plot_matches(h, stem, img_n, img_w, sizes), "SIFT inliers on a scene pair"))

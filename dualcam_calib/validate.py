@@ -38,14 +38,14 @@ from scipy.spatial.transform import Rotation
 from .calibfile import CalibrationFile
 from .camera import CameraModel
 from .capture import CAMERAS, Capture
-from .detect import Detection
+from .detect import Detection, refuse_unusable, skipped_summary, view_problem
 from .errors import CalibrationError, CaptureError, EstimationError
 from .extrinsics import fit_view_fixed, solve_extrinsics
-from .features import detect_features, match_features, read_grey
+from .features import detect_features, match_features
 from .homography import HomographyOptions, check_spread, refine_homography, robust_homography
 from .htmlpage import Check, grade, worst
 from .mapping import map_narrow_to_wide
-from .pipeline import detect_boards
+from .pipeline import detect_boards, read_scene_pairs
 
 SCHEMA = "dualcam-calib-validation/1"
 #: at most this many arrows in a transfer plot (every k-th match beyond it)
@@ -94,9 +94,13 @@ class BoardResult:
 
     camera: str
     views: tuple[ViewResult, ...]
-    undetected: tuple[str, ...]
+    skipped: Mapping[str, str]  # image name -> why it is not a usable view (detect.view_problem)
     residuals_px: np.ndarray
     calibration_rms_px: float | None = None
+
+    @property
+    def undetected(self) -> tuple[str, ...]:
+        return tuple(self.skipped)
 
     @property
     def unfitted(self) -> tuple[ViewResult, ...]:
@@ -120,18 +124,24 @@ class BoardResult:
                 "corners": self.corners, "rms_px": self.rms_px, "max_px": self.max_px,
                 "calibration_rms_px": self.calibration_rms_px,
                 "undetected": list(self.undetected),
+                "skipped": [{"name": n, "reason": r} for n, r in self.skipped.items()],
                 "per_view": [{"name": v.name, "corners": v.corners, "rms_px": v.rms_px,
                               "max_px": v.max_px, "error": v.error} for v in self.views]}
 
 
 def validate_boards(camera_name: str, camera: CameraModel, detections: Sequence[Detection],
                     calibration_rms_px: float | None = None) -> BoardResult:
-    """Fit every found view of ``detections`` with ``camera``'s intrinsics fixed."""
-    views, undetected, residuals = [], [], []
+    """Fit every usable view of ``detections`` with ``camera``'s intrinsics fixed.
+
+    Usable is what calibration uses (:func:`.detect.view_problem`); the others are skipped
+    with their reason.
+    """
+    views, skipped, residuals = [], {}, []
     for d in detections:
         name = Path(d.path).name
-        if not d.found:
-            undetected.append(name)
+        reason = view_problem(d)
+        if reason:
+            skipped[name] = reason
             continue
         try:
             fit = fit_view_fixed(camera, d)
@@ -142,7 +152,7 @@ def validate_boards(camera_name: str, camera: CameraModel, detections: Sequence[
         views.append(ViewResult(name, int(n.size), _rms(fit.residuals_px), float(n.max())))
         residuals.append(fit.residuals_px)
     res = np.concatenate(residuals) if residuals else np.zeros((0, 2))
-    return BoardResult(camera_name, tuple(views), tuple(undetected), res, calibration_rms_px)
+    return BoardResult(camera_name, tuple(views), MappingProxyType(skipped), res, calibration_rms_px)
 
 
 # ------------------------------------------------------------------ scene transfer
@@ -346,7 +356,7 @@ def _board_check(cam: str, board: BoardResult | None, max_px: float) -> Check:
         return Check(name, None, "px", rule, "info", "not measured: no board images")
     if not board.views:
         return Check(name, None, "px", rule, "fail",
-                     f"the target was found in none of the {len(board.undetected)} images")
+                     f"no usable view in the {len(board.skipped)} images ({skipped_summary(board.skipped)})")
     status = grade(board.rms_px, max_px)
     notes = [f"{len(board.views)} views, {board.corners} corners"]
     fitted = [v for v in board.views if v.rms_px is not None]
@@ -357,8 +367,8 @@ def _board_check(cam: str, board: BoardResult | None, max_px: float) -> Check:
         status = "fail"  # a view no pose fits is the worst fit there is
         notes.append(f"no pose fits {len(board.unfitted)} view(s): "
                      + ", ".join(v.name for v in board.unfitted))
-    if board.undetected:
-        notes.append(f"target not found in {len(board.undetected)} image(s)")
+    if board.skipped:
+        notes.append(f"{len(board.skipped)} image(s) skipped ({skipped_summary(board.skipped)})")
     if board.calibration_rms_px is not None:
         notes.append(f"calibration {board.calibration_rms_px:.3f} px")
     return Check(name, board.rms_px, "px", rule, status, "; ".join(notes))
@@ -452,12 +462,19 @@ def validate_calibration(cal: CalibrationFile, capture: Capture, cache_dir: Path
         rms = cal.camera_extra.get(cam, {}).get("rms_px")
         boards[cam] = validate_boards(cam, cams[cam], dets[cam],
                                       float(rms) if isinstance(rms, (int, float)) else None)
+        # the rule calibration applies: skipped views are reported, the camera is refused only
+        # with no usable view or mostly blank frames
+        refuse_unusable("images", len(dets[cam]), boards[cam].skipped, 1,
+                        capture.root / "boards" / cam)
 
     pairs = []
-    for k, pair in enumerate(capture.scene):
-        say("scene", f"SIFT {pair.stem}", k / len(capture.scene))
-        p = measure_pair(cal, pair.stem, read_grey(str(pair.narrow)), read_grey(str(pair.wide)))
-        pairs.append(dataclasses.replace(p, narrow_image=str(pair.narrow)))
+    images, skipped = read_scene_pairs(capture) if capture.scene else ([], {})
+    paths = {p.stem: p for p in capture.scene}
+    for k, pair in enumerate(images):
+        say("scene", f"SIFT {pair.stem}", k / len(images))
+        p = measure_pair(cal, pair.stem, pair.narrow, pair.wide)
+        pairs.append(dataclasses.replace(p, narrow_image=str(paths[pair.stem].narrow)))
+    pairs += [_empty_pair(stem, 0, f"skipped: {reason}") for stem, reason in skipped.items()]
     if capture.scene:
         say("scene", "done", 1.0)
 
@@ -584,7 +601,7 @@ def render_validation_html(data: dict[str, Any]) -> str:
     board_parts = []
     for cam, b in data["boards"].items():
         rows = [[v["name"], v["corners"], v["rms_px"], v["max_px"], v["error"]] for v in b["per_view"]]
-        rows += [[name, 0, None, None, "target not found"] for name in b["undetected"]]
+        rows += [[v["name"], 0, None, None, f"skipped: {v['reason']}"] for v in b["skipped"]]
         board_parts.append(hp.paragraph(
             f"{cam}: {b['views']} views, {b['corners']} corners, RMS "
             f"{'-' if b['rms_px'] is None else format(b['rms_px'], '.4f')} px, max "

@@ -355,7 +355,7 @@ def test_singular_homography(tmp_path: Path, data: dict[str, Any], H: np.ndarray
 
 @pytest.mark.parametrize("zeta", [0.0, -0.1, 1.5, 1.0000001, True, "0.5", None])
 def test_zeta_out_of_range(tmp_path: Path, data: dict[str, Any], zeta: Any) -> None:
-    _raises(_write(tmp_path, _with(data, "fusion.zeta", zeta)), r"fusion\.zeta must be in \(0, 1\]")
+    _raises(_write(tmp_path, _with(data, "fusion.zeta", zeta)), r"fusion\.zeta must be a number in \(0, 1\]")
 
 
 @pytest.mark.parametrize("zeta", [1e-3, 0.5, 1.0, 1])

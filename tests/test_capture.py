@@ -218,7 +218,9 @@ def test_rig_yaml_unknown_key(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("rig", "match"),
     [
-        ({"name": ""}, "'name' must be a non-empty string"),
+        ({"name": ""}, "'name' must be one folder name"),
+        ({"name": "../../escape"}, "'name' must be one folder name .* got '../../escape'"),
+        ({"name": "front/left cam"}, "'name' must be one folder name"),
         ({"name": None}, re.escape("missing key(s) ['name']")),
         ({"cameras": {"middle": {}}}, re.escape("unknown camera(s) ['middle']")),
         ({"cameras": {"narrow": {"modle": "auto"}}}, re.escape("unknown key(s) ['modle']")),
@@ -328,24 +330,22 @@ def _broken(root: Path, content: bytes) -> Path:
     return path
 
 
-def test_zero_byte_png(tmp_path: Path) -> None:
+@pytest.mark.parametrize("content", [b"", b"this is not an image\n", b"\x89PNG\r\n\x1a\n\x00\x00"])
+def test_an_unreadable_image_leaves_the_size_to_the_others(tmp_path: Path, content: bytes) -> None:
+    # an unreadable frame is skipped and reported where it is decoded (detection), never a
+    # reason to lose the capture; the camera's size comes from the readable images
     root = make_capture(tmp_path)
-    bad = _broken(root, b"")
-    cap = load_capture(root)  # sizes are read lazily
-    with raises_at(CaptureError, r"unreadable image \(empty file\)", bad):
-        cap.image_size("narrow")
+    good = load_capture(root).image_size("narrow")
+    _broken(root, content)
+    assert load_capture(root).image_size("narrow") == good
+    assert describe(load_capture(root))["cameras"]["narrow"]["image_size"] == list(good)
 
 
-def test_text_file_named_png(tmp_path: Path) -> None:
+def test_no_readable_image_is_an_error_naming_one(tmp_path: Path) -> None:
     root = make_capture(tmp_path)
-    bad = _broken(root, b"this is not an image\n")
-    with raises_at(CaptureError, r"unreadable image \(", bad):
+    for p in (root / "boards" / "narrow").iterdir():
+        p.write_bytes(b"")
+    first = sorted((root / "boards" / "narrow").iterdir())[0]
+    with raises_at(CaptureError, r"no readable image for camera 'narrow' \(first: unreadable image "
+                   r"\(empty file\)\)", first):
         load_capture(root).image_size("narrow")
-
-
-def test_truncated_png_header(tmp_path: Path) -> None:
-    root = make_capture(tmp_path)
-    good = (root / "boards" / "narrow" / "000.png").read_bytes()
-    bad = _broken(root, good[:20])
-    with raises_at(CaptureError, r"unreadable image \(", bad):
-        describe(load_capture(root))

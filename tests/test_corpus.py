@@ -127,20 +127,26 @@ def empty_scene_folders(root: Path) -> Case:
     return Case(_calibrate(root, cap), cap / "scene" / "narrow", re.escape("no images (.png, .jpg)"))
 
 
+# an unusable frame is skipped and reported, never fatal by itself: these captures (textured
+# images, no target) are refused because no view is usable, and the line counts each reason
+# with an example file
+_NO_VIEW = r"only 0 of 3 images usable \(need 4\); skipped: "
+
+
 def zero_byte_jpg(root: Path) -> Case:
     cap = _capture(root / "cap")
     bad = cap / "boards" / "narrow" / "001.jpg"
     shutil.copyfile(CORPUS / "zero_byte.jpg", bad)
-    return Case(_calibrate(root, cap), bad, re.escape("unreadable image (empty file)"))
+    return Case(_calibrate(root, cap), bad.parent,
+                _NO_VIEW + ".*" + re.escape("1 unreadable image (e.g. 001.jpg)"))
 
 
 def zero_byte_jpg_default_layout(root: Path) -> Case:
     # no --out: nothing may appear under the CWD's outputs/ either
     cap = _capture(root / "cap")
-    bad = cap / "scene" / "wide" / "s0.jpg"
-    shutil.copyfile(CORPUS / "zero_byte.jpg", bad)
-    return Case(["calibrate", str(cap), "--cache", str(root / "cache")], bad,
-                re.escape("unreadable image (empty file)"))
+    shutil.copyfile(CORPUS / "zero_byte.jpg", cap / "scene" / "wide" / "s0.jpg")
+    return Case(["calibrate", str(cap), "--cache", str(root / "cache")], cap / "boards" / "narrow",
+                _NO_VIEW + re.escape("3 target not found (e.g. 000.jpg)"))
 
 
 def truncated_jpg(root: Path) -> Case:
@@ -148,21 +154,23 @@ def truncated_jpg(root: Path) -> Case:
     cap = _capture(root / "cap")
     bad = cap / "boards" / "narrow" / "001.jpg"
     shutil.copyfile(CORPUS / "truncated.jpg", bad)
-    return Case(_calibrate(root, cap), bad, re.escape("unreadable image (cannot decode)"))
+    return Case(_calibrate(root, cap), bad.parent,
+                _NO_VIEW + ".*" + re.escape("1 unreadable image (e.g. 001.jpg)"))
 
 
 def truncated_jpg_intrinsics(root: Path) -> Case:
     cap = _capture(root / "cap")
     bad = cap / "boards" / "narrow" / "002.jpg"
     shutil.copyfile(CORPUS / "truncated.jpg", bad)
-    return Case(_intrinsics(root, cap), bad, re.escape("unreadable image (cannot decode)"))
+    return Case(_intrinsics(root, cap), bad.parent,
+                _NO_VIEW + ".*" + re.escape("1 unreadable image (e.g. 002.jpg)"))
 
 
 def text_named_png(root: Path) -> Case:
     cap = _capture(root / "cap")
-    bad = cap / "boards" / "narrow" / "003.png"
-    shutil.copyfile(CORPUS / "text_named.png", bad)
-    return Case(_intrinsics(root, cap), bad, "unreadable image .*not a recognised image format")
+    (cap / "boards" / "narrow" / "003.png").write_bytes((CORPUS / "text_named.png").read_bytes())
+    return Case(_intrinsics(root, cap), cap / "boards" / "narrow",
+                r"only 0 of 4 images usable .*1 unreadable image \(e\.g\. 003\.png\)")
 
 
 def two_image_sizes(root: Path) -> Case:
@@ -172,14 +180,115 @@ def two_image_sizes(root: Path) -> Case:
                 re.escape("image size 80x60 differs from 64x48 of boards/wide/000.jpg"))
 
 
-def grey_board_image(root: Path) -> Case:
-    cap = _capture(root / "cap")
-    bad = cap / "boards" / "narrow" / "001.png"
-    (cap / "boards" / "narrow" / "001.jpg").unlink()
-    rng = np.random.default_rng(3)
+def _grey(path: Path, seed: int) -> Path:
+    rng = np.random.default_rng(seed)
     grey = np.clip(128 + rng.normal(0, 2, (SIZE[1], SIZE[0])), 0, 255).astype(np.uint8)
-    assert cv2.imwrite(str(bad), grey)
-    return Case(_intrinsics(root, cap), bad, "blank image .*must show the target")
+    assert cv2.imwrite(str(path), grey)
+    return path
+
+
+def grey_board_image(root: Path) -> Case:
+    # one blank frame among three: skipped and counted, the rest decide
+    cap = _capture(root / "cap")
+    (cap / "boards" / "narrow" / "001.jpg").unlink()
+    _grey(cap / "boards" / "narrow" / "001.png", 3)
+    return Case(_intrinsics(root, cap), cap / "boards" / "narrow",
+                _NO_VIEW + ".*" + re.escape("1 blank image (e.g. 001.png)"))
+
+
+def lens_cap(root: Path) -> Case:
+    # most frames blank: the capture went wrong, and the line says so (not "too few views")
+    cap = _capture(root / "cap", boards=("000", "001", "002", "003", "004"))
+    for k in range(3):
+        (cap / "boards" / "wide" / f"00{k}.jpg").unlink()
+        _grey(cap / "boards" / "wide" / f"00{k}.png", 10 + k)
+    out = root / "out"
+    out.mkdir()
+    return Case(["intrinsics", str(cap), "--camera", "wide", "--no-joint", "--out", str(out / "wide.yaml"),
+                 "--cache", str(root / "cache")], cap / "boards" / "wide",
+                re.escape("most images are blank (3 of 5, e.g. 000.png): a lens cap or a failed "
+                          "exposure?"))
+
+
+def blank_scene_pairs(root: Path) -> Case:
+    # the scene pairs' rule is the boards' rule: here the only pair is blank
+    cap = _capture(root / "cap")
+    (cap / "scene" / "narrow" / "s0.jpg").unlink()
+    _grey(cap / "scene" / "narrow" / "s0.png", 4)
+    narrow, wide = _good_camera(root)
+    return Case(["homography", str(cap), "--narrow", str(narrow), "--wide", str(wide), "--out",
+                 str(root / "H.yaml"), "--cache", str(root / "cache")], cap / "scene",
+                re.escape("most scene pairs are blank (1 of 1, e.g. s0)"))
+
+
+def zeta_above_one(root: Path) -> Case:
+    # refused before any work, by the rule calib.yaml's reader applies
+    cap = _capture(root / "cap")
+    return Case([*_calibrate(root, cap), "--zeta", "1.5"], Path("--zeta"),
+                re.escape("must be a number in (0, 1], got 1.5"))
+
+
+def zeta_zero(root: Path) -> Case:
+    cap = _capture(root / "cap")
+    return Case([*_calibrate(root, cap), "--zeta", "0"], Path("--zeta"),
+                re.escape("must be a number in (0, 1], got 0.0"))
+
+
+def out_under_a_file(root: Path) -> Case:
+    cap = _capture(root / "cap")
+    (root / "existing_file").write_text("not a folder\n")
+    return Case(["calibrate", str(cap), "--out", str(root / "existing_file" / "sub"), "--cache",
+                 str(root / "cache")], root / "existing_file",
+                re.escape(f"is not a folder, so it cannot hold {root / 'existing_file' / 'sub'}"))
+
+
+def rig_name_escapes(root: Path) -> Case:
+    cap = _capture(root / "cap")
+    rig = yaml.safe_load((cap / "rig.yaml").read_text())
+    (cap / "rig.yaml").write_text(yaml.safe_dump({**rig, "name": "../../escape"}))
+    return Case(["calibrate", str(cap), "--cache", str(root / "cache")], cap / "rig.yaml",
+                re.escape("'name' must be one folder name (letters, digits, '.', '_', '-'; at most "
+                          "100, starting with a letter or digit), got '../../escape'"))
+
+
+def rig_name_nested(root: Path) -> Case:
+    cap = _capture(root / "cap")
+    rig = yaml.safe_load((cap / "rig.yaml").read_text())
+    (cap / "rig.yaml").write_text(yaml.safe_dump({**rig, "name": "front/left cam"}))
+    return Case(_intrinsics(root, cap), cap / "rig.yaml",
+                re.escape("'name' must be one folder name") + ".*" + re.escape("'front/left cam'"))
+
+
+def calib_rig_escapes(root: Path) -> Case:
+    # a calib.yaml's rig name becomes outputs/<rig>/validate-*/: refused the same way
+    calib = root / "calib.yaml"
+    text = _good_calibration(root / "good.yaml").read_text()
+    assert 'rig: "dualcam-test"' in text
+    calib.write_text(text.replace('rig: "dualcam-test"', 'rig: "../dualcam-test"'), encoding="utf-8")
+    cap = _capture(root / "cap")
+    return Case(["validate", str(calib), str(cap), "--cache", str(root / "cache")], calib,
+                re.escape("rig name must be one folder name"))
+
+
+def map_labels_onto_itself(root: Path) -> Case:
+    good = _good_calibration(root / "calib.yaml")
+    labels = root / "labels"
+    labels.mkdir()
+    (labels / "a.txt").write_text("0 0.5 0.5 0.1 0.1\n")
+    return Case(["map-labels", str(good), "--labels", str(labels), "--out", str(labels), "--force"],
+                labels, re.escape("--out is the --labels folder: the outputs would overwrite the inputs"))
+
+
+def _good_camera(root: Path) -> tuple[Path, Path]:
+    """Camera blocks (YAML) of the test calibration's narrow and wide cameras."""
+    from test_calibfile import _calibration
+
+    cal = _calibration()
+    paths = root / "narrow.yaml", root / "wide.yaml"
+    for path, cam in zip(paths, (cal.narrow, cal.wide), strict=True):
+        path.write_text(yaml.safe_dump({**cam.to_dict(), "image_size": {"width": SIZE[0],
+                                                                         "height": SIZE[1]}}))
+    return paths
 
 
 def scene_stem_in_one_camera(root: Path) -> Case:
@@ -312,7 +421,9 @@ def detections_empty_folder(root: Path) -> Case:
 CASES: list[Callable[[Path], Case]] = [
     empty_capture, empty_boards_folder, empty_scene_folders, zero_byte_jpg,
     zero_byte_jpg_default_layout, truncated_jpg,
-    truncated_jpg_intrinsics, text_named_png, two_image_sizes, grey_board_image,
+    truncated_jpg_intrinsics, text_named_png, two_image_sizes, grey_board_image, lens_cap,
+    blank_scene_pairs, zeta_above_one, zeta_zero, out_under_a_file, rig_name_escapes,
+    rig_name_nested, calib_rig_escapes, map_labels_onto_itself,
     scene_stem_in_one_camera, target_typo_in_rig, target_typo_make_target, target_negative,
     target_negative_inline, rig_not_yaml, calib_missing_key, calib_wrong_schema, calib_nan,
     calib_singular_h, calib_nan_validate, box_x1_before_x0, box_nan, box_overflowing,

@@ -81,7 +81,10 @@ def test_fuse_drops_wide_boxes_inside_r0_and_keeps_the_rest(calib_path: Path, tm
     assert len(lines) == 2
     assert lines[0].split()[0] == "0" and lines[0].endswith("0.900000")  # the mapped narrow box
     assert lines[1] == "2 0.050000 0.050000 0.050000 0.050000 0.700000"
-    assert not (out / "only_wide.txt").exists()  # no narrow partner: not a synchronised pair
+    # no narrow file: a frame where the narrow detector found nothing (YOLO tools write no
+    # file then); fused as such, and said so. Its one box lies inside R0: rule 1 drops it
+    assert (out / "only_wide.txt").read_text() == ""
+    assert "1 stem(s) only in" in result.output and "only_wide" in result.output
     again = runner.invoke(app, ["fuse", str(calib_path), "--narrow", str(n), "--wide", str(w),
                                 "--out", str(out)])
     assert again.exit_code == 2 and "already exists" in again.output

@@ -137,7 +137,7 @@ def _intrinsics(capture: Path, out: Path, cache: Path) -> str:
 
 def test_cli_refuses_a_head_on_capture(head_on_capture: Path, tmp_path: Path) -> None:
     line = _intrinsics(head_on_capture, tmp_path / "narrow.yaml", tmp_path / "cache")
-    assert line.startswith(f"error: {head_on_capture / 'boards' / 'narrow'}: narrow: all "), line
+    assert line.startswith(f"error: {head_on_capture / 'boards' / 'narrow'}: all "), line
     assert "head-on" in line and "tilted 20-45 deg" in line
 
 
@@ -146,7 +146,7 @@ def test_cli_refuses_too_few_views(head_on_capture: Path, tmp_path: Path) -> Non
     shutil.copytree(head_on_capture, small, ignore=shutil.ignore_patterns("000[3-9].*"))
     assert len(list((small / "boards" / "narrow").iterdir())) == 3
     line = _intrinsics(small, tmp_path / "narrow.yaml", tmp_path / "cache")
-    assert f"{small / 'boards' / 'narrow'}: narrow: the target was found in only" in line
+    assert f"{small / 'boards' / 'narrow'}: only 2 of 3 images usable (need 4)" in line
     assert "capture more views covering the whole image, tilted" in line
 
 

@@ -16,8 +16,7 @@ import numpy as np
 import pytest
 
 from dualcam_calib import detect
-from dualcam_calib.detect import BLANK_CONTRAST_DN, detect_images, local_contrast
-from dualcam_calib.errors import CaptureError
+from dualcam_calib.detect import BLANK_CONTRAST_DN, detect_images, is_blank, local_contrast, view_problem
 from dualcam_calib.targets import CharucoSpec
 
 SPEC = CharucoSpec(5, 4, 0.04, 0.03, "DICT_4X4_50")
@@ -76,16 +75,36 @@ def test_each_worker_holds_one_decoded_image_at_a_time(tmp_path: Path, workers: 
     assert decoded.peak <= workers, decoded.peak
 
 
-def test_a_bad_image_stops_the_images_not_started(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_failure_stops_the_images_not_started(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     paths = _boards(tmp_path / "boards", 60)
-    paths[1].write_bytes(b"")  # the second image: detection must not go on through the rest
     decoded = _Decoded(monkeypatch)
-    with pytest.raises(CaptureError, match=r"001\.png: unreadable image"):
+    real = detect.detect_candidates
+
+    def failing(image: np.ndarray, spec: object, refine: bool = True) -> object:
+        if decoded.calls >= 2:  # an interruption (Ctrl-C) in the second image
+            raise KeyboardInterrupt
+        return real(image, spec, refine)
+
+    monkeypatch.setattr(detect, "detect_candidates", failing)
+    with pytest.raises(KeyboardInterrupt):
         detect_images(paths, SPEC, None, workers=2)
     assert decoded.calls < 30, decoded.calls
 
 
-def test_a_blank_frame_is_an_error_a_textured_one_is_not_found(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("content", "reason"), [
+    (b"", "unreadable image (empty file)"),
+    (b"this is not an image\n", "unreadable image (cannot decode)"),
+])
+def test_an_unreadable_image_is_skipped_with_its_reason(tmp_path: Path, content: bytes,
+                                                        reason: str) -> None:
+    paths = _boards(tmp_path / "boards", 4)
+    paths[1].write_bytes(content)
+    dets = detect_images(paths, SPEC, tmp_path / "cache", workers=2)
+    assert [d.found for d in dets] == [True, False, True, True]
+    assert view_problem(dets[1]) == reason and all(view_problem(d) == "" for d in dets[::2])
+
+
+def test_a_blank_frame_is_reported_a_textured_one_is_not_found(tmp_path: Path) -> None:
     rng = np.random.default_rng(5)
     grey = np.clip(128 + rng.normal(0, 4.0, (360, 480)), 0, 255).astype(np.uint8)
     texture = cv2.GaussianBlur(rng.integers(0, 256, (360, 480), dtype=np.uint8), (0, 0), 2.0)
@@ -93,9 +112,8 @@ def test_a_blank_frame_is_an_error_a_textured_one_is_not_found(tmp_path: Path) -
     cv2.imwrite(str(tmp_path / "grey.png"), grey)
     cv2.imwrite(str(tmp_path / "texture.png"), texture)
     [det] = detect_images([tmp_path / "texture.png"], SPEC, tmp_path / "cache")
-    assert not det.found
-    with pytest.raises(CaptureError, match=r"grey\.png: blank image \(no contrast"):
-        detect_images([tmp_path / "grey.png"], SPEC, tmp_path / "cache")
-    # never cached: a rerun says the same
-    with pytest.raises(CaptureError, match="blank image"):
-        detect_images([tmp_path / "grey.png"], SPEC, tmp_path / "cache")
+    assert not det.found and view_problem(det) == "target not found"
+    for _ in range(2):  # the second time from the cache: it says the same
+        [det] = detect_images([tmp_path / "grey.png"], SPEC, tmp_path / "cache")
+        assert not det.found and is_blank(view_problem(det))
+        assert view_problem(det).startswith("blank image (no contrast: ")

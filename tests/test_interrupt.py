@@ -110,4 +110,6 @@ def test_interruption_while_writing_the_set_leaves_the_previous_result(
     assert result.exit_code != 0 and len(written) == 4
     assert all(p.parent != out for p in written)  # built beside DIR, not in it
     assert snapshot(out) == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]
+    # beside DIR only the cache folder (checked for writing before the work: empty here)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "run"]
+    assert list((tmp_path / "cache").iterdir()) == []
