@@ -21,11 +21,12 @@ import cv2
 import numpy as np
 from common import WORK, truth
 
-from dualcam_calib.capture import load_capture
-from dualcam_calib.images import read_grey
-from dualcam_calib.mapping import apply_homography, map_narrow_to_wide
-from dualcam_calib.pipeline import run_homography, run_rig_intrinsics
-from dualcam_calib.region import polygon_iou, region_r0
+from dualcam_calib.calib.region import region_r0
+from dualcam_calib.geometry.polygon import polygon_iou
+from dualcam_calib.io.capture import load_capture
+from dualcam_calib.io.images import read_grey
+from dualcam_calib.pipeline.calibrate import run_homography, run_rig_intrinsics
+from dualcam_calib.runtime.mapping import apply_homography, map_narrow_to_wide
 
 VARIANTS = {
     401: {},
@@ -35,7 +36,7 @@ VARIANTS = {
 
 
 def capture_for(seed: int, options: dict) -> object:
-    from dualcam_calib.simulate import SimOptions, write_capture
+    from dualcam_calib.sim.render import SimOptions, write_capture
 
     tag = "-".join(f"{k}={v}" for k, v in sorted(options.items()))
     out = WORK / f"full{seed}{'-' + tag if tag else ''}"
@@ -69,7 +70,8 @@ def main() -> None:
         H_true = np.array(gt["H_wide_from_narrow"])
         cap = load_capture(path)
         t0 = time.perf_counter()
-        results, _joint = run_rig_intrinsics(cap, None)
+        joint = run_rig_intrinsics(cap, None)
+        results = {"narrow": joint.narrow, "wide": joint.wide}
         ext = None
         stage = run_homography(cap, results["narrow"].camera, results["wide"].camera, None,
                                extrinsics=ext)

@@ -20,15 +20,14 @@ import time
 import numpy as np
 from common import plain_opencv, rendered_capture, truth
 
-from dualcam_calib.detect import detect_images
-from dualcam_calib.intrinsics import (
+from dualcam_calib.calib.analysis import observed_pixels, projection_diff
+from dualcam_calib.calib.detect import detect_images
+from dualcam_calib.calib.intrinsics import (
     IntrinsicsOptions,
     calibrate_intrinsics,
     observations_from_detections,
-    observed_pixels,
-    projection_diff,
-    refine_jointly,
 )
+from dualcam_calib.calib.rig import refine_jointly
 
 VARIANTS = {
     301: {},
@@ -67,10 +66,10 @@ def main() -> None:
         t0 = time.perf_counter()
         joint = refine_jointly(ours["narrow"], ours["wide"])
         t_joint = time.perf_counter() - t0
-        for i, cam in enumerate(("narrow", "wide")):
+        for cam in ("narrow", "wide"):
             true = rig.camera(cam)
             sep = ours[cam]
-            jr = joint[i] if joint is not None else sep
+            jr = getattr(joint, cam)
             pix = observed_pixels(sep.camera, sep.coverage)
             e_base = rms(projection_diff(base[cam], true, pix)[0])
             e_sep = rms(projection_diff(sep.camera, true, pix)[0])
@@ -78,8 +77,8 @@ def main() -> None:
             print(f"{seed:>5} {cam:7} {len(sep.view_names):>5} {e_base:>10.4f} {e_sep:>9.4f} "
                   f"{e_joint:>8.4f} {e_base / e_joint:>12.2f} {jr.uncertainty['rms_px']:>9.4f} "
                   f"{autos[cam]:>16} {secs[cam] + t_joint / 2:>7.1f}")
-        if joint is not None:
-            info = joint[2]
+        if joint.joint:
+            info = joint.rig
             dR = info.R_wide_from_narrow @ rig.R_wide_from_narrow.T
             ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
             dt = 1000 * np.linalg.norm(info.t_wide_from_narrow_m - rig.t_wide_from_narrow_m)
@@ -88,7 +87,7 @@ def main() -> None:
 
 
 def cap_target(cap):
-    from dualcam_calib.capture import load_rig
+    from dualcam_calib.io.capture import load_rig
 
     return load_rig(cap / "rig.yaml").target
 

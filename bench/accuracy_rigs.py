@@ -62,14 +62,16 @@ import numpy as np
 from accuracy_homography import capture_for, research_baseline
 from common import plain_opencv, truth
 
-from dualcam_calib.capture import load_capture
-from dualcam_calib.detect import detect_images
-from dualcam_calib.homography import refine_homography
-from dualcam_calib.images import read_grey
-from dualcam_calib.intrinsics import observations_from_detections, observed_pixels, projection_diff
-from dualcam_calib.mapping import apply_homography, image_border, map_narrow_to_wide
-from dualcam_calib.pipeline import run_calibration
-from dualcam_calib.region import Region, polygon_iou, region_r0
+from dualcam_calib.calib.analysis import observed_pixels, projection_diff
+from dualcam_calib.calib.detect import detect_images
+from dualcam_calib.calib.homography import refine_homography
+from dualcam_calib.calib.intrinsics import observations_from_detections
+from dualcam_calib.calib.region import region_r0
+from dualcam_calib.geometry.polygon import Region, polygon_iou
+from dualcam_calib.io.capture import load_capture
+from dualcam_calib.io.images import read_grey
+from dualcam_calib.pipeline.calibrate import run_calibration
+from dualcam_calib.runtime.mapping import apply_homography, image_border, map_narrow_to_wide
 
 VARIANTS = {
     401: {},

@@ -38,11 +38,12 @@ from common import median_s, plain_opencv
 from threadpoolctl import threadpool_limits
 
 import dualcam_calib.pipeline as pipeline
-from dualcam_calib.capture import load_capture
-from dualcam_calib.fusion import MappingLUT, fuse, map_boxes
-from dualcam_calib.images import read_grey
-from dualcam_calib.intrinsics import observations_from_detections
-from dualcam_calib.region import region_r0
+from dualcam_calib.calib.intrinsics import observations_from_detections
+from dualcam_calib.calib.region import region_r0
+from dualcam_calib.io.capture import load_capture
+from dualcam_calib.io.images import read_grey
+from dualcam_calib.runtime.fusion import fuse
+from dualcam_calib.runtime.mapping import MappingLUT, map_boxes
 
 ROOT = Path(__file__).resolve().parents[1]
 STAGES = ("detect_boards", "calibrate_intrinsics", "refine_jointly", "fit_rig_homography",
@@ -82,30 +83,20 @@ def calibrate_timed(cap, cache: Path) -> tuple[object, dict[str, float], dict[st
     return run, dict(st.seconds), dict(st.calls), total
 
 
-def after_calibration(run, cap) -> dict[str, float]:
-    """What the CLI does after run_calibration, timed step by step (files to a temp folder)."""
-    import json
-
-    from dualcam_calib.exports import export_files
-    from dualcam_calib.report import build_metrics, render_report
+def after_calibration(run) -> dict[str, float]:
+    """What calibrate does after run_calibration (pipeline.write_run), timed: the files as
+    text, then the folder written and swapped in."""
+    from dualcam_calib.pipeline.calibrate import atomic_directory, atomic_write_text, run_files
 
     out: dict[str, float] = {}
     t0 = time.perf_counter()
-    files = run.stage_files()
-    files.update(export_files(run.calibration).files)
-    out["stage JSON + exports"] = time.perf_counter() - t0
+    files, _metrics, _warnings = run_files(run)
+    out["stage JSON + exports + metrics + report"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    metrics = build_metrics(run, cap, files=None)
-    out["metrics.json"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    files["report.html"] = render_report(metrics, lambda _what: None)
-    files["metrics.json"] = json.dumps(metrics, allow_nan=False)
-    files["calib.yaml"] = run.calibration.dumps()
-    out["report.html"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    with tempfile.TemporaryDirectory(prefix="dualcam-calspeed-out-") as tmp:
+    with tempfile.TemporaryDirectory(prefix="dualcam-calspeed-out-") as tmp, \
+            atomic_directory(Path(tmp) / "run") as folder:
         for name, text in files.items():
-            (Path(tmp) / name).write_text(text)
+            atomic_write_text(folder / name, text)
     out["write files"] = time.perf_counter() - t0
     return out
 
@@ -145,14 +136,14 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="dualcam-calspeed-cache-") as cache:
         runs = {label: calibrate_timed(cap, Path(cache)) for label in ("cold", "warm")}
     run = runs["warm"][0]
-    tail = after_calibration(run, cap)
+    tail = after_calibration(run)
 
     # baselines
     t_bare = {cam: bare_detect_s(cap.boards[cam], cap.rig.target) for cam in ("narrow", "wide")}
     t_cv = 0.0
     for cam in ("narrow", "wide"):
         res = run.intrinsics[cam]
-        from dualcam_calib.detect import detect_images
+        from dualcam_calib.calib.detect import detect_images
 
         dets = detect_images(cap.boards[cam], cap.rig.target, None)
         _, names, _ = observations_from_detections(dets)

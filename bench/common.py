@@ -11,9 +11,9 @@ import cv2
 import numpy as np
 import yaml
 
-from dualcam_calib.camera import CameraModel
-from dualcam_calib.detect import Detection
-from dualcam_calib.simulate import SimOptions, load_ground_truth, write_capture
+from dualcam_calib.calib.detect import Detection
+from dualcam_calib.geometry.camera import CameraModel
+from dualcam_calib.sim.render import SimOptions, load_ground_truth, write_capture
 
 WORK = Path(os.environ.get("DUALCAM_BENCH_WORK", "/tmp/dualcam-bench"))
 

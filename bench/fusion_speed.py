@@ -24,10 +24,10 @@ import numpy as np
 from common import median_s
 from threadpoolctl import threadpool_limits
 
-from dualcam_calib.fusion import MappingLUT, fuse, map_boxes
-from dualcam_calib.mapping import map_narrow_to_wide
-from dualcam_calib.region import region_r0
-from dualcam_calib.simulate import make_rig
+from dualcam_calib.calib.region import region_r0
+from dualcam_calib.runtime.fusion import fuse
+from dualcam_calib.runtime.mapping import MappingLUT, map_boxes, map_narrow_to_wide
+from dualcam_calib.sim.render import make_rig
 
 SAMPLES = 8
 ZETA = 0.5

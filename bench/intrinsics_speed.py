@@ -18,9 +18,13 @@ from pathlib import Path
 import cv2
 from common import plain_opencv
 
-from dualcam_calib.capture import load_capture
-from dualcam_calib.detect import detect_images
-from dualcam_calib.intrinsics import IntrinsicsOptions, calibrate_intrinsics, observations_from_detections
+from dualcam_calib.calib.detect import detect_images
+from dualcam_calib.calib.intrinsics import (
+    IntrinsicsOptions,
+    calibrate_intrinsics,
+    observations_from_detections,
+)
+from dualcam_calib.io.capture import load_capture
 
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = {"narrow": "opencv-radtan", "wide": "opencv-fisheye"}

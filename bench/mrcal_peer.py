@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dualcam_calib.camera import CameraModel
+from dualcam_calib.geometry.camera import CameraModel
 
 SYSTEM_PYTHON = "/usr/bin/python3"
 TOOL = "mrcal-calibrate-cameras"

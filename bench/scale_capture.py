@@ -32,8 +32,8 @@ import numpy as np
 import yaml
 from common import WORK, rendered_capture, truth
 
-from dualcam_calib.camera import CameraModel
-from dualcam_calib.simulate import rotation_from_rotvec
+from dualcam_calib.geometry.camera import CameraModel
+from dualcam_calib.sim.render import rotation_from_rotvec
 
 SEED = 601
 MODELS = {"narrow": "opencv-radtan", "wide": "opencv-fisheye"}
@@ -102,9 +102,9 @@ def scale_capture(n_images: int) -> Path:
 
 def child(capture: Path, cam: str, n: int, workers: int | None, solve: bool) -> None:
     """One measurement in this (fresh) process; prints a JSON line."""
-    from dualcam_calib.capture import load_capture
-    from dualcam_calib.detect import detect_images
-    from dualcam_calib.intrinsics import IntrinsicsOptions, calibrate_intrinsics
+    from dualcam_calib.calib.detect import detect_images
+    from dualcam_calib.calib.intrinsics import IntrinsicsOptions, calibrate_intrinsics
+    from dualcam_calib.io.capture import load_capture
 
     cap = load_capture(capture)
     paths = cap.boards[cam][:n]

@@ -46,7 +46,7 @@ N_INSTANTS = 200
 # ------------------------------------------------------------------ calibrate
 def scaling_capture(n: int) -> Path:
     """The capture of the first ``n`` board instants (made once: render, then symlinks)."""
-    from dualcam_calib.simulate import SimOptions, write_capture
+    from dualcam_calib.sim.render import SimOptions, write_capture
 
     full = WORK / f"scaling-seed{SEED}-{N_INSTANTS}"
     if not (full / "ground_truth.yaml").exists():
@@ -86,7 +86,7 @@ def child_calibrate(capture: Path) -> None:
     base_mb = hwm_mb()
     from calibrate_speed import calibrate_timed
 
-    from dualcam_calib.capture import load_capture
+    from dualcam_calib.io.capture import load_capture
 
     import_mb = hwm_mb()
     cap = load_capture(capture)
@@ -96,7 +96,7 @@ def child_calibrate(capture: Path) -> None:
         "peak_mb": hwm_mb(), "start_mb": base_mb, "imports_mb": import_mb,
         "ru_maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "views_used": {c: int(r.fit.view_used.sum()) for c, r in run.intrinsics.items()},
-        "shared": None if run.joint is None else run.joint.shared_instants,
+        "shared": None if run.joint.rig is None else run.joint.rig.shared_instants,
         "models": {c: r.camera.model for c, r in run.intrinsics.items()},
     }))
 
@@ -144,7 +144,7 @@ def run_calibrate(sizes: list[int]) -> list[dict]:
 # ------------------------------------------------------------------ runtime
 def make_boxes(rig, H, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """n narrow boxes and n wide boxes at the density of fusion_speed's 30 + 30 frame."""
-    from dualcam_calib.fusion import map_boxes
+    from dualcam_calib.runtime.mapping import map_boxes
 
     rng = np.random.default_rng([seed, n])
     k = np.sqrt(30.0 / n)
@@ -182,9 +182,10 @@ def run_runtime(sizes: list[int]) -> list[dict]:
     import cv2
     from threadpoolctl import threadpool_limits
 
-    from dualcam_calib.fusion import MappingLUT, fuse, map_boxes
-    from dualcam_calib.region import region_r0
-    from dualcam_calib.simulate import make_rig
+    from dualcam_calib.calib.region import region_r0
+    from dualcam_calib.runtime.fusion import fuse
+    from dualcam_calib.runtime.mapping import MappingLUT, map_boxes
+    from dualcam_calib.sim.render import make_rig
 
     cv2.setNumThreads(1)
     rows = []

@@ -1,8 +1,19 @@
-"""The package's error types.
+"""The package's error types: one class per kind of failure.
 
-Every failure a user can cause (bad files, bad layout, degenerate data) is raised as a subclass
-of :class:`DualcamError` with a one-line message that names the file and the problem; the CLI
-prints that line and exits non-zero. Anything else escaping is a bug.
+Every failure a user can cause is raised as a subclass of :class:`DualcamError` with a one-line
+message that names the file (or the argument) and the problem; the CLI prints that line and
+exits 2. Anything else escaping is a bug. The kinds:
+
+* :class:`InputError` - input data that cannot be used: arrays of points or boxes, lens-model
+  parameters (:class:`CameraModelError`), a capture folder (:class:`CaptureError`), a target
+  spec (:class:`TargetError`), label files (:class:`LabelError`), an option
+  (:class:`OptionError`);
+* :class:`EstimationError` - an estimate that failed or is degenerate: a homography, a pose, a
+  calibration (:class:`CalibrationError`);
+* :class:`SchemaError` - a file (calib.yaml, metrics.json, a camera block) that does not follow
+  its schema;
+* :class:`OutputError` - an output that cannot be written: not a folder, not writable, already
+  there (:class:`OutputExistsError`), or being written by another run (:class:`OutputBusyError`).
 """
 
 from __future__ import annotations
@@ -19,28 +30,36 @@ class DualcamError(Exception):
         super().__init__(f"{self.path}: {message}" if self.path is not None else message)
 
 
-class OptionError(DualcamError):
-    """A command-line option with a value the command cannot use (named as the "path")."""
+class InputError(DualcamError):
+    """Input data that cannot be used (malformed arrays, boxes, polygons, values)."""
 
 
-class CameraModelError(DualcamError):
+class CameraModelError(InputError):
     """Invalid lens-model name, parameters or point arrays."""
 
 
-class CaptureError(DualcamError):
+class CaptureError(InputError):
     """A capture folder that does not follow the layout, or an unreadable image in it."""
 
 
-class TargetError(DualcamError):
+class TargetError(InputError):
     """An invalid calibration-target specification."""
 
 
-class CalibrationError(DualcamError):
-    """A calibration that cannot be solved, or input too degenerate to solve it."""
+class LabelError(InputError):
+    """A label or detection file that is not valid YOLO format."""
+
+
+class OptionError(InputError):
+    """A command-line option with a value the command cannot use (named as the "path")."""
 
 
 class EstimationError(DualcamError):
     """A robust estimate (homography, pose) that failed or is degenerate."""
+
+
+class CalibrationError(EstimationError):
+    """A calibration that cannot be solved, or input too degenerate to solve it."""
 
 
 class SchemaError(DualcamError):

@@ -14,9 +14,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from typer.testing import CliRunner
 
-from dualcam_calib.simulate import SimOptions, write_capture
+from dualcam_calib.sim.render import SimOptions, write_capture
 
 
 @pytest.fixture(scope="session")
@@ -46,11 +45,12 @@ def knocked_capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @dataclasses.dataclass
 class Calibrated:
-    """A ``calibrate`` run through the CLI: its CWD, CLI result, pipeline result and duration."""
+    """A calibration made with the pipeline's own functions (``run_calibration``, then
+    ``write_run`` into the default layout under ``cwd``): the run, its folder, its duration."""
 
     cwd: Path
-    result: Any
-    run: Any  # pipeline.RigCalibrationRun
+    run: Any  # pipeline.calibrate.RigCalibrationRun
+    written: Any  # pipeline.calibrate.WrittenRun
     seconds: float
 
     @property
@@ -59,53 +59,99 @@ class Calibrated:
         return (self.cwd / "outputs" / "dualcam-sim" / "latest").resolve()
 
 
-def invoke_recorded(module: Any, name: str, args: list[str], cwd: Path | None = None
-                    ) -> tuple[Any, list[Any], float]:
-    """The CLI with ``module.name`` (a stage function) recorded: (CLI result, its results, s)."""
-    from dualcam_calib.cli import app
+def calibrate_capture(capture: Path, tmp_path_factory: pytest.TempPathFactory) -> Calibrated:
+    """What ``calibrate CAPTURE`` does, through the pipeline functions it calls."""
+    import datetime as dt
 
-    results: list[Any] = []
-    real = getattr(module, name)
-
-    def recording(*a: Any, **k: Any) -> Any:
-        results.append(real(*a, **k))
-        return results[-1]
-
-    old = Path.cwd()
-    if cwd is not None:
-        os.chdir(cwd)
-    try:
-        with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(module, name, recording)
-            t0 = time.perf_counter()
-            res = CliRunner().invoke(app, args)
-            seconds = time.perf_counter() - t0
-    finally:
-        os.chdir(old)
-    return res, results, seconds
-
-
-def calibrate_via_cli(capture: Path, tmp_path_factory: pytest.TempPathFactory) -> Calibrated:
-    """`calibrate CAPTURE --cache TMP` from an empty temporary CWD (default output layout)."""
-    from dualcam_calib import pipeline
+    from dualcam_calib.io.capture import load_capture
+    from dualcam_calib.pipeline.calibrate import run_calibration, write_run
 
     cwd = tmp_path_factory.mktemp("calibrate_cwd")
     cache = tmp_path_factory.mktemp("calibrate_cache")
-    result, runs, seconds = invoke_recorded(pipeline, "run_calibration",
-                                            ["calibrate", str(capture), "--cache", str(cache)], cwd)
-    assert result.exit_code == 0, (result.output, result.exception)
-    assert len(runs) == 1
-    return Calibrated(cwd, result, runs[0], seconds)
+    now = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
+    t0 = time.perf_counter()
+    run = run_calibration(load_capture(capture, require_scene=True), cache, now.isoformat())
+    folder = cwd / "outputs" / run.calibration.rig / now.strftime("%Y%m%dT%H%M%SZ")
+    written = write_run(run, folder, latest=True)
+    return Calibrated(cwd, run, written, time.perf_counter() - t0)
 
 
 @pytest.fixture(scope="session")
 def small_calibrated(small_capture: Path, tmp_path_factory: pytest.TempPathFactory) -> Calibrated:
-    """``calibrate`` of ``small_capture`` (read-only for tests: copy before changing anything)."""
-    return calibrate_via_cli(small_capture, tmp_path_factory)
+    """The calibration of ``small_capture`` (read-only for tests: copy before changing anything)."""
+    return calibrate_capture(small_capture, tmp_path_factory)
 
 
 @pytest.fixture(scope="session")
 def same_rig_calibrated(same_rig_capture: Path, tmp_path_factory: pytest.TempPathFactory
                         ) -> Calibrated:
-    """``calibrate`` of ``same_rig_capture`` (read-only for tests)."""
-    return calibrate_via_cli(same_rig_capture, tmp_path_factory)
+    """The calibration of ``same_rig_capture`` (read-only for tests)."""
+    return calibrate_capture(same_rig_capture, tmp_path_factory)
+
+
+# ------------------------------------------------------------------ the CLI on the sample
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "sample_captures" / "dualcam-sim"
+
+
+def run_cli(args: list[str], cwd: Path, umask: int | None = None, wait: bool = True,
+            **env: str) -> Any:
+    """``python -m dualcam_calib ARGS`` in a real process (the user's path); a CompletedProcess,
+    or with ``wait=False`` the running Popen."""
+    import subprocess
+    import sys
+
+    full = {**os.environ, "PYTHONPATH": str(ROOT), **env}
+    pre = (lambda: os.umask(umask)) if umask is not None else None
+    cmd = [sys.executable, "-m", "dualcam_calib", *args]
+    if not wait:
+        return subprocess.Popen(cmd, cwd=cwd, env=full, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, preexec_fn=pre)
+    return subprocess.run(cmd, cwd=cwd, env=full, capture_output=True, text=True, timeout=900,
+                          preexec_fn=pre)
+
+
+def _flat(path: Path, size: tuple[int, int], level: int, seed: int) -> None:
+    import cv2
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    img = np.clip(level + rng.normal(0, 2.0, (size[1], size[0])), 0, 255).astype(np.uint8)
+    assert cv2.imwrite(str(path), img)
+
+
+@dataclasses.dataclass
+class SampleRun:
+    """``calibrate`` and then ``validate`` of the sample capture through the CLI (real processes),
+    with junk frames added: a flat frame (the board out of the narrow view, a plain wall), a
+    zero-byte wide frame and a blank scene pair."""
+
+    capture: Path
+    cwd: Path
+    cache: Path
+    calibrated: Any  # subprocess.CompletedProcess
+    validated: Any
+    validation: Path
+
+    @property
+    def folder(self) -> Path:
+        return (self.cwd / "outputs" / "dualcam-sim" / "latest").resolve()
+
+
+@pytest.fixture(scope="session")
+def sample_cli(tmp_path_factory: pytest.TempPathFactory) -> SampleRun:
+    import shutil
+
+    base = tmp_path_factory.mktemp("sample_cli")
+    cap, cwd, cache = base / "capture", base / "cwd", base / "cache"
+    shutil.copytree(SAMPLE, cap)
+    cwd.mkdir()
+    _flat(cap / "boards" / "narrow" / "9990.png", (1920, 1080), 150, 1)
+    (cap / "boards" / "wide" / "9991.jpg").write_bytes(b"")
+    for cam, level in (("narrow", 90), ("wide", 100)):
+        _flat(cap / "scene" / cam / "9992.png", (1920, 1080), level, 2)
+    calibrated = run_cli(["calibrate", str(cap), "--cache", str(cache)], cwd, COLUMNS="250")
+    out = (cwd / "outputs" / "dualcam-sim" / "latest").resolve()
+    validated = run_cli(["validate", str(out / "calib.yaml"), str(cap), "--out", str(base / "val"),
+                         "--cache", str(cache)], base)
+    return SampleRun(cap, cwd, cache, calibrated, validated, base / "val")

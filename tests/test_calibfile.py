@@ -22,7 +22,10 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from dualcam_calib.calibfile import (
+from dualcam_calib.calib.region import region_r0
+from dualcam_calib.errors import SchemaError
+from dualcam_calib.runtime import RigCalibration
+from dualcam_calib.runtime.calibfile import (
     REQUIRED_KEYS,
     SCHEMA,
     CalibrationFile,
@@ -31,11 +34,8 @@ from dualcam_calib.calibfile import (
     parse_text,
     read_calibration,
 )
-from dualcam_calib.errors import SchemaError
-from dualcam_calib.mapping import map_narrow_to_wide
-from dualcam_calib.region import region_r0
-from dualcam_calib.runtime import RigCalibration
-from dualcam_calib.simulate import make_rig
+from dualcam_calib.runtime.mapping import map_narrow_to_wide
+from dualcam_calib.sim.render import make_rig
 
 ROOT = Path(__file__).resolve().parents[1]
 SEED = 5

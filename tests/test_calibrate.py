@@ -1,7 +1,10 @@
-"""``dualcam-calib calibrate`` end to end on the rendered ``small_capture`` (seed 21).
+"""``dualcam-calib calibrate`` end to end.
 
-The whole-rig calibration runs ONCE (module fixture, default output layout under a temporary
-CWD); everything else here is a cheap failure case or reuses that run's result.
+The default output layout is checked on the CLI's own run of the sample capture
+(``conftest.sample_cli``); accuracy on the rendered ``small_capture`` (seed 21), calibrated once
+by the pipeline functions the CLI calls (``small_calibrated``); the rest are cheap failure cases.
+No pipeline function is replaced: a refusal is shown to come before the work by the cache folder
+it never creates.
 """
 
 from __future__ import annotations
@@ -11,23 +14,23 @@ import datetime as dt
 import json
 import os
 import shutil
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 import yaml
-from conftest import Calibrated
+from conftest import Calibrated, SampleRun
 from typer.testing import CliRunner
 
-from dualcam_calib import pipeline
-from dualcam_calib.calibfile import read_calibration
+from dualcam_calib.calib.region import region_r0
 from dualcam_calib.cli import app
-from dualcam_calib.mapping import map_narrow_to_wide
-from dualcam_calib.region import polygon_iou, region_r0
+from dualcam_calib.geometry.polygon import polygon_iou
+from dualcam_calib.pipeline.calibrate import write_run
 from dualcam_calib.runtime import RigCalibration
-from dualcam_calib.simulate import load_ground_truth
+from dualcam_calib.runtime.calibfile import read_calibration
+from dualcam_calib.runtime.mapping import map_narrow_to_wide
+from dualcam_calib.sim.render import load_ground_truth
 
 FILES = ["calib.yaml", "homography.json", "intrinsics_narrow.json", "intrinsics_wide.json"]
 
@@ -53,18 +56,20 @@ def truth(small_capture: Path) -> tuple[Any, np.ndarray]:
     return rig, np.array(data["H_wide_from_narrow"], dtype=np.float64)
 
 
-def _stamp_dir(calibrated: Calibrated) -> Path:
-    rig_dir = calibrated.cwd / "outputs" / "dualcam-sim"
+def _stamp_dir(cwd: Path) -> Path:
+    rig_dir = cwd / "outputs" / "dualcam-sim"
     stamps = [p for p in rig_dir.iterdir() if p.name != "latest"]
     assert len(stamps) == 1, sorted(p.name for p in rig_dir.iterdir())
     return stamps[0]
 
 
-def test_default_output_layout(calibrated: Calibrated) -> None:
-    assert sorted(p.name for p in calibrated.cwd.iterdir()) == ["outputs"]
-    rig_dir = calibrated.cwd / "outputs" / "dualcam-sim"
-    assert sorted(p.name for p in rig_dir.iterdir()) == sorted(["latest", _stamp_dir(calibrated).name])
-    folder = _stamp_dir(calibrated)
+def test_default_output_layout(sample_cli: SampleRun) -> None:
+    cwd = sample_cli.cwd
+    assert sample_cli.calibrated.returncode == 0, sample_cli.calibrated.stderr[-2000:]
+    assert sorted(p.name for p in cwd.iterdir()) == ["outputs"]
+    rig_dir = cwd / "outputs" / "dualcam-sim"
+    folder = _stamp_dir(cwd)
+    assert sorted(p.name for p in rig_dir.iterdir()) == sorted(["latest", folder.name])
     stamp = dt.datetime.strptime(folder.name, "%Y%m%dT%H%M%SZ")  # UTC stamp, e.g. 20240501T120000Z
     _outputs(folder)
     latest = rig_dir / "latest"
@@ -80,14 +85,20 @@ def test_default_output_layout(calibrated: Calibrated) -> None:
     assert created.utcoffset() == dt.timedelta(0)
     assert created.replace(tzinfo=None) == stamp
     assert cal.dumps() == (folder / "calib.yaml").read_text(encoding="utf-8")
-    assert cal.dumps() == calibrated.run.calibration.dumps()
-    assert f"wrote outputs/dualcam-sim/{folder.name}/calib.yaml" in calibrated.result.output
-    print(f"calibrate took {calibrated.seconds:.1f} s")
+    assert f"wrote outputs/dualcam-sim/{folder.name}/calib.yaml" in sample_cli.calibrated.stdout
+
+
+def test_pipeline_writes_what_calibrate_writes(calibrated: Calibrated) -> None:
+    folder = _stamp_dir(calibrated.cwd)
+    assert calibrated.folder == folder.resolve()
+    _outputs(folder)
+    assert (folder / "calib.yaml").read_text(encoding="utf-8") == calibrated.run.calibration.dumps()
+    print(f"calibration took {calibrated.seconds:.1f} s")
 
 
 def test_end_to_end_accuracy(calibrated: Calibrated, truth: tuple[Any, np.ndarray]) -> None:
     rig, H_true = truth
-    cal = RigCalibration.load(_stamp_dir(calibrated) / "calib.yaml")
+    cal = RigCalibration.load(calibrated.folder / "calib.yaml")
     grid = rig.narrow.pixel_grid(16.0)
     grid = np.concatenate([grid, [[-0.5, -0.5], [1919.5, -0.5], [1919.5, 1079.5], [-0.5, 1079.5]]])
     got = cal.map_points(grid)
@@ -104,53 +115,29 @@ def test_end_to_end_accuracy(calibrated: Calibrated, truth: tuple[Any, np.ndarra
     assert iou >= 0.995
 
 
-def _fake_run(calibrated: Calibrated, calls: list[str]):
-    """A stand-in for run_calibration returning the module run's result (no second calibration)."""
-
-    def fake(capture: Any, cache_dir: Any, created_utc: str, progress: Any = None, zeta: float = 0.5,
-             **_: Any) -> pipeline.RigCalibrationRun:
-        calls.append(created_utc)
-        run = calibrated.run
-        return dataclasses.replace(run, calibration=dataclasses.replace(
-            run.calibration, created_utc=created_utc, zeta=zeta))
-
-    return fake
-
-
 def test_out_dir_is_not_overwritten_without_force(calibrated: Calibrated, small_capture: Path,
                                                   tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     out = tmp_path / "run"
-    cache = ["--cache", str(tmp_path / "cache")]
-    calls: list[str] = []
+    cache = tmp_path / "cache"
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(pipeline, "run_calibration", _fake_run(calibrated, calls))
-    first = runner.invoke(app, ["calibrate", str(small_capture), "--out", str(out), *cache])
-    assert first.exit_code == 0, first.output
+    first = write_run(calibrated.run, out)  # what the first calibrate wrote
     names = _outputs(out)
-    assert not (tmp_path / "outputs").exists()  # --out: no default tree, no latest link
     before = (out / "calib.yaml").read_bytes()
-    assert read_calibration(out / "calib.yaml").zeta == 0.5
+    assert first.folder == out and read_calibration(out / "calib.yaml").zeta == 0.5
 
-    # the second run must refuse BEFORE calibrating: run_calibration is not called at all
-    def must_not_run(*args: Any, **kwargs: Any) -> None:
-        raise AssertionError("calibrate ran the calibration before refusing the existing output")
-
-    monkeypatch.setattr(pipeline, "run_calibration", must_not_run)
-    t0 = time.perf_counter()
-    second = runner.invoke(app, ["calibrate", str(small_capture), "--out", str(out), *cache])
-    refused_s = time.perf_counter() - t0
+    # the second run refuses BEFORE calibrating: it never even opens the detection cache
+    second = runner.invoke(app, ["calibrate", str(small_capture), "--out", str(out), "--cache", str(cache)])
     assert second.exit_code == 2, (second.output, second.exception)
     lines = [x for x in second.output.splitlines() if x.strip()]
     assert len(lines) == 1 and "already exists" in lines[0] and str(out / "calib.yaml") in lines[0], lines
     assert (out / "calib.yaml").read_bytes() == before
     assert _outputs(out) == names
-    print(f"refused in {refused_s:.2f} s (the calibration took {calibrated.seconds:.1f} s)")
+    assert not cache.exists() and not (tmp_path / "outputs").exists()
 
-    monkeypatch.setattr(pipeline, "run_calibration", _fake_run(calibrated, calls))
-    forced = runner.invoke(app, ["calibrate", str(small_capture), "--out", str(out), "--force",
-                                 "--zeta", "0.7", *cache])
-    assert forced.exit_code == 0, forced.output
-    assert len(calls) == 2
+    # --force replaces the folder as a whole, with the new run's files
+    again = dataclasses.replace(calibrated.run, calibration=dataclasses.replace(
+        calibrated.run.calibration, zeta=0.7))
+    write_run(again, out)
     assert (out / "calib.yaml").read_bytes() != before
     assert read_calibration(out / "calib.yaml").zeta == 0.7
     assert _outputs(out) == names
@@ -162,14 +149,10 @@ def test_capture_without_scene_is_one_line_error(small_capture: Path, tmp_path: 
     shutil.copytree(small_capture, capture, ignore=shutil.ignore_patterns("scene"))
     assert not (capture / "scene").exists() and (capture / "boards" / "wide").is_dir()
     monkeypatch.chdir(tmp_path)
-
-    def must_not_run(*args: Any, **kwargs: Any) -> None:
-        raise AssertionError("calibration started on a capture without scene pairs")
-
-    monkeypatch.setattr(pipeline, "run_calibration", must_not_run)
     result = runner.invoke(app, ["calibrate", str(capture), "--cache", str(tmp_path / "cache")])
     assert result.exit_code == 2, (result.output, result.exception)
     lines = [x for x in result.output.splitlines() if x.strip()]
     assert len(lines) == 1, lines
     assert str(capture / "scene") in lines[0] and "Traceback" not in result.output
     assert not (tmp_path / "outputs").exists()
+    assert not (tmp_path / "cache").exists()  # refused before the work

@@ -1,4 +1,4 @@
-"""Tests for the lens models (dualcam_calib.camera) against OpenCV and pycolmap.
+"""Tests for the lens models (dualcam_calib.geometry.camera) against OpenCV and pycolmap.
 
 Conventions checked here: our pixel origin is the centre of the top-left pixel (OpenCV's),
 COLMAP's is its corner, so a COLMAP pixel (and COLMAP's cx, cy) is ours + 0.5.
@@ -24,8 +24,8 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from dualcam_calib.camera import MODEL_N_COEFFS, MODELS, CameraModel
 from dualcam_calib.errors import CameraModelError
+from dualcam_calib.geometry.camera import MODEL_N_COEFFS, MODELS, CameraModel
 
 W, H = 1920, 1080
 TOL_PX = 1e-6

@@ -1,4 +1,4 @@
-"""Tests for the capture-layout loader (dualcam_calib.capture)."""
+"""Tests for the capture-layout loader (dualcam_calib.io.capture)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import yaml
 
-from dualcam_calib.capture import (
+from dualcam_calib.errors import CaptureError, TargetError
+from dualcam_calib.io.capture import (
     CAMERAS,
     CameraHint,
     Capture,
@@ -22,8 +23,7 @@ from dualcam_calib.capture import (
     load_capture,
     load_rig,
 )
-from dualcam_calib.errors import CaptureError, TargetError
-from dualcam_calib.targets import CharucoSpec, ChessboardSpec
+from dualcam_calib.io.targets import CharucoSpec, ChessboardSpec
 
 TARGET = {
     "type": "charuco",

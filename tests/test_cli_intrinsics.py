@@ -9,9 +9,9 @@ import numpy as np
 import yaml
 from typer.testing import CliRunner
 
+from dualcam_calib.calib.analysis import projection_diff
 from dualcam_calib.cli import app
-from dualcam_calib.intrinsics import projection_diff
-from dualcam_calib.simulate import load_ground_truth
+from dualcam_calib.sim.render import load_ground_truth
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,7 +36,7 @@ def test_intrinsics_cli_writes_camera_block_and_report(small_capture: Path, tmp_
     assert len(report["corners"]["id"]) == len(report["corners"]["residual_px"])
 
     # accuracy against the truth the capture was rendered from
-    from dualcam_calib.camera import CameraModel
+    from dualcam_calib.geometry.camera import CameraModel
 
     rig, _ = load_ground_truth(yaml.safe_load((small_capture / "ground_truth.yaml").read_text()))
     cam = CameraModel.from_dict(block)

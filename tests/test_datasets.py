@@ -8,12 +8,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from dualcam_calib.calibfile import CalibrationFile
+from dualcam_calib.calib.region import region_r0
 from dualcam_calib.cli import app
-from dualcam_calib.datasets import LabelError, read_yolo, yolo_lines
-from dualcam_calib.mapping import map_narrow_to_wide
-from dualcam_calib.region import region_r0
-from dualcam_calib.simulate import make_rig
+from dualcam_calib.export.datasets import LabelError, read_yolo, yolo_lines
+from dualcam_calib.runtime.calibfile import CalibrationFile
+from dualcam_calib.runtime.mapping import map_narrow_to_wide
+from dualcam_calib.sim.render import make_rig
 
 runner = CliRunner()
 

@@ -18,11 +18,11 @@ import pytest
 from test_intrinsics import NOISE_SEED, POSE_SEED, RIG, SIGMA, camera_poses, synthesize
 from typer.testing import CliRunner
 
-from dualcam_calib.bundle import Observations
+from dualcam_calib.calib.bundle import Observations
+from dualcam_calib.calib.intrinsics import IntrinsicsOptions, calibrate_intrinsics, check_coverage, check_tilt
 from dualcam_calib.cli import app
 from dualcam_calib.errors import CalibrationError
-from dualcam_calib.intrinsics import IntrinsicsOptions, calibrate_intrinsics, check_coverage, check_tilt
-from dualcam_calib.simulate import DEFAULT_TARGET, SimOptions, board_poses, write_capture
+from dualcam_calib.sim.render import DEFAULT_TARGET, SimOptions, board_poses, write_capture
 
 MODELS = {"narrow": "opencv-radtan", "wide": "opencv-fisheye"}
 DEFAULTS = IntrinsicsOptions()
@@ -109,7 +109,7 @@ def test_the_closest_real_capture_passes_with_margin() -> None:
     of the real sets (tests/test_real_data.py) to both rules; it must still pass clearly."""
     from test_real_data import CHARUCO, CHARUCO_SIZE, CHARUCO_SPEC
 
-    from dualcam_calib.detect import detect_images
+    from dualcam_calib.calib.detect import detect_images
 
     dets = detect_images([CHARUCO / "images" / f"img_{i:02d}.jpg" for i in range(4)], CHARUCO_SPEC)
     share, tilt = _margins(dets, CHARUCO_SIZE, "opencv-radtan")

@@ -15,9 +15,15 @@ import cv2
 import numpy as np
 import pytest
 
-from dualcam_calib import detect
-from dualcam_calib.detect import BLANK_CONTRAST_DN, detect_images, is_blank, local_contrast, view_problem
-from dualcam_calib.targets import CharucoSpec
+from dualcam_calib.calib import detect
+from dualcam_calib.calib.detect import (
+    BLANK_CONTRAST_DN,
+    detect_images,
+    is_blank,
+    local_contrast,
+    view_problem,
+)
+from dualcam_calib.io.targets import CharucoSpec
 
 SPEC = CharucoSpec(5, 4, 0.04, 0.03, "DICT_4X4_50")
 

@@ -20,19 +20,15 @@ from browser import images_in_browser
 from conftest import Calibrated
 from typer.testing import CliRunner
 
-from dualcam_calib.bundle import rotation_matrices
-from dualcam_calib.calibfile import CalibrationFile, read_calibration
-from dualcam_calib.camera import CameraModel
+from dualcam_calib.calib.analysis import projection_diff
+from dualcam_calib.calib.bundle import rotation_from_rotvec
+from dualcam_calib.calib.intrinsics import convert_model
 from dualcam_calib.cli import app
-from dualcam_calib.compare import (
-    CalibrationDiff,
-    camera_diff,
-    compare_calibrations,
-    diff_figure,
-    render_diff_html,
-)
 from dualcam_calib.errors import CalibrationError
-from dualcam_calib.intrinsics import convert_model, projection_diff
+from dualcam_calib.geometry.camera import CameraModel
+from dualcam_calib.pipeline.compare import CalibrationDiff, camera_diff, compare_calibrations
+from dualcam_calib.report.diff import diff_figure, render_diff_html
+from dualcam_calib.runtime.calibfile import CalibrationFile, read_calibration
 
 runner = CliRunner()
 STEP_PX = 40.0
@@ -145,7 +141,7 @@ def test_same_rig_difference_is_the_size_the_uncertainty_predicts(
 def test_turned_wide_camera_is_many_times_the_noise(calib_a: Path, tmp_path: Path) -> None:
     a = read_calibration(calib_a)
     rvec = np.radians([0.0, 0.3, 0.0])  # yaw, wide frame
-    R = rotation_matrices(rvec)[0]
+    R = rotation_from_rotvec(rvec)[0]
     K = a.wide.camera_matrix
     # the wide camera turned about its centre: ideal wide pixels move by K R K^-1
     b = dataclasses.replace(a, H_wide_from_narrow=K @ R @ np.linalg.inv(K) @ a.H_wide_from_narrow,
@@ -256,7 +252,7 @@ class _Rotated:
 def test_projection_diff_removes_rotation_not_focal_change(calib_a: Path, cam: str) -> None:
     camera: CameraModel = getattr(read_calibration(calib_a), cam)
     pix = camera.pixel_grid(STEP_PX, 0.5)
-    R = rotation_matrices(np.radians([0.1, 0.3, -0.2]))[0]
+    R = rotation_from_rotvec(np.radians([0.1, 0.3, -0.2]))[0]
     turned = _Rotated(camera, R)
     raw, _ = projection_diff(camera, turned, pix, fit_rotation=False)
     fitted, R_fit = projection_diff(camera, turned, pix)
@@ -400,9 +396,9 @@ def test_cli_image_size_mismatch_is_one_line_and_writes_nothing(calib_a: Path, t
 
 
 def test_rotation_angle_is_exact_at_small_angles() -> None:
-    from dualcam_calib.compare import _rotation_angle_deg
+    from dualcam_calib.geometry.poses import rotation_angle_deg as _rotation_angle_deg
 
     for deg in (1e-7, 0.3, 90.0, 179.0):
-        R = rotation_matrices(np.radians([0.0, 0.0, deg]))[0]
+        R = rotation_from_rotvec(np.radians([0.0, 0.0, deg]))[0]
         assert _rotation_angle_deg(R) == pytest.approx(deg, rel=1e-9)
     assert math.isclose(_rotation_angle_deg(np.eye(3)), 0.0, abs_tol=0.0)

@@ -11,9 +11,8 @@ import numpy as np
 import pytest
 import yaml
 
-from dualcam_calib.calibfile import CalibrationFile
-from dualcam_calib.camera import CameraModel
-from dualcam_calib.exports import (
+from dualcam_calib.calib.region import region_r0
+from dualcam_calib.export.formats import (
     CAMERA_INFO_FILES,
     KALIBR_FILE,
     KALIBR_REFIT_MAX_PX,
@@ -21,8 +20,9 @@ from dualcam_calib.exports import (
     Exports,
     export_files,
 )
-from dualcam_calib.region import region_r0
-from dualcam_calib.simulate import make_rig
+from dualcam_calib.geometry.camera import CameraModel
+from dualcam_calib.runtime.calibfile import CalibrationFile
+from dualcam_calib.sim.render import make_rig
 
 SEED = 7
 

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from dualcam_calib import fileio
 from dualcam_calib.errors import OutputExistsError
+from dualcam_calib.io import fileio
 
 
 def _tree(root: Path) -> dict[str, str]:

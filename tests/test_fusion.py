@@ -13,25 +13,24 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from shapely.geometry import LineString, Point, Polygon, box
 
-from dualcam_calib.calibfile import CalibrationFile
-from dualcam_calib.errors import CameraModelError, DualcamError
-from dualcam_calib.fusion import (
+from dualcam_calib.calib.region import region_r0
+from dualcam_calib.errors import DualcamError, InputError
+from dualcam_calib.geometry.boxes import box_outline
+from dualcam_calib.geometry.polygon import Region
+from dualcam_calib.geometry.predicates import rect_polygon_areas
+from dualcam_calib.runtime import RigCalibration
+from dualcam_calib.runtime.calibfile import CalibrationFile
+from dualcam_calib.runtime.fusion import (
     NARROW,
     WIDE,
     FusionResult,
-    MappingLUT,
-    box_outline,
     boxes_inside_region,
     fuse,
-    map_boxes,
-    rect_polygon_areas,
     region_ious,
     validate_boxes,
 )
-from dualcam_calib.mapping import map_narrow_to_wide
-from dualcam_calib.region import Region, region_r0
-from dualcam_calib.runtime import RigCalibration
-from dualcam_calib.simulate import RigTruth, make_rig
+from dualcam_calib.runtime.mapping import MappingLUT, map_boxes, map_narrow_to_wide
+from dualcam_calib.sim.render import RigTruth, make_rig
 
 NORMAL = np.array([0.0, 0.0, 1.0])
 DEPTH_M = 25.0
@@ -86,7 +85,7 @@ def test_validate_boxes_accepts_and_returns_float64() -> None:
     ([["a", 0, 1, 1]], r"not a numeric array"),
 ])
 def test_validate_boxes_names_the_problem(boxes: object, message: str) -> None:
-    with pytest.raises(CameraModelError, match=message) as info:
+    with pytest.raises(InputError, match=message) as info:
         validate_boxes(boxes)
     assert "\n" not in str(info.value)
 
@@ -94,24 +93,24 @@ def test_validate_boxes_names_the_problem(boxes: object, message: str) -> None:
 def test_mapped_boxes_allow_only_whole_nan_rows() -> None:
     ok = validate_boxes([[np.nan] * 4, [0, 0, 1, 1]], "m", allow_nan_rows=True)
     assert np.isnan(ok[0]).all()
-    with pytest.raises(CameraModelError, match=r"m\[1\] is not finite \(a mapped box is all finite or all"):
+    with pytest.raises(InputError, match=r"m\[1\] is not finite \(a mapped box is all finite or all"):
         validate_boxes([[0, 0, 1, 1], [np.nan, 0, 1, 1]], "m", allow_nan_rows=True)
 
 
 def test_fuse_rejects_bad_arguments() -> None:
     nb, wb = np.array([[10.0, 10, 20, 20]]), np.array([[0.0, 0, 5, 5], [1, 1, 2, 2]])
-    with pytest.raises(CameraModelError, match=r"wide_boxes\[1\] has x1 < x0"):
+    with pytest.raises(InputError, match=r"wide_boxes\[1\] has x1 < x0"):
         fuse(nb, [[0, 0, 5, 5], [2, 1, 1, 2]], NOTCH)
-    with pytest.raises(CameraModelError, match=r"narrow_boxes_mapped\[0\] is not finite"):
+    with pytest.raises(InputError, match=r"narrow_boxes_mapped\[0\] is not finite"):
         fuse([[np.nan, 0, 1, 1]], wb, NOTCH)
     for zeta in (0.0, -0.1, 1.5, np.nan, True, "0.5"):
-        with pytest.raises(CameraModelError, match="zeta must be a number in"):
+        with pytest.raises(InputError, match="zeta must be a number in"):
             fuse(nb, wb, NOTCH, zeta=zeta)  # type: ignore[arg-type]
-    with pytest.raises(CameraModelError, match=r"region must be a dualcam_calib\.region\.Region"):
+    with pytest.raises(InputError, match=r"region must be a dualcam_calib\.geometry\.polygon\.Region"):
         fuse(nb, wb, NOTCH.polygon_px)  # type: ignore[arg-type]
-    with pytest.raises(CameraModelError, match="give both narrow_scores and wide_scores"):
+    with pytest.raises(InputError, match="give both narrow_scores and wide_scores"):
         fuse(nb, wb, NOTCH, narrow_scores=[0.5])
-    with pytest.raises(CameraModelError, match=r"wide_classes must have shape \(2,\)"):
+    with pytest.raises(InputError, match=r"wide_classes must have shape \(2,\)"):
         fuse(nb, wb, NOTCH, narrow_classes=[1], wide_classes=[1, 2, 3])
 
 
@@ -125,7 +124,7 @@ def test_box_outline_runs_clockwise_through_exact_corners() -> None:
     assert np.all(out[0, :4, 1] == 2) and np.all(out[0, 4:8, 0] == 9)
     np.testing.assert_array_equal(out[1], np.full((16, 2), 3.0))
     assert box_outline(np.empty((0, 4))).shape == (0, 32, 2)
-    with pytest.raises(CameraModelError, match="samples_per_edge must be a positive integer"):
+    with pytest.raises(InputError, match="samples_per_edge must be a positive integer"):
         box_outline(b, samples_per_edge=0)
 
 
@@ -215,7 +214,7 @@ def test_map_boxes_with_lut(rig: RigTruth, H: np.ndarray, lut: MappingLUT) -> No
     exact = map_boxes(rig.narrow, rig.wide, H, boxes)
     fast = map_boxes(rig.narrow, rig.wide, H, boxes, lut=lut)
     assert np.abs(fast - exact).max() <= lut.max_error_px
-    with pytest.raises(CameraModelError, match="lut was built for other cameras"):
+    with pytest.raises(InputError, match="lut was built for other cameras"):
         map_boxes(rig.narrow, rig.wide, H * 1.001, boxes, lut=lut)
     assert map_boxes(rig.narrow, rig.wide, H, np.empty((0, 4)), lut=lut).shape == (0, 4)
 
@@ -572,8 +571,8 @@ def test_fuse_raises_only_its_own_error(runtime: tuple[RigCalibration, RigCalibr
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_pair_candidates_from_the_grid_are_all_pairs(seed: int) -> None:
-    """The grid broad phase of _pair_rects finds exactly the overlapping pairs, in order."""
-    from dualcam_calib import fusion
+    """The grid broad phase of pair_rects finds exactly the overlapping pairs, in order."""
+    from dualcam_calib.geometry import boxes as fusion
 
     rng = np.random.default_rng(seed)
     n, r = 400, 300  # 120,000 pairs: above the dense limit, so the grid path runs
@@ -589,7 +588,7 @@ def test_pair_candidates_from_the_grid_are_all_pairs(seed: int) -> None:
 
     nb, rects = boxes(n), boxes(r)
     rects[:, 0] = [100, 100, 100.5, 100.5]  # a tiny rect among the large ones
-    pi, pk, both = fusion._pair_rects(nb, rects)
+    pi, pk, both = fusion.pair_rects(nb, rects)
     lo = np.maximum(nb[:2, :, None], rects[:2, None, :])
     hi = np.minimum(nb[2:, :, None], rects[2:, None, :])
     ok = (hi[0] > lo[0]) & (hi[1] > lo[1])

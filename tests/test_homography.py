@@ -21,29 +21,27 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from dualcam_calib.camera import CameraModel
-from dualcam_calib.capture import load_capture
-from dualcam_calib.cli import app
-from dualcam_calib.errors import EstimationError
-from dualcam_calib.homography import (
+from dualcam_calib.calib.homography import (
     ESTIMATORS,
     HomographyOptions,
     HomographyResult,
     PairImages,
-    best_plane_depth,
     check_spread,
     depth_budget,
     fit_plane_pair,
     fit_rig_homography,
     mapping_uncertainty,
-    plane_from_homography,
-    plane_homography,
     refine_homography,
     robust_homography,
 )
-from dualcam_calib.mapping import map_narrow_to_wide
-from dualcam_calib.pipeline import run_homography
-from dualcam_calib.simulate import (
+from dualcam_calib.cli import app
+from dualcam_calib.errors import EstimationError, InputError
+from dualcam_calib.geometry.camera import CameraModel
+from dualcam_calib.geometry.homography import best_plane_depth, plane_from_homography, plane_homography
+from dualcam_calib.io.capture import load_capture
+from dualcam_calib.pipeline.calibrate import run_homography
+from dualcam_calib.runtime.mapping import map_narrow_to_wide
+from dualcam_calib.sim.render import (
     RigTruth,
     SimOptions,
     encode_image,
@@ -215,7 +213,7 @@ def test_plane_geometry(synth_rig: RigTruth) -> None:
 
     assert best_plane_depth(20, 200) == pytest.approx(400 / 11)  # 36.36 m
     assert best_plane_depth(20, 200) == pytest.approx(36.36, abs=0.005)
-    with pytest.raises(EstimationError, match="depth range"):
+    with pytest.raises(InputError, match="depth range"):
         best_plane_depth(200, 20)
 
     depths = np.array([10.0, 20.0, DEPTH_M, 50.0, 200.0, 1e6])

@@ -81,15 +81,13 @@ def test_interrupted_run_leaves_the_previous_result(sig: signal.Signals, small_c
 
 
 def test_interruption_while_writing_the_set_leaves_the_previous_result(
-        small_calibrated: Calibrated, small_capture: Path, tmp_path: Path,
-        monkeypatch: pytest.MonkeyPatch) -> None:
+        small_calibrated: Calibrated, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Ctrl-C between two of the files: the files are built in a sibling folder, so DIR keeps
     the previous set whole (before, an interruption here left new files beside old ones)."""
-    from test_calibrate import _fake_run
-    from typer.testing import CliRunner
+    import dataclasses
 
-    from dualcam_calib import fileio, pipeline
-    from dualcam_calib.cli import app
+    from dualcam_calib.io import fileio
+    from dualcam_calib.pipeline import calibrate as pipeline
 
     out = tmp_path / "run"
     shutil.copytree(small_calibrated.folder, out)
@@ -103,13 +101,12 @@ def test_interruption_while_writing_the_set_leaves_the_previous_result(
         real(path, text)
         written.append(Path(path))
 
-    monkeypatch.setattr(pipeline, "run_calibration", _fake_run(small_calibrated, []))
-    monkeypatch.setattr(fileio, "atomic_write_text", interrupted)
-    result = CliRunner().invoke(app, ["calibrate", str(small_capture), "--out", str(out), "--force",
-                                      "--zeta", "0.6", "--cache", str(tmp_path / "cache")])
-    assert result.exit_code != 0 and len(written) == 4
+    monkeypatch.setattr(pipeline, "atomic_write_text", interrupted)  # the file system, not a stage
+    run = dataclasses.replace(small_calibrated.run, calibration=dataclasses.replace(
+        small_calibrated.run.calibration, zeta=0.6))
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.write_run(run, out)
+    assert len(written) == 4
     assert all(p.parent != out for p in written)  # built beside DIR, not in it
     assert snapshot(out) == before
-    # beside DIR only the cache folder (checked for writing before the work: empty here)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "run"]
-    assert list((tmp_path / "cache").iterdir()) == []
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"]

@@ -13,11 +13,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dualcam_calib.bundle import intrinsics_covariance
-from dualcam_calib.camera import CameraModel
-from dualcam_calib.detect import Detection
-from dualcam_calib.errors import CalibrationError
-from dualcam_calib.intrinsics import (
+from dualcam_calib.calib.analysis import observed_pixels, projection_diff, projection_uncertainty
+from dualcam_calib.calib.bundle import intrinsics_covariance
+from dualcam_calib.calib.detect import Detection
+from dualcam_calib.calib.intrinsics import (
     IntrinsicsOptions,
     IntrinsicsResult,
     calibrate_intrinsics,
@@ -26,11 +25,11 @@ from dualcam_calib.intrinsics import (
     coverage_grid,
     fit_model,
     observations_from_detections,
-    observed_pixels,
-    projection_diff,
-    projection_uncertainty,
 )
-from dualcam_calib.simulate import DEFAULT_TARGET, board_poses, make_rig
+from dualcam_calib.errors import CalibrationError
+from dualcam_calib.geometry.camera import CameraModel
+from dualcam_calib.pipeline.metrics import camera_block, camera_report
+from dualcam_calib.sim.render import DEFAULT_TARGET, board_poses, make_rig
 
 # seeds of these tests; the sample capture uses 2026
 RIG_SEED = 7
@@ -346,7 +345,7 @@ def test_too_few_views_asks_for_more() -> None:
 @pytest.mark.parametrize("name", ["narrow", "wide"])
 def test_summary_and_report_are_plain_data(explicit_fits: dict, name: str) -> None:
     truth, res = explicit_fits[name]
-    s = res.summary()
+    s = camera_block(res)
     for key in ("model", "image_size", "camera_matrix", "distortion", "rms_px"):
         assert key in s, key
     assert s["model"] == MODELS[name]
@@ -358,7 +357,7 @@ def test_summary_and_report_are_plain_data(explicit_fits: dict, name: str) -> No
     assert len(s["distortion"]) == truth.distortion.size
     assert type(s["rms_px"]) is float and s["rms_px"] == pytest.approx(res.rms_px)
     assert CameraModel.from_dict(s) == res.camera
-    text = json.dumps(res.report(), allow_nan=False)
+    text = json.dumps(camera_report(res), allow_nan=False)
     back = json.loads(text)
     assert back["camera"]["model"] == MODELS[name]
     # a view whose corners are a thin strip is set aside by the line test, not lost

@@ -26,10 +26,10 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
+from dualcam_calib.calib.homography import fit_plane_pair
 from dualcam_calib.cli import app
 from dualcam_calib.errors import EstimationError
-from dualcam_calib.homography import fit_plane_pair
-from dualcam_calib.mapping import apply_homography
+from dualcam_calib.runtime.mapping import apply_homography
 
 PHOTO_PATH = os.path.join(matplotlib.get_data_path(), "sample_data", "grace_hopper.jpg")
 PAD_PX = 1200

@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 
 from dualcam_calib.errors import OutputExistsError, TargetError
-from dualcam_calib.printable import (
+from dualcam_calib.export.printable import (
     board_raster,
     plan_layout,
     render_target_figure,
     write_target_pdf,
 )
-from dualcam_calib.targets import ChessboardSpec, load_target
+from dualcam_calib.io.targets import ChessboardSpec, load_target
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_TARGET = ROOT / "targets" / "charuco_14x10_50mm.yaml"

@@ -24,25 +24,24 @@ import cv2
 import numpy as np
 import pytest
 
-from dualcam_calib.bundle import (
+from dualcam_calib.calib.analysis import observed_pixels, projection_diff
+from dualcam_calib.calib.bundle import (
     Observations,
     bundle_adjust,
     intrinsic_names,
     intrinsics_covariance,
-    rotation_matrices,
+    rotation_from_rotvec,
 )
-from dualcam_calib.camera import CameraModel
-from dualcam_calib.detect import Detection, detect_images, detect_in_image
-from dualcam_calib.intrinsics import (
+from dualcam_calib.calib.detect import Detection, detect_images, detect_in_image
+from dualcam_calib.calib.intrinsics import (
     IntrinsicsOptions,
     IntrinsicsResult,
-    _pnp_poses,
     calibrate_intrinsics,
     fit_model,
-    observed_pixels,
-    projection_diff,
+    pnp_poses,
 )
-from dualcam_calib.targets import CharucoSpec, ChessboardSpec
+from dualcam_calib.geometry.camera import CameraModel
+from dualcam_calib.io.targets import CharucoSpec, ChessboardSpec
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 if not DATA.is_dir():
@@ -318,7 +317,7 @@ def test_zhang_reference_reprojects_through_our_camera_model(zhang_detections):
     zc = CameraModel("opencv-radtan", 640, 480, ZHANG_K, ZHANG_D)
     obs = Observations.from_views([d.object_points for d in zhang_detections],
                                   [d.image_points for d in zhang_detections])
-    rv, tv = _pnp_poses(zc, obs)
+    rv, tv = pnp_poses(zc, obs)
     res = bundle_adjust(zc, rv, tv, obs, fix_intrinsics=True)
     err = np.linalg.norm(res.residuals, axis=1)
     for v, (mean, worst) in enumerate(ZHANG_SELF_ERR):
@@ -359,7 +358,7 @@ def test_zhang_intrinsics(zhang_plain):
 
 def test_zhang_poses(zhang_plain):
     fit = zhang_plain.fit
-    R = rotation_matrices(fit.rvecs)
+    R = rotation_from_rotvec(fit.rvecs)
     for v in range(5):
         dR = R[v] @ ZHANG_R[v].T
         angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))

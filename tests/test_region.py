@@ -10,18 +10,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dualcam_calib.errors import EstimationError
-from dualcam_calib.mapping import image_border, map_narrow_to_wide
-from dualcam_calib.region import (
+from dualcam_calib.calib.region import region_r0
+from dualcam_calib.errors import EstimationError, InputError
+from dualcam_calib.geometry.polygon import (
     Region,
     distance_to_boundary,
     intersection_area,
     polygon_iou,
-    region_r0,
     signed_area,
     simplify_closed,
 )
-from dualcam_calib.simulate import RigTruth, make_rig, rotation_from_rotvec
+from dualcam_calib.geometry.poses import rotation_from_rotvec
+from dualcam_calib.runtime.mapping import image_border, map_narrow_to_wide
+from dualcam_calib.sim.render import RigTruth, make_rig
 
 NORMAL = np.array([0.0, 0.0, 1.0])
 DEPTH_M = 25.0
@@ -154,7 +155,7 @@ def test_clipped_to_wide_image(shift: tuple[float, float]) -> None:
 
 def test_big_rotation_rig_is_clipped() -> None:
     base = make_rig(5)
-    rig = RigTruth(base.narrow, base.wide, rotation_from_rotvec(np.radians([0.0, 50.0, 0.0])),
+    rig = RigTruth(base.narrow, base.wide, rotation_from_rotvec(np.radians([0.0, 50.0, 0.0]))[0],
                    base.t_wide_from_narrow_m)
     region = region_r0(rig.narrow, rig.wide, _H(rig))
     assert region.bbox_px[2] == rig.wide.width - 0.5
@@ -248,7 +249,7 @@ def test_dict_round_trip(rig: RigTruth) -> None:
     ([[0, 0], [1, 0], [1, 1]], "mapping"),
 ])
 def test_from_dict_rejects(data: object, message: str) -> None:
-    with pytest.raises(EstimationError, match=message):
+    with pytest.raises(InputError, match=message):
         Region.from_dict(data)
 
 
@@ -304,15 +305,29 @@ def test_iou_properties(seed: int) -> None:
     assert inter <= min(abs(signed_area(a)), abs(signed_area(b))) * (1 + 1e-12)
 
 
-def test_raster_iou_within_documented_accuracy() -> None:
+def _raster_iou(a: np.ndarray, b: np.ndarray, res: float) -> float:
+    """An independent estimate: both polygons filled by cv2.fillPoly on cells of ``res`` px
+    (sub-cell vertices via ``shift``). fillPoly also fills the cells the boundary touches, so it
+    runs low: on R0 regions ~4e-4 at 0.5 px, ~2e-4 at 0.25 px."""
+    lo = np.minimum(a.min(axis=0), b.min(axis=0))
+    hi = np.maximum(a.max(axis=0), b.max(axis=0))
+    w, h = (np.ceil((hi - lo) / res).astype(int) + 2).tolist()
+    masks = []
+    for P in (a, b):
+        q = np.round(((P - lo) / res - 0.5) * 256).astype(np.int32)
+        m = np.zeros((h, w), np.uint8)
+        cv2.fillPoly(m, [q.reshape(-1, 1, 2)], 1, lineType=cv2.LINE_8, shift=8)
+        masks.append(m.astype(bool))
+    return np.count_nonzero(masks[0] & masks[1]) / np.count_nonzero(masks[0] | masks[1])
+
+
+def test_exact_iou_against_a_raster_estimate() -> None:
     rig = make_rig(0)
     region = region_r0(rig.narrow, rig.wide, _H(rig))
     truth = _true_outline(rig, 1.0)
     exact = polygon_iou(region.polygon_px, truth)
-    assert abs(polygon_iou(region.polygon_px, truth, resolution_px=0.25) - exact) <= 3e-4
+    assert abs(_raster_iou(region.polygon_px, np.asarray(truth), 0.25) - exact) <= 3e-4
     r = _rect(0, 0, 100, 50)
-    assert polygon_iou(r, _moved(r, 10, 0), resolution_px=0.25) == pytest.approx(90 / 110, abs=2e-3)
-    with pytest.raises(EstimationError, match="resolution_px"):
-        polygon_iou(r, r, resolution_px=0.0)
-    with pytest.raises(EstimationError, match=r"\(K, 2\) polygon"):
+    assert _raster_iou(r, _moved(r, 10, 0), 0.25) == pytest.approx(90 / 110, abs=2e-3)
+    with pytest.raises(InputError, match=r"\(K, 2\) polygon"):
         polygon_iou(r[:2], r)

@@ -18,16 +18,11 @@ import yaml
 from browser import images_in_browser
 from typer.testing import CliRunner
 
-from dualcam_calib.calibfile import read_calibration
 from dualcam_calib.cli import app
-from dualcam_calib.htmlpage import Check, grade, worst
-from dualcam_calib.report import (
-    METRICS_SCHEMA,
-    ReportThresholds,
-    distortion_displacement,
-    evaluate,
-    render_report,
-)
+from dualcam_calib.pipeline.metrics import METRICS_SCHEMA, ReportThresholds, distortion_displacement, evaluate
+from dualcam_calib.report.calibration import render_report
+from dualcam_calib.report.html import Check, grade, worst
+from dualcam_calib.runtime.calibfile import read_calibration
 
 runner = CliRunner()
 
@@ -68,8 +63,15 @@ def test_calibrate_writes_report_and_metrics(folder: Path, metrics: dict[str, An
         assert sigma.shape == (len(c["maps"]["y_px"]), len(c["maps"]["x_px"]))
         assert np.all(sigma > 0)
     assert set(metrics["files"]) >= {"calib.yaml", "metrics.json", "report.html", "homography.json"}
+    assert small_calibrated.written.verdict == worst(c["status"] for c in metrics["checks"])
+
+
+def test_calibrate_prints_the_verdict_of_its_metrics(sample_cli: Any) -> None:
+    metrics = json.loads((sample_cli.folder / "metrics.json").read_text())
     verdict = worst(c["status"] for c in metrics["checks"]).upper()
-    assert f"verdict: {verdict} (report: " in small_calibrated.result.output
+    assert f"verdict: {verdict} (report: " in sample_cli.calibrated.stdout
+    # and why the joint refinement was (or was not) kept, in the summary and the metrics
+    assert f"joint refinement: {metrics['joint_reason']}" in sample_cli.calibrated.stdout
 
 
 def test_verdict_reflects_the_thresholds(metrics: dict[str, Any]) -> None:
@@ -139,7 +141,7 @@ def test_report_numbers_are_the_calibration_numbers(folder: Path, metrics: dict[
 
 
 def test_distortion_map_is_what_undistortion_moves() -> None:
-    from dualcam_calib.camera import CameraModel
+    from dualcam_calib.geometry.camera import CameraModel
 
     cam = CameraModel("opencv-radtan", 640, 480, np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]]),
                       np.array([-0.2, 0.05, 0, 0, 0]))

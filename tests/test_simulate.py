@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import yaml
 
-from dualcam_calib.capture import load_capture
 from dualcam_calib.errors import DualcamError
-from dualcam_calib.simulate import (
+from dualcam_calib.io.capture import load_capture
+from dualcam_calib.sim.render import (
     DEFAULT_TARGET,
     SimOptions,
     board_poses,

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from dualcam_calib.errors import DualcamError
-from dualcam_calib.simulate import SimOptions, load_ground_truth, render_capture
+from dualcam_calib.sim.render import SimOptions, load_ground_truth, render_capture
 
 BASE = {"seed": 5, "n_boards": 0, "n_scenes": 1, "supersample": 1}
 # Mean grey of each of 6 x 8 blocks of the images of SimOptions(**BASE), as the renderer made

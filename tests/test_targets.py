@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dualcam_calib.errors import TargetError
-from dualcam_calib.targets import (
+from dualcam_calib.io.targets import (
     ARUCO_DICTIONARIES,
     MAX_SQUARES,
     CharucoSpec,

@@ -3,7 +3,8 @@
 ``same_rig_capture`` is the same rig again (it must pass); ``knocked_capture`` is that rig with the
 wide camera turned 0.3 deg about its vertical axis after calibration (it must fail, by the
 transfer error that turn predicts, while the board checks pass: the lenses did not change).
-Each capture is validated ONCE through the CLI (module fixtures); the rest reuses those runs.
+Each capture is validated ONCE through the CLI (module fixtures; the knocked one with --force
+over an earlier result); the rest reuses those runs.
 """
 
 from __future__ import annotations
@@ -11,26 +12,28 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import re
 import shutil
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 from browser import images_in_browser
-from conftest import Calibrated, invoke_recorded
+from conftest import Calibrated
 from typer.testing import CliRunner
 
-from dualcam_calib import validate as validate_mod
-from dualcam_calib.calibfile import read_calibration
-from dualcam_calib.capture import load_capture
+from dualcam_calib.calib.detect import Detection
+from dualcam_calib.calib.rig import fit_view_fixed
 from dualcam_calib.cli import app
-from dualcam_calib.detect import Detection
 from dualcam_calib.errors import CalibrationError
-from dualcam_calib.extrinsics import fit_view_fixed
-from dualcam_calib.pipeline import detect_boards
-from dualcam_calib.validate import validate_boards
+from dualcam_calib.io.capture import load_capture
+from dualcam_calib.pipeline import validate as validate_mod
+from dualcam_calib.pipeline.calibrate import detect_boards
+from dualcam_calib.pipeline.validate import validate_boards
+from dualcam_calib.runtime.calibfile import read_calibration
 
 runner = CliRunner()
 KNOCK_DEG = 0.3  # conftest.knocked_capture: wide_rotation_deg=(0, 0.3, 0)
@@ -38,12 +41,11 @@ KNOCK_DEG = 0.3  # conftest.knocked_capture: wide_rotation_deg=(0, 0.3, 0)
 
 @dataclasses.dataclass
 class Run:
-    """One ``validate`` through the CLI: its output folder, CLI result, JSON data and stage result."""
+    """One ``validate`` through the CLI: its output folder, CLI result, JSON data, duration."""
 
     out: Path
     cli: Any
     data: dict[str, Any]
-    result: Any  # validate.ValidationResult
     seconds: float
 
 
@@ -57,33 +59,41 @@ def calib(small_calibrated: Calibrated) -> Path:
     return small_calibrated.folder / "calib.yaml"
 
 
-def _run(args: list[str], cwd: Path | None = None) -> tuple[Any, list[Any], float]:
-    """The CLI with ``validate_calibration`` recorded; (CLI result, stage results, seconds)."""
-    return invoke_recorded(validate_mod, "validate_calibration", args, cwd)
-
-
 @pytest.fixture(scope="module")
 def same_rig(calib: Path, same_rig_capture: Path, cache: Path,
              tmp_path_factory: pytest.TempPathFactory) -> Run:
-    """Default output layout: from an empty CWD, outputs/<rig>/validate-<UTC stamp>/."""
+    """Through the CLI, default output layout: from an empty CWD, outputs/<rig>/validate-<stamp>/."""
     cwd = tmp_path_factory.mktemp("validate_cwd")
-    res, results, seconds = _run(["validate", str(calib), str(same_rig_capture), "--cache",
-                                  str(cache)], cwd=cwd)
+    old = Path.cwd()
+    os.chdir(cwd)
+    try:
+        t0 = time.perf_counter()
+        res = runner.invoke(app, ["validate", str(calib), str(same_rig_capture), "--cache", str(cache)])
+        seconds = time.perf_counter() - t0
+    finally:
+        os.chdir(old)
     assert res.exit_code == 0, (res.output, res.exception)
     folders = list((cwd / "outputs" / "dualcam-sim").iterdir())
     assert len(folders) == 1
     out = folders[0]
-    return Run(out, res, json.loads((out / "validation.json").read_text()), results[0], seconds)
+    data = json.loads((out / "validation.json").read_text())
+    return Run(out, res, data, seconds)
 
 
 @pytest.fixture(scope="module")
 def knocked(calib: Path, knocked_capture: Path, cache: Path,
             tmp_path_factory: pytest.TempPathFactory) -> Run:
+    """Through the CLI with --force over an earlier (here: empty) validation.json."""
     out = tmp_path_factory.mktemp("validate_knocked") / "v"
-    res, results, seconds = _run(["validate", str(calib), str(knocked_capture), "--out", str(out),
-                                  "--cache", str(cache)])
+    out.mkdir()
+    (out / "validation.json").write_text("{}")
+    t0 = time.perf_counter()
+    res = runner.invoke(app, ["validate", str(calib), str(knocked_capture), "--out", str(out),
+                              "--force", "--cache", str(cache)])
+    seconds = time.perf_counter() - t0
     assert res.exit_code == 1, (res.output, res.exception)
-    return Run(out, res, json.loads((out / "validation.json").read_text()), results[0], seconds)
+    data = json.loads((out / "validation.json").read_text())
+    return Run(out, res, data, seconds)
 
 
 def _checks(data: dict[str, Any]) -> dict[str, dict[str, Any]]:
@@ -102,7 +112,7 @@ def test_same_rig_passes(same_rig: Run, same_rig_capture: Path) -> None:
     out, d = same_rig.out, same_rig.data
     assert re.fullmatch(r"validate-\d{8}T\d{6}Z", out.name), out.name
     assert sorted(p.name for p in out.iterdir()) == ["validation.html", "validation.json"]
-    assert d["passed"] is True and d["verdict"] == "pass" and same_rig.result.passed
+    assert d["passed"] is True and d["verdict"] == "pass"
     assert "PASS" in same_rig.cli.output
     checks = _checks(d)
     for cam in ("narrow", "wide"):
@@ -135,7 +145,7 @@ def test_same_rig_passes(same_rig: Run, same_rig_capture: Path) -> None:
 
 def test_knocked_fails_by_the_predicted_shift(knocked: Run, calib: Path) -> None:
     d = knocked.data
-    assert d["passed"] is False and d["verdict"] == "fail" and not knocked.result.passed
+    assert d["passed"] is False and d["verdict"] == "fail"
     assert "FAIL" in knocked.cli.output
     checks = _checks(d)
     # the lenses did not change: the board views still fit the intrinsics
@@ -279,15 +289,4 @@ def test_existing_output_refused_without_force(same_rig: Run, calib: Path, same_
     assert "already exists" in line and "validation.json" in line
     assert (same_rig.out / "validation.json").read_bytes() == before
 
-    # with --force it is replaced (the stage itself is replayed: its result is the module run's)
-    out = tmp_path / "copy"
-    shutil.copytree(same_rig.out, out)
-    (out / "validation.json").write_text("{}")
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(validate_mod, "validate_calibration", lambda *a, **k: same_rig.result)
-        res = runner.invoke(app, ["validate", str(calib), str(same_rig_capture), "--out", str(out),
-                                  "--force"])
-    assert res.exit_code == 0, res.output
-    data = json.loads((out / "validation.json").read_text())
-    assert data["checks"] == same_rig.data["checks"]
-    assert not [p.name for p in out.iterdir() if p.name.startswith(".")]  # no temporary leftovers
+    # --force: see the knocked fixture, which replaces an earlier validation.json

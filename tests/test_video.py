@@ -20,23 +20,22 @@ import yaml
 from typer.testing import CliRunner
 from videos import motion_blur, write_board_videos, write_code_video
 
-from dualcam_calib.camera import CameraModel
-from dualcam_calib.capture import load_capture
-from dualcam_calib.cli import app
-from dualcam_calib.detect import detect_images
-from dualcam_calib.errors import CaptureError
-from dualcam_calib.intrinsics import IntrinsicsOptions, calibrate_intrinsics, projection_diff
-from dualcam_calib.simulate import DEFAULT_TARGET, SimOptions, write_capture
-from dualcam_calib.video import (
+from dualcam_calib.calib.analysis import projection_diff
+from dualcam_calib.calib.detect import detect_images
+from dualcam_calib.calib.intrinsics import IntrinsicsOptions, calibrate_intrinsics
+from dualcam_calib.calib.selection import (
     BoardSelection,
-    Pairing,
     SceneSelection,
     edge_width_px,
-    paired_frames,
-    probe_video,
     select_scene_frames,
     view_params,
 )
+from dualcam_calib.cli import app
+from dualcam_calib.errors import CaptureError
+from dualcam_calib.geometry.camera import CameraModel
+from dualcam_calib.io.capture import load_capture
+from dualcam_calib.io.video import Pairing, paired_frames, probe_video
+from dualcam_calib.sim.render import DEFAULT_TARGET, SimOptions, write_capture
 
 runner = CliRunner()
 BLURRED = (3, 12, 21, 30, 39, 48, 57)
@@ -79,7 +78,7 @@ def extracted(videos: Any, source: Path, tmp_path_factory: pytest.TempPathFactor
 
 def _good_poses(source: Path, stems: tuple[str, ...], cam: str) -> set[int]:
     """Poses whose sharp image shows the target (what a perfect selector can keep)."""
-    from dualcam_calib.detect import detect_in_image
+    from dualcam_calib.calib.detect import detect_in_image
 
     good = set()
     for k, s in enumerate(stems):
@@ -120,7 +119,7 @@ def test_selection_keeps_each_new_sharp_view_once(extracted: Any, videos: Any, s
 
 
 def _accuracy(paths: list[Path], cam: str, truth: CameraModel) -> float:
-    from dualcam_calib.detect import detect_in_image
+    from dualcam_calib.calib.detect import detect_in_image
 
     # a rendered instant may have the board outside this camera's view: such an image is not
     # a board view of the capture (the calibration would rightly refuse a blank one)
@@ -155,7 +154,7 @@ def test_extracted_capture_calibrates_as_well_as_the_rendered_one(extracted: Any
 
 def test_edge_width_measures_blur(source: Path) -> None:
     img = cv2.imread(str(sorted((source / "boards" / "narrow").iterdir())[3]), cv2.IMREAD_GRAYSCALE)
-    from dualcam_calib.detect import detect_in_image
+    from dualcam_calib.calib.detect import detect_in_image
 
     ids, pts = detect_in_image(img, DEFAULT_TARGET, refine=False)
     assert ids.size >= 30

@@ -28,67 +28,28 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from conftest import SampleRun, run_cli
 from PIL import Image
 
-from dualcam_calib.calibfile import read_calibration
-from dualcam_calib.detect import detect_file
-from dualcam_calib.fileio import lock_new_folder, lock_outputs
-from dualcam_calib.images import read_grey
-from dualcam_calib.targets import CharucoSpec
+from dualcam_calib.calib.detect import detect_file
+from dualcam_calib.io.fileio import lock_new_folder, lock_outputs
+from dualcam_calib.io.images import read_grey
+from dualcam_calib.io.targets import CharucoSpec
+from dualcam_calib.runtime.calibfile import read_calibration
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "sample_captures" / "dualcam-sim"
 
 
-def cli(args: list[str], cwd: Path, umask: int | None = None, wait: bool = True,
-        **env: str) -> subprocess.CompletedProcess[str] | subprocess.Popen[str]:
-    """``python -m dualcam_calib ARGS`` in a real process (the user's path)."""
-    full = {**os.environ, "PYTHONPATH": str(ROOT), **env}
-    pre = (lambda: os.umask(umask)) if umask is not None else None
-    cmd = [sys.executable, "-m", "dualcam_calib", *args]
-    if not wait:
-        return subprocess.Popen(cmd, cwd=cwd, env=full, stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True, preexec_fn=pre)
-    return subprocess.run(cmd, cwd=cwd, env=full, capture_output=True, text=True, timeout=900,
-                          preexec_fn=pre)
+cli = run_cli
 
 
 def lines(proc: subprocess.CompletedProcess[str]) -> list[str]:
     return [ln for ln in (proc.stdout + proc.stderr).splitlines() if ln.strip()]
 
 
-def _flat(path: Path, size: tuple[int, int], level: int, seed: int) -> None:
-    rng = np.random.default_rng(seed)
-    img = np.clip(level + rng.normal(0, 2.0, (size[1], size[0])), 0, 255).astype(np.uint8)
-    assert cv2.imwrite(str(path), img)
-
-
-# ------------------------------------------------------------------ the sample, with junk
-JUNK = {"boards/narrow/9990.png": "blank image", "boards/wide/9991.jpg": "unreadable image (empty file)"}
-
-
-@pytest.fixture(scope="module")
-def junk_sample(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
-    """The sample capture plus a flat frame (the board out of the narrow view, a plain wall), a
-    zero-byte wide frame and a blank scene pair; calibrated, then validated against itself."""
-    base = tmp_path_factory.mktemp("junk")
-    cap = base / "capture"
-    shutil.copytree(SAMPLE, cap)
-    _flat(cap / "boards" / "narrow" / "9990.png", (1920, 1080), 150, 1)
-    (cap / "boards" / "wide" / "9991.jpg").write_bytes(b"")
-    for cam, level in (("narrow", 90), ("wide", 100)):
-        _flat(cap / "scene" / cam / "9992.png", (1920, 1080), level, 2)
-    cache = base / "cache"
-    calibrated = cli(["calibrate", str(cap), "--cache", str(cache)], base, COLUMNS="250")
-    out = (base / "outputs" / "dualcam-sim" / "latest").resolve()
-    validated = cli(["validate", str(out / "calib.yaml"), str(cap), "--out", str(base / "val"),
-                     "--cache", str(cache)], base)
-    return {"cap": cap, "out": out, "calibrated": calibrated, "validated": validated,
-            "val": base / "val"}
-
-
-def test_junk_frames_are_skipped_and_reported(junk_sample: dict) -> None:
-    proc = junk_sample["calibrated"]
+def test_junk_frames_are_skipped_and_reported(sample_cli: SampleRun) -> None:
+    proc = sample_cli.calibrated
     assert proc.returncode == 0, proc.stderr[-3000:]
     text = proc.stdout + proc.stderr
     assert "verdict: PASS" in text
@@ -96,7 +57,7 @@ def test_junk_frames_are_skipped_and_reported(junk_sample: dict) -> None:
     assert re.search(r"skipped boards/narrow: \d+ image\(s\): .*9990\.png: blank image", text)
     assert "9991.jpg: unreadable image (empty file)" in text
     assert re.search(r"skipped scene: 1 image\(s\): 9992: blank image \(narrow", text)
-    out = junk_sample["out"]
+    out = sample_cli.folder
     narrow = json.loads((out / "intrinsics_narrow.json").read_text())
     wide = json.loads((out / "intrinsics_wide.json").read_text())
     assert {"name": "9991.jpg", "reason": "unreadable image (empty file)"} in wide["skipped"]
@@ -116,16 +77,16 @@ def test_junk_frames_are_skipped_and_reported(junk_sample: dict) -> None:
     assert "9990.png" in page and "9991.jpg" in page and "skipped: blank image" in page
 
 
-def test_validate_passes_on_the_capture_it_was_calibrated_on(junk_sample: dict) -> None:
-    proc = junk_sample["validated"]
+def test_validate_passes_on_the_capture_it_was_calibrated_on(sample_cli: SampleRun) -> None:
+    proc = sample_cli.validated
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-2000:]
-    data = json.loads((junk_sample["val"] / "validation.json").read_text())
+    data = json.loads((sample_cli.validation / "validation.json").read_text())
     assert data["verdict"] == "pass"
     for cam in ("narrow", "wide"):
         b = data["boards"][cam]
         assert b["views_unfitted"] == 0 and b["rms_px"] < 0.1, b["rms_px"]
         # the same views calibrate skipped, for the same reasons
-        cal = json.loads((junk_sample["out"] / f"intrinsics_{cam}.json").read_text())
+        cal = json.loads((sample_cli.folder / f"intrinsics_{cam}.json").read_text())
         assert {v["name"] for v in b["skipped"]} == {v["name"] for v in cal["skipped"]}
     assert data["boards"]["narrow"]["max_px"] < 1.0  # no placeholder residual anywhere
 
@@ -195,7 +156,7 @@ def test_a_live_runs_temporaries_are_kept(tmp_path: Path) -> None:
     target = tmp_path / "t.pdf"
     live = tmp_path / ".t.pdf.k3j9x_a1.tmp"
     holder = subprocess.Popen(  # another process holding the output's lock
-        [sys.executable, "-c", "import sys, time; from dualcam_calib.fileio import lock_outputs;"
+        [sys.executable, "-c", "import sys, time; from dualcam_calib.io.fileio import lock_outputs;"
          f"locks = lock_outputs([{str(target)!r}]); print('locked', flush=True); time.sleep(60)"],
         env={**os.environ, "PYTHONPATH": str(ROOT)}, stdout=subprocess.PIPE, text=True)
     try:
@@ -354,7 +315,7 @@ def test_calibrate_without_capture_outside_the_repo_says_so(tmp_path: Path,
                                                             monkeypatch: pytest.MonkeyPatch) -> None:
     from rich.console import Console
 
-    from dualcam_calib import cli as cli_mod
+    from dualcam_calib.cli import common as cli_mod
 
     buf = io.StringIO()
     monkeypatch.setattr(cli_mod, "_err", Console(file=buf, width=400))

@@ -1,0 +1,438 @@
+"""Bundle adjustment of one camera's intrinsics and board poses (scipy least squares).
+
+The residual is the reprojection error in pixels of every observed board corner,
+``camera.project(R_v @ X + t_v) - observed`` for view ``v``; its Jacobian is taken by finite
+differences grouped by structure (intrinsics touch every row, a pose only its own view's), which keeps
+one Jacobian at ``2 * (n_intrinsics + 6)`` residual evaluations whatever the number of views.
+The Jacobian is kept in that block form (:class:`BlockJacobian`) and the normal equations are
+solved by eliminating the poses (the Schur complement; Triggs et al., "Bundle adjustment - a
+modern synthesis", 2000, sec. 6.1), so memory and time grow linearly with the number of views:
+a dense Jacobian of 500 views is ~2.4 GB and its ``J^T J`` minutes per iteration.
+
+Parameters are ``[fx, fy, cx, cy, distortion...]`` followed by ``[rvec, tvec]`` per view
+(Rodrigues vectors, metres). Skew is fixed at zero.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from ..errors import CalibrationError
+from ..geometry.camera import MODEL_N_COEFFS, CameraModel
+from ..geometry.poses import rotation_from_rotvec
+
+#: residual given to a point that cannot be projected (behind a perspective camera)
+_INVALID_RESIDUAL_PX = 1e3
+
+
+def intrinsic_names(model: str) -> tuple[str, ...]:
+    """Names of the intrinsic parameters in solver order."""
+    dist = ("k1", "k2", "k3", "k4") if model == "opencv-fisheye" else (
+        ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")[: MODEL_N_COEFFS[model]])
+    return ("fx", "fy", "cx", "cy", *dist)
+
+
+def camera_from_params(model: str, size: tuple[int, int], theta: np.ndarray) -> CameraModel:
+    """CameraModel from the solver's intrinsic vector ``[fx, fy, cx, cy, D...]``."""
+    K = np.array([[theta[0], 0.0, theta[2]], [0.0, theta[1], theta[3]], [0.0, 0.0, 1.0]])
+    return CameraModel(model, size[0], size[1], K, theta[4:])
+
+
+def params_from_camera(camera: CameraModel) -> np.ndarray:
+    return np.concatenate([[camera.fx, camera.fy, camera.cx, camera.cy], camera.distortion])
+
+
+@dataclass(frozen=True, eq=False)
+class Observations:
+    """All corners of all views of one camera, flattened.
+
+    ``view`` (M,) view index of each corner; ``object_points`` (M, 3) board coordinates (m);
+    ``image_points`` (M, 2) detected pixels; ``corner_id`` (M,) target corner ids.
+    """
+
+    view: np.ndarray
+    object_points: np.ndarray
+    image_points: np.ndarray
+    corner_id: np.ndarray
+    n_views: int
+
+    @classmethod
+    def from_views(cls, object_points: Sequence[np.ndarray], image_points: Sequence[np.ndarray],
+                   corner_ids: Sequence[np.ndarray] | None = None) -> Observations:
+        if len(object_points) != len(image_points):
+            raise CalibrationError("object and image point lists differ in length")
+        views = [np.full(len(p), i) for i, p in enumerate(image_points)]
+        ids = corner_ids if corner_ids is not None else [np.arange(len(p)) for p in image_points]
+        return cls(
+            np.concatenate(views).astype(np.int64),
+            np.concatenate([np.asarray(o, np.float64).reshape(-1, 3) for o in object_points]),
+            np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for p in image_points]),
+            np.concatenate([np.asarray(i).reshape(-1) for i in ids]).astype(np.int64),
+            len(image_points),
+        )
+
+    def subset(self, keep: np.ndarray) -> Observations:
+        """Corners where ``keep`` (M,) is true; views are renumbered 0..V'-1 in order."""
+        used = np.unique(self.view[keep])
+        remap = np.full(self.n_views, -1)
+        remap[used] = np.arange(used.size)
+        return Observations(remap[self.view[keep]], self.object_points[keep],
+                            self.image_points[keep], self.corner_id[keep], used.size)
+
+
+def project_views(camera: CameraModel, rvecs: np.ndarray, tvecs: np.ndarray,
+                  obs: Observations) -> np.ndarray:
+    """Projected pixels (M, 2) of every observed corner."""
+    R = rotation_from_rotvec(rvecs)
+    X = np.einsum("mij,mj->mi", R[obs.view], obs.object_points) + tvecs[obs.view]
+    return camera.project(X)
+
+
+@dataclass(frozen=True, eq=False)
+class BundleResult:
+    """Solution of :func:`bundle_adjust`; ``jac`` is the (2M, n) Jacobian at the solution (block form)."""
+
+    camera: CameraModel
+    rvecs: np.ndarray
+    tvecs: np.ndarray
+    residuals: np.ndarray  # (M, 2) projected - observed, px; NaN where a corner cannot project
+    jac: BlockJacobian
+    n_intrinsics: int
+    cost: float
+    success: bool
+
+
+@dataclass(frozen=True, eq=False)
+class BlockJacobian:
+    """A bundle-adjustment Jacobian: dense global columns, one 6-column pose block per row.
+
+    ``globals_`` (R, G): derivatives of every residual row by the G global parameters (the
+    first G entries of the parameter vector: intrinsics, rig); ``blocks`` (R, 6): by the six
+    pose parameters of the row's own block ``row_block[i]`` (a view or an instant), whose
+    columns in the parameter vector are ``cols[b]``; every other entry of J is zero.
+    """
+
+    globals_: np.ndarray
+    blocks: np.ndarray
+    row_block: np.ndarray
+    cols: np.ndarray  # (B, 6) int
+    n_params: int
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.globals_.shape[0], self.n_params
+
+    def _sorted(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        order = np.argsort(self.row_block, kind="stable")
+        bounds = np.searchsorted(self.row_block[order], np.arange(self.cols.shape[0] + 1))
+        return order, bounds[:-1], bounds[1:]
+
+    def normal_equations(self, r: np.ndarray) -> _BlockSystem:
+        """The blocks of ``J^T J`` and ``J^T r``."""
+        order, lo, hi = self._sorted()
+        G, P, rs = self.globals_[order], self.blocks[order], r[order]
+        n_b, n_g = self.cols.shape[0], G.shape[1]
+        W = np.zeros((n_b, n_g, 6))
+        V = np.zeros((n_b, 6, 6))
+        g_b = np.zeros((n_b, 6))
+        for b in range(n_b):  # a few matrix products per view: linear in the views
+            sl = slice(lo[b], hi[b])
+            W[b] = G[sl].T @ P[sl]
+            V[b] = P[sl].T @ P[sl]
+            g_b[b] = P[sl].T @ rs[sl]
+        return _BlockSystem(G.T @ G, W, V, G.T @ rs, g_b, self.cols)
+
+    def marginal_information(self) -> np.ndarray:
+        """``J^T J`` of the global parameters with the poses marginalised (Schur complement)."""
+        sys_ = self.normal_equations(np.zeros(self.globals_.shape[0]))
+        return sys_.U - np.einsum("bij,bkj->ik", sys_.W @ np.linalg.inv(sys_.V), sys_.W)
+
+
+@dataclass(frozen=True, eq=False)
+class _BlockSystem:
+    """``J^T J = [[U, W], [W^T, diag(V_b)]]`` and ``J^T r = [g_g, g_b]`` of a BlockJacobian."""
+
+    U: np.ndarray
+    W: np.ndarray
+    V: np.ndarray
+    g_g: np.ndarray
+    g_b: np.ndarray
+    cols: np.ndarray
+
+    def diagonal(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.diag(self.U).copy(), np.diagonal(self.V, axis1=1, axis2=2).copy()
+
+    def step(self, lam: float, d_g: np.ndarray, d_b: np.ndarray, n: int) -> np.ndarray:
+        """``dx`` solving ``(J^T J + lam diag(d)) dx = -J^T r``, the poses eliminated first."""
+        Vd = self.V + lam * (d_b[:, :, None] * np.eye(6)[None])
+        Vi = np.linalg.inv(Vd)  # LinAlgError for a singular block, as np.linalg.solve
+        dx = np.zeros(n)
+        n_g = self.U.shape[0]
+        if n_g:
+            WVi = self.W @ Vi
+            S = self.U + lam * np.diag(d_g) - np.einsum("bij,bkj->ik", WVi, self.W)
+            rhs = -self.g_g + np.einsum("bij,bj->i", WVi, self.g_b)
+            dg = np.linalg.solve(S, rhs)
+            dx[:n_g] = dg
+            dp = -np.einsum("bij,bj->bi", Vi, self.g_b + np.einsum("bij,i->bj", self.W, dg))
+        else:
+            dp = -np.einsum("bij,bj->bi", Vi, self.g_b)
+        dx[self.cols] = dp
+        return dx
+
+
+@dataclass(frozen=True, eq=False)
+class _LMResult:
+    x: np.ndarray
+    fun: np.ndarray
+    jac: Any
+    cost: float
+    success: bool
+
+
+def levenberg_marquardt(fun: Any, jac: Any, x0: np.ndarray, max_iter: int = 100,
+                        rtol: float = 1e-12) -> _LMResult:
+    """Levenberg-Marquardt on the normal equations with Marquardt's diagonal scaling.
+
+    Bundle adjustment Jacobians are tall (thousands of residuals, hundreds of parameters):
+    forming ``J^T J`` with BLAS costs a few milliseconds where MINPACK's unblocked QR of ``J``
+    costs a few hundred (Marquardt 1963; Triggs et al., "Bundle adjustment - a modern
+    synthesis", 2000, sec. 4).
+    """
+    # a few-hundred-parameter system: one BLAS thread is ~100x faster than several threads
+    # fighting over two cores with the detection threads and OpenCV's own
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _lm(fun, jac, x0, max_iter, rtol)
+
+
+def _damped_solver(J: Any, r: np.ndarray) -> Callable[[float], np.ndarray]:
+    """``lam -> dx`` solving ``(J^T J + lam diag(d)) dx = -J^T r``, ``d = diag(J^T J)``."""
+    if isinstance(J, BlockJacobian):
+        system = J.normal_equations(r)
+        d_g, d_b = system.diagonal()
+        floor = 1e-12 * max(float(max(d_g.max(initial=0.0), d_b.max(initial=0.0))), 1e-300)
+        d_g, d_b = np.maximum(d_g, floor), np.maximum(d_b, floor)
+        return lambda lam: system.step(lam, d_g, d_b, J.n_params)
+    JtJ = J.T @ J
+    g = J.T @ r
+    d = np.maximum(np.diag(JtJ).copy(), 1e-12 * max(float(np.diag(JtJ).max()), 1e-300))
+    return lambda lam: -np.linalg.solve(JtJ + lam * np.diag(d), g)
+
+
+def _lm(fun: Any, jac: Any, x0: np.ndarray, max_iter: int, rtol: float) -> _LMResult:
+    x = np.asarray(x0, dtype=np.float64).copy()
+    r = fun(x)
+    cost = float(r @ r)
+    lam = 1e-4
+    J = jac(x)
+    success = False
+    for _ in range(max_iter):
+        solve = _damped_solver(J, r)
+        improved = False
+        while lam < 1e16:
+            try:
+                dx = solve(lam)
+            except np.linalg.LinAlgError:
+                lam *= 10
+                continue
+            x_new = x + dx
+            r_new = fun(x_new)
+            c_new = float(r_new @ r_new)
+            if c_new < cost:
+                improved = True
+                break
+            lam *= 10
+        if not improved:
+            success = True  # no step decreases the cost: at the minimum to float precision
+            break
+        rel = (cost - c_new) / max(cost, 1e-300)
+        step_small = float(np.linalg.norm(dx)) <= rtol * (float(np.linalg.norm(x)) + rtol)
+        x, r, cost = x_new, r_new, c_new
+        lam = max(lam / 10, 1e-12)
+        J = jac(x)
+        if rel < rtol or step_small:
+            success = True
+            break
+    return _LMResult(x, r, J, 0.5 * cost, success)
+
+
+def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
+                  obs: Observations, fix_intrinsics: bool = False, max_nfev: int = 200,
+                  ) -> BundleResult:
+    """Minimise the squared reprojection error over intrinsics (unless fixed) and poses."""
+    model, size = camera0.model, camera0.image_size
+    theta0 = params_from_camera(camera0)
+    n_int = 0 if fix_intrinsics else theta0.size
+    V, M = obs.n_views, obs.view.size
+    if M < 4 * V:
+        raise CalibrationError(f"too few corners ({M}) for {V} views")
+    x0 = np.concatenate([theta0[:n_int], np.asarray(rvecs0).ravel(), np.asarray(tvecs0).ravel()])
+
+    def unpack(x: np.ndarray) -> tuple[CameraModel, np.ndarray, np.ndarray]:
+        cam = camera0 if fix_intrinsics else camera_from_params(model, size, x[:n_int])
+        rv = x[n_int:n_int + 3 * V].reshape(V, 3)
+        tv = x[n_int + 3 * V:].reshape(V, 3)
+        return cam, rv, tv
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        try:
+            cam, rv, tv = unpack(x)
+        except Exception:  # an invalid step (e.g. negative focal): make it expensive
+            return np.full(2 * M, _INVALID_RESIDUAL_PX)
+        r = project_views(cam, rv, tv, obs) - obs.image_points
+        r[~np.isfinite(r)] = _INVALID_RESIDUAL_PX
+        return r.ravel()
+
+    views = np.arange(V)
+    pose_cols = n_int + np.stack([3 * views, 3 * views + 1, 3 * views + 2, 3 * V + 3 * views,
+                                  3 * V + 3 * views + 1, 3 * V + 3 * views + 2], axis=1)
+    row_view = np.repeat(obs.view, 2)
+
+    def jac(x: np.ndarray) -> BlockJacobian:
+        # central differences; a pose component is perturbed in all views at once, since a
+        # corner depends on its own view's pose only
+        G = np.zeros((2 * M, n_int))
+        for j in range(n_int):
+            h = 1e-6 * max(abs(x[j]), 1e-2)
+            e = np.zeros_like(x)
+            e[j] = h
+            G[:, j] = (fun(x + e) - fun(x - e)) / (2 * h)
+        P = np.zeros((2 * M, 6))
+        for k in range(6):
+            cols = pose_cols[:, k]
+            h = 1e-7 if k < 3 else 1e-7 * max(float(np.abs(x[cols]).mean()), 1e-2)
+            e = np.zeros_like(x)
+            e[cols] = h
+            P[:, k] = (fun(x + e) - fun(x - e)) / (2 * h)
+        return BlockJacobian(G, P, row_view, pose_cols, x.size)
+
+    res = levenberg_marquardt(fun, jac, x0, max_iter=max_nfev)
+    cam, rv, tv = unpack(res.x)
+    # the solver's stand-in for an unprojectable corner is not a residual: NaN, so that it
+    # can never enter an RMS unnoticed
+    resid = res.fun.reshape(-1, 2).copy()
+    resid[np.any(resid == _INVALID_RESIDUAL_PX, axis=1)] = np.nan
+    return BundleResult(cam, rv, tv, resid, res.jac, n_int, float(res.cost), bool(res.success))
+
+
+def intrinsics_covariance(result: BundleResult, sigma_px: float) -> np.ndarray:
+    """Covariance of the intrinsics, ``sigma^2 (J^T J)^-1`` marginalised over the poses."""
+    # Schur complement of the pose block: marginal information of the intrinsics
+    info = result.jac.marginal_information()
+    return sigma_px**2 * np.linalg.inv(info)
+
+
+@dataclass(frozen=True, eq=False)
+class RigBundleResult:
+    """Solution of :func:`rig_bundle_adjust`.
+
+    ``pose_rvecs``/``pose_tvecs`` (I, 3) are ``ref_from_board`` per instant; ``rig_rvec``,
+    ``rig_t`` give ``cam1_from_ref``; ``residuals[c]`` (M_c, 2) px (unweighted);
+    ``covariance`` is the covariance of the global parameters (``layout``'s ``cam0``, ``cam1``
+    and ``rig``) with the poses marginalised; ``n_params`` counts every parameter.
+    """
+
+    cameras: tuple[CameraModel, CameraModel]
+    rig_rvec: np.ndarray
+    rig_t: np.ndarray
+    pose_rvecs: np.ndarray
+    pose_tvecs: np.ndarray
+    residuals: tuple[np.ndarray, np.ndarray]
+    covariance: np.ndarray
+    layout: dict[str, slice]
+    success: bool
+    n_params: int
+
+
+def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
+                      obs: tuple[Observations, Observations],
+                      instant_of_view: tuple[np.ndarray, np.ndarray],
+                      pose_rvecs0: np.ndarray, pose_tvecs0: np.ndarray,
+                      rig_rvec0: np.ndarray, rig_t0: np.ndarray,
+                      sigma_px: tuple[float, float], max_nfev: int = 100,
+                      fix_intrinsics: bool = False) -> RigBundleResult:
+    """Joint bundle adjustment of two rigidly mounted cameras that see the same boards.
+
+    A board at instant i has one pose ``ref_from_board`` (the reference is camera 0); camera 1
+    sees it through the rig, ``X_1 = R_rig (R_i X + t_i) + t_rig``. Both cameras' intrinsics,
+    the rig and every instant pose are refined; each camera's residuals are weighted by
+    ``1 / sigma_px[c]`` so that the covariance is the maximum-likelihood one for independent
+    corner noise of those sizes. With ``fix_intrinsics`` only the rig and the poses move (the
+    ``cam0``/``cam1`` blocks of ``layout`` are then empty).
+    """
+    n0, n1 = (0, 0) if fix_intrinsics else (params_from_camera(c).size for c in cameras)
+    n_inst = pose_rvecs0.shape[0]
+    layout = {"cam0": slice(0, n0), "cam1": slice(n0, n0 + n1),
+              "rig": slice(n0 + n1, n0 + n1 + 6),
+              "pose_r": slice(n0 + n1 + 6, n0 + n1 + 6 + 3 * n_inst),
+              "pose_t": slice(n0 + n1 + 6 + 3 * n_inst, n0 + n1 + 6 + 6 * n_inst)}
+    x0 = np.concatenate([params_from_camera(cameras[0])[:n0], params_from_camera(cameras[1])[:n1],
+                         rig_rvec0, rig_t0, pose_rvecs0.ravel(), pose_tvecs0.ravel()])
+
+    def cams_of(x: np.ndarray) -> list[CameraModel]:
+        if fix_intrinsics:
+            return list(cameras)
+        return [camera_from_params(cameras[c].model, cameras[c].image_size, x[layout[f"cam{c}"]])
+                for c in (0, 1)]
+    inst = [np.asarray(instant_of_view[c])[obs[c].view] for c in (0, 1)]
+    M = [o.view.size for o in obs]
+    weights = [1.0 / s for s in sigma_px]
+
+    def residuals(x: np.ndarray) -> list[np.ndarray]:
+        cams = cams_of(x)
+        R = rotation_from_rotvec(x[layout["pose_r"]].reshape(-1, 3))
+        t = x[layout["pose_t"]].reshape(-1, 3)
+        rig = x[layout["rig"]]
+        R_rig = rotation_from_rotvec(rig[:3])[0]
+        out = []
+        for c in (0, 1):
+            X = np.einsum("mij,mj->mi", R[inst[c]], obs[c].object_points) + t[inst[c]]
+            if c == 1:
+                X = X @ R_rig.T + rig[3:]
+            out.append(cams[c].project(X) - obs[c].image_points)
+        return out
+
+    def fun(x: np.ndarray) -> np.ndarray:
+        try:
+            r = residuals(x)
+        except Exception:  # an invalid step: make it expensive
+            return np.full(2 * sum(M), _INVALID_RESIDUAL_PX)
+        flat = np.concatenate([(r[c] * weights[c]).ravel() for c in (0, 1)])
+        flat[~np.isfinite(flat)] = _INVALID_RESIDUAL_PX
+        return flat
+
+    row_inst = np.repeat(np.concatenate(inst), 2)
+    n_global = n0 + n1 + 6
+    pose_cols = np.stack([(layout["pose_r"].start if k < 3 else layout["pose_t"].start)
+                          + 3 * np.arange(n_inst) + (k % 3) for k in range(6)], axis=1)
+
+    def jac(x: np.ndarray) -> BlockJacobian:
+        G = np.zeros((2 * sum(M), n_global))
+        for j in range(n_global):
+            h = 1e-6 * max(abs(x[j]), 1e-2) if j < n0 + n1 else 1e-7
+            e = np.zeros_like(x)
+            e[j] = h
+            G[:, j] = (fun(x + e) - fun(x - e)) / (2 * h)
+        P = np.zeros((2 * sum(M), 6))
+        for k in range(6):  # a pose component of every instant at once
+            cols = pose_cols[:, k]
+            h = 1e-7 if k < 3 else 1e-7 * max(float(np.abs(x[cols]).mean()), 1e-2)
+            e = np.zeros_like(x)
+            e[cols] = h
+            P[:, k] = (fun(x + e) - fun(x - e)) / (2 * h)
+        return BlockJacobian(G, P, row_inst, pose_cols, x.size)
+
+    res = levenberg_marquardt(fun, jac, x0, max_iter=max_nfev)
+    x = res.x
+    # weighted residuals have unit variance; the poses' block is marginalised
+    cov = np.linalg.pinv(res.jac.marginal_information())
+    cams = tuple(cams_of(x))
+    r = residuals(x)
+    return RigBundleResult(cams, x[layout["rig"]][:3].copy(), x[layout["rig"]][3:].copy(),
+                           x[layout["pose_r"]].reshape(-1, 3), x[layout["pose_t"]].reshape(-1, 3),
+                           (r[0], r[1]), cov, layout, bool(res.success), x.size)

@@ -1,0 +1,315 @@
+"""``H_wide_from_narrow``: robust fit to SIFT matches, refinement, uncertainty, plane geometry.
+
+The homography maps *ideal* narrow pixels to *ideal* wide pixels (see :mod:`.camera`): the
+keypoints are detected on the original images and only their coordinates are undistorted, so
+no image is resampled.
+
+Estimation: OpenCV's USAC with MAGSAC++ (Barath et al., CVPR 2020) or pycolmap's LO-RANSAC,
+then a non-linear refinement of the symmetric transfer error [Hartley & Zisserman, 2nd ed.,
+eq. 4.7] with a soft-L1 loss, in Hartley-normalised coordinates (sec. 4.4.4) so that the
+eight free parameters are well conditioned. The refinement's Jacobian gives the covariance of H,
+propagated to the mapping's uncertainty in wide pixels.
+
+Plane geometry: for ``X_wide = R X_narrow + t`` and the plane ``n . X_narrow = d`` the induced
+homography is ``H = K_w (R + t n^T / d) K_n^-1`` (eq. 13.2); at d -> infinity it is the
+rotation-only ``K_w R K_n^-1``. A point at depth Z off the plane is mapped with an error of about
+``f_wide * |t| * |1/Z - 1/d|`` pixels (the parallax the plane does not explain).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from scipy.optimize import least_squares
+
+from ..errors import EstimationError
+from ..geometry.camera import CameraModel
+from ..runtime.mapping import apply_homography, map_narrow_to_wide
+from .features import SiftOptions, detect_features, match_features
+
+ESTIMATORS = ("magsac", "pycolmap")
+
+
+@dataclass(frozen=True)
+class HomographyOptions:
+    """Options of the robust fit. Thresholds are in (ideal) pixels of the target image."""
+
+    estimator: str = "magsac"
+    threshold_px: float = 1.0
+    confidence: float = 0.99999
+    max_iters: int = 20000
+    seed: int = 0
+    min_inliers: int = 40
+    guided_radius_px: float = 8.0
+    prior_radius_px: float = 40.0
+    sift: SiftOptions = field(default_factory=SiftOptions)
+
+    def __post_init__(self) -> None:
+        if self.estimator not in ESTIMATORS:
+            raise EstimationError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
+        if not self.threshold_px > 0:
+            raise EstimationError("threshold_px must be positive")
+
+
+# ------------------------------------------------------------------ robust fit
+def _normalizer(points: np.ndarray) -> np.ndarray:
+    """Similarity moving the centroid to 0 and the mean distance to sqrt(2) (H&Z 4.4.4)."""
+    c = points.mean(axis=0)
+    s = np.sqrt(2) / max(float(np.mean(np.linalg.norm(points - c, axis=1))), 1e-12)
+    return np.array([[s, 0, -s * c[0]], [0, s, -s * c[1]], [0, 0, 1.0]])
+
+
+def robust_homography(src: np.ndarray, dst: np.ndarray, opt: HomographyOptions,
+                      what: str = "matches") -> tuple[np.ndarray, np.ndarray]:
+    """(H_dst_from_src, inlier mask) by MAGSAC++ or LO-RANSAC; EstimationError on failure."""
+    if src.shape[0] < max(opt.min_inliers, 4):
+        raise EstimationError(f"{what}: only {src.shape[0]} matches (need {opt.min_inliers}); "
+                              "the images share too little texture")
+    if opt.estimator == "magsac":
+        cv2.setRNGSeed(opt.seed)
+        H, mask = cv2.findHomography(src, dst, cv2.USAC_MAGSAC, opt.threshold_px,
+                                     maxIters=opt.max_iters, confidence=opt.confidence)
+        inl = mask.ravel().astype(bool) if mask is not None else np.zeros(src.shape[0], bool)
+    else:
+        import pycolmap
+
+        ro = pycolmap.RANSACOptions()
+        ro.max_error = opt.threshold_px
+        ro.confidence = opt.confidence
+        ro.max_num_trials = opt.max_iters
+        ro.random_seed = opt.seed
+        out = pycolmap.estimate_homography_matrix(src, dst, ro)
+        H = None if out is None else np.asarray(out["H"], dtype=np.float64)
+        inl = np.zeros(src.shape[0], bool) if out is None else np.asarray(out["inlier_mask"], bool)
+    if H is None or not np.all(np.isfinite(H)) or inl.sum() < opt.min_inliers:
+        raise EstimationError(f"{what}: no homography with {opt.min_inliers} inliers among "
+                              f"{src.shape[0]} matches (found {int(inl.sum())})")
+    return H / H[2, 2], inl
+
+
+def check_spread(points: np.ndarray, extent: float, what: str) -> None:
+    """Refuse inliers that lie (nearly) on one line: a homography is not determined by them."""
+    c = points - points.mean(axis=0)
+    s = np.linalg.svd(c, compute_uv=False)
+    if s[-1] / np.sqrt(points.shape[0]) < 0.01 * extent:
+        raise EstimationError(f"{what}: the matches lie on a line (spread {s[-1] / np.sqrt(len(c)):.1f}"
+                              " px across it); capture a scene with texture over the whole image")
+
+
+@dataclass(frozen=True, eq=False)
+class Refinement:
+    """Refined H with the covariance of its 8 free parameters (normalised coordinates)."""
+
+    H: np.ndarray
+    T_src: np.ndarray
+    T_dst: np.ndarray
+    covariance: np.ndarray  # (8, 8)
+    sigma_px: float
+    residuals: np.ndarray  # (N, 4): forward (dst px) and backward (src px) transfer errors
+
+
+def _h_from_params(p: np.ndarray, T_src: np.ndarray, T_dst: np.ndarray) -> np.ndarray:
+    Hn = np.append(p, 1.0).reshape(3, 3)
+    H = np.linalg.inv(T_dst) @ Hn @ T_src
+    return H / H[2, 2]
+
+
+def refine_homography(H0: np.ndarray, src: np.ndarray, dst: np.ndarray, loss_scale_px: float
+                      ) -> Refinement:
+    """Minimise the symmetric transfer error (soft-L1 beyond ``loss_scale_px``)."""
+    T_src, T_dst = _normalizer(src), _normalizer(dst)
+    Hn = T_dst @ H0 @ np.linalg.inv(T_src)
+    p0 = (Hn / Hn[2, 2]).ravel()[:8]
+
+    def fun(p: np.ndarray) -> np.ndarray:
+        H = _h_from_params(p, T_src, T_dst)
+        try:
+            Hi = np.linalg.inv(H)
+        except np.linalg.LinAlgError:
+            return np.full(4 * src.shape[0], 1e3)
+        r = np.concatenate([apply_homography(H, src) - dst, apply_homography(Hi, dst) - src], 1)
+        r[~np.isfinite(r)] = 1e3
+        return r.ravel()
+
+    res = least_squares(fun, p0, method="trf", loss="soft_l1", f_scale=loss_scale_px,
+                        x_scale="jac", xtol=1e-14, ftol=1e-14, gtol=1e-14, max_nfev=200)
+    r = res.fun.reshape(-1, 4)
+    # covariance from the inliers' Gauss-Newton information, noise from their residuals
+    J = res.jac
+    m = r.size
+    sigma = float(np.sqrt(np.sum(r**2) / max(m - 8, 1)))
+    cov = sigma**2 * np.linalg.pinv(J.T @ J)
+    return Refinement(_h_from_params(res.x, T_src, T_dst), T_src, T_dst, cov, sigma, r)
+
+
+def mapping_uncertainty(narrow: CameraModel, wide: CameraModel, ref: Refinement,
+                        pixels: np.ndarray) -> np.ndarray:
+    """RMS length (px) of the mapped wide pixel's error at each narrow pixel:
+    ``sqrt(var_x + var_y)`` from the covariance of H."""
+    Hn = ref.T_dst @ ref.H @ np.linalg.inv(ref.T_src)
+    p = (Hn / Hn[2, 2]).ravel()[:8]
+    cols = []
+    for j in range(8):
+        e = np.zeros(8)
+        e[j] = 1e-7 * max(abs(p[j]), 1e-3)
+        a = map_narrow_to_wide(narrow, wide, _h_from_params(p + e, ref.T_src, ref.T_dst), pixels)
+        b = map_narrow_to_wide(narrow, wide, _h_from_params(p - e, ref.T_src, ref.T_dst), pixels)
+        cols.append(((a - b) / (2 * e[j])).ravel())
+    J = np.stack(cols, axis=1)
+    var = np.sum((J @ ref.covariance) * J, axis=1).reshape(-1, 2).sum(axis=1)
+    return np.sqrt(np.maximum(var, 0.0))
+
+
+# ------------------------------------------------------------------ rig homography
+@dataclass(frozen=True, eq=False)
+class PairImages:
+    """One synchronised scene pair (grey images)."""
+
+    stem: str
+    narrow: np.ndarray
+    wide: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class HomographyResult:
+    """``H_wide_from_narrow`` and what it was fitted to.
+
+    ``narrow_px``/``wide_px`` (M, 2): every pooled match in distorted pixels, ``pair`` (M,) its
+    pair index, ``inlier`` (M,) the final inliers (transfer error in the distorted wide image
+    below the threshold), ``transfer_px`` (M, 2) mapped minus observed wide pixel.
+    """
+
+    H_wide_from_narrow: np.ndarray
+    narrow_px: np.ndarray
+    wide_px: np.ndarray
+    pair: np.ndarray
+    inlier: np.ndarray
+    transfer_px: np.ndarray
+    refinement: Refinement
+    stems: tuple[str, ...]
+    options: HomographyOptions
+
+    @property
+    def inlier_rms_px(self) -> float:
+        r = self.transfer_px[self.inlier]
+        return float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+
+    def matches_data(self) -> dict[str, Any]:
+        """Every pooled match as plain data (for the JSON beside the outputs, and plots)."""
+        return {"narrow_px": np.round(self.narrow_px, 3).tolist(),
+                "wide_px": np.round(self.wide_px, 3).tolist(),
+                "pair": [self.stems[k] for k in self.pair], "inlier": self.inlier.tolist(),
+                "transfer_px": np.round(self.transfer_px, 4).tolist()}
+
+    def stats(self) -> dict[str, Any]:
+        per_pair = {}
+        for k, stem in enumerate(self.stems):
+            sel = self.pair == k
+            per_pair[stem] = {"matches": int(sel.sum()), "inliers": int((sel & self.inlier).sum())}
+        return {"estimator": self.options.estimator, "threshold_px": self.options.threshold_px,
+                "matches": int(self.inlier.size), "inliers": int(self.inlier.sum()),
+                "inlier_rms_px": self.inlier_rms_px, "pairs": per_pair,
+                "noise_sigma_px": self.refinement.sigma_px}
+
+
+def _ideal(camera: CameraModel, px: np.ndarray) -> np.ndarray:
+    return camera.undistort_points(px)
+
+
+def fit_rig_homography(narrow: CameraModel, wide: CameraModel, pairs: Sequence[PairImages],
+                       opt: HomographyOptions | None = None,
+                       prior_H: np.ndarray | None = None) -> HomographyResult:
+    """Fit ``H_wide_from_narrow`` to the SIFT matches pooled over all scene pairs.
+
+    Matching is guided by ``prior_H`` when given (e.g. the rotation-only homography of the
+    extrinsics), else by a first unguided fit; either way the final matches are guided by the
+    first robust estimate with a radius of ``guided_radius_px``.
+    """
+    opt = opt or HomographyOptions()
+    if not pairs:
+        raise EstimationError("no scene pairs to fit the homography to (scene/ is empty)")
+    feats = [(detect_features(p.narrow, opt.sift), detect_features(p.wide, opt.sift)) for p in pairs]
+
+    def pooled(H: np.ndarray | None, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        ns, ws, ks = [], [], []
+        for k, (fn, fw) in enumerate(feats):
+            predict = None if H is None else (
+                lambda px, H=H: map_narrow_to_wide(narrow, wide, H, px))
+            m = match_features(fn, fw, opt.sift, predict=predict, radius_px=radius)
+            ns.append(fn.points_px[m[:, 0]])
+            ws.append(fw.points_px[m[:, 1]])
+            ks.append(np.full(m.shape[0], k))
+        return np.concatenate(ns), np.concatenate(ws), np.concatenate(ks)
+
+    what = "scene pairs " + ", ".join(p.stem for p in pairs)
+    n_px, w_px, k_pair = pooled(prior_H, opt.prior_radius_px)
+    H0, _ = robust_homography(_ideal(narrow, n_px), _ideal(wide, w_px), opt, what)
+    # guided rematch around the first estimate: more matches, fewer wrong ones
+    n_px, w_px, k_pair = pooled(H0, opt.guided_radius_px)
+    src, dst = _ideal(narrow, n_px), _ideal(wide, w_px)
+    ok = np.all(np.isfinite(src), 1) & np.all(np.isfinite(dst), 1)
+    n_px, w_px, k_pair, src, dst = n_px[ok], w_px[ok], k_pair[ok], src[ok], dst[ok]
+    H1, inl = robust_homography(src, dst, opt, what)
+    check_spread(n_px[inl], max(narrow.width, narrow.height), what)
+    ref = refine_homography(H1, src[inl], dst[inl], loss_scale_px=opt.threshold_px / 2)
+    H = ref.H
+    transfer = map_narrow_to_wide(narrow, wide, H, n_px) - w_px
+    inlier = np.linalg.norm(transfer, axis=1) < opt.threshold_px
+    if inlier.sum() < opt.min_inliers:
+        raise EstimationError(f"{what}: only {int(inlier.sum())} matches agree with the fitted "
+                              "homography; is the scene planar and far enough?")
+    # refit on the final inlier set so that the covariance describes exactly those
+    ref = refine_homography(H, src[inlier], dst[inlier], loss_scale_px=opt.threshold_px / 2)
+    transfer = map_narrow_to_wide(narrow, wide, ref.H, n_px) - w_px
+    return HomographyResult(ref.H, n_px, w_px, k_pair, inlier, transfer, ref,
+                            tuple(p.stem for p in pairs), opt)
+
+
+def fit_plane_pair(image_a: np.ndarray, image_b: np.ndarray, opt: HomographyOptions | None = None,
+                   what: str = "pair") -> tuple[np.ndarray, dict[str, Any]]:
+    """``H_b_from_a`` (pixels to pixels) for two images of a plane, with no intrinsics."""
+    opt = opt or HomographyOptions(threshold_px=2.0)
+    fa, fb = detect_features(image_a, opt.sift), detect_features(image_b, opt.sift)
+    m = match_features(fa, fb, opt.sift)
+    H0, _ = robust_homography(fa.points_px[m[:, 0]], fb.points_px[m[:, 1]], opt, what)
+    m = match_features(fa, fb, opt.sift, predict=lambda p: apply_homography(H0, p),
+                       radius_px=max(opt.guided_radius_px, 4 * opt.threshold_px))
+    src, dst = fa.points_px[m[:, 0]], fb.points_px[m[:, 1]]
+    H1, inl = robust_homography(src, dst, opt, what)
+    check_spread(src[inl], max(image_a.shape), what)
+    ref = refine_homography(H1, src[inl], dst[inl], loss_scale_px=opt.threshold_px / 2)
+    err = np.linalg.norm(apply_homography(ref.H, src) - dst, axis=1)
+    inlier = err < opt.threshold_px
+    stats = {"keypoints_a": len(fa), "keypoints_b": len(fb), "matches": int(src.shape[0]),
+             "inliers": int(inlier.sum()),
+             "inlier_rms_px": float(np.sqrt(np.mean(err[inlier] ** 2))) if inlier.any() else None}
+    return ref.H, stats
+
+
+# ------------------------------------------------------------------ plane geometry
+def depth_budget(narrow: CameraModel, wide: CameraModel, R: np.ndarray, t: np.ndarray,
+                 H: np.ndarray, plane_depth_m: float, depths_m: np.ndarray,
+                 step_px: float = 60.0) -> dict[str, Any]:
+    """Mapping error for points at depth Z (along the narrow axis) mapped with ``H``.
+
+    Exact: a point at depth Z on the ray of each narrow pixel of a grid is projected into the
+    wide camera through the extrinsics and compared with ``H``'s mapping of that pixel.
+    Approximate: ``f_wide |t| |1/Z - 1/d|``.
+    """
+    pix = narrow.pixel_grid(step_px)
+    rays = narrow.unproject(pix)
+    mapped = map_narrow_to_wide(narrow, wide, H, pix)
+    rows = []
+    b = float(np.linalg.norm(t))
+    for Z in np.asarray(depths_m, dtype=np.float64):
+        X = rays * (Z / rays[:, 2:3])
+        truth = wide.project(X @ R.T + t)
+        err = np.linalg.norm(mapped - truth, axis=1)
+        rows.append({"depth_m": float(Z), "rms_px": float(np.sqrt(np.nanmean(err**2))),
+                     "max_px": float(np.nanmax(err)),
+                     "approx_px": float(wide.fx * b * abs(1.0 / Z - 1.0 / plane_depth_m))})
+    return {"plane_depth_m": float(plane_depth_m), "baseline_m": b, "rows": rows}

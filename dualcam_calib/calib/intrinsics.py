@@ -1,0 +1,530 @@
+"""Intrinsic calibration of one camera from board detections.
+
+OpenCV's calibration is the engine that starts each lens model (``cv2.calibrateCamera`` for
+radtan and rational, ``cv2.fisheye.calibrate`` for Kannala-Brandt, seeded from a range of
+fields of view because the fisheye solver diverges from a poor start); our bundle adjustment
+(:mod:`.bundle`) then refines it with the same lens-model code the rest of the tool uses, and
+supplies what OpenCV does not: iterative outlier rejection, the full covariance, and held-out
+model selection.
+
+The model ``auto`` is chosen by k-fold cross-validation over views (held-out reprojection
+error with the intrinsics fixed and only the pose fitted), not by training RMS, which always
+favours the model with more parameters.
+
+Projection uncertainty follows mrcal's reasoning: a calibration is free to trade a small
+rotation of the camera against its intrinsics, and a rotation changes nothing that matters, so
+the covariance is propagated to pixels *after* removing the best-fit rotation (the same
+measure :func:`projection_diff` applies to two models).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ..errors import CalibrationError, CaptureError
+from ..geometry.camera import MODEL_N_COEFFS, CameraModel, check_monotonic
+from .analysis import convert_model, corners_covered, coverage_grid, uncertainty_summary
+from .bundle import (
+    BundleResult,
+    Observations,
+    bundle_adjust,
+    intrinsic_names,
+    intrinsics_covariance,
+    project_views,
+    rotation_from_rotvec,
+)
+from .detect import (
+    DEFAULT_REFINEMENT,
+    MIN_VIEW_CORNERS,
+    REFINE_FACTORS,
+    Detection,
+    refuse_unusable,
+    view_problem,
+)
+
+#: Candidate models of ``auto``, in tie-break order (see ``parsimony``).
+AUTO_MODELS = ("opencv-radtan", "opencv-fisheye", "opencv-rational")
+_FOV_SEEDS_DEG = (90.0, 125.0, 60.0, 160.0, 40.0, 190.0)
+_START_MAX_VIEWS = 60
+
+
+@dataclass(frozen=True)
+class IntrinsicsOptions:
+    """Options of :func:`calibrate_intrinsics` (defaults suit a 1-2 px detector noise floor)."""
+
+    model: str = "auto"
+    outlier_sigma: float = 4.0  # corners beyond this many robust sigmas are outliers
+    view_rms_factor: float = 3.0  # views whose RMS exceeds this times the median are dropped
+    max_outlier_rounds: int = 6
+    folds: int = 5
+    min_corners_per_view: int = 8
+    min_views: int = 4
+    seed: int = 0
+    parsimony: float = 0.02  # a simpler model within 2% of the best held-out error wins
+    # degenerate captures are refused, not fitted (see check_coverage, check_tilt)
+    min_tilt_deg: float = 5.0
+    min_coverage: float = 0.08
+
+    def __post_init__(self) -> None:
+        if self.model != "auto" and self.model not in MODEL_N_COEFFS:
+            raise CalibrationError(f"unknown lens model {self.model!r}")
+        if self.outlier_sigma <= 1 or self.view_rms_factor <= 1:
+            raise CalibrationError("outlier_sigma and view_rms_factor must be > 1")
+        if self.folds < 2:
+            raise CalibrationError("folds must be >= 2")
+        if not (0 <= self.min_tilt_deg < 90 and 0 <= self.min_coverage < 1):
+            raise CalibrationError("min_tilt_deg must be in [0, 90) and min_coverage in [0, 1)")
+
+
+@dataclass(frozen=True, eq=False)
+class Fit:
+    """One model fitted with outlier rejection."""
+
+    camera: CameraModel
+    rvecs: np.ndarray  # (V, 3) for every view; NaN for views that were dropped
+    tvecs: np.ndarray
+    inlier: np.ndarray  # (M,) corner mask over all observations
+    view_used: np.ndarray  # (V,)
+    residuals: np.ndarray  # (M, 2) px, every corner (dropped views: NaN)
+    sigma_px: float  # per-axis noise estimate from the inliers
+    bundle: BundleResult
+
+
+@dataclass(frozen=True, eq=False)
+class IntrinsicsResult:
+    """Everything the intrinsics stage found; plain data via :meth:`summary` and :meth:`report`."""
+
+    camera: CameraModel
+    fit: Fit
+    observations: Observations
+    view_names: tuple[str, ...]
+    covariance: np.ndarray
+    param_names: tuple[str, ...]
+    model_selection: dict[str, dict[str, float]]
+    coverage: np.ndarray  # (rows, cols) inlier corner counts
+    corners_covered: bool
+    monotonic: dict[str, Any]
+    uncertainty: dict[str, Any]
+    skipped: Mapping[str, str]  # image name -> why it was not used (see detect.view_problem)
+    warnings: tuple[str, ...] = field(default=())
+    joint: dict[str, Any] | None = None  # set when refined jointly with the other camera
+    refinement: dict[str, Any] | None = None  # the corner refinement chosen (choose_refinement)
+
+    @property
+    def views_set_aside(self) -> tuple[str, ...]:
+        """Usable views the robust solve left out (their RMS far above the others')."""
+        return tuple(n for n, used in zip(self.view_names, self.fit.view_used, strict=True) if not used)
+
+    @property
+    def undetected(self) -> tuple[str, ...]:
+        """Names of the images not used (see ``skipped`` for why)."""
+        return tuple(self.skipped)
+
+    @property
+    def rms_px(self) -> float:
+        r = self.fit.residuals[self.fit.inlier]
+        return float(np.sqrt(np.mean(np.sum(r * r, axis=1))))
+
+    @property
+    def outlier_share(self) -> float:
+        return float(1.0 - self.fit.inlier.mean())
+
+    def std(self) -> dict[str, float]:
+        return {n: float(s) for n, s in zip(self.param_names, np.sqrt(np.diag(self.covariance)),
+                                            strict=True)}
+
+
+# ------------------------------------------------------------------ initialisation
+def pnp_poses(camera: CameraModel, obs: Observations) -> tuple[np.ndarray, np.ndarray]:
+    """Per-view board poses for a given camera: rays -> normalized points -> planar PnP."""
+    rv = np.zeros((obs.n_views, 3))
+    tv = np.zeros((obs.n_views, 3))
+    rays = camera.unproject(obs.image_points)
+    for v in range(obs.n_views):
+        sel = (obs.view == v) & (rays[:, 2] > 0.05)
+        if sel.sum() < 4:
+            tv[v] = [0.0, 0.0, 1.0]
+            continue
+        xy = rays[sel, :2] / rays[sel, 2:3]
+        ok, r, t = cv2.solvePnP(obs.object_points[sel], xy, np.eye(3), None,
+                                flags=cv2.SOLVEPNP_IPPE)
+        if not ok:
+            ok, r, t = cv2.solvePnP(obs.object_points[sel], xy, np.eye(3), None)
+        rv[v], tv[v] = r.ravel(), t.ravel()
+    return rv, tv
+
+
+def _opencv_start(model: str, obs: Observations, size: tuple[int, int],
+                  guess: CameraModel | None) -> CameraModel | None:
+    """A first estimate from OpenCV's own calibration, or None when it fails.
+
+    At most ``_START_MAX_VIEWS`` views, spread over the capture, are given to OpenCV: this is
+    only the start of the bundle adjustment over all views, and OpenCV's solvers grow faster
+    than linearly with the views (``cv2.fisheye.calibrate``: ~10 s on 450 views).
+    """
+    views = np.arange(obs.n_views)
+    if views.size > _START_MAX_VIEWS:
+        views = np.unique(np.round(np.linspace(0, obs.n_views - 1, _START_MAX_VIEWS)).astype(int))
+    objs = [obs.object_points[obs.view == v].astype(np.float32) for v in views]
+    imgs = [obs.image_points[obs.view == v].astype(np.float32) for v in views]
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 60, 1e-9)
+    try:
+        if model == "opencv-fisheye":
+            K0 = guess.camera_matrix.copy() if guess is not None else None
+            flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
+            if K0 is not None:
+                flags |= cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
+            _, K, D, _, _ = cv2.fisheye.calibrate(
+                [o.reshape(-1, 1, 3).astype(np.float64) for o in objs],
+                [i.reshape(-1, 1, 2).astype(np.float64) for i in imgs],
+                size, K0, np.zeros(4), flags=flags, criteria=crit)
+            D = D.ravel()
+        else:
+            flags = cv2.CALIB_RATIONAL_MODEL if model == "opencv-rational" else 0
+            K0 = None
+            if guess is not None:
+                K0 = guess.camera_matrix.copy()
+                flags |= cv2.CALIB_USE_INTRINSIC_GUESS
+            _, K, D, _, _ = cv2.calibrateCamera(objs, imgs, size, K0, None, flags=flags,
+                                                criteria=crit)
+            D = D.ravel()[: MODEL_N_COEFFS[model]]
+        K[0, 1] = 0.0
+        return CameraModel(model, size[0], size[1], K, D)
+    except (cv2.error, ValueError, Exception):
+        return None
+
+
+def _fov_seed(size: tuple[int, int], hfov_deg: float, model: str) -> CameraModel:
+    half = np.radians(hfov_deg) / 2
+    w, h = size
+    f = (w / 2) / half if model == "opencv-fisheye" else (w / 2) / np.tan(min(half, 1.4))
+    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+    return CameraModel(model, w, h, K, np.zeros(MODEL_N_COEFFS[model]))
+
+
+def _starts(model: str, obs: Observations, size: tuple[int, int],
+            others: Sequence[CameraModel]) -> Iterator[CameraModel]:
+    """Candidate starting cameras for ``model``, best guesses first (lazily: the caller stops
+    at the first that converges, and each OpenCV start costs a solve)."""
+    if model == "opencv-fisheye":
+        for hfov in _FOV_SEEDS_DEG:
+            cam = _opencv_start(model, obs, size, _fov_seed(size, hfov, model))
+            if cam is not None:
+                yield cam
+            yield _fov_seed(size, hfov, model)
+    else:
+        cam = _opencv_start(model, obs, size, None)
+        if cam is not None:
+            yield cam
+        # OpenCV's closed-form start fails on near-degenerate views: pinhole guesses as backup
+        yield from (_fov_seed(size, hfov, model) for hfov in _FOV_SEEDS_DEG if hfov < 150)
+    for other in others:  # a fitted camera of another model, converted
+        with contextlib.suppress(CalibrationError, ValueError):
+            yield convert_model(other, model)
+
+
+# ------------------------------------------------------------------ robust fitting
+def _rms(r: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(r * r, axis=1)))) if r.size else float("nan")
+
+
+def _quick_cost(camera: CameraModel, obs: Observations) -> tuple[float, BundleResult | None]:
+    """Median reprojection error after a short bundle adjustment from ``camera``."""
+    try:
+        rv, tv = pnp_poses(camera, obs)
+        res = bundle_adjust(camera, rv, tv, obs, max_nfev=30)
+    except (CalibrationError, ValueError, np.linalg.LinAlgError):
+        return float("inf"), None
+    norm = np.linalg.norm(res.residuals, axis=1)
+    return float(np.median(np.where(np.isfinite(norm), norm, np.inf))), res
+
+
+def _refresh_dropped_poses(camera: CameraModel, obs: Observations, view_used: np.ndarray,
+                           rvecs: np.ndarray, tvecs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Poses of the views not in the last solve, fitted with the intrinsics fixed."""
+    dropped = np.nonzero(~view_used)[0]
+    if dropped.size == 0:
+        return rvecs, tvecs
+    sel = np.isin(obs.view, dropped)
+    sub = obs.subset(sel)
+    order = np.unique(obs.view[sel])
+    rvecs, tvecs = rvecs.copy(), tvecs.copy()
+    try:
+        rv, tv = pnp_poses(camera, sub)
+        res = bundle_adjust(camera, rv, tv, sub, fix_intrinsics=True, max_nfev=50)
+        rvecs[order], tvecs[order] = res.rvecs, res.tvecs
+    except (CalibrationError, np.linalg.LinAlgError, ValueError):
+        pass  # they stay set aside
+    return rvecs, tvecs
+
+
+def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: IntrinsicsOptions,
+              others: Sequence[CameraModel] = (), start: CameraModel | None = None) -> Fit:
+    """Fit ``model`` to all views with iterative outlier rejection.
+
+    Without ``start``, OpenCV's solvers and converted ``others`` are tried as starting points
+    and the one with the lowest median error after a short bundle adjustment is kept.
+    """
+    best: tuple[float, BundleResult | None] = (float("inf"), None)
+    for cand in [start] if start is not None else _starts(model, obs, size, others):
+        cost, res = _quick_cost(cand, obs)
+        if cost < best[0]:
+            best = (cost, res)
+        if best[0] < 0.5:  # converged to the detector's noise level: no better start needed
+            break
+    if best[1] is None or not np.isfinite(best[0]):
+        raise CalibrationError(f"{model}: no starting point converged")
+    camera, rvecs, tvecs = best[1].camera, best[1].rvecs.copy(), best[1].tvecs.copy()
+
+    V, M = obs.n_views, obs.view.size
+    inlier = np.ones(M, dtype=bool)
+    view_used = np.ones(V, dtype=bool)
+    converged = False
+    for _round in range(opt.max_outlier_rounds + 1):
+        keep = inlier & view_used[obs.view]
+        used = np.nonzero(view_used)[0]
+        result = bundle_adjust(camera, rvecs[used], tvecs[used], obs.subset(keep))
+        camera = result.camera
+        rvecs[used], tvecs[used] = result.rvecs, result.tvecs
+        if converged or _round == opt.max_outlier_rounds:
+            break
+        # views set aside get a fresh pose from the current intrinsics, so that a view dropped
+        # for a bad start (a flipped planar pose, say) can come back
+        rvecs, tvecs = _refresh_dropped_poses(camera, obs, view_used, rvecs, tvecs)
+        resid = project_views(camera, rvecs, tvecs, obs) - obs.image_points
+        norm = np.linalg.norm(resid, axis=1)
+        # per-axis robust sigma of the current inliers (MAD of the components)
+        comp = resid[keep & np.isfinite(norm)].ravel()  # non-finite: behind the camera
+        if comp.size < 8:
+            raise CalibrationError(f"{model}: the solve diverged (no corner projects)")
+        sigma = 1.4826 * float(np.median(np.abs(comp - np.median(comp))))
+        new_inlier = np.isfinite(norm) & (norm <= opt.outlier_sigma * max(sigma, 1e-6))
+        view_rms = np.array([_rms(resid[(obs.view == v) & new_inlier]) for v in range(V)])
+        n_in = np.bincount(obs.view[new_inlier], minlength=V)
+        med = float(np.nanmedian(view_rms[view_used]))
+        with np.errstate(invalid="ignore"):
+            new_used = (n_in >= opt.min_corners_per_view) & ~(view_rms > opt.view_rms_factor * med)
+        if new_used.sum() < opt.min_views:
+            raise CalibrationError(
+                f"{model}: only {int(new_used.sum())} usable views after outlier rejection "
+                f"(need {opt.min_views}); capture more views of the target")
+        converged = np.array_equal(new_inlier, inlier) and np.array_equal(new_used, view_used)
+        inlier, view_used = new_inlier, new_used
+    resid = project_views(camera, rvecs, tvecs, obs) - obs.image_points
+    resid[~view_used[obs.view]] = np.nan
+    final = inlier & view_used[obs.view]
+    m, n = 2 * int(final.sum()), result.jac.shape[1]
+    sigma_px = float(np.sqrt(np.sum(resid[final] ** 2) / max(m - n, 1)))
+    rvecs[~view_used], tvecs[~view_used] = np.nan, np.nan
+    return Fit(camera, rvecs, tvecs, final, view_used, resid, sigma_px, result)
+
+
+def heldout_error(obs: Observations, opt: IntrinsicsOptions, full_fit: Fit) -> float:
+    """RMS reprojection error of held-out views (k-fold over views, intrinsics fixed).
+
+    Each fold refits the model on the other views (one bundle adjustment from the full fit,
+    on the full fit's inliers), then fits only the pose of each held-out view.
+    """
+    V = obs.n_views
+    used = np.nonzero(full_fit.view_used)[0]
+    order = np.random.default_rng(opt.seed).permutation(used)
+    k = min(opt.folds, used.size // 2)
+    errors = []
+    for fold in range(k):
+        test_views = order[fold::k]
+        is_test = np.isin(obs.view, test_views)
+        train_keep = ~is_test & full_fit.inlier
+        train_views = np.unique(obs.view[train_keep])
+        try:
+            res = bundle_adjust(full_fit.camera, full_fit.rvecs[train_views],
+                                full_fit.tvecs[train_views], obs.subset(train_keep))
+            test_keep = is_test & full_fit.inlier
+            test = obs.subset(test_keep)
+            rv, tv = pnp_poses(res.camera, test)
+            held = bundle_adjust(res.camera, rv, tv, test, fix_intrinsics=True)
+        except (CalibrationError, np.linalg.LinAlgError, ValueError):
+            return float("inf")
+        errors.append(held.residuals)
+    del V
+    return _rms(np.concatenate(errors)) if errors else float("inf")
+
+
+# ------------------------------------------------------------------ degenerate captures
+def check_coverage(obs: Observations, image_size: tuple[int, int], min_share: float) -> float:
+    """Share of the image inside the convex hull of every observed corner; refuse below ``min_share``.
+
+    Boards seen only near the image centre leave the distortion, which grows with the radius,
+    unmeasured: a fit would extrapolate it to the edges. The share is returned.
+    """
+    w, h = image_size
+    hull = cv2.convexHull(obs.image_points.astype(np.float32))
+    share = float(cv2.contourArea(hull)) / (w * h)
+    if share < min_share:
+        raise CalibrationError(
+            f"the board corners cover only {share:.1%} of the image (below {min_share:.0%}): the "
+            "lens distortion cannot be measured; capture views with the board near every edge "
+            "and corner of the image")
+    return share
+
+
+def check_tilt(fit: Fit, min_tilt_deg: float) -> float:
+    """Largest angle between a board's normal and the optical axis; refuse below ``min_tilt_deg``.
+
+    A board parallel to the image plane shows no perspective, so its image fixes only the ratio
+    of focal length to distance (Zhang 2000, sec. 3.3): with every view head-on the focal length
+    is unobservable and a fit returns whatever the start was. The largest tilt is returned.
+    """
+    rv = fit.rvecs[fit.view_used]
+    normals_z = rotation_from_rotvec(rv)[:, 2, 2]
+    tilt = float(np.degrees(np.arccos(np.clip(np.abs(normals_z), 0.0, 1.0))).max())
+    if tilt < min_tilt_deg:
+        raise CalibrationError(
+            f"all {rv.shape[0]} board views are head-on (largest tilt {tilt:.1f} deg, below "
+            f"{min_tilt_deg:g} deg): the focal length cannot be told from the distance; capture "
+            "views with the board tilted 20-45 deg towards different sides")
+    return tilt
+
+
+# ------------------------------------------------------------------ the stage
+def observations_from_detections(detections: Sequence[Detection],
+                                 min_corners: int = MIN_VIEW_CORNERS
+                                 ) -> tuple[Observations, tuple[str, ...], dict[str, str]]:
+    """Observations of the usable views; (obs, view names, skipped: name -> reason).
+
+    Usable is decided by :func:`.detect.view_problem`, the package's one view filter.
+    """
+    found, skipped = [], {}
+    for d in detections:
+        reason = view_problem(d, min_corners)
+        if reason:
+            skipped[d.path.name] = reason
+        else:
+            found.append(d)
+    if not found:
+        raise CalibrationError(f"the target is usable in none of the {len(detections)} images"
+                               + (f" ({next(iter(skipped.values()))}, ...)" if skipped else ""))
+    obs = Observations.from_views([d.object_points for d in found],
+                                  [d.image_points for d in found], [d.ids for d in found])
+    return obs, tuple(d.path.name for d in found), skipped
+
+
+def choose_refinement(detections: Sequence[Detection], image_size: tuple[int, int],
+                      opt: IntrinsicsOptions) -> tuple[list[Detection], dict[str, Any]]:
+    """Pick the corner refinement (see ``detect.REFINE_FACTORS``) that the calibration fits best.
+
+    One lens model (the requested one; the fisheye model for ``auto``, which fits both
+    perspective and wide lenses closely) is fitted to the default refinement; then each
+    candidate set of corners is bundle-adjusted on the same inlier corners and the one with the
+    lowest residual RMS wins. Corner noise that no camera model can absorb is what the residual
+    measures, so this compares how consistently each window size locates the corners.
+    """
+    if not any(d.candidates is not None for d in detections):
+        return list(detections), {"factor": None}
+    model = opt.model if opt.model != "auto" else "opencv-fisheye"
+    k0 = DEFAULT_REFINEMENT
+    obs, _, _ = observations_from_detections([d.refined(k0) for d in detections],
+                                             opt.min_corners_per_view)
+    try:
+        fit = fit_model(model, obs, image_size, opt)
+    except CalibrationError:
+        return [d.refined(k0) for d in detections], {"factor": REFINE_FACTORS[k0]}
+    keep = fit.inlier & fit.view_used[obs.view]
+    used = np.nonzero(fit.view_used)[0]
+    scores = {}
+    for k, factor in enumerate(REFINE_FACTORS):
+        obs_k, _, _ = observations_from_detections([d.refined(k) for d in detections],
+                                                   opt.min_corners_per_view)
+        try:
+            res = bundle_adjust(fit.camera, fit.rvecs[used], fit.tvecs[used], obs_k.subset(keep),
+                                max_nfev=60)
+            scores[factor] = _rms(res.residuals)
+        except (CalibrationError, np.linalg.LinAlgError, ValueError):
+            continue
+    best = min(scores, key=scores.get)
+    k_best = REFINE_FACTORS.index(best)
+    return [d.refined(k_best) for d in detections], {
+        "factor": best, "rms_px_by_factor": {str(f): float(v) for f, v in scores.items()}}
+
+
+def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int, int],
+                         opt: IntrinsicsOptions | None = None) -> IntrinsicsResult:
+    """Calibrate one camera from its detections (see the module docstring)."""
+    opt = opt or IntrinsicsOptions()
+    skipped = {d.path.name: r for d in detections if (r := view_problem(d, opt.min_corners_per_view))}
+    try:
+        refuse_unusable("images", len(detections), skipped, opt.min_views,
+                        hint="capture more views covering the whole image, tilted up to ~45 deg")
+    except CaptureError as exc:
+        raise CalibrationError(exc.detail) from None
+    obs, names, skipped = observations_from_detections(detections, opt.min_corners_per_view)
+    check_coverage(obs, image_size, opt.min_coverage)
+    detections, refinement = choose_refinement(detections, image_size, opt)
+    obs, names, skipped = observations_from_detections(detections, opt.min_corners_per_view)
+    models = AUTO_MODELS if opt.model == "auto" else (opt.model,)
+    fits: dict[str, Fit] = {}
+    selection: dict[str, dict[str, Any]] = {}
+    for model in models:
+        try:
+            fits[model] = fit_model(model, obs, image_size, opt,
+                                    others=tuple(f.camera for f in fits.values()))
+        except CalibrationError as exc:
+            if len(models) == 1:
+                raise
+            selection[model] = {"error": str(exc)}  # type: ignore[dict-item]
+            continue
+        if len(fits) == 1:  # the poses of the first fit tell; the other models would agree
+            check_tilt(fits[model], opt.min_tilt_deg)
+    if not fits:
+        raise CalibrationError("no lens model could be fitted: " + "; ".join(
+            str(v.get("error")) for v in selection.values()))
+    # cross-validate the best-fitting model first; a model whose *training* error already
+    # exceeds that held-out error cannot win (held-out error is not below training error)
+    ranked = sorted(fits, key=lambda m: _rms(fits[m].residuals[fits[m].inlier]))
+    best_held = float("inf")
+    for model in ranked:
+        fit = fits[model]
+        train = _rms(fit.residuals[fit.inlier])
+        entry: dict[str, Any] = {"train_rms_px": train, "n_params": 4 + MODEL_N_COEFFS[model],
+                                 "outlier_share": float(1 - fit.inlier.mean())}
+        if train > best_held * (1 + opt.parsimony):
+            entry["heldout_rms_px"] = None
+            entry["skipped"] = "training error above the best held-out error"
+        else:
+            entry["heldout_rms_px"] = heldout_error(obs, opt, fit)
+            best_held = min(best_held, entry["heldout_rms_px"])
+        selection[model] = entry
+    fitted = [m for m in models if m in fits and selection[m]["heldout_rms_px"] is not None
+              and np.isfinite(selection[m]["heldout_rms_px"])]
+    if not fitted:
+        raise CalibrationError("held-out validation failed for every model")
+    best = min(selection[m]["heldout_rms_px"] for m in fitted)
+    # parsimony: among models within (1 + parsimony) of the best, the first of AUTO_MODELS
+    # (radtan, the conventional model of a perspective lens; then fisheye; then rational)
+    chosen = next(m for m in models if m in fitted
+                  and selection[m]["heldout_rms_px"] <= best * (1 + opt.parsimony))
+    fit = fits[chosen]
+    cam = fit.camera
+    cov = intrinsics_covariance(fit.bundle, fit.sigma_px)
+    counts = coverage_grid(cam, obs.image_points[fit.inlier])
+    covered = corners_covered(counts)
+    mono = check_monotonic(cam)
+    uncertainty = uncertainty_summary(cam, cov, counts)
+    warnings = []
+    share = float(1 - fit.inlier.mean())
+    if share > 0.03:
+        warnings.append(f"{share:.1%} of corners rejected as outliers (more than 3%)")
+    if not covered:
+        warnings.append("image corners not covered by observations: add views with the board "
+                        "in each corner of the image")
+    if not mono["ok"]:
+        warnings.append(f"fitted distortion is not monotonic over the image (folds near "
+                        f"{mono['fold_at_px']}); capture views closer to the image edges")
+    return IntrinsicsResult(cam, fit, obs, names, cov, intrinsic_names(chosen), selection,
+                            counts, covered, mono, uncertainty, skipped, tuple(warnings),
+                            refinement=refinement)

@@ -1,0 +1,288 @@
+"""The rig ``wide_from_narrow`` from synchronised board views, and the joint refinement.
+
+Boards with the same stem in ``boards/narrow`` and ``boards/wide`` were seen at the same
+instant, so ``wide_from_board = wide_from_narrow . narrow_from_board``. Two solvers, one result
+type (:class:`Extrinsics`):
+
+* :func:`solve_extrinsics`: intrinsics fixed, each view's board pose by PnP, the rig started
+  from the chordal mean of the per-instant estimates, and one bundle adjustment of the rig and
+  every instant's pose (:func:`.bundle.rig_bundle_adjust`), mixed lens models included;
+* :func:`refine_jointly`: both cameras' intrinsics, the rig and the instants' poses together;
+  kept only when it fits about as well as the separate calibrations (:class:`JointOutcome`
+  says which, and why).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ..errors import CalibrationError
+from ..geometry.camera import CameraModel, check_monotonic
+from ..geometry.poses import Pose, mean_rotation, rotation_from_rotvec
+from .analysis import uncertainty_summary
+from .bundle import Observations, bundle_adjust, project_views, rig_bundle_adjust
+from .detect import Detection, view_problem
+from .intrinsics import Fit, IntrinsicsResult, _rms, pnp_poses
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    """A solver's starting rotation vector, by OpenCV's Rodrigues (it orthonormalises R by SVD
+    first). Not :func:`~dualcam_calib.geometry.poses.rotvec_from_rotation`: that moves the
+    converged solution by ~1e-10 relative, and calib.yaml's bytes with it (measured), which a
+    change that is not meant to alter results must not do."""
+    return cv2.Rodrigues(R)[0].ravel()
+
+
+def initial_rig(poses_ref: dict[str, Pose], poses_other: dict[str, Pose]) -> tuple[Pose, list[str]]:
+    """``other_from_ref`` from the instants both cameras saw; (pose, shared stems)."""
+    shared = sorted(poses_ref.keys() & poses_other.keys())
+    if not shared:
+        raise CalibrationError("no board instant was seen by both cameras")
+    R = mean_rotation(np.stack([poses_other[s][0] @ poses_ref[s][0].T for s in shared]))
+    t = np.median(np.stack([poses_other[s][1] - R @ poses_ref[s][1] for s in shared]), axis=0)
+    return (R, t), shared
+
+
+def instant_poses(poses_ref: dict[str, Pose], poses_other: dict[str, Pose], rig: Pose,
+                  instants: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+    """``ref_from_board`` rotation vectors and translations per instant, (I, 3) each."""
+    R_rig, t_rig = rig
+    rv = np.zeros((len(instants), 3))
+    tv = np.zeros((len(instants), 3))
+    for i, s in enumerate(instants):
+        if s in poses_ref:
+            R, t = poses_ref[s]
+        else:
+            Rw, tw = poses_other[s]
+            R, t = R_rig.T @ Rw, R_rig.T @ (tw - t_rig)
+        rv[i] = _rotvec(R)
+        tv[i] = t
+    return rv, tv
+
+
+@dataclass(frozen=True, eq=False)
+class Extrinsics:
+    """The rig: ``X_wide = R_wide_from_narrow @ X_narrow + t_wide_from_narrow_m``.
+
+    ``covariance`` (6, 6) over (rotation vector rad, translation m); ``rms_px`` the board
+    residual per camera. From :func:`solve_extrinsics` (intrinsics fixed) or from
+    :func:`refine_jointly` (``joint``: cameras and rig solved together; ``separate_rms_px`` the
+    cameras' residuals before).
+    """
+
+    R_wide_from_narrow: np.ndarray
+    t_wide_from_narrow_m: np.ndarray
+    covariance: np.ndarray
+    shared_instants: int
+    rms_px: dict[str, float]
+    joint: bool = False
+    separate_rms_px: dict[str, float] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        std = np.sqrt(np.diag(self.covariance))
+        return {"R": [[float(v) for v in row] for row in self.R_wide_from_narrow],
+                "t_m": [float(v) for v in self.t_wide_from_narrow_m],
+                "baseline_m": float(np.linalg.norm(self.t_wide_from_narrow_m)),
+                "std_rotation_deg": float(np.degrees(np.linalg.norm(std[:3]))),
+                "std_translation_mm": float(1000 * np.linalg.norm(std[3:])),
+                "shared_instants": self.shared_instants,
+                "rms_px": {k: float(v) for k, v in self.rms_px.items()}}
+
+
+def _stem(path: Any) -> str:
+    return str(getattr(path, "stem", path))
+
+
+@dataclass(frozen=True, eq=False)
+class FixedViewFit:
+    """One board view fitted with the camera's intrinsics fixed.
+
+    ``R_cam_from_board`` (3, 3) and ``t_cam_from_board_m`` (3,) the board pose; ``residuals_px``
+    (N, 2) projected minus detected pixel of each corner, in the order of the detection's ``ids``.
+    """
+
+    R_cam_from_board: np.ndarray
+    t_cam_from_board_m: np.ndarray
+    residuals_px: np.ndarray
+
+
+def fit_view_fixed(camera: CameraModel, detection: Detection, max_nfev: int = 50) -> FixedViewFit:
+    """Board pose and reprojection residuals of one view, intrinsics fixed (planar PnP + LM).
+
+    Raises CalibrationError naming the image when the target was not found or no pose fits.
+    """
+    problem = view_problem(detection)
+    if problem:
+        raise CalibrationError(problem, detection.path)
+    obs = Observations.from_views([detection.object_points], [detection.image_points],
+                                  [detection.ids])
+    try:
+        rv, tv = pnp_poses(camera, obs)
+        res = bundle_adjust(camera, rv, tv, obs, fix_intrinsics=True, max_nfev=max_nfev)
+    except (CalibrationError, np.linalg.LinAlgError, ValueError) as exc:
+        reason = exc.detail if isinstance(exc, CalibrationError) else exc.__class__.__name__
+        raise CalibrationError(f"no board pose fits the corners ({reason})", detection.path) from None
+    lost = int((~np.all(np.isfinite(res.residuals), axis=1)).sum())
+    if lost:
+        raise CalibrationError(f"no board pose fits the corners ({lost} of them cannot project)",
+                               detection.path)
+    return FixedViewFit(rotation_from_rotvec(res.rvecs[0])[0], res.tvecs[0].copy(), res.residuals)
+
+
+def _poses_fixed(camera: CameraModel, detections: Sequence[Detection], outlier_px: float
+                 ) -> tuple[dict[str, Pose], dict[str, Detection]]:
+    """Board pose per detection with the intrinsics fixed; views that fit badly are left out."""
+    poses, kept = {}, {}
+    for d in detections:
+        if view_problem(d):
+            continue
+        try:
+            fit = fit_view_fixed(camera, d)
+        except CalibrationError:
+            continue
+        if np.median(np.linalg.norm(fit.residuals_px, axis=1)) > outlier_px:
+            continue
+        poses[_stem(d.path)] = (fit.R_cam_from_board, fit.t_cam_from_board_m)
+        kept[_stem(d.path)] = d
+    return poses, kept
+
+
+def solve_extrinsics(narrow: CameraModel, wide: CameraModel, narrow_dets: Sequence[Detection],
+                     wide_dets: Sequence[Detection], min_shared: int = 3,
+                     outlier_px: float = 2.0) -> Extrinsics:
+    """The rig from board views, both cameras' intrinsics fixed."""
+    pn, dn = _poses_fixed(narrow, narrow_dets, outlier_px)
+    pw, dw = _poses_fixed(wide, wide_dets, outlier_px)
+    rig, shared = initial_rig(pn, pw)
+    if len(shared) < min_shared:
+        raise CalibrationError(f"only {len(shared)} board instants were seen by both cameras "
+                               f"(need {min_shared}); capture the board where both cameras see it")
+    instants = sorted(pn.keys() | pw.keys())
+    index = {s: i for i, s in enumerate(instants)}
+    rv, tv = instant_poses(pn, pw, rig, instants)
+    obs, inst = [], []
+    for dets in (dn, dw):
+        stems = sorted(dets)
+        obs.append(Observations.from_views([dets[s].object_points for s in stems],
+                                           [dets[s].image_points for s in stems],
+                                           [dets[s].ids for s in stems]))
+        inst.append(np.array([index[s] for s in stems]))
+    sol = rig_bundle_adjust((narrow, wide), (obs[0], obs[1]), (inst[0], inst[1]), rv, tv,
+                            _rotvec(rig[0]), rig[1], (1.0, 1.0),
+                            fix_intrinsics=True)
+    # the solve used unit weights: scale the covariance by the residual variance
+    r = np.concatenate([sol.residuals[0].ravel(), sol.residuals[1].ravel()])
+    dof = max(r.size - sol.n_params, 1)
+    cov = sol.covariance[sol.layout["rig"], sol.layout["rig"]] * float(r @ r) / dof
+    rms = {n: float(np.sqrt(np.mean(np.sum(sol.residuals[c] ** 2, axis=1))))
+           for c, n in enumerate(("narrow", "wide"))}
+    return Extrinsics(rotation_from_rotvec(sol.rig_rvec)[0], sol.rig_t.copy(), cov, len(shared), rms)
+
+
+# ------------------------------------------------------------------ joint refinement
+def _stem_of(name: str) -> str:
+    return name.rsplit(".", 1)[0]
+
+
+def _with_camera(result: IntrinsicsResult, camera: CameraModel, rvecs: np.ndarray,
+                 tvecs: np.ndarray, covariance: np.ndarray, extra_warnings: Sequence[str]
+                 ) -> IntrinsicsResult:
+    """``result`` with a new camera, poses and covariance; residuals and maps recomputed."""
+    fit, obs = result.fit, result.observations
+    resid = project_views(camera, np.nan_to_num(rvecs), np.nan_to_num(tvecs), obs) - obs.image_points
+    resid[~fit.view_used[obs.view]] = np.nan
+    m = 2 * int(fit.inlier.sum())
+    sigma = float(np.sqrt(np.sum(resid[fit.inlier] ** 2) / max(m - fit.bundle.jac.shape[1], 1)))
+    new_fit = Fit(camera, rvecs, tvecs, fit.inlier, fit.view_used, resid, sigma, fit.bundle)
+    unc = uncertainty_summary(camera, covariance, result.coverage)
+    mono = check_monotonic(camera)
+    return IntrinsicsResult(camera, new_fit, obs, result.view_names, covariance,
+                            result.param_names, result.model_selection, result.coverage,
+                            result.corners_covered, mono, unc, result.skipped,
+                            tuple(result.warnings) + tuple(extra_warnings),
+                            refinement=result.refinement)
+
+
+@dataclass(frozen=True, eq=False)
+class JointOutcome:
+    """What :func:`refine_jointly` decided: the two cameras' results (joint or separate), the
+    rig when the joint solution is kept (else None), and why it was or was not kept."""
+
+    narrow: IntrinsicsResult
+    wide: IntrinsicsResult
+    rig: Extrinsics | None
+    reason: str
+
+    @property
+    def joint(self) -> bool:
+        return self.rig is not None
+
+
+def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared: int = 3
+                   ) -> JointOutcome:
+    """Refine both cameras together: a board seen at one instant has one pose through the rig.
+
+    Views with the same file stem in ``boards/narrow`` and ``boards/wide`` are one instant.
+    A board pose that one camera sees well (the wide camera often sees the whole board where
+    the narrow one sees a corner of it) then constrains the other camera's intrinsics. The
+    separate calibrations stand, with the reason, when fewer than ``min_shared`` instants are
+    used by both cameras, or when the joint solution fits clearly worse than the separate ones
+    (unsynchronised images or a non-rigid mount).
+    """
+    results = (narrow, wide)
+    stems = [[_stem_of(n) for n in r.view_names] for r in results]
+    used = [{stems[c][v] for v in np.nonzero(r.fit.view_used)[0]} for c, r in enumerate(results)]
+    shared = sorted(used[0] & used[1])
+    if len(shared) < min_shared:
+        return JointOutcome(narrow, wide, None, f"only {len(shared)} board instants used by both "
+                            f"cameras (need {min_shared}): separate calibrations")
+    instants = sorted(used[0] | used[1])
+    index = {s: i for i, s in enumerate(instants)}
+    poses = [{stems[c][v]: (rotation_from_rotvec(r.fit.rvecs[v])[0], r.fit.tvecs[v])
+              for v in np.nonzero(r.fit.view_used)[0]} for c, r in enumerate(results)]
+    (R_rig, t_rig), _ = initial_rig(poses[0], poses[1])
+    pose_r, pose_t = instant_poses(poses[0], poses[1], (R_rig, t_rig), instants)
+    subs, inst_of_view = [], []
+    for c, r in enumerate(results):
+        keep = r.fit.inlier & r.fit.view_used[r.observations.view]
+        subs.append(r.observations.subset(keep))
+        kept_views = np.unique(r.observations.view[keep])
+        inst_of_view.append(np.array([index[stems[c][v]] for v in kept_views]))
+    sol = rig_bundle_adjust((narrow.camera, wide.camera), (subs[0], subs[1]),
+                            (inst_of_view[0], inst_of_view[1]), pose_r, pose_t,
+                            _rotvec(R_rig), t_rig,
+                            (narrow.fit.sigma_px, wide.fit.sigma_px))
+    joint_rms = {n: _rms(sol.residuals[c]) for c, n in enumerate(("narrow", "wide"))}
+    indiv_rms = {n: r.rms_px for n, r in zip(("narrow", "wide"), results, strict=True)}
+    worse = [n for n in joint_rms if joint_rms[n] > 1.25 * indiv_rms[n] + 0.01]
+    if worse:
+        return JointOutcome(narrow, wide, None, "the joint solution fits worse (" + ", ".join(
+            f"{n} {joint_rms[n]:.3f} px against {indiv_rms[n]:.3f} px alone" for n in worse)
+            + "): unsynchronised images or a loose mount? separate calibrations")
+    R_rig = rotation_from_rotvec(sol.rig_rvec)[0]
+    out = []
+    for c, r in enumerate(results):
+        rv = np.full_like(r.fit.rvecs, np.nan)
+        tv = np.full_like(r.fit.tvecs, np.nan)
+        for v in np.nonzero(r.fit.view_used)[0]:
+            i = index[stems[c][v]]
+            R = rotation_from_rotvec(sol.pose_rvecs[i])[0]
+            t = sol.pose_tvecs[i]
+            if c == 1:
+                R, t = R_rig @ R, R_rig @ t + sol.rig_t
+            rv[v] = _rotvec(R)
+            tv[v] = t
+        cov = sol.covariance[sol.layout[f"cam{c}"], sol.layout[f"cam{c}"]]
+        joint = {"with": ("wide", "narrow")[c], "shared_instants": len(shared),
+                 "separate_rms_px": float(r.rms_px),
+                 "separate_projection_uncertainty_rms_px": float(r.uncertainty["rms_px"])}
+        out.append(replace(_with_camera(r, sol.cameras[c], rv, tv, cov, ()), joint=joint))
+    rig = Extrinsics(R_rig, sol.rig_t.copy(), sol.covariance[sol.layout["rig"], sol.layout["rig"]],
+                     len(shared), joint_rms, joint=True, separate_rms_px=indiv_rms)
+    return JointOutcome(out[0], out[1], rig, f"joint: {len(shared)} shared board instants, each "
+                        "camera fitting about as well as alone")

@@ -1,0 +1,337 @@
+"""Which frames to keep from two recordings: board views and scene pairs.
+
+Board frames are kept when the target is detected, sharp and still, and new
+(:class:`BoardSelection`). Sharpness is the width of the board's own edges: at the midpoint of
+each pair of neighbouring corners the intensity profile across the grid line is sampled and its
+width measured as contrast / steepest slope (a Gaussian blur of sigma gives 2.5 sigma, a motion
+blur of L px along the edge normal gives ~L). The blurrier of the board's two edge families
+decides, so motion along either board axis is caught. Stillness is the corners' median motion
+since the last processed frame. Novelty follows ROS's camera_calibration: a view is described by
+position x, y, size and skew in [0, 1] and kept when its L1 distance to every kept view of that
+camera exceeds ``novelty`` (ROS: 0.2); we add the board's tilt direction (which a skew angle misses).
+Scene frames are kept for texture (SIFT keypoints in both images) and spread over the drive.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ..errors import CaptureError
+from ..io.capture import CAMERAS
+from ..io.targets import CharucoSpec, TargetSpec
+from ..io.video import Pairing, VideoInfo, check_streams, paired_frames
+from .analysis import corners_covered, count_cells
+from .detect import detect_in_image
+
+
+@dataclass(frozen=True)
+class BoardSelection:
+    """Rules for keeping board frames (see the module docstring)."""
+
+    stride: int = 3  # process every n-th pair (30 fps video: 10 Hz)
+    min_corners: int = 12
+    max_blur_px: float = 4.0  # edge width; sharp lenses give 1.5-3 px
+    max_motion_px: float = 2.0  # median corner motion per frame
+    novelty: float = 0.2  # L1 distance in (x, y, size, skew, tilt_x, tilt_y) to every kept view
+    max_views: int = 100  # per camera
+
+    def __post_init__(self) -> None:
+        checks = [(self.stride >= 1, "stride must be >= 1"),
+                  (self.min_corners >= 6, "min_corners must be >= 6"),
+                  (self.max_blur_px > 0 and self.max_motion_px > 0, "limits must be positive"),
+                  (0 <= self.novelty <= 5, "novelty must be in [0, 5]"),
+                  (self.max_views >= 1, "max_views must be >= 1")]
+        for ok, msg in checks:
+            if not ok:
+                raise CaptureError(f"board selection: {msg}")
+
+
+def _grid_shape(spec: TargetSpec) -> tuple[int, int]:
+    cols, rows = spec.inner_corners
+    return int(cols), int(rows)
+
+
+def edge_width_px(image: np.ndarray, ids: np.ndarray, points: np.ndarray, spec: TargetSpec
+                  ) -> float:
+    """Width of the board's edges (px): contrast / steepest slope across each grid line.
+
+    Per edge family (segments along board x, along board y) the median over segments; the
+    blurrier family is returned (NaN with fewer than 4 segments in a family).
+    """
+    cols, _ = _grid_shape(spec)
+    where = {int(i): k for k, i in enumerate(ids)}
+    widths = []
+    for step in (1, cols):  # neighbour along board x, along board y
+        a, b = [], []
+        for i, k in where.items():
+            j = i + step
+            if (step == 1 and (i + 1) % cols == 0) or j not in where:
+                continue
+            a.append(k)
+            b.append(where[j])
+        if len(a) < 4:
+            return float("nan")
+        pa, pb = points[np.array(a)], points[np.array(b)]
+        seg = pb - pa
+        length = np.linalg.norm(seg, axis=1)
+        u = seg / length[:, None]
+        n = np.stack([-u[:, 1], u[:, 0]], axis=1)
+        mid = 0.5 * (pa + pb)
+        # stay within the white margin around a ChArUco marker (13 % of a square here)
+        margin = 0.5 * (1 - spec.marker_size_m / spec.square_size_m) if isinstance(spec, CharucoSpec) \
+            else 0.35
+        half = np.minimum(0.9 * margin * length, 12.0)
+        t = np.linspace(-1.0, 1.0, 33)  # along the normal, in units of half
+        s = np.linspace(-0.15, 0.15, 5)  # a few parallel lines along the edge, averaged
+        pts = (mid[:, None, None, :] + (t[None, None, :, None] * half[:, None, None, None])
+               * n[:, None, None, :] + (s[None, :, None, None] * length[:, None, None, None])
+               * u[:, None, None, :])
+        flat = pts.reshape(-1, 1, 2).astype(np.float32)
+        vals = cv2.remap(image, flat[..., 0], flat[..., 1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_REPLICATE).astype(np.float64)
+        prof = vals.reshape(pts.shape[:3]).mean(axis=1)  # (segments, samples)
+        dt = (t[1] - t[0]) * half
+        contrast = np.abs(prof[:, -4:].mean(axis=1) - prof[:, :4].mean(axis=1))
+        slope = np.abs(np.diff(prof, axis=1)).max(axis=1) / dt
+        ok = contrast > 20  # a grid line between two squares of the same shade: skip
+        if ok.sum() < 4:
+            return float("nan")
+        widths.append(float(np.median(contrast[ok] / slope[ok])))
+    return max(widths)
+
+
+def view_params(points: np.ndarray, image_size: tuple[int, int], ids: np.ndarray, spec: TargetSpec
+                ) -> np.ndarray:
+    """(x, y, size, skew, tilt_x, tilt_y) of a view, each in [0, 1].
+
+    x, y, size and skew as ROS's calibrator defines them (centroid, sqrt of the covered area
+    fraction, 2 |90 deg - angle between the board's axes|); tilt_x, tilt_y: the board normal's
+    x and y components, (1 + n) / 2, from the board-to-image homography with a nominal focal
+    length of one image width [Zhang 2000, sec. 3.1]. The focal length is unknown before
+    calibration; a wrong one scales the tilt but keeps its sign and order, which is what telling
+    a board tilted left from one tilted right needs (ROS's skew alone cannot).
+    """
+    w, h = image_size
+    hull = cv2.convexHull(points.astype(np.float32))
+    area = float(cv2.contourArea(hull))
+    x = float(np.clip(points[:, 0].mean() / w, 0, 1))
+    y = float(np.clip(points[:, 1].mean() / h, 0, 1))
+    size = float(np.sqrt(area / (w * h)))
+    cols, _ = _grid_shape(spec)
+    obj = np.stack([ids % cols, ids // cols], axis=1).astype(np.float64)
+    H, _ = cv2.findHomography(obj, points, 0)
+    skew, tilt = 0.0, np.zeros(2)
+    if H is not None and np.all(np.isfinite(H)):
+        J = _homography_jacobian(H, obj.mean(axis=0))
+        ax, ay = J[:, 0], J[:, 1]
+        na, nb = np.linalg.norm(ax), np.linalg.norm(ay)
+        if na > 0 and nb > 0:
+            angle = np.arccos(np.clip(ax @ ay / (na * nb), -1, 1))
+            skew = float(min(1.0, 2 * abs(np.pi / 2 - angle)))
+        K = np.array([[w, 0, (w - 1) / 2], [0, w, (h - 1) / 2], [0, 0, 1.0]])
+        M = np.linalg.solve(K, H)
+        r1, r2 = M[:, 0], M[:, 1]
+        n = np.cross(r1 / np.linalg.norm(r1), r2 / np.linalg.norm(r2))
+        if np.linalg.norm(n) > 1e-9:
+            n = n / np.linalg.norm(n) * np.sign(n[2] or 1.0)
+            tilt = n[:2]
+    return np.array([x, y, size, skew, (1 + tilt[0]) / 2, (1 + tilt[1]) / 2])
+
+
+def _homography_jacobian(H: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """d(H p) / dp at p (2, 2)."""
+    q = H @ np.array([p[0], p[1], 1.0])
+    return (H[:2, :2] * q[2] - np.outer(q[:2], H[2, :2])) / q[2] ** 2
+
+
+@dataclass
+class _CameraState:
+    kept: list[np.ndarray] = field(default_factory=list)
+    corners: list[np.ndarray] = field(default_factory=list)
+
+
+def _motion_px(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], frames: int,
+               min_common: int) -> float | None:
+    """Median motion (px per frame) of the corners two detections share; None if too few."""
+    common, ia, ib = np.intersect1d(a[0], b[0], return_indices=True)
+    if common.size < min_common:
+        return None
+    return float(np.median(np.linalg.norm(a[1][ia] - b[1][ib], axis=1)) / max(frames, 1))
+
+
+def _board_verdict(state: _CameraState, frame: int, grey: np.ndarray,
+                   det: tuple[np.ndarray, np.ndarray], after: tuple[np.ndarray, np.ndarray] | None,
+                   gap: int, spec: TargetSpec, sel: BoardSelection) -> tuple[str, np.ndarray | None]:
+    """(reason, view params or None) for one camera's frame; ``after``: the next processed one."""
+    ids, pts = det
+    if ids.size < sel.min_corners:
+        return "no target", None
+    # stillness from this frame to the next processed one: the first frame of a pause counts
+    motion = _motion_px(det, after, gap, sel.min_corners // 2) if after is not None else None
+    if motion is None:
+        return "motion unknown", None
+    if motion > sel.max_motion_px:
+        return "moving", None
+    blur = edge_width_px(grey, ids, pts, spec)
+    if not np.isfinite(blur) or blur > sel.max_blur_px:
+        return "blurred", None
+    params = view_params(pts, (grey.shape[1], grey.shape[0]), ids, spec)
+    if state.kept and min(np.abs(params - k).sum() for k in state.kept) <= sel.novelty:
+        return "not new", params
+    if len(state.kept) >= sel.max_views:
+        return "enough views", None
+    return "kept", params
+
+
+@dataclass(frozen=True)
+class ExtractionReport:
+    """What an extraction read, kept and why it dropped the rest (plain data via ``data``)."""
+
+    kind: str
+    frames_read: int
+    frames_processed: int
+    kept: dict[str, list[int]]  # camera -> narrow frame indices written
+    reasons: dict[str, dict[str, int]]  # camera -> reason -> count
+    coverage: dict[str, Any]  # camera -> {"grid": [[...]], "corners_covered": bool, "cells": f}
+    log: tuple[tuple[int, str, str], ...] = ()  # (frame, narrow reason, wide reason) per looked-at pair
+
+    def data(self) -> dict[str, Any]:
+        return {"kind": self.kind, "frames_read": self.frames_read,
+                "frames_processed": self.frames_processed,
+                "kept": {c: list(v) for c, v in self.kept.items()},
+                "views": {c: len(v) for c, v in self.kept.items()},
+                "reasons": self.reasons, "coverage": self.coverage,
+                "frames": [{"frame": f, "narrow": n, "wide": w} for f, n, w in self.log]}
+
+
+def _coverage(points: list[np.ndarray], size: tuple[int, int], grid: tuple[int, int] = (6, 8)
+              ) -> dict[str, Any]:
+    counts = count_cells(np.concatenate(points) if points else np.zeros((0, 2)), size, grid)
+    return {"grid": counts.tolist(), "corners_covered": corners_covered(counts),
+            "cells_covered": float((counts > 0).mean())}
+
+
+Writer = Callable[[str, int, np.ndarray], None]  # (camera, narrow frame index, grey image)
+
+
+def select_board_frames(narrow: VideoInfo, wide: VideoInfo, spec: TargetSpec, write: Writer,
+                        pairing: Pairing | None = None, sel: BoardSelection | None = None,
+                        progress: Callable[[int], None] | None = None) -> ExtractionReport:
+    """Stream both videos, keep sharp, still, new board views; ``write`` each kept image.
+
+    A pair is written for every camera that sees the target sharp and still when either camera
+    finds the view new, so that both cameras share instants (the rig extrinsics need them).
+    """
+    pairing, sel = pairing or Pairing(), sel or BoardSelection()
+    check_streams(narrow, wide, pairing)
+
+    states = {c: _CameraState() for c in CAMERAS}
+    reasons: dict[str, dict[str, int]] = {c: {} for c in CAMERAS}
+    kept: dict[str, list[int]] = {c: [] for c in CAMERAS}
+    log: list[tuple[int, str, str]] = []
+
+    def decide(i: int, imgs: dict[str, np.ndarray], dets: dict[str, Any],
+               after: tuple[int, dict[str, Any]] | None) -> None:
+        out = {cam: _board_verdict(states[cam], i, imgs[cam], dets[cam],
+                                   after[1][cam] if after else None, after[0] - i if after else 1,
+                                   spec, sel) for cam in CAMERAS}
+        new = any(r == "kept" for r, _ in out.values())
+        labels = {}
+        for cam, (reason, params) in out.items():
+            st = states[cam]
+            # a view new to one camera is written for the other too when its frame is good
+            # there (shared instants are what the rig's extrinsics are solved from), unless
+            # that camera already holds this very view (a pause it saw first)
+            shared = (new and reason == "not new" and params is not None
+                      and min(np.abs(params - k).sum() for k in st.kept) > sel.novelty / 4)
+            if reason == "kept" or shared:
+                st.kept.append(params)
+                st.corners.append(dets[cam][1].copy())
+                kept[cam].append(i)
+                write(cam, i, imgs[cam])
+            label = "kept (shared instant)" if shared else reason
+            reasons[cam][label] = reasons[cam].get(label, 0) + 1
+            labels[cam] = label
+        log.append((i, labels["narrow"], labels["wide"]))
+
+    # one processed pair is held back until the next one tells whether the board was still:
+    # two pairs of images in memory at most
+    pending: tuple[int, dict[str, np.ndarray], dict[str, Any]] | None = None
+    read = processed = 0
+    for i, a, b in paired_frames(narrow, wide, pairing):
+        read += 1
+        if progress is not None:
+            progress(read)
+        if i % sel.stride:
+            continue
+        processed += 1
+        imgs = {"narrow": a, "wide": b}
+        dets = {cam: detect_in_image(img, spec, refine=False) for cam, img in imgs.items()}
+        if pending is not None:
+            decide(*pending, (i, dets))
+        pending = (i, imgs, dets)
+    if pending is not None:
+        decide(*pending, None)
+    if read == 0:
+        raise CaptureError("no frame pairs could be read", narrow.path)
+    sizes = {"narrow": (narrow.width, narrow.height), "wide": (wide.width, wide.height)}
+    coverage = {c: _coverage(states[c].corners, sizes[c]) for c in CAMERAS}
+    return ExtractionReport("boards", read, processed, kept, reasons, coverage, tuple(log))
+
+
+# ------------------------------------------------------------------ scene frames
+@dataclass(frozen=True)
+class SceneSelection:
+    """Rules for keeping scene pairs: texture in both images, spread over the recording."""
+
+    max_pairs: int = 10
+    min_keypoints: int = 500  # SIFT keypoints at half resolution, in each image
+
+    def __post_init__(self) -> None:
+        if self.max_pairs < 1 or self.min_keypoints < 0:
+            raise CaptureError("scene selection: max_pairs must be >= 1 and min_keypoints >= 0")
+
+
+def texture_keypoints(grey: np.ndarray, cap: int = 4000) -> int:
+    """SIFT keypoints of the half-resolution image (a quick texture measure)."""
+    small = cv2.resize(grey, (grey.shape[1] // 2, grey.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    return len(cv2.SIFT_create(nfeatures=cap).detect(small, None))
+
+
+def select_scene_frames(narrow: VideoInfo, wide: VideoInfo, write: Writer,
+                        pairing: Pairing | None = None, sel: SceneSelection | None = None,
+                        progress: Callable[[int], None] | None = None) -> ExtractionReport:
+    """One textured pair per equal slice of the recording (at most ``max_pairs``)."""
+    pairing, sel = pairing or Pairing(), sel or SceneSelection()
+    n = check_streams(narrow, wide, pairing)
+    reasons: dict[str, dict[str, int]] = {c: {} for c in CAMERAS}
+    kept: dict[str, list[int]] = {c: [] for c in CAMERAS}
+    filled: set[int] = set()
+    read = processed = 0
+    for i, a, b in paired_frames(narrow, wide, pairing):
+        read += 1
+        if progress is not None:
+            progress(read)
+        slot = min(read - 1, n - 1) * sel.max_pairs // max(n, 1)
+        if slot in filled:
+            continue
+        processed += 1
+        counts = [texture_keypoints(a), texture_keypoints(b)]
+        if min(counts) < sel.min_keypoints:
+            for c in CAMERAS:
+                reasons[c]["little texture"] = reasons[c].get("little texture", 0) + 1
+            continue
+        filled.add(slot)
+        for cam, img in (("narrow", a), ("wide", b)):
+            write(cam, i, img)
+            kept[cam].append(i)
+            reasons[cam]["kept"] = reasons[cam].get("kept", 0) + 1
+    if read == 0:
+        raise CaptureError("no frame pairs could be read", narrow.path)
+    return ExtractionReport("scene", read, processed, kept, reasons,
+                            {c: {"slots_filled": len(filled), "slots": sel.max_pairs} for c in CAMERAS})

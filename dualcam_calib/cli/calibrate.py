@@ -1,0 +1,158 @@
+"""The whole rig: calibrate, and report (re-render a calibration's report)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from ..errors import DualcamError, OutputExistsError
+from ..runtime.fusion import DEFAULT_ZETA
+from .common import (
+    _cache_dir,
+    _default_capture,
+    _default_output,
+    _err,
+    _fail,
+    _out,
+    _print_set_aside,
+    _print_skipped,
+    _progress,
+    _refuse_existing,
+    _refuse_foreign,
+    _utc_stamp,
+    _warn,
+    app,
+)
+
+
+@app.command()
+def calibrate(
+    capture: Annotated[Path | None, typer.Argument(
+        help="Capture folder (default: sample_captures/dualcam-sim).")] = None,
+    out: Annotated[Path | None, typer.Option(
+        help="Output folder (default: outputs/<rig>/<UTC time>/, with outputs/<rig>/latest).")] = None,
+    zeta: Annotated[float, typer.Option(help="Fusion IoU threshold written to calib.yaml.")] = DEFAULT_ZETA,
+    cache: Annotated[Path | None, typer.Option(help="Detection cache folder.")] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace calib.yaml in --out.")] = False,
+) -> None:
+    """Calibrate the whole rig: intrinsics, extrinsics, homography, R0 -> calib.yaml.
+
+    Exits 0 when the verdict is PASS or WARN, 1 when it is FAIL (the files are written all the
+    same, to be looked at), 2 on bad input.
+    """
+    from ..errors import OptionError
+    from ..io.capture import load_capture
+    from ..io.fileio import lock_outputs
+    from ..pipeline.calibrate import run_calibration, write_run
+    from ..runtime.fusion import zeta_problem
+
+    try:
+        if problem := zeta_problem(zeta):  # the rule calib.yaml's reader applies
+            raise OptionError(problem, "--zeta")
+        cap_path = capture if capture is not None else _default_capture()
+        cap = load_capture(cap_path, require_scene=True)
+        for cam in ("narrow", "wide"):
+            cap.image_size(cam)  # a bad image header: one line now, not after a progress bar
+        created, stamp = _utc_stamp()
+        if out is None:
+            target, locks = _default_output(Path("outputs"), cap.rig.name, stamp,
+                                            cap.root / "rig.yaml")
+        else:
+            target, locks = out, lock_outputs([out])
+        with locks:
+            if (target / "calib.yaml").exists() and not force:
+                raise OutputExistsError("already exists (use --force to replace it)",
+                                        target / "calib.yaml")
+            _refuse_foreign(target)
+            cache_dir = _cache_dir(cache)
+            with _progress() as bar:
+                task = bar.add_task("calibrate", total=1.0, item="")
+
+                def report(stage: str, msg: str, frac: float) -> None:
+                    bar.update(task, description=stage, completed=frac, item=msg)
+
+                run = run_calibration(cap, cache_dir, created, report, zeta=zeta)
+            with _progress() as bar:
+                task = bar.add_task("report", total=None, item="")
+                written = write_run(run, target, locks, latest=out is None,
+                                    progress=lambda what: bar.update(task, item=what))
+    except DualcamError as exc:
+        _fail(exc)
+    metrics = written.metrics
+    for cam in ("narrow", "wide"):
+        _print_skipped(f"boards/{cam}", run.intrinsics[cam].skipped)
+        _print_set_aside(f"boards/{cam}", run.intrinsics[cam].views_set_aside)
+    _print_skipped("scene", {s["name"]: s["reason"] for s in run.homography.summary["skipped_pairs"]})
+    for w in written.warnings:
+        _warn(w)
+    q = run.calibration.quality
+    table = Table("stage", "result")
+    for cam in ("narrow", "wide"):
+        s = metrics["cameras"][cam]["camera"]
+        table.add_row(f"{cam} intrinsics", f"{s['model']}, rms {s['rms_px']:.4f} px, uncertainty "
+                      f"{s['projection_uncertainty_rms_px']:.4f} px, {s['views_used']} of "
+                      f"{s['views_total']} views used")
+    if run.homography.extrinsics is not None:
+        e = run.homography.extrinsics.to_dict()
+        table.add_row("extrinsics", f"baseline {1000 * e['baseline_m']:.2f} mm from "
+                      f"{e['shared_instants']} shared board views")
+    table.add_row("homography", f"{q['homography_inliers']} inliers, rms "
+                  f"{q['homography_inlier_rms_px']:.3f} px, mapping uncertainty "
+                  f"{q['mapping_uncertainty_rms_px']:.4f} px")
+    if "best_plane_depth_m" in q:
+        table.add_row("depth budget", f"plane {q['plane_distance_m']:.1f} m; best plane "
+                      f"{q['best_plane_depth_m']:.1f} m, worst parallax "
+                      f"{q['parallax_worst_px_at_best_plane']:.2f} px")
+    bbox = run.calibration.region.bbox_px
+    table.add_row("R0", "bbox " + " ".join(f"{v:.1f}" for v in bbox))
+    _out.print(table)
+    _out.print(f"joint refinement: {run.joint.reason}", highlight=False)
+    verdict = written.verdict
+    failed = [c for c in metrics["checks"] if c["status"] == "fail"]
+    for c in failed:
+        _err.print(f"[red]FAIL[/] {c['name']}: {c['value']} {c['unit']} ({c['threshold']}) "
+                   f"{c['note']}".rstrip(), highlight=False, soft_wrap=True)
+    _out.print(f"verdict: {verdict.upper()} (report: {target / 'report.html'})")
+    _out.print(f"wrote {target / 'calib.yaml'}"
+               + (" - the verdict is FAIL: do not use it before you have read the report"
+                  if verdict == "fail" else ""))
+    if verdict == "fail":
+        raise typer.Exit(1)
+
+
+@app.command()
+def report(
+    out: Annotated[Path, typer.Argument(help="Output folder of calibrate (holds metrics.json).")],
+    html: Annotated[Path | None, typer.Option(help="HTML file to write (default OUT/report.html).")
+                    ] = None,
+    force: Annotated[bool, typer.Option("--force", help="Replace an existing HTML file.")] = False,
+) -> None:
+    """Re-render the HTML report of a calibration from its metrics.json."""
+    import json
+
+    from ..errors import SchemaError
+    from ..io.fileio import atomic_write_files, lock_outputs, read_text
+    from ..pipeline.metrics import check_metrics, overall_status
+    from ..report.calibration import render_report
+
+    try:
+        source = out / "metrics.json"
+        target = html if html is not None else out / "report.html"
+        with lock_outputs([target]) as locks:
+            _refuse_existing([target], force)
+            try:
+                data = json.loads(read_text(source, SchemaError))
+            except json.JSONDecodeError as exc:
+                raise SchemaError(f"not JSON: {exc.msg} at line {exc.lineno}", source) from None
+            metrics = check_metrics(data, source)
+            with _progress() as bar:
+                task = bar.add_task("report", total=None, item="")
+                page = render_report(metrics, lambda what: bar.update(task, item=what))
+            atomic_write_files({target: page}, locks=locks)
+    except DualcamError as exc:
+        _fail(exc)
+    _out.print(f"verdict: {overall_status(metrics).upper()}")
+    _out.print(f"wrote {target}")

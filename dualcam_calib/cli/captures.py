@@ -1,0 +1,194 @@
+"""Commands that make or read captures: simulate, inspect, extract."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.table import Table
+
+from ..errors import DualcamError, OutputExistsError
+from .common import (
+    _fail,
+    _out,
+    _progress,
+    app,
+)
+
+
+@app.command()
+def simulate(
+    out_dir: Annotated[Path, typer.Argument(help="Folder to write the capture into (new or empty).")],
+    seed: Annotated[int, typer.Option(help="Seed of the rig, the poses, the textures and the noise.")] = 0,
+    n_boards: Annotated[int, typer.Option(help="Board instants (one image per camera each).")] = 30,
+    n_scenes: Annotated[int, typer.Option(help="Synchronized scene pairs.")] = 3,
+    scene_depth_m: Annotated[float, typer.Option(help="Depth of the scene plane (narrow frame).")] = 25.0,
+    supersample: Annotated[int, typer.Option(help="Samples per pixel along each axis.")] = 3,
+    noise_dn: Annotated[float, typer.Option(help="Sensor noise at mid-grey, 8-bit DN.")] = 1.5,
+    blur_px: Annotated[float, typer.Option(help="Optical blur (Gaussian sigma, px).")] = 0.6,
+    exposure_ratio: Annotated[float, typer.Option(help="Wide exposure relative to narrow.")] = 0.8,
+    vignetting: Annotated[float, typer.Option(help="Light lost in the image corners (0..1).")] = 0.25,
+    jpeg_quality: Annotated[int, typer.Option(help="JPEG quality; 0 writes PNG.")] = 92,
+    wide_model: Annotated[str, typer.Option(help="opencv-fisheye or opencv-rational.")] = "opencv-fisheye",
+    strong_distortion: Annotated[bool, typer.Option(help="Stronger lens distortion.")] = False,
+    scene_facade: Annotated[bool, typer.Option(help="Repetitive window grid on the scene.")] = False,
+    scene_pole: Annotated[bool, typer.Option(help="A pole off the scene plane, in front.")] = False,
+    scene_lighting: Annotated[float, typer.Option(help="Lighting difference between the cameras "
+                                                       "on the scene (0 off, 1 strong).")] = 0.0,
+    rig_seed: Annotated[int | None, typer.Option(
+        help="Seed of the rig alone (default: --seed): other captures of the same rig.")] = None,
+    wide_rotation_deg: Annotated[tuple[float, float, float], typer.Option(
+        help="Turn the wide camera about its centre by this rotation vector (deg, wide frame).")
+    ] = (0.0, 0.0, 0.0),
+    name: Annotated[str, typer.Option(help="Rig name written to rig.yaml.")] = "dualcam-sim",
+    force: Annotated[bool, typer.Option("--force", help="Replace a non-empty OUT_DIR.")] = False,
+) -> None:
+    """Render a synthetic capture with ground truth (rig.yaml, boards/, scene/, ground_truth.yaml)."""
+    from ..io.fileio import atomic_directory, lock_outputs
+    from ..sim.render import SimOptions, write_capture
+
+    try:
+        opt = SimOptions(seed=seed, n_boards=n_boards, n_scenes=n_scenes,
+                         scene_depth_m=scene_depth_m, supersample=supersample, noise_dn=noise_dn,
+                         blur_px=blur_px, exposure_ratio=exposure_ratio, vignetting=vignetting,
+                         jpeg_quality=jpeg_quality, wide_model=wide_model,
+                         strong_distortion=strong_distortion, scene_facade=scene_facade,
+                         scene_pole=scene_pole, scene_lighting=scene_lighting, rig_seed=rig_seed,
+                         wide_rotation_deg=tuple(wide_rotation_deg))
+        total = 2 * (opt.n_boards + opt.n_scenes) + 2
+        with lock_outputs([out_dir]) as locks, atomic_directory(out_dir, force=force, locks=locks) as tmp, \
+                _progress() as bar:
+            task = bar.add_task("rendering", total=total, item="rays")
+            write_capture(tmp, opt, lambda rel: bar.update(task, advance=1, item=rel), name=name)
+    except DualcamError as exc:
+        _fail(exc)
+    _out.print(f"wrote {out_dir} ({total - 2} images, rig.yaml, ground_truth.yaml)")
+
+
+@app.command()
+def inspect(
+    capture: Annotated[Path, typer.Argument(help="Capture folder (see the layout in README.md).")],
+) -> None:
+    """Check a capture's layout and list what it holds."""
+    from ..io.capture import describe, load_capture
+
+    try:
+        info = describe(load_capture(capture))
+    except DualcamError as exc:
+        _fail(exc)
+    target = info["target"]
+    _out.print(f"[bold]{info['name']}[/]  ({capture})")
+    _out.print("target: " + ", ".join(f"{k}={v}" for k, v in target.items()), highlight=False)
+    table = Table("camera", "model", "image size", "board images")
+    for cam, block in info["cameras"].items():
+        size = block["image_size"]
+        table.add_row(cam, block["model_hint"], f"{size[0]}x{size[1]}" if size else "-",
+                      str(block["board_images"]))
+    _out.print(table)
+    _out.print(f"board pairs (same stem in both cameras): {info['board_pairs']}")
+    _out.print(f"scene pairs: {info['scene_pairs']}")
+
+
+@app.command()
+def extract(
+    narrow_video: Annotated[Path, typer.Argument(help="The narrow camera's recording.")],
+    wide_video: Annotated[Path, typer.Argument(help="The wide camera's recording.")],
+    out: Annotated[Path, typer.Option(help="Capture folder to write into (see the layout).")],
+    kind: Annotated[str, typer.Option(help="boards (target views) or scene (pairs for SIFT).")
+                    ] = "boards",
+    rig: Annotated[Path | None, typer.Option(
+        help="rig.yaml to write into OUT (default: OUT/rig.yaml must exist).")] = None,
+    pair_by: Annotated[str, typer.Option(help="Pair frames by 'index' or 'timestamp'.")] = "index",
+    offset_frames: Annotated[int, typer.Option(
+        help="By index: wide frame i + N pairs narrow frame i.")] = 0,
+    offset_ms: Annotated[float, typer.Option(help="By timestamp: wide time = narrow time + X.")
+                         ] = 0.0,
+    stride: Annotated[int, typer.Option(help="Boards: look at every n-th pair.")] = 3,
+    max_views: Annotated[int, typer.Option(help="Boards: at most this many views per camera.")] = 100,
+    novelty: Annotated[float, typer.Option(help="Boards: how different a kept view must be "
+                                                "(L1 over x, y, size, skew, tilt).")] = 0.2,
+    max_blur_px: Annotated[float, typer.Option(help="Boards: widest edge accepted (px).")] = 4.0,
+    max_motion_px: Annotated[float, typer.Option(help="Boards: fastest corner motion accepted "
+                                                      "(px per frame).")] = 2.0,
+    max_scenes: Annotated[int, typer.Option(help="Scene: at most this many pairs.")] = 10,
+    force: Annotated[bool, typer.Option("--force", help="Replace OUT's boards/ (or scene/) and "
+                                                        "rig.yaml.")] = False,
+) -> None:
+    """Extract synchronised, selected frame pairs from two videos into a capture folder."""
+    import json
+
+    import cv2
+
+    from ..calib.selection import BoardSelection, SceneSelection, select_board_frames, select_scene_frames
+    from ..errors import CaptureError
+    from ..io.capture import RIG_FILE, load_rig
+    from ..io.fileio import atomic_directory, atomic_write_bytes, atomic_write_files, dump_yaml, lock_outputs
+    from ..io.targets import target_to_dict
+    from ..io.video import Pairing, check_streams, probe_video
+
+    try:
+        if kind not in ("boards", "scene"):
+            raise CaptureError(f"--kind must be 'boards' or 'scene', not {kind!r}")
+        pairing = Pairing(pair_by, offset_frames, offset_ms)
+        board_sel = BoardSelection(stride=stride, max_blur_px=max_blur_px,
+                                   max_motion_px=max_motion_px, novelty=novelty,
+                                   max_views=max_views)
+        scene_sel = SceneSelection(max_pairs=max_scenes)
+        with lock_outputs([out / kind, out / f"extract_{kind}.json", out / RIG_FILE]) as locks:
+            infos = probe_video(narrow_video), probe_video(wide_video)
+            check_streams(*infos, pairing)  # before anything is written
+            rig_path = rig if rig is not None else out / RIG_FILE
+            if not rig_path.is_file():
+                raise CaptureError("no rig.yaml: give --rig (the rig's name and target)", rig_path)
+            rig_cfg = load_rig(rig_path)
+            rig_text = dump_yaml({"name": rig_cfg.name, "target": target_to_dict(rig_cfg.target),
+                                  "cameras": {c: {"model": h.model} for c, h in rig_cfg.cameras.items()}})
+            existing = out / RIG_FILE
+            if rig is not None and existing.is_file() and not force and \
+                    load_rig(existing) != rig_cfg:
+                raise OutputExistsError("a different rig.yaml is already there (use --force to "
+                                        "replace it)", existing)
+            with atomic_directory(out / kind, force=force, locks=locks) as tmp, _progress() as bar:
+                task = bar.add_task(f"extract {kind}", total=infos[0].frames, item="")
+                written = {"narrow": 0, "wide": 0}
+
+                def write(cam: str, frame: int, image: object) -> None:
+                    ok, buf = cv2.imencode(".png", image)
+                    if not ok:
+                        raise CaptureError(f"could not encode frame {frame}", narrow_video)
+                    (tmp / cam).mkdir(exist_ok=True)
+                    atomic_write_bytes(tmp / cam / f"{frame:06d}.png", buf.tobytes())
+                    written[cam] += 1
+                    bar.update(task, item=f"{written['narrow']} narrow, {written['wide']} wide kept")
+
+                def seen(n: int) -> None:
+                    bar.update(task, completed=n)
+
+                if kind == "boards":
+                    rep = select_board_frames(*infos, rig_cfg.target, write, pairing, board_sel, seen)
+                else:
+                    rep = select_scene_frames(*infos, write, pairing, scene_sel, seen)
+                for cam in ("narrow", "wide"):
+                    (tmp / cam).mkdir(exist_ok=True)
+                if not any(rep.kept.values()):
+                    raise CaptureError(f"no frame passed the {kind} selection "
+                                       f"({json.dumps(rep.reasons)})", narrow_video)
+            files = {out / f"extract_{kind}.json": json.dumps(rep.data(), indent=1)}
+            if rig is not None or not existing.is_file():
+                files[existing] = rig_text
+            atomic_write_files(files, locks=locks)
+    except DualcamError as exc:
+        _fail(exc)
+    table = Table("camera", "views kept", "dropped (reason: frames)", "coverage")
+    for cam in ("narrow", "wide"):
+        dropped = ", ".join(f"{k}: {v}" for k, v in sorted(rep.reasons[cam].items())
+                            if not k.startswith("kept"))
+        cov = rep.coverage[cam]
+        cov_text = (f"{cov['cells_covered']:.0%} of cells, corners "
+                    f"{'covered' if cov['corners_covered'] else 'NOT covered'}"
+                    if "cells_covered" in cov else f"{cov['slots_filled']} of {cov['slots']} slots")
+        table.add_row(cam, str(len(rep.kept[cam])), dropped or "-", cov_text)
+    _out.print(table)
+    _out.print(f"read {rep.frames_read} frame pairs, looked at {rep.frames_processed}; "
+               f"wrote {out / kind}")

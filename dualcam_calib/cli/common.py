@@ -1,0 +1,157 @@
+"""What every command shares: the typer app, one-line errors, progress bars, output checks."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from .. import __version__
+from ..errors import DualcamError, OutputExistsError
+
+app = typer.Typer(
+    name="dualcam-calib",
+    help="Calibrate a narrow + wide camera rig: intrinsics, homography, region R0, runtime file.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+_state = {"debug": False}
+_err = Console(stderr=True)
+_out = Console()
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"dualcam-calib {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                          help="Print the version and exit.")] = False,
+    debug: Annotated[bool, typer.Option("--debug", help="Show tracebacks on errors.")] = False,
+) -> None:
+    _state["debug"] = debug
+
+
+def _fail(exc: DualcamError) -> None:
+    if _state["debug"]:
+        raise exc
+    _err.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False, soft_wrap=True)
+    raise typer.Exit(2)
+
+
+class _Progress(Progress):
+    """A progress display that erases itself when its block fails: the error stays one line."""
+
+    def __exit__(self, exc_type: Any, exc_val: Any, exc_tb: Any) -> None:
+        if exc_type is not None:
+            self.live.transient = True
+        super().__exit__(exc_type, exc_val, exc_tb)
+
+
+def _progress() -> Progress:
+    return _Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+        TextColumn("{task.fields[item]}"), console=_err, transient=False,
+    )
+
+
+def _warn(message: str) -> None:
+    _err.print(f"[yellow]warning:[/] {message}", highlight=False, soft_wrap=True)
+
+
+def _cache_dir(cache: Path | None, no_cache: bool = False) -> Path | None:
+    """The detection cache to use: checked now; an unwritable one is a warning, not an error."""
+    from ..io.cache import default_cache_dir, open_cache
+
+    path, warning = open_cache(None if no_cache else (cache or default_cache_dir()))
+    if warning:
+        _warn(warning)
+    return path
+
+
+def _print_skipped(cam: str, skipped: dict[str, str] | Any, limit: int = 20) -> None:
+    """Every image a stage did not use, with the reason (the first ``limit``, then a count)."""
+    items = list(skipped.items())
+    if not items:
+        return
+    shown = "; ".join(f"{n}: {r}" for n, r in items[:limit])
+    more = f"; and {len(items) - limit} more (see the JSON)" if len(items) > limit else ""
+    _err.print(f"[yellow]skipped[/] {cam}: {len(items)} image(s): {shown}{more}", highlight=False,
+               soft_wrap=True)
+
+
+def _print_set_aside(cam: str, names: tuple[str, ...]) -> None:
+    if names:
+        _err.print(f"[yellow]set aside[/] {cam}: {len(names)} view(s) that fit far worse than the "
+                   f"others (outliers): {', '.join(names)}", highlight=False, soft_wrap=True)
+
+
+def _refuse_existing(paths: list[Path], force: bool) -> None:
+    for p in paths:
+        if p.exists() and not force:
+            raise OutputExistsError("already exists (use --force to replace it)", p)
+
+
+def _load_camera(path: Path):
+    from ..errors import CameraModelError, SchemaError
+    from ..geometry.camera import CameraModel
+    from ..io.fileio import load_yaml
+
+    data = load_yaml(path, SchemaError)
+    try:
+        return CameraModel.from_dict(data)
+    except CameraModelError as exc:
+        raise SchemaError(f"not a camera block: {exc.detail}", path) from None
+
+
+def _default_capture() -> Path:
+    rel = Path("sample_captures") / "dualcam-sim"
+    if rel.exists():
+        return rel
+    bundled = Path(__file__).resolve().parents[2] / rel  # a source checkout's own sample
+    _warn(f"no CAPTURE given and no {rel} here: calibrating the bundled sample capture {bundled}")
+    return bundled
+
+
+def _utc_stamp() -> tuple[str, str]:
+    """(ISO time, folder stamp) of now, UTC, to the second."""
+    import datetime as dt
+
+    now = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
+    return now.isoformat(), now.strftime("%Y%m%dT%H%M%SZ")
+
+
+def _default_output(parent: Path, rig: str, stamp: str, source: Path) -> tuple[Path, Any]:
+    """``parent/<rig>/<stamp>`` (``-2``, ``-3`` ... when taken), locked for this run."""
+    from ..errors import OutputError
+    from ..io.fileio import lock_new_folder, path_component_problem
+
+    if problem := path_component_problem(rig):
+        raise OutputError(f"rig name {problem}: give --out", source)
+    return lock_new_folder(parent / rig, stamp)
+
+
+def _refuse_foreign(target: Path) -> None:
+    """calibrate replaces its output folder as a whole: never one holding other people's files."""
+
+    if not target.exists():
+        return
+    if not target.is_dir():
+        raise OutputExistsError("exists and is not a folder", target)
+    from ..pipeline.calibrate import OUTPUT_FILES
+
+    # our own names, and temporaries an older version may have left there
+    foreign = sorted(p.name for p in target.iterdir() if p.name not in OUTPUT_FILES
+                     and not (p.name.startswith(".") and p.name.endswith(".tmp")))
+    if foreign:
+        shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
+        raise OutputExistsError(f"holds files calibrate did not write ({shown}); calibrate "
+                                "replaces its output folder as a whole: give a new or empty one",
+                                target)

@@ -1,0 +1,1 @@
+"""Exports of a calibration (OpenCV, ROS, Kalibr), YOLO dataset tools, printable targets."""

@@ -1,0 +1,422 @@
+"""Lens models: one camera-model type for all of them.
+
+Pixel convention (the whole package uses it):
+    A pixel position is ``(x, y) = (column, row)`` in float64, with the *centre* of the top-left
+    pixel at ``(0, 0)`` (OpenCV's convention; COLMAP puts its origin at that pixel's corner, so a
+    COLMAP coordinate is ours + 0.5). Point arrays are ``(N, 2)`` (pixels) or ``(N, 3)``
+    (camera-frame points, metres, x right, y down, z forward); boxes are ``(N, 4)`` as
+    ``x0, y0, x1, y1``.
+
+Three spaces appear for every camera:
+    * *distorted pixels*: where a point appears in the real image;
+    * *normalized coordinates* ``(X/Z, Y/Z)`` of a camera-frame point (the undistorted ray);
+    * *ideal pixels*: ``K @ (X/Z, Y/Z, 1)`` with the camera's own ``camera_matrix`` K, i.e. the
+      pinhole image the camera would take without distortion. Homographies between cameras map
+      ideal pixels to ideal pixels.
+
+Models (distortion in OpenCV's coefficient order):
+    * ``opencv-radtan``: ``k1 k2 p1 p2 k3`` (Brown-Conrady, ``cv2.projectPoints`` with 5 terms);
+    * ``opencv-rational``: ``k1 k2 p1 p2 k3 k4 k5 k6`` (rational radial, 8 terms);
+    * ``opencv-fisheye``: ``k1 k2 k3 k4`` (Kannala-Brandt equidistant polynomial,
+      ``cv2.fisheye``): ``theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)``
+      [Kannala & Brandt, PAMI 2006, eq. 6].
+
+``camera_matrix`` is applied as the full upper-triangular matrix (skew included, which only
+the fisheye calibration can estimate).
+
+Undistortion is solved by Newton's method with a backtracking line search to machine
+precision, not by OpenCV's fixed-point iteration, which stops early (5 iterations by default)
+and drifts in the corners of strongly distorted images.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..errors import CameraModelError
+
+#: Lens-model name -> number of distortion coefficients.
+MODEL_N_COEFFS: dict[str, int] = {
+    "opencv-radtan": 5,
+    "opencv-rational": 8,
+    "opencv-fisheye": 4,
+}
+MODELS = tuple(MODEL_N_COEFFS)
+
+_NEWTON_MAX_ITER = 60
+_NEWTON_TOL = 1e-13  # normalized units: 2e-10 px at f = 2000 px, far below any need
+
+
+def as_points(points: Any, dim: int, name: str = "points") -> np.ndarray:
+    """Validate and return ``points`` as a float64 ``(N, dim)`` array (a single point is allowed)."""
+    arr = np.asarray(points, dtype=np.float64)
+    if arr.ndim == 1 and arr.shape[0] == dim:
+        arr = arr[None, :]
+    if arr.size == 0 and arr.ndim <= 2:  # no points: (0,), (0, dim) and [] alike
+        arr = arr.reshape(0, dim)
+    if arr.ndim != 2 or arr.shape[1] != dim:
+        raise CameraModelError(f"{name} must have shape (N, {dim}), got {np.shape(points)}")
+    return arr
+
+
+def _newton(x: np.ndarray, target: np.ndarray, forward: Any, step_fn: Any, norm: Any,
+            tol: float) -> np.ndarray:
+    """Solve ``forward(x) = target`` elementwise by Newton's method.
+
+    A full step is tried first; points where it does not decrease ``norm(residual)`` backtrack
+    by halving. A point stops when its residual is below ``tol`` or no step decreases it (float64
+    precision reached, or a fold of a non-monotonic lens polynomial).
+    """
+    res = forward(x) - target
+    err = norm(res)
+    active = np.nonzero(np.isfinite(err) & (err > tol))[0]
+    for _ in range(_NEWTON_MAX_ITER):
+        if active.size == 0:
+            break
+        step = step_fn(x[active], res[active])
+        lam = 1.0
+        todo = np.arange(active.size)
+        moved = np.zeros(active.size, dtype=bool)
+        for _ in range(20):
+            idx = active[todo]
+            cand = x[idx] - lam * step[todo]
+            cres = forward(cand) - target[idx]
+            cerr = norm(cres)
+            ok = cerr < err[idx]
+            x[idx[ok]], res[idx[ok]], err[idx[ok]] = cand[ok], cres[ok], cerr[ok]
+            moved[todo[ok]] = True
+            todo = todo[~ok]
+            if todo.size == 0:
+                break
+            lam *= 0.5
+        active = active[moved]
+        active = active[err[active] > tol]
+    return x
+
+
+@dataclass(frozen=True, eq=False)
+class CameraModel:
+    """A calibrated camera: lens model, image size, camera matrix and distortion.
+
+    Attributes:
+        model: one of :data:`MODELS`.
+        width, height: image size in pixels.
+        camera_matrix: (3, 3) float64, ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]``.
+        distortion: float64 vector in OpenCV order, length :data:`MODEL_N_COEFFS` [model].
+    """
+
+    model: str
+    width: int
+    height: int
+    camera_matrix: np.ndarray
+    distortion: np.ndarray
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.model, str) or self.model not in MODEL_N_COEFFS:
+            raise CameraModelError(f"unknown lens model {self.model!r} (expected one of {MODELS})")
+        for name in ("width", "height"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
+                raise CameraModelError(f"{name} must be a positive integer, got {value!r}")
+            object.__setattr__(self, name, int(value))
+        K = np.array(self.camera_matrix, dtype=np.float64)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+            raise CameraModelError(f"camera_matrix must be a finite 3x3 matrix, got {K.tolist()}")
+        if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
+            raise CameraModelError("camera_matrix must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+        if not (K[0, 0] > 0 and K[1, 1] > 0):
+            raise CameraModelError(f"focal lengths must be positive, got {K[0, 0]}, {K[1, 1]}")
+        D = np.array(self.distortion, dtype=np.float64).reshape(-1)
+        n = MODEL_N_COEFFS[self.model]
+        if D.shape != (n,):
+            raise CameraModelError(
+                f"{self.model} needs {n} distortion coefficients, got {D.shape[0]}"
+            )
+        if not np.all(np.isfinite(D)):
+            raise CameraModelError(f"distortion coefficients must be finite, got {D.tolist()}")
+        K.flags.writeable = False
+        D.flags.writeable = False
+        object.__setattr__(self, "camera_matrix", K)
+        object.__setattr__(self, "distortion", D)
+
+    # ------------------------------------------------------------------ basics
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, CameraModel):
+            return NotImplemented
+        return (
+            self.model == other.model
+            and self.image_size == other.image_size
+            and np.array_equal(self.camera_matrix, other.camera_matrix)
+            and np.array_equal(self.distortion, other.distortion)
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.model, self.image_size, self.camera_matrix.tobytes(),
+                     self.distortion.tobytes()))
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(width, height) in pixels."""
+        return self.width, self.height
+
+    @property
+    def is_fisheye(self) -> bool:
+        return self.model == "opencv-fisheye"
+
+    @property
+    def fx(self) -> float:
+        return float(self.camera_matrix[0, 0])
+
+    @property
+    def fy(self) -> float:
+        return float(self.camera_matrix[1, 1])
+
+    @property
+    def cx(self) -> float:
+        return float(self.camera_matrix[0, 2])
+
+    @property
+    def cy(self) -> float:
+        return float(self.camera_matrix[1, 2])
+
+    def opencv_distortion(self) -> np.ndarray:
+        """Distortion as OpenCV wants it: (1, n) for cv2.*, (4,) for cv2.fisheye.*."""
+        return self.distortion.copy() if self.is_fisheye else self.distortion[None, :].copy()
+
+    # ------------------------------------------------ ideal pixels <-> normalized
+    def normalized_from_ideal(self, ideal_px: Any) -> np.ndarray:
+        """Ideal pixels (N, 2) -> normalized coordinates (N, 2)."""
+        p = as_points(ideal_px, 2, "ideal_px")
+        K = self.camera_matrix
+        y = (p[:, 1] - K[1, 2]) / K[1, 1]
+        x = (p[:, 0] - K[0, 2] - K[0, 1] * y) / K[0, 0]
+        return np.stack([x, y], axis=1)
+
+    def ideal_from_normalized(self, xy: Any) -> np.ndarray:
+        """Normalized coordinates (N, 2) -> ideal pixels (N, 2)."""
+        n = as_points(xy, 2, "normalized")
+        K = self.camera_matrix
+        return np.stack(
+            [K[0, 0] * n[:, 0] + K[0, 1] * n[:, 1] + K[0, 2], K[1, 1] * n[:, 1] + K[1, 2]], axis=1
+        )
+
+    # ------------------------------------------------------------ distortion maps
+    def _distort_normalized(self, xy: np.ndarray) -> np.ndarray:
+        """Normalized undistorted (N, 2) -> normalized distorted (N, 2)."""
+        x, y = xy[:, 0], xy[:, 1]
+        D = self.distortion
+        if self.is_fisheye:
+            r = np.hypot(x, y)
+            theta = np.arctan(r)
+            t2 = theta * theta
+            theta_d = theta * (1 + t2 * (D[0] + t2 * (D[1] + t2 * (D[2] + t2 * D[3]))))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                scale = np.where(r > 1e-12, theta_d / r, 1.0)
+            return xy * scale[:, None]
+        g, _ = self._radial(x * x + y * y)
+        p1, p2 = D[2], D[3]
+        xd = x * g + 2 * p1 * x * y + p2 * (x * x + y * y + 2 * x * x)
+        yd = y * g + p1 * (x * x + y * y + 2 * y * y) + 2 * p2 * x * y
+        return np.stack([xd, yd], axis=1)
+
+    def _radial(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Radial factor g(r^2) of the radtan/rational models and dg/d(r^2)."""
+        D = self.distortion
+        k1, k2, k3 = D[0], D[1], D[4]
+        k4, k5, k6 = (D[5], D[6], D[7]) if D.shape[0] == 8 else (0.0, 0.0, 0.0)
+        num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+        dnum = k1 + r2 * (2 * k2 + 3 * k3 * r2)
+        dden = k4 + r2 * (2 * k5 + 3 * k6 * r2)
+        return num / den, (dnum * den - num * dden) / (den * den)
+
+    def _undistort_normalized_radtan(self, xyd: np.ndarray) -> np.ndarray:
+        """Invert the radtan/rational map by 2-D Newton, backtracking where a step overshoots."""
+        D = self.distortion
+        p1, p2 = D[2], D[3]
+
+        def newton_step(xy: np.ndarray, res: np.ndarray) -> np.ndarray:
+            x, y = xy[:, 0], xy[:, 1]
+            g, dg = self._radial(x * x + y * y)
+            j11 = g + 2 * x * x * dg + 2 * p1 * y + 6 * p2 * x
+            j12 = 2 * x * y * dg + 2 * p1 * x + 2 * p2 * y
+            j22 = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x
+            det = j11 * j22 - j12 * j12
+            with np.errstate(invalid="ignore", divide="ignore"):
+                step = np.stack([(j22 * res[:, 0] - j12 * res[:, 1]) / det,
+                                 (j11 * res[:, 1] - j12 * res[:, 0]) / det], axis=1)
+            step[~np.isfinite(step)] = 0.0
+            return step
+
+        def sqnorm(r: np.ndarray) -> np.ndarray:
+            return r[:, 0] * r[:, 0] + r[:, 1] * r[:, 1]
+
+        return _newton(xyd.copy(), xyd, self._distort_normalized, newton_step, sqnorm,
+                       _NEWTON_TOL**2)
+
+    def _theta_from_theta_d(self, theta_d: np.ndarray) -> np.ndarray:
+        """Invert the Kannala-Brandt polynomial by 1-D Newton on theta, kept in [0, pi]."""
+        k1, k2, k3, k4 = self.distortion
+
+        def forward(t: np.ndarray) -> np.ndarray:
+            t = np.clip(t, 0.0, np.pi)
+            t2 = t * t
+            return t * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+
+        def newton_step(t: np.ndarray, res: np.ndarray) -> np.ndarray:
+            t2 = t * t
+            df = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                step = res / df
+            step[~np.isfinite(step)] = 0.0
+            return step
+
+        theta = _newton(np.clip(theta_d, 0.0, np.pi), theta_d, forward, newton_step, np.abs,
+                        _NEWTON_TOL)
+        return np.clip(theta, 0.0, np.pi)
+
+    # ----------------------------------------------------------------- public
+    def distort_points(self, ideal_px: Any) -> np.ndarray:
+        """Ideal pixels (N, 2) -> distorted pixels (N, 2)."""
+        xy = self.normalized_from_ideal(ideal_px)
+        return self.ideal_from_normalized(self._distort_normalized(xy))
+
+    def undistort_points(self, pixels: Any) -> np.ndarray:
+        """Distorted pixels (N, 2) -> ideal pixels (N, 2).
+
+        For a fisheye camera, a pixel whose ray is at or beyond 90 deg from the optical axis has
+        no ideal pixel and comes back as NaN.
+        """
+        return self.ideal_from_normalized(self._normalized_from_pixels(pixels))
+
+    def _normalized_from_pixels(self, pixels: Any) -> np.ndarray:
+        xyd = self.normalized_from_ideal(as_points(pixels, 2, "pixels"))
+        if not self.is_fisheye:
+            return self._undistort_normalized_radtan(xyd)
+        theta_d = np.hypot(xyd[:, 0], xyd[:, 1])
+        theta = self._theta_from_theta_d(theta_d)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            scale = np.where(theta_d > 1e-12, np.tan(theta) / theta_d, 1.0)
+        scale = np.where(theta < np.pi / 2, scale, np.nan)
+        return xyd * scale[:, None]
+
+    def project(self, points_cam: Any) -> np.ndarray:
+        """Camera-frame points (N, 3) -> distorted pixels (N, 2).
+
+        Points with z <= 0 are NaN for the perspective models; the fisheye model projects any
+        direction off the backward axis (theta = atan2(r, z) in [0, pi)).
+        """
+        P = as_points(points_cam, 3, "points_cam")
+        X, Y, Z = P[:, 0], P[:, 1], P[:, 2]
+        if self.is_fisheye:
+            r = np.hypot(X, Y)
+            theta = np.arctan2(r, Z)
+            k1, k2, k3, k4 = self.distortion
+            t2 = theta * theta
+            theta_d = theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                scale = np.where(r > 0, theta_d / r, 0.0)
+            xyd = np.stack([X * scale, Y * scale], axis=1)
+            xyd[(r == 0) & (Z <= 0)] = np.nan  # the backward axis and the centre itself
+            return self.ideal_from_normalized(xyd)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            xy = np.stack([X / Z, Y / Z], axis=1)
+        xy[Z <= 0] = np.nan
+        return self.ideal_from_normalized(self._distort_normalized(xy))
+
+    def unproject(self, pixels: Any) -> np.ndarray:
+        """Distorted pixels (N, 2) -> unit rays in the camera frame (N, 3)."""
+        xyd = self.normalized_from_ideal(as_points(pixels, 2, "pixels"))
+        if self.is_fisheye:
+            theta_d = np.hypot(xyd[:, 0], xyd[:, 1])
+            theta = self._theta_from_theta_d(theta_d)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                s = np.where(theta_d > 1e-12, np.sin(theta) / theta_d, 1.0)
+            return np.stack([xyd[:, 0] * s, xyd[:, 1] * s, np.cos(theta)], axis=1)
+        xy = self._undistort_normalized_radtan(xyd)
+        rays = np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
+        return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+    def pixel_grid(self, step_px: float = 1.0, margin_px: float = 0.0) -> np.ndarray:
+        """A regular grid of pixel positions over the image, (N, 2), rows then columns."""
+        xs = np.arange(-margin_px, self.width - 1 + margin_px + 1e-9, step_px)
+        ys = np.arange(-margin_px, self.height - 1 + margin_px + 1e-9, step_px)
+        gx, gy = np.meshgrid(xs, ys)
+        return np.stack([gx.ravel(), gy.ravel()], axis=1)
+
+    def horizontal_fov_deg(self) -> float:
+        """Angle between the rays through the left and right image edges at the centre row."""
+        rays = self.unproject([[-0.5, self.cy], [self.width - 0.5, self.cy]])
+        return float(np.degrees(np.arccos(np.clip(rays[0] @ rays[1], -1.0, 1.0))))
+
+    # ------------------------------------------------------------- plain data
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form (the camera block of the calibration file)."""
+        return {
+            "model": self.model,
+            "image_size": {"width": self.width, "height": self.height},
+            "camera_matrix": [[float(v) for v in row] for row in self.camera_matrix],
+            "distortion": [float(v) for v in self.distortion],
+        }
+
+    @classmethod
+    def from_dict(cls, data: Any) -> CameraModel:
+        """Inverse of :meth:`to_dict`; extra keys (e.g. ``rms_px``) are ignored here."""
+        if not isinstance(data, dict):
+            raise CameraModelError("camera block must be a mapping")
+        missing = [k for k in ("model", "image_size", "camera_matrix", "distortion")
+                   if k not in data]
+        if missing:
+            raise CameraModelError(f"camera block is missing {missing}")
+        size = data["image_size"]
+        if not isinstance(size, dict) or set(size) != {"width", "height"}:
+            raise CameraModelError("image_size must be {width: W, height: H}")
+        try:
+            K = np.array(data["camera_matrix"], dtype=np.float64)
+            D = np.array(data["distortion"], dtype=np.float64)
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise CameraModelError(f"camera_matrix/distortion are not numeric: {exc}") from None
+        return cls(data["model"], size["width"], size["height"], K, D)
+
+
+def check_monotonic(camera: CameraModel, n_dirs: int = 180, n_samples: int = 4000,
+                    margin_px: float = 0.0) -> dict[str, Any]:
+    """Is the distortion monotonic along every ray from the principal point to the image edge?
+
+    Along each of ``n_dirs`` directions the undistorted radius (or, for the fisheye, the angle
+    from the axis) is swept outwards; the distorted pixel must move outwards until it leaves
+    the image grown by ``margin_px``. A fold inside the image means two scene directions land
+    on one pixel, which no lens does and which breaks undistortion.
+
+    Returns ``{"ok", "min_step_px", "fold_at_px"}``: the smallest outward step between samples
+    and, on a fold, the pixel where it happens.
+    """
+    phis = np.linspace(0, 2 * np.pi, n_dirs, endpoint=False)
+    if camera.is_fisheye:
+        s = np.linspace(0.0, np.radians(179.0), n_samples)
+    else:
+        s = np.tan(np.linspace(0.0, np.radians(88.0), n_samples))
+    worst = np.inf
+    fold_at_px: list[float] | None = None
+    lo, hi_x, hi_y = -0.5 - margin_px, camera.width - 0.5 + margin_px, camera.height - 0.5 + margin_px
+    for phi in phis:
+        d = np.array([np.cos(phi), np.sin(phi)])
+        if camera.is_fisheye:
+            pts = np.stack([np.sin(s) * d[0], np.sin(s) * d[1], np.cos(s)], axis=1)
+        else:
+            pts = np.stack([s * d[0], s * d[1], np.ones_like(s)], axis=1)
+        px = camera.project(pts)
+        radial = (px - [camera.cx, camera.cy]) @ d
+        with np.errstate(invalid="ignore"):
+            inside = (px[:, 0] >= lo) & (px[:, 0] <= hi_x) & (px[:, 1] >= lo) & (px[:, 1] <= hi_y)
+        outside = np.nonzero(~inside)[0]
+        end = outside[0] + 1 if outside.size else s.size  # up to the first sample outside
+        steps = np.diff(radial[:end])
+        if steps.size and steps.min() < worst:
+            worst = float(steps.min())
+            if worst <= 0:
+                fold_at_px = [float(v) for v in px[int(np.argmin(steps))]]
+    return {"ok": bool(worst > 0), "min_step_px": float(worst), "fold_at_px": fold_at_px}

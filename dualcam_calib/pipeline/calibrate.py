@@ -1,0 +1,269 @@
+"""Whole stages in order over a capture, and the writing of a run's outputs.
+
+Each stage takes plain inputs and returns its result dataclass (:func:`run_intrinsics`,
+:func:`run_rig_intrinsics`, :func:`run_homography`, :func:`run_calibration`); :func:`write_run`
+turns a run into its output folder (calib.yaml, the per-stage JSON, the exports, metrics.json,
+report.html) in one atomic step. The CLI calls these and prints; tests and benchmarks call
+the same functions.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..calib.detect import BLANK_CONTRAST_DN, Detection, detect_images, local_contrast, refuse_unusable
+from ..calib.homography import (
+    HomographyOptions,
+    PairImages,
+    fit_rig_homography,
+    mapping_uncertainty,
+)
+from ..calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
+from ..calib.region import region_r0
+from ..calib.rig import Extrinsics, JointOutcome, refine_jointly, solve_extrinsics
+from ..errors import CalibrationError, CaptureError, EstimationError
+from ..export.formats import export_files
+from ..geometry.camera import CameraModel
+from ..geometry.homography import plane_homography
+from ..io.capture import Capture
+from ..io.fileio import OutputLocks, atomic_directory, atomic_symlink, atomic_write_text
+from ..io.images import read_grey
+from ..report.calibration import render_report
+from ..runtime.calibfile import CalibrationFile
+from ..runtime.fusion import DEFAULT_ZETA
+from .metrics import (
+    build_metrics,
+    calibration_quality,
+    camera_report,
+    homography_json,
+    homography_summary,
+    overall_status,
+)
+from .results import HomographyStage, RigCalibrationRun
+
+
+def detect_boards(capture: Capture, camera: str, cache_dir: Path | None,
+                  progress: Callable[[Path, bool], None] | None = None) -> list[Detection]:
+    """Detect the rig's target in every board image of ``camera``."""
+    return detect_images(capture.boards[camera], capture.rig.target, cache_dir,
+                         progress=progress)
+
+
+def run_intrinsics(capture: Capture, camera: str, cache_dir: Path | None,
+                   progress: Callable[[Path, bool], None] | None = None,
+                   options: IntrinsicsOptions | None = None) -> IntrinsicsResult:
+    """Detection and intrinsic calibration of one camera; the model hint of rig.yaml is obeyed."""
+    if camera not in capture.boards or not capture.boards[camera]:
+        raise CalibrationError(f"no board images for camera '{camera}'", capture.root)
+    size = capture.image_size(camera)
+    dets = detect_boards(capture, camera, cache_dir, progress)
+    hint = capture.rig.cameras[camera].model
+    opt = options or IntrinsicsOptions(model=hint)
+    try:
+        return calibrate_intrinsics(dets, size, opt)
+    except CalibrationError as exc:  # named by its folder, boards/<camera>
+        raise CalibrationError(exc.detail, capture.root / "boards" / camera) from None
+
+
+def run_rig_intrinsics(capture: Capture, cache_dir: Path | None,
+                       progress: Callable[[str, Path, bool], None] | None = None,
+                       models: dict[str, str] | None = None, joint: bool = True) -> JointOutcome:
+    """Both cameras' intrinsics; refined jointly through the rig when boards are shared.
+
+    ``progress(camera, path, cached)`` reports detection. ``models`` overrides rig.yaml's hints.
+    The outcome says whether the joint solution was kept, and why (or why not).
+    """
+    results = {}
+    for cam in ("narrow", "wide"):
+        model = (models or {}).get(cam) or capture.rig.cameras[cam].model
+        cb = (lambda p, c, cam=cam: progress(cam, p, c)) if progress is not None else None
+        results[cam] = run_intrinsics(capture, cam, cache_dir, cb, IntrinsicsOptions(model=model))
+    if not joint:
+        return JointOutcome(results["narrow"], results["wide"], None,
+                            "joint refinement not asked for: separate calibrations")
+    return refine_jointly(results["narrow"], results["wide"])
+
+
+def scene_pair_problem(narrow: np.ndarray, wide: np.ndarray) -> str:
+    """Why a scene pair cannot be matched, or "": the blank-frame rule of the board views."""
+    for cam, image in (("narrow", narrow), ("wide", wide)):
+        if (contrast := local_contrast(image)) < BLANK_CONTRAST_DN:
+            return f"blank image ({cam}; no contrast: {contrast:.0f} DN edges)"
+    return ""
+
+
+def read_scene_pairs(capture: Capture) -> tuple[list[PairImages], dict[str, str]]:
+    """The capture's usable scene pairs, decoded, and the skipped ones (stem -> reason).
+
+    An unreadable or blank image skips its pair (reported); the stage is refused by
+    :func:`.detect.refuse_unusable`'s rule: no usable pair, or most of them blank.
+    """
+    pairs, skipped = [], {}
+    for p in capture.scene:
+        try:
+            n, w = read_grey(p.narrow), read_grey(p.wide)
+        except CaptureError as exc:
+            skipped[p.stem] = f"{exc.detail} ({exc.path.name})"
+            continue
+        if problem := scene_pair_problem(n, w):
+            skipped[p.stem] = problem
+            continue
+        pairs.append(PairImages(p.stem, n, w))
+    refuse_unusable("scene pairs", len(capture.scene), skipped, 1, capture.root / "scene")
+    return pairs, skipped
+
+
+def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
+                   cache_dir: Path | None, opt: HomographyOptions | None = None,
+                   depth_range_m: tuple[float, float] = (20.0, 200.0),
+                   extrinsics: Extrinsics | None = None,
+                   progress: Callable[[str], None] | None = None) -> HomographyStage:
+    """SIFT homography over the capture's scene pairs, R0, extrinsics, plane and depth budget.
+
+    Extrinsics are solved from the board views both cameras saw (intrinsics fixed) unless
+    given; without shared boards the stage still fits H but reports no plane or depth budget.
+    """
+    opt = opt or HomographyOptions()
+    say = progress or (lambda _msg: None)
+    if not capture.scene:
+        raise EstimationError("no scene pairs (scene/narrow, scene/wide)", capture.root / "scene")
+    for cam, model in (("narrow", narrow), ("wide", wide)):
+        if capture.image_size(cam) != model.image_size:
+            raise EstimationError(
+                f"{cam} images are {capture.image_size(cam)} but the {cam} calibration is for "
+                f"{model.image_size}", capture.root)
+    if extrinsics is None and capture.board_pairs():
+        say("extrinsics from shared board views")
+        try:
+            dn = detect_boards(capture, "narrow", cache_dir)
+            dw = detect_boards(capture, "wide", cache_dir)
+            extrinsics = solve_extrinsics(narrow, wide, dn, dw)
+        except CalibrationError as exc:
+            say(f"no extrinsics: {exc.detail}")
+    prior = None
+    if extrinsics is not None:
+        prior = plane_homography(narrow, wide, extrinsics.R_wide_from_narrow,
+                                 extrinsics.t_wide_from_narrow_m, None, np.inf)
+    pairs, skipped = read_scene_pairs(capture)
+    say(f"SIFT on {len(pairs)} scene pairs")
+    res = fit_rig_homography(narrow, wide, pairs, opt, prior_H=prior)
+    H = res.H_wide_from_narrow
+    region = region_r0(narrow, wide, H)
+    grid = narrow.pixel_grid(40.0, margin_px=0.5)
+    unc = mapping_uncertainty(narrow, wide, res.refinement, grid)
+    summary = homography_summary(narrow, wide, res, region, unc, grid, skipped, extrinsics,
+                                 depth_range_m)
+    return HomographyStage(res, region, extrinsics, summary)
+
+
+def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
+                    progress: Callable[[str, str, float], None] | None = None,
+                    zeta: float = DEFAULT_ZETA, depth_range_m: tuple[float, float] = (20.0, 200.0),
+                    homography_options: HomographyOptions | None = None) -> RigCalibrationRun:
+    """Intrinsics of both cameras (joint), extrinsics, homography, R0: the calibration file.
+
+    ``progress(stage, message, fraction)`` reports what is running.
+    """
+    from .. import __version__
+
+    say = progress or (lambda _s, _m, _f: None)
+    n_boards = {cam: len(capture.boards[cam]) for cam in ("narrow", "wide")}
+    done = {"narrow": 0, "wide": 0}
+
+    def detected(cam: str, path: Path, cached: bool) -> None:
+        done[cam] += 1
+        say("detect", f"{cam} {path.name}{' (cached)' if cached else ''}",
+            done[cam] / max(n_boards[cam], 1))
+
+    say("intrinsics", "detecting and solving both cameras", 0.0)
+    joint = run_rig_intrinsics(capture, cache_dir, detected)
+    intr = {"narrow": joint.narrow, "wide": joint.wide}
+    say("homography", "SIFT matching and robust fit", 0.0)
+    stage = run_homography(capture, intr["narrow"].camera, intr["wide"].camera, cache_dir,
+                           homography_options, depth_range_m, extrinsics=joint.rig,
+                           progress=lambda msg: say("homography", msg, 0.5))
+    extra, quality = calibration_quality(intr, stage.summary)
+    ext_final = stage.extrinsics
+    cal = CalibrationFile(
+        capture.rig.name, created_utc, f"dualcam-calib {__version__}",
+        intr["narrow"].camera, intr["wide"].camera, stage.result.H_wide_from_narrow, stage.region,
+        zeta,
+        ext_final.R_wide_from_narrow if ext_final is not None else None,
+        ext_final.t_wide_from_narrow_m if ext_final is not None else None,
+        extra, quality)
+    say("done", "calibration complete", 1.0)
+    return RigCalibrationRun(capture, joint, stage, cal)
+
+
+# ------------------------------------------------------------------ the outputs
+#: what each file of a calibrate output folder holds (listed in the report)
+OUTPUT_FILES = {
+    "calib.yaml": "the calibration the detector runtime loads (schema dualcam-calib/1)",
+    "calib.opencv.yaml": "the same in OpenCV FileStorage form",
+    "camera_info_narrow.yaml": "ROS camera_info of the narrow camera",
+    "camera_info_wide.yaml": "ROS camera_info of the wide camera",
+    "camchain.yaml": "Kalibr camchain",
+    "intrinsics_narrow.json": "every view and corner of the narrow solve",
+    "intrinsics_wide.json": "every view and corner of the wide solve",
+    "homography.json": "the homography stage and every SIFT match",
+    "metrics.json": "every number of this report (dualcam-calib report OUT re-renders it)",
+    "report.html": "this report",
+}
+
+
+@dataclass(frozen=True, eq=False)
+class WrittenRun:
+    """What :func:`write_run` wrote: the folder, the metrics (with the verdict) and the export
+    warnings."""
+
+    folder: Path
+    metrics: dict[str, Any]
+    warnings: tuple[str, ...]
+
+    @property
+    def verdict(self) -> str:
+        return overall_status(self.metrics)
+
+
+def run_files(run: RigCalibrationRun, progress: Callable[[str], None] | None = None
+              ) -> tuple[dict[str, str], dict[str, Any], tuple[str, ...]]:
+    """Every output file of ``run`` as text: (files, metrics, export warnings).
+
+    calib.yaml comes last: its presence means "complete".
+    """
+    files = {
+        "intrinsics_narrow.json": json.dumps(camera_report(run.intrinsics["narrow"]), allow_nan=False),
+        "intrinsics_wide.json": json.dumps(camera_report(run.intrinsics["wide"]), allow_nan=False),
+        "homography.json": homography_json(run.homography),
+    }
+    exported = export_files(run.calibration)
+    files.update(exported.files)
+    notes = {n: OUTPUT_FILES.get(n, "") for n in [*files, "calib.yaml", "metrics.json", "report.html"]}
+    metrics = build_metrics(run, files=notes)
+    files["metrics.json"] = json.dumps(metrics, allow_nan=False)
+    files["report.html"] = render_report(metrics, progress)
+    files["calib.yaml"] = run.calibration.dumps()
+    return files, metrics, tuple(exported.warnings)
+
+
+def write_run(run: RigCalibrationRun, folder: Path, locks: OutputLocks | None = None,
+              latest: bool = False, progress: Callable[[str], None] | None = None) -> WrittenRun:
+    """Write ``run``'s outputs into ``folder``, whole: built in a sibling folder and swapped in.
+
+    An interruption leaves the previous result (or none), never files of two runs side by side.
+    ``locks`` (taken before the work) are checked again at the swap. ``latest``: point
+    ``folder.parent/latest`` at it.
+    """
+    files, metrics, warnings = run_files(run, progress)
+    with atomic_directory(folder, force=True, locks=locks) as tmp:
+        for name, text in files.items():
+            atomic_write_text(tmp / name, text)
+    if latest:
+        atomic_symlink(folder.parent / "latest", folder.name)
+    return WrittenRun(folder, metrics, warnings)

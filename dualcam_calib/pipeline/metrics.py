@@ -1,0 +1,417 @@
+"""The one producer of the metrics data: every number a calibration run reports.
+
+Stages return typed results (:mod:`dualcam_calib.calib`, :mod:`.calibrate`); the functions here
+turn them into the plain data of the output files, each built in one place:
+
+* :func:`camera_block`, :func:`camera_report`: a camera's block and ``intrinsics_<camera>.json``;
+* :func:`homography_summary`, :func:`homography_json`: ``homography.json`` (and the homography
+  command's YAML);
+* :func:`calibration_quality`: calib.yaml's per-camera extras and ``quality``;
+* :func:`build_metrics`: ``metrics.json``, with the verdict (:func:`evaluate`: each check, its
+  number, its threshold, its status, against :class:`ReportThresholds`).
+
+:mod:`dualcam_calib.report` renders these data alone.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..calib.analysis import projection_uncertainty
+from ..calib.homography import HomographyResult, depth_budget
+from ..calib.intrinsics import IntrinsicsResult
+from ..calib.rig import Extrinsics
+from ..errors import SchemaError
+from ..geometry.camera import CameraModel
+from ..geometry.homography import best_plane_depth, plane_from_homography, plane_homography
+from ..geometry.polygon import Region
+from ..io.capture import Capture
+from ..io.targets import target_to_dict
+from ..report.html import Check, grade, worst
+from ..runtime.calibfile import plain_data
+from ..runtime.mapping import map_narrow_to_wide
+from .results import HomographyStage, RigCalibrationRun
+
+
+def worst_px(rows: list[dict[str, Any]]) -> float:
+    """The largest ``max_px`` of a depth budget's rows: its worst case over the depth range."""
+    return max(r["max_px"] for r in rows)
+
+
+# ------------------------------------------------------------------ cameras
+def camera_block(result: IntrinsicsResult) -> dict[str, Any]:
+    """A camera's block: the intrinsics CLI's YAML and the head of intrinsics_<camera>.json."""
+    block = result.camera.to_dict()
+    block.update({
+        "rms_px": result.rms_px,
+        "sigma_px": float(result.fit.sigma_px),
+        "views_used": int(result.fit.view_used.sum()),
+        "views_total": len(result.view_names) + len(result.undetected),
+        "corners_used": int(result.fit.inlier.sum()),
+        "outlier_share": result.outlier_share,
+        "std": result.std(),
+        "heldout_rms_px": float(result.model_selection[result.camera.model]["heldout_rms_px"]),
+        "projection_uncertainty_rms_px": float(result.uncertainty["rms_px"]),
+        "corners_covered": bool(result.corners_covered),
+        "distortion_monotonic": bool(result.monotonic["ok"]),
+        "joint_refinement": result.joint,
+        "corner_refinement": result.refinement,
+        "warnings": list(result.warnings),
+    })
+    return block
+
+def camera_report(result: IntrinsicsResult) -> dict[str, Any]:
+    """``intrinsics_<camera>.json``: the block, every view and corner, coverage, uncertainty."""
+    obs, fit = result.observations, result.fit
+    views = []
+    for v, name in enumerate(result.view_names):
+        sel = obs.view == v
+        inl = sel & fit.inlier
+        r = fit.residuals[inl]
+        views.append({
+            "name": name, "corners": int(sel.sum()), "inliers": int(inl.sum()),
+            "used": bool(fit.view_used[v]),
+            "rms_px": float(np.sqrt(np.mean(np.sum(r * r, 1)))) if r.size else None,
+            "cam_from_board": None if not fit.view_used[v] else {
+                "rvec": [float(x) for x in fit.rvecs[v]],
+                "t_m": [float(x) for x in fit.tvecs[v]]},
+        })
+    corners = {
+        "view": [int(v) for v in obs.view],
+        "id": [int(i) for i in obs.corner_id],
+        "observed_px": np.round(obs.image_points, 4).tolist(),
+        "residual_px": np.round(np.nan_to_num(fit.residuals, nan=0.0), 5).tolist(),
+        "inlier": [bool(b) for b in fit.inlier],
+    }
+    return {
+        "camera": camera_block(result),
+        "model_selection": result.model_selection,
+        "views": views,
+        "undetected": list(result.undetected),
+        "skipped": [{"name": n, "reason": r} for n, r in result.skipped.items()],
+        "corners": corners,
+        "coverage": {"grid": result.coverage.tolist(), "corners_covered": result.corners_covered},
+        "monotonic": result.monotonic,
+        "uncertainty": result.uncertainty,
+        "covariance": {"names": list(result.param_names), "matrix": result.covariance.tolist()},
+    }
+
+
+
+
+# ------------------------------------------------------------------ homography
+def _rms_max(v: np.ndarray) -> dict[str, float]:
+    n = np.linalg.norm(v, axis=1) if v.ndim == 2 else np.abs(v)
+    return {"rms_px": float(np.sqrt(np.nanmean(n**2))), "max_px": float(np.nanmax(n))}
+
+
+def homography_summary(narrow: CameraModel, wide: CameraModel, res: HomographyResult, region: Region,
+                       unc: np.ndarray, grid: np.ndarray, skipped: dict[str, str],
+                       extrinsics: Extrinsics | None, depth_range_m: tuple[float, float]
+                       ) -> dict[str, Any]:
+    """The homography stage as plain data (``homography.json`` without the matches).
+
+    ``unc`` is the mapping uncertainty (px) on ``grid`` (narrow pixels); with extrinsics, also
+    the plane the SIFT homography induces, its difference from the extrinsics' plane
+    homography, and the depth budget for the fitted and the best plane.
+    """
+    H = res.H_wide_from_narrow
+    summary: dict[str, Any] = {
+        "H_wide_from_narrow": [[float(v) for v in row] for row in H],
+        "R0": region.to_dict(),
+        "matching": res.stats(),
+        "skipped_pairs": [{"name": k, "reason": v} for k, v in skipped.items()],
+        "mapping_uncertainty": {"rms_px": float(np.sqrt(np.mean(unc**2))), "max_px": float(unc.max())},
+    }
+    if extrinsics is not None:
+        R, t = extrinsics.R_wide_from_narrow, extrinsics.t_wide_from_narrow_m
+        plane = plane_from_homography(H, narrow, wide, R, t)
+        d = plane["distance_m"]
+        n = np.array(plane["normal"]) if plane["normal"] is not None else None
+        H_plane = plane_homography(narrow, wide, R, t, n, d)
+        H_inf = plane_homography(narrow, wide, R, t, None, np.inf)
+        diff = map_narrow_to_wide(narrow, wide, H_plane, grid) - map_narrow_to_wide(
+            narrow, wide, H, grid)
+        zmin, zmax = depth_range_m
+        d_best = best_plane_depth(zmin, zmax)
+        H_best = plane_homography(narrow, wide, R, t, np.array([0.0, 0.0, 1.0]), d_best)
+        # dense enough to show the zero at each plane's own depth
+        planes = [z for z in (d, d_best) if zmin < z < zmax]
+        depths = np.unique(np.concatenate([np.geomspace(zmin, zmax, 25), planes]))
+        summary.update({
+            "wide_from_narrow": extrinsics.to_dict(),
+            "plane": plane,
+            "sift_vs_extrinsics_plane": _rms_max(diff),
+            "H_wide_from_narrow_at_infinity": [[float(v) for v in row] for row in H_inf],
+            "depth_budget": {
+                "depth_range_m": [float(zmin), float(zmax)],
+                "fitted": depth_budget(narrow, wide, R, t, H, d, depths) if np.isfinite(d) else None,
+                "best_plane_depth_m": float(d_best),
+                "best": depth_budget(narrow, wide, R, t, H_best, d_best, depths),
+            },
+            "H_wide_from_narrow_best_depth": [[float(v) for v in row] for row in H_best],
+        })
+    return summary
+
+
+def homography_json(stage: HomographyStage) -> str:
+    """``homography.json``: the summary and every SIFT match."""
+    return json.dumps({**stage.summary, "matches": stage.result.matches_data()}, allow_nan=False)
+
+
+def calibration_quality(intr: dict[str, IntrinsicsResult], summary: dict[str, Any]
+                        ) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
+    """calib.yaml's per-camera extras and its ``quality`` block."""
+    extra = {}
+    for cam, res in intr.items():
+        s = camera_block(res)
+        extra[cam] = {"rms_px": s["rms_px"], "heldout_rms_px": s["heldout_rms_px"],
+                      "projection_uncertainty_rms_px": s["projection_uncertainty_rms_px"],
+                      "views_used": s["views_used"], "outlier_share": s["outlier_share"]}
+    budget = summary.get("depth_budget")
+    quality: dict[str, Any] = {
+        "narrow_rms_px": extra["narrow"]["rms_px"], "wide_rms_px": extra["wide"]["rms_px"],
+        "homography_inliers": summary["matching"]["inliers"],
+        "homography_inlier_rms_px": summary["matching"]["inlier_rms_px"],
+        "mapping_uncertainty_rms_px": summary["mapping_uncertainty"]["rms_px"],
+        "mapping_uncertainty_max_px": summary["mapping_uncertainty"]["max_px"],
+    }
+    if budget is not None:
+        quality["plane_distance_m"] = summary["plane"]["distance_m"]
+        quality["parallax_worst_px_at_fitted_plane"] = (
+            worst_px(budget["fitted"]["rows"]) if budget["fitted"] else None)
+        quality["best_plane_depth_m"] = budget["best_plane_depth_m"]
+        quality["parallax_worst_px_at_best_plane"] = worst_px(budget["best"]["rows"])
+    return extra, quality
+
+
+# ------------------------------------------------------------------ metrics.json
+METRICS_SCHEMA = "dualcam-calib-metrics/1"
+MAP_STEP_PX = 40.0  # grid of the uncertainty, distortion and homography-difference maps
+
+
+@dataclass(frozen=True)
+class ReportThresholds:
+    """Pass / warn limits of the verdict table: ``(pass_max, warn_max)``, above warn it fails.
+
+    Defaults are those of a careful manual calibration of automotive cameras: reprojection
+    RMS under half a pixel, sub-0.1 px projection uncertainty where the target was seen
+    (mrcal's guidance), few outliers, and a narrow-to-wide mapping good to a pixel over the
+    working depth range, which keeps a 20 px traffic-light box's IoU above ~0.9.
+    """
+
+    reprojection_rms_px: tuple[float, float] = (0.5, 1.0)
+    heldout_over_train: tuple[float, float] = (1.3, 1.6)  # overfitting shows as a large ratio
+    projection_uncertainty_rms_px: tuple[float, float] = (0.1, 0.25)
+    outlier_share: tuple[float, float] = (0.03, 0.10)
+    homography_min_inliers: tuple[int, int] = (200, 50)  # at least (pass, warn)
+    homography_inlier_rms_px: tuple[float, float] = (1.0, 2.0)
+    mapping_uncertainty_max_px: tuple[float, float] = (0.5, 1.0)
+    sift_vs_extrinsics_plane_max_px: tuple[float, float] = (1.0, 3.0)
+    parallax_worst_px: tuple[float, float] = (1.0, 3.0)
+    # plausible ranges (min, max): outside, the units are wrong (a target spec in mm given as
+    # metres makes the baseline 1000x), not the calibration
+    baseline_m: tuple[float, float] = (0.002, 2.0)
+    board_size_m: tuple[float, float] = (0.02, 5.0)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ReportThresholds:
+        known = set(cls.__dataclass_fields__)
+        unknown = set(data) - known
+        if unknown:
+            raise SchemaError(f"unknown thresholds {sorted(unknown)}")
+        return cls(**{k: tuple(v) for k, v in data.items()})
+
+
+# ------------------------------------------------------------------ data
+def _axis(n: int, step_px: float) -> np.ndarray:
+    """Cell centres every ``step_px`` over ``0 .. n - 1``, centred in the image."""
+    a = np.arange(0.0, n, step_px)
+    return a + (n - 1 - a[-1]) / 2
+
+
+def _grid(camera: CameraModel, step_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Axes and (N, 2) points of a regular grid over the image (rows then columns)."""
+    xs, ys = _axis(camera.width, step_px), _axis(camera.height, step_px)
+    gx, gy = np.meshgrid(xs, ys)
+    return xs, ys, np.stack([gx.ravel(), gy.ravel()], axis=1)
+
+
+def distortion_displacement(camera: CameraModel, pixels: np.ndarray) -> np.ndarray:
+    """How far distortion moves each pixel: |distorted - ideal pinhole pixel|, NaN past 90 deg."""
+    ideal = camera.undistort_points(pixels)
+    return np.linalg.norm(ideal - pixels, axis=1)
+
+
+def _camera_metrics(result: IntrinsicsResult, step_px: float) -> dict[str, Any]:
+
+    cam = result.camera
+    xs, ys, pix = _grid(cam, step_px)
+    shape = (ys.size, xs.size)
+    sigma = projection_uncertainty(cam, result.covariance, pix).reshape(shape)
+    disp = distortion_displacement(cam, pix).reshape(shape)
+    data = camera_report(result)
+    data["model"] = cam.to_dict()
+    data["maps"] = {"step_px": step_px, "x_px": xs, "y_px": ys,
+                    "projection_uncertainty_px": np.round(sigma, 5),
+                    "distortion_px": np.round(disp, 3)}
+    return data
+
+
+def _homography_metrics(run: RigCalibrationRun, capture: Capture, step_px: float) -> dict[str, Any]:
+    stage = run.homography
+    narrow, wide = run.intrinsics["narrow"].camera, run.intrinsics["wide"].camera
+    data = dict(stage.summary)
+    data["matches"] = stage.result.matches_data()
+    data["scene_pairs"] = [{"stem": p.stem, "narrow": str(Path(p.narrow).resolve()),
+                            "wide": str(Path(p.wide).resolve())} for p in capture.scene]
+    ext, plane = stage.extrinsics, stage.summary.get("plane")
+    if ext is not None and plane is not None and plane.get("normal") is not None:
+        xs, ys, pix = _grid(narrow, step_px)
+        H_plane = plane_homography(narrow, wide, ext.R_wide_from_narrow, ext.t_wide_from_narrow_m,
+                                   np.array(plane["normal"]), plane["distance_m"])
+        diff = (map_narrow_to_wide(narrow, wide, H_plane, pix)
+                - map_narrow_to_wide(narrow, wide, stage.result.H_wide_from_narrow, pix))
+        data["maps"] = {"step_px": step_px, "x_px": xs, "y_px": ys,
+                        "sift_vs_extrinsics_plane_px": np.round(
+                            np.linalg.norm(diff, axis=1).reshape(ys.size, xs.size), 5)}
+    return data
+
+
+def build_metrics(run: RigCalibrationRun, thresholds: ReportThresholds | None = None,
+                  files: dict[str, str] | None = None, step_px: float = MAP_STEP_PX) -> dict[str, Any]:
+    """All numbers of a calibration run as JSON-ready data (``metrics.json``), with the verdict.
+
+    ``files`` names the outputs written beside the report (listed in it).
+    """
+    th = thresholds or ReportThresholds()
+    cal, capture = run.calibration, run.capture
+    metrics: dict[str, Any] = {
+        "schema": METRICS_SCHEMA,
+        "rig": cal.rig, "created_utc": cal.created_utc, "generator": cal.generator,
+        "capture": str(Path(capture.root).resolve()),
+        "calibration": cal.to_data(),
+        "cameras": {cam: _camera_metrics(res, step_px) for cam, res in run.intrinsics.items()},
+        "joint_refinement": run.intrinsics["narrow"].joint,
+        "joint_reason": run.joint.reason,
+        "homography": _homography_metrics(run, capture, step_px),
+        "target": target_to_dict(capture.rig.target),
+        "thresholds": asdict(th),
+        "files": dict(files or {}),
+    }
+    metrics = plain_data(metrics, non_finite="null")
+    metrics["checks"] = [c.to_dict() for c in evaluate(metrics, th)]
+    return metrics
+
+
+def _rule(limits: tuple[float, float], unit: str, at_least: bool = False) -> str:
+    op = ">=" if at_least else "<="
+    return f"{op} {limits[0]:g} {unit} (warn {op} {limits[1]:g})".replace("  ", " ")
+
+
+def _plausible(name: str, value: float, limits: tuple[float, float], unit: str, scale: float,
+               note: str) -> Check:
+    lo, hi = limits
+    ok = lo <= value <= hi
+    return Check(name, value * scale, unit, f"{lo * scale:g}-{hi * scale:g} {unit}",
+                 "pass" if ok else "fail", "" if ok else note)
+
+
+def evaluate(metrics: dict[str, Any], th: ReportThresholds) -> list[Check]:
+    """The verdict table: each check, its number, its threshold and pass / warn / fail."""
+    checks: list[Check] = []
+    target = metrics.get("target")
+    if target:
+        side = max(target["squares_x"], target["squares_y"]) * target["square_size_m"]
+        checks.append(_plausible("target: board size", side, th.board_size_m, "m", 1.0,
+                                 "implausible for a printed target: is square_size_m in metres?"))
+    for cam in ("narrow", "wide"):
+        s = metrics["cameras"][cam]["camera"]
+        rms, held = s["rms_px"], s.get("heldout_rms_px")
+        checks.append(Check(f"{cam}: reprojection RMS", rms, "px",
+                            _rule(th.reprojection_rms_px, "px"), grade(rms, *th.reprojection_rms_px),
+                            f"{s['corners_used']} corners in {s['views_used']} views, {s['model']}"))
+        # both from the camera's own solve (the reported RMS may be after the joint refinement)
+        train = metrics["cameras"][cam]["model_selection"].get(s["model"], {}).get("train_rms_px")
+        ratio = held / train if held is not None and train else None
+        checks.append(Check(f"{cam}: held-out / training RMS", ratio, "",
+                            _rule(th.heldout_over_train, ""), grade(ratio, *th.heldout_over_train),
+                            "5-fold cross-validation of the chosen model; large means overfitting"))
+        unc = s["projection_uncertainty_rms_px"]
+        checks.append(Check(f"{cam}: projection uncertainty RMS", unc, "px",
+                            _rule(th.projection_uncertainty_rms_px, "px"),
+                            grade(unc, *th.projection_uncertainty_rms_px),
+                            "1-sigma, where the target was seen, rotation compensated"))
+        share = s["outlier_share"]
+        checks.append(Check(f"{cam}: outlier corners", share, "",
+                            _rule(th.outlier_share, ""), grade(share, *th.outlier_share),
+                            "share of corners rejected by the robust solve"))
+        checks.append(Check(f"{cam}: image corners covered", bool(s["corners_covered"]), "",
+                            "target seen in every corner cell", "pass" if s["corners_covered"] else "warn",
+                            "" if s["corners_covered"] else "add views with the board in the corners"))
+        mono = metrics["cameras"][cam]["monotonic"]
+        checks.append(Check(f"{cam}: distortion monotonic", bool(mono["ok"]), "",
+                            "no fold inside the image", "pass" if mono["ok"] else "fail",
+                            f"smallest outward step {mono['min_step_px']:.3g} px"))
+    h = metrics["homography"]
+    m = h["matching"]
+    lo_pass, lo_warn = th.homography_min_inliers
+    n = m["inliers"]
+    checks.append(Check("homography: SIFT inliers", n, "", _rule((lo_pass, lo_warn), "", True),
+                        "pass" if n >= lo_pass else "warn" if n >= lo_warn else "fail",
+                        f"of {m['matches']} matches over {len(m['pairs'])} scene pairs"))
+    checks.append(Check("homography: inlier transfer RMS", m["inlier_rms_px"], "px",
+                        _rule(th.homography_inlier_rms_px, "px"),
+                        grade(m["inlier_rms_px"], *th.homography_inlier_rms_px),
+                        f"match noise sigma {m['noise_sigma_px']:.3g} px"))
+    mu = h["mapping_uncertainty"]["max_px"]
+    checks.append(Check("homography: mapping uncertainty (max)", mu, "px",
+                        _rule(th.mapping_uncertainty_max_px, "px"),
+                        grade(mu, *th.mapping_uncertainty_max_px), "1-sigma, over the narrow image"))
+    if "sift_vs_extrinsics_plane" in h:
+        d = h["sift_vs_extrinsics_plane"]["max_px"]
+        checks.append(Check("SIFT H vs extrinsics-plane H (max)", d, "px",
+                            _rule(th.sift_vs_extrinsics_plane_max_px, "px"),
+                            grade(d, *th.sift_vs_extrinsics_plane_max_px),
+                            "boards (extrinsics) and scene (SIFT) agree on the plane"))
+        budget = h["depth_budget"]
+        zmin, zmax = budget["depth_range_m"]
+        worst_best = worst_px(budget["best"]["rows"])
+        checks.append(Check(f"parallax {zmin:g}-{zmax:g} m with the best plane", worst_best, "px",
+                            _rule(th.parallax_worst_px, "px"), grade(worst_best, *th.parallax_worst_px),
+                            f"best plane at {budget['best_plane_depth_m']:.1f} m"))
+        if budget.get("fitted"):
+            worst_fit = worst_px(budget["fitted"]["rows"])
+            checks.append(Check(f"parallax {zmin:g}-{zmax:g} m with the fitted plane", worst_fit, "px",
+                                "reported", "info",
+                                f"scene plane at {h['plane']['distance_m']:.1f} m; calib.yaml uses "
+                                "the SIFT homography of that plane"))
+        e = h["wide_from_narrow"]
+        base = _plausible("extrinsics: baseline", e["baseline_m"], th.baseline_m, "mm", 1000.0,
+                          "implausible for a two-camera rig: check the target's size units")
+        spread = (f"+- {e['std_translation_mm']:.2f} mm, rotation +- {e['std_rotation_deg']:.3f} "
+                  f"deg, {e['shared_instants']} shared views")
+        checks.append(replace(base, note="; ".join(n for n in (base.note, spread) if n)))
+    return checks
+
+
+def overall_status(metrics: dict[str, Any]) -> str:
+    return worst(c["status"] for c in metrics["checks"])
+
+
+def check_metrics(data: Any, source: str | Path) -> dict[str, Any]:
+    """``metrics.json`` content validated enough to render (SchemaError naming the file)."""
+    if not isinstance(data, dict) or data.get("schema") != METRICS_SCHEMA:
+        found = data.get("schema") if isinstance(data, dict) else type(data).__name__
+        raise SchemaError(f"not a {METRICS_SCHEMA} file (schema: {found!r})", source)
+    missing = [k for k in ("rig", "cameras", "homography", "checks", "calibration") if k not in data]
+    if missing:
+        raise SchemaError(f"missing keys {missing}", source)
+    return data
+
+

@@ -1,0 +1,213 @@
+"""The narrow-to-wide pixel mapping the runtime applies, for points and boxes (numpy only).
+
+distorted narrow pixel -> undistort with the narrow model -> ideal narrow pixel
+-> ``H_wide_from_narrow`` -> ideal wide pixel -> distort with the wide model -> distorted wide
+pixel. Pixel convention: see :mod:`dualcam_calib.geometry.camera`.
+
+Boxes (:func:`map_boxes`): a narrow box's outline is sampled (corners included), every sample
+is mapped, and the wide box is the bounding box of the mapped samples. Two corners are not
+enough: both lenses bend straight edges, so the middle of an edge can stick out beyond its
+mapped corners. :class:`MappingLUT` tabulates the mapping for speed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry.boxes import bbox_of_outlines, check_samples, outline_xy, validate_boxes
+from ..geometry.camera import CameraModel, as_points
+from ..geometry.homography import apply_homography, check_homography
+
+
+def map_narrow_to_wide(narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: np.ndarray,
+                       points_narrow: Any) -> np.ndarray:
+    """Distorted narrow pixels (N, 2) -> distorted wide pixels (N, 2).
+
+    Empty input (shape (0,) or (0, 2)) gives (0, 2). A point that is not finite (NaN, inf), or
+    that the chain cannot map, comes back as a NaN row; no floating-point warning is raised.
+    """
+    H = np.asarray(H_wide_from_narrow, dtype=np.float64)
+    if H.shape != (3, 3) or not np.all(np.isfinite(H)):  # the cheap part of check_homography
+        check_homography(H)
+    pts = as_points(points_narrow, 2)
+    finite = np.all(np.isfinite(pts), axis=1)
+    out = np.full(pts.shape, np.nan)
+    if finite.any():
+        with np.errstate(all="ignore"):
+            sel = pts if finite.all() else pts[finite]
+            out[finite] = wide.distort_points(apply_homography(H, narrow.undistort_points(sel)))
+    return out
+
+
+def image_border(camera: CameraModel, step_px: float = 1.0) -> np.ndarray:
+    """Points along the image's outer edge (pixel centres -0.5 .. size - 0.5), clockwise, (N, 2).
+
+    The first point is the top-left corner; the polygon is closed implicitly.
+    """
+    w, h = camera.width - 0.5, camera.height - 0.5
+    nx = max(int(np.ceil(camera.width / step_px)), 1)
+    ny = max(int(np.ceil(camera.height / step_px)), 1)
+    xs = np.linspace(-0.5, w, nx + 1)
+    ys = np.linspace(-0.5, h, ny + 1)
+    top = np.stack([xs[:-1], np.full(nx, -0.5)], 1)
+    right = np.stack([np.full(ny, w), ys[:-1]], 1)
+    bottom = np.stack([xs[::-1][:-1], np.full(nx, h)], 1)
+    left = np.stack([np.full(ny, -0.5), ys[::-1][:-1]], 1)
+    return np.concatenate([top, right, bottom, left])
+
+
+def map_boxes(narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any, boxes: Any,
+              samples_per_edge: int = 8, *, lut: MappingLUT | None = None) -> np.ndarray:
+    """Narrow boxes (N, 4), distorted narrow pixels -> boxes (N, 4) in distorted wide pixels.
+
+    Each box's outline (:func:`box_outline`, ``4 * samples_per_edge`` points) is mapped in one
+    vectorised call and the result is the bounding box of the mapped points. An edge bends
+    between samples by far less than a pixel at 8 samples per edge. A box any of whose outline
+    points maps to NaN (no wide pixel: e.g. a ray beyond 90 deg of the fisheye, or a point H
+    sends to infinity) comes back as a row of NaN; :func:`fuse` reports such rows in
+    ``dropped_unmappable``. ``lut``: a :class:`MappingLUT` built for these cameras and H, used
+    instead of the exact chain (error at most its ``max_error_px``).
+    """
+    b = validate_boxes(boxes)
+    s = check_samples(samples_per_edge)
+    if b.shape[0] == 0:
+        return np.empty((0, 4))
+    xs, ys = outline_xy(b, s)
+    if lut is None:
+        pts = np.stack([xs.ravel(), ys.ravel()], axis=1)
+        mapped = map_narrow_to_wide(narrow, wide, H_wide_from_narrow, pts)
+        x, y = mapped[:, 0], mapped[:, 1]
+    else:
+        lut.check_built_for(narrow, wide, H_wide_from_narrow)
+        x, y = lut._map_xy(xs.ravel(), ys.ravel())
+    return bbox_of_outlines(x, y, b.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class MappingLUT:
+    """The narrow-to-wide mapping tabulated on a regular grid of narrow pixels.
+
+    Node ``(i, j)`` sits at narrow pixel ``origin_px + (j, i) * step_px`` and holds the exact
+    distorted wide pixel of that point; in between, the table is interpolated bilinearly (what
+    ``cv2.remap`` with ``INTER_LINEAR`` does, but in float64: OpenCV quantises the weights to
+    1/32 of a cell). Points outside the grid, or in a cell with a NaN node, fall back to the
+    exact chain, so the table is never less defined than :func:`map_narrow_to_wide`.
+
+    ``max_error_px`` is measured by :meth:`build` against the exact chain at every grid
+    mid-point (cell centres and edge midpoints, where the interpolation error of a smooth map,
+    ``h^2 / 8`` times its second derivative, peaks).
+
+    Attributes:
+        narrow, wide, H_wide_from_narrow: what the table was built for.
+        step_px: grid spacing in narrow pixels.
+        origin_px: ``(x, y)`` narrow pixel of node ``(0, 0)``.
+        table: ``(ny, nx, 2)`` float64, read-only.
+        max_error_px: largest measured interpolation error, wide pixels.
+    """
+
+    narrow: CameraModel
+    wide: CameraModel
+    H_wide_from_narrow: np.ndarray
+    step_px: float
+    origin_px: tuple[float, float]
+    table: np.ndarray
+    max_error_px: float
+
+    def __post_init__(self) -> None:
+        t = self.table
+        # per cell, (8, cells): the top-left node's value, d/du, d/dv and the bilinear cross term (x, y each)
+        a, b, c, d = t[:-1, :-1], t[:-1, 1:], t[1:, :-1], t[1:, 1:]
+        coef = np.concatenate([a, b - a, c - a, a - b - c + d], axis=-1).reshape(-1, 8)
+        coef = np.ascontiguousarray(coef.T)
+        object.__setattr__(self, "_coef", coef)
+        object.__setattr__(self, "_finite", bool(np.isfinite(coef).all()))
+
+    @classmethod
+    def build(cls, narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any,
+              step_px: float = 4.0, margin_px: float | None = None) -> MappingLUT:
+        """Tabulate the mapping over the narrow image grown by ``margin_px`` (default: one step).
+
+        The grid spans ``-0.5 - margin_px .. size - 0.5 + margin_px`` (the image's outer edge,
+        see :mod:`dualcam_calib.geometry.camera`). Costs one exact mapping of the ``(size / step_px)^2``
+        nodes and one of three times as many mid-points (about a second at 4 px on a
+        1920 x 1080 image). Build tables with this, not with the constructor.
+        """
+        if not (isinstance(step_px, (int, float, np.floating)) and np.isfinite(step_px) and step_px > 0):
+            raise InputError(f"step_px must be a positive number, got {step_px!r}")
+        margin = float(step_px) if margin_px is None else margin_px
+        if not (isinstance(margin, (int, float, np.floating)) and np.isfinite(margin) and margin >= 0):
+            raise InputError(f"margin_px must be a number >= 0, got {margin_px!r}")
+        H = np.array(H_wide_from_narrow, dtype=np.float64)
+        if H.shape != (3, 3) or not np.all(np.isfinite(H)):  # the cheap part of check_homography
+            check_homography(H)
+        H.flags.writeable = False
+        step = float(step_px)
+        ox = oy = -0.5 - float(margin)
+        nx = int(np.ceil((narrow.width + 2 * margin) / step)) + 1
+        ny = int(np.ceil((narrow.height + 2 * margin) / step)) + 1
+        gx, gy = np.meshgrid(ox + step * np.arange(nx), oy + step * np.arange(ny))
+        nodes = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        table = map_narrow_to_wide(narrow, wide, H, nodes).reshape(ny, nx, 2)
+        table.flags.writeable = False
+        lut = cls(narrow, wide, H, step, (ox, oy), table, np.inf)
+        # mid-points: the half-step grid without the nodes
+        hx, hy = np.meshgrid(ox + 0.5 * step * np.arange(2 * nx - 1),
+                             oy + 0.5 * step * np.arange(2 * ny - 1))
+        is_node = (np.arange(2 * ny - 1)[:, None] % 2 == 0) & (np.arange(2 * nx - 1)[None, :] % 2 == 0)
+        mid = np.stack([hx[~is_node], hy[~is_node]], axis=1)
+        exact = map_narrow_to_wide(narrow, wide, H, mid)
+        err = np.hypot(*(lut.map_points(mid) - exact).T)
+        err = err[np.isfinite(err)]
+        object.__setattr__(lut, "max_error_px", float(err.max()) if err.size else 0.0)
+        return lut
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(ny, nx) nodes."""
+        return self.table.shape[0], self.table.shape[1]
+
+    def check_built_for(self, narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any) -> None:
+        """Raise InputError unless this table was built for these cameras and H."""
+        same = (narrow is self.narrow or narrow == self.narrow) and (wide is self.wide or wide == self.wide)
+        H = H_wide_from_narrow
+        if not (same and (H is self.H_wide_from_narrow or np.array_equal(np.asarray(H, dtype=np.float64),
+                                                                          self.H_wide_from_narrow))):
+            raise InputError("lut was built for other cameras or another H_wide_from_narrow")
+
+    def map_points(self, points: Any) -> np.ndarray:
+        """Distorted narrow pixels (N, 2) -> distorted wide pixels (N, 2), interpolated."""
+        p = as_points(points, 2, "points")
+        return np.stack(self._map_xy(p[:, 0], p[:, 1]), axis=1)
+
+    def _map_xy(self, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ny, nx = self.shape
+        inv = 1.0 / self.step_px
+        u = (px - self.origin_px[0]) * inv
+        v = (py - self.origin_px[1]) * inv
+        # NaN fails every comparison, so it takes the slow path too
+        fast = u.size > 0 and bool(u.min() >= 0 and u.max() <= nx - 1 and v.min() >= 0 and v.max() <= ny - 1)
+        if not fast:
+            inside = (u >= 0) & (u <= nx - 1) & (v >= 0) & (v <= ny - 1)
+            u[~inside] = 0.0
+            v[~inside] = 0.0
+        j = np.minimum(u.astype(np.intp), nx - 2)  # u >= 0: truncation is floor
+        i = np.minimum(v.astype(np.intp), ny - 2)
+        fu = u - j
+        fv = v - i
+        c = np.take(self._coef, i * (nx - 1) + j, axis=1)  # type: ignore[attr-defined]
+        x = c[0] + fu * c[2] + fv * (c[4] + fu * c[6])
+        y = c[1] + fu * c[3] + fv * (c[5] + fu * c[7])
+        if fast and self._finite:  # type: ignore[attr-defined]
+            return x, y
+        fallback = np.isnan(x) | np.isnan(y)
+        if not fast:
+            fallback |= ~inside
+        if fallback.any():
+            exact = map_narrow_to_wide(self.narrow, self.wide, self.H_wide_from_narrow,
+                                       np.stack([px[fallback], py[fallback]], axis=1))
+            x[fallback], y[fallback] = exact[:, 0], exact[:, 1]
+        return x, y

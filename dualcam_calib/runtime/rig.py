@@ -1,0 +1,68 @@
+"""The detector runtime: load ``calib.yaml``, map narrow boxes into the wide frame, fuse.
+
+Needs only numpy and OpenCV (and the standard library): the calibration file is read by
+:func:`.calibfile.read_calibration`'s own parser, and the geometry lives in
+:mod:`.camera`, :mod:`.mapping`, :mod:`.region` and :mod:`.fusion`. Pixel convention and box
+layout: see :mod:`.camera` (``(N, 4)`` float64 ``x0, y0, x1, y1``).
+
+    cal = RigCalibration.load("calib.yaml")
+    wide_px = cal.map_points(narrow_px)                 # (N, 2) distorted wide pixels
+    boxes_w = cal.map_boxes(narrow_boxes)               # (N, 4), the mapped outline's bbox
+    fused = cal.fuse(narrow_boxes, wide_boxes, narrow_scores=..., wide_scores=...)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .calibfile import CalibrationFile, read_calibration
+from .fusion import FusionResult, fuse
+from .mapping import MappingLUT, map_boxes, map_narrow_to_wide
+
+
+@dataclass(frozen=True, eq=False)
+class RigCalibration:
+    """A loaded calibration, ready to map and fuse. ``lut`` is built on request."""
+
+    calibration: CalibrationFile
+    lut: MappingLUT | None = None
+
+    @classmethod
+    def load(cls, path: str | Path, lookup_table: bool = False, lut_step_px: float = 4.0
+             ) -> RigCalibration:
+        """Read ``calib.yaml``; with ``lookup_table`` precompute the mapping on a grid."""
+        cal = read_calibration(path)
+        lut = None
+        if lookup_table:
+            lut = MappingLUT.build(cal.narrow, cal.wide, cal.H_wide_from_narrow, step_px=lut_step_px)
+        return cls(cal, lut)
+
+    @property
+    def zeta(self) -> float:
+        return self.calibration.zeta
+
+    def map_points(self, points_narrow: Any) -> np.ndarray:
+        """Distorted narrow pixels (N, 2) -> distorted wide pixels (N, 2)."""
+        if self.lut is not None:
+            return self.lut.map_points(points_narrow)
+        c = self.calibration
+        return map_narrow_to_wide(c.narrow, c.wide, c.H_wide_from_narrow, points_narrow)
+
+    def map_boxes(self, boxes_narrow: Any, samples_per_edge: int = 8) -> np.ndarray:
+        """Narrow boxes (N, 4) -> bounding boxes (N, 4) of their mapped outlines (wide px)."""
+        c = self.calibration
+        return map_boxes(c.narrow, c.wide, c.H_wide_from_narrow, boxes_narrow, samples_per_edge,
+                         lut=self.lut)
+
+    def fuse(self, narrow_boxes: Any, wide_boxes: Any, narrow_scores: Any = None,
+             wide_scores: Any = None, narrow_classes: Any = None, wide_classes: Any = None,
+             zeta: float | None = None) -> FusionResult:
+        """Map the narrow boxes and fuse them with the wide ones (rule: :func:`.fusion.fuse`)."""
+        mapped = self.map_boxes(narrow_boxes)
+        return fuse(mapped, wide_boxes, self.calibration.region,
+                    self.zeta if zeta is None else zeta, narrow_scores, wide_scores,
+                    narrow_classes, wide_classes)

@@ -1,0 +1,1 @@
+"""The synthetic rig renderer: captures with ground truth for tests and benchmarks."""
