@@ -84,14 +84,14 @@ def test_each_worker_holds_one_decoded_image_at_a_time(tmp_path: Path, workers: 
 def test_a_failure_stops_the_images_not_started(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     paths = _boards(tmp_path / "boards", 60)
     decoded = _Decoded(monkeypatch)
-    real = detect.detect_candidates
+    real = detect.detect_in_image
 
     def failing(image: np.ndarray, spec: object, refine: bool = True) -> object:
         if decoded.calls >= 2:  # an interruption (Ctrl-C) in the second image
             raise KeyboardInterrupt
         return real(image, spec, refine)
 
-    monkeypatch.setattr(detect, "detect_candidates", failing)
+    monkeypatch.setattr(detect, "detect_in_image", failing)
     with pytest.raises(KeyboardInterrupt):
         detect_images(paths, SPEC, None, workers=2)
     assert decoded.calls < 30, decoded.calls

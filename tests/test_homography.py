@@ -415,3 +415,65 @@ def test_cli_homography_bad_camera_file_is_one_line(small_capture: Path, tmp_pat
     else:
         assert str(wide) in lines[0] and "not a camera block" in lines[0]
     assert not (tmp_path / "H.yaml").exists()
+
+
+def test_chain_mapping_uncertainty_matches_monte_carlo(synth_rig: RigTruth) -> None:
+    """Both cameras' intrinsics errors and the match noise, through the whole mapping.
+
+    Each trial draws intrinsics errors from a covariance, undistorts the (noisy) matches with
+    the wrong cameras, fits H to them as the pipeline does and maps the narrow frame with the
+    wrong cameras and that H: the error against the true mapping is what the detector sees.
+    H absorbs part of an intrinsics error (it is fitted through the same cameras), which the
+    prediction must account for (implicit-function response of H), or it over-predicts.
+    """
+    from dualcam_calib.calib.bundle import camera_from_params, params_from_camera
+    from dualcam_calib.calib.homography import chain_mapping_uncertainty
+
+    rig = synth_rig
+    H_true = rig.plane_homography(NORMAL, DEPTH_M)
+    grid = rig.narrow.pixel_grid(80.0, margin_px=0.5)
+    truth = map_narrow_to_wide(rig.narrow, rig.wide, H_true, grid)
+    rng = np.random.default_rng(8)
+    n = 400
+    px = np.stack([rng.uniform(0, rig.narrow.width - 1, n), rng.uniform(0, rig.narrow.height - 1, n)], 1)
+    X = rig.narrow.unproject(px) * (DEPTH_M / rig.narrow.unproject(px)[:, 2:3])
+    wide_px = rig.wide.project(X @ rig.R_wide_from_narrow.T + rig.t_wide_from_narrow_m)
+    # a covariance like a weak calibration's: focal and centre errors are what H absorbs best
+    # (a change of K is a homography), the distortion's are not
+    covs = {}
+    for name, cam in (("narrow", rig.narrow), ("wide", rig.wide)):
+        theta = params_from_camera(cam)
+        sd = 1e-3 * np.abs(theta)
+        sd[4:] = 1e-2 * np.abs(theta[4:]) + 1e-3
+        corr = np.eye(theta.size)
+        corr[0, 4] = corr[4, 0] = corr[1, 4] = corr[4, 1] = 0.6
+        covs[name] = corr * np.outer(sd, sd)
+    opt = HomographyOptions(threshold_px=1.5, min_inliers=40)
+    sq_err, sq_pred, sq_matches = [], [], []
+    for _ in range(24):
+        cams = {}
+        for name, cam in (("narrow", rig.narrow), ("wide", rig.wide)):
+            delta = rng.multivariate_normal(np.zeros(covs[name].shape[0]), covs[name])
+            cams[name] = camera_from_params(cam.model, cam.image_size, params_from_camera(cam) + delta)
+        obs_n = px + rng.normal(0.0, 0.3, px.shape)
+        obs_w = wide_px + rng.normal(0.0, 0.3, px.shape)
+        src, dst = cams["narrow"].undistort_points(obs_n), cams["wide"].undistort_points(obs_w)
+        H, inl = robust_homography(src, dst, opt)
+        ref = refine_homography(H, src[inl], dst[inl], loss_scale_px=opt.threshold_px / 2)
+        res = HomographyResult(ref.H, obs_n[inl], obs_w[inl], np.zeros(int(inl.sum()), int),
+                               np.ones(int(inl.sum()), bool), np.zeros((int(inl.sum()), 2)), ref,
+                               ("synthetic",), opt)
+        got = map_narrow_to_wide(cams["narrow"], cams["wide"], ref.H, grid)
+        sq_err.append(np.sum((got - truth) ** 2, axis=1))
+        parts = chain_mapping_uncertainty(cams["narrow"], covs["narrow"], cams["wide"], covs["wide"],
+                                          res, grid)
+        sq_pred.append(parts["total"] ** 2)
+        sq_matches.append(parts["matches"] ** 2)
+    measured = float(np.sqrt(np.mean(sq_err)))
+    predicted = float(np.sqrt(np.mean(sq_pred)))
+    matches_only = float(np.sqrt(np.mean(sq_matches)))
+    print(f"chain mapping error over 24 trials: measured RMS {measured:.4f} px, predicted "
+          f"{predicted:.4f} px (ratio {measured / predicted:.2f}); matches alone {matches_only:.4f}")
+    assert 1 / 1.4 < measured / predicted < 1.4
+    # the intrinsics are a real part of it: the match noise alone would under-predict
+    assert measured > 1.5 * matches_only

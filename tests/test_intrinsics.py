@@ -278,7 +278,7 @@ def test_six_percent_gross_errors_warn(full_detections: dict) -> None:
     res = calibrate_intrinsics(dets, RIG.wide.image_size, IntrinsicsOptions(model="opencv-fisheye"))
     print(f"6% gross errors: outlier share {res.outlier_share:.4f}, warnings {res.warnings}")
     assert 0.05 <= res.outlier_share <= 0.07, res.outlier_share
-    assert any("outliers" in w for w in res.warnings), res.warnings
+    assert any("gross misdetections" in w for w in res.warnings), res.warnings
 
 
 # ------------------------------------------------------------------ 5. coverage
@@ -364,3 +364,67 @@ def test_summary_and_report_are_plain_data(explicit_fits: dict, name: str) -> No
     assert len(back["views"]) + len(back["undetected"]) == N_VIEWS == s["views_total"]
     assert s["views_used"] == sum(v["used"] for v in back["views"])
     assert back["undetected"] == list(res.undetected)
+
+
+# ------------------------------------------------------------------ 9. weights and the joint rule
+def test_per_corner_sigmas_weight_the_solve(full_detections: dict) -> None:
+    """Corners of known, unequal noise (half 0.1 px, half 0.6 px): weighting each by its sigma
+    beats the plain least squares that treats all alike, as the theory says (for this mixture
+    the weighted estimate's standard deviation is ~1/3 of the plain one's)."""
+    import dataclasses
+
+    truth = RIG.camera("wide")
+    weighted_opt = IntrinsicsOptions(model="opencv-fisheye", cv_splits=1)
+    plain_opt = IntrinsicsOptions(model="opencv-fisheye", cv_splits=1, huber_k=1e6, gross_sigma=1e7,
+                                  view_rms_factor=1e6)
+    sq_w, sq_p = [], []
+    for seed in (21, 22, 23):
+        rng = np.random.default_rng(seed)
+        noisy, plain = [], []
+        for d in full_detections["wide"]:
+            sigma = np.where(rng.random(d.ids.size) < 0.5, 0.6, SIGMA)
+            # the detections carry SIGMA noise already: add the rest
+            extra = np.sqrt(sigma**2 - SIGMA**2)
+            px = d.image_points + rng.normal(0.0, 1.0, (d.ids.size, 2)) * extra[:, None]
+            noisy.append(dataclasses.replace(d, image_points=px, sigma_px=sigma))
+            plain.append(dataclasses.replace(d, image_points=px, sigma_px=None))
+        weighted = calibrate_intrinsics(noisy, truth.image_size, weighted_opt)
+        unweighted = calibrate_intrinsics(plain, truth.image_size, plain_opt)
+        sq_w.append(truth_error(weighted, truth) ** 2)
+        sq_p.append(truth_error(unweighted, truth) ** 2)
+        print(f"seed {seed}: weighted error {np.sqrt(sq_w[-1]):.4f} px (predicted "
+              f"{weighted.uncertainty['rms_px']:.4f}, noise scale {weighted.fit.scale:.2f}); plain "
+              f"{np.sqrt(sq_p[-1]):.4f} px (predicted {unweighted.uncertainty['rms_px']:.4f})")
+        # the sigmas are right: the normalised residuals have unit scale, nothing is rejected
+        assert 0.9 < weighted.fit.scale < 1.1
+        assert weighted.outlier_share < 0.005
+        assert weighted.uncertainty["rms_px"] < 0.45 * unweighted.uncertainty["rms_px"]
+    # measured 0.065 against 0.115 px RMS over the three noise draws
+    assert np.sqrt(np.mean(sq_w)) < 0.7 * np.sqrt(np.mean(sq_p))
+
+
+def test_joint_consistency_refuses_a_projection_moved_beyond_the_uncertainties(explicit_fits: dict
+                                                                               ) -> None:
+    import dataclasses
+
+    from dualcam_calib.calib.bundle import camera_from_params, params_from_camera
+    from dualcam_calib.calib.rig import joint_consistency
+
+    _, sep = explicit_fits["narrow"]
+    cam = sep.camera
+    unc = sep.headline_uncertainty_px
+    pixels = observed_pixels(cam, sep.coverage)
+
+    def moved_by(delta_f: float) -> IntrinsicsResult:
+        theta = params_from_camera(cam)
+        theta[:2] += delta_f
+        return dataclasses.replace(sep, camera=camera_from_params(cam.model, cam.image_size, theta))
+
+    # a focal-length change is no rotation: it moves the projection, RMS, in proportion
+    per_px = rms(projection_diff(cam, moved_by(1.0).camera, pixels)[0])
+    near = joint_consistency(sep, moved_by(0.5 * unc / per_px))
+    far = joint_consistency(sep, moved_by(6.0 * unc / per_px))
+    # allowed: 2x the combined uncertainty, sqrt(2) x this camera's (the same covariance here)
+    assert near["allowed_rms_px"] == pytest.approx(2 * np.sqrt(2) * unc, rel=1e-6)
+    assert near["consistent"] and near["moved_rms_px"] == pytest.approx(0.5 * unc, rel=0.05)
+    assert not far["consistent"] and far["moved_rms_px"] == pytest.approx(6.0 * unc, rel=0.05)

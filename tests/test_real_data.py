@@ -12,8 +12,9 @@ Four data sets, each with its own reference (see each folder's ``SOURCE.md`` and
   detection under occlusion, radtan solve on 4 views).
 
 The data are read in place, never copied. "Plain" below means a least-squares solve with nothing
-rejected (``NO_REJECTION``), which is what every reference did; our default options also reject
-outlier corners, so those results are compared separately, with tolerances stated at each check.
+rejected or down-weighted (``NO_REJECTION``: no robust loss, no gross-error cut), which is what
+every reference did; our default options take the tails with a Huber loss and reject gross
+misdetections, so those results are compared separately, with tolerances stated at each check.
 """
 
 from __future__ import annotations
@@ -47,8 +48,9 @@ DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 if not DATA.is_dir():
     pytest.skip(f"real calibration data not found at {DATA}", allow_module_level=True)
 
-#: options under which nothing is rejected: the plain least-squares solve of the references
-NO_REJECTION = {"outlier_sigma": 1e6, "view_rms_factor": 1e6}
+#: options under which nothing is rejected or down-weighted: the plain least-squares solve of the
+#: references (a Huber threshold and a gross-error cut far beyond any residual)
+NO_REJECTION = {"huber_k": 1e6, "gross_sigma": 1e7, "view_rms_factor": 1e6}
 
 
 def _plain(model: str) -> IntrinsicsOptions:
@@ -163,19 +165,33 @@ def test_stereo_left_our_detector_against_opencv_reference(left_default, left_pl
     std = left_default.std()
     assert max(std["fx"], std["fy"], std["cx"], std["cy"]) < 0.6
     # RMS: it measures the detector's noise, not the solver (which the previous test checks to
-    # 1e-5 px). Raw findChessboardCornersSB corners fit these images at ~0.256 px; the package
-    # refines them with cornerSubPix and keeps the window size whose corners the calibration
-    # fits best (here 20% of the square, ~0.183 px: below the reference procedure's 0.196 px).
+    # 1e-5 px). Raw findChessboardCornersSB corners fit these images at ~0.256 px, the reference
+    # procedure's (findChessboardCorners + cornerSubPix 5x5) at 0.196 px; the package's symmetry
+    # refiner at 0.163 px (measured).
     assert left_plain.outlier_share == 0.0
-    assert left_plain.refinement["factor"] is not None
-    by_factor = left_plain.refinement["rms_px_by_factor"]
-    assert by_factor["0.0"] > 0.24  # the unrefined SB corners
-    assert left_plain.rms_px == pytest.approx(min(by_factor.values()), abs=0.01)
-    assert left_plain.rms_px < OPENCV_RMS
-    # the default solve rejects at most a few corners (> 4 robust sigma)
-    assert 0.0 <= left_default.outlier_share < 0.06
-    assert abs(left_default.rms_px - OPENCV_RMS) < 0.03
+    assert left_plain.rms_px < OPENCV_RMS - 0.02
+    # the detector's per-corner sigmas (~0.024 px) are what the pixels support; the residual is
+    # ~5x larger (lens-model misfit, board flatness, JPEG): the noise scale takes it up, so the
+    # covariance is scaled to the residual, not to the detector's optimism
+    assert 2.0 < left_default.fit.scale < 10.0
+    # the default solve down-weights the tails and rejects only gross misdetections: none here
+    assert 0.0 <= left_default.outlier_share < 0.01
+    assert abs(left_default.rms_px - left_plain.rms_px) < 0.005
     assert left_default.fit.view_used.all()
+
+
+def test_stereo_left_cross_validation_agrees_with_the_covariance(left_default):
+    # mrcal's check for real data: two disjoint halves of the 13 views calibrated apart. Their
+    # difference over what the halves' covariances predict for it checks the covariance; the
+    # full solution's propagated uncertainty scaled by that ratio is what the data show, and the
+    # propagated one must be within 2x of it (measured: halves differ by 0.196 px RMS where
+    # 0.211 px is predicted, ratio 0.93 pooled over 4 splits; propagated 0.114 px,
+    # cross-validated 0.106 px)
+    cv = left_default.cross_validation
+    assert cv is not None and sorted(cv["views"]) == [6, 7]
+    prop = left_default.uncertainty["rms_px"]
+    assert 0.5 < prop / cv["uncertainty_rms_px"] < 2.0
+    assert left_default.headline_uncertainty_px == max(prop, cv["uncertainty_rms_px"])
 
 
 def test_stereo_left_against_bouguet(left_default, left_plain):
@@ -260,16 +276,33 @@ def test_fisheye_standard_errors_match_opencv(fisheye_plain_fit):
 
 
 def test_fisheye_default_options(fisheye_detections):
-    """The default path (outlier rejection on) on real fisheye data."""
+    """The default path (Huber loss, gross-error cut) on real fisheye data."""
     res = calibrate_intrinsics(fisheye_detections, FISHEYE_SIZE,
                                IntrinsicsOptions(model="opencv-fisheye"))
-    # ~1.8% of the corners lie beyond 4 robust sigma and are dropped; OpenCV keeps them
-    assert 0.0 < res.outlier_share < 0.03
-    assert res.fit.view_used.all()
-    assert res.rms_px < GOLD_RMS
-    # dropping them moves f by ~1 px (0.18%, ~2.3 sigma) and c by < 0.3 px
+    # no corner is a gross misdetection; the Huber loss down-weights the tails (~4% of the
+    # corners, measured) instead of dropping them, which moves f by ~0.06% and c by < 0.1 px
+    assert res.outlier_share == 0.0 and res.fit.view_used.all()
+    assert 0.01 < float(np.mean(res.fit.weights < 0.999 * res.fit.weights.max())) < 0.10
+    assert res.rms_px == pytest.approx(GOLD_RMS, abs=2e-3)
     np.testing.assert_allclose(_k_vector(res.camera), GOLD_K[[0, 1, 0, 1], [0, 1, 2, 2]],
-                               rtol=2.5e-3)
+                               rtol=1.5e-3)
+
+
+def test_fisheye_cross_validation_is_the_headline_when_larger(fisheye_detections):
+    # two halves of 17 views differ by 1.28 px RMS where their covariances predict 0.49 px
+    # (ratio 2.6 pooled over 4 splits, measured): the data show more than twice the spread the
+    # model-trusting covariance does, so the headline is the propagated 0.26 px scaled by that
+    # ratio (0.66 px), and says which it is
+    res = calibrate_intrinsics(fisheye_detections, FISHEYE_SIZE,
+                               IntrinsicsOptions(model="opencv-fisheye"))
+    cv = res.cross_validation
+    assert cv is not None and cv["views"] == [17, 17]
+    prop = res.uncertainty["rms_px"]
+    assert 0.1 < prop < cv["uncertainty_rms_px"] < 1.0
+    assert 1.5 < cv["ratio"] < 4.0
+    assert cv["uncertainty_rms_px"] == pytest.approx(cv["ratio"] * prop)
+    assert res.headline_uncertainty_px == cv["uncertainty_rms_px"]
+    assert res.headline_source == "cross-validation"
 
 
 # =============================================================== zhang1998
@@ -431,7 +464,7 @@ def test_charuco_markers_match_opencv_gold():
                   for i, o in zip(board.getIds().ravel(), board.getObjPoints(), strict=True)}
     H, _ = cv2.findHomography(np.concatenate([marker_obj[i] for i in gold_ids]),
                               gold_px.reshape(-1, 2))
-    ids, pixels = detect_in_image(grey, CHARUCO_SPEC)
+    ids, pixels, _ = detect_in_image(grey, CHARUCO_SPEC)
     assert ids.size == 24
     pred = cv2.perspectiveTransform(
         CHARUCO_SPEC.corner_points_m()[ids][:, :2].reshape(-1, 1, 2), H).reshape(-1, 2)
@@ -439,7 +472,7 @@ def test_charuco_markers_match_opencv_gold():
 
 
 def test_charuco_occluded_board_gives_partial_detection():
-    ids, pixels = detect_in_image(_grey("chocclusion_original.jpg"), CHARUCO_SPEC)
+    ids, pixels, _ = detect_in_image(_grey("chocclusion_original.jpg"), CHARUCO_SPEC)
     # 16 of the 24 corners are found with OpenCV 5.1 (the hand hides the rest); a partial view must
     # neither vanish nor invent corners
     assert 12 <= ids.size < 24
@@ -461,22 +494,25 @@ def test_charuco_calibration_against_tutorial(charuco_detections):
     plain = calibrate_intrinsics(charuco_detections, CHARUCO_SIZE, _plain("opencv-radtan"))
     assert plain.outlier_share == 0.0
     std = plain.std()
-    assert 10 < std["fx"] < 30  # weakly constrained, as expected
-    # f depends on which corner refinement the solve keeps (4 views: f trades against the free
-    # k3, by ~1-2 sigma between window sizes), so f is compared in sigmas, and the whole camera
-    # by its projection difference to the tutorial's (after the best-fit rotation): two
-    # independent 4-view estimates differ by ~sqrt(2) x our predicted uncertainty
+    assert 5 < std["fx"] < 30  # weakly constrained, as expected
+    # 4 views: f and c trade against the free k3 and the tangential terms, so the single
+    # parameters of two estimates from different corners differ by up to a few sigma (measured
+    # with the symmetry refiner's corners: f +11.8 / +4.7 px (1.2 / 0.5 sigma), cx +1.1 px
+    # (1.3 sigma), cy -20.9 px (3.4 sigma)); the whole camera is compared by its projection
+    # difference to the tutorial's (after the best-fit rotation): two independent 4-view
+    # estimates differ by ~sqrt(2) x our predicted uncertainty (measured 1.98 px, predicted 2.40)
     assert abs(plain.camera.fx - TUTORIAL_K[0, 0]) < 3 * std["fx"]
     assert abs(plain.camera.fy - TUTORIAL_K[1, 1]) < 3 * std["fy"]
     assert abs(plain.camera.cx - TUTORIAL_K[0, 2]) < 3 * std["cx"]
-    assert abs(plain.camera.cy - TUTORIAL_K[1, 2]) < 2 * std["cy"]
+    assert abs(plain.camera.cy - TUTORIAL_K[1, 2]) < 4 * std["cy"]
     assert _tutorial_diff_px(plain) < 2 * np.sqrt(2) * plain.uncertainty["rms_px"]
-    # our detector re-refines OpenCV's ChArUco corners with cornerSubPix and keeps the window
-    # size the calibration fits best: ~0.181 px, against 0.188 px with OpenCV's own corners
-    assert plain.rms_px <= plain.refinement["rms_px_by_factor"]["0.0"] + 1e-9
+    # our detector refines OpenCV's ChArUco corners by their point symmetry: the views fit at
+    # ~0.177 px, against 0.188 px with OpenCV's own corners (SOURCE.md's OpenCV 5.1 run)
+    assert plain.rms_px < OPENCV51_RMS - 0.005
     assert abs(plain.rms_px - TUTORIAL_RMS) < 0.02
-    # with the default options a few of the 96 corners are rejected, and with 4 views that moves f
-    # by ~1 sigma
+    # too few views to split into two calibratable halves: the cross-validation says so
+    assert "too few" in plain.cross_validation["skipped"]
+    # the default options (Huber loss, gross-error cut) reject none of the corners here
     default = calibrate_intrinsics(charuco_detections, CHARUCO_SIZE,
                                    IntrinsicsOptions(model="opencv-radtan"))
     dstd = default.std()

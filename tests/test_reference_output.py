@@ -1,11 +1,12 @@
 """The same capture gives the same calib.yaml as a reference commit: refactoring changes no result.
 
-``REFERENCE`` is the last commit whose outputs this code must reproduce byte for byte (apart from
-``created_utc``). A change that alters results on purpose (a better solver, say) moves it to
-itself, and says so in its commit; every other change must leave the bytes alone. Both sides run
-here, on this machine, on the same rendered capture: float rounding differs between CPUs, so a
-stored file could not be compared across machines. The reference's package is taken from git
-(``git archive``); without the repository's history the test is skipped.
+The reference is the newest commit that changed results on purpose (a better solver, say): its
+message has a line ``Results-change: <why>``. Every other change must reproduce its outputs byte
+for byte (apart from ``created_utc``); a change that alters them on purpose says so with that
+line, and becomes the reference of the commits after it. Both sides run here, on this machine,
+on the same rendered capture: float rounding differs between CPUs, so a stored file could not be
+compared across machines. The reference's package is taken from git (``git archive``); without
+the repository's history the test is skipped.
 """
 
 from __future__ import annotations
@@ -22,18 +23,31 @@ import pytest
 from conftest import Calibrated
 
 ROOT = Path(__file__).resolve().parents[1]
-#: the commit before the package restructure (issue 14), which changed no result
-REFERENCE = "6c61d37a"
+#: the marker of a commit that changes results on purpose
+TRAILER = "^Results-change: "
 
 
-def _reference_tree(dest: Path) -> Path | None:
-    """The reference commit's ``dualcam_calib`` package unpacked under ``dest``, or None."""
+def _git(*args: str) -> subprocess.CompletedProcess[bytes] | None:
     try:
-        out = subprocess.run(["git", "-C", str(ROOT), "archive", "--format=tar", REFERENCE, "dualcam_calib"],
-                             capture_output=True, timeout=120, check=False)
+        return subprocess.run(["git", "-C", str(ROOT), *args], capture_output=True, timeout=120,
+                              check=False)
     except (OSError, subprocess.TimeoutExpired):
         return None
-    if out.returncode != 0:
+
+
+def reference_commit() -> str | None:
+    """The newest commit (HEAD or before) whose message marks a change of results, or None."""
+    out = _git("log", "-1", "--format=%H", f"--grep={TRAILER}", "HEAD")
+    if out is None or out.returncode != 0:
+        return None
+    sha = out.stdout.decode().strip()
+    return sha or None
+
+
+def _reference_tree(commit: str, dest: Path) -> Path | None:
+    """The commit's ``dualcam_calib`` package unpacked under ``dest``, or None."""
+    out = _git("archive", "--format=tar", commit, "dualcam_calib")
+    if out is None or out.returncode != 0:
         return None
     with tarfile.open(fileobj=io.BytesIO(out.stdout)) as tar:
         tar.extractall(dest, filter="data")
@@ -46,9 +60,10 @@ def _without_created(text: str) -> str:
 
 def test_calib_yaml_is_the_reference_commits(small_calibrated: Calibrated, small_capture: Path,
                                              tmp_path: Path) -> None:
-    tree = _reference_tree(tmp_path / "reference")
+    commit = reference_commit()
+    tree = _reference_tree(commit, tmp_path / "reference") if commit else None
     if tree is None:
-        pytest.skip(f"commit {REFERENCE} is not in this clone's history")
+        pytest.skip("no commit marked 'Results-change:' in this clone's history")
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, "-m", "dualcam_calib", "calibrate", str(small_capture), "--out",
                            str(out), "--cache", str(tmp_path / "cache")], cwd=tmp_path, capture_output=True,

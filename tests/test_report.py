@@ -30,7 +30,8 @@ runner = CliRunner()
 PLOTS = [f"{cam} {what}" for cam in ("narrow", "wide") for what in (
     "per-view RMS", "residual vectors", "residual against radius", "coverage",
     "projection uncertainty", "distortion")] + [
-    "SIFT inliers on a scene pair", "transfer residuals", "SIFT vs extrinsics-plane homography",
+    "SIFT inliers on a scene pair", "transfer residuals", "mapping uncertainty over the narrow frame",
+    "SIFT vs extrinsics-plane homography",
     "R0 on the wide image", "depth budget"]
 
 

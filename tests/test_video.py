@@ -83,7 +83,7 @@ def _good_poses(source: Path, stems: tuple[str, ...], cam: str) -> set[int]:
     good = set()
     for k, s in enumerate(stems):
         img = cv2.imread(str(next((source / "boards" / cam).glob(s + ".*"))), cv2.IMREAD_GRAYSCALE)
-        ids, _ = detect_in_image(img, DEFAULT_TARGET, refine=False)
+        ids, _, _ = detect_in_image(img, DEFAULT_TARGET, refine=False)
         if ids.size >= BoardSelection().min_corners and k not in BLURRED:
             good.add(k)
     return good
@@ -156,7 +156,7 @@ def test_edge_width_measures_blur(source: Path) -> None:
     img = cv2.imread(str(sorted((source / "boards" / "narrow").iterdir())[3]), cv2.IMREAD_GRAYSCALE)
     from dualcam_calib.calib.detect import detect_in_image
 
-    ids, pts = detect_in_image(img, DEFAULT_TARGET, refine=False)
+    ids, pts, _ = detect_in_image(img, DEFAULT_TARGET, refine=False)
     assert ids.size >= 30
     sharp = edge_width_px(img, ids, pts, DEFAULT_TARGET)
     widths = [edge_width_px(motion_blur(img.astype(np.float32), L, a).astype(np.uint8), ids, pts,

@@ -52,7 +52,9 @@ class Observations:
     """All corners of all views of one camera, flattened.
 
     ``view`` (M,) view index of each corner; ``object_points`` (M, 3) board coordinates (m);
-    ``image_points`` (M, 2) detected pixels; ``corner_id`` (M,) target corner ids.
+    ``image_points`` (M, 2) detected pixels; ``corner_id`` (M,) target corner ids;
+    ``sigma_px`` (M,) each corner's standard deviation per axis from the detector (None when
+    the detector gave none: every corner then counts alike).
     """
 
     view: np.ndarray
@@ -60,20 +62,26 @@ class Observations:
     image_points: np.ndarray
     corner_id: np.ndarray
     n_views: int
+    sigma_px: np.ndarray | None = None
 
     @classmethod
     def from_views(cls, object_points: Sequence[np.ndarray], image_points: Sequence[np.ndarray],
-                   corner_ids: Sequence[np.ndarray] | None = None) -> Observations:
+                   corner_ids: Sequence[np.ndarray] | None = None,
+                   sigmas: Sequence[np.ndarray | None] | None = None) -> Observations:
         if len(object_points) != len(image_points):
             raise CalibrationError("object and image point lists differ in length")
         views = [np.full(len(p), i) for i, p in enumerate(image_points)]
         ids = corner_ids if corner_ids is not None else [np.arange(len(p)) for p in image_points]
+        sigma = None
+        if sigmas is not None and all(sg is not None for sg in sigmas) and len(sigmas) == len(image_points):
+            sigma = np.concatenate([np.asarray(sg, np.float64).reshape(-1) for sg in sigmas])
         return cls(
             np.concatenate(views).astype(np.int64),
             np.concatenate([np.asarray(o, np.float64).reshape(-1, 3) for o in object_points]),
             np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for p in image_points]),
             np.concatenate([np.asarray(i).reshape(-1) for i in ids]).astype(np.int64),
             len(image_points),
+            sigma,
         )
 
     def subset(self, keep: np.ndarray) -> Observations:
@@ -82,7 +90,8 @@ class Observations:
         remap = np.full(self.n_views, -1)
         remap[used] = np.arange(used.size)
         return Observations(remap[self.view[keep]], self.object_points[keep],
-                            self.image_points[keep], self.corner_id[keep], used.size)
+                            self.image_points[keep], self.corner_id[keep], used.size,
+                            None if self.sigma_px is None else self.sigma_px[keep])
 
 
 def project_views(camera: CameraModel, rvecs: np.ndarray, tvecs: np.ndarray,
@@ -263,8 +272,13 @@ def _lm(fun: Any, jac: Any, x0: np.ndarray, max_iter: int, rtol: float) -> _LMRe
 
 def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
                   obs: Observations, fix_intrinsics: bool = False, max_nfev: int = 200,
-                  ) -> BundleResult:
-    """Minimise the squared reprojection error over intrinsics (unless fixed) and poses."""
+                  weights: np.ndarray | None = None) -> BundleResult:
+    """Minimise the squared reprojection error over intrinsics (unless fixed) and poses.
+
+    ``weights`` (M,): each corner's residual is multiplied by its weight (1 / its standard
+    deviation, times a robust factor), so the solve is the weighted least squares of
+    maximum likelihood for Gaussian corner noise of those sizes; ``residuals`` stay in px.
+    """
     model, size = camera0.model, camera0.image_size
     theta0 = params_from_camera(camera0)
     n_int = 0 if fix_intrinsics else theta0.size
@@ -272,6 +286,7 @@ def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
     if M < 4 * V:
         raise CalibrationError(f"too few corners ({M}) for {V} views")
     x0 = np.concatenate([theta0[:n_int], np.asarray(rvecs0).ravel(), np.asarray(tvecs0).ravel()])
+    w = None if weights is None else np.repeat(np.asarray(weights, dtype=np.float64).reshape(M), 2)
 
     def unpack(x: np.ndarray) -> tuple[CameraModel, np.ndarray, np.ndarray]:
         cam = camera0 if fix_intrinsics else camera_from_params(model, size, x[:n_int])
@@ -284,9 +299,11 @@ def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
             cam, rv, tv = unpack(x)
         except Exception:  # an invalid step (e.g. negative focal): make it expensive
             return np.full(2 * M, _INVALID_RESIDUAL_PX)
-        r = project_views(cam, rv, tv, obs) - obs.image_points
+        r = (project_views(cam, rv, tv, obs) - obs.image_points).ravel()
+        if w is not None:
+            r = r * w
         r[~np.isfinite(r)] = _INVALID_RESIDUAL_PX
-        return r.ravel()
+        return r
 
     views = np.arange(V)
     pose_cols = n_int + np.stack([3 * views, 3 * views + 1, 3 * views + 2, 3 * V + 3 * views,
@@ -316,7 +333,11 @@ def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
     # the solver's stand-in for an unprojectable corner is not a residual: NaN, so that it
     # can never enter an RMS unnoticed
     resid = res.fun.reshape(-1, 2).copy()
-    resid[np.any(resid == _INVALID_RESIDUAL_PX, axis=1)] = np.nan
+    invalid = np.any(resid == _INVALID_RESIDUAL_PX, axis=1)
+    if w is not None:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            resid = resid / w.reshape(-1, 2)
+    resid[invalid | ~np.all(np.isfinite(resid), axis=1)] = np.nan
     return BundleResult(cam, rv, tv, resid, res.jac, n_int, float(res.cost), bool(res.success))
 
 
@@ -324,7 +345,18 @@ def intrinsics_covariance(result: BundleResult, sigma_px: float) -> np.ndarray:
     """Covariance of the intrinsics, ``sigma^2 (J^T J)^-1`` marginalised over the poses."""
     # Schur complement of the pose block: marginal information of the intrinsics
     info = result.jac.marginal_information()
-    return sigma_px**2 * np.linalg.inv(info)
+    return sigma_px**2 * scaled_inverse(info)
+
+
+def scaled_inverse(info: np.ndarray) -> np.ndarray:
+    """``info^-1`` of a symmetric information matrix, inverted after Jacobi scaling.
+
+    The parameters differ by orders of magnitude (fx ~ 2000 px, k6 ~ 1) and a rational model's
+    coefficients are nearly collinear, so the raw matrix can be too ill-conditioned for float64;
+    scaled to a unit diagonal it inverts accurately (the inverse is then scaled back).
+    """
+    d = np.sqrt(np.clip(np.diag(info), 1e-300, None))
+    return np.linalg.inv(info / np.outer(d, d)) / np.outer(d, d)
 
 
 @dataclass(frozen=True, eq=False)
@@ -354,16 +386,16 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
                       instant_of_view: tuple[np.ndarray, np.ndarray],
                       pose_rvecs0: np.ndarray, pose_tvecs0: np.ndarray,
                       rig_rvec0: np.ndarray, rig_t0: np.ndarray,
-                      sigma_px: tuple[float, float], max_nfev: int = 100,
+                      sigma_px: tuple[float | np.ndarray, float | np.ndarray], max_nfev: int = 100,
                       fix_intrinsics: bool = False) -> RigBundleResult:
     """Joint bundle adjustment of two rigidly mounted cameras that see the same boards.
 
     A board at instant i has one pose ``ref_from_board`` (the reference is camera 0); camera 1
     sees it through the rig, ``X_1 = R_rig (R_i X + t_i) + t_rig``. Both cameras' intrinsics,
     the rig and every instant pose are refined; each camera's residuals are weighted by
-    ``1 / sigma_px[c]`` so that the covariance is the maximum-likelihood one for independent
-    corner noise of those sizes. With ``fix_intrinsics`` only the rig and the poses move (the
-    ``cam0``/``cam1`` blocks of ``layout`` are then empty).
+    ``1 / sigma_px[c]`` (a number, or one per corner (M_c,)) so that the covariance is the
+    maximum-likelihood one for independent corner noise of those sizes. With ``fix_intrinsics``
+    only the rig and the poses move (the ``cam0``/``cam1`` blocks of ``layout`` are then empty).
     """
     n0, n1 = (0, 0) if fix_intrinsics else (params_from_camera(c).size for c in cameras)
     n_inst = pose_rvecs0.shape[0]
@@ -381,7 +413,8 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
                 for c in (0, 1)]
     inst = [np.asarray(instant_of_view[c])[obs[c].view] for c in (0, 1)]
     M = [o.view.size for o in obs]
-    weights = [1.0 / s for s in sigma_px]
+    weights = [1.0 / np.asarray(s, dtype=np.float64).reshape(-1, 1) if np.ndim(s) else 1.0 / float(s)
+               for s in sigma_px]
 
     def residuals(x: np.ndarray) -> list[np.ndarray]:
         cams = cams_of(x)

@@ -1,12 +1,14 @@
-"""Target detection: sub-pixel corners with ids, in parallel, cached by image content.
+"""Target detection: sub-pixel corners with ids and a standard deviation each, in parallel, cached.
 
 ChArUco boards are found with OpenCV's ``CharucoDetector`` (markers first, so partial views at
 the edges of a 125 deg image work), chessboards with ``findChessboardCornersSB`` (exhaustive +
-accuracy flags; whole board only). Corners are then refined once more with ``cornerSubPix``
-in windows scaled to the local square size, several sizes kept side by side (see
-``REFINE_FACTORS``): OpenCV's fixed window is too small for large, blurred squares and too
-large for the small, curved squares at a fisheye's edge, and which is best depends on the
-images, so the intrinsics stage chooses per camera.
+accuracy flags; whole board only). Every corner is then refined by the board's local point
+symmetry under a warp that follows the lens (:func:`.corners.refine_corners_model`, Schops et
+al., CVPR 2020), which also gives its standard deviation: the bundle adjustment weights each
+corner by it. Measured against rendered truth (``bench/corners.py``, two renderers, blur, noise,
+JPEG, tilt, square size, fisheye edge, ChArUco and chessboard) it has the lowest error of every
+option in every cell, 0.16x the best cornerSubPix window at the median; a corner it cannot fit
+(no convergence, a window without contrast) is dropped, not kept at a worse position.
 
 The cache key is the SHA-256 of the image bytes plus the target spec and the detector version,
 so a rerun on the same images skips detection and any change to either recomputes.
@@ -20,7 +22,7 @@ import json
 import os
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -30,19 +32,15 @@ from ..errors import CaptureError
 from ..io.cache import write_cache
 from ..io.images import decode_grey, read_bytes
 from ..io.targets import CharucoSpec, ChessboardSpec, TargetSpec, target_to_dict
+from .corners import refine_corners_model
 
-DETECTOR_VERSION = "3"
+DETECTOR_VERSION = "4"
 MIN_CORNERS = 6
 #: corners a view needs to be calibrated from (and validated on): fewer fix no pose well
 MIN_VIEW_CORNERS = 8
 #: Below this local contrast (8-bit DN; see :func:`local_contrast`) an image shows nothing at
 #: all: sensor noise of 8 DN measures ~25, the faintest board or scene photo seen ~700.
 BLANK_CONTRAST_DN = 40.0
-#: Half-windows of the extra cornerSubPix, as fractions of the local square size; 0 keeps the
-#: detector's own corners. The best one depends on blur, lens curvature and the square size in
-#: pixels, so the intrinsics stage picks it per camera by the calibration residual.
-REFINE_FACTORS = (0.0, 0.08, 0.12, 0.16, 0.2)
-DEFAULT_REFINEMENT = 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,7 +48,9 @@ class Detection:
     """Corners found in one image.
 
     ``ids`` (N,) target corner ids; ``image_points`` (N, 2) float64 pixels; ``object_points``
-    (N, 3) board coordinates in metres. ``N == 0`` when the target was not found.
+    (N, 3) board coordinates in metres; ``sigma_px`` (N,) each corner's standard deviation per
+    axis, px (None: unknown, e.g. the raw detector's corners). ``N == 0`` when the target was
+    not found.
     """
 
     path: Path
@@ -58,8 +58,7 @@ class Detection:
     ids: np.ndarray
     image_points: np.ndarray
     object_points: np.ndarray
-    #: (F, N, 2): the corners refined with each of REFINE_FACTORS (index 0: the detector's own)
-    candidates: np.ndarray | None = None
+    sigma_px: np.ndarray | None = None
     #: why the image holds no corners, when it is not simply "target not found": an
     #: unreadable file, a blank frame (see :func:`view_problem`)
     problem: str = ""
@@ -67,12 +66,6 @@ class Detection:
     @property
     def found(self) -> bool:
         return self.ids.size >= MIN_CORNERS
-
-    def refined(self, k: int) -> Detection:
-        """This detection with the corners of refinement candidate ``k``."""
-        if self.candidates is None or self.ids.size == 0:
-            return self
-        return replace(self, image_points=self.candidates[k])
 
 
 def spans_plane(object_points: np.ndarray) -> bool:
@@ -149,34 +142,6 @@ def refuse_unusable(what: str, total: int, skipped: Mapping[str, str], need: int
                            path)
 
 
-def _local_spacing(points: np.ndarray) -> np.ndarray:
-    """Distance from each corner to its nearest neighbour, px (the local square size)."""
-    if points.shape[0] < 2:
-        return np.full(points.shape[0], 10.0)
-    d = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=2)
-    np.fill_diagonal(d, np.inf)
-    return d.min(axis=1)
-
-
-def refine_corners(image: np.ndarray, points: np.ndarray, factor: float) -> np.ndarray:
-    """``cornerSubPix`` per corner, half-window ``factor`` x the local square size (2..8 px)."""
-    if factor <= 0:
-        return points.copy()
-    spacing = _local_spacing(points)
-    half = np.clip(np.round(factor * spacing), 2, 8).astype(int)
-    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-4)
-    out = points.astype(np.float32).copy()
-    for w in np.unique(half):
-        sel = np.nonzero(half == w)[0]
-        q = out[sel].reshape(-1, 1, 2).copy()
-        cv2.cornerSubPix(image, q, (int(w), int(w)), (-1, -1), crit)
-        out[sel] = q.reshape(-1, 2)
-    # a refinement that wandered off (to a marker edge, say) is not a refinement
-    moved = np.linalg.norm(out - points, axis=1)
-    keep = moved <= np.maximum(0.5 * half, 1.0)
-    return np.where(keep[:, None], out.astype(np.float64), points)
-
-
 def _detect_raw(image: np.ndarray, spec: TargetSpec) -> tuple[np.ndarray, np.ndarray]:
     if isinstance(spec, CharucoSpec):
         detector = cv2.aruco.CharucoDetector(spec.board())
@@ -197,22 +162,20 @@ def _detect_raw(image: np.ndarray, spec: TargetSpec) -> tuple[np.ndarray, np.nda
     raise CaptureError(f"no detector for target type {type(spec).__name__}")
 
 
-def detect_candidates(image: np.ndarray, spec: TargetSpec, refine: bool = True
-                      ) -> tuple[np.ndarray, np.ndarray]:
-    """(ids (N,), candidates (F, N, 2)): corners with every refinement of REFINE_FACTORS.
+def detect_in_image(image: np.ndarray, spec: TargetSpec, refine: bool = True
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """(ids (N,), pixels (N, 2), sigma (N,) px or None) of the target's corners in a grey image.
 
-    Without ``refine``, F = 1 (the detector's own corners).
+    With ``refine`` every corner is refined by :func:`.corners.refine_corners_model` and those it
+    cannot fit are dropped; without, the detector's own corners (and no sigma), as frame
+    selection wants them (fast, for stillness and novelty only).
     """
     ids, pts = _detect_raw(image, spec)
-    factors = REFINE_FACTORS if refine and ids.size else REFINE_FACTORS[:1]
-    return ids, np.stack([refine_corners(image, pts, f) for f in factors])
-
-
-def detect_in_image(image: np.ndarray, spec: TargetSpec, refine: bool = True
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """(ids (N,), pixels (N, 2)) of the target's corners in a grey image; empty if not found."""
-    ids, cands = detect_candidates(image, spec, refine)
-    return ids, cands[min(DEFAULT_REFINEMENT, cands.shape[0] - 1)]
+    if not refine or ids.size == 0:
+        return ids, pts, None
+    ref = refine_corners_model(image, pts, ids=ids, target=spec)
+    ok = ref.ok
+    return ids[ok], ref.points_px[ok], ref.sigma_px[ok]
 
 
 def local_contrast(image: np.ndarray) -> float:
@@ -255,16 +218,17 @@ def detect_file(path: Path, spec: TargetSpec, cache_dir: Path | None, refine: bo
     if cache_file is not None and cache_file.exists():
         try:
             with np.load(cache_file) as z:
-                ids, cands, size = z["ids"], z["candidates"], tuple(int(v) for v in z["size"])
+                ids, pts, size = z["ids"], z["points"], tuple(int(v) for v in z["size"])
+                sigma = z["sigma"] if refine else None
                 problem = str(z["problem"])
-            return _detection(path, size, ids, cands, obj, problem), True
+            return Detection(path, size, ids, pts, obj[ids], sigma, problem), True
         except (OSError, KeyError, ValueError):
             pass  # a damaged cache entry is recomputed
     try:
         image = decode_grey(data, path)
     except CaptureError as exc:
         return _empty(path, exc.detail, obj), False
-    ids, cands = detect_candidates(image, spec, refine)
+    ids, pts, sigma = detect_in_image(image, spec, refine)
     problem = ""
     if ids.size == 0 and (contrast := local_contrast(image)) < BLANK_CONTRAST_DN:
         # not "target not found" but a frame that shows nothing (lens cap, failed exposure,
@@ -273,21 +237,15 @@ def detect_file(path: Path, spec: TargetSpec, cache_dir: Path | None, refine: bo
     size = (image.shape[1], image.shape[0])
     if cache_file is not None:
         buf = io.BytesIO()
-        np.savez(buf, ids=ids, candidates=cands, size=np.array(size), problem=np.array(problem))
+        np.savez(buf, ids=ids, points=pts, size=np.array(size), problem=np.array(problem),
+                 sigma=sigma if sigma is not None else np.zeros(0))
         write_cache(cache_file, buf.getvalue())
-    return _detection(path, size, ids, cands, obj, problem), False
+    return Detection(path, size, ids, pts, obj[ids], sigma, problem), False
 
 
 def _empty(path: Path, problem: str, obj: np.ndarray) -> Detection:
     z = np.zeros(0, np.int64)
     return Detection(path, (0, 0), z, np.zeros((0, 2)), obj[z], None, problem)
-
-
-def _detection(path: Path, size: tuple[int, int], ids: np.ndarray, cands: np.ndarray,
-               obj: np.ndarray, problem: str = "") -> Detection:
-    k = min(DEFAULT_REFINEMENT, cands.shape[0] - 1)
-    return Detection(path, size, ids, cands[k], obj[ids], cands if cands.shape[0] > 1 else None,
-                     problem)
 
 
 def detect_images(paths: Sequence[Path], spec: TargetSpec, cache_dir: Path | None = None,

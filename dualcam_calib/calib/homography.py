@@ -164,6 +164,64 @@ def mapping_uncertainty(narrow: CameraModel, wide: CameraModel, ref: Refinement,
     return np.sqrt(np.maximum(var, 0.0))
 
 
+def chain_mapping_uncertainty(narrow: CameraModel, narrow_cov: np.ndarray, wide: CameraModel,
+                              wide_cov: np.ndarray, res: HomographyResult, pixels: np.ndarray
+                              ) -> dict[str, np.ndarray]:
+    """1-sigma (px) of the whole narrow -> wide mapping at each narrow pixel, and its parts.
+
+    Three independent sources: the narrow intrinsics (covariance ``narrow_cov`` over
+    ``fx, fy, cx, cy, distortion``), the wide intrinsics, and the match noise of H
+    (:func:`mapping_uncertainty`). H was fitted to matches undistorted with the intrinsics, so
+    an intrinsics error moves H too: the total derivative of the mapping is taken, with H's
+    response from the implicit function theorem at the fit's optimum [the Gauss-Newton form:
+    ``dp/dtheta = -(J_p^T J_p)^-1 J_p^T dr/dtheta``]. Pixels where a camera was never observed
+    get its extrapolated covariance: the uncertainty grows there.
+    """
+    from .bundle import camera_from_params, params_from_camera
+
+    ref = res.refinement
+    Hn = ref.T_dst @ ref.H @ np.linalg.inv(ref.T_src)
+    p0 = (Hn / Hn[2, 2]).ravel()[:8]
+    src_px, dst_px = res.narrow_px[res.inlier], res.wide_px[res.inlier]
+
+    def resid(p: np.ndarray, cam_n: CameraModel, cam_w: CameraModel) -> np.ndarray:
+        src, dst = cam_n.undistort_points(src_px), cam_w.undistort_points(dst_px)
+        H = _h_from_params(p, ref.T_src, ref.T_dst)
+        r = np.concatenate([apply_homography(H, src) - dst,
+                            apply_homography(np.linalg.inv(H), dst) - src], 1)
+        return np.nan_to_num(r, nan=0.0).ravel()
+
+    def steps(v: np.ndarray) -> np.ndarray:
+        return 1e-6 * np.maximum(np.abs(v), 1e-2)
+
+    hp = steps(p0)
+    Jp = np.stack([(resid(p0 + e, narrow, wide) - resid(p0 - e, narrow, wide)) / (2 * h)
+                   for e, h in ((np.eye(8)[j] * hp[j], hp[j]) for j in range(8))], axis=1)
+    solve = np.linalg.pinv(Jp.T @ Jp) @ Jp.T
+    parts = {}
+    for name, cam, cov in (("narrow_intrinsics", narrow, narrow_cov), ("wide_intrinsics", wide, wide_cov)):
+        theta = params_from_camera(cam)
+        ht = steps(theta)
+        cols = []
+        for j in range(theta.size):
+            e = np.zeros_like(theta)
+            e[j] = ht[j]
+            plus = camera_from_params(cam.model, cam.image_size, theta + e)
+            minus = camera_from_params(cam.model, cam.image_size, theta - e)
+            args_p = (plus, wide) if name.startswith("narrow") else (narrow, plus)
+            args_m = (minus, wide) if name.startswith("narrow") else (narrow, minus)
+            dp = -solve @ ((resid(p0, *args_p) - resid(p0, *args_m)) / (2 * ht[j]))
+            a = map_narrow_to_wide(*args_p, _h_from_params(p0 + ht[j] * dp, ref.T_src, ref.T_dst), pixels)
+            b = map_narrow_to_wide(*args_m, _h_from_params(p0 - ht[j] * dp, ref.T_src, ref.T_dst), pixels)
+            cols.append(((a - b) / (2 * ht[j])).ravel())
+        J = np.nan_to_num(np.stack(cols, axis=1))
+        var = np.sum((J @ cov) * J, axis=1).reshape(-1, 2).sum(axis=1)
+        parts[name] = np.sqrt(np.maximum(var, 0.0))
+    parts["matches"] = mapping_uncertainty(narrow, wide, ref, pixels)
+    parts["total"] = np.sqrt(sum(v**2 for v in parts.values()))
+    return parts
+
+
 # ------------------------------------------------------------------ rig homography
 @dataclass(frozen=True, eq=False)
 class PairImages:

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cv2
@@ -29,7 +29,15 @@ import numpy as np
 
 from ..errors import CalibrationError, CaptureError
 from ..geometry.camera import MODEL_N_COEFFS, CameraModel, check_monotonic
-from .analysis import convert_model, corners_covered, coverage_grid, uncertainty_summary
+from .analysis import (
+    convert_model,
+    corners_covered,
+    coverage_grid,
+    observed_pixels,
+    projection_diff,
+    projection_uncertainty,
+    uncertainty_summary,
+)
 from .bundle import (
     BundleResult,
     Observations,
@@ -40,9 +48,7 @@ from .bundle import (
     rotation_from_rotvec,
 )
 from .detect import (
-    DEFAULT_REFINEMENT,
     MIN_VIEW_CORNERS,
-    REFINE_FACTORS,
     Detection,
     refuse_unusable,
     view_problem,
@@ -56,35 +62,57 @@ _START_MAX_VIEWS = 60
 
 @dataclass(frozen=True)
 class IntrinsicsOptions:
-    """Options of :func:`calibrate_intrinsics` (defaults suit a 1-2 px detector noise floor)."""
+    """Options of :func:`calibrate_intrinsics`.
+
+    Each corner is weighted by its own standard deviation (from the detector); a Huber loss
+    (``huber_k`` normalised units) takes the tails and only gross misdetections, beyond
+    ``gross_sigma`` robust standard deviations, are rejected. Views whose normalised RMS
+    exceeds ``view_rms_factor`` times the median are set aside (a wrong pose, a moved board).
+    """
 
     model: str = "auto"
-    outlier_sigma: float = 4.0  # corners beyond this many robust sigmas are outliers
-    view_rms_factor: float = 3.0  # views whose RMS exceeds this times the median are dropped
+    huber_k: float = 3.0
+    gross_sigma: float = 12.0
+    view_rms_factor: float = 3.0
     max_outlier_rounds: int = 6
     folds: int = 5
+    cv_splits: int = 4  # balanced two-half splits pooled by cross_validation
     min_corners_per_view: int = 8
     min_views: int = 4
     seed: int = 0
     parsimony: float = 0.02  # a simpler model within 2% of the best held-out error wins
+    #: a model that rejects more than this share of the corners beyond the candidate that
+    #: rejects fewest (or twice its share) is out of the choice: it fits only what it kept
+    max_extra_rejection: float = 0.02
     # degenerate captures are refused, not fitted (see check_coverage, check_tilt)
     min_tilt_deg: float = 5.0
     min_coverage: float = 0.08
+    #: smallest corner sigma the weights believe, px: no corner outweighs the rest by more than
+    #: the lens model's own accuracy allows
+    sigma_floor_px: float = 0.005
 
     def __post_init__(self) -> None:
         if self.model != "auto" and self.model not in MODEL_N_COEFFS:
             raise CalibrationError(f"unknown lens model {self.model!r}")
-        if self.outlier_sigma <= 1 or self.view_rms_factor <= 1:
-            raise CalibrationError("outlier_sigma and view_rms_factor must be > 1")
-        if self.folds < 2:
-            raise CalibrationError("folds must be >= 2")
+        if not (self.huber_k > 0 and self.gross_sigma > self.huber_k and self.view_rms_factor > 1):
+            raise CalibrationError("need huber_k > 0, gross_sigma > huber_k and view_rms_factor > 1")
+        if self.folds < 2 or self.cv_splits < 1:
+            raise CalibrationError("folds must be >= 2 and cv_splits >= 1")
         if not (0 <= self.min_tilt_deg < 90 and 0 <= self.min_coverage < 1):
             raise CalibrationError("min_tilt_deg must be in [0, 90) and min_coverage in [0, 1)")
+        if not self.sigma_floor_px > 0:
+            raise CalibrationError("sigma_floor_px must be positive")
 
 
 @dataclass(frozen=True, eq=False)
 class Fit:
-    """One model fitted with outlier rejection."""
+    """One model fitted by weighted, robust least squares.
+
+    ``inlier`` (M,): corners not rejected as gross misdetections, in a used view; ``weights``
+    (M,): the final weight of each (1 / sigma times the Huber factor; 0 where not an inlier);
+    ``scale``: the normalised residuals' standard deviation (1 when the detector's sigmas are
+    right), the factor of the covariance; ``sigma_px``: the typical corner noise, px.
+    """
 
     camera: CameraModel
     rvecs: np.ndarray  # (V, 3) for every view; NaN for views that were dropped
@@ -92,8 +120,10 @@ class Fit:
     inlier: np.ndarray  # (M,) corner mask over all observations
     view_used: np.ndarray  # (V,)
     residuals: np.ndarray  # (M, 2) px, every corner (dropped views: NaN)
-    sigma_px: float  # per-axis noise estimate from the inliers
+    sigma_px: float
     bundle: BundleResult
+    weights: np.ndarray
+    scale: float
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,7 +144,26 @@ class IntrinsicsResult:
     skipped: Mapping[str, str]  # image name -> why it was not used (see detect.view_problem)
     warnings: tuple[str, ...] = field(default=())
     joint: dict[str, Any] | None = None  # set when refined jointly with the other camera
-    refinement: dict[str, Any] | None = None  # the corner refinement chosen (choose_refinement)
+    #: two disjoint halves of the views calibrated apart and compared (:func:`cross_validation`)
+    cross_validation: dict[str, Any] | None = None
+
+    @property
+    def headline_uncertainty_px(self) -> float:
+        """The camera's projection uncertainty, RMS px over the observed image: the propagated
+        one, scaled up by the cross-validation ratio when the two halves of the views differ
+        more than their covariances predict (never below what the data themselves show)."""
+        return float(self.uncertainty["rms_px"]) * max(1.0, self._cv_ratio)
+
+    @property
+    def headline_source(self) -> str:
+        """Which estimate :attr:`headline_uncertainty_px` is: "propagated" or "cross-validation"."""
+        return "cross-validation" if self._cv_ratio > 1.0 else "propagated"
+
+    @property
+    def _cv_ratio(self) -> float:
+        """Measured over predicted difference of the two halves (0 when not cross-validated)."""
+        ratio = (self.cross_validation or {}).get("ratio")
+        return float(ratio) if ratio is not None and np.isfinite(ratio) else 0.0
 
     @property
     def views_set_aside(self) -> tuple[str, ...]:
@@ -264,12 +313,30 @@ def _refresh_dropped_poses(camera: CameraModel, obs: Observations, view_used: np
     return rvecs, tvecs
 
 
+def corner_weights(obs: Observations, floor_px: float) -> np.ndarray:
+    """(M,) base weights: 1 / each corner's sigma (floored), ones when the detector gave none."""
+    if obs.sigma_px is None:
+        return np.ones(obs.view.size)
+    sigma = np.asarray(obs.sigma_px, dtype=np.float64)
+    return 1.0 / np.maximum(np.where(np.isfinite(sigma), sigma, np.inf), floor_px)
+
+
+def _robust_scale(z: np.ndarray) -> float:
+    """Per-axis robust standard deviation (MAD) of normalised residual components."""
+    comp = z[np.all(np.isfinite(z), axis=1)].ravel()
+    if comp.size < 8:
+        return float("nan")
+    return max(1.4826 * float(np.median(np.abs(comp - np.median(comp)))), 1e-9)
+
+
 def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: IntrinsicsOptions,
               others: Sequence[CameraModel] = (), start: CameraModel | None = None) -> Fit:
-    """Fit ``model`` to all views with iterative outlier rejection.
+    """Fit ``model`` to all views by weighted, robust least squares (IRLS with a Huber loss).
 
     Without ``start``, OpenCV's solvers and converted ``others`` are tried as starting points
-    and the one with the lowest median error after a short bundle adjustment is kept.
+    and the one with the lowest median error after a short bundle adjustment is kept. Each
+    corner counts by 1 / its sigma; residuals beyond ``huber_k`` robust sigmas are down-weighted
+    (Huber, IRLS: Holland & Welsch 1977), beyond ``gross_sigma`` rejected as misdetections.
     """
     best: tuple[float, BundleResult | None] = (float("inf"), None)
     for cand in [start] if start is not None else _starts(model, obs, size, others):
@@ -283,13 +350,16 @@ def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: Intrins
     camera, rvecs, tvecs = best[1].camera, best[1].rvecs.copy(), best[1].tvecs.copy()
 
     V, M = obs.n_views, obs.view.size
+    base = corner_weights(obs, opt.sigma_floor_px)
     inlier = np.ones(M, dtype=bool)
     view_used = np.ones(V, dtype=bool)
+    huber = np.ones(M)
     converged = False
     for _round in range(opt.max_outlier_rounds + 1):
         keep = inlier & view_used[obs.view]
         used = np.nonzero(view_used)[0]
-        result = bundle_adjust(camera, rvecs[used], tvecs[used], obs.subset(keep))
+        result = bundle_adjust(camera, rvecs[used], tvecs[used], obs.subset(keep),
+                               weights=(base * np.sqrt(huber))[keep])
         camera = result.camera
         rvecs[used], tvecs[used] = result.rvecs, result.tvecs
         if converged or _round == opt.max_outlier_rounds:
@@ -298,15 +368,19 @@ def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: Intrins
         # for a bad start (a flipped planar pose, say) can come back
         rvecs, tvecs = _refresh_dropped_poses(camera, obs, view_used, rvecs, tvecs)
         resid = project_views(camera, rvecs, tvecs, obs) - obs.image_points
-        norm = np.linalg.norm(resid, axis=1)
-        # per-axis robust sigma of the current inliers (MAD of the components)
-        comp = resid[keep & np.isfinite(norm)].ravel()  # non-finite: behind the camera
-        if comp.size < 8:
+        z = resid * base[:, None]  # normalised: unit variance where the sigmas are right
+        scale = _robust_scale(z[keep])
+        if not np.isfinite(scale):
             raise CalibrationError(f"{model}: the solve diverged (no corner projects)")
-        sigma = 1.4826 * float(np.median(np.abs(comp - np.median(comp))))
-        new_inlier = np.isfinite(norm) & (norm <= opt.outlier_sigma * max(sigma, 1e-6))
-        view_rms = np.array([_rms(resid[(obs.view == v) & new_inlier]) for v in range(V)])
+        with np.errstate(invalid="ignore"):
+            u = np.linalg.norm(z, axis=1) / scale
+        finite = np.isfinite(u)
+        new_inlier = finite & (u <= opt.gross_sigma)
+        new_huber = np.where(finite & (u > opt.huber_k), opt.huber_k / np.where(finite, u, 1.0), 1.0)
+        zz = np.where(new_inlier[:, None], z, 0.0)
         n_in = np.bincount(obs.view[new_inlier], minlength=V)
+        view_ms = np.bincount(obs.view, weights=np.sum(zz * zz, axis=1), minlength=V) / np.maximum(n_in, 1)
+        view_rms = np.where(n_in > 0, np.sqrt(view_ms), np.nan)
         med = float(np.nanmedian(view_rms[view_used]))
         with np.errstate(invalid="ignore"):
             new_used = (n_in >= opt.min_corners_per_view) & ~(view_rms > opt.view_rms_factor * med)
@@ -314,15 +388,19 @@ def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: Intrins
             raise CalibrationError(
                 f"{model}: only {int(new_used.sum())} usable views after outlier rejection "
                 f"(need {opt.min_views}); capture more views of the target")
-        converged = np.array_equal(new_inlier, inlier) and np.array_equal(new_used, view_used)
-        inlier, view_used = new_inlier, new_used
+        converged = (np.array_equal(new_inlier, inlier) and np.array_equal(new_used, view_used)
+                     and float(np.max(np.abs(new_huber - huber))) < 0.02)
+        inlier, view_used, huber = new_inlier, new_used, new_huber
     resid = project_views(camera, rvecs, tvecs, obs) - obs.image_points
     resid[~view_used[obs.view]] = np.nan
     final = inlier & view_used[obs.view]
+    weights = np.where(final, base * np.sqrt(huber), 0.0)
     m, n = 2 * int(final.sum()), result.jac.shape[1]
-    sigma_px = float(np.sqrt(np.sum(resid[final] ** 2) / max(m - n, 1)))
+    chi2 = float(np.sum((resid[final] * weights[final, None]) ** 2))
+    scale = float(np.sqrt(chi2 / max(m - n, 1)))
+    sigma_px = scale * float(np.median(1.0 / base[final]))
     rvecs[~view_used], tvecs[~view_used] = np.nan, np.nan
-    return Fit(camera, rvecs, tvecs, final, view_used, resid, sigma_px, result)
+    return Fit(camera, rvecs, tvecs, final, view_used, resid, sigma_px, result, weights, scale)
 
 
 def heldout_error(obs: Observations, opt: IntrinsicsOptions, full_fit: Fit) -> float:
@@ -343,16 +421,98 @@ def heldout_error(obs: Observations, opt: IntrinsicsOptions, full_fit: Fit) -> f
         train_views = np.unique(obs.view[train_keep])
         try:
             res = bundle_adjust(full_fit.camera, full_fit.rvecs[train_views],
-                                full_fit.tvecs[train_views], obs.subset(train_keep))
+                                full_fit.tvecs[train_views], obs.subset(train_keep),
+                                weights=full_fit.weights[train_keep])
             test_keep = is_test & full_fit.inlier
             test = obs.subset(test_keep)
             rv, tv = pnp_poses(res.camera, test)
-            held = bundle_adjust(res.camera, rv, tv, test, fix_intrinsics=True)
+            held = bundle_adjust(res.camera, rv, tv, test, fix_intrinsics=True,
+                                 weights=full_fit.weights[test_keep])
         except (CalibrationError, np.linalg.LinAlgError, ValueError):
             return float("inf")
         errors.append(held.residuals)
     del V
     return _rms(np.concatenate(errors)) if errors else float("inf")
+
+
+def balanced_halves(obs: Observations, views: np.ndarray, camera: CameraModel, seed: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Split ``views`` into two halves that cover the image alike.
+
+    A random split of a few views can leave one half without the image's edges, and the halves
+    then differ by their extrapolation, not by their noise. The views are paired greedily by
+    the similarity of their coverage (corner counts per cell, normalised), and the two views of
+    each pair go to different halves at random (``seed``).
+    """
+    desc = np.stack([coverage_grid(camera, obs.image_points[obs.view == v]).ravel() for v in views])
+    desc = desc / np.maximum(np.linalg.norm(desc, axis=1, keepdims=True), 1e-12)
+    dist = np.linalg.norm(desc[:, None] - desc[None], axis=2)
+    np.fill_diagonal(dist, np.inf)
+    rng = np.random.default_rng(seed)
+    a, b = [], []
+    free = np.ones(views.size, dtype=bool)
+    while free.sum() >= 2:
+        sub = np.where(free[:, None] & free[None], dist, np.inf)
+        i, j = np.unravel_index(np.argmin(sub), sub.shape)
+        if rng.random() < 0.5:
+            i, j = j, i
+        a.append(views[i])
+        b.append(views[j])
+        free[[i, j]] = False
+    if free.any():
+        (a if len(a) <= len(b) else b).append(views[np.nonzero(free)[0][0]])
+    return np.sort(np.array(a)), np.sort(np.array(b))
+
+
+def cross_validation(result: IntrinsicsResult, opt: IntrinsicsOptions) -> dict[str, Any]:
+    """Calibrate two disjoint halves of the views apart and compare their projections.
+
+    The views are split into halves that cover the image alike (:func:`balanced_halves`), each
+    half is fitted with the chosen model (from the full solution), and the two cameras are
+    compared over the pixels both halves observed, after the best-fit rotation (mrcal's
+    recommendation for real data: a difference that the covariance, which trusts the model,
+    cannot see). The two halves are independent, so their difference should have the variance
+    of both halves' propagated uncertainties added; ``ratio`` is the measured difference over
+    that prediction (RMS over the pixels; ~1 when the covariance is right, its spread set by the
+    few directions the intrinsics are least sure of). The covariance of the full solution is
+    checked by that ratio: ``uncertainty_rms_px`` is its propagated uncertainty scaled by it,
+    what the data show at the full capture's size (the halves need not carry half of the
+    information each: a few views with the board at the edges can hold most of it). One split's
+    ratio varies several-fold with the split alone (0.2-2.9 on one Gaussian-noise capture), so
+    ``opt.cv_splits`` balanced splits are pooled (mean squared difference over mean predicted).
+    """
+    obs, fit = result.observations, result.fit
+    used = np.nonzero(fit.view_used)[0]
+    if used.size < 2 * opt.min_views:
+        return {"skipped": f"{used.size} views: too few to split into two halves of "
+                           f"{opt.min_views}"}
+    diff2, pred2, views, worst = [], [], [], 0.0
+    for split in range(opt.cv_splits):
+        halves = balanced_halves(obs, used, result.camera, opt.seed + 1 + split)
+        fits, counts = [], []
+        for half in halves:
+            keep = np.isin(obs.view, half) & fit.inlier
+            try:
+                fits.append(fit_model(result.camera.model, obs.subset(keep),
+                                      result.camera.image_size, opt, start=result.camera))
+            except CalibrationError as exc:
+                return {"skipped": f"a half could not be calibrated ({exc.detail})"}
+            counts.append(coverage_grid(result.camera, obs.image_points[keep]))
+        both = np.minimum(counts[0], counts[1])
+        pixels = observed_pixels(result.camera, both if both.any() else result.coverage)
+        diff, _ = projection_diff(fits[0].camera, fits[1].camera, pixels)
+        n2 = np.sum(diff * diff, axis=1)
+        diff2.append(float(np.mean(n2)))
+        worst = max(worst, float(np.sqrt(n2.max())))
+        pred2.append(float(np.mean(sum(
+            projection_uncertainty(f.camera, intrinsics_covariance(f.bundle, f.scale), pixels) ** 2
+            for f in fits))))
+        views.append([int(h.size) for h in halves])
+    rms, predicted = float(np.sqrt(np.mean(diff2))), float(np.sqrt(np.mean(pred2)))
+    ratio = rms / predicted if predicted > 0 else float("inf")
+    return {"views": views[0], "splits": len(views), "diff_rms_px": rms, "diff_max_px": worst,
+            "predicted_diff_rms_px": predicted, "ratio": ratio,
+            "uncertainty_rms_px": ratio * float(result.uncertainty["rms_px"])}
 
 
 # ------------------------------------------------------------------ degenerate captures
@@ -410,46 +570,9 @@ def observations_from_detections(detections: Sequence[Detection],
         raise CalibrationError(f"the target is usable in none of the {len(detections)} images"
                                + (f" ({next(iter(skipped.values()))}, ...)" if skipped else ""))
     obs = Observations.from_views([d.object_points for d in found],
-                                  [d.image_points for d in found], [d.ids for d in found])
+                                  [d.image_points for d in found], [d.ids for d in found],
+                                  [d.sigma_px for d in found])
     return obs, tuple(d.path.name for d in found), skipped
-
-
-def choose_refinement(detections: Sequence[Detection], image_size: tuple[int, int],
-                      opt: IntrinsicsOptions) -> tuple[list[Detection], dict[str, Any]]:
-    """Pick the corner refinement (see ``detect.REFINE_FACTORS``) that the calibration fits best.
-
-    One lens model (the requested one; the fisheye model for ``auto``, which fits both
-    perspective and wide lenses closely) is fitted to the default refinement; then each
-    candidate set of corners is bundle-adjusted on the same inlier corners and the one with the
-    lowest residual RMS wins. Corner noise that no camera model can absorb is what the residual
-    measures, so this compares how consistently each window size locates the corners.
-    """
-    if not any(d.candidates is not None for d in detections):
-        return list(detections), {"factor": None}
-    model = opt.model if opt.model != "auto" else "opencv-fisheye"
-    k0 = DEFAULT_REFINEMENT
-    obs, _, _ = observations_from_detections([d.refined(k0) for d in detections],
-                                             opt.min_corners_per_view)
-    try:
-        fit = fit_model(model, obs, image_size, opt)
-    except CalibrationError:
-        return [d.refined(k0) for d in detections], {"factor": REFINE_FACTORS[k0]}
-    keep = fit.inlier & fit.view_used[obs.view]
-    used = np.nonzero(fit.view_used)[0]
-    scores = {}
-    for k, factor in enumerate(REFINE_FACTORS):
-        obs_k, _, _ = observations_from_detections([d.refined(k) for d in detections],
-                                                   opt.min_corners_per_view)
-        try:
-            res = bundle_adjust(fit.camera, fit.rvecs[used], fit.tvecs[used], obs_k.subset(keep),
-                                max_nfev=60)
-            scores[factor] = _rms(res.residuals)
-        except (CalibrationError, np.linalg.LinAlgError, ValueError):
-            continue
-    best = min(scores, key=scores.get)
-    k_best = REFINE_FACTORS.index(best)
-    return [d.refined(k_best) for d in detections], {
-        "factor": best, "rms_px_by_factor": {str(f): float(v) for f, v in scores.items()}}
 
 
 def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int, int],
@@ -464,8 +587,6 @@ def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int,
         raise CalibrationError(exc.detail) from None
     obs, names, skipped = observations_from_detections(detections, opt.min_corners_per_view)
     check_coverage(obs, image_size, opt.min_coverage)
-    detections, refinement = choose_refinement(detections, image_size, opt)
-    obs, names, skipped = observations_from_detections(detections, opt.min_corners_per_view)
     models = AUTO_MODELS if opt.model == "auto" else (opt.model,)
     fits: dict[str, Fit] = {}
     selection: dict[str, dict[str, Any]] = {}
@@ -487,12 +608,29 @@ def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int,
     # exceeds that held-out error cannot win (held-out error is not below training error)
     ranked = sorted(fits, key=lambda m: _rms(fits[m].residuals[fits[m].inlier]))
     best_held = float("inf")
+    shares = {m: float(1 - f.inlier.mean()) for m, f in fits.items()}
+    least = min(shares, key=shares.__getitem__)
+    # a real lens does not fold: a model whose fitted distortion folds inside the image fits
+    # the observed corners by an extrapolation no lens makes (an over-parameterised rational
+    # model on central views), and is out of the choice while another model does not fold
+    folds = {m: check_monotonic(f.camera) for m, f in fits.items()}
+    any_monotonic = any(f["ok"] for f in folds.values())
     for model in ranked:
         fit = fits[model]
         train = _rms(fit.residuals[fit.inlier])
         entry: dict[str, Any] = {"train_rms_px": train, "n_params": 4 + MODEL_N_COEFFS[model],
-                                 "outlier_share": float(1 - fit.inlier.mean())}
-        if train > best_held * (1 + opt.parsimony):
+                                 "outlier_share": shares[model]}
+        if any_monotonic and not folds[model]["ok"]:
+            entry["heldout_rms_px"] = None
+            entry["skipped"] = (f"its distortion folds inside the image (near "
+                                f"{folds[model]['fold_at_px']} px): no lens does")
+        elif shares[model] > shares[least] + max(opt.max_extra_rejection, shares[least]):
+            # its errors are measured only on the corners it kept: a model that sets aside
+            # the views it cannot fit (a perspective model on a fisheye's edges) looks best
+            entry["heldout_rms_px"] = None
+            entry["skipped"] = (f"rejects {shares[model]:.1%} of the corners where {least} "
+                                f"rejects {shares[least]:.1%}: it does not fit the lens")
+        elif train > best_held * (1 + opt.parsimony):
             entry["heldout_rms_px"] = None
             entry["skipped"] = "training error above the best held-out error"
         else:
@@ -510,7 +648,7 @@ def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int,
                   and selection[m]["heldout_rms_px"] <= best * (1 + opt.parsimony))
     fit = fits[chosen]
     cam = fit.camera
-    cov = intrinsics_covariance(fit.bundle, fit.sigma_px)
+    cov = intrinsics_covariance(fit.bundle, fit.scale)
     counts = coverage_grid(cam, obs.image_points[fit.inlier])
     covered = corners_covered(counts)
     mono = check_monotonic(cam)
@@ -518,13 +656,20 @@ def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int,
     warnings = []
     share = float(1 - fit.inlier.mean())
     if share > 0.03:
-        warnings.append(f"{share:.1%} of corners rejected as outliers (more than 3%)")
+        warnings.append(f"{share:.1%} of corners rejected as gross misdetections (more than 3%)")
     if not covered:
         warnings.append("image corners not covered by observations: add views with the board "
                         "in each corner of the image")
     if not mono["ok"]:
         warnings.append(f"fitted distortion is not monotonic over the image (folds near "
                         f"{mono['fold_at_px']}); capture views closer to the image edges")
-    return IntrinsicsResult(cam, fit, obs, names, cov, intrinsic_names(chosen), selection,
-                            counts, covered, mono, uncertainty, skipped, tuple(warnings),
-                            refinement=refinement)
+    result = IntrinsicsResult(cam, fit, obs, names, cov, intrinsic_names(chosen), selection,
+                              counts, covered, mono, uncertainty, skipped, tuple(warnings))
+    cv = cross_validation(result, opt)
+    if cv.get("ratio", 0.0) > 2.5:  # beyond the pooled ratio's spread on a right covariance (<= 2.2)
+        warnings.append(f"two halves of the views differ by {cv['diff_rms_px']:.3f} px RMS, "
+                        f"{cv['ratio']:.1f}x what their covariances predict: the headline "
+                        f"uncertainty is the propagated one scaled by that "
+                        f"({cv['uncertainty_rms_px']:.3f} px); the lens model or the corners "
+                        "carry errors the residual does not show")
+    return replace(result, cross_validation=cv, warnings=tuple(warnings))

@@ -18,24 +18,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
-import cv2
 import numpy as np
 
 from ..errors import CalibrationError
 from ..geometry.camera import CameraModel, check_monotonic
-from ..geometry.poses import Pose, mean_rotation, rotation_from_rotvec
-from .analysis import uncertainty_summary
+from ..geometry.poses import Pose, mean_rotation, rotation_from_rotvec, rotvec_from_rotation
+from .analysis import observed_pixels, projection_diff, uncertainty_summary
 from .bundle import Observations, bundle_adjust, project_views, rig_bundle_adjust
 from .detect import Detection, view_problem
-from .intrinsics import Fit, IntrinsicsResult, _rms, pnp_poses
-
-
-def _rotvec(R: np.ndarray) -> np.ndarray:
-    """A solver's starting rotation vector, by OpenCV's Rodrigues (it orthonormalises R by SVD
-    first). Not :func:`~dualcam_calib.geometry.poses.rotvec_from_rotation`: that moves the
-    converged solution by ~1e-10 relative, and calib.yaml's bytes with it (measured), which a
-    change that is not meant to alter results must not do."""
-    return cv2.Rodrigues(R)[0].ravel()
+from .intrinsics import IntrinsicsResult, _rms, pnp_poses
 
 
 def initial_rig(poses_ref: dict[str, Pose], poses_other: dict[str, Pose]) -> tuple[Pose, list[str]]:
@@ -60,7 +51,7 @@ def instant_poses(poses_ref: dict[str, Pose], poses_other: dict[str, Pose], rig:
         else:
             Rw, tw = poses_other[s]
             R, t = R_rig.T @ Rw, R_rig.T @ (tw - t_rig)
-        rv[i] = _rotvec(R)
+        rv[i] = rotvec_from_rotation(R)
         tv[i] = t
     return rv, tv
 
@@ -173,7 +164,7 @@ def solve_extrinsics(narrow: CameraModel, wide: CameraModel, narrow_dets: Sequen
                                            [dets[s].ids for s in stems]))
         inst.append(np.array([index[s] for s in stems]))
     sol = rig_bundle_adjust((narrow, wide), (obs[0], obs[1]), (inst[0], inst[1]), rv, tv,
-                            _rotvec(rig[0]), rig[1], (1.0, 1.0),
+                            rotvec_from_rotation(rig[0]), rig[1], (1.0, 1.0),
                             fix_intrinsics=True)
     # the solve used unit weights: scale the covariance by the residual variance
     r = np.concatenate([sol.residuals[0].ravel(), sol.residuals[1].ravel()])
@@ -196,16 +187,34 @@ def _with_camera(result: IntrinsicsResult, camera: CameraModel, rvecs: np.ndarra
     fit, obs = result.fit, result.observations
     resid = project_views(camera, np.nan_to_num(rvecs), np.nan_to_num(tvecs), obs) - obs.image_points
     resid[~fit.view_used[obs.view]] = np.nan
-    m = 2 * int(fit.inlier.sum())
-    sigma = float(np.sqrt(np.sum(resid[fit.inlier] ** 2) / max(m - fit.bundle.jac.shape[1], 1)))
-    new_fit = Fit(camera, rvecs, tvecs, fit.inlier, fit.view_used, resid, sigma, fit.bundle)
+    new_fit = replace(fit, camera=camera, rvecs=rvecs, tvecs=tvecs, residuals=resid)
     unc = uncertainty_summary(camera, covariance, result.coverage)
     mono = check_monotonic(camera)
-    return IntrinsicsResult(camera, new_fit, obs, result.view_names, covariance,
-                            result.param_names, result.model_selection, result.coverage,
-                            result.corners_covered, mono, unc, result.skipped,
-                            tuple(result.warnings) + tuple(extra_warnings),
-                            refinement=result.refinement)
+    cv = result.cross_validation
+    if cv and cv.get("ratio") is not None:
+        # the halves' ratio checks the covariance model, whichever solution it belongs to
+        cv = {**cv, "uncertainty_rms_px": float(cv["ratio"]) * float(unc["rms_px"])}
+    return replace(result, camera=camera, fit=new_fit, covariance=covariance, monotonic=mono,
+                   uncertainty=unc, cross_validation=cv,
+                   warnings=tuple(result.warnings) + tuple(extra_warnings))
+
+
+def joint_consistency(separate: IntrinsicsResult, joint: IntrinsicsResult, factor: float = 2.0
+                      ) -> dict[str, float | bool]:
+    """How far the joint solution moves a camera's projection, against what both solutions'
+    uncertainties allow.
+
+    The projection difference (after the best-fit rotation, mrcal's projection diff) over the
+    pixels the camera observed, RMS, against ``factor`` times the combined RMS uncertainty
+    ``sqrt(u_separate^2 + u_joint^2)`` (headline uncertainties: the cross-validated ones where the
+    halves showed more spread than the covariance). A residual cannot tell: a joint solution can fit as
+    well as the separate ones and still carry the other camera's error into this one.
+    """
+    pixels = observed_pixels(separate.camera, separate.coverage)
+    diff, _ = projection_diff(separate.camera, joint.camera, pixels)
+    moved = float(np.sqrt(np.mean(np.sum(diff * diff, axis=1))))
+    allowed = factor * float(np.hypot(separate.headline_uncertainty_px, joint.headline_uncertainty_px))
+    return {"moved_rms_px": moved, "allowed_rms_px": allowed, "consistent": moved <= allowed}
 
 
 @dataclass(frozen=True, eq=False)
@@ -231,8 +240,10 @@ def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared:
     A board pose that one camera sees well (the wide camera often sees the whole board where
     the narrow one sees a corner of it) then constrains the other camera's intrinsics. The
     separate calibrations stand, with the reason, when fewer than ``min_shared`` instants are
-    used by both cameras, or when the joint solution fits clearly worse than the separate ones
-    (unsynchronised images or a non-rigid mount).
+    used by both cameras, when the joint solution fits clearly worse than the separate ones
+    (unsynchronised images or a non-rigid mount), or when it moves either camera's projection
+    by more than both solutions' uncertainties allow (:func:`joint_consistency`): then one
+    camera's error would be imported into the other.
     """
     results = (narrow, wide)
     stems = [[_stem_of(n) for n in r.view_names] for r in results]
@@ -255,8 +266,8 @@ def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared:
         inst_of_view.append(np.array([index[stems[c][v]] for v in kept_views]))
     sol = rig_bundle_adjust((narrow.camera, wide.camera), (subs[0], subs[1]),
                             (inst_of_view[0], inst_of_view[1]), pose_r, pose_t,
-                            _rotvec(R_rig), t_rig,
-                            (narrow.fit.sigma_px, wide.fit.sigma_px))
+                            rotvec_from_rotation(R_rig), t_rig,
+                            tuple(_corner_sigmas(r) for r in results))
     joint_rms = {n: _rms(sol.residuals[c]) for c, n in enumerate(("narrow", "wide"))}
     indiv_rms = {n: r.rms_px for n, r in zip(("narrow", "wide"), results, strict=True)}
     worse = [n for n in joint_rms if joint_rms[n] > 1.25 * indiv_rms[n] + 0.01]
@@ -275,14 +286,35 @@ def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared:
             t = sol.pose_tvecs[i]
             if c == 1:
                 R, t = R_rig @ R, R_rig @ t + sol.rig_t
-            rv[v] = _rotvec(R)
+            rv[v] = rotvec_from_rotation(R)
             tv[v] = t
         cov = sol.covariance[sol.layout[f"cam{c}"], sol.layout[f"cam{c}"]]
-        joint = {"with": ("wide", "narrow")[c], "shared_instants": len(shared),
-                 "separate_rms_px": float(r.rms_px),
-                 "separate_projection_uncertainty_rms_px": float(r.uncertainty["rms_px"])}
-        out.append(replace(_with_camera(r, sol.cameras[c], rv, tv, cov, ()), joint=joint))
+        out.append(_with_camera(r, sol.cameras[c], rv, tv, cov, ()))
+    checks = {n: joint_consistency(sep, jnt) for n, sep, jnt in zip(("narrow", "wide"), results, out,
+                                                                      strict=True)}
+    for c, (r, n) in enumerate(zip(results, ("narrow", "wide"), strict=True)):
+        out[c] = replace(out[c], joint={
+            "with": ("wide", "narrow")[c], "shared_instants": len(shared),
+            "separate_rms_px": float(r.rms_px),
+            "separate_projection_uncertainty_rms_px": float(r.uncertainty["rms_px"]),
+            **checks[n]})
+    moved = [n for n in checks if not checks[n]["consistent"]]
+    if moved:
+        return JointOutcome(narrow, wide, None, "the joint solution moves the " + ", ".join(
+            f"{n} projection by {checks[n]['moved_rms_px']:.3f} px (allowed "
+            f"{checks[n]['allowed_rms_px']:.3f} px)" for n in moved)
+            + ": it would carry one camera's error into the other; separate calibrations")
     rig = Extrinsics(R_rig, sol.rig_t.copy(), sol.covariance[sol.layout["rig"], sol.layout["rig"]],
                      len(shared), joint_rms, joint=True, separate_rms_px=indiv_rms)
-    return JointOutcome(out[0], out[1], rig, f"joint: {len(shared)} shared board instants, each "
-                        "camera fitting about as well as alone")
+    return JointOutcome(out[0], out[1], rig, f"joint: {len(shared)} shared board instants; each "
+                        "camera's projection within 2x its uncertainty of its own solution ("
+                        + ", ".join(f"{n} {checks[n]['moved_rms_px']:.3f} <= "
+                                    f"{checks[n]['allowed_rms_px']:.3f} px" for n in checks) + ")")
+
+
+def _corner_sigmas(result: IntrinsicsResult) -> np.ndarray:
+    """Each inlier corner's effective standard deviation (px) in the camera's own solve: the
+    rig's solve weights the two cameras' corners as each was weighted alone."""
+    fit = result.fit
+    keep = fit.inlier & fit.view_used[result.observations.view]
+    return fit.scale / fit.weights[keep]

@@ -271,7 +271,7 @@ def select_board_frames(narrow: VideoInfo, wide: VideoInfo, spec: TargetSpec, wr
             continue
         processed += 1
         imgs = {"narrow": a, "wide": b}
-        dets = {cam: detect_in_image(img, spec, refine=False) for cam, img in imgs.items()}
+        dets = {cam: detect_in_image(img, spec, refine=False)[:2] for cam, img in imgs.items()}
         if pending is not None:
             decide(*pending, (i, dets))
         pending = (i, imgs, dets)

@@ -92,8 +92,12 @@ def calibrate(
     table = Table("stage", "result")
     for cam in ("narrow", "wide"):
         s = metrics["cameras"][cam]["camera"]
+        cv = (s.get("cross_validation") or {}).get("uncertainty_rms_px")
+        halves = f", halves {cv:.4f}" if cv is not None else ""
         table.add_row(f"{cam} intrinsics", f"{s['model']}, rms {s['rms_px']:.4f} px, uncertainty "
-                      f"{s['projection_uncertainty_rms_px']:.4f} px, {s['views_used']} of "
+                      f"{s['projection_uncertainty_rms_px']:.4f} px, "
+                      f"{s['projection_uncertainty_source']} (propagated "
+                      f"{s['propagated_uncertainty_rms_px']:.4f}{halves}), {s['views_used']} of "
                       f"{s['views_total']} views used")
     if run.homography.extrinsics is not None:
         e = run.homography.extrinsics.to_dict()

@@ -21,6 +21,7 @@ from ..calib.detect import BLANK_CONTRAST_DN, Detection, detect_images, local_co
 from ..calib.homography import (
     HomographyOptions,
     PairImages,
+    chain_mapping_uncertainty,
     fit_rig_homography,
     mapping_uncertainty,
 )
@@ -123,7 +124,8 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
                    cache_dir: Path | None, opt: HomographyOptions | None = None,
                    depth_range_m: tuple[float, float] = (20.0, 200.0),
                    extrinsics: Extrinsics | None = None,
-                   progress: Callable[[str], None] | None = None) -> HomographyStage:
+                   progress: Callable[[str], None] | None = None,
+                   covariances: tuple[np.ndarray, np.ndarray] | None = None) -> HomographyStage:
     """SIFT homography over the capture's scene pairs, R0, extrinsics, plane and depth budget.
 
     Extrinsics are solved from the board views both cameras saw (intrinsics fixed) unless
@@ -155,11 +157,23 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
     res = fit_rig_homography(narrow, wide, pairs, opt, prior_H=prior)
     H = res.H_wide_from_narrow
     region = region_r0(narrow, wide, H)
-    grid = narrow.pixel_grid(40.0, margin_px=0.5)
-    unc = mapping_uncertainty(narrow, wide, res.refinement, grid)
+    grid = narrow.pixel_grid(40.0, margin_px=0.5)  # the whole narrow frame: the detector's domain
+    if covariances is not None:
+        unc = chain_mapping_uncertainty(narrow, covariances[0], wide, covariances[1], res, grid)
+    else:  # cameras without their covariance (a camera block file): H's match noise alone
+        unc = {"matches": mapping_uncertainty(narrow, wide, res.refinement, grid)}
+        unc["total"] = unc["matches"]
     summary = homography_summary(narrow, wide, res, region, unc, grid, skipped, extrinsics,
                                  depth_range_m)
     return HomographyStage(res, region, extrinsics, summary)
+
+
+def headline_covariance(result: IntrinsicsResult) -> np.ndarray:
+    """The intrinsics' covariance scaled to the camera's headline uncertainty: when two halves of
+    the views disagree by more than the covariance predicts, the data win."""
+    propagated = float(result.uncertainty["rms_px"])
+    factor = result.headline_uncertainty_px / propagated if propagated > 0 else 1.0
+    return result.covariance * factor**2
 
 
 def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
@@ -187,7 +201,9 @@ def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
     say("homography", "SIFT matching and robust fit", 0.0)
     stage = run_homography(capture, intr["narrow"].camera, intr["wide"].camera, cache_dir,
                            homography_options, depth_range_m, extrinsics=joint.rig,
-                           progress=lambda msg: say("homography", msg, 0.5))
+                           progress=lambda msg: say("homography", msg, 0.5),
+                           covariances=(headline_covariance(intr["narrow"]),
+                                        headline_covariance(intr["wide"])))
     extra, quality = calibration_quality(intr, stage.summary)
     ext_final = stage.extrinsics
     cal = CalibrationFile(

@@ -56,14 +56,25 @@ def camera_block(result: IntrinsicsResult) -> dict[str, Any]:
         "outlier_share": result.outlier_share,
         "std": result.std(),
         "heldout_rms_px": float(result.model_selection[result.camera.model]["heldout_rms_px"]),
-        "projection_uncertainty_rms_px": float(result.uncertainty["rms_px"]),
+        "projection_uncertainty_rms_px": result.headline_uncertainty_px,
+        "projection_uncertainty_source": result.headline_source,
+        "propagated_uncertainty_rms_px": float(result.uncertainty["rms_px"]),
+        "cross_validation": result.cross_validation,
+        "noise_scale": float(result.fit.scale),
+        "corner_sigma_median_px": _median_sigma(result),
         "corners_covered": bool(result.corners_covered),
         "distortion_monotonic": bool(result.monotonic["ok"]),
         "joint_refinement": result.joint,
-        "corner_refinement": result.refinement,
         "warnings": list(result.warnings),
     })
     return block
+
+
+def _median_sigma(result: IntrinsicsResult) -> float | None:
+    """The detector's median corner sigma (px) over the inliers, None without sigmas."""
+    sigma = result.observations.sigma_px
+    return None if sigma is None else float(np.median(sigma[result.fit.inlier]))
+
 
 def camera_report(result: IntrinsicsResult) -> dict[str, Any]:
     """``intrinsics_<camera>.json``: the block, every view and corner, coverage, uncertainty."""
@@ -110,15 +121,26 @@ def _rms_max(v: np.ndarray) -> dict[str, float]:
     return {"rms_px": float(np.sqrt(np.nanmean(n**2))), "max_px": float(np.nanmax(n))}
 
 
+def _uncertainty_data(unc: dict[str, np.ndarray], grid: np.ndarray) -> dict[str, Any]:
+    total = unc["total"]
+    xs, ys = np.unique(grid[:, 0]), np.unique(grid[:, 1])
+    return {"rms_px": float(np.sqrt(np.mean(total**2))), "max_px": float(total.max()),
+            "parts": {k: {"rms_px": float(np.sqrt(np.mean(v**2))), "max_px": float(v.max())}
+                      for k, v in unc.items() if k != "total"},
+            "map": {"x_px": xs.tolist(), "y_px": ys.tolist(),
+                    "total_px": np.round(total.reshape(ys.size, xs.size), 5).tolist()}}
+
+
 def homography_summary(narrow: CameraModel, wide: CameraModel, res: HomographyResult, region: Region,
-                       unc: np.ndarray, grid: np.ndarray, skipped: dict[str, str],
+                       unc: dict[str, np.ndarray], grid: np.ndarray, skipped: dict[str, str],
                        extrinsics: Extrinsics | None, depth_range_m: tuple[float, float]
                        ) -> dict[str, Any]:
     """The homography stage as plain data (``homography.json`` without the matches).
 
-    ``unc`` is the mapping uncertainty (px) on ``grid`` (narrow pixels); with extrinsics, also
-    the plane the SIFT homography induces, its difference from the extrinsics' plane
-    homography, and the depth budget for the fitted and the best plane.
+    ``unc`` the mapping uncertainty (px) on ``grid`` (narrow pixels, the whole frame): its
+    ``total`` and its parts (:func:`~dualcam_calib.calib.homography.chain_mapping_uncertainty`);
+    with extrinsics, also the plane the SIFT homography induces, its difference from the
+    extrinsics' plane homography, and the depth budget for the fitted and the best plane.
     """
     H = res.H_wide_from_narrow
     summary: dict[str, Any] = {
@@ -126,7 +148,7 @@ def homography_summary(narrow: CameraModel, wide: CameraModel, res: HomographyRe
         "R0": region.to_dict(),
         "matching": res.stats(),
         "skipped_pairs": [{"name": k, "reason": v} for k, v in skipped.items()],
-        "mapping_uncertainty": {"rms_px": float(np.sqrt(np.mean(unc**2))), "max_px": float(unc.max())},
+        "mapping_uncertainty": _uncertainty_data(unc, grid),
     }
     if extrinsics is not None:
         R, t = extrinsics.R_wide_from_narrow, extrinsics.t_wide_from_narrow_m
@@ -309,6 +331,18 @@ def build_metrics(run: RigCalibrationRun, thresholds: ReportThresholds | None = 
     return metrics
 
 
+def unobserved_regions(counts: np.ndarray) -> list[str]:
+    """The parts of an image (its corners and edge middles, a 3 x 3 split of the coverage grid)
+    in which no corner was observed."""
+    rows, cols = counts.shape
+    r = [slice(0, rows // 3), slice(rows // 3, rows - rows // 3), slice(rows - rows // 3, rows)]
+    c = [slice(0, cols // 3), slice(cols // 3, cols - cols // 3), slice(cols - cols // 3, cols)]
+    names = [["top-left corner", "top edge", "top-right corner"],
+             ["left edge", "centre", "right edge"],
+             ["bottom-left corner", "bottom edge", "bottom-right corner"]]
+    return [names[i][j] for i in range(3) for j in range(3) if counts[r[i], c[j]].sum() == 0]
+
+
 def _rule(limits: tuple[float, float], unit: str, at_least: bool = False) -> str:
     op = ">=" if at_least else "<="
     return f"{op} {limits[0]:g} {unit} (warn {op} {limits[1]:g})".replace("  ", " ")
@@ -346,11 +380,12 @@ def evaluate(metrics: dict[str, Any], th: ReportThresholds) -> list[Check]:
         checks.append(Check(f"{cam}: projection uncertainty RMS", unc, "px",
                             _rule(th.projection_uncertainty_rms_px, "px"),
                             grade(unc, *th.projection_uncertainty_rms_px),
-                            "1-sigma, where the target was seen, rotation compensated"))
+                            "1-sigma where the target was seen, rotation compensated: the larger of "
+                            "the propagated one and half the two halves' difference"))
         share = s["outlier_share"]
         checks.append(Check(f"{cam}: outlier corners", share, "",
                             _rule(th.outlier_share, ""), grade(share, *th.outlier_share),
-                            "share of corners rejected by the robust solve"))
+                            "share of corners rejected as gross misdetections (the rest weighted)"))
         checks.append(Check(f"{cam}: image corners covered", bool(s["corners_covered"]), "",
                             "target seen in every corner cell", "pass" if s["corners_covered"] else "warn",
                             "" if s["corners_covered"] else "add views with the board in the corners"))
@@ -369,10 +404,19 @@ def evaluate(metrics: dict[str, Any], th: ReportThresholds) -> list[Check]:
                         _rule(th.homography_inlier_rms_px, "px"),
                         grade(m["inlier_rms_px"], *th.homography_inlier_rms_px),
                         f"match noise sigma {m['noise_sigma_px']:.3g} px"))
-    mu = h["mapping_uncertainty"]["max_px"]
-    checks.append(Check("homography: mapping uncertainty (max)", mu, "px",
+    unc = h["mapping_uncertainty"]
+    mu = unc["max_px"]
+    parts = unc.get("parts", {})
+    largest = max(parts, key=lambda k: parts[k]["max_px"]) if parts else ""
+    unseen = unobserved_regions(np.array(metrics["cameras"]["narrow"]["coverage"]["grid"]))
+    note = ("1-sigma over the whole narrow frame (the detector's domain), both cameras' "
+            f"intrinsics and the matches; largest part: {largest.replace('_', ' ')}")
+    if unseen:
+        note += (f"; the narrow camera never saw the target in its {', '.join(unseen)}: the "
+                 "mapping there is extrapolated - capture boards there")
+    checks.append(Check("mapping uncertainty (max over the narrow frame)", mu, "px",
                         _rule(th.mapping_uncertainty_max_px, "px"),
-                        grade(mu, *th.mapping_uncertainty_max_px), "1-sigma, over the narrow image"))
+                        grade(mu, *th.mapping_uncertainty_max_px), note))
     if "sift_vs_extrinsics_plane" in h:
         d = h["sift_vs_extrinsics_plane"]["max_px"]
         checks.append(Check("SIFT H vs extrinsics-plane H (max)", d, "px",

@@ -148,6 +148,28 @@ def plot_uncertainty(cam: str, data: dict[str, Any]) -> Any:
     return fig
 
 
+def plot_mapping_uncertainty(h: dict[str, Any], size: dict[str, int],
+                             narrow: dict[str, Any]) -> Any | None:
+    """The whole mapping's 1-sigma over the narrow frame, with where the narrow camera saw the
+    target (outside those dots the narrow model is extrapolated)."""
+    unc = h["mapping_uncertainty"]
+    m = unc.get("map")
+    if not m:
+        return None
+    fig = _figure(6.6, 3.8)
+    ax = fig.add_subplot()
+    heat_map(fig, ax, m["x_px"], m["y_px"], nan_array(m["total_px"]), "1-sigma (wide px)", log=True,
+             cmap="viridis")
+    image_axes(ax, size["width"], size["height"])
+    obs = np.array(narrow["uncertainty"]["pixels"], dtype=np.float64).reshape(-1, 2)
+    if obs.size:
+        ax.plot(obs[:, 0], obs[:, 1], ".", ms=1, color="w", alpha=0.5)
+    parts = ", ".join(f"{k.replace('_', ' ')} {v['max_px']:.3f}" for k, v in unc.get("parts", {}).items())
+    ax.set_title(f"narrow -> wide mapping uncertainty over the narrow frame (max {unc['max_px']:.3f} px)\n"
+                 f"max by source: {parts} px; dots: narrow observations", fontsize=8)
+    return fig
+
+
 def plot_distortion(cam: str, data: dict[str, Any]) -> Any:
     size = data["model"]["image_size"]
     mono = data["monotonic"]
@@ -355,8 +377,39 @@ def _camera_rows(s: dict[str, Any]) -> list[list[Any]]:
             ["held-out RMS (px)", s["heldout_rms_px"]], ["noise sigma (px)", s["sigma_px"]],
             ["views used / total", f"{s['views_used']} / {s['views_total']}"],
             ["corners used", s["corners_used"]], ["outlier share", s["outlier_share"]],
-            ["projection uncertainty RMS (px)", s["projection_uncertainty_rms_px"]],
+            ["projection uncertainty RMS (px), headline", _headline_text(s)],
+            ["  propagated from the covariance (px)", s.get("propagated_uncertainty_rms_px")],
+            ["  two halves of the views: difference / predicted, cross-validated (px)",
+             _cv_text(s.get("cross_validation") or {})],
+            ["corner sigma from the detector, median (px)", s.get("corner_sigma_median_px")],
+            ["normalised residual scale (1: sigmas right)", s.get("noise_scale")],
+            ["joint refinement", _joint_text(s.get("joint_refinement"))],
             ["warnings", "; ".join(s["warnings"]) or "none"]]
+
+
+def _cv_text(cv: dict[str, Any]) -> str:
+    if "ratio" not in cv:
+        return f"not run: {cv.get('skipped', 'no result')}"
+    return (f"{cv['diff_rms_px']:.4f} / {cv['predicted_diff_rms_px']:.4f} px = {cv['ratio']:.2f} "
+            f"({cv['splits']} splits of {cv['views'][0]} + {cv['views'][1]} views), "
+            f"{cv['uncertainty_rms_px']:.4f} px")
+
+
+def _headline_text(s: dict[str, Any]) -> str:
+    """The headline uncertainty and why it is the one shown (the larger estimate wins)."""
+    src = s.get("projection_uncertainty_source", "propagated")
+    why = ("the two halves differ more than their covariances predict: the propagated one scaled "
+           "by that ratio" if src == "cross-validation"
+           else "the two halves differ no more than their covariances predict")
+    return f"{s['projection_uncertainty_rms_px']:.4f} ({src}: {why})"
+
+
+def _joint_text(j: dict[str, Any] | None) -> str:
+    if not j:
+        return "not used (see the reason at the top)"
+    return (f"with the {j['with']} camera over {j['shared_instants']} shared instants: projection "
+            f"moved {j.get('moved_rms_px', float('nan')):.4f} px RMS (allowed "
+            f"{j.get('allowed_rms_px', float('nan')):.4f})")
 
 
 def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | None = None) -> str:
@@ -375,7 +428,8 @@ def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | Non
     cal = metrics["calibration"]
     h = metrics["homography"]
     sizes = {c: cal["cameras"][c]["image_size"] for c in ("narrow", "wide")}
-    body = [hp.section("Verdict", hp.verdict_table([Check.from_dict(c) for c in metrics["checks"]]))]
+    body = [hp.section("Verdict", hp.verdict_table([Check.from_dict(c) for c in metrics["checks"]]),
+                       hp.paragraph(f"Joint refinement: {metrics.get('joint_reason', 'not recorded')}."))]
     for cam in ("narrow", "wide"):
         data = metrics["cameras"][cam]
         sel = data["model_selection"]
@@ -411,6 +465,9 @@ def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | Non
     if stem:
         parts.append(fig(plot_matches(h, stem, img_n, img_w, sizes), "SIFT inliers on a scene pair"))
     parts.append(fig(plot_transfer(h, sizes["narrow"]), "transfer residuals"))
+    unc_fig = plot_mapping_uncertainty(h, sizes["narrow"], metrics["cameras"]["narrow"])
+    if unc_fig is not None:
+        parts.append(fig(unc_fig, "mapping uncertainty over the narrow frame"))
     if "maps" in h:
         parts.append(fig(plot_h_difference(h, sizes["narrow"]), "SIFT vs extrinsics-plane homography"))
     body.append(hp.section("Homography H_wide_from_narrow", *parts))
