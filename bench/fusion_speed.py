@@ -8,7 +8,9 @@ cut by its edge); 30 wide boxes: 15 jittered copies of mapped interior narrow bo
 R0), 5 grown copies of mapped edge boxes (straddling R0's border: the whole object), 10
 random elsewhere in the wide image.
 
-Ours: ``map_boxes`` (exact chain, and with a 4 px ``MappingLUT``) + ``fuse``. Baseline: what a
+Ours: what the detector runtime does, ``RigCalibration.load(calib.yaml)`` (the default: a lookup
+table within 0.005 px; and ``lookup_table=False``: the exact chain), then per frame pair
+``cal.fuse(narrow, wide)`` (``map_boxes`` + ``fuse``). Baseline: what a
 straightforward implementation does box by box in Python: each outline point mapped on its
 own with ``map_narrow_to_wide``, containment by point-in-polygon and segment-box tests,
 ``G = R0 & box`` and ``G & narrow box`` by Sutherland-Hodgman on lists, shoelace areas.
@@ -17,7 +19,8 @@ own with ``map_narrow_to_wide``, containment by point-in-polygon and segment-box
 from __future__ import annotations
 
 import sys
-import time
+import tempfile
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -25,8 +28,10 @@ from common import median_s
 from threadpoolctl import threadpool_limits
 
 from dualcam_calib.calib.region import region_r0
+from dualcam_calib.runtime import RigCalibration
+from dualcam_calib.runtime.calibfile import CalibrationFile
 from dualcam_calib.runtime.fusion import fuse
-from dualcam_calib.runtime.mapping import MappingLUT, map_boxes, map_narrow_to_wide
+from dualcam_calib.runtime.mapping import map_boxes, map_narrow_to_wide
 from dualcam_calib.sim.render import make_rig
 
 SAMPLES = 8
@@ -173,50 +178,57 @@ def baseline_fuse(mapped, wide, poly):
 def main() -> None:
     repeats = int(sys.argv[1]) if len(sys.argv) > 1 else 200
     cv2.setNumThreads(1)
-    with threadpool_limits(1):
+    with threadpool_limits(1), tempfile.TemporaryDirectory(prefix="dualcam-fusion-") as tmp:
         rig, H, narrow, wide = make_frame()
         region = region_r0(rig.narrow, rig.wide, H)
-        t0 = time.perf_counter()
-        lut = MappingLUT.build(rig.narrow, rig.wide, H, step_px=4.0)
-        build_s = time.perf_counter() - t0
-
-        def ours_exact():
-            return fuse(map_boxes(rig.narrow, rig.wide, H, narrow, SAMPLES), wide, region, ZETA)
-
-        def ours_lut():
-            return fuse(map_boxes(rig.narrow, rig.wide, H, narrow, SAMPLES, lut=lut), wide, region, ZETA)
-
+        path = Path(tmp) / "calib.yaml"
+        path.write_text(CalibrationFile("bench", "2026-01-01T00:00:00+00:00", "bench", rig.narrow,
+                                        rig.wide, H, region, ZETA).dumps())
+        # what the detector runtime does: load calib.yaml (default: with a lookup table), then
+        # per frame pair cal.fuse(narrow boxes, wide boxes) = map_boxes + fuse
+        t_load = median_s(lambda: RigCalibration.load(path), max(5, repeats // 20))
+        t_load_exact = median_s(lambda: RigCalibration.load(path, lookup_table=False),
+                                max(5, repeats // 20))
+        cal, cal_exact = RigCalibration.load(path), RigCalibration.load(path, lookup_table=False)
+        lut = cal.lut
         mapped = map_boxes(rig.narrow, rig.wide, H, narrow, SAMPLES)
-        mapped_lut = map_boxes(rig.narrow, rig.wide, H, narrow, SAMPLES, lut=lut)
+        mapped_lut = cal.map_boxes(narrow)
         base_mapped = baseline_map(rig, H, narrow)
         base_n, base_w = baseline_fuse(base_mapped, wide, region.polygon_px)
-        res, res_lut = ours_exact(), ours_lut()
         agree = all(
             (r.index[r.source == 0].tolist(), r.index[r.source == 1].tolist()) == (base_n, base_w)
-            for r in (res, res_lut)
+            for r in (cal.fuse(narrow, wide), cal_exact.fuse(narrow, wide))
         )
         print(f"R0 {region.polygon_px.shape[0]} vertices; narrow 30 boxes, wide 30 boxes; one core; "
               f"median of {repeats}")
-        print(f"LUT build (4 px, {lut.shape[0]}x{lut.shape[1]} nodes): {build_s:.2f} s, "
-              f"max_error_px {lut.max_error_px:.2e}")
-        print(f"mapped boxes: |ours - baseline| max {np.abs(mapped - base_mapped).max():.1e} px, "
-              f"|LUT - exact| max {np.abs(mapped_lut - mapped).max():.1e} px")
+        print(f"default load: lookup table {lut.shape[0]}x{lut.shape[1]} nodes, step "
+              f"{lut.step_px:.1f} px, max_error_px {lut.max_error_px:.2e}")
+        print(f"mapped boxes: |exact - baseline| max {np.abs(mapped - base_mapped).max():.1e} px, "
+              f"|default - exact| max {np.abs(mapped_lut - mapped).max():.1e} px")
         print(f"kept: narrow {len(base_n)}/30, wide {len(base_w)}/30; "
-              f"ours (exact and LUT) == baseline: {agree}")
+              f"ours (default and exact) == baseline: {agree}")
 
-        t_base_map = median_s(lambda: baseline_map(rig, H, narrow), repeats)
-        t_base_fuse = median_s(lambda: baseline_fuse(mapped, wide, region.polygon_px), repeats)
+        t_base_map = median_s(lambda: baseline_map(rig, H, narrow), max(5, repeats // 10))
+        t_base_fuse = median_s(lambda: baseline_fuse(mapped, wide, region.polygon_px),
+                               max(5, repeats // 10))
         rows = [
-            ("map (exact)", lambda: map_boxes(rig.narrow, rig.wide, H, narrow, SAMPLES), t_base_map),
-            ("map (LUT)", lambda: map_boxes(rig.narrow, rig.wide, H, narrow, SAMPLES, lut=lut), t_base_map),
+            ("map (default load)", lambda: cal.map_boxes(narrow), t_base_map),
+            ("map (exact chain)", lambda: cal_exact.map_boxes(narrow), t_base_map),
             ("fuse", lambda: fuse(mapped, wide, region, ZETA), t_base_fuse),
-            ("map + fuse (exact)", ours_exact, t_base_map + t_base_fuse),
-            ("map + fuse (LUT)", ours_lut, t_base_map + t_base_fuse),
+            ("map + fuse (default)", lambda: cal.fuse(narrow, wide), t_base_map + t_base_fuse),
+            ("map + fuse (exact)", lambda: cal_exact.fuse(narrow, wide), t_base_map + t_base_fuse),
         ]
-        print(f"{'step':20} {'ours us':>10} {'baseline us':>12} {'ratio':>8}")
+        print(f"{'step':22} {'ours us':>10} {'baseline us':>12} {'base/ours':>10}")
+        times = {}
         for name, fn, tb in rows:
-            t = median_s(fn, repeats)
-            print(f"{name:20} {t * 1e6:10.1f} {tb * 1e6:12.1f} {tb / t:8.1f}")
+            times[name] = t = median_s(fn, repeats)
+            print(f"{name:22} {t * 1e6:10.1f} {tb * 1e6:12.1f} {tb / t:10.1f}")
+        print(f"{'load (default)':22} {t_load * 1e6:10.0f}")
+        print(f"{'load (exact chain)':22} {t_load_exact * 1e6:10.0f}")
+        mf = times["map + fuse (default)"]
+        print(f"targets: map + fuse <= 100 us ({'met' if mf <= 100e-6 else 'MISSED'}: {mf * 1e6:.0f} us), "
+              f"load <= 0.2 s ({'met' if t_load <= 0.2 else 'MISSED'}: {t_load:.3f} s)")
+
 
 if __name__ == "__main__":
     main()

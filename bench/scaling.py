@@ -120,10 +120,11 @@ def run_calibrate(sizes: list[int]) -> list[dict]:
         r = json.loads(out.stdout.strip().splitlines()[-1])
         r["load"] = load
         st = r["stages"]
-        other = r["total_s"] - sum(st.values())
-        homog = st.get("fit_rig_homography", 0) + st.get("region_r0", 0) + st.get("mapping_uncertainty", 0)
+        homog = st.get("run_homography", 0)
+        other = r["total_s"] - st.get("run_rig_intrinsics", 0) - homog
+        intr = st.get("run_rig_intrinsics", 0) - st.get("detect_boards", 0) - st.get("refine_jointly", 0)
         print(f"{r['images']:>6} {r['total_s']:>8.1f} {st.get('detect_boards', 0):>7.1f} "
-              f"{st.get('calibrate_intrinsics', 0):>7.1f} {st.get('refine_jointly', 0):>7.1f} "
+              f"{intr:>7.1f} {st.get('refine_jointly', 0):>7.1f} "
               f"{homog:>7.1f} {other:>6.1f} {r['peak_mb']:>8.0f} {r['imports_mb']:>10.0f} "
               f"{r['views_used']['narrow']:>4}/{r['views_used']['wide']:<4} {r['shared']!s:>6}  "
               f"{r['models']['narrow']}, {r['models']['wide']}  (load {load:.1f})", flush=True)
@@ -131,7 +132,7 @@ def run_calibrate(sizes: list[int]) -> list[dict]:
     if len(rows) >= 2:
         x = [r["images"] for r in rows]
         parts = {"total": [r["total_s"] for r in rows]}
-        for key in ("detect_boards", "calibrate_intrinsics", "refine_jointly"):
+        for key in ("detect_boards", "run_rig_intrinsics", "refine_jointly", "run_homography"):
             parts[key] = [r["stages"].get(key, 0) for r in rows]
         parts["peak RSS above imports"] = [r["peak_mb"] - r["imports_mb"] for r in rows]
         print("log-log slope (1 = linear): " + ", ".join(f"{k} {slope(x, v):.2f}" for k, v in parts.items()))

@@ -34,7 +34,7 @@ from dualcam_calib.runtime.calibfile import (
     parse_text,
     read_calibration,
 )
-from dualcam_calib.runtime.mapping import map_narrow_to_wide
+from dualcam_calib.runtime.mapping import MappingLUT, map_narrow_to_wide
 from dualcam_calib.sim.render import make_rig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -646,7 +646,8 @@ def _random_narrow_points(seed: int, n: int = 5000) -> np.ndarray:
 @pytest.mark.parametrize("seed", [SEED, 11, 23])
 def test_map_points_agrees_with_an_opencv_chain(tmp_path: Path, seed: int) -> None:
     path = _write(tmp_path, _calibration(seed).dumps())
-    cal = RigCalibration.load(path)
+    cal = RigCalibration.load(path, lookup_table=False)  # the exact chain
+    assert cal.lut is None
     pts = _random_narrow_points(seed)
     ours = cal.map_points(pts)
     ref = _opencv_chain(cal.calibration, pts)
@@ -656,8 +657,11 @@ def test_map_points_agrees_with_an_opencv_chain(tmp_path: Path, seed: int) -> No
     c = cal.calibration
     np.testing.assert_array_equal(ours, map_narrow_to_wide(c.narrow, c.wide, c.H_wide_from_narrow, pts))
 
-    lut = RigCalibration.load(path, lookup_table=True)
-    assert lut.lut is not None and 0 < lut.lut.max_error_px < 0.01
+    lut = RigCalibration.load(path)  # the default: a lookup table within 0.005 px
+    assert lut.lut is not None and 0 < lut.lut.max_error_px <= 0.005
+    # the coarsest such table: twice its step would miss the bound (error ~ step^2)
+    coarser = MappingLUT.build(c.narrow, c.wide, c.H_wide_from_narrow, 2 * lut.lut.step_px)
+    assert coarser.max_error_px > 0.005, (lut.lut.step_px, coarser.max_error_px)
     lut_err = np.hypot(*(lut.map_points(pts) - ours).T)
     assert lut_err.max() <= lut.lut.max_error_px, (lut_err.max(), lut.lut.max_error_px)
     assert np.hypot(*(lut.map_points(pts) - ref).T).max() <= lut.lut.max_error_px + 1e-3

@@ -54,11 +54,11 @@ def test_interrupted_run_leaves_the_previous_result(sig: signal.Signals, small_c
                             text=True, preexec_fn=_default_signals)
     try:
         deadline = time.monotonic() + 240
-        while len(list(cache.rglob("*.npz"))) < n_narrow:
+        while len(list(cache.glob("detections/*/*.npz"))) < n_narrow:
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, "narrow detection did not finish"
             time.sleep(0.05)
-        time.sleep(1.0)  # well into the narrow solve (it takes several seconds)
+        time.sleep(1.0)  # into the solves (a few seconds), long before the report
         assert proc.poll() is None, "the run ended before it could be interrupted"
         t0 = time.monotonic()
         proc.send_signal(sig)
@@ -77,7 +77,7 @@ def test_interrupted_run_leaves_the_previous_result(sig: signal.Signals, small_c
     assert sorted(p.name for p in tmp_path.iterdir()) == ["cache", "run"]
     leftovers = [p for p in tmp_path.rglob("*") if p.name.startswith(".") or p.name.endswith(".tmp")]
     assert not leftovers, leftovers
-    assert len(list(cache.rglob("*.npz"))) < 2 * n_narrow  # it was stopped before the wide camera
+    assert not list(cache.glob("figures/*/*.png"))  # it was stopped before the report
 
 
 def test_interruption_while_writing_the_set_leaves_the_previous_result(

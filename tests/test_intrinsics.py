@@ -210,6 +210,10 @@ def test_predicted_uncertainty_matches_monte_carlo(name: str) -> None:
 # ------------------------------------------------------------------ 3. model selection
 def _check_selection_entries(selection: dict) -> None:
     for model, entry in selection.items():
+        assert np.isfinite(entry["quick_p90_px"]), (model, entry)
+        if "dropped before its solve" in entry.get("skipped", ""):  # no full solve, no errors
+            assert entry["heldout_rms_px"] is None and "train_rms_px" not in entry, (model, entry)
+            continue
         assert "train_rms_px" in entry and np.isfinite(entry["train_rms_px"]), (model, entry)
         assert "heldout_rms_px" in entry, (model, entry)
         if entry["heldout_rms_px"] is None:
@@ -230,11 +234,12 @@ def test_auto_selects_a_fisheye_capable_model_for_the_wide_camera(full_detection
     assert res.camera.model in ("opencv-fisheye", "opencv-rational"), sel
     held = sel[res.camera.model]["heldout_rms_px"]
     assert np.isfinite(held) and held < 1.5 * SIGMA * np.sqrt(2), sel
-    # radtan cannot bend a 125 deg lens: clearly worse in training than the noise, even after
-    # its outlier rejection has set aside the corners it cannot fit
-    assert sel["opencv-radtan"]["train_rms_px"] > 1.5 * SIGMA * np.sqrt(2), sel
-    assert sel["opencv-radtan"]["heldout_rms_px"] is None or (
-        sel["opencv-radtan"]["heldout_rms_px"] > 1.5 * held), sel
+    # radtan cannot bend a 125 deg lens: its quick solve already leaves a tail of errors far
+    # above the noise, so it is dropped before its full solve (the time goes to contenders)
+    radtan = sel["opencv-radtan"]
+    assert radtan["quick_p90_px"] > 2 * sel[res.camera.model]["quick_p90_px"], sel
+    assert radtan["quick_p90_px"] > 3 * SIGMA * np.sqrt(2), sel
+    assert radtan["heldout_rms_px"] is None and "dropped before its solve" in radtan["skipped"], sel
     assert truth_error(res, truth) < ACCURACY_BOUND_PX["wide"]
 
 

@@ -83,12 +83,29 @@ def test_verdict_reflects_the_thresholds(metrics: dict[str, Any]) -> None:
     # the status of every numeric check follows from its value and its limits
     limits = {"reprojection RMS": th.reprojection_rms_px,
               "projection uncertainty RMS": th.projection_uncertainty_rms_px,
-              "outlier corners": th.outlier_share,
-              "held-out / training RMS": th.heldout_over_train}
+              "outlier corners": th.outlier_share}
     for cam in ("narrow", "wide"):
         for what, lim in limits.items():
             c = by_name[f"{cam}: {what}"]
             assert c.status == grade(c.value, *lim), c
+        # held-out / training: the better of the ratio's grade and that of the excess in px
+        c = by_name[f"{cam}: held-out / training RMS"]
+        cam_block = metrics["cameras"][cam]
+        train = cam_block["model_selection"][cam_block["camera"]["model"]]["train_rms_px"]
+        excess = c.value * train - train
+        assert c.status == min(grade(c.value, *th.heldout_over_train),
+                               grade(excess, *th.heldout_excess_px),
+                               key=("pass", "warn", "fail").index), c
+    # a large ratio of tiny errors is no overfitting: 0.006 px training, 0.018 px held-out
+    tiny = copy.deepcopy(metrics)
+    for cam in ("narrow", "wide"):
+        block = tiny["cameras"][cam]
+        block["model_selection"][block["camera"]["model"]]["train_rms_px"] = 0.006
+        block["camera"]["heldout_rms_px"] = 0.018
+    assert {c.name: c for c in evaluate(tiny, th)}["narrow: held-out / training RMS"].status == "pass"
+    big = copy.deepcopy(tiny)
+    big["cameras"]["narrow"]["camera"]["heldout_rms_px"] = 0.2  # 0.19 px beyond training
+    assert {c.name: c for c in evaluate(big, th)}["narrow: held-out / training RMS"].status == "fail"
     c = by_name["homography: inlier transfer RMS"]
     assert c.status == grade(c.value, *th.homography_inlier_rms_px)
     # 16 board views render this rig well: every judged check passes but the wide camera's

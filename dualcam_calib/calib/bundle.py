@@ -1,10 +1,11 @@
-"""Bundle adjustment of one camera's intrinsics and board poses (scipy least squares).
+"""Bundle adjustment of one camera's intrinsics and board poses (Levenberg-Marquardt).
 
 The residual is the reprojection error in pixels of every observed board corner,
-``camera.project(R_v @ X + t_v) - observed`` for view ``v``; its Jacobian is taken by finite
-differences grouped by structure (intrinsics touch every row, a pose only its own view's), which keeps
-one Jacobian at ``2 * (n_intrinsics + 6)`` residual evaluations whatever the number of views.
-The Jacobian is kept in that block form (:class:`BlockJacobian`) and the normal equations are
+``camera.project(R_v @ X + t_v) - observed`` for view ``v``; its Jacobian is analytic, the chain
+rule through :meth:`CameraModel.project_with_jacobians` and the rotation's derivative
+(:func:`..geometry.poses.rotated_jacobian`): one projection per Jacobian where central
+differences cost ``2 * (n_intrinsics + 6)`` (tests check it against them).
+The Jacobian is kept in block form (:class:`BlockJacobian`) and the normal equations are
 solved by eliminating the poses (the Schur complement; Triggs et al., "Bundle adjustment - a
 modern synthesis", 2000, sec. 6.1), so memory and time grow linearly with the number of views:
 a dense Jacobian of 500 views is ~2.4 GB and its ``J^T J`` minutes per iteration.
@@ -24,7 +25,7 @@ from threadpoolctl import threadpool_limits
 
 from ..errors import CalibrationError
 from ..geometry.camera import MODEL_N_COEFFS, CameraModel
-from ..geometry.poses import rotation_from_rotvec
+from ..geometry.poses import rotated_jacobian, rotation_from_rotvec
 
 #: residual given to a point that cannot be projected (behind a perspective camera)
 _INVALID_RESIDUAL_PX = 1e3
@@ -270,6 +271,22 @@ def _lm(fun: Any, jac: Any, x0: np.ndarray, max_iter: int, rtol: float) -> _LMRe
     return _LMResult(x, r, J, 0.5 * cost, success)
 
 
+def _block_jacobian(J_global: np.ndarray, J_pose: np.ndarray, row_weights: np.ndarray | None,
+                    row_block: np.ndarray, cols: np.ndarray, n_params: int) -> BlockJacobian:
+    """A :class:`BlockJacobian` from per-corner derivatives (M, 2, G) and (M, 2, 6): weighted
+    like the residual rows, zero where a corner does not project (its residual is then the
+    constant stand-in)."""
+    G = J_global.reshape(2 * J_global.shape[0], J_global.shape[2])
+    P = J_pose.reshape(2 * J_pose.shape[0], 6)
+    if row_weights is not None:
+        G, P = G * row_weights[:, None], P * row_weights[:, None]
+    bad = ~(np.all(np.isfinite(G), axis=1) & np.all(np.isfinite(P), axis=1))
+    bad = np.repeat(np.any(bad.reshape(-1, 2), axis=1), 2)
+    G[bad], P[bad] = 0.0, 0.0
+    return BlockJacobian(np.ascontiguousarray(G), np.ascontiguousarray(P), row_block, cols,
+                         n_params)
+
+
 def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
                   obs: Observations, fix_intrinsics: bool = False, max_nfev: int = 200,
                   weights: np.ndarray | None = None) -> BundleResult:
@@ -311,22 +328,14 @@ def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
     row_view = np.repeat(obs.view, 2)
 
     def jac(x: np.ndarray) -> BlockJacobian:
-        # central differences; a pose component is perturbed in all views at once, since a
-        # corner depends on its own view's pose only
-        G = np.zeros((2 * M, n_int))
-        for j in range(n_int):
-            h = 1e-6 * max(abs(x[j]), 1e-2)
-            e = np.zeros_like(x)
-            e[j] = h
-            G[:, j] = (fun(x + e) - fun(x - e)) / (2 * h)
-        P = np.zeros((2 * M, 6))
-        for k in range(6):
-            cols = pose_cols[:, k]
-            h = 1e-7 if k < 3 else 1e-7 * max(float(np.abs(x[cols]).mean()), 1e-2)
-            e = np.zeros_like(x)
-            e[cols] = h
-            P[:, k] = (fun(x + e) - fun(x - e)) / (2 * h)
-        return BlockJacobian(G, P, row_view, pose_cols, x.size)
+        cam, rv, tv = unpack(x)
+        R = rotation_from_rotvec(rv)
+        RX = np.einsum("mij,mj->mi", R[obs.view], obs.object_points)
+        _, J_point, J_intr = cam.project_with_jacobians(RX + tv[obs.view])
+        # a corner depends on its own view's pose only: (rvec, tvec) -> 6 columns per row
+        J_pose = np.concatenate(
+            [J_point @ rotated_jacobian(rv, R, RX, obs.view), J_point], axis=2)
+        return _block_jacobian(J_intr[:, :, :n_int], J_pose, w, row_view, pose_cols, x.size)
 
     res = levenberg_marquardt(fun, jac, x0, max_iter=max_nfev)
     cam, rv, tv = unpack(res.x)
@@ -445,20 +454,35 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
                           + 3 * np.arange(n_inst) + (k % 3) for k in range(6)], axis=1)
 
     def jac(x: np.ndarray) -> BlockJacobian:
-        G = np.zeros((2 * sum(M), n_global))
-        for j in range(n_global):
-            h = 1e-6 * max(abs(x[j]), 1e-2) if j < n0 + n1 else 1e-7
-            e = np.zeros_like(x)
-            e[j] = h
-            G[:, j] = (fun(x + e) - fun(x - e)) / (2 * h)
-        P = np.zeros((2 * sum(M), 6))
-        for k in range(6):  # a pose component of every instant at once
-            cols = pose_cols[:, k]
-            h = 1e-7 if k < 3 else 1e-7 * max(float(np.abs(x[cols]).mean()), 1e-2)
-            e = np.zeros_like(x)
-            e[cols] = h
-            P[:, k] = (fun(x + e) - fun(x - e)) / (2 * h)
-        return BlockJacobian(G, P, row_inst, pose_cols, x.size)
+        cams = cams_of(x)
+        r_pose = x[layout["pose_r"]].reshape(-1, 3)
+        t_pose = x[layout["pose_t"]].reshape(-1, 3)
+        rig = x[layout["rig"]]
+        R_rig = rotation_from_rotvec(rig[:3])
+        G_parts, P_parts = [], []
+        for c in (0, 1):
+            R = rotation_from_rotvec(r_pose)
+            RX = np.einsum("mij,mj->mi", R[inst[c]], obs[c].object_points)
+            X_ref = RX + t_pose[inst[c]]
+            dX_dr = rotated_jacobian(r_pose, R, RX, inst[c])
+            dX_dt = np.broadcast_to(np.eye(3), dX_dr.shape)
+            G = np.zeros((M[c], 2, n_global))
+            if c == 1:  # X_1 = R_rig X_ref + t_rig
+                RX_ref = X_ref @ R_rig[0].T
+                d_rig_r = rotated_jacobian(rig[:3], R_rig, RX_ref)
+                X_ref = RX_ref + rig[3:]
+                dX_dr, dX_dt = R_rig @ dX_dr, np.broadcast_to(R_rig, dX_dr.shape)
+            _, J_point, J_intr = cams[c].project_with_jacobians(X_ref)
+            if not fix_intrinsics:
+                G[:, :, layout[f"cam{c}"]] = J_intr
+            if c == 1:
+                G[:, :, layout["rig"]] = np.concatenate([J_point @ d_rig_r, J_point], axis=2)
+            G_parts.append(G)
+            P_parts.append(np.concatenate([J_point @ dX_dr, J_point @ dX_dt], axis=2))
+        w = np.concatenate([np.broadcast_to(np.asarray(weights[c], dtype=np.float64).reshape(-1, 1),
+                                            (M[c], 1)) for c in (0, 1)])
+        return _block_jacobian(np.concatenate(G_parts), np.concatenate(P_parts),
+                               np.repeat(w.ravel(), 2), row_inst, pose_cols, x.size)
 
     res = levenberg_marquardt(fun, jac, x0, max_iter=max_nfev)
     x = res.x

@@ -14,12 +14,18 @@ the wide frame's width, so this removes most wrong candidates and most of the co
 
 from __future__ import annotations
 
+import hashlib
+import io
+import json
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import cv2
 import numpy as np
 from scipy.spatial import cKDTree
+
+from ..io.cache import write_cache
 
 
 @dataclass(frozen=True)
@@ -45,6 +51,9 @@ class Features:
     def __len__(self) -> int:
         return int(self.points_px.shape[0])
 
+    def subset(self, index: np.ndarray) -> Features:
+        return Features(self.points_px[index], self.descriptors[index], self.sizes[index])
+
 
 def detect_features(image: np.ndarray, opt: SiftOptions | None = None,
                     mask: np.ndarray | None = None) -> Features:
@@ -62,6 +71,39 @@ def detect_features(image: np.ndarray, opt: SiftOptions | None = None,
     pts = np.array([k.pt for k in kps], dtype=np.float64)
     sizes = np.array([k.size for k in kps], dtype=np.float64)
     return Features(pts, desc, sizes)
+
+
+#: bump when the keypoints or descriptors change for the same image and options
+FEATURES_VERSION = "1"
+
+
+def features_cached(image: np.ndarray, opt: SiftOptions | None = None,
+                    cache_dir: Path | None = None) -> tuple[Features, bool]:
+    """:func:`detect_features` through the on-disk cache; (features, came from the cache).
+
+    Keyed like the board detections: SHA-256 of the image's pixels and shape, the options, this
+    module's version and OpenCV's, so a rerun with other homography options finds them.
+    """
+    opt = opt or SiftOptions()
+    if cache_dir is None:
+        return detect_features(image, opt), False
+    img = np.ascontiguousarray(image)
+    h = hashlib.sha256(img.tobytes())
+    h.update(json.dumps([list(img.shape), str(img.dtype), asdict(opt), FEATURES_VERSION,
+                         cv2.__version__], sort_keys=True).encode())
+    key = h.hexdigest()
+    path = cache_dir / "sift" / key[:2] / f"{key}.npz"
+    if path.exists():
+        try:
+            with np.load(path) as z:
+                return Features(z["points"], z["descriptors"], z["sizes"]), True
+        except (OSError, KeyError, ValueError):
+            pass  # a damaged entry is recomputed
+    feats = detect_features(img, opt)
+    buf = io.BytesIO()
+    np.savez(buf, points=feats.points_px, descriptors=feats.descriptors, sizes=feats.sizes)
+    write_cache(path, buf.getvalue())
+    return feats, False
 
 
 def _two_nearest(query: np.ndarray, train: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -109,28 +151,41 @@ def match_features(a: Features, b: Features, opt: SiftOptions | None = None,
     pred = predict(a.points_px)
     ok = np.all(np.isfinite(pred), axis=1)
     ia = np.nonzero(ok)[0]
-    tree_b = cKDTree(b.points_px)
-    pairs = []
-    for i, js in zip(ia, tree_b.query_ball_point(pred[ok], r=radius_px), strict=True):
-        if not js:
-            continue
-        js = np.asarray(js)
-        d = np.linalg.norm(b.descriptors[js] - a.descriptors[i], axis=1)
-        order = np.argsort(d)
-        d2 = d[order[1]] if order.size > 1 else np.inf
-        if d[order[0]] < opt.ratio * d2:
-            pairs.append((int(i), int(js[order[0]])))
-    if not pairs:
+    if ia.size == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    arr = np.array(pairs, dtype=np.int64)
-    if opt.mutual:
-        # the reverse check over the same neighbourhoods: b's nearest among the a keypoints
-        # predicted within radius_px of it must be the a keypoint that chose it
-        tree_a = cKDTree(pred[ok])
-        keep = np.zeros(arr.shape[0], dtype=bool)
-        for k, (i, j) in enumerate(arr):
-            cand = ia[np.asarray(tree_a.query_ball_point(b.points_px[j], r=radius_px), dtype=int)]
-            d = np.linalg.norm(a.descriptors[cand] - b.descriptors[j], axis=1)
-            keep[k] = cand[int(np.argmin(d))] == i
-        arr = arr[keep]
+    # every candidate pair (a keypoint, b keypoint within radius_px of its prediction) at once;
+    # the set is symmetric, so the reverse check runs over the same pairs
+    near = cKDTree(pred[ok]).sparse_distance_matrix(cKDTree(b.points_px), radius_px,
+                                                    output_type="ndarray")
+    ii, jj = ia[near["i"]], near["j"].astype(np.int64)
+    if ii.size == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    d = _pair_distances(a.descriptors, b.descriptors, ii, jj)
+    order = np.lexsort((d, ii))  # by a keypoint, nearest first
+    ii, jj, d = ii[order], jj[order], d[order]
+    first = np.r_[True, ii[1:] != ii[:-1]]
+    start = np.nonzero(first)[0]
+    has_second = np.r_[start[1:], ii.size] - start > 1
+    d2 = np.full(start.size, np.inf)
+    d2[has_second] = d[start[has_second] + 1]
+    chosen = start[d[start] < opt.ratio * d2]  # Lowe's ratio test
+    arr = np.stack([ii[chosen], jj[chosen]], axis=1)
+    if opt.mutual and arr.size:
+        # b's nearest among the a keypoints predicted within radius_px of it must be the one
+        # that chose it
+        rev = np.lexsort((d, jj))
+        jfirst = rev[np.r_[True, jj[rev][1:] != jj[rev][:-1]]]
+        best_a = np.full(len(b), -1, dtype=np.int64)
+        best_a[jj[jfirst]] = ii[jfirst]
+        arr = arr[best_a[arr[:, 1]] == arr[:, 0]]
     return arr.reshape(-1, 2)
+
+
+def _pair_distances(da: np.ndarray, db: np.ndarray, ii: np.ndarray, jj: np.ndarray,
+                    chunk: int = 65536) -> np.ndarray:
+    """Euclidean distances between descriptors ``da[ii]`` and ``db[jj]``, in chunks (memory)."""
+    out = np.empty(ii.size, dtype=np.float64)
+    for k in range(0, ii.size, chunk):
+        diff = da[ii[k:k + chunk]] - db[jj[k:k + chunk]]
+        out[k:k + chunk] = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+    return out

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -29,7 +30,8 @@ from scipy.optimize import least_squares
 from ..errors import EstimationError
 from ..geometry.camera import CameraModel
 from ..runtime.mapping import apply_homography, map_narrow_to_wide
-from .features import SiftOptions, detect_features, match_features
+from .features import Features, SiftOptions, detect_features, features_cached, match_features
+from .workers import parallel_map
 
 ESTIMATORS = ("magsac", "pycolmap")
 
@@ -46,6 +48,9 @@ class HomographyOptions:
     min_inliers: int = 40
     guided_radius_px: float = 8.0
     prior_radius_px: float = 40.0
+    #: narrow keypoints of each pair the first (wide-radius or unguided) match uses, spread
+    #: evenly over the list; the first estimate only has to guide the full guided match
+    first_pass_keypoints: int = 3000
     sift: SiftOptions = field(default_factory=SiftOptions)
 
     def __post_init__(self) -> None:
@@ -53,6 +58,8 @@ class HomographyOptions:
             raise EstimationError(f"estimator must be one of {ESTIMATORS}, got {self.estimator!r}")
         if not self.threshold_px > 0:
             raise EstimationError("threshold_px must be positive")
+        if self.first_pass_keypoints < 100:
+            raise EstimationError("first_pass_keypoints must be at least 100")
 
 
 # ------------------------------------------------------------------ robust fit
@@ -280,8 +287,14 @@ def _ideal(camera: CameraModel, px: np.ndarray) -> np.ndarray:
 
 def fit_rig_homography(narrow: CameraModel, wide: CameraModel, pairs: Sequence[PairImages],
                        opt: HomographyOptions | None = None,
-                       prior_H: np.ndarray | None = None) -> HomographyResult:
+                       prior_H: np.ndarray | None = None,
+                       cache_dir: Path | None = None,
+                       features: Sequence[tuple[Features, Features]] | None = None
+                       ) -> HomographyResult:
     """Fit ``H_wide_from_narrow`` to the SIFT matches pooled over all scene pairs.
+
+    Keypoints come from :func:`.features.features_cached` (``cache_dir``: the run's cache),
+    the images on both cores, unless ``features`` (per pair, narrow and wide) gives them.
 
     Matching is guided by ``prior_H`` when given (e.g. the rotation-only homography of the
     extrinsics), else by a first unguided fit; either way the final matches are guided by the
@@ -290,13 +303,24 @@ def fit_rig_homography(narrow: CameraModel, wide: CameraModel, pairs: Sequence[P
     opt = opt or HomographyOptions()
     if not pairs:
         raise EstimationError("no scene pairs to fit the homography to (scene/ is empty)")
-    feats = [(detect_features(p.narrow, opt.sift), detect_features(p.wide, opt.sift)) for p in pairs]
+    if features is None:
+        images = [img for p in pairs for img in (p.narrow, p.wide)]
+        found = parallel_map(lambda img: features_cached(img, opt.sift, cache_dir)[0], images)
+        features = list(zip(found[0::2], found[1::2], strict=True))
+    if len(features) != len(pairs):
+        raise EstimationError(f"{len(features)} feature pairs for {len(pairs)} scene pairs")
+    feats = list(features)
 
-    def pooled(H: np.ndarray | None, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def pooled(H: np.ndarray | None, radius: float, first: bool = False
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         ns, ws, ks = [], [], []
         for k, (fn, fw) in enumerate(feats):
             predict = None if H is None else (
                 lambda px, H=H: map_narrow_to_wide(narrow, wide, H, px))
+            if first and len(fn) > opt.first_pass_keypoints:
+                # a wide search radius (or none) costs per candidate pair: an even subset is
+                # plenty for the first estimate
+                fn = fn.subset(np.linspace(0, len(fn) - 1, opt.first_pass_keypoints).astype(np.intp))
             m = match_features(fn, fw, opt.sift, predict=predict, radius_px=radius)
             ns.append(fn.points_px[m[:, 0]])
             ws.append(fw.points_px[m[:, 1]])
@@ -304,7 +328,7 @@ def fit_rig_homography(narrow: CameraModel, wide: CameraModel, pairs: Sequence[P
         return np.concatenate(ns), np.concatenate(ws), np.concatenate(ks)
 
     what = "scene pairs " + ", ".join(p.stem for p in pairs)
-    n_px, w_px, k_pair = pooled(prior_H, opt.prior_radius_px)
+    n_px, w_px, k_pair = pooled(prior_H, opt.prior_radius_px, first=True)
     H0, _ = robust_homography(_ideal(narrow, n_px), _ideal(wide, w_px), opt, what)
     # guided rematch around the first estimate: more matches, fewer wrong ones
     n_px, w_px, k_pair = pooled(H0, opt.guided_radius_px)

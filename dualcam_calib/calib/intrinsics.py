@@ -53,11 +53,14 @@ from .detect import (
     refuse_unusable,
     view_problem,
 )
+from .workers import parallel_map
 
 #: Candidate models of ``auto``, in tie-break order (see ``parsimony``).
 AUTO_MODELS = ("opencv-radtan", "opencv-fisheye", "opencv-rational")
 _FOV_SEEDS_DEG = (90.0, 125.0, 60.0, 160.0, 40.0, 190.0)
-_START_MAX_VIEWS = 60
+_START_MAX_VIEWS = 20
+#: the order the quick costs of ``auto`` are taken in (see calibrate_intrinsics)
+_QUICK_ORDER = {"opencv-fisheye": 0, "opencv-rational": 1, "opencv-radtan": 2}
 
 
 @dataclass(frozen=True)
@@ -81,9 +84,13 @@ class IntrinsicsOptions:
     min_views: int = 4
     seed: int = 0
     parsimony: float = 0.02  # a simpler model within 2% of the best held-out error wins
-    #: a model that rejects more than this share of the corners beyond the candidate that
-    #: rejects fewest (or twice its share) is out of the choice: it fits only what it kept
-    max_extra_rejection: float = 0.02
+    #: model choice spends time on contenders only: a candidate whose quick cost (90th
+    #: percentile error after a short solve) is above ``drop_factor`` times the best is
+    #: dropped unfitted, and the candidates other than the quick leader are solved with at
+    #: most ``loser_max_iter`` iterations per bundle adjustment (the chosen one is then
+    #: solved in full)
+    drop_factor: float = 2.0
+    loser_max_iter: int = 25
     # degenerate captures are refused, not fitted (see check_coverage, check_tilt)
     min_tilt_deg: float = 5.0
     min_coverage: float = 0.08
@@ -98,6 +105,8 @@ class IntrinsicsOptions:
             raise CalibrationError("need huber_k > 0, gross_sigma > huber_k and view_rms_factor > 1")
         if self.folds < 2 or self.cv_splits < 1:
             raise CalibrationError("folds must be >= 2 and cv_splits >= 1")
+        if not (self.drop_factor > 1 and self.loser_max_iter >= 1):
+            raise CalibrationError("need drop_factor > 1 and loser_max_iter >= 1")
         if not (0 <= self.min_tilt_deg < 90 and 0 <= self.min_coverage < 1):
             raise CalibrationError("min_tilt_deg must be in [0, 90) and min_coverage in [0, 1)")
         if not self.sigma_floor_px > 0:
@@ -136,7 +145,7 @@ class IntrinsicsResult:
     view_names: tuple[str, ...]
     covariance: np.ndarray
     param_names: tuple[str, ...]
-    model_selection: dict[str, dict[str, float]]
+    model_selection: dict[str, dict[str, Any]]
     coverage: np.ndarray  # (rows, cols) inlier corner counts
     corners_covered: bool
     monotonic: dict[str, Any]
@@ -284,14 +293,18 @@ def _rms(r: np.ndarray) -> float:
 
 
 def _quick_cost(camera: CameraModel, obs: Observations) -> tuple[float, BundleResult | None]:
-    """Median reprojection error after a short bundle adjustment from ``camera``."""
+    """90th percentile of the reprojection error after a short bundle adjustment from ``camera``.
+
+    Not the median: a lens model that fits only the image centre (a perspective model on a
+    fisheye) has a small median and a large tail.
+    """
     try:
         rv, tv = pnp_poses(camera, obs)
         res = bundle_adjust(camera, rv, tv, obs, max_nfev=30)
     except (CalibrationError, ValueError, np.linalg.LinAlgError):
         return float("inf"), None
     norm = np.linalg.norm(res.residuals, axis=1)
-    return float(np.median(np.where(np.isfinite(norm), norm, np.inf))), res
+    return float(np.percentile(np.where(np.isfinite(norm), norm, np.inf), 90)), res
 
 
 def _refresh_dropped_poses(camera: CameraModel, obs: Observations, view_used: np.ndarray,
@@ -329,25 +342,43 @@ def _robust_scale(z: np.ndarray) -> float:
     return max(1.4826 * float(np.median(np.abs(comp - np.median(comp)))), 1e-9)
 
 
-def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: IntrinsicsOptions,
-              others: Sequence[CameraModel] = (), start: CameraModel | None = None) -> Fit:
-    """Fit ``model`` to all views by weighted, robust least squares (IRLS with a Huber loss).
+def best_start(model: str, obs: Observations, size: tuple[int, int],
+               others: Sequence[CameraModel] = (), start: CameraModel | None = None,
+               give_up_above: float = float("inf")) -> tuple[float, BundleResult]:
+    """(quick cost, short solve) of the best starting point of ``model``.
 
-    Without ``start``, OpenCV's solvers and converted ``others`` are tried as starting points
-    and the one with the lowest median error after a short bundle adjustment is kept. Each
-    corner counts by 1 / its sigma; residuals beyond ``huber_k`` robust sigmas are down-weighted
-    (Huber, IRLS: Holland & Welsch 1977), beyond ``gross_sigma`` rejected as misdetections.
+    Without ``start``, OpenCV's solvers and converted ``others`` are tried and the one with the
+    lowest quick cost (:func:`_quick_cost`) is kept (the search stops at the first
+    that reaches the detector's noise level, or when the best so far is above
+    ``give_up_above``: another model is already far better). The quick cost also ranks the
+    candidates of ``auto`` before any full solve.
     """
     best: tuple[float, BundleResult | None] = (float("inf"), None)
     for cand in [start] if start is not None else _starts(model, obs, size, others):
         cost, res = _quick_cost(cand, obs)
         if cost < best[0]:
             best = (cost, res)
-        if best[0] < 0.5:  # converged to the detector's noise level: no better start needed
+        if best[0] < 1.0 or best[0] > give_up_above:  # converged, or hopeless: stop here
             break
     if best[1] is None or not np.isfinite(best[0]):
         raise CalibrationError(f"{model}: no starting point converged")
-    camera, rvecs, tvecs = best[1].camera, best[1].rvecs.copy(), best[1].tvecs.copy()
+    return best[0], best[1]
+
+
+def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: IntrinsicsOptions,
+              others: Sequence[CameraModel] = (), start: CameraModel | None = None,
+              initial: BundleResult | None = None, max_iter: int = 200) -> Fit:
+    """Fit ``model`` to all views by weighted, robust least squares (IRLS with a Huber loss).
+
+    The solve starts from ``initial`` (a short solve of :func:`best_start`), else from the
+    best start found from ``start`` or, without it, from OpenCV's solvers and ``others``. Each
+    corner counts by 1 / its sigma; residuals beyond ``huber_k`` robust sigmas are down-weighted
+    (Huber, IRLS: Holland & Welsch 1977), beyond ``gross_sigma`` rejected as misdetections.
+    ``max_iter`` caps the Levenberg-Marquardt iterations of each bundle adjustment.
+    """
+    if initial is None:
+        initial = best_start(model, obs, size, others, start)[1]
+    camera, rvecs, tvecs = initial.camera, initial.rvecs.copy(), initial.tvecs.copy()
 
     V, M = obs.n_views, obs.view.size
     base = corner_weights(obs, opt.sigma_floor_px)
@@ -359,7 +390,7 @@ def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: Intrins
         keep = inlier & view_used[obs.view]
         used = np.nonzero(view_used)[0]
         result = bundle_adjust(camera, rvecs[used], tvecs[used], obs.subset(keep),
-                               weights=(base * np.sqrt(huber))[keep])
+                               weights=(base * np.sqrt(huber))[keep], max_nfev=max_iter)
         camera = result.camera
         rvecs[used], tvecs[used] = result.rvecs, result.tvecs
         if converged or _round == opt.max_outlier_rounds:
@@ -403,36 +434,98 @@ def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: Intrins
     return Fit(camera, rvecs, tvecs, final, view_used, resid, sigma_px, result, weights, scale)
 
 
-def heldout_error(obs: Observations, opt: IntrinsicsOptions, full_fit: Fit) -> float:
-    """RMS reprojection error of held-out views (k-fold over views, intrinsics fixed).
+def heldout_by_view(obs: Observations, opt: IntrinsicsOptions, full_fit: Fit,
+                    max_iter: int = 200, tested: np.ndarray | None = None
+                    ) -> dict[int, tuple[float, int]] | None:
+    """Held-out reprojection error per view (k-fold over views, intrinsics fixed): view index
+    -> (sum of squared corner errors, px^2; corners); None when a fold fails.
 
     Each fold refits the model on the other views (one bundle adjustment from the full fit,
-    on the full fit's inliers), then fits only the pose of each held-out view.
+    on the full fit's inliers and weights), then fits only the pose of each held-out view; the
+    folds run on both cores. ``tested`` (M,): the corners scored (default: the fit's own
+    inliers). Models are compared on the same corners, so that one which set aside the views
+    it cannot fit (a perspective model on a fisheye's edges) is scored on them too.
     """
-    V = obs.n_views
-    used = np.nonzero(full_fit.view_used)[0]
-    order = np.random.default_rng(opt.seed).permutation(used)
-    k = min(opt.folds, used.size // 2)
-    errors = []
-    for fold in range(k):
-        test_views = order[fold::k]
-        is_test = np.isin(obs.view, test_views)
+    tested = full_fit.inlier if tested is None else tested
+    views = np.unique(obs.view[tested])
+    order = np.random.default_rng(opt.seed).permutation(views)
+    k = min(opt.folds, views.size // 2)
+    if k < 2:
+        return None
+
+    def fold(i: int) -> dict[int, tuple[float, int]] | None:
+        is_test = np.isin(obs.view, order[i::k])
         train_keep = ~is_test & full_fit.inlier
         train_views = np.unique(obs.view[train_keep])
         try:
             res = bundle_adjust(full_fit.camera, full_fit.rvecs[train_views],
                                 full_fit.tvecs[train_views], obs.subset(train_keep),
-                                weights=full_fit.weights[train_keep])
-            test_keep = is_test & full_fit.inlier
+                                weights=full_fit.weights[train_keep], max_nfev=max_iter)
+            test_keep = is_test & tested
             test = obs.subset(test_keep)
             rv, tv = pnp_poses(res.camera, test)
             held = bundle_adjust(res.camera, rv, tv, test, fix_intrinsics=True,
-                                 weights=full_fit.weights[test_keep])
+                                 weights=corner_weights(obs, opt.sigma_floor_px)[test_keep])
         except (CalibrationError, np.linalg.LinAlgError, ValueError):
-            return float("inf")
-        errors.append(held.residuals)
-    del V
-    return _rms(np.concatenate(errors)) if errors else float("inf")
+            return None
+        views = obs.view[test_keep]
+        sq = np.sum(held.residuals * held.residuals, axis=1)
+        return {int(v): (float(sq[views == v].sum()), int((views == v).sum()))
+                for v in np.unique(views)}
+
+    parts = parallel_map(fold, list(range(k)))
+    if not parts or any(p is None for p in parts):
+        return None
+    return {v: e for p in parts for v, e in p.items()}
+
+
+def heldout_error(obs: Observations, opt: IntrinsicsOptions, full_fit: Fit,
+                  max_iter: int = 200) -> float:
+    """RMS reprojection error of held-out views (:func:`heldout_by_view`), inf on failure."""
+    by_view = heldout_by_view(obs, opt, full_fit, max_iter)
+    if not by_view:
+        return float("inf")
+    sq, n = np.array(list(by_view.values())).T
+    return float(np.sqrt(sq.sum() / n.sum())) if n.sum() else float("inf")
+
+
+def significantly_worse(a: dict[int, tuple[float, int]], b: dict[int, tuple[float, int]],
+                        z: float = 2.0) -> bool:
+    """Is held-out error ``a`` worse than ``b`` beyond its sampling noise?
+
+    A paired comparison over the views both were tested on: per view, the difference of the
+    mean squared errors; worse when their mean exceeds ``z`` standard errors (views, not
+    corners, are the independent samples: a view's corners share its pose and its board).
+    """
+    common = sorted(set(a) & set(b))
+    if len(common) < 4:
+        return True
+    d = np.array([a[v][0] / a[v][1] - b[v][0] / b[v][1] for v in common])
+    return float(d.mean()) > z * float(d.std(ddof=1)) / np.sqrt(d.size)
+
+
+def refit_subset(fit: Fit, obs: Observations, keep: np.ndarray) -> Fit:
+    """``fit``'s model refitted to the corners ``keep`` (M,) of ``obs``: one weighted bundle
+    adjustment from the full solution, with its inliers and weights (the robust rounds were
+    the full fit's; a subset only has to move the parameters)."""
+    keep = keep & fit.inlier
+    views = np.unique(obs.view[keep])
+    sub = obs.subset(keep)
+    res = bundle_adjust(fit.camera, fit.rvecs[views], fit.tvecs[views], sub,
+                        weights=fit.weights[keep])
+    w = fit.weights[keep]
+    m, n = 2 * int(keep.sum()), res.jac.shape[1]
+    scale = float(np.sqrt(np.sum((res.residuals * w[:, None]) ** 2) / max(m - n, 1)))
+    V = obs.n_views
+    rvecs, tvecs = np.full((V, 3), np.nan), np.full((V, 3), np.nan)
+    rvecs[views], tvecs[views] = res.rvecs, res.tvecs
+    used = np.zeros(V, dtype=bool)
+    used[views] = True
+    resid = np.full((obs.view.size, 2), np.nan)
+    resid[keep] = res.residuals
+    weights = np.where(keep, fit.weights, 0.0)
+    sigma_px = scale * float(np.median(1.0 / w[w > 0])) if np.any(w > 0) else float("nan")
+    return Fit(res.camera, rvecs, tvecs, keep, used, resid, sigma_px, res, weights, scale)
 
 
 def balanced_halves(obs: Observations, views: np.ndarray, camera: CameraModel, seed: int
@@ -468,7 +561,8 @@ def cross_validation(result: IntrinsicsResult, opt: IntrinsicsOptions) -> dict[s
     """Calibrate two disjoint halves of the views apart and compare their projections.
 
     The views are split into halves that cover the image alike (:func:`balanced_halves`), each
-    half is fitted with the chosen model (from the full solution), and the two cameras are
+    half is fitted with the chosen model (:func:`refit_subset`, from the full solution; the
+    halves run on both cores), and the two cameras are
     compared over the pixels both halves observed, after the best-fit rotation (mrcal's
     recommendation for real data: a difference that the covariance, which trusts the model,
     cannot see). The two halves are independent, so their difference should have the variance
@@ -486,18 +580,23 @@ def cross_validation(result: IntrinsicsResult, opt: IntrinsicsOptions) -> dict[s
     if used.size < 2 * opt.min_views:
         return {"skipped": f"{used.size} views: too few to split into two halves of "
                            f"{opt.min_views}"}
+    splits = [balanced_halves(obs, used, result.camera, opt.seed + 1 + i)
+              for i in range(opt.cv_splits)]
+
+    def half_fit(half: np.ndarray) -> Fit | str:
+        try:
+            return refit_subset(fit, obs, np.isin(obs.view, half))
+        except (CalibrationError, np.linalg.LinAlgError, ValueError) as exc:
+            return str(exc)
+
+    fitted = parallel_map(half_fit, [h for pair in splits for h in pair])
+    bad = next((f for f in fitted if isinstance(f, str)), None)
+    if bad is not None:
+        return {"skipped": f"a half could not be calibrated ({bad})"}
     diff2, pred2, views, worst = [], [], [], 0.0
-    for split in range(opt.cv_splits):
-        halves = balanced_halves(obs, used, result.camera, opt.seed + 1 + split)
-        fits, counts = [], []
-        for half in halves:
-            keep = np.isin(obs.view, half) & fit.inlier
-            try:
-                fits.append(fit_model(result.camera.model, obs.subset(keep),
-                                      result.camera.image_size, opt, start=result.camera))
-            except CalibrationError as exc:
-                return {"skipped": f"a half could not be calibrated ({exc.detail})"}
-            counts.append(coverage_grid(result.camera, obs.image_points[keep]))
+    for i, halves in enumerate(splits):
+        fits = fitted[2 * i: 2 * i + 2]
+        counts = [coverage_grid(result.camera, obs.image_points[f.inlier]) for f in fits]
         both = np.minimum(counts[0], counts[1])
         pixels = observed_pixels(result.camera, both if both.any() else result.coverage)
         diff, _ = projection_diff(fits[0].camera, fits[1].camera, pixels)
@@ -588,70 +687,132 @@ def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int,
     obs, names, skipped = observations_from_detections(detections, opt.min_corners_per_view)
     check_coverage(obs, image_size, opt.min_coverage)
     models = AUTO_MODELS if opt.model == "auto" else (opt.model,)
-    fits: dict[str, Fit] = {}
     selection: dict[str, dict[str, Any]] = {}
-    for model in models:
+    # every candidate's best start and quick cost first: they rank the candidates, and the
+    # ones far behind are dropped before any full solve
+    quick: dict[str, tuple[float, BundleResult]] = {}
+    # the models that bend the most first: a perspective model is then tried past its first
+    # start only while it is not far behind (on a fisheye it never converges, start after start)
+    for model in sorted(models, key=lambda m: _QUICK_ORDER.get(m, len(_QUICK_ORDER))):
+        best_so_far = min((c for c, _ in quick.values()), default=float("inf"))
         try:
-            fits[model] = fit_model(model, obs, image_size, opt,
-                                    others=tuple(f.camera for f in fits.values()))
+            quick[model] = best_start(model, obs, image_size,
+                                      others=tuple(r.camera for _, r in quick.values()),
+                                      give_up_above=opt.drop_factor * best_so_far)
         except CalibrationError as exc:
             if len(models) == 1:
                 raise
-            selection[model] = {"error": str(exc)}  # type: ignore[dict-item]
+            selection[model] = {"error": str(exc)}
+    if not quick:
+        raise CalibrationError("no lens model could be fitted: " + "; ".join(
+            str(v.get("error")) for v in selection.values()))
+    q_best = min(c for c, _ in quick.values())
+    # the leader: the first model (tie-break order) whose quick cost is about the best; it is
+    # solved in full, the other contenders with capped iterations
+    lead = next(m for m in models if m in quick and quick[m][0] <= 1.1 * q_best)
+    fits: dict[str, Fit] = {}
+    for model in [lead] + [m for m in models if m in quick and m != lead]:
+        entry: dict[str, Any] = {"quick_p90_px": quick[model][0],
+                                 "n_params": 4 + MODEL_N_COEFFS[model]}
+        selection[model] = entry
+        if quick[model][0] > opt.drop_factor * q_best:
+            entry["heldout_rms_px"] = None
+            entry["skipped"] = (f"dropped before its solve: quick 90th-percentile error "
+                                f"{quick[model][0]:.3g} px, above {opt.drop_factor:g}x the best "
+                                f"({q_best:.3g} px)")
             continue
+        try:
+            fits[model] = fit_model(model, obs, image_size, opt, initial=quick[model][1],
+                                    max_iter=200 if model == lead else opt.loser_max_iter)
+        except CalibrationError as exc:
+            if len(models) == 1:
+                raise
+            selection[model] = {"error": str(exc)}
+            continue
+        entry["solve"] = "full" if model == lead else f"capped at {opt.loser_max_iter} iterations"
         if len(fits) == 1:  # the poses of the first fit tell; the other models would agree
             check_tilt(fits[model], opt.min_tilt_deg)
     if not fits:
         raise CalibrationError("no lens model could be fitted: " + "; ".join(
-            str(v.get("error")) for v in selection.values()))
-    # cross-validate the best-fitting model first; a model whose *training* error already
-    # exceeds that held-out error cannot win (held-out error is not below training error)
-    ranked = sorted(fits, key=lambda m: _rms(fits[m].residuals[fits[m].inlier]))
+            str(v.get("error")) for v in selection.values() if "error" in v))
+    # cross-validate in tie-break order: a later model wins only with a held-out error below
+    # the best so far by the parsimony margin, so one whose *training* error is not below that
+    # cannot win (held-out error is not below training error) and is not cross-validated
+    ranked = [m for m in models if m in fits]
     best_held = float("inf")
+    by_view: dict[str, dict[int, tuple[float, int]] | None] = {}
+    reserve: list[str] = []  # not cross-validated (they cannot win), unless the winner folds
+
+    def cross_validate(model: str) -> None:
+        by_view[model] = held = heldout_by_view(
+            obs, opt, fits[model], max_iter=200 if model == lead else opt.loser_max_iter,
+            tested=fits[least].inlier)
+        if held:
+            sq, n = np.array(list(held.values())).T
+            selection[model]["heldout_rms_px"] = float(np.sqrt(sq.sum() / n.sum()))
+        else:
+            selection[model]["heldout_rms_px"] = float("inf")
+        selection[model].pop("skipped", None)
     shares = {m: float(1 - f.inlier.mean()) for m, f in fits.items()}
     least = min(shares, key=shares.__getitem__)
-    # a real lens does not fold: a model whose fitted distortion folds inside the image fits
-    # the observed corners by an extrapolation no lens makes (an over-parameterised rational
-    # model on central views), and is out of the choice while another model does not fold
-    folds = {m: check_monotonic(f.camera) for m, f in fits.items()}
-    any_monotonic = any(f["ok"] for f in folds.values())
     for model in ranked:
         fit = fits[model]
         train = _rms(fit.residuals[fit.inlier])
-        entry: dict[str, Any] = {"train_rms_px": train, "n_params": 4 + MODEL_N_COEFFS[model],
-                                 "outlier_share": shares[model]}
-        if any_monotonic and not folds[model]["ok"]:
+        entry = selection[model]
+        entry.update({"train_rms_px": train, "outlier_share": shares[model]})
+        if train >= best_held / (1 + opt.parsimony):
             entry["heldout_rms_px"] = None
-            entry["skipped"] = (f"its distortion folds inside the image (near "
-                                f"{folds[model]['fold_at_px']} px): no lens does")
-        elif shares[model] > shares[least] + max(opt.max_extra_rejection, shares[least]):
-            # its errors are measured only on the corners it kept: a model that sets aside
-            # the views it cannot fit (a perspective model on a fisheye's edges) looks best
-            entry["heldout_rms_px"] = None
-            entry["skipped"] = (f"rejects {shares[model]:.1%} of the corners where {least} "
-                                f"rejects {shares[least]:.1%}: it does not fit the lens")
-        elif train > best_held * (1 + opt.parsimony):
-            entry["heldout_rms_px"] = None
-            entry["skipped"] = "training error above the best held-out error"
+            entry["skipped"] = ("training error not below the best held-out error by the "
+                                "parsimony margin: it cannot win")
+            reserve.append(model)
         else:
-            entry["heldout_rms_px"] = heldout_error(obs, opt, fit)
+            cross_validate(model)
             best_held = min(best_held, entry["heldout_rms_px"])
-        selection[model] = entry
     fitted = [m for m in models if m in fits and selection[m]["heldout_rms_px"] is not None
               and np.isfinite(selection[m]["heldout_rms_px"])]
     if not fitted:
         raise CalibrationError("held-out validation failed for every model")
-    best = min(selection[m]["heldout_rms_px"] for m in fitted)
-    # parsimony: among models within (1 + parsimony) of the best, the first of AUTO_MODELS
-    # (radtan, the conventional model of a perspective lens; then fisheye; then rational)
-    chosen = next(m for m in models if m in fitted
-                  and selection[m]["heldout_rms_px"] <= best * (1 + opt.parsimony))
+    while True:
+        best_model = min(fitted, key=lambda m: selection[m]["heldout_rms_px"])
+        best = selection[best_model]["heldout_rms_px"]
+        # parsimony: the first of AUTO_MODELS (radtan, the conventional model of a perspective
+        # lens; then fisheye; then rational) whose held-out error is within (1 + parsimony) of
+        # the best, or not worse than it beyond the views' sampling noise (with few views a
+        # model with more coefficients can win by chance, and then extrapolates what it cannot
+        # identify)
+        chosen = next(m for m in models if m in fitted and (
+            selection[m]["heldout_rms_px"] <= best * (1 + opt.parsimony)
+            or not significantly_worse(by_view[m], by_view[best_model])))
+        if chosen != best_model and selection[chosen]["heldout_rms_px"] > best * (1 + opt.parsimony):
+            selection[chosen]["chosen_because"] = (
+                f"held-out error within the views' sampling noise of {best_model}'s, with fewer "
+                "coefficients")
+        if chosen != lead and selection[chosen].get("solve") != "full (chosen)":
+            # it was solved with capped iterations: now in full
+            fits[chosen] = fit_model(chosen, obs, image_size, opt, initial=quick[chosen][1])
+            selection[chosen]["solve"] = "full (chosen)"
+        # a real lens does not fold: a model whose fitted distortion folds inside the image
+        # fits the corners by an extrapolation no lens makes (an over-parameterised rational
+        # model on central views); the next candidate is taken while one is left
+        mono = check_monotonic(fits[chosen].camera)
+        if mono["ok"]:
+            break
+        for model in reserve:  # the winner is out: those left aside compete now
+            cross_validate(model)
+            if np.isfinite(selection[model]["heldout_rms_px"]):
+                fitted.append(model)
+        reserve.clear()
+        if len(fitted) == 1:
+            break
+        selection[chosen]["skipped"] = (f"its distortion folds inside the image (near "
+                                        f"{mono['fold_at_px']} px): no lens does")
+        selection[chosen].pop("chosen_because", None)
+        fitted.remove(chosen)
     fit = fits[chosen]
     cam = fit.camera
     cov = intrinsics_covariance(fit.bundle, fit.scale)
     counts = coverage_grid(cam, obs.image_points[fit.inlier])
     covered = corners_covered(counts)
-    mono = check_monotonic(cam)
     uncertainty = uncertainty_summary(cam, cov, counts)
     warnings = []
     share = float(1 - fit.inlier.mean())

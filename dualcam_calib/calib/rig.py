@@ -127,11 +127,38 @@ def fit_view_fixed(camera: CameraModel, detection: Detection, max_nfev: int = 50
 
 def _poses_fixed(camera: CameraModel, detections: Sequence[Detection], outlier_px: float
                  ) -> tuple[dict[str, Pose], dict[str, Detection]]:
-    """Board pose per detection with the intrinsics fixed; views that fit badly are left out."""
+    """Board pose per detection with the intrinsics fixed; views that fit badly are left out.
+
+    All views in one bundle adjustment (the poses are independent blocks of it: one solve
+    instead of one per view, linear in the views); a view whose pose does not fit (median
+    error above ``outlier_px``, or corners that cannot project) is left out.
+    """
+    usable = [d for d in detections if not view_problem(d)]
+    if not usable:
+        return {}, {}
+    obs = Observations.from_views([d.object_points for d in usable], [d.image_points for d in usable],
+                                  [d.ids for d in usable])
+    try:
+        rv, tv = pnp_poses(camera, obs)
+        res = bundle_adjust(camera, rv, tv, obs, fix_intrinsics=True, max_nfev=50)
+    except (CalibrationError, np.linalg.LinAlgError, ValueError):
+        # one view spoils the batch: each on its own
+        return _poses_fixed_each(camera, usable, outlier_px)
+    R = rotation_from_rotvec(res.rvecs)
+    poses, kept = {}, {}
+    for v, d in enumerate(usable):
+        r = res.residuals[obs.view == v]
+        if not np.all(np.isfinite(r)) or np.median(np.linalg.norm(r, axis=1)) > outlier_px:
+            continue
+        poses[_stem(d.path)] = (R[v], res.tvecs[v].copy())
+        kept[_stem(d.path)] = d
+    return poses, kept
+
+
+def _poses_fixed_each(camera: CameraModel, detections: Sequence[Detection], outlier_px: float
+                      ) -> tuple[dict[str, Pose], dict[str, Detection]]:
     poses, kept = {}, {}
     for d in detections:
-        if view_problem(d):
-            continue
         try:
             fit = fit_view_fixed(camera, d)
         except CalibrationError:

@@ -78,7 +78,8 @@ def calibrate(
             with _progress() as bar:
                 task = bar.add_task("report", total=None, item="")
                 written = write_run(run, target, locks, latest=out is None,
-                                    progress=lambda what: bar.update(task, item=what))
+                                    progress=lambda what: bar.update(task, item=what),
+                                    cache_dir=cache_dir)
     except DualcamError as exc:
         _fail(exc)
     metrics = written.metrics

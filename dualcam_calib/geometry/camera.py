@@ -327,6 +327,95 @@ class CameraModel:
         xy[Z <= 0] = np.nan
         return self.ideal_from_normalized(self._distort_normalized(xy))
 
+    def project_with_jacobians(self, points_cam: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`project` with its analytic derivatives, for the bundle adjustment.
+
+        Returns ``pixels`` (N, 2), ``d_pixels/d_point`` (N, 2, 3) and ``d_pixels/d_intrinsics``
+        (N, 2, 4 + n) for the intrinsics ``(fx, fy, cx, cy, *distortion)`` (the solver's order;
+        skew held fixed). Rows of points that do not project are NaN. The derivatives are the
+        chain rule through the model's formulas (module docstring); tests check them against
+        central differences of :meth:`project`.
+        """
+        P = as_points(points_cam, 3, "points_cam")
+        X, Y, Z = P[:, 0], P[:, 1], P[:, 2]
+        N, D = P.shape[0], self.distortion
+        J_pt = np.zeros((N, 2, 3))
+        J_d = np.zeros((N, 2, D.shape[0]))  # d(xd, yd)/d distortion, normalised units
+        with np.errstate(invalid="ignore", divide="ignore"):
+            if self.is_fisheye:
+                # Kannala-Brandt: xd = X s, yd = Y s with s = theta_d(theta) / r
+                r2 = X * X + Y * Y
+                r = np.sqrt(r2)
+                theta = np.arctan2(r, Z)
+                t2 = theta * theta
+                k1, k2, k3, k4 = D
+                theta_d = theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+                dtd = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+                rho2 = r2 + Z * Z
+                tiny = r < 1e-12 * np.maximum(np.abs(Z), 1e-300)
+                rs = np.where(tiny, 1.0, r)
+                s = np.where(tiny, 1.0 / Z, theta_d / rs)
+                # ds/dr / r, the limit at the axis is finite: 0 to first order
+                a = np.where(tiny, 0.0, (dtd * Z / rho2 - s) / (rs * rs))
+                ds_dz = -dtd / rho2
+                xd, yd = X * s, Y * s
+                J_pt[:, 0, 0] = s + a * X * X
+                J_pt[:, 0, 1] = a * X * Y
+                J_pt[:, 0, 2] = X * ds_dz
+                J_pt[:, 1, 0] = a * X * Y
+                J_pt[:, 1, 1] = s + a * Y * Y
+                J_pt[:, 1, 2] = Y * ds_dz
+                power = np.where(tiny, 0.0, theta / rs)  # theta^(2i+1) / r
+                for i in range(4):
+                    power = power * t2
+                    J_d[:, 0, i], J_d[:, 1, i] = X * power, Y * power
+                bad = (r == 0) & (Z <= 0)
+            else:
+                x, y = X / Z, Y / Z
+                r2 = x * x + y * y
+                g, dg = self._radial(r2)
+                p1, p2 = D[2], D[3]
+                xd = x * g + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+                yd = y * g + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+                j11 = g + 2 * x * x * dg + 2 * p1 * y + 6 * p2 * x
+                j12 = 2 * x * y * dg + 2 * p1 * x + 2 * p2 * y
+                j22 = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x
+                iz = 1.0 / Z
+                # d(xd, yd)/d(x, y) times d(x, y)/d(X, Y, Z) = [[1, 0, -x], [0, 1, -y]] / Z
+                J_pt[:, 0, 0], J_pt[:, 0, 1] = j11 * iz, j12 * iz
+                J_pt[:, 0, 2] = -(j11 * x + j12 * y) * iz
+                J_pt[:, 1, 0], J_pt[:, 1, 1] = j12 * iz, j22 * iz
+                J_pt[:, 1, 2] = -(j12 * x + j22 * y) * iz
+                k4, k5, k6 = (D[5], D[6], D[7]) if D.shape[0] == 8 else (0.0, 0.0, 0.0)
+                den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
+                num = g * den
+                radial = [(0, r2), (1, r2 * r2), (4, r2 * r2 * r2)]
+                for i, pw in radial:
+                    J_d[:, 0, i], J_d[:, 1, i] = x * pw / den, y * pw / den
+                J_d[:, 0, 2], J_d[:, 1, 2] = 2 * x * y, r2 + 2 * y * y
+                J_d[:, 0, 3], J_d[:, 1, 3] = r2 + 2 * x * x, 2 * x * y
+                if D.shape[0] == 8:
+                    for i, pw in ((5, r2), (6, r2 * r2), (7, r2 * r2 * r2)):
+                        f = -num * pw / (den * den)
+                        J_d[:, 0, i], J_d[:, 1, i] = x * f, y * f
+                bad = Z <= 0
+        K = self.camera_matrix
+        fx, skew, fy = K[0, 0], K[0, 1], K[1, 1]
+        pixels = np.stack([fx * xd + skew * yd + K[0, 2], fy * yd + K[1, 2]], axis=1)
+        # pixels = [[fx, s], [0, fy]] @ (xd, yd) + (cx, cy)
+        J_point = np.empty_like(J_pt)
+        J_point[:, 0] = fx * J_pt[:, 0] + skew * J_pt[:, 1]
+        J_point[:, 1] = fy * J_pt[:, 1]
+        J_intr = np.zeros((N, 2, 4 + D.shape[0]))
+        J_intr[:, 0, 0], J_intr[:, 1, 1] = xd, yd
+        J_intr[:, 0, 2], J_intr[:, 1, 3] = 1.0, 1.0
+        J_intr[:, 0, 4:] = fx * J_d[:, 0] + skew * J_d[:, 1]
+        J_intr[:, 1, 4:] = fy * J_d[:, 1]
+        pixels[bad] = np.nan
+        J_point[bad] = np.nan
+        J_intr[bad] = np.nan
+        return pixels, J_point, J_intr
+
     def unproject(self, pixels: Any) -> np.ndarray:
         """Distorted pixels (N, 2) -> unit rays in the camera frame (N, 3)."""
         xyd = self.normalized_from_ideal(as_points(pixels, 2, "pixels"))

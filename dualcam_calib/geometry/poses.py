@@ -41,6 +41,43 @@ def rotation_from_rotvec(rvecs: Any) -> np.ndarray:
     return R
 
 
+def rotated_jacobian(rvecs: Any, R: np.ndarray, rotated: np.ndarray,
+                     index: np.ndarray | None = None) -> np.ndarray:
+    """d(R(r) u)/dr (N, 3, 3) of rotated points ``rotated`` = ``R[index] @ u`` (N, 3), for the
+    rotation vectors ``rvecs`` (V, 3) and their matrices ``R`` (V, 3, 3); ``index`` (N,) names
+    each point's rotation (all the first one when None).
+
+    Gallego & Yezzi, "A compact formula for the derivative of a 3-D rotation in exponential
+    coordinates", JMIV 2015, eq. (9): ``-R [u]x (r r^T + (R^T - I) [r]x) / |r|^2`` (``-[u]x``
+    at r = 0), written as ``-[R u]x A`` with ``A = R (r r^T + (R^T - I) [r]x) / |r|^2`` per
+    rotation (``R [u]x = [R u]x R``), so that per point only a cross product remains.
+    """
+    r = np.asarray(rvecs, dtype=np.float64).reshape(-1, 3)
+    n2 = np.sum(r * r, axis=1)
+    small = n2 < 1e-24
+    M = (r[:, :, None] * r[:, None, :] + (np.swapaxes(R, 1, 2) - np.eye(3)) @ skew(r))
+    M = M / np.where(small, 1.0, n2)[:, None, None]
+    M[small] = np.eye(3)
+    A = R @ M
+    A = A[np.zeros(rotated.shape[0], dtype=np.intp) if index is None else index]
+    w = np.asarray(rotated, dtype=np.float64).reshape(-1, 1, 3)[:, 0]
+    out = np.empty_like(A)
+    out[:, 0] = w[:, 2:3] * A[:, 1] - w[:, 1:2] * A[:, 2]
+    out[:, 1] = w[:, 0:1] * A[:, 2] - w[:, 2:3] * A[:, 0]
+    out[:, 2] = w[:, 1:2] * A[:, 0] - w[:, 0:1] * A[:, 1]
+    return out
+
+
+def skew(v: Any) -> np.ndarray:
+    """Cross-product matrices ``[v]x`` (N, 3, 3) of vectors (N, 3): ``[v]x w = v x w``."""
+    v = np.asarray(v, dtype=np.float64).reshape(-1, 3)
+    S = np.zeros((v.shape[0], 3, 3))
+    S[:, 0, 1], S[:, 0, 2] = -v[:, 2], v[:, 1]
+    S[:, 1, 0], S[:, 1, 2] = v[:, 2], -v[:, 0]
+    S[:, 2, 0], S[:, 2, 1] = -v[:, 1], v[:, 0]
+    return S
+
+
 def rotvec_from_rotation(R: Any) -> np.ndarray:
     """The rotation vector (3,) of a rotation matrix (3, 3): the log map, accurate at any angle.
 

@@ -10,7 +10,9 @@ the same functions.
 from __future__ import annotations
 
 import json
+import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from ..calib.detect import BLANK_CONTRAST_DN, Detection, detect_images, local_contrast, refuse_unusable
+from ..calib.features import Features, features_cached
 from ..calib.homography import (
     HomographyOptions,
     PairImages,
@@ -28,11 +31,12 @@ from ..calib.homography import (
 from ..calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
 from ..calib.region import region_r0
 from ..calib.rig import Extrinsics, JointOutcome, refine_jointly, solve_extrinsics
-from ..errors import CalibrationError, CaptureError, EstimationError
+from ..calib.workers import SubprocessWorker, WorkerError, parallel_map, worker_count
+from ..errors import CalibrationError, CaptureError, DualcamError, EstimationError
 from ..export.formats import export_files
 from ..geometry.camera import CameraModel
 from ..geometry.homography import plane_homography
-from ..io.capture import Capture
+from ..io.capture import CAMERAS, Capture
 from ..io.fileio import OutputLocks, atomic_directory, atomic_symlink, atomic_write_text
 from ..io.images import read_grey
 from ..report.calibration import render_report
@@ -60,13 +64,35 @@ def run_intrinsics(capture: Capture, camera: str, cache_dir: Path | None,
                    progress: Callable[[Path, bool], None] | None = None,
                    options: IntrinsicsOptions | None = None) -> IntrinsicsResult:
     """Detection and intrinsic calibration of one camera; the model hint of rig.yaml is obeyed."""
+    dets = _detections(capture, camera, cache_dir, progress)
+    return solve_intrinsics(capture, camera, dets, options)
+
+
+def _detections(capture: Capture, camera: str, cache_dir: Path | None,
+                progress: Callable[[Path, bool], None] | None = None) -> list[Detection]:
     if camera not in capture.boards or not capture.boards[camera]:
         raise CalibrationError(f"no board images for camera '{camera}'", capture.root)
+    return detect_boards(capture, camera, cache_dir, progress)
+
+
+def solve_intrinsics(capture: Capture, camera: str, dets: list[Detection],
+                     options: IntrinsicsOptions | None = None,
+                     worker: SubprocessWorker | None = None) -> IntrinsicsResult:
+    """The intrinsic solve of one camera's detections (in ``worker`` when given: the same
+    function in a second process, so that two cameras' solves use two cores)."""
     size = capture.image_size(camera)
-    dets = detect_boards(capture, camera, cache_dir, progress)
-    hint = capture.rig.cameras[camera].model
-    opt = options or IntrinsicsOptions(model=hint)
+    opt = options or IntrinsicsOptions(model=capture.rig.cameras[camera].model)
     try:
+        if worker is not None:
+            try:
+                return worker.call("dualcam_calib.calib.intrinsics", "calibrate_intrinsics",
+                                   dets, size, opt)
+            except WorkerError as exc:
+                kind, detail = exc.args[0]
+                if kind == "CalibrationError":
+                    raise CalibrationError(detail) from None
+            except (OSError, EOFError, ValueError):
+                pass  # no worker after all: solved here
         return calibrate_intrinsics(dets, size, opt)
     except CalibrationError as exc:  # named by its folder, boards/<camera>
         raise CalibrationError(exc.detail, capture.root / "boards" / camera) from None
@@ -74,17 +100,32 @@ def run_intrinsics(capture: Capture, camera: str, cache_dir: Path | None,
 
 def run_rig_intrinsics(capture: Capture, cache_dir: Path | None,
                        progress: Callable[[str, Path, bool], None] | None = None,
-                       models: dict[str, str] | None = None, joint: bool = True) -> JointOutcome:
+                       models: dict[str, str] | None = None, joint: bool = True,
+                       detections: dict[str, list[Detection]] | None = None) -> JointOutcome:
     """Both cameras' intrinsics; refined jointly through the rig when boards are shared.
 
     ``progress(camera, path, cached)`` reports detection. ``models`` overrides rig.yaml's hints.
-    The outcome says whether the joint solution was kept, and why (or why not).
+    The outcome says whether the joint solution was kept, and why (or why not). The wide
+    camera's solve runs in a second process (it starts during the detection) beside the
+    narrow one's here. ``detections``: a dict that receives each camera's detections (for
+    :func:`run_homography`, which then need not detect again).
     """
-    results = {}
-    for cam in ("narrow", "wide"):
-        model = (models or {}).get(cam) or capture.rig.cameras[cam].model
-        cb = (lambda p, c, cam=cam: progress(cam, p, c)) if progress is not None else None
-        results[cam] = run_intrinsics(capture, cam, cache_dir, cb, IntrinsicsOptions(model=model))
+    worker = SubprocessWorker.start() if worker_count() > 1 else None
+    try:
+        dets = detections if detections is not None else {}
+        for cam in CAMERAS:
+            cb = (lambda p, c, cam=cam: progress(cam, p, c)) if progress is not None else None
+            dets[cam] = _detections(capture, cam, cache_dir, cb)
+
+        def one(cam: str) -> IntrinsicsResult:
+            model = (models or {}).get(cam) or capture.rig.cameras[cam].model
+            return solve_intrinsics(capture, cam, dets[cam], IntrinsicsOptions(model=model),
+                                    worker if cam == "wide" else None)
+
+        results = dict(zip(CAMERAS, parallel_map(one, CAMERAS), strict=True))
+    finally:
+        if worker is not None:
+            worker.close()
     if not joint:
         return JointOutcome(results["narrow"], results["wide"], None,
                             "joint refinement not asked for: separate calibrations")
@@ -120,16 +161,44 @@ def read_scene_pairs(capture: Capture) -> tuple[list[PairImages], dict[str, str]
     return pairs, skipped
 
 
+@dataclass(frozen=True, eq=False)
+class ScenePairs:
+    """The capture's usable scene pairs, the skipped ones and their SIFT features."""
+
+    pairs: list[PairImages]
+    skipped: dict[str, str]
+    features: list[tuple[Features, Features]]
+
+
+def scene_features(capture: Capture, cache_dir: Path | None, opt: HomographyOptions | None = None,
+                   cancelled: Callable[[], bool] = lambda: False) -> ScenePairs | None:
+    """:func:`read_scene_pairs` and their keypoints (via the cache); None when ``cancelled()``
+    turns true between images. Independent of the intrinsics, so it runs beside them."""
+    opt = opt or HomographyOptions()
+    pairs, skipped = read_scene_pairs(capture)
+    feats = []
+    for p in pairs:
+        if cancelled():
+            return None
+        feats.append((features_cached(p.narrow, opt.sift, cache_dir)[0],
+                      features_cached(p.wide, opt.sift, cache_dir)[0]))
+    return ScenePairs(pairs, skipped, feats)
+
+
 def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
                    cache_dir: Path | None, opt: HomographyOptions | None = None,
                    depth_range_m: tuple[float, float] = (20.0, 200.0),
                    extrinsics: Extrinsics | None = None,
                    progress: Callable[[str], None] | None = None,
-                   covariances: tuple[np.ndarray, np.ndarray] | None = None) -> HomographyStage:
+                   covariances: tuple[np.ndarray, np.ndarray] | None = None,
+                   scene: ScenePairs | None = None,
+                   detections: dict[str, list[Detection]] | None = None) -> HomographyStage:
     """SIFT homography over the capture's scene pairs, R0, extrinsics, plane and depth budget.
 
     Extrinsics are solved from the board views both cameras saw (intrinsics fixed) unless
     given; without shared boards the stage still fits H but reports no plane or depth budget.
+    ``scene``: the pairs and their features when already read (:func:`scene_features`);
+    ``detections``: the board detections when already made.
     """
     opt = opt or HomographyOptions()
     say = progress or (lambda _msg: None)
@@ -143,8 +212,9 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
     if extrinsics is None and capture.board_pairs():
         say("extrinsics from shared board views")
         try:
-            dn = detect_boards(capture, "narrow", cache_dir)
-            dw = detect_boards(capture, "wide", cache_dir)
+            dets = detections or {}
+            dn = dets.get("narrow") or detect_boards(capture, "narrow", cache_dir)
+            dw = dets.get("wide") or detect_boards(capture, "wide", cache_dir)
             extrinsics = solve_extrinsics(narrow, wide, dn, dw)
         except CalibrationError as exc:
             say(f"no extrinsics: {exc.detail}")
@@ -152,9 +222,14 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
     if extrinsics is not None:
         prior = plane_homography(narrow, wide, extrinsics.R_wide_from_narrow,
                                  extrinsics.t_wide_from_narrow_m, None, np.inf)
-    pairs, skipped = read_scene_pairs(capture)
+    if scene is None:
+        pairs, skipped = read_scene_pairs(capture)
+        features = None
+    else:
+        pairs, skipped, features = scene.pairs, scene.skipped, scene.features
     say(f"SIFT on {len(pairs)} scene pairs")
-    res = fit_rig_homography(narrow, wide, pairs, opt, prior_H=prior)
+    res = fit_rig_homography(narrow, wide, pairs, opt, prior_H=prior, cache_dir=cache_dir,
+                             features=features)
     H = res.H_wide_from_narrow
     region = region_r0(narrow, wide, H)
     grid = narrow.pixel_grid(40.0, margin_px=0.5)  # the whole narrow frame: the detector's domain
@@ -196,14 +271,25 @@ def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
             done[cam] / max(n_boards[cam], 1))
 
     say("intrinsics", "detecting and solving both cameras", 0.0)
-    joint = run_rig_intrinsics(capture, cache_dir, detected)
-    intr = {"narrow": joint.narrow, "wide": joint.wide}
-    say("homography", "SIFT matching and robust fit", 0.0)
-    stage = run_homography(capture, intr["narrow"].camera, intr["wide"].camera, cache_dir,
-                           homography_options, depth_range_m, extrinsics=joint.rig,
-                           progress=lambda msg: say("homography", msg, 0.5),
-                           covariances=(headline_covariance(intr["narrow"]),
-                                        headline_covariance(intr["wide"])))
+    # the scene pairs' keypoints do not depend on the intrinsics: SIFT (which releases the
+    # interpreter lock) runs beside the solves (which hold it much of the time)
+    stop = threading.Event()
+    pre = ThreadPoolExecutor(max_workers=1)
+    scene = pre.submit(scene_features, capture, cache_dir, homography_options, stop.is_set)
+    try:
+        dets: dict[str, list[Detection]] = {}
+        joint = run_rig_intrinsics(capture, cache_dir, detected, detections=dets)
+        intr = {"narrow": joint.narrow, "wide": joint.wide}
+        say("homography", "SIFT matching and robust fit", 0.0)
+        stage = run_homography(capture, intr["narrow"].camera, intr["wide"].camera, cache_dir,
+                               homography_options, depth_range_m, extrinsics=joint.rig,
+                               progress=lambda msg: say("homography", msg, 0.5),
+                               covariances=(headline_covariance(intr["narrow"]),
+                                            headline_covariance(intr["wide"])),
+                               scene=_scene_or_none(scene), detections=dets)
+    finally:
+        stop.set()
+        pre.shutdown(wait=False, cancel_futures=True)
     extra, quality = calibration_quality(intr, stage.summary)
     ext_final = stage.extrinsics
     cal = CalibrationFile(
@@ -215,6 +301,15 @@ def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
         extra, quality)
     say("done", "calibration complete", 1.0)
     return RigCalibrationRun(capture, joint, stage, cal)
+
+
+def _scene_or_none(future: Any) -> ScenePairs | None:
+    """The prefetched scene pairs; an error there (a missing or unreadable scene) is raised
+    again by :func:`run_homography` itself, with its own message and order of checks."""
+    try:
+        return future.result()
+    except DualcamError:
+        return None
 
 
 # ------------------------------------------------------------------ the outputs
@@ -247,11 +342,13 @@ class WrittenRun:
         return overall_status(self.metrics)
 
 
-def run_files(run: RigCalibrationRun, progress: Callable[[str], None] | None = None
+def run_files(run: RigCalibrationRun, progress: Callable[[str], None] | None = None,
+              cache_dir: Path | None = None
               ) -> tuple[dict[str, str], dict[str, Any], tuple[str, ...]]:
     """Every output file of ``run`` as text: (files, metrics, export warnings).
 
-    calib.yaml comes last: its presence means "complete".
+    calib.yaml comes last: its presence means "complete". ``cache_dir`` keeps the report's
+    figures (:func:`.report.calibration.render_report`).
     """
     files = {
         "intrinsics_narrow.json": json.dumps(camera_report(run.intrinsics["narrow"]), allow_nan=False),
@@ -263,20 +360,21 @@ def run_files(run: RigCalibrationRun, progress: Callable[[str], None] | None = N
     notes = {n: OUTPUT_FILES.get(n, "") for n in [*files, "calib.yaml", "metrics.json", "report.html"]}
     metrics = build_metrics(run, files=notes)
     files["metrics.json"] = json.dumps(metrics, allow_nan=False)
-    files["report.html"] = render_report(metrics, progress)
+    files["report.html"] = render_report(metrics, progress, cache_dir)
     files["calib.yaml"] = run.calibration.dumps()
     return files, metrics, tuple(exported.warnings)
 
 
 def write_run(run: RigCalibrationRun, folder: Path, locks: OutputLocks | None = None,
-              latest: bool = False, progress: Callable[[str], None] | None = None) -> WrittenRun:
+              latest: bool = False, progress: Callable[[str], None] | None = None,
+              cache_dir: Path | None = None) -> WrittenRun:
     """Write ``run``'s outputs into ``folder``, whole: built in a sibling folder and swapped in.
 
     An interruption leaves the previous result (or none), never files of two runs side by side.
     ``locks`` (taken before the work) are checked again at the swap. ``latest``: point
     ``folder.parent/latest`` at it.
     """
-    files, metrics, warnings = run_files(run, progress)
+    files, metrics, warnings = run_files(run, progress, cache_dir)
     with atomic_directory(folder, force=True, locks=locks) as tmp:
         for name, text in files.items():
             atomic_write_text(tmp / name, text)

@@ -229,6 +229,9 @@ class ReportThresholds:
 
     reprojection_rms_px: tuple[float, float] = (0.5, 1.0)
     heldout_over_train: tuple[float, float] = (1.3, 1.6)  # overfitting shows as a large ratio
+    #: ... unless the held-out error exceeds the training error by no more than this (px): a
+    #: ratio of 3 between 0.006 and 0.018 px is no overfitting worth a verdict
+    heldout_excess_px: tuple[float, float] = (0.05, 0.1)
     projection_uncertainty_rms_px: tuple[float, float] = (0.1, 0.25)
     outlier_share: tuple[float, float] = (0.03, 0.10)
     homography_min_inliers: tuple[int, int] = (200, 50)  # at least (pass, warn)
@@ -343,6 +346,14 @@ def unobserved_regions(counts: np.ndarray) -> list[str]:
     return [names[i][j] for i in range(3) for j in range(3) if counts[r[i], c[j]].sum() == 0]
 
 
+def heldout_grade(ratio: float | None, excess_px: float | None, th: ReportThresholds) -> str:
+    """The held-out check's status: the better of the ratio's and the excess's grades."""
+    if ratio is None or excess_px is None:
+        return grade(ratio, *th.heldout_over_train)
+    return min(grade(ratio, *th.heldout_over_train), grade(excess_px, *th.heldout_excess_px),
+               key=("pass", "warn", "fail").index)
+
+
 def _rule(limits: tuple[float, float], unit: str, at_least: bool = False) -> str:
     op = ">=" if at_least else "<="
     return f"{op} {limits[0]:g} {unit} (warn {op} {limits[1]:g})".replace("  ", " ")
@@ -373,9 +384,14 @@ def evaluate(metrics: dict[str, Any], th: ReportThresholds) -> list[Check]:
         # both from the camera's own solve (the reported RMS may be after the joint refinement)
         train = metrics["cameras"][cam]["model_selection"].get(s["model"], {}).get("train_rms_px")
         ratio = held / train if held is not None and train else None
+        excess = held - train if held is not None and train else None
         checks.append(Check(f"{cam}: held-out / training RMS", ratio, "",
-                            _rule(th.heldout_over_train, ""), grade(ratio, *th.heldout_over_train),
-                            "5-fold cross-validation of the chosen model; large means overfitting"))
+                            f"{_rule(th.heldout_over_train, '')}, or held-out within "
+                            f"{th.heldout_excess_px[0]:g} px (warn {th.heldout_excess_px[1]:g}) "
+                            "of training", heldout_grade(ratio, excess, th),
+                            "5-fold cross-validation of the chosen model; large means overfitting"
+                            + (f" (held-out {held:.4f} px, training {train:.4f} px)"
+                               if excess is not None else "")))
         unc = s["projection_uncertainty_rms_px"]
         checks.append(Check(f"{cam}: projection uncertainty RMS", unc, "px",
                             _rule(th.projection_uncertainty_rms_px, "px"),

@@ -8,29 +8,39 @@ any time. matplotlib is used without pyplot and only inside the plotting functio
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import re
+import threading
+from collections import deque
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..calib.workers import SubprocessWorker, worker_count
 from ..geometry.camera import CameraModel
+from ..io.cache import write_cache
 from ..io.images import read_colour
 from .html import Check
 from .plotting import heat_map, image_axes, nan_array
 
 
 # ------------------------------------------------------------------ plots
-def _figure(w: float = 7.0, h: float = 4.2) -> Any:
+def _figure(w: float = 7.0, h: float = 4.2, bottom_in: float = 0.55, top_in: float = 0.4) -> Any:
+    """A figure with fixed margins (inches): a layout engine measures every label again on
+    each draw, which made the report's figures take seconds."""
     from matplotlib.figure import Figure
 
-    return Figure(figsize=(w, h), layout="constrained")
+    fig = Figure(figsize=(w, h))
+    fig.subplots_adjust(left=0.8 / w, right=1 - 0.15 / w, bottom=bottom_in / h, top=1 - top_in / h,
+                        wspace=0.9 / w * 2)
+    return fig
 
 
 def plot_view_rms(cam: str, data: dict[str, Any]) -> Any:
-    fig = _figure(7.0, 3.2)
-    ax = fig.add_subplot()
     views = data["views"]
+    fig = _figure(7.0, 3.2, bottom_in=1.1 if len(views) <= 40 else 0.55)
+    ax = fig.add_subplot()
     rms = np.array([np.nan if v["rms_px"] is None else v["rms_px"] for v in views])
     used = np.array([v["used"] for v in views], dtype=bool)
     x = np.arange(len(views))
@@ -156,7 +166,7 @@ def plot_mapping_uncertainty(h: dict[str, Any], size: dict[str, int],
     m = unc.get("map")
     if not m:
         return None
-    fig = _figure(6.6, 3.8)
+    fig = _figure(6.6, 4.2, top_in=0.75)
     ax = fig.add_subplot()
     heat_map(fig, ax, m["x_px"], m["y_px"], nan_array(m["total_px"]), "1-sigma (wide px)", log=True,
              cmap="viridis")
@@ -165,8 +175,8 @@ def plot_mapping_uncertainty(h: dict[str, Any], size: dict[str, int],
     if obs.size:
         ax.plot(obs[:, 0], obs[:, 1], ".", ms=1, color="w", alpha=0.5)
     parts = ", ".join(f"{k.replace('_', ' ')} {v['max_px']:.3f}" for k, v in unc.get("parts", {}).items())
-    ax.set_title(f"narrow -> wide mapping uncertainty over the narrow frame (max {unc['max_px']:.3f} px)\n"
-                 f"max by source: {parts} px; dots: narrow observations", fontsize=8)
+    ax.set_title(f"narrow -> wide mapping uncertainty, whole narrow frame (max {unc['max_px']:.3f} px)"
+                 f"\nmax by source: {parts} px\ndots: narrow observations", fontsize=8)
     return fig
 
 
@@ -186,6 +196,19 @@ def plot_distortion(cam: str, data: dict[str, Any]) -> Any:
 
 
 # images of the scene pairs, read when the metrics' paths still exist
+def _thumb(img: np.ndarray, max_width: int = 800) -> np.ndarray:
+    """``img`` reduced (area average) to at most ``max_width`` columns: about twice what a
+    figure panel shows, so that matplotlib does not resample a full frame on every draw (the
+    caller keeps the full-size extent)."""
+    if img.shape[1] <= max_width:
+        return img
+    import cv2
+
+    f = max_width / img.shape[1]
+    return cv2.resize(img, (max_width, max(round(img.shape[0] * f), 1)),
+                      interpolation=cv2.INTER_AREA)
+
+
 def _read_colour(path: str) -> np.ndarray | None:
     """The capture's image as RGB for a figure; None when it is gone or unreadable."""
     img = read_colour(path) if Path(path).is_file() else None
@@ -212,7 +235,7 @@ def plot_matches(h: dict[str, Any], stem: str, img_n: np.ndarray | None, img_w: 
     axes = fig.subplots(1, 2)
     for ax, img, cam in ((axes[0], img_n, "narrow"), (axes[1], img_w, "wide")):
         if img is not None:
-            ax.imshow(img, extent=(-0.5, img.shape[1] - 0.5, img.shape[0] - 0.5, -0.5))
+            ax.imshow(_thumb(img), extent=(-0.5, img.shape[1] - 0.5, img.shape[0] - 0.5, -0.5))
         image_axes(ax, sizes[cam]["width"], sizes[cam]["height"])
         ax.set_title(f"{cam} {stem}", fontsize=9)
     from matplotlib.patches import ConnectionPatch
@@ -305,10 +328,10 @@ def plot_r0(metrics: dict[str, Any], img_n: np.ndarray | None, img_w: np.ndarray
     cal = metrics["calibration"]
     size = cal["cameras"]["wide"]["image_size"]
     poly = np.array(cal["R0"]["polygon_px"], dtype=np.float64)
-    fig = _figure(10.0, 3.3)
+    fig = _figure(10.0, 3.5, top_in=0.55)
     axes = fig.subplots(1, 2)
     if img_w is not None:
-        axes[0].imshow(img_w, extent=(-0.5, img_w.shape[1] - 0.5, img_w.shape[0] - 0.5, -0.5))
+        axes[0].imshow(_thumb(img_w), extent=(-0.5, img_w.shape[1] - 0.5, img_w.shape[0] - 0.5, -0.5))
     closed = np.vstack([poly, poly[:1]])
     axes[0].plot(closed[:, 0], closed[:, 1], "-", color="yellow", lw=1.2)
     axes[0].set_title(f"R0 on the wide image ({len(poly)} vertices)", fontsize=9)
@@ -332,7 +355,7 @@ def plot_r0(metrics: dict[str, Any], img_n: np.ndarray | None, img_w: np.ndarray
         axes[1].plot(closed[:, 0], closed[:, 1], "-", color="yellow", lw=0.8)
         axes[1].set_xlim(x0 - 0.5, x1 - 0.5)
         axes[1].set_ylim(y1 - 0.5, y0 - 0.5)
-        axes[1].set_title("inside R0: red = narrow warped by the calibration, cyan = wide "
+        axes[1].set_title("inside R0: red = narrow warped by the calibration, cyan = wide\n"
                           "(aligned: grey; misaligned: colour fringes)", fontsize=8)
     else:
         axes[1].set_axis_off()
@@ -412,18 +435,23 @@ def _joint_text(j: dict[str, Any] | None) -> str:
             f"{j.get('allowed_rms_px', float('nan')):.4f})")
 
 
-def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | None = None) -> str:
-    """The HTML report of ``metrics`` (one self-contained file)."""
+def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | None = None,
+                  cache_dir: Path | None = None) -> str:
+    """The HTML report of ``metrics`` (one self-contained file).
+
+    ``cache_dir``: the run's cache; each figure's PNG is kept there under the hash of its
+    builder and data, so a rerun whose data did not change redraws nothing.
+    """
     from . import html as hp
 
     say = progress or (lambda _m: None)
-    figs: list[str] = []
+    jobs: list[tuple[str, tuple[Any, ...], str, str]] = []
 
-    def fig(f: Any, alt: str, caption: str = "") -> str:
-        say(alt)
-        png = hp.figure_png(f)
-        figs.append(alt)
-        return hp.image(png, alt, caption)
+    def fig(builder: Callable[..., Any], args: tuple[Any, ...], alt: str, caption: str = "") -> str:
+        """A placeholder for the figure ``builder(*args)``; all are rendered at the end, on
+        both cores (:func:`render_figures`)."""
+        jobs.append((builder.__name__, args, alt, caption))
+        return f"\x00figure {len(jobs) - 1}\x00"
 
     cal = metrics["calibration"]
     h = metrics["homography"]
@@ -442,12 +470,12 @@ def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | Non
             hp.table(["model", "train RMS (px)", "held-out RMS (px)", "parameters", "note"], models),
             (hp.paragraph(f"{len(skipped)} board image(s) skipped:")
              + hp.table(["image", "reason"], skipped)) if skipped else "",
-            fig(plot_view_rms(cam, data), f"{cam} per-view RMS"),
-            fig(plot_residual_vectors(cam, data), f"{cam} residual vectors"),
-            fig(plot_residual_radius(cam, data), f"{cam} residual against radius"),
-            fig(plot_coverage(cam, data), f"{cam} coverage"),
-            fig(plot_uncertainty(cam, data), f"{cam} projection uncertainty"),
-            fig(plot_distortion(cam, data), f"{cam} distortion"),
+            fig(plot_view_rms, (cam, data), f"{cam} per-view RMS"),
+            fig(plot_residual_vectors, (cam, data), f"{cam} residual vectors"),
+            fig(plot_residual_radius, (cam, data), f"{cam} residual against radius"),
+            fig(plot_coverage, (cam, data), f"{cam} coverage"),
+            fig(plot_uncertainty, (cam, data), f"{cam} projection uncertainty"),
+            fig(plot_distortion, (cam, data), f"{cam} distortion"),
         ))
     stem, img_n, img_w = _pair_images(h)
     missing = ("" if img_n is not None and img_w is not None else
@@ -463,17 +491,17 @@ def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | Non
     rows += [[f"pair {v['name']}", f"skipped: {v['reason']}"] for v in h.get("skipped_pairs", [])]
     parts = [missing, hp.table(["quantity", "value"], rows)]
     if stem:
-        parts.append(fig(plot_matches(h, stem, img_n, img_w, sizes), "SIFT inliers on a scene pair"))
-    parts.append(fig(plot_transfer(h, sizes["narrow"]), "transfer residuals"))
-    unc_fig = plot_mapping_uncertainty(h, sizes["narrow"], metrics["cameras"]["narrow"])
-    if unc_fig is not None:
-        parts.append(fig(unc_fig, "mapping uncertainty over the narrow frame"))
+        parts.append(fig(plot_matches, (h, stem, img_n, img_w, sizes), "SIFT inliers on a scene pair"))
+    parts.append(fig(plot_transfer, (h, sizes["narrow"]), "transfer residuals"))
+    if h["mapping_uncertainty"].get("map"):
+        parts.append(fig(plot_mapping_uncertainty, (h, sizes["narrow"], metrics["cameras"]["narrow"]),
+                         "mapping uncertainty over the narrow frame"))
     if "maps" in h:
-        parts.append(fig(plot_h_difference(h, sizes["narrow"]), "SIFT vs extrinsics-plane homography"))
+        parts.append(fig(plot_h_difference, (h, sizes["narrow"]), "SIFT vs extrinsics-plane homography"))
     body.append(hp.section("Homography H_wide_from_narrow", *parts))
     body.append(hp.section(
         "Region R0", hp.paragraph("R0 bbox (px): " + ", ".join(f"{v:.1f}" for v in cal["R0"]["bbox_px"])),
-        fig(plot_r0(metrics, img_n, img_w), "R0 on the wide image")))
+        fig(plot_r0, (metrics, img_n, img_w), "R0 on the wide image")))
     if "depth_budget" in h:
         b = h["depth_budget"]
         rows = [[r["depth_m"], r["rms_px"], r["max_px"], r["approx_px"]] for r in b["best"]["rows"]]
@@ -485,10 +513,104 @@ def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | Non
                          f"The best plane for {b['depth_range_m'][0]:g}-{b['depth_range_m'][1]:g} m is "
                          f"at {b['best_plane_depth_m']:.1f} m (1/d = mean of 1/Z_min, 1/Z_max)."),
             hp.table(["depth (m)", "RMS (px)", "max (px)", "approx (px)"], rows),
-            fig(plot_depth_budget(h), "depth budget")))
+            fig(plot_depth_budget, (h,), "depth budget")))
     if metrics.get("files"):
         body.append(hp.section("Files", hp.table(["file", "content"], sorted(metrics["files"].items()))))
     title = f"dualcam-calib report: {metrics['rig']}"
     sub = (f"created {metrics['created_utc']} by {metrics['generator']}; capture {metrics['capture']}; "
-           f"{len(figs)} plots")
-    return hp.page(title, "".join(body), sub)
+           f"{len(jobs)} plots")
+    page = hp.page(title, "".join(body), sub)
+    pngs = render_figures([(name, args) for name, args, _, _ in jobs], lambda k: say(jobs[k][2]),
+                          cache_dir)
+    images = [hp.image(png, alt, caption) for png, (_, _, alt, caption) in zip(pngs, jobs, strict=True)]
+    return re.sub("\x00figure (\\d+)\x00", lambda m: images[int(m.group(1))], page)
+
+
+def _render_job(name: str, args: tuple[Any, ...]) -> bytes:
+    """PNG bytes of the figure builder ``name`` of this module on ``args``."""
+    from . import html as hp
+
+    return hp.figure_png(globals()[name](*args))
+
+
+#: bump when a figure changes for the same data (the figure cache's key)
+FIGURES_VERSION = "1"
+
+
+def _figure_key(name: str, args: tuple[Any, ...]) -> str:
+    import hashlib
+    import pickle
+
+    import matplotlib
+
+    from .. import __version__
+
+    h = hashlib.sha256(pickle.dumps((name, args), protocol=4))
+    h.update(f"{FIGURES_VERSION} {__version__} matplotlib {matplotlib.__version__}".encode())
+    return h.hexdigest()
+
+
+def render_figures(jobs: Sequence[tuple[str, tuple[Any, ...]]],
+                   done: Callable[[int], None] | None = None,
+                   cache_dir: Path | None = None) -> list[bytes]:
+    """PNGs of the figure jobs ``(builder name, args)``, in order, on both cores.
+
+    matplotlib holds the interpreter lock while it draws, so a second core needs a second
+    process (:class:`..calib.workers.SubprocessWorker`), fed by a helper thread. This process
+    draws from the front of the list while the worker starts, the worker from the back.
+    Without a worker (one core, or it fails) everything is drawn here.
+    """
+    say = done or (lambda _k: None)
+    out: dict[int, bytes] = {}
+    files: dict[int, Path] = {}
+    if cache_dir is not None:
+        for k, job in enumerate(jobs):
+            key = _figure_key(*job)
+            files[k] = cache_dir / "figures" / key[:2] / f"{key}.png"
+            if files[k].is_file():
+                try:
+                    out[k] = files[k].read_bytes()
+                    say(k)
+                except OSError:
+                    pass  # recomputed
+    todo = deque(k for k in range(len(jobs)) if k not in out)
+    lock = threading.Lock()
+    worker = SubprocessWorker.start() if len(todo) >= 4 and worker_count() > 1 else None
+
+    def helper() -> None:
+        while True:
+            with lock:
+                if not todo:
+                    return
+                k = todo.pop()
+            try:
+                out[k] = worker.call(__name__, "_render_job", *jobs[k])
+            except Exception:  # a broken worker: this process draws the rest
+                with lock:
+                    todo.append(k)
+                return
+            say(k)
+
+    thread = threading.Thread(target=helper, daemon=True) if worker is not None else None
+    if thread is not None:
+        thread.start()
+    try:
+        while True:
+            with lock:
+                if not todo:
+                    break
+                k = todo.popleft()
+            out[k] = _render_job(*jobs[k])
+            say(k)
+        if thread is not None:
+            thread.join()
+        for k in sorted(set(range(len(jobs))) - set(out)):  # left by a failed worker
+            out[k] = _render_job(*jobs[k])
+            say(k)
+    finally:
+        if worker is not None:
+            worker.close()
+    for k, path in files.items():
+        if not path.is_file():
+            write_cache(path, out[k])
+    return [out[k] for k in range(len(jobs))]

@@ -68,7 +68,7 @@ def worst(statuses: Iterable[str]) -> str:
 def figure_png(fig: Any, dpi: int = 96) -> bytes:
     """PNG bytes of a matplotlib ``Figure`` (made with ``Figure()``, not pyplot)."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=dpi)
     return buf.getvalue()
 
 

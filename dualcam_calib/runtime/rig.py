@@ -5,7 +5,7 @@ Needs only numpy and OpenCV (and the standard library): the calibration file is 
 :mod:`.camera`, :mod:`.mapping`, :mod:`.region` and :mod:`.fusion`. Pixel convention and box
 layout: see :mod:`.camera` (``(N, 4)`` float64 ``x0, y0, x1, y1``).
 
-    cal = RigCalibration.load("calib.yaml")
+    cal = RigCalibration.load("calib.yaml")             # lookup_table=False: the exact chain
     wide_px = cal.map_points(narrow_px)                 # (N, 2) distorted wide pixels
     boxes_w = cal.map_boxes(narrow_boxes)               # (N, 4), the mapped outline's bbox
     fused = cal.fuse(narrow_boxes, wide_boxes, narrow_scores=..., wide_scores=...)
@@ -26,19 +26,32 @@ from .mapping import MappingLUT, map_boxes, map_narrow_to_wide
 
 @dataclass(frozen=True, eq=False)
 class RigCalibration:
-    """A loaded calibration, ready to map and fuse. ``lut`` is built on request."""
+    """A loaded calibration, ready to map and fuse.
+
+    ``lut`` is the lookup table the mapping uses (None: the exact chain of
+    :func:`.mapping.map_narrow_to_wide`, for every point).
+    """
 
     calibration: CalibrationFile
     lut: MappingLUT | None = None
 
     @classmethod
-    def load(cls, path: str | Path, lookup_table: bool = False, lut_step_px: float = 4.0
-             ) -> RigCalibration:
-        """Read ``calib.yaml``; with ``lookup_table`` precompute the mapping on a grid."""
+    def load(cls, path: str | Path, lookup_table: bool = True, lut_step_px: float | None = None,
+             lut_max_error_px: float = 0.005) -> RigCalibration:
+        """Read ``calib.yaml``, ready for the detector.
+
+        By default the mapping runs through a lookup table (:meth:`.MappingLUT.build_within`:
+        the coarsest grid whose measured interpolation error is at most ``lut_max_error_px``,
+        tens of milliseconds to build; ``lut_step_px`` forces a step); ``lookup_table=False``
+        keeps the exact chain.
+        """
         cal = read_calibration(path)
         lut = None
         if lookup_table:
-            lut = MappingLUT.build(cal.narrow, cal.wide, cal.H_wide_from_narrow, step_px=lut_step_px)
+            lut = (MappingLUT.build(cal.narrow, cal.wide, cal.H_wide_from_narrow, step_px=lut_step_px)
+                   if lut_step_px is not None else
+                   MappingLUT.build_within(cal.narrow, cal.wide, cal.H_wide_from_narrow,
+                                           lut_max_error_px))
         return cls(cal, lut)
 
     @property
