@@ -326,6 +326,17 @@ def _refresh_dropped_poses(camera: CameraModel, obs: Observations, view_used: np
     return rvecs, tvecs
 
 
+def _noise_scale(resid: np.ndarray, weights: np.ndarray, base: np.ndarray, n_params: int
+                 ) -> tuple[float, float]:
+    """(scale, sigma_px) of a weighted solve over the corners ``resid`` (M, 2) px: the weighted
+    residuals' standard deviation (chi^2 over its degrees of freedom; 1 when the corner sigmas
+    are right) and the typical corner noise it implies, px (``base``: the corners' base
+    weights, 1 / sigma)."""
+    chi2 = float(np.sum((resid * weights[:, None]) ** 2))
+    scale = float(np.sqrt(chi2 / max(2 * resid.shape[0] - n_params, 1)))
+    return scale, scale * float(np.median(1.0 / base))
+
+
 def corner_weights(obs: Observations, floor_px: float) -> np.ndarray:
     """(M,) base weights: 1 / each corner's sigma (floored), ones when the detector gave none."""
     if obs.sigma_px is None:
@@ -426,10 +437,7 @@ def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: Intrins
     resid[~view_used[obs.view]] = np.nan
     final = inlier & view_used[obs.view]
     weights = np.where(final, base * np.sqrt(huber), 0.0)
-    m, n = 2 * int(final.sum()), result.jac.shape[1]
-    chi2 = float(np.sum((resid[final] * weights[final, None]) ** 2))
-    scale = float(np.sqrt(chi2 / max(m - n, 1)))
-    sigma_px = scale * float(np.median(1.0 / base[final]))
+    scale, sigma_px = _noise_scale(resid[final], weights[final], base[final], result.jac.shape[1])
     rvecs[~view_used], tvecs[~view_used] = np.nan, np.nan
     return Fit(camera, rvecs, tvecs, final, view_used, resid, sigma_px, result, weights, scale)
 
@@ -479,16 +487,6 @@ def heldout_by_view(obs: Observations, opt: IntrinsicsOptions, full_fit: Fit,
     return {v: e for p in parts for v, e in p.items()}
 
 
-def heldout_error(obs: Observations, opt: IntrinsicsOptions, full_fit: Fit,
-                  max_iter: int = 200) -> float:
-    """RMS reprojection error of held-out views (:func:`heldout_by_view`), inf on failure."""
-    by_view = heldout_by_view(obs, opt, full_fit, max_iter)
-    if not by_view:
-        return float("inf")
-    sq, n = np.array(list(by_view.values())).T
-    return float(np.sqrt(sq.sum() / n.sum())) if n.sum() else float("inf")
-
-
 def significantly_worse(a: dict[int, tuple[float, int]], b: dict[int, tuple[float, int]],
                         z: float = 2.0) -> bool:
     """Is held-out error ``a`` worse than ``b`` beyond its sampling noise?
@@ -514,8 +512,7 @@ def refit_subset(fit: Fit, obs: Observations, keep: np.ndarray) -> Fit:
     res = bundle_adjust(fit.camera, fit.rvecs[views], fit.tvecs[views], sub,
                         weights=fit.weights[keep])
     w = fit.weights[keep]
-    m, n = 2 * int(keep.sum()), res.jac.shape[1]
-    scale = float(np.sqrt(np.sum((res.residuals * w[:, None]) ** 2) / max(m - n, 1)))
+    scale, sigma_px = _noise_scale(res.residuals, w, w[w > 0], res.jac.shape[1])
     V = obs.n_views
     rvecs, tvecs = np.full((V, 3), np.nan), np.full((V, 3), np.nan)
     rvecs[views], tvecs[views] = res.rvecs, res.tvecs
@@ -524,7 +521,6 @@ def refit_subset(fit: Fit, obs: Observations, keep: np.ndarray) -> Fit:
     resid = np.full((obs.view.size, 2), np.nan)
     resid[keep] = res.residuals
     weights = np.where(keep, fit.weights, 0.0)
-    sigma_px = scale * float(np.median(1.0 / w[w > 0])) if np.any(w > 0) else float("nan")
     return Fit(res.camera, rvecs, tvecs, keep, used, resid, sigma_px, res, weights, scale)
 
 

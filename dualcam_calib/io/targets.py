@@ -24,16 +24,12 @@ ARUCO_DICTIONARIES = tuple(name for name in dir(cv2.aruco) if name.startswith("D
 MAX_SQUARES = 200
 
 
-@dataclass(frozen=True)
-class CharucoSpec:
-    """A ChArUco board: ``squares_x`` by ``squares_y`` squares, markers in the white ones."""
+class _SquareGrid:
+    """The geometry both boards share: ``squares_x`` by ``squares_y`` squares of a side."""
 
     squares_x: int
     squares_y: int
     square_size_m: float
-    marker_size_m: float
-    dictionary: str = "DICT_5X5_250"
-    type: str = "charuco"
 
     @property
     def size_m(self) -> tuple[float, float]:
@@ -42,6 +38,18 @@ class CharucoSpec:
     @property
     def inner_corners(self) -> tuple[int, int]:
         return self.squares_x - 1, self.squares_y - 1
+
+
+@dataclass(frozen=True)
+class CharucoSpec(_SquareGrid):
+    """A ChArUco board: ``squares_x`` by ``squares_y`` squares, markers in the white ones."""
+
+    squares_x: int
+    squares_y: int
+    square_size_m: float
+    marker_size_m: float
+    dictionary: str = "DICT_5X5_250"
+    type: str = "charuco"
 
     def board(self) -> cv2.aruco.CharucoBoard:
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
@@ -55,21 +63,13 @@ class CharucoSpec:
 
 
 @dataclass(frozen=True)
-class ChessboardSpec:
+class ChessboardSpec(_SquareGrid):
     """A plain chessboard with ``squares_x`` by ``squares_y`` squares."""
 
     squares_x: int
     squares_y: int
     square_size_m: float
     type: str = "chessboard"
-
-    @property
-    def size_m(self) -> tuple[float, float]:
-        return self.squares_x * self.square_size_m, self.squares_y * self.square_size_m
-
-    @property
-    def inner_corners(self) -> tuple[int, int]:
-        return self.squares_x - 1, self.squares_y - 1
 
     def corner_points_m(self) -> np.ndarray:
         """Inner corners row by row (OpenCV's order), (N, 3) float64."""
