@@ -15,7 +15,7 @@ from shapely.geometry import LineString, Point, Polygon, box
 
 from dualcam_calib.calib.region import region_r0
 from dualcam_calib.errors import DualcamError, InputError
-from dualcam_calib.geometry.boxes import box_outline
+from dualcam_calib.geometry.boxes import bbox_of_outlines, box_outline, outline_xy
 from dualcam_calib.geometry.polygon import Region
 from dualcam_calib.geometry.predicates import rect_polygon_areas
 from dualcam_calib.runtime import RigCalibration
@@ -217,6 +217,19 @@ def test_map_boxes_with_lut(rig: RigTruth, H: np.ndarray, lut: MappingLUT) -> No
     with pytest.raises(InputError, match="lut was built for other cameras"):
         map_boxes(rig.narrow, rig.wide, H * 1.001, boxes, lut=lut)
     assert map_boxes(rig.narrow, rig.wide, H, np.empty((0, 4)), lut=lut).shape == (0, 4)
+
+
+def test_lut_box_path_is_the_point_path(rig: RigTruth, H: np.ndarray, lut: MappingLUT) -> None:
+    # map_boxes through a table takes one pass over x and y together; it must give the very
+    # numbers of the per-point interpolation, and fall back with it outside the grid
+    inside = _random_boxes(np.random.default_rng(5), 200, rig.narrow.width, rig.narrow.height)
+    beyond = np.array([[-300.0, 10.0, 40.0, 60.0], [100.0, 900.0, 400.0, 4000.0]])
+    for boxes, fast in ((inside, True), (np.concatenate([inside[:5], beyond]), False)):
+        assert (lut._map_boxes(boxes, 8) is not None) == fast
+        xs, ys = outline_xy(boxes, 8)
+        x, y = lut._map_xy(xs.ravel(), ys.ravel())
+        np.testing.assert_array_equal(map_boxes(rig.narrow, rig.wide, H, boxes, lut=lut),
+                                      bbox_of_outlines(x, y, boxes.shape[0]))
 
 
 # ------------------------------------------------------------------ fusion: shapely reference
@@ -595,3 +608,22 @@ def test_pair_candidates_from_the_grid_are_all_pairs(seed: int) -> None:
     ei, ek = ok.nonzero()
     assert np.array_equal(pi, ei) and np.array_equal(pk, ek)
     assert np.array_equal(both, np.concatenate([lo, hi])[:, ok])
+
+
+def test_rect_area_on_a_nearly_flat_edge() -> None:
+    # the edge rises 1e-9 px over 1000 px, so each piece's y range is ~1e-9 wide: the mean over
+    # it (a difference over b - a) must not blow up; Green's sum errs by about float64's
+    # epsilon times the rect's area (its terms are of that size), and no more
+    from fractions import Fraction
+
+    rise = 1e-9
+    poly = np.array([[0.0, 0.0], [1000.0, rise], [1000.0, 10.0], [0.0, 10.0]])
+    rect = np.array([[0.0, -1.0, 1000.0, rise], [250.0, -1.0, 750.0, 0.5 * rise]])
+    got = rect_polygon_areas(rect, poly)
+    r = Fraction(rise)
+    slope = r / 1000
+    # under y = top, above the edge y = slope * x, for x from x0 until the edge reaches top
+    exact = [r * 1000 - slope * 1000**2 / 2,
+             r / 2 * 250 - slope * (500**2 - 250**2) / 2]
+    tol = 16 * np.finfo(float).eps * (rect[:, 2] - rect[:, 0]) * (rect[:, 3] - rect[:, 1])
+    assert np.all(np.abs(got - np.array([float(v) for v in exact])) <= tol), (got, exact, tol)

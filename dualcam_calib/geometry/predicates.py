@@ -189,30 +189,28 @@ def rect_areas_t(r: np.ndarray, e: PreparedPolygon, tol: float = 0.0) -> Any:
     xl, xr, yl, sl, sg = e.tab.take(ei, axis=1)
     u0 = np.maximum(xl, x0)
     length = np.minimum(xr, x1) - u0  # > 0
-    p = (u0 - xl) * sl + (yl - y0)  # the edge's y at the piece's left end, relative to y0
-    d = length * sl  # and its rise over the piece
+    p = (u0 - xl) * sl + (yl - y0)  # the edge's y at the piece's ends, relative to y0
+    q = p + length * sl
+    # the mean over the piece of clamp(y, 0, span), y running linearly from p to q, does not
+    # depend on the direction: with a <= b the ends, it is the integral of the clamp over
+    # [a, b] over (b - a): y^2 / 2 between the clamped ends, span times the part above span;
+    # each term is a difference of the ends over b - a, a weight in [0, 1] however short
+    # [a, b] (a nearly flat edge), so nothing blows up; a == b is clamp(a)
+    a, b = np.minimum(p, q), np.maximum(p, q)
     span = y1 - y0
-    # the piece in t = 0..1 splits where y crosses y0 and y1: constant (clamped) on [0, t1] and
-    # [t2, 1], linear in between. d == 0 gives t1 = t2 in {0, 1}, or 0 and 1 for 0 < p < span:
-    # the right answer either way; 0 / 0 only for span == 0, zeroed below
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ta = -(p / d)
-        tb = (span - p) / d
-    t1 = np.minimum(np.maximum(np.fmin(ta, tb), 0.0), 1.0)
-    t2 = np.minimum(np.maximum(np.fmax(ta, tb), 0.0), 1.0)
-    cp = np.minimum(np.maximum(p, 0.0), span)
-    q = p + d
-    cq = np.minimum(np.maximum(q, 0.0), span)
-    val = (t1 * cp + (t2 - t1) * (p + 0.5 * (t1 + t2) * d) + (1.0 - t2) * cq) * length * sg
-    val[span == 0] = 0.0
-    areas = np.abs(np.bincount(ri, weights=val, minlength=r.shape[1]))
+    lo = np.minimum(np.maximum(a, 0.0), span)
+    hi = np.minimum(np.maximum(b, 0.0), span)
+    num = (hi - lo) * (hi + lo) * 0.5 + span * (np.maximum(b, span) - np.maximum(a, span))
+    width = b - a
+    mean = np.divide(num, width, out=lo, where=width > 0.0)
+    areas = np.abs(np.bincount(ri, weights=mean * length * sg, minlength=r.shape[1]))
     if tol <= 0.0:
         return areas
-    # the edge meets the open rect iff over its piece (open in x) its y, from p to q, takes a
-    # value in (0, span): iff min(p, q) < span and max(p, q) > 0
-    lo, hi = np.minimum(p, q) - span, np.maximum(p, q)
-    meet = (lo < -tol) & (hi > tol)
-    miss = (lo >= tol) | (hi <= -tol)
+    # the edge meets the open rect iff over its piece (open in x) its y takes a value in
+    # (0, span): iff a < span and b > 0
+    a = a - span
+    meet = (a < -tol) & (b > tol)
+    miss = (a >= tol) | (b <= -tol)
     return areas, np.bincount(ri, weights=np.where(meet, 1.0, np.where(miss, 0.0, 1e-300)),
                               minlength=r.shape[1])
 
@@ -237,5 +235,6 @@ def rect_polygon_areas(rects: Any, polygon: Any) -> np.ndarray:
     if poly.ndim != 2 or poly.shape[1] != 2 or poly.shape[0] < 3 or not np.all(np.isfinite(poly)):
         raise InputError(f"polygon must be a finite (K, 2) array with K >= 3, got shape {poly.shape}")
     return rect_areas(r, PreparedPolygon.of(poly))
+
 
 

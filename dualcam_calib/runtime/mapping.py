@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.boxes import bbox_of_outlines, check_samples, outline_xy, validate_boxes
+from ..geometry.boxes import _outline_matrices, bbox_of_outlines, check_samples, outline_xy, validated_boxes
 from ..geometry.camera import CameraModel, as_points
 from ..geometry.homography import apply_homography, check_homography
 
@@ -72,17 +72,21 @@ def map_boxes(narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any, b
     ``dropped_unmappable``. ``lut``: a :class:`MappingLUT` built for these cameras and H, used
     instead of the exact chain (error at most its ``max_error_px``).
     """
-    b = validate_boxes(boxes)
+    b = validated_boxes(boxes, "boxes", False)[0]
     s = check_samples(samples_per_edge)
     if b.shape[0] == 0:
         return np.empty((0, 4))
+    if lut is not None:
+        lut.check_built_for(narrow, wide, H_wide_from_narrow)
+        out = lut._map_boxes(b, s)
+        if out is not None:
+            return out
     xs, ys = outline_xy(b, s)
     if lut is None:
         pts = np.stack([xs.ravel(), ys.ravel()], axis=1)
         mapped = map_narrow_to_wide(narrow, wide, H_wide_from_narrow, pts)
         x, y = mapped[:, 0], mapped[:, 1]
     else:
-        lut.check_built_for(narrow, wide, H_wide_from_narrow)
         x, y = lut._map_xy(xs.ravel(), ys.ravel())
     return bbox_of_outlines(x, y, b.shape[0])
 
@@ -124,7 +128,9 @@ class MappingLUT:
         coef = np.concatenate([a, b - a, c - a, a - b - c + d], axis=-1).reshape(-1, 8)
         coef = np.ascontiguousarray(coef.T)
         object.__setattr__(self, "_coef", coef)
+        object.__setattr__(self, "_coef4", coef.reshape(4, 2, -1))  # value, d/du, d/dv, cross; (x, y)
         object.__setattr__(self, "_finite", bool(np.isfinite(coef).all()))
+        object.__setattr__(self, "_outlines", {})
 
     @classmethod
     def build(cls, narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any,
@@ -203,6 +209,39 @@ class MappingLUT:
         """Distorted narrow pixels (N, 2) -> distorted wide pixels (N, 2), interpolated."""
         p = as_points(points, 2, "points")
         return np.stack(self._map_xy(p[:, 0], p[:, 1]), axis=1)
+
+    def _outline(self, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """For ``s`` samples per edge: the outline matrix ``[Mx | My]`` (4, 8s), and per column
+        the grid origin, 1 / step, the last cell's float and integer index."""
+        got = self._outlines.get(s)  # type: ignore[attr-defined]
+        if got is None:
+            Mx, My = _outline_matrices(s)
+            m = Mx.shape[1]
+            ny, nx = self.shape
+            per = [np.repeat(v, m) for v in ((self.origin_px[0], self.origin_px[1]), (nx - 1, ny - 1),
+                                            (nx - 2, ny - 2))]
+            got = (np.concatenate([Mx, My], axis=1), per[0], np.full(2 * m, 1.0 / self.step_px),
+                   per[1].astype(np.float64), per[2].astype(np.intp))
+            self._outlines[s] = got  # type: ignore[attr-defined]
+        return got
+
+    def _map_boxes(self, b: np.ndarray, s: int) -> np.ndarray | None:
+        """:func:`map_boxes` of valid boxes (N, 4), N > 0, through the table, in one pass over
+        x and y together (the arithmetic of :meth:`_map_xy`); None when an outline point leaves
+        the grid or the table has NaN nodes (then :meth:`_map_xy` with its exact fallback)."""
+        if not self._finite:  # type: ignore[attr-defined]
+            return None
+        M, origin, inv, last, last_i = self._outline(s)
+        uv = (b @ M - origin) * inv  # (N, 8s): u of the outline points, then v
+        if not (uv.min() >= 0.0 and (uv <= last).all()):
+            return None
+        ij = np.minimum(uv.astype(np.intp), last_i)  # uv >= 0: truncation is floor
+        f = uv - ij
+        m = 4 * s
+        fu, fv = f[:, :m], f[:, m:]
+        c = self._coef4.take(ij[:, m:] * (self.shape[1] - 1) + ij[:, :m], axis=2)  # type: ignore[attr-defined]
+        xy = c[0] + fu * c[1] + fv * (c[2] + fu * c[3])  # (2, N, 4s)
+        return np.concatenate([xy.min(axis=2), xy.max(axis=2)]).T.copy()
 
     def _map_xy(self, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ny, nx = self.shape

@@ -67,7 +67,8 @@ class RigCalibration:
 
     def map_boxes(self, boxes_narrow: Any, samples_per_edge: int = 8) -> np.ndarray:
         """Narrow boxes (N, 4) -> bounding boxes (N, 4) of their mapped outlines (wide px)."""
-        c = self.calibration
+        # the table's own cameras and H (equal to the file's, checked when it was built)
+        c = self.calibration if self.lut is None else self.lut
         return map_boxes(c.narrow, c.wide, c.H_wide_from_narrow, boxes_narrow, samples_per_edge,
                          lut=self.lut)
 
