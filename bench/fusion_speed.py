@@ -10,7 +10,8 @@ random elsewhere in the wide image.
 
 Ours: what the detector runtime does, ``RigCalibration.load(calib.yaml)`` (the default: a lookup
 table within 0.005 px; and ``lookup_table=False``: the exact chain), then per frame pair
-``cal.fuse(narrow, wide)`` (``map_boxes`` + ``fuse``). Baseline: what a
+``cal.fuse(narrow, wide)`` (``map_boxes`` + ``fuse``); "size": ``cal.fuse(narrow, wide,
+object_height_m=0.3)``, each narrow box at the depth its height gives. Baseline: what a
 straightforward implementation does box by box in Python: each outline point mapped on its
 own with ``map_narrow_to_wide``, containment by point-in-polygon and segment-box tests,
 ``G = R0 & box`` and ``G & narrow box`` by Sutherland-Hodgman on lists, shoelace areas.
@@ -183,7 +184,8 @@ def main() -> None:
         region = region_r0(rig.narrow, rig.wide, H)
         path = Path(tmp) / "calib.yaml"
         path.write_text(CalibrationFile("bench", "2026-01-01T00:00:00+00:00", "bench", rig.narrow,
-                                        rig.wide, H, region, ZETA).dumps())
+                                        rig.wide, H, region, ZETA, rig.R_wide_from_narrow,
+                                        rig.t_wide_from_narrow_m).dumps())
         # what the detector runtime does: load calib.yaml (default: with a lookup table), then
         # per frame pair cal.fuse(narrow boxes, wide boxes) = map_boxes + fuse
         t_load = median_s(lambda: RigCalibration.load(path), max(5, repeats // 20))
@@ -217,7 +219,11 @@ def main() -> None:
             ("fuse", lambda: fuse(mapped, wide, region, ZETA), t_base_fuse),
             ("map + fuse (default)", lambda: cal.fuse(narrow, wide), t_base_map + t_base_fuse),
             ("map + fuse (exact)", lambda: cal_exact.fuse(narrow, wide), t_base_map + t_base_fuse),
+            # each narrow box at the depth its height gives (a 0.3 m object), through the depth tables
+            ("map + fuse (size)", lambda: cal.fuse(narrow, wide, object_height_m=0.3),
+             t_base_map + t_base_fuse),
         ]
+        cal.depth_lut()  # built on first use: not part of a frame's time
         print(f"{'step':22} {'ours us':>10} {'baseline us':>12} {'base/ours':>10}")
         times = {}
         for name, fn, tb in rows:

@@ -56,7 +56,7 @@ class Calibrated:
     @property
     def folder(self) -> Path:
         """The output folder (``outputs/<rig>/latest`` resolved)."""
-        return (self.cwd / "outputs" / "dualcam-sim" / "latest").resolve()
+        return (self.cwd / "outputs" / self.run.calibration.rig / "latest").resolve()
 
 
 def calibrate_capture(capture: Path, tmp_path_factory: pytest.TempPathFactory) -> Calibrated:

@@ -97,10 +97,14 @@ def test_pipeline_writes_what_calibrate_writes(calibrated: Calibrated) -> None:
 
 
 def test_end_to_end_accuracy(calibrated: Calibrated, truth: tuple[Any, np.ndarray]) -> None:
-    rig, H_true = truth
+    rig, H_scene = truth
     cal = RigCalibration.load(calibrated.folder / "calib.yaml")
     grid = rig.narrow.pixel_grid(16.0)
     grid = np.concatenate([grid, [[-0.5, -0.5], [1919.5, -0.5], [1919.5, 1079.5], [-0.5, 1079.5]]])
+    # calib.yaml carries the plane at the best depth: against the true rig's homography of that plane
+    q = cal.calibration.quality
+    assert q["homography_source"] == "plane_at_best_depth"
+    H_true = rig.plane_homography(np.array([0.0, 0.0, 1.0]), q["homography_plane_depth_m"])
     got = cal.map_points(grid)
     want = map_narrow_to_wide(rig.narrow, rig.wide, H_true, grid)
     err = np.hypot(*(got - want).T)
@@ -108,6 +112,12 @@ def test_end_to_end_accuracy(calibrated: Calibrated, truth: tuple[Any, np.ndarra
     rms = float(np.sqrt(np.mean(err**2)))
     print(f"mapping vs truth over the narrow image: rms {rms:.4f} px, max {err.max():.4f} px")
     assert rms < 0.05
+    # and the SIFT homography of the scene pairs against the true homography of the scene plane
+    sift = calibrated.run.homography.result.H_wide_from_narrow
+    err = np.hypot(*(map_narrow_to_wide(rig.narrow, rig.wide, sift, grid)
+                     - map_narrow_to_wide(rig.narrow, rig.wide, H_scene, grid)).T)
+    print(f"SIFT homography vs the scene plane's: rms {np.sqrt(np.mean(err**2)):.4f} px")
+    assert np.sqrt(np.mean(err**2)) < 0.05
 
     true_r0 = region_r0(rig.narrow, rig.wide, H_true)
     iou = polygon_iou(cal.calibration.region.polygon_px, true_r0.polygon_px)

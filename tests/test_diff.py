@@ -100,13 +100,12 @@ def test_same_rig_difference_is_the_size_the_uncertainty_predicts(
     # small in absolute terms: far below the 1 px a fusion rule would notice
     assert d.mapping.rms_px < 0.06 and d.mapping.max_px < 0.3
     # The ratio of ONE sample of an RMS difference scatters widely: the mapping error is a
-    # smooth field driven by the 8 parameters of H, so the squared RMS is a weighted sum of
-    # chi-square(1) terms whose effective number (sum w)^2 / sum w^2 is only ~8 here (weights:
-    # eigenvalues of C^1/2 (J^T J / N) C^1/2 with C = C_A + C_B, the two H covariances, and J
-    # the mapping's Jacobian over this grid). Its two-sided 99 % interval is [0.41, 1.66].
-    # The intrinsics, which the file's mapping uncertainty leaves out, were checked separately
-    # (Monte Carlo over both cameras' covariances, H refitted to the same matches): they add
-    # 0.0027 px in quadrature to 0.0127, i.e. nothing that moves this ratio.
+    # smooth field driven by a few parameters, so the squared RMS is a weighted sum of
+    # chi-square(1) terms with a small effective number; for the 8 parameters of a SIFT
+    # homography its two-sided 99 % interval was [0.41, 1.66]. The file's homography is now the
+    # plane the joint solve's extrinsics induce (issue 17), and its uncertainty comes from the
+    # joint covariance of both cameras and the rig (cross terms included: a camera error the
+    # rig's rotation absorbs cancels); measured 0.0014 px against 0.0018 predicted here.
     assert 0.4 <= m.ratio <= 1.7
 
     for cam, dof_band in (("narrow", (0.19, 2.63)), ("wide", (0.20, 2.30))):

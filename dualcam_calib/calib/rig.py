@@ -63,7 +63,9 @@ class Extrinsics:
     ``covariance`` (6, 6) over (rotation vector rad, translation m); ``rms_px`` the board
     residual per camera. From :func:`solve_extrinsics` (intrinsics fixed) or from
     :func:`refine_jointly` (``joint``: cameras and rig solved together; ``separate_rms_px`` the
-    cameras' residuals before).
+    cameras' residuals before; ``joint_covariance`` the covariance over the narrow camera's
+    parameters, the wide camera's and the rig's 6, cross terms included: what a quantity that
+    depends on all three, like the plane-induced mapping, needs).
     """
 
     R_wide_from_narrow: np.ndarray
@@ -73,6 +75,7 @@ class Extrinsics:
     rms_px: dict[str, float]
     joint: bool = False
     separate_rms_px: dict[str, float] | None = None
+    joint_covariance: np.ndarray | None = None
 
     def to_dict(self) -> dict[str, Any]:
         std = np.sqrt(np.diag(self.covariance))
@@ -331,8 +334,10 @@ def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared:
             f"{n} projection by {checks[n]['moved_rms_px']:.3f} px (allowed "
             f"{checks[n]['allowed_rms_px']:.3f} px)" for n in moved)
             + ": it would carry one camera's error into the other; separate calibrations")
+    idx = np.concatenate([np.arange(sol.covariance.shape[0])[sol.layout[k]] for k in ("cam0", "cam1", "rig")])
     rig = Extrinsics(R_rig, sol.rig_t.copy(), sol.covariance[sol.layout["rig"], sol.layout["rig"]],
-                     len(shared), joint_rms, joint=True, separate_rms_px=indiv_rms)
+                     len(shared), joint_rms, joint=True, separate_rms_px=indiv_rms,
+                     joint_covariance=sol.covariance[np.ix_(idx, idx)])
     return JointOutcome(out[0], out[1], rig, f"joint: {len(shared)} shared board instants; each "
                         "camera's projection within 2x its uncertainty of its own solution ("
                         + ", ".join(f"{n} {checks[n]['moved_rms_px']:.3f} <= "

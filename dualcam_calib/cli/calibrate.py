@@ -111,6 +111,13 @@ def calibrate(
         table.add_row("depth budget", f"plane {q['plane_distance_m']:.1f} m; best plane "
                       f"{q['best_plane_depth_m']:.1f} m, worst parallax "
                       f"{q['parallax_worst_px_at_best_plane']:.2f} px")
+    w = run.homography.choice
+    worst = ""
+    if w.worst_px_plane is not None:
+        z0, z1 = w.depth_range_m
+        worst = (f"; worst over {z0:g}-{z1:g} m: written {w.worst_px_written:.3f} px, SIFT "
+                 f"{w.worst_px_sift:.3f} px, plane at best depth {w.worst_px_plane:.3f} px")
+    table.add_row("H written", f"{w.source}{worst}")
     bbox = run.calibration.region.bbox_px
     table.add_row("R0", "bbox " + " ".join(f"{v:.1f}" for v in bbox))
     _out.print(table)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -16,22 +16,54 @@ from .common import (
 )
 
 
+def _heights(object_height_m: float | None, class_heights: Path | None) -> float | dict[int, float] | None:
+    """The size prior of ``--object-height-m`` / ``--class-heights`` (one of them at most)."""
+    from ..errors import OptionError
+    from ..export.datasets import load_class_heights
+
+    if object_height_m is not None and class_heights is not None:
+        raise OptionError("give --object-height-m or --class-heights, not both")
+    if object_height_m is not None:
+        if not 0 < object_height_m < 1000:
+            raise OptionError(f"--object-height-m must be a positive number of metres, got {object_height_m}")
+        return float(object_height_m)
+    return None if class_heights is None else load_class_heights(class_heights)
+
+
+def _load_runtime(calib: Path, heights: float | dict[int, float] | None) -> Any:
+    """The runtime of ``calib``; with a size prior, refused up front without extrinsics."""
+    from ..errors import SchemaError
+    from ..runtime import RigCalibration
+
+    rig = RigCalibration.load(calib, lookup_table=True)
+    if heights is not None and rig.calibration.R_wide_from_narrow is None:
+        raise SchemaError("has no wide_from_narrow extrinsics (no board view both cameras saw): "
+                          "--object-height-m / --class-heights need them", calib)
+    return rig
+
+
 @app.command("map-labels")
 def map_labels_cmd(
     calib: Annotated[Path, typer.Argument(help="calib.yaml")],
     labels: Annotated[Path, typer.Option(help="Folder of YOLO label files of narrow images.")],
     out: Annotated[Path, typer.Option(help="Folder for the labels in the wide frame.")],
     force: Annotated[bool, typer.Option("--force", help="Replace existing files in OUT.")] = False,
+    object_height_m: Annotated[float | None, typer.Option(
+        help="Height (m) of every labelled object, e.g. 0.3 for a traffic-light housing: each box "
+             "maps at the depth its narrow height gives (needs the file's extrinsics).")] = None,
+    class_heights: Annotated[Path | None, typer.Option(
+        help="YAML mapping class id -> object height (m); classes not listed map with the "
+             "file's homography.")] = None,
 ) -> None:
     """Map YOLO labels (class cx cy w h) from the narrow frame into the wide frame."""
     from ..export.datasets import map_labels
     from ..io.fileio import lock_outputs
-    from ..runtime import RigCalibration
 
     try:
-        rig = RigCalibration.load(calib, lookup_table=True)
+        heights = _heights(object_height_m, class_heights)
+        rig = _load_runtime(calib, heights)
         with lock_outputs([out]) as locks:
-            run = map_labels(rig, labels, out, force, locks=locks)
+            run = map_labels(rig, labels, out, force, locks=locks, object_height_m=heights)
     except DualcamError as exc:
         _fail(exc)
     _out.print(f"mapped {run.files} label files into {out}")
@@ -45,16 +77,22 @@ def fuse_cmd(
     wide: Annotated[Path, typer.Option(help="Folder of YOLO detections on wide images.")],
     out: Annotated[Path, typer.Option(help="Folder for the fused detections (wide frame).")],
     force: Annotated[bool, typer.Option("--force", help="Replace existing files in OUT.")] = False,
+    object_height_m: Annotated[float | None, typer.Option(
+        help="Height (m) of every detected object: narrow boxes map at the depth their height "
+             "gives (needs the file's extrinsics).")] = None,
+    class_heights: Annotated[Path | None, typer.Option(
+        help="YAML mapping class id -> object height (m); classes not listed map with the "
+             "file's homography.")] = None,
 ) -> None:
     """Fuse narrow and wide YOLO detections per synchronised pair (same file stem)."""
     from ..export.datasets import fuse_detections
     from ..io.fileio import lock_outputs
-    from ..runtime import RigCalibration
 
     try:
-        rig = RigCalibration.load(calib, lookup_table=True)
+        heights = _heights(object_height_m, class_heights)
+        rig = _load_runtime(calib, heights)
         with lock_outputs([out]) as locks:
-            run = fuse_detections(rig, narrow, wide, out, force, locks=locks)
+            run = fuse_detections(rig, narrow, wide, out, force, locks=locks, object_height_m=heights)
     except DualcamError as exc:
         _fail(exc)
     for note in run.notes:

@@ -8,14 +8,14 @@ package's pixel convention (pixel centres at integers) the left edge is x = -0.5
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import CameraModelError, LabelError
-from ..io.fileio import OutputLocks, atomic_write_files
+from ..errors import CameraModelError, LabelError, OptionError
+from ..io.fileio import OutputLocks, atomic_write_files, load_yaml
 from ..runtime import RigCalibration
 
 #: how far a normalised coordinate may stray outside [0, 1] (rounding of the writer); beyond
@@ -150,12 +150,31 @@ def _named(path: Path, exc: CameraModelError) -> LabelError:
     return LabelError(exc.detail, path)
 
 
+def load_class_heights(path: Path) -> dict[int, float]:
+    """A YAML (or JSON) mapping of class id -> object height in metres (``--class-heights``)."""
+    data = load_yaml(path, OptionError)
+    if not isinstance(data, dict) or not data:
+        raise OptionError("class heights must be a mapping of class id -> height in metres, "
+                          "e.g. {0: 0.3}", path)
+    out = {}
+    for k, v in data.items():
+        if isinstance(k, bool) or not (isinstance(k, int) or (isinstance(k, str) and k.strip().isdigit())):
+            raise OptionError(f"class id {k!r} is not a non-negative integer", path)
+        cls = int(k)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < 1000):
+            raise OptionError(f"height of class {cls} must be a positive number of metres, got {v!r}",
+                              path)
+        out[cls] = float(v)
+    return out
+
+
 def map_labels(cal: RigCalibration, labels: Path, out: Path, force: bool = False,
-               progress: Callable[[str], None] | None = None, locks: OutputLocks | None = None
-               ) -> DatasetRun:
+               progress: Callable[[str], None] | None = None, locks: OutputLocks | None = None,
+               object_height_m: float | Mapping[int, float] | None = None) -> DatasetRun:
     """Map every narrow-frame YOLO label file in ``labels`` into the wide frame.
 
-    A sixth (confidence) column is carried over unchanged.
+    A sixth (confidence) column is carried over unchanged. ``object_height_m`` (metres, or per
+    class): each box maps at the depth its height gives (:meth:`RigCalibration.map_boxes`).
     """
     _not_an_input(out, {"--labels": labels})
     files = _label_files(labels)
@@ -167,7 +186,8 @@ def map_labels(cal: RigCalibration, labels: Path, out: Path, force: bool = False
     for stem, path in files.items():
         lab = read_yolo(path, c.narrow.image_size, with_scores=None)
         try:
-            mapped = cal.map_boxes(lab.boxes) if lab.boxes.size else lab.boxes
+            mapped = (cal.map_boxes(lab.boxes, object_height_m=object_height_m, classes=lab.classes)
+                      if lab.boxes.size else lab.boxes)
         except CameraModelError as exc:
             raise _named(path, exc) from None
         texts[path.name] = yolo_lines(lab.classes, mapped, c.wide.image_size, lab.scores)
@@ -177,8 +197,8 @@ def map_labels(cal: RigCalibration, labels: Path, out: Path, force: bool = False
 
 
 def fuse_detections(cal: RigCalibration, narrow: Path, wide: Path, out: Path, force: bool = False,
-                    progress: Callable[[str], None] | None = None, locks: OutputLocks | None = None
-                    ) -> DatasetRun:
+                    progress: Callable[[str], None] | None = None, locks: OutputLocks | None = None,
+                    object_height_m: float | Mapping[int, float] | None = None) -> DatasetRun:
     """Fuse YOLO detections (with confidence) per synchronised pair into the wide frame.
 
     Pairs are files with the same stem in both folders; the output line carries the class, the
@@ -200,7 +220,8 @@ def fuse_detections(cal: RigCalibration, narrow: Path, wide: Path, out: Path, fo
         dn = read_yolo(n_files[stem], c.narrow.image_size, with_scores=True) if stem in n_files else none
         dw = read_yolo(w_files[stem], c.wide.image_size, with_scores=True) if stem in w_files else none
         try:
-            res = cal.fuse(dn.boxes, dw.boxes, dn.scores, dw.scores, dn.classes, dw.classes)
+            res = cal.fuse(dn.boxes, dw.boxes, dn.scores, dw.scores, dn.classes, dw.classes,
+                           object_height_m=object_height_m)
         except CameraModelError as exc:
             where = n_files.get(stem) or w_files[stem]
             raise LabelError(f"{exc.detail} (fused with {w_files.get(stem, 'no wide file')})",

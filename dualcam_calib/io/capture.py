@@ -27,6 +27,8 @@ from typing import Any
 from PIL import Image, UnidentifiedImageError
 
 from ..errors import CaptureError, TargetError
+from ..geometry.homography import depth_range_problem
+from ..runtime.mapping import DEFAULT_DEPTH_RANGE_M
 from .fileio import load_yaml, path_component_problem
 from .targets import TargetSpec, load_target, target_from_dict, target_to_dict
 
@@ -35,7 +37,7 @@ LENS_MODELS: tuple[str, ...] = ("auto", "opencv-radtan", "opencv-rational", "ope
 IMAGE_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg")
 
 RIG_FILE = "rig.yaml"
-_RIG_KEYS = ("name", "target", "cameras")
+_RIG_KEYS = ("name", "target", "cameras", "depth_range_m")
 _CAMERA_KEYS = ("model",)
 _NO_IMAGES = "no images (.png, .jpg)"
 
@@ -58,6 +60,9 @@ class RigConfig:
     name: str
     target: TargetSpec
     cameras: Mapping[str, CameraHint]
+    #: the depths (metres along the narrow axis) the detector's objects sit at; the written
+    #: homography is the best single one over them
+    depth_range_m: tuple[float, float] = DEFAULT_DEPTH_RANGE_M
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "cameras", MappingProxyType(dict(self.cameras)))
@@ -230,7 +235,8 @@ def load_rig(path: str | Path) -> RigConfig:
 
     Keys: ``name`` (non-empty string), ``target`` (inline target mapping, or a path to a target
     YAML file relative to rig.yaml's folder) and optional ``cameras`` (per-camera ``model``
-    hints, default ``auto``). Layout problems raise CaptureError, target problems TargetError.
+    hints, default ``auto``) and ``depth_range_m`` (``[min, max]`` metres, default 20-200). Layout
+    problems raise CaptureError, target problems TargetError.
     """
     path = Path(path)
     data = load_yaml(path, CaptureError)
@@ -252,7 +258,14 @@ def load_rig(path: str | Path) -> RigConfig:
     cameras = _parse_cameras(data["cameras"], path) if "cameras" in data else {
         cam: CameraHint() for cam in CAMERAS
     }
-    return RigConfig(name=name, target=target, cameras=cameras)
+    depth_range = DEFAULT_DEPTH_RANGE_M
+    if "depth_range_m" in data:
+        dr = data["depth_range_m"]
+        if not (isinstance(dr, list) and len(dr) == 2) or depth_range_problem(*dr):
+            raise CaptureError(f"'depth_range_m' must be [min, max] in metres with 0 < min < max, "
+                               f"got {dr!r}", path)
+        depth_range = (float(dr[0]), float(dr[1]))
+    return RigConfig(name=name, target=target, cameras=cameras, depth_range_m=depth_range)
 
 
 def _scan_images(folder: Path) -> dict[str, Path]:

@@ -22,11 +22,14 @@ import numpy as np
 from ..calib.detect import BLANK_CONTRAST_DN, Detection, detect_images, local_contrast, refuse_unusable
 from ..calib.features import Features, features_cached
 from ..calib.homography import (
+    PLANE_AT_BEST_DEPTH,
     HomographyOptions,
     PairImages,
     chain_mapping_uncertainty,
+    choose_homography,
     fit_rig_homography,
     mapping_uncertainty,
+    plane_mapping_uncertainty,
 )
 from ..calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
 from ..calib.region import region_r0
@@ -187,7 +190,7 @@ def scene_features(capture: Capture, cache_dir: Path | None, opt: HomographyOpti
 
 def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
                    cache_dir: Path | None, opt: HomographyOptions | None = None,
-                   depth_range_m: tuple[float, float] = (20.0, 200.0),
+                   depth_range_m: tuple[float, float] | None = None,
                    extrinsics: Extrinsics | None = None,
                    progress: Callable[[str], None] | None = None,
                    covariances: tuple[np.ndarray, np.ndarray] | None = None,
@@ -198,7 +201,9 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
     Extrinsics are solved from the board views both cameras saw (intrinsics fixed) unless
     given; without shared boards the stage still fits H but reports no plane or depth budget.
     ``scene``: the pairs and their features when already read (:func:`scene_features`);
-    ``detections``: the board detections when already made.
+    ``detections``: the board detections when already made. The homography written (and R0)
+    is :func:`~dualcam_calib.calib.homography.choose_homography`'s over ``depth_range_m``
+    (default: the capture's rig.yaml): with extrinsics, usually the plane at the best depth.
     """
     opt = opt or HomographyOptions()
     say = progress or (lambda _msg: None)
@@ -230,17 +235,49 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
     say(f"SIFT on {len(pairs)} scene pairs")
     res = fit_rig_homography(narrow, wide, pairs, opt, prior_H=prior, cache_dir=cache_dir,
                              features=features)
-    H = res.H_wide_from_narrow
-    region = region_r0(narrow, wide, H)
+    depth_range_m = capture.rig.depth_range_m if depth_range_m is None else depth_range_m
+    choice = choose_homography(narrow, wide, res.H_wide_from_narrow,
+                               None if extrinsics is None else extrinsics.R_wide_from_narrow,
+                               None if extrinsics is None else extrinsics.t_wide_from_narrow_m,
+                               depth_range_m)
+    say(f"homography written: {choice.reason}")
+    region = region_r0(narrow, wide, choice.H_wide_from_narrow)
     grid = narrow.pixel_grid(40.0, margin_px=0.5)  # the whole narrow frame: the detector's domain
-    if covariances is not None:
+    plane_written = choice.source == PLANE_AT_BEST_DEPTH and extrinsics is not None
+    if covariances is not None and plane_written and np.all(np.isfinite(extrinsics.covariance)):
+        # the written homography is the extrinsics' plane: its uncertainty is theirs
+        unc = plane_mapping_uncertainty(narrow, covariances[0], wide, covariances[1],
+                                        extrinsics.R_wide_from_narrow, extrinsics.t_wide_from_narrow_m,
+                                        extrinsics.covariance, choice.plane_depth_m, grid,
+                                        _scaled_joint(extrinsics, covariances))
+    elif covariances is not None:
         unc = chain_mapping_uncertainty(narrow, covariances[0], wide, covariances[1], res, grid)
     else:  # cameras without their covariance (a camera block file): H's match noise alone
         unc = {"matches": mapping_uncertainty(narrow, wide, res.refinement, grid)}
         unc["total"] = unc["matches"]
     summary = homography_summary(narrow, wide, res, region, unc, grid, skipped, extrinsics,
                                  depth_range_m)
-    return HomographyStage(res, region, extrinsics, summary)
+    summary["written"] = choice.to_dict()
+    return HomographyStage(res, region, extrinsics, summary, choice)
+
+
+def _scaled_joint(ext: Extrinsics, covariances: tuple[np.ndarray, np.ndarray]) -> np.ndarray | None:
+    """The joint covariance (cameras and rig) scaled as the cameras' headline covariances are
+    (by the mean of their two factors, one scale for the whole matrix: scaling blocks apart
+    would break the correlations that make a camera's error and the rig's cancel), or None
+    without a joint solve."""
+    C = ext.joint_covariance
+    if C is None:
+        return None
+    kn, kw = covariances[0].shape[0], covariances[1].shape[0]
+    if C.shape[0] != kn + kw + 6:
+        return None
+    factors = []
+    for sl, cov in ((slice(0, kn), covariances[0]), (slice(kn, kn + kw), covariances[1])):
+        base = np.diag(C)[sl]
+        ok = base > 0
+        factors.append(float(np.median(np.diag(cov)[ok] / base[ok])) if ok.any() else 1.0)
+    return C * float(np.mean(factors))
 
 
 def headline_covariance(result: IntrinsicsResult) -> np.ndarray:
@@ -253,11 +290,12 @@ def headline_covariance(result: IntrinsicsResult) -> np.ndarray:
 
 def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
                     progress: Callable[[str, str, float], None] | None = None,
-                    zeta: float = DEFAULT_ZETA, depth_range_m: tuple[float, float] = (20.0, 200.0),
+                    zeta: float = DEFAULT_ZETA, depth_range_m: tuple[float, float] | None = None,
                     homography_options: HomographyOptions | None = None) -> RigCalibrationRun:
     """Intrinsics of both cameras (joint), extrinsics, homography, R0: the calibration file.
 
-    ``progress(stage, message, fraction)`` reports what is running.
+    ``progress(stage, message, fraction)`` reports what is running; ``depth_range_m``
+    defaults to the capture's rig.yaml.
     """
     from .. import __version__
 
@@ -294,11 +332,11 @@ def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
     ext_final = stage.extrinsics
     cal = CalibrationFile(
         capture.rig.name, created_utc, f"dualcam-calib {__version__}",
-        intr["narrow"].camera, intr["wide"].camera, stage.result.H_wide_from_narrow, stage.region,
+        intr["narrow"].camera, intr["wide"].camera, stage.choice.H_wide_from_narrow, stage.region,
         zeta,
         ext_final.R_wide_from_narrow if ext_final is not None else None,
         ext_final.t_wide_from_narrow_m if ext_final is not None else None,
-        extra, quality)
+        extra, quality, stage.choice.depth_range_m)
     say("done", "calibration complete", 1.0)
     return RigCalibrationRun(capture, joint, stage, cal)
 

@@ -203,6 +203,16 @@ def calibration_quality(intr: dict[str, IntrinsicsResult], summary: dict[str, An
         "mapping_uncertainty_rms_px": summary["mapping_uncertainty"]["rms_px"],
         "mapping_uncertainty_max_px": summary["mapping_uncertainty"]["max_px"],
     }
+    written = summary.get("written")
+    if written is not None:
+        quality["homography_source"] = written["source"]
+        quality["depth_range_m"] = written["depth_range_m"]
+        if written["plane_depth_m"] is not None:
+            quality["homography_plane_depth_m"] = written["plane_depth_m"]
+            quality["worst_mapping_px_over_depth_range"] = {
+                "written": written["worst_px_written"], "sift": written["worst_px_sift"],
+                "plane_at_best_depth": written["worst_px_plane_at_best_depth"]}
+            quality["rotation_check_px"] = written["rotation_check_px"]
     if budget is not None:
         quality["plane_distance_m"] = summary["plane"]["distance_m"]
         quality["parallax_worst_px_at_fitted_plane"] = (

@@ -6,7 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from ..calib.homography import HomographyResult
+from ..calib.homography import HomographyChoice, HomographyResult
 from ..calib.intrinsics import IntrinsicsResult
 from ..calib.rig import Extrinsics, JointOutcome
 from ..geometry.polygon import Region
@@ -19,9 +19,10 @@ class HomographyStage:
     """Everything the homography stage produced (see :func:`run_homography`)."""
 
     result: HomographyResult
-    region: Region
+    region: Region  # R0 of the written homography
     extrinsics: Extrinsics | None
     summary: dict[str, Any]
+    choice: HomographyChoice  # the homography calib.yaml carries (the SIFT fit or the best plane)
 
 
 @dataclass(frozen=True, eq=False)

@@ -8,11 +8,17 @@ Two measurements, in neither of which the calibration chooses its own evidence:
   counted: a view that fits badly is the finding, not an outlier to set aside.
 * **Scene pairs, narrow-to-wide transfer.** SIFT matches computed afresh and unguided, inliers
   chosen by a homography fitted to those matches alone (in ideal pixels, the calibration's
-  intrinsics undistorting), then the calibration's mapping
-  (:func:`.mapping.map_narrow_to_wide`) applied to the narrow keypoints: mapped minus matched
-  wide pixel is the transfer error. The independent fit's own residual, mapped through the wide
-  distortion in the same way, is the match noise; ``sqrt(rms_transfer^2 - rms_own^2)`` is what the
-  mapping adds to it. A knocked camera shows as a mean transfer vector well above the noise.
+  intrinsics undistorting), then the calibration's mapping applied to the narrow keypoints:
+  mapped minus matched wide pixel is the transfer error. With extrinsics in the file, the
+  mapping is the calibration's geometry at the scene's own plane (the plane-induced
+  homography ``K_w (R + t v^T) K_n^-1``, its 3 plane parameters ``v`` fitted to the pair's
+  inliers in pixels): a scene at one depth would otherwise measure the written homography's
+  planned parallax at that depth, not whether the rig moved. The written homography's own
+  transfer at the scene is reported beside it (``homography_rms_px``, info). Without
+  extrinsics, the file's homography (:func:`.mapping.map_narrow_to_wide`). The independent
+  fit's own residual, mapped through the wide distortion in the same way, is the match noise;
+  ``sqrt(rms_transfer^2 - rms_own^2)`` is what the mapping adds to it. A knocked camera shows
+  as a mean transfer vector well above the noise.
 
 When both cameras saw the same board instants, the extrinsics are solved again from them
 (intrinsics fixed) and compared with the calibration's: a diagnostic (``info``), not judged.
@@ -162,8 +168,10 @@ class PairResult:
 
     ``narrow_px``/``wide_px`` (N, 2): the inliers of the independent fit (distorted pixels);
     ``transfer_px`` (N, 2): the calibration's mapping of ``narrow_px`` minus ``wide_px``;
-    ``own_fit_px`` (N, 2): the same for the pair's own homography (the match noise). ``error``
-    says why a pair could not be measured (then the arrays are empty).
+    ``own_fit_px`` (N, 2): the same for the pair's own homography (the match noise);
+    ``homography_px`` (N, 2): the same for the file's homography (with extrinsics, the transfer
+    uses the geometry at the scene's plane instead, see the module docstring). ``error`` says
+    why a pair could not be measured (then the arrays are empty).
     """
 
     stem: str
@@ -174,6 +182,7 @@ class PairResult:
     own_fit_px: np.ndarray
     error: str = ""
     narrow_image: str = ""
+    homography_px: np.ndarray | None = None
 
     @property
     def inliers(self) -> int:
@@ -182,7 +191,43 @@ class PairResult:
     def stats(self) -> dict[str, Any]:
         return {"stem": self.stem, "matches": self.matches, **transfer_stats(
             self.transfer_px, self.own_fit_px), "error": self.error,
-            "narrow_image": self.narrow_image}
+            "narrow_image": self.narrow_image, "homography_rms_px": _h_rms([self])}
+
+
+def _h_rms(pairs: Sequence[PairResult]) -> float | None:
+    """RMS transfer of the file's homography itself over the pairs, or None."""
+    h = [p.homography_px for p in pairs if p.homography_px is not None and p.homography_px.size]
+    return _rms(np.concatenate(h)) if h else None
+
+
+def scene_plane_homography(cal: CalibrationFile, H_pair: np.ndarray, narrow_px: np.ndarray,
+                           wide_px: np.ndarray) -> np.ndarray:
+    """The calibration's homography of the plane a scene pair shows: ``K_w (R + t v^T) K_n^-1``
+    with the file's cameras and extrinsics and ``v = n / d`` fitted to the pair's inliers
+    (distorted pixels, wide residual), started from the plane the pair's own homography
+    induces."""
+    from scipy.optimize import least_squares
+
+    from ..geometry.homography import plane_from_homography, plane_homography
+
+    R, t = cal.R_wide_from_narrow, cal.t_wide_from_narrow_m
+    plane = plane_from_homography(H_pair, cal.narrow, cal.wide, R, t)
+    v0 = (np.zeros(3) if plane["normal"] is None
+          else np.array(plane["normal"]) / plane["distance_m"])
+    step = max(1, narrow_px.shape[0] // 2000)
+    n_px, w_px = narrow_px[::step], wide_px[::step]
+
+    def H_of(v: np.ndarray) -> np.ndarray:
+        norm = float(np.linalg.norm(v))
+        return plane_homography(cal.narrow, cal.wide, R, t, v / norm if norm > 0 else None,
+                                1.0 / norm if norm > 0 else np.inf)
+
+    def resid(v: np.ndarray) -> np.ndarray:
+        return np.nan_to_num(map_narrow_to_wide(cal.narrow, cal.wide, H_of(v), n_px) - w_px,
+                             nan=1e3).ravel()
+
+    v = least_squares(resid, v0, x_scale=np.full(3, 0.01), loss="soft_l1", f_scale=1.0).x
+    return H_of(v)
 
 
 def transfer_stats(transfer_px: np.ndarray, own_fit_px: np.ndarray) -> dict[str, Any]:
@@ -232,10 +277,15 @@ def measure_pair(cal: CalibrationFile, stem: str, narrow_image: np.ndarray, wide
     # inliers as the calibration stage defines them: the residual in the distorted wide image
     own = map_narrow_to_wide(narrow, wide, ref.H, n_px) - w_px
     keep = np.all(np.isfinite(own), axis=1) & (_norms(own) < opt.threshold_px)
-    transfer = map_narrow_to_wide(narrow, wide, cal.H_wide_from_narrow, n_px[keep]) - w_px[keep]
-    fine = np.all(np.isfinite(transfer), axis=1)
+    file_h = map_narrow_to_wide(narrow, wide, cal.H_wide_from_narrow, n_px[keep]) - w_px[keep]
+    transfer = file_h
+    if cal.R_wide_from_narrow is not None and cal.t_wide_from_narrow_m is not None and keep.sum() >= 4:
+        H_scene = scene_plane_homography(cal, ref.H, n_px[keep], w_px[keep])
+        transfer = map_narrow_to_wide(narrow, wide, H_scene, n_px[keep]) - w_px[keep]
+    fine = np.all(np.isfinite(transfer), axis=1) & np.all(np.isfinite(file_h), axis=1)
     idx = np.nonzero(keep)[0][fine]
-    return PairResult(stem, int(m.shape[0]), n_px[idx], w_px[idx], transfer[fine], own[idx])
+    return PairResult(stem, int(m.shape[0]), n_px[idx], w_px[idx], transfer[fine], own[idx],
+                      homography_px=file_h[fine])
 
 
 def pooled_stats(pairs: Sequence[PairResult]) -> dict[str, Any]:
@@ -244,7 +294,8 @@ def pooled_stats(pairs: Sequence[PairResult]) -> dict[str, Any]:
     t = np.concatenate([p.transfer_px for p in measured]) if measured else np.zeros((0, 2))
     o = np.concatenate([p.own_fit_px for p in measured]) if measured else np.zeros((0, 2))
     return {"pairs": len(pairs), "pairs_measured": len(measured),
-            "matches": sum(p.matches for p in pairs), **transfer_stats(t, o)}
+            "matches": sum(p.matches for p in pairs), **transfer_stats(t, o),
+            "homography_rms_px": _h_rms(measured)}
 
 
 # ------------------------------------------------------------------ extrinsics diagnostic
@@ -399,6 +450,12 @@ def _scene_checks(result_pairs: Sequence[PairResult], pooled: dict[str, Any] | N
             Check("mapping error, noise removed", pooled["mapping_error_px"], "px", "", "info",
                   "sqrt(max(0, transfer RMS^2 - match noise^2))"),
         ]
+        if pooled.get("homography_rms_px") is not None and pooled["homography_rms_px"] != pooled["rms_px"]:
+            checks.append(Check("the file's homography at these scenes", pooled["homography_rms_px"], "px",
+                                "", "info", "transfer RMS of calib.yaml's H_wide_from_narrow itself: "
+                                "the plane it was chosen for is not the scene's, so this includes the "
+                                "planned parallax at the scene's depth; the check above uses the "
+                                "file's cameras and extrinsics at the scene's plane"))
     return checks
 
 

@@ -498,6 +498,18 @@ def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | Non
                          "mapping uncertainty over the narrow frame"))
     if "maps" in h:
         parts.append(fig(plot_h_difference, (h, sizes["narrow"]), "SIFT vs extrinsics-plane homography"))
+    if "written" in h:
+        w = h["written"]
+        text = f"calib.yaml carries the {w['source'].replace('_', ' ')} homography: {w['reason']}."
+        if w["plane_depth_m"] is not None:
+            z0, z1 = w["depth_range_m"]
+            text += (f" Worst mapping error over {z0:g}-{z1:g} m and the whole narrow frame: written "
+                     f"{w['worst_px_written']:.3f} px, SIFT {w['worst_px_sift']:.3f} px, plane at the best "
+                     f"depth {w['worst_px_plane_at_best_depth']:.3f} px. The extrinsics and the SIFT "
+                     f"homography disagree by {w['rotation_check_px']:.3f} px beyond a plane. Box "
+                     f"mapping at a known depth or from an object "
+                     f"size (the runtime's depth_m / object_height_m) is exact at every depth.")
+        parts.insert(0, hp.paragraph(text))
     body.append(hp.section("Homography H_wide_from_narrow", *parts))
     body.append(hp.section(
         "Region R0", hp.paragraph("R0 bbox (px): " + ", ".join(f"{v:.1f}" for v in cal["R0"]["bbox_px"])),

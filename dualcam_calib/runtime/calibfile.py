@@ -18,7 +18,14 @@ Keys (a public contract)::
     R0: {polygon_px: [[x, y], ...], bbox_px: [x0, y0, x1, y1]}   # distorted wide frame
     fusion: {zeta: 0.5}
     wide_from_narrow: {R: 3x3, t_m: [x, y, z]}   # when extrinsics were solved
+    depth_range_m: [20.0, 200.0]                 # optional: the objects' depths (runtime clamp)
     quality: {...}                               # headline numbers of the report
+
+``H_wide_from_narrow`` is the homography the runtime maps with when it is given no depth: with
+extrinsics, the plane-induced homography at the depth that minimises the worst mapping error
+over ``depth_range_m`` (``quality.homography_source: plane_at_best_depth``), else the SIFT
+homography of the scene pairs (``sift``). ``depth_range_m`` (absent in files before it: the
+default 20-200 m applies) bounds the depths the runtime derives from object sizes.
 
 A camera block is ``{model, image_size: {width, height}, camera_matrix, distortion, rms_px,
 ...}``; keys beyond those are carried as the camera's extra data.
@@ -36,14 +43,14 @@ import numpy as np
 
 from ..errors import CameraModelError, DualcamError, InputError, SchemaError
 from ..geometry.camera import CameraModel
-from ..geometry.homography import check_homography
+from ..geometry.homography import check_homography, depth_range_problem
 from ..geometry.polygon import Region
 from .fusion import DEFAULT_ZETA, zeta_problem
 
 SCHEMA = "dualcam-calib/1"
 REQUIRED_KEYS = ("schema", "rig", "created_utc", "generator", "cameras", "H_wide_from_narrow", "R0",
                  "fusion")
-OPTIONAL_KEYS = ("wide_from_narrow", "quality")
+OPTIONAL_KEYS = ("wide_from_narrow", "depth_range_m", "quality")
 _CAMERA_KEYS = ("model", "image_size", "camera_matrix", "distortion", "rms_px")
 
 
@@ -175,6 +182,7 @@ class CalibrationFile:
     t_wide_from_narrow_m: np.ndarray | None = None
     camera_extra: dict[str, dict[str, Any]] = field(default_factory=dict)
     quality: dict[str, Any] = field(default_factory=dict)
+    depth_range_m: tuple[float, float] | None = None
 
     def to_data(self) -> dict[str, Any]:
         cams = {}
@@ -192,6 +200,8 @@ class CalibrationFile:
         }
         if self.R_wide_from_narrow is not None and self.t_wide_from_narrow_m is not None:
             data["wide_from_narrow"] = {"R": self.R_wide_from_narrow, "t_m": self.t_wide_from_narrow_m}
+        if self.depth_range_m is not None:
+            data["depth_range_m"] = [float(v) for v in self.depth_range_m]
         if self.quality:
             data["quality"] = self.quality
         return plain_data(data)
@@ -300,11 +310,19 @@ def from_data(data: Any, source: str | Path | None = None) -> CalibrationFile:
         t = _matrix(ext["t_m"], (3,), "wide_from_narrow.t_m", source)
         if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
             raise SchemaError("wide_from_narrow.R is not a rotation", source)
+    depth_range = None
+    if "depth_range_m" in data:
+        dr = data["depth_range_m"]
+        if not (isinstance(dr, list) and len(dr) == 2) or depth_range_problem(*dr):
+            raise SchemaError(f"depth_range_m must be [min, max] metres with 0 < min < max, got {dr!r}",
+                              source)
+        depth_range = (float(dr[0]), float(dr[1]))
     quality = data.get("quality", {})
     if not isinstance(quality, dict):
         raise SchemaError("quality must be a mapping", source)
     return CalibrationFile(data["rig"], data["created_utc"], data["generator"], narrow, wide, H,
-                           region, float(zeta), R, t, {"narrow": n_extra, "wide": w_extra}, quality)
+                           region, float(zeta), R, t, {"narrow": n_extra, "wide": w_extra}, quality,
+                           depth_range)
 
 
 def read_text(path: str | Path, error: type[DualcamError] = DualcamError) -> str:

@@ -20,7 +20,7 @@ import numpy as np
 from ..errors import InputError
 from ..geometry.boxes import _outline_matrices, bbox_of_outlines, check_samples, outline_xy, validated_boxes
 from ..geometry.camera import CameraModel, as_points
-from ..geometry.homography import apply_homography, check_homography
+from ..geometry.homography import apply_homography, check_homography, depth_range_problem, plane_homography
 
 
 def map_narrow_to_wide(narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: np.ndarray,
@@ -270,4 +270,174 @@ class MappingLUT:
             exact = map_narrow_to_wide(self.narrow, self.wide, self.H_wide_from_narrow,
                                        np.stack([px[fallback], py[fallback]], axis=1))
             x[fallback], y[fallback] = exact[:, 0], exact[:, 1]
+        return x, y
+
+
+# ------------------------------------------------------------------ at a depth
+#: the depth range of traffic lights when a calibration does not give one (metres)
+DEFAULT_DEPTH_RANGE_M = (20.0, 200.0)
+
+
+def _depths(depth_m: Any, n: int, name: str = "depth_m") -> np.ndarray:
+    """``depth_m`` (a number or one per point) as (n,) float64; each positive, or NaN (no
+    depth: the caller's fallback)."""
+    try:
+        d = np.asarray(depth_m, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{name} must be a number or one number per box/point, got {depth_m!r}") from None
+    if d.ndim == 0:
+        d = np.full(n, float(d))
+    if d.shape != (n,):
+        raise InputError(f"{name} must be a number or have shape ({n},), got {d.shape}")
+    bad = (d <= 0) | np.isinf(d)
+    if bad.any():
+        raise InputError(f"{name} must be positive and finite (metres), got {d[bad][:3].tolist()}")
+    return d
+
+
+def map_at_depth(narrow: CameraModel, wide: CameraModel, R_wide_from_narrow: Any, t_wide_from_narrow_m: Any,
+                 points_narrow: Any, depth_m: Any) -> np.ndarray:
+    """Distorted narrow pixels (N, 2) of points at depth ``depth_m`` (metres along the narrow
+    optical axis; a number or one per point) -> distorted wide pixels (N, 2), exactly.
+
+    The point is ``X = Z (x, y, 1)`` with ``(x, y)`` its undistorted normalised coordinates;
+    the wide camera projects ``R X + t``. For a point in front of both cameras this is the
+    plane-induced homography ``K_w (R + t n^T / Z) K_n^-1`` with ``n = (0, 0, 1)`` [Hartley &
+    Zisserman, 2nd ed., eq. 13.2] followed by the wide distortion. A NaN depth or point, or a
+    point the chain cannot map, gives a NaN row.
+    """
+    pts = as_points(points_narrow, 2)
+    d = _depths(depth_m, pts.shape[0])
+    R = np.asarray(R_wide_from_narrow, dtype=np.float64)
+    t = np.asarray(t_wide_from_narrow_m, dtype=np.float64)
+    out = np.full(pts.shape, np.nan)
+    ok = np.all(np.isfinite(pts), axis=1) & np.isfinite(d)
+    if ok.any():
+        with np.errstate(all="ignore"):
+            xy = narrow._normalized_from_pixels(pts[ok])
+            ray = np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
+            # R X + t over Z: the same direction, and no overflow for far points
+            out[ok] = wide.project(ray @ R.T + t[None, :] / d[ok, None])
+    return out
+
+
+def depth_from_height(narrow: CameraModel, boxes: Any, height_m: Any) -> np.ndarray:
+    """(N,) depth (metres) of objects ``height_m`` tall (a number or one per box) from their
+    narrow boxes (N, 4), distorted narrow pixels: ``Z = f_y * height_m / h``, with ``h`` the
+    box's height in ideal pixels along its centre column (an upright object at depth Z spans
+    ``f_y * height / Z`` ideal pixels). NaN where the height or the box gives none."""
+    b = validated_boxes(boxes, "boxes", False)[0]
+    h = _depths(height_m, b.shape[0], "object_height_m")
+    xc = 0.5 * (b[:, 0] + b[:, 2])
+    with np.errstate(all="ignore"):
+        top = narrow.undistort_points(np.stack([xc, b[:, 1]], axis=1))
+        bottom = narrow.undistort_points(np.stack([xc, b[:, 3]], axis=1))
+        span = bottom[:, 1] - top[:, 1]
+        z = narrow.fy * h / span
+    z[~(span > 0) | ~np.isfinite(z)] = np.nan
+    return z
+
+
+def map_boxes_at_depth(narrow: CameraModel, wide: CameraModel, R_wide_from_narrow: Any,
+                       t_wide_from_narrow_m: Any, boxes: Any, depth_m: Any,
+                       samples_per_edge: int = 8, *, lut: DepthLUT | None = None) -> np.ndarray:
+    """:func:`map_boxes` for boxes whose objects lie at ``depth_m`` (a number or one per box):
+    each outline point maps through :func:`map_at_depth` (or ``lut``). A NaN depth gives a NaN
+    row: callers without a depth for a box map it with the homography instead."""
+    b = validated_boxes(boxes, "boxes", False)[0]
+    s = check_samples(samples_per_edge)
+    d = _depths(depth_m, b.shape[0])
+    if b.shape[0] == 0:
+        return np.empty((0, 4))
+    xs, ys = outline_xy(b, s)
+    dd = np.repeat(d, 4 * s)
+    if lut is None:
+        mapped = map_at_depth(narrow, wide, R_wide_from_narrow, t_wide_from_narrow_m,
+                              np.stack([xs.ravel(), ys.ravel()], axis=1), dd)
+        x, y = mapped[:, 0], mapped[:, 1]
+    else:
+        x, y = lut._map_xy(xs.ravel(), ys.ravel(), dd)
+    return bbox_of_outlines(x, y, b.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class DepthLUT:
+    """:func:`map_at_depth` tabulated for depths in a range: three :class:`MappingLUT` of the
+    plane-induced homographies at the Chebyshev nodes of the inverse depth ``s = 1 / Z`` over
+    the range, interpolated quadratically in ``s`` (Lagrange) and bilinearly in the pixel.
+
+    The depth term moves an ideal wide pixel by ``K_w t s`` (about ``f_wide * baseline / Z``,
+    a few pixels at most), over which the wide distortion is nearly linear: the mapped pixel
+    is smooth in ``s`` and a quadratic is far within the tables' own error. ``max_error_px``
+    is measured by :meth:`build` against the exact chain at the tables' cell centres, at the
+    range's ends and midway between the nodes. Depths outside the range (and points outside
+    the grid) map through the exact chain.
+    """
+
+    narrow: CameraModel
+    wide: CameraModel
+    R_wide_from_narrow: np.ndarray
+    t_wide_from_narrow_m: np.ndarray
+    depth_range_m: tuple[float, float]
+    s_nodes: np.ndarray
+    tables: tuple[MappingLUT, ...]
+    max_error_px: float
+
+    @classmethod
+    def build(cls, narrow: CameraModel, wide: CameraModel, R_wide_from_narrow: Any,
+              t_wide_from_narrow_m: Any, depth_range_m: tuple[float, float], step_px: float) -> DepthLUT:
+        z0, z1 = depth_range_m
+        if problem := depth_range_problem(z0, z1):
+            raise InputError(problem)
+        R = np.array(R_wide_from_narrow, dtype=np.float64)
+        t = np.array(t_wide_from_narrow_m, dtype=np.float64)
+        R.flags.writeable = t.flags.writeable = False
+        s_lo, s_hi = 1.0 / z1, 1.0 / z0
+        mid, half = 0.5 * (s_lo + s_hi), 0.5 * (s_hi - s_lo)
+        nodes = mid + half * np.cos(np.array([5.0, 3.0, 1.0]) * np.pi / 6)  # increasing
+        e3 = np.array([0.0, 0.0, 1.0])
+        tables = tuple(MappingLUT.build(narrow, wide, plane_homography(narrow, wide, R, t, e3, 1.0 / s),
+                                        step_px) for s in nodes)
+        lut = cls(narrow, wide, R, t, (float(z0), float(z1)), nodes, tables, np.inf)
+        first = tables[0]
+        ny, nx = first.shape
+        cx, cy = np.meshgrid(first.origin_px[0] + first.step_px * (np.arange(nx - 1) + 0.5),
+                             first.origin_px[1] + first.step_px * (np.arange(ny - 1) + 0.5))
+        px, py = cx.ravel(), cy.ravel()
+        err = []
+        for s in (s_lo, 0.5 * (nodes[0] + nodes[1]), 0.5 * (nodes[1] + nodes[2]), s_hi):
+            d = np.full(px.size, 1.0 / s)
+            x, y = lut._map_xy(px, py, d)
+            exact = map_at_depth(narrow, wide, R, t, np.stack([px, py], axis=1), d)
+            e = np.hypot(x - exact[:, 0], y - exact[:, 1])
+            err.append(e[np.isfinite(e)])
+        e = np.concatenate(err)
+        object.__setattr__(lut, "max_error_px", float(e.max()) if e.size else 0.0)
+        return lut
+
+    def _map_xy(self, px: np.ndarray, py: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s = 1.0 / depth_m
+        z0, z1 = self.depth_range_m
+        inside = (depth_m >= z0) & (depth_m <= z1)
+        x = np.full(px.shape, np.nan)
+        y = np.full(px.shape, np.nan)
+        if inside.any():
+            sel = inside.nonzero()[0]
+            ss = s[sel]
+            n0, n1, n2 = self.s_nodes
+            w = ((ss - n1) * (ss - n2) / ((n0 - n1) * (n0 - n2)),
+                 (ss - n0) * (ss - n2) / ((n1 - n0) * (n1 - n2)),
+                 (ss - n0) * (ss - n1) / ((n2 - n0) * (n2 - n1)))
+            qx, qy = px[sel], py[sel]
+            accx, accy = np.zeros(sel.size), np.zeros(sel.size)
+            for wk, table in zip(w, self.tables, strict=True):
+                tx, ty = table._map_xy(qx, qy)
+                accx += wk * tx
+                accy += wk * ty
+            x[sel], y[sel] = accx, accy
+        rest = ~inside & np.isfinite(depth_m)
+        if rest.any():
+            exact = map_at_depth(self.narrow, self.wide, self.R_wide_from_narrow, self.t_wide_from_narrow_m,
+                                 np.stack([px[rest], py[rest]], axis=1), depth_m[rest])
+            x[rest], y[rest] = exact[:, 0], exact[:, 1]
         return x, y

@@ -9,19 +9,42 @@ layout: see :mod:`.camera` (``(N, 4)`` float64 ``x0, y0, x1, y1``).
     wide_px = cal.map_points(narrow_px)                 # (N, 2) distorted wide pixels
     boxes_w = cal.map_boxes(narrow_boxes)               # (N, 4), the mapped outline's bbox
     fused = cal.fuse(narrow_boxes, wide_boxes, narrow_scores=..., wide_scores=...)
+
+Depth: a planar homography is exact at one depth only (the file's is the best single one over
+its ``depth_range_m``). With the file's extrinsics, ``depth_m`` (a number, or one per box or
+point) maps through the exact geometry at that depth, and ``object_height_m`` (a number, one per
+box, or a mapping class -> metres with ``classes``) derives each box's depth from its narrow
+height (:func:`.mapping.depth_from_height`), clamped to the depth range; a box without a depth
+(a class missing from the mapping) maps with the homography:
+
+    boxes_w = cal.map_boxes(narrow_boxes, object_height_m={0: 0.3, 1: 0.9}, classes=cls)
+    fused = cal.fuse(narrow_boxes, wide_boxes, narrow_classes=cls, wide_classes=...,
+                     object_height_m={0: 0.3})
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..errors import InputError
 from .calibfile import CalibrationFile, read_calibration
 from .fusion import FusionResult, fuse
-from .mapping import MappingLUT, map_boxes, map_narrow_to_wide
+from .mapping import (
+    DEFAULT_DEPTH_RANGE_M,
+    DepthLUT,
+    MappingLUT,
+    _depths,
+    depth_from_height,
+    map_at_depth,
+    map_boxes,
+    map_boxes_at_depth,
+    map_narrow_to_wide,
+)
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,25 +81,120 @@ class RigCalibration:
     def zeta(self) -> float:
         return self.calibration.zeta
 
-    def map_points(self, points_narrow: Any) -> np.ndarray:
-        """Distorted narrow pixels (N, 2) -> distorted wide pixels (N, 2)."""
+    @property
+    def depth_range_m(self) -> tuple[float, float]:
+        """The objects' depth range: the file's ``depth_range_m``, else 20-200 m."""
+        return self.calibration.depth_range_m or DEFAULT_DEPTH_RANGE_M
+
+    def _extrinsics(self) -> tuple[np.ndarray, np.ndarray]:
+        c = self.calibration
+        if c.R_wide_from_narrow is None or c.t_wide_from_narrow_m is None:
+            raise InputError("this calibration has no wide_from_narrow extrinsics (no board view "
+                             "both cameras saw): mapping at a depth needs them")
+        return c.R_wide_from_narrow, c.t_wide_from_narrow_m
+
+    def depth_lut(self) -> DepthLUT | None:
+        """The lookup table of the mapping at depth (None on the exact chain), built on first
+        use with the step of :attr:`lut` (three tables, tens of milliseconds) and kept."""
+        if self.lut is None:
+            return None
+        got = self.__dict__.get("_depth_lut")
+        if got is None:
+            c = self.calibration
+            R, t = self._extrinsics()
+            got = DepthLUT.build(c.narrow, c.wide, R, t, self.depth_range_m, self.lut.step_px)
+            object.__setattr__(self, "_depth_lut", got)
+        return got
+
+    def box_depths(self, boxes_narrow: Any, object_height_m: Any, classes: Any = None) -> np.ndarray:
+        """(N,) depth of each narrow box's object from its size, clamped to :attr:`depth_range_m`.
+
+        ``object_height_m``: metres, a number or one per box, or a mapping class -> metres
+        (with ``classes``, one per box); a class the mapping lacks gets NaN (no depth), and so
+        does a box within a pixel of the image's top or bottom edge: the frame cuts its
+        object, so its height tells nothing of the depth.
+        """
+        from ..geometry.boxes import validated_boxes
+
+        b = validated_boxes(boxes_narrow, "boxes", False)[0]
+        if isinstance(object_height_m, Mapping):
+            if classes is None:
+                raise InputError("object_height_m per class needs the boxes' classes")
+            cls = np.asarray(classes)
+            if cls.shape != (b.shape[0],):
+                raise InputError(f"classes must have shape ({b.shape[0]},), one per box, got {cls.shape}")
+            lookup = {_class_key(k): v for k, v in object_height_m.items()}
+            heights = np.array([lookup.get(_class_key(k), np.nan) for k in cls.tolist()], dtype=np.float64)
+        else:
+            heights = object_height_m
+        narrow = self.calibration.narrow
+        z = depth_from_height(narrow, b, heights)
+        z[(b[:, 1] <= 0.5) | (b[:, 3] >= narrow.height - 1.5)] = np.nan  # cut by the frame
+        z0, z1 = self.depth_range_m
+        return np.where(np.isnan(z), np.nan, np.clip(z, z0, z1))
+
+    def map_points(self, points_narrow: Any, depth_m: Any = None) -> np.ndarray:
+        """Distorted narrow pixels (N, 2) -> distorted wide pixels (N, 2); ``depth_m`` (a
+        number or one per point): the exact geometry at that depth instead of the homography."""
+        c = self.calibration
+        if depth_m is not None:
+            R, t = self._extrinsics()
+            lut = self.depth_lut()
+            if lut is None:
+                return map_at_depth(c.narrow, c.wide, R, t, points_narrow, depth_m)
+            from ..geometry.camera import as_points
+
+            p = as_points(points_narrow, 2)
+            x, y = lut._map_xy(p[:, 0], p[:, 1], _depths(depth_m, p.shape[0]))
+            return np.stack([x, y], axis=1)
         if self.lut is not None:
             return self.lut.map_points(points_narrow)
-        c = self.calibration
         return map_narrow_to_wide(c.narrow, c.wide, c.H_wide_from_narrow, points_narrow)
 
-    def map_boxes(self, boxes_narrow: Any, samples_per_edge: int = 8) -> np.ndarray:
-        """Narrow boxes (N, 4) -> bounding boxes (N, 4) of their mapped outlines (wide px)."""
-        # the table's own cameras and H (equal to the file's, checked when it was built)
-        c = self.calibration if self.lut is None else self.lut
-        return map_boxes(c.narrow, c.wide, c.H_wide_from_narrow, boxes_narrow, samples_per_edge,
-                         lut=self.lut)
+    def map_boxes(self, boxes_narrow: Any, samples_per_edge: int = 8, depth_m: Any = None,
+                  object_height_m: Any = None, classes: Any = None) -> np.ndarray:
+        """Narrow boxes (N, 4) -> bounding boxes (N, 4) of their mapped outlines (wide px).
+
+        ``depth_m`` (a number or one per box) or ``object_height_m`` (see :meth:`box_depths`):
+        each box maps at its depth; boxes without one, and all boxes without either option,
+        map with the file's homography.
+        """
+        if depth_m is not None and object_height_m is not None:
+            raise InputError("give depth_m or object_height_m, not both")
+        if depth_m is None and object_height_m is None:
+            # the table's own cameras and H (equal to the file's, checked when it was built)
+            c = self.calibration if self.lut is None else self.lut
+            return map_boxes(c.narrow, c.wide, c.H_wide_from_narrow, boxes_narrow, samples_per_edge,
+                             lut=self.lut)
+        from ..geometry.boxes import validated_boxes
+
+        b = validated_boxes(boxes_narrow, "boxes", False)[0]
+        d = (_depths(depth_m, b.shape[0]) if depth_m is not None
+             else self.box_depths(b, object_height_m, classes))
+        c = self.calibration
+        R, t = self._extrinsics()
+        out = map_boxes_at_depth(c.narrow, c.wide, R, t, b, d, samples_per_edge, lut=self.depth_lut())
+        none = np.isnan(d)
+        if none.any():
+            out[none] = self.map_boxes(b[none], samples_per_edge)
+        return out
 
     def fuse(self, narrow_boxes: Any, wide_boxes: Any, narrow_scores: Any = None,
              wide_scores: Any = None, narrow_classes: Any = None, wide_classes: Any = None,
-             zeta: float | None = None) -> FusionResult:
-        """Map the narrow boxes and fuse them with the wide ones (rule: :func:`.fusion.fuse`)."""
-        mapped = self.map_boxes(narrow_boxes)
+             zeta: float | None = None, depth_m: Any = None, object_height_m: Any = None) -> FusionResult:
+        """Map the narrow boxes (at ``depth_m`` or from ``object_height_m``, see
+        :meth:`map_boxes`) and fuse them with the wide ones (rule: :func:`.fusion.fuse`)."""
+        mapped = self.map_boxes(narrow_boxes, depth_m=depth_m, object_height_m=object_height_m,
+                                classes=narrow_classes)
         return fuse(mapped, wide_boxes, self.calibration.region,
                     self.zeta if zeta is None else zeta, narrow_scores, wide_scores,
                     narrow_classes, wide_classes)
+
+
+def _class_key(value: Any) -> Any:
+    """Class labels compare as numbers when they are numbers (3, 3.0 and "3" alike)."""
+    try:
+        f = float(value)
+    except (TypeError, ValueError):
+        return value
+    return int(f) if f.is_integer() else f
