@@ -20,8 +20,10 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 _state = {"debug": False}
-_err = Console(stderr=True)
-_out = Console()
+# soft wrap: a message is never broken by a hard newline (a path in it stays one piece to copy);
+# tables still fit the terminal
+_err = Console(stderr=True, soft_wrap=True)
+_out = Console(soft_wrap=True)
 
 
 def _version(value: bool) -> None:
