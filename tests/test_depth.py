@@ -130,6 +130,19 @@ def test_depth_table_within_its_bound_and_exact_outside_the_range(tmp_path: Path
     assert err.max() <= lut.max_error_px, (err.max(), lut.max_error_px)
     far = np.full(px.shape[0], 900.0)  # beyond the range: the exact chain
     np.testing.assert_array_equal(cal.map_points(px, depth_m=far), exact.map_points(px, depth_m=far))
+    # boxes through the tables in one pass give the per-point interpolation's numbers
+    boxes = np.concatenate([px[:300], px[:300] + rng.uniform(2, 60, (300, 2))], axis=1)
+    boxes[:, 2:] = np.minimum(boxes[:, 2:], [1919.5, 1079.5])
+    zb = z[:300]
+    from dualcam_calib.geometry.boxes import bbox_of_outlines, outline_xy
+
+    xs, ys = outline_xy(boxes, 8)
+    x, y = lut._map_xy(xs.ravel(), ys.ravel(), np.repeat(zb, 32))
+    np.testing.assert_allclose(lut._map_boxes(boxes, 8, zb), bbox_of_outlines(x, y, 300), rtol=0, atol=1e-9)
+    # the narrow undistortion on the grid, for depths from heights: 0.01 px on a 3 px box is a
+    # 0.3% depth error, 1e-5 px of mapping at 20 m
+    err = np.hypot(*(lut.ideal_narrow(px) - truth.narrow.undistort_points(px)).T)
+    assert err.max() < 0.01, err.max()
 
 
 # ------------------------------------------------------------------ traffic lights

@@ -321,18 +321,21 @@ def map_at_depth(narrow: CameraModel, wide: CameraModel, R_wide_from_narrow: Any
     return out
 
 
-def depth_from_height(narrow: CameraModel, boxes: Any, height_m: Any) -> np.ndarray:
+def depth_from_height(narrow: CameraModel, boxes: Any, height_m: Any,
+                      undistort: Any = None) -> np.ndarray:
     """(N,) depth (metres) of objects ``height_m`` tall (a number or one per box) from their
     narrow boxes (N, 4), distorted narrow pixels: ``Z = f_y * height_m / h``, with ``h`` the
     box's height in ideal pixels along its centre column (an upright object at depth Z spans
-    ``f_y * height / Z`` ideal pixels). NaN where the height or the box gives none."""
+    ``f_y * height / Z`` ideal pixels). NaN where the height or the box gives none.
+    ``undistort``: distorted -> ideal narrow pixels (N, 2) if not the camera's own (e.g.
+    :meth:`DepthLUT.ideal_narrow`)."""
     b = validated_boxes(boxes, "boxes", False)[0]
     h = _depths(height_m, b.shape[0], "object_height_m")
     xc = 0.5 * (b[:, 0] + b[:, 2])
+    fn = narrow.undistort_points if undistort is None else undistort
     with np.errstate(all="ignore"):
-        top = narrow.undistort_points(np.stack([xc, b[:, 1]], axis=1))
-        bottom = narrow.undistort_points(np.stack([xc, b[:, 3]], axis=1))
-        span = bottom[:, 1] - top[:, 1]
+        ends = fn(np.concatenate([np.stack([xc, b[:, 1]], axis=1), np.stack([xc, b[:, 3]], axis=1)]))
+        span = ends[b.shape[0]:, 1] - ends[:b.shape[0], 1]
         z = narrow.fy * h / span
     z[~(span > 0) | ~np.isfinite(z)] = np.nan
     return z
@@ -349,6 +352,10 @@ def map_boxes_at_depth(narrow: CameraModel, wide: CameraModel, R_wide_from_narro
     d = _depths(depth_m, b.shape[0])
     if b.shape[0] == 0:
         return np.empty((0, 4))
+    if lut is not None:
+        fast = lut._map_boxes(b, s, d)
+        if fast is not None:
+            return fast
     xs, ys = outline_xy(b, s)
     dd = np.repeat(d, 4 * s)
     if lut is None:
@@ -382,6 +389,57 @@ class DepthLUT:
     s_nodes: np.ndarray
     tables: tuple[MappingLUT, ...]
     max_error_px: float
+
+    def __post_init__(self) -> None:
+        # the narrow undistortion on the tables' grid (for depths from box heights), and the
+        # three tables' cell coefficients side by side (one gather for all three)
+        first = self.tables[0]
+        ny, nx = first.shape
+        gx, gy = np.meshgrid(first.origin_px[0] + first.step_px * np.arange(nx),
+                             first.origin_px[1] + first.step_px * np.arange(ny))
+        ideal = self.narrow.undistort_points(np.stack([gx.ravel(), gy.ravel()], axis=1)).reshape(ny, nx, 2)
+        object.__setattr__(self, "_ideal", MappingLUT(self.narrow, self.narrow, np.eye(3), first.step_px,
+                                                      first.origin_px, ideal, np.nan))
+        object.__setattr__(self, "_coef12", np.stack([t._coef4 for t in self.tables]))  # type: ignore[attr-defined]
+
+    def ideal_narrow(self, pixels: np.ndarray) -> np.ndarray:
+        """Distorted narrow pixels (N, 2) -> ideal narrow pixels, interpolated on the grid
+        (exact chain off it): ~0.01 px at most, which moves a depth from a box's height by
+        ~0.3% on a 3 px box."""
+        x, y = self._ideal._map_xy(pixels[:, 0], pixels[:, 1])  # type: ignore[attr-defined]
+        inside = np.isfinite(x) & np.isfinite(y)
+        if not inside.all():
+            exact = self.narrow.undistort_points(pixels[~inside])
+            x[~inside], y[~inside] = exact[:, 0], exact[:, 1]
+        return np.stack([x, y], axis=1)
+
+    def _map_boxes(self, b: np.ndarray, s: int, depth_m: np.ndarray) -> np.ndarray | None:
+        """:func:`map_boxes_at_depth` of valid boxes with one finite depth each inside the
+        range, all three tables in one pass (their grids are the same); None when an outline
+        point leaves the grid or a table has NaN nodes (then :meth:`_map_xy`)."""
+        first = self.tables[0]
+        if not all(t._finite for t in self.tables):  # type: ignore[attr-defined]
+            return None
+        z0, z1 = self.depth_range_m
+        if not bool(np.all((depth_m >= z0) & (depth_m <= z1))):
+            return None
+        M, origin, inv, last, last_i = first._outline(s)
+        uv = (b @ M - origin) * inv
+        if not (uv.min() >= 0.0 and (uv <= last).all()):
+            return None
+        ij = np.minimum(uv.astype(np.intp), last_i)
+        f = uv - ij
+        m = 4 * s
+        fu, fv = f[:, :m], f[:, m:]
+        c = self._coef12.take(ij[:, m:] * (first.shape[1] - 1) + ij[:, :m], axis=3)  # type: ignore[attr-defined]
+        xy = c[:, 0] + fu * c[:, 1] + fv * (c[:, 2] + fu * c[:, 3])  # (3, 2, N, 4s)
+        ss = 1.0 / depth_m
+        n0, n1, n2 = self.s_nodes
+        w = np.stack([(ss - n1) * (ss - n2) / ((n0 - n1) * (n0 - n2)),
+                      (ss - n0) * (ss - n2) / ((n1 - n0) * (n1 - n2)),
+                      (ss - n0) * (ss - n1) / ((n2 - n0) * (n2 - n1))])  # (3, N)
+        xy = np.einsum("kn,kcnp->cnp", w, xy)
+        return np.concatenate([xy.min(axis=2), xy.max(axis=2)]).T.copy()
 
     @classmethod
     def build(cls, narrow: CameraModel, wide: CameraModel, R_wide_from_narrow: Any,

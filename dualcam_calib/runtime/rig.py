@@ -128,7 +128,8 @@ class RigCalibration:
         else:
             heights = object_height_m
         narrow = self.calibration.narrow
-        z = depth_from_height(narrow, b, heights)
+        lut = self.depth_lut() if self.lut is not None else None
+        z = depth_from_height(narrow, b, heights, None if lut is None else lut.ideal_narrow)
         z[(b[:, 1] <= 0.5) | (b[:, 3] >= narrow.height - 1.5)] = np.nan  # cut by the frame
         z0, z1 = self.depth_range_m
         return np.where(np.isnan(z), np.nan, np.clip(z, z0, z1))
@@ -173,10 +174,14 @@ class RigCalibration:
              else self.box_depths(b, object_height_m, classes))
         c = self.calibration
         R, t = self._extrinsics()
-        out = map_boxes_at_depth(c.narrow, c.wide, R, t, b, d, samples_per_edge, lut=self.depth_lut())
-        none = np.isnan(d)
-        if none.any():
-            out[none] = self.map_boxes(b[none], samples_per_edge)
+        has = ~np.isnan(d)
+        if has.all():
+            return map_boxes_at_depth(c.narrow, c.wide, R, t, b, d, samples_per_edge, lut=self.depth_lut())
+        out = np.empty((b.shape[0], 4))
+        out[~has] = self.map_boxes(b[~has], samples_per_edge)
+        if has.any():
+            out[has] = map_boxes_at_depth(c.narrow, c.wide, R, t, b[has], d[has], samples_per_edge,
+                                          lut=self.depth_lut())
         return out
 
     def fuse(self, narrow_boxes: Any, wide_boxes: Any, narrow_scores: Any = None,
