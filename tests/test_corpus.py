@@ -316,6 +316,12 @@ def target_negative(root: Path) -> Case:
                 "square_size_m must be a positive number of metres, got -0.05")
 
 
+def target_millimetres(root: Path) -> Case:
+    return Case(["make-target", str(CORPUS / "target_millimetres.yaml"), "--out", str(root / "t.pdf")],
+                CORPUS / "target_millimetres.yaml",
+                re.escape("square_size_m must be from 1e-05 to 10 m, got 50 (metres, not millimetres?)"))
+
+
 def target_negative_inline(root: Path) -> Case:
     cap = _capture(root / "cap", target={**TARGET, "marker_size_m": -0.03})
     return Case(_intrinsics(root, cap), cap / "rig.yaml", "marker_size_m must be a positive number")
@@ -425,8 +431,8 @@ CASES: list[Callable[[Path], Case]] = [
     blank_scene_pairs, zeta_above_one, zeta_zero, out_under_a_file, rig_name_escapes,
     rig_name_nested, calib_rig_escapes, map_labels_onto_itself,
     scene_stem_in_one_camera, target_typo_in_rig, target_typo_make_target, target_negative,
-    target_negative_inline, rig_not_yaml, calib_missing_key, calib_wrong_schema, calib_nan,
-    calib_singular_h, calib_nan_validate, box_x1_before_x0, box_nan, box_overflowing,
+    target_millimetres, target_negative_inline, rig_not_yaml, calib_missing_key, calib_wrong_schema,
+    calib_nan, calib_singular_h, calib_nan_validate, box_x1_before_x0, box_nan, box_overflowing,
     box_huge_class, labels_nan_map, labels_empty_folder, detections_empty_folder,
 ]
 

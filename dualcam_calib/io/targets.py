@@ -95,6 +95,10 @@ def _dictionary_size(name: str) -> int:
     return int(cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, name)).bytesList.shape[0])
 
 
+#: the sizes a target's squares and markers may have (metres)
+MIN_SIZE_M, MAX_SIZE_M = 1e-5, 10.0
+
+
 def target_from_dict(data: Any, source: str | Path | None = None) -> TargetSpec:
     """Build a target spec from parsed YAML, rejecting unknown keys and bad values."""
     if not isinstance(data, dict):
@@ -131,13 +135,19 @@ def target_from_dict(data: Any, source: str | Path | None = None) -> TargetSpec:
             ):
                 raise TargetError(f"{name} must be a positive number of metres, got {value!r}",
                                   source)
+            # a square of 10 um to 10 m: beyond, the units are wrong (and corner coordinates, in
+            # OpenCV's float32, overflow)
+            if not MIN_SIZE_M <= value <= MAX_SIZE_M:
+                raise TargetError(f"{name} must be from {MIN_SIZE_M:g} to {MAX_SIZE_M:g} m, got "
+                                  f"{value!r} (metres, not millimetres?)", source)
             value = float(value)
         elif name == "dictionary" and value not in ARUCO_DICTIONARIES:
             raise TargetError(f"unknown ArUco dictionary {value!r}", source)
         values[name] = value
     spec = cls(**values)
     if isinstance(spec, CharucoSpec):
-        if spec.marker_size_m >= spec.square_size_m:
+        # compared as OpenCV stores them (float32), which would refuse the board itself
+        if np.float32(spec.marker_size_m) >= np.float32(spec.square_size_m):
             raise TargetError(
                 f"marker_size_m ({spec.marker_size_m}) must be smaller than square_size_m "
                 f"({spec.square_size_m})", source
