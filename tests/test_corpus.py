@@ -319,7 +319,7 @@ def target_negative(root: Path) -> Case:
 def target_millimetres(root: Path) -> Case:
     return Case(["make-target", str(CORPUS / "target_millimetres.yaml"), "--out", str(root / "t.pdf")],
                 CORPUS / "target_millimetres.yaml",
-                re.escape("square_size_m must be from 1e-05 to 10 m, got 50 (metres, not millimetres?)"))
+                re.escape("square_size_m must be from 1e-07 to 10000 m, got 50000000.0"))
 
 
 def target_negative_inline(root: Path) -> Case:

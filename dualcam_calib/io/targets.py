@@ -96,7 +96,7 @@ def _dictionary_size(name: str) -> int:
 
 
 #: the sizes a target's squares and markers may have (metres)
-MIN_SIZE_M, MAX_SIZE_M = 1e-5, 10.0
+MIN_SIZE_M, MAX_SIZE_M = 1e-7, 1e4
 
 
 def target_from_dict(data: Any, source: str | Path | None = None) -> TargetSpec:
@@ -135,11 +135,12 @@ def target_from_dict(data: Any, source: str | Path | None = None) -> TargetSpec:
             ):
                 raise TargetError(f"{name} must be a positive number of metres, got {value!r}",
                                   source)
-            # a square of 10 um to 10 m: beyond, the units are wrong (and corner coordinates, in
-            # OpenCV's float32, overflow)
+            # beyond these no computation holds (OpenCV's float32 corners overflow or vanish);
+            # sizes in other units within them are calibrated and fail the verdict's
+            # plausibility checks, with the files written (what a user can then inspect)
             if not MIN_SIZE_M <= value <= MAX_SIZE_M:
                 raise TargetError(f"{name} must be from {MIN_SIZE_M:g} to {MAX_SIZE_M:g} m, got "
-                                  f"{value!r} (metres, not millimetres?)", source)
+                                  f"{value!r}", source)
             value = float(value)
         elif name == "dictionary" and value not in ARUCO_DICTIONARIES:
             raise TargetError(f"unknown ArUco dictionary {value!r}", source)
