@@ -172,6 +172,32 @@ def mapping_uncertainty(narrow: CameraModel, wide: CameraModel, ref: Refinement,
     return np.sqrt(np.maximum(var, 0.0))
 
 
+def _fd_steps(v: np.ndarray) -> np.ndarray:
+    """Central-difference steps for parameters ``v``: relative, with a floor."""
+    return 1e-6 * np.maximum(np.abs(v), 1e-2)
+
+
+def _perturbed_cameras(cam: CameraModel) -> Any:
+    """``(step, camera + step, camera - step)`` for each intrinsics parameter of ``cam`` in the
+    solver's order (``fx, fy, cx, cy, distortion``)."""
+    from .bundle import camera_from_params, params_from_camera
+
+    theta = params_from_camera(cam)
+    ht = _fd_steps(theta)
+    for j in range(theta.size):
+        e = np.zeros_like(theta)
+        e[j] = ht[j]
+        yield (ht[j], camera_from_params(cam.model, cam.image_size, theta + e),
+               camera_from_params(cam.model, cam.image_size, theta - e))
+
+
+def _spread(J: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """1-sigma (px) per pixel of a mapping with Jacobian ``J`` (2N, K) and covariance ``cov``."""
+    J = np.nan_to_num(J)
+    var = np.sum((J @ cov) * J, axis=1).reshape(-1, 2).sum(axis=1)
+    return np.sqrt(np.maximum(var, 0.0))
+
+
 def chain_mapping_uncertainty(narrow: CameraModel, narrow_cov: np.ndarray, wide: CameraModel,
                               wide_cov: np.ndarray, res: HomographyResult, pixels: np.ndarray
                               ) -> dict[str, np.ndarray]:
@@ -185,8 +211,6 @@ def chain_mapping_uncertainty(narrow: CameraModel, narrow_cov: np.ndarray, wide:
     ``dp/dtheta = -(J_p^T J_p)^-1 J_p^T dr/dtheta``]. Pixels where a camera was never observed
     get its extrapolated covariance: the uncertainty grows there.
     """
-    from .bundle import camera_from_params, params_from_camera
-
     ref = res.refinement
     Hn = ref.T_dst @ ref.H @ np.linalg.inv(ref.T_src)
     p0 = (Hn / Hn[2, 2]).ravel()[:8]
@@ -199,32 +223,21 @@ def chain_mapping_uncertainty(narrow: CameraModel, narrow_cov: np.ndarray, wide:
                             apply_homography(np.linalg.inv(H), dst) - src], 1)
         return np.nan_to_num(r, nan=0.0).ravel()
 
-    def steps(v: np.ndarray) -> np.ndarray:
-        return 1e-6 * np.maximum(np.abs(v), 1e-2)
-
-    hp = steps(p0)
+    hp = _fd_steps(p0)
     Jp = np.stack([(resid(p0 + e, narrow, wide) - resid(p0 - e, narrow, wide)) / (2 * h)
                    for e, h in ((np.eye(8)[j] * hp[j], hp[j]) for j in range(8))], axis=1)
     solve = np.linalg.pinv(Jp.T @ Jp) @ Jp.T
     parts = {}
     for name, cam, cov in (("narrow_intrinsics", narrow, narrow_cov), ("wide_intrinsics", wide, wide_cov)):
-        theta = params_from_camera(cam)
-        ht = steps(theta)
         cols = []
-        for j in range(theta.size):
-            e = np.zeros_like(theta)
-            e[j] = ht[j]
-            plus = camera_from_params(cam.model, cam.image_size, theta + e)
-            minus = camera_from_params(cam.model, cam.image_size, theta - e)
+        for h, plus, minus in _perturbed_cameras(cam):
             args_p = (plus, wide) if name.startswith("narrow") else (narrow, plus)
             args_m = (minus, wide) if name.startswith("narrow") else (narrow, minus)
-            dp = -solve @ ((resid(p0, *args_p) - resid(p0, *args_m)) / (2 * ht[j]))
-            a = map_narrow_to_wide(*args_p, _h_from_params(p0 + ht[j] * dp, ref.T_src, ref.T_dst), pixels)
-            b = map_narrow_to_wide(*args_m, _h_from_params(p0 - ht[j] * dp, ref.T_src, ref.T_dst), pixels)
-            cols.append(((a - b) / (2 * ht[j])).ravel())
-        J = np.nan_to_num(np.stack(cols, axis=1))
-        var = np.sum((J @ cov) * J, axis=1).reshape(-1, 2).sum(axis=1)
-        parts[name] = np.sqrt(np.maximum(var, 0.0))
+            dp = -solve @ ((resid(p0, *args_p) - resid(p0, *args_m)) / (2 * h))
+            a = map_narrow_to_wide(*args_p, _h_from_params(p0 + h * dp, ref.T_src, ref.T_dst), pixels)
+            b = map_narrow_to_wide(*args_m, _h_from_params(p0 - h * dp, ref.T_src, ref.T_dst), pixels)
+            cols.append(((a - b) / (2 * h)).ravel())
+        parts[name] = _spread(np.stack(cols, axis=1), cov)
     parts["matches"] = mapping_uncertainty(narrow, wide, ref, pixels)
     parts["total"] = np.sqrt(sum(v**2 for v in parts.values()))
     return parts
@@ -245,37 +258,21 @@ def plane_mapping_uncertainty(narrow: CameraModel, narrow_cov: np.ndarray, wide:
     turn of the rig explains is removed first: the board views both cameras saw pull the rig's
     rotation to absorb it (the best-fit rotation the intrinsics' own uncertainty is stated
     after)."""
-    from .bundle import camera_from_params, params_from_camera
-
     rvec = cv2.Rodrigues(np.asarray(R, dtype=np.float64))[0].ravel()
 
     def mapped(cam_n: CameraModel, cam_w: CameraModel, rv: np.ndarray, tt: np.ndarray) -> np.ndarray:
         return map_at_depth(cam_n, cam_w, cv2.Rodrigues(rv)[0], tt, pixels, depth_m)
 
-    def steps(v: np.ndarray) -> np.ndarray:
-        return 1e-6 * np.maximum(np.abs(v), 1e-2)
-
-    def spread(J: np.ndarray, cov: np.ndarray) -> np.ndarray:
-        J = np.nan_to_num(J)
-        var = np.sum((J @ cov) * J, axis=1).reshape(-1, 2).sum(axis=1)
-        return np.sqrt(np.maximum(var, 0.0))
-
     parts = {}
     jac = []
     for name, cam, cov in (("narrow_intrinsics", narrow, narrow_cov), ("wide_intrinsics", wide, wide_cov)):
-        theta = params_from_camera(cam)
-        ht = steps(theta)
         cols = []
-        for j in range(theta.size):
-            e = np.zeros_like(theta)
-            e[j] = ht[j]
-            plus = camera_from_params(cam.model, cam.image_size, theta + e)
-            minus = camera_from_params(cam.model, cam.image_size, theta - e)
+        for h, plus, minus in _perturbed_cameras(cam):
             a = mapped(plus, wide, rvec, t) if name.startswith("narrow") else mapped(narrow, plus, rvec, t)
             b = mapped(minus, wide, rvec, t) if name.startswith("narrow") else mapped(narrow, minus, rvec, t)
-            cols.append(((a - b) / (2 * ht[j])).ravel())
+            cols.append(((a - b) / (2 * h)).ravel())
         jac.append(np.stack(cols, axis=1))
-        parts[name] = spread(jac[-1], cov)
+        parts[name] = _spread(jac[-1], cov)
     x0 = np.concatenate([rvec, t])
     hx = np.full(6, 1e-7)
     cols = []
@@ -286,14 +283,14 @@ def plane_mapping_uncertainty(narrow: CameraModel, narrow_cov: np.ndarray, wide:
         a, b = mapped(narrow, wide, xp[:3], xp[3:]), mapped(narrow, wide, xm[:3], xm[3:])
         cols.append(((a - b) / (2 * hx[j])).ravel())
     jac.append(np.stack(cols, axis=1))
-    parts["extrinsics"] = spread(jac[-1], rig_cov)
+    parts["extrinsics"] = _spread(jac[-1], rig_cov)
     J = np.concatenate(jac, axis=1)
     if joint_cov is not None and joint_cov.shape == (J.shape[1], J.shape[1]):
-        parts["total"] = spread(J, joint_cov)
+        parts["total"] = _spread(J, joint_cov)
     else:
         J_rot = np.nan_to_num(jac[2][:, :3])
         absorb = J_rot @ np.linalg.pinv(J_rot)  # projection onto what a rig rotation explains
-        kept = [spread(Jc - absorb @ np.nan_to_num(Jc), cov)
+        kept = [_spread(Jc - absorb @ np.nan_to_num(Jc), cov)
                 for Jc, cov in ((jac[0], narrow_cov), (jac[1], wide_cov))]
         parts["total"] = np.sqrt(kept[0] ** 2 + kept[1] ** 2 + parts["extrinsics"] ** 2)
     return parts
