@@ -44,17 +44,13 @@ def chromium() -> str:
 
 def images_in_browser(page: Path, timeout_s: float = 120.0) -> dict:
     """``{"title": ..., "images": [{"alt", "complete", "width", "height"}, ...]}`` as Chromium saw it."""
-    exe = chromium()
     text = page.read_text(encoding="utf-8")
     if "</body>" not in text:
         raise ValueError(f"{page}: no </body>")
     with tempfile.TemporaryDirectory(prefix="dualcam-chromium-") as tmp:
         probe = Path(tmp) / page.name
         probe.write_text(text.replace("</body>", _PROBE + "</body>", 1), encoding="utf-8")
-        cmd = [exe, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-               "--disable-background-networking", "--disable-component-update", "--disable-sync",
-               "--disable-dev-shm-usage", f"--user-data-dir={Path(tmp) / 'profile'}",
-               "--virtual-time-budget=10000", "--dump-dom", probe.as_uri()]
+        cmd = [*_headless(tmp), "--virtual-time-budget=10000", "--dump-dom", probe.as_uri()]
         out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
     m = re.search(r'<pre id="dualcam-image-probe">(.*?)</pre>', out.stdout, re.S)
     if m is None:
@@ -63,3 +59,31 @@ def images_in_browser(page: Path, timeout_s: float = 120.0) -> dict:
     import html
 
     return json.loads(html.unescape(m.group(1)))
+
+
+def _headless(tmp: str) -> list[str]:
+    return [chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+            "--disable-background-networking", "--disable-component-update", "--disable-sync",
+            "--disable-dev-shm-usage", f"--user-data-dir={Path(tmp) / 'profile'}"]
+
+
+def screenshot(url: str, out: Path, size: tuple[int, int] = (1400, 1000), budget_ms: int = 1500,
+               timeout_s: float = 120.0) -> Path:
+    """A PNG of ``url`` (a live page: its scripts run ``budget_ms`` of virtual time first)."""
+    with tempfile.TemporaryDirectory(prefix="dualcam-chromium-") as tmp:
+        cmd = [*_headless(tmp), f"--window-size={size[0]},{size[1]}",
+               f"--virtual-time-budget={budget_ms}", f"--screenshot={out}", url]
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
+    if not out.is_file():
+        raise AssertionError(f"Chromium wrote no screenshot (exit {res.returncode}): {res.stderr[-2000:]}")
+    return out
+
+
+def dom_of(url: str, budget_ms: int = 1500, timeout_s: float = 120.0) -> str:
+    """The DOM of ``url`` after its scripts ran ``budget_ms`` of virtual time."""
+    with tempfile.TemporaryDirectory(prefix="dualcam-chromium-") as tmp:
+        cmd = [*_headless(tmp), f"--virtual-time-budget={budget_ms}", "--dump-dom", url]
+        res = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s, check=False)
+    if "<body" not in res.stdout:
+        raise AssertionError(f"Chromium printed no DOM (exit {res.returncode}): {res.stderr[-2000:]}")
+    return res.stdout

@@ -18,29 +18,51 @@ import pytest
 from dualcam_calib.sim.render import SimOptions, write_capture
 
 
+def rendered_once(tmp_path_factory: pytest.TempPathFactory, name: str, opt: SimOptions) -> Path:
+    """A capture rendered once per test run, even with the tests spread over xdist workers.
+
+    Each worker holds its own session fixtures; a render takes a minute here, so the first
+    worker to need one renders it under a file lock in the folder all workers of the run share
+    (pytest's base temp's parent) and the others wait for it and read it. Read-only for tests.
+    """
+    import fcntl
+    import shutil
+
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent
+    shared = root / "rendered"
+    shared.mkdir(exist_ok=True)
+    out = shared / name
+    with open(shared / f"{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not out.is_dir():
+            part = shared / f"{name}.part"
+            shutil.rmtree(part, ignore_errors=True)
+            write_capture(part, opt)
+            part.rename(out)
+    return out
+
+
 @pytest.fixture(scope="session")
 def small_capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A rendered DualCam capture (seed 21): 16 board instants, 1 scene pair, JPEG."""
-    out = tmp_path_factory.mktemp("capture") / "small"
-    write_capture(out, SimOptions(seed=21, n_boards=16, n_scenes=1, supersample=2))
-    return out
+    return rendered_once(tmp_path_factory, "small", SimOptions(seed=21, n_boards=16, n_scenes=1,
+                                                                supersample=2))
 
 
 @pytest.fixture(scope="session")
 def same_rig_capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The rig of ``small_capture`` captured again: 16 other board instants, another scene."""
-    out = tmp_path_factory.mktemp("capture") / "same_rig"
-    write_capture(out, SimOptions(seed=22, rig_seed=21, n_boards=16, n_scenes=1, supersample=2))
-    return out
+    return rendered_once(tmp_path_factory, "same_rig", SimOptions(seed=22, rig_seed=21, n_boards=16,
+                                                                   n_scenes=1, supersample=2))
 
 
 @pytest.fixture(scope="session")
 def knocked_capture(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The rig of ``small_capture`` with its wide camera turned 0.3 deg (yaw): 6 boards, 1 scene."""
-    out = tmp_path_factory.mktemp("capture") / "knocked"
-    write_capture(out, SimOptions(seed=23, rig_seed=21, n_boards=6, n_scenes=1, supersample=2,
-                                  wide_rotation_deg=(0.0, 0.3, 0.0)))
-    return out
+    return rendered_once(tmp_path_factory, "knocked", SimOptions(
+        seed=23, rig_seed=21, n_boards=6, n_scenes=1, supersample=2, wide_rotation_deg=(0.0, 0.3, 0.0)))
 
 
 @dataclasses.dataclass

@@ -278,3 +278,89 @@ def test_scene_pairs_are_textured_and_spread(tmp_path: Path) -> None:
     assert 4 <= len(kept) <= 6 and kept == sorted(kept)
     assert np.diff(kept).min() >= 5  # spread over the recording, not bunched
     assert rep.reasons["narrow"]["little texture"] > 0
+
+
+# ------------------------------------------------------------------ capture (live page)
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _get_json(url: str) -> dict:
+    import urllib.request
+
+    with urllib.request.urlopen(url, timeout=10) as r:
+        return json.loads(r.read())
+
+
+def _board_files(capture: Path, cam: str) -> int:
+    folder = capture / "boards" / cam
+    return len([p for p in folder.iterdir() if p.suffix == ".png"]) if folder.is_dir() else 0
+
+
+def test_capture_page_updates_in_a_browser_and_keeps_what_extract_keeps(
+        extracted: Any, videos: Any, source: Path, tmp_path: Path) -> None:
+    """The page in headless Chromium while ``capture`` replays the two videos: its previews
+    change, the status it reads matches the capture folder, and the capture ends with exactly
+    the frames ``extract`` keeps from the same videos (one selection for both commands; the
+    calibration from them is test_extracted_capture_calibrates_as_well_as_the_rendered_one's)."""
+    import subprocess
+    import sys
+    import time
+
+    from browser import dom_of, screenshot
+
+    ext_out, _, ext_rep = extracted
+    out = tmp_path / "live"
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}/"
+    proc = subprocess.Popen([sys.executable, "-m", "dualcam_calib", "capture", "--narrow", str(videos.narrow),
+                             "--wide", str(videos.wide), "--out", str(out), "--rig", str(source / "rig.yaml"),
+                             "--port", str(port), "--speed", "0", "--no-cache"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        status = None
+        for _ in range(600):
+            try:
+                status = _get_json(url + "status.json")
+                if status["frames_looked_at"] >= 20:
+                    break
+            except OSError:
+                pass
+            time.sleep(0.1)
+        assert status is not None and status["running"], status
+        shots = [screenshot(url, tmp_path / f"page{k}.png") for k in range(2)]
+        # the status the page reads is the capture folder: counts taken around a listing
+        before = _get_json(url + "status.json")
+        files = {cam: _board_files(out, cam) for cam in ("narrow", "wide")}
+        after = _get_json(url + "status.json")
+        for cam in ("narrow", "wide"):
+            assert before["views"][cam] <= files[cam] <= after["views"][cam], (cam, before, files, after)
+        dom = dom_of(url)
+    finally:
+        output, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, output
+    a, b = (cv2.imread(str(s)) for s in shots)
+    assert a.shape == b.shape and a.shape[0] >= 900
+    assert float(np.abs(a.astype(int) - b.astype(int)).mean()) > 0.5, "the page did not change"
+    import html
+    import re
+
+    state = json.loads(html.unescape(re.search(r'data-status="([^"]*)"', dom).group(1)))
+    assert state["seq"] >= 1 and state["hint"], state
+    assert int(re.search(r'data-updates="(\d+)"', dom).group(1)) >= 2
+    assert re.search(r'id="preview-narrow"[^>]*src="[^"]*/preview/narrow.jpg\?seq=\d+"', dom), dom[:3000]
+    assert "capture page: http://127.0.0.1" in output and "a source ended" in output
+
+    rep = json.loads((out / "capture.json").read_text())
+    assert rep["kept"] == ext_rep["kept"] and rep["frames"] == ext_rep["frames"]
+    for cam in ("narrow", "wide"):
+        assert rep["views"][cam] == _board_files(out, cam) == len(ext_rep["kept"][cam])
+        for i in rep["kept"][cam]:  # the very same images
+            assert (out / "boards" / cam / f"r01-{i:06d}.png").read_bytes() == \
+                (ext_out / "boards" / cam / f"{i:06d}.png").read_bytes()
+    assert rep["shared_instants"] == len(set(rep["kept"]["narrow"]) & set(rep["kept"]["wide"]))
+    assert load_capture(out).board_pairs()

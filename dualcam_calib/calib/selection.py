@@ -151,8 +151,9 @@ def _homography_jacobian(H: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 @dataclass
 class _CameraState:
-    kept: list[np.ndarray] = field(default_factory=list)
-    corners: list[np.ndarray] = field(default_factory=list)
+    kept: list[np.ndarray] = field(default_factory=list)  # view parameters
+    corners: list[np.ndarray] = field(default_factory=list)  # pixels of each kept view
+    ids: list[np.ndarray] = field(default_factory=list)  # their corner ids
 
 
 def _motion_px(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], frames: int,
@@ -217,6 +218,119 @@ def _coverage(points: list[np.ndarray], size: tuple[int, int], grid: tuple[int, 
 
 
 Writer = Callable[[str, int, np.ndarray], None]  # (camera, narrow frame index, grey image)
+Detections = dict[str, tuple[np.ndarray, np.ndarray]]  # camera -> (ids, pixels)
+
+#: ROS camera_calibration's spans a camera's kept views must reach in x, y, size and skew
+#: (``param_ranges``), and ours for the two tilt directions (+-24 deg of board normal)
+PARAM_RANGES: tuple[float, ...] = (0.7, 0.7, 0.4, 0.5, 0.4, 0.4)
+PARAM_NAMES: tuple[str, ...] = ("x", "y", "size", "skew", "tilt_x", "tilt_y")
+
+
+def detect_pair(imgs: dict[str, np.ndarray | None], spec: TargetSpec,
+                pool: Any = None) -> Detections:
+    """Each camera's detector corners (no refinement: what selection needs); ``pool``: an
+    executor to run the two cameras side by side (OpenCV releases the interpreter lock)."""
+    def one(img: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        if img is None:
+            return np.zeros(0, np.int64), np.zeros((0, 2))
+        return detect_in_image(img, spec, refine=False)[:2]
+
+    if pool is None:
+        return {cam: one(imgs[cam]) for cam in CAMERAS}
+    futures = {cam: pool.submit(one, imgs[cam]) for cam in CAMERAS}
+    return {cam: f.result() for cam, f in futures.items()}
+
+
+class BoardSelector:
+    """The board-frame rules of :class:`BoardSelection`, one processed pair at a time.
+
+    :meth:`feed` takes a pair (every ``stride``-th, the caller's choice) with its detections and
+    returns the verdict on the pair fed before it (stillness needs the next look), or None;
+    :meth:`finish` decides the last one. ``write`` is called for every kept image. Views already
+    in a capture enter through :meth:`seed`: novelty and coverage count them.
+    """
+
+    def __init__(self, spec: TargetSpec, write: Writer, sel: BoardSelection | None = None) -> None:
+        self.spec, self.sel, self._write = spec, sel or BoardSelection(), write
+        self.states = {c: _CameraState() for c in CAMERAS}
+        self.reasons: dict[str, dict[str, int]] = {c: {} for c in CAMERAS}
+        self.kept: dict[str, list[int]] = {c: [] for c in CAMERAS}
+        self.log: list[tuple[int, str, str]] = []
+        self._pending: tuple[int, dict[str, Any], Detections] | None = None
+
+    def seed(self, cam: str, ids: np.ndarray, points: np.ndarray, image_size: tuple[int, int]) -> bool:
+        """A view already kept (a resumed capture); False when it shows too little target."""
+        if ids.size < self.sel.min_corners:
+            return False
+        self.states[cam].kept.append(view_params(points, image_size, ids, self.spec))
+        self.states[cam].corners.append(points.copy())
+        self.states[cam].ids.append(ids.copy())
+        return True
+
+    def feed(self, i: int, imgs: dict[str, np.ndarray | None], dets: Detections
+             ) -> tuple[int, dict[str, str]] | None:
+        # taken off first: a pair whose decision was interrupted is never decided twice
+        pending, self._pending = self._pending, None
+        out = None if pending is None else self._decide(*pending, (i, dets))
+        self._pending = (i, imgs, dets)
+        return out
+
+    def finish(self) -> tuple[int, dict[str, str]] | None:
+        pending, self._pending = self._pending, None
+        return None if pending is None else self._decide(*pending, None)
+
+    def _decide(self, i: int, imgs: dict[str, Any], dets: Detections,
+                after: tuple[int, Detections] | None) -> tuple[int, dict[str, str]]:
+        sel = self.sel
+        out = {}
+        for cam in CAMERAS:
+            if imgs[cam] is None:
+                out[cam] = ("unreadable", None)
+                continue
+            out[cam] = _board_verdict(self.states[cam], i, imgs[cam], dets[cam],
+                                      after[1][cam] if after else None,
+                                      after[0] - i if after else 1, self.spec, sel)
+        new = any(r == "kept" for r, _ in out.values())
+        labels = {}
+        for cam, (reason, params) in out.items():
+            st = self.states[cam]
+            # a view new to one camera is written for the other too when its frame is good
+            # there (shared instants are what the rig's extrinsics are solved from), unless
+            # that camera already holds this very view (a pause it saw first)
+            shared = (new and reason == "not new" and params is not None
+                      and min(np.abs(params - k).sum() for k in st.kept) > sel.novelty / 4)
+            if reason == "kept" or shared:
+                st.kept.append(params)
+                st.corners.append(dets[cam][1].copy())
+                st.ids.append(dets[cam][0].copy())
+                self.kept[cam].append(i)
+                self._write(cam, i, imgs[cam])
+            label = "kept (shared instant)" if shared else reason
+            self.reasons[cam][label] = self.reasons[cam].get(label, 0) + 1
+            labels[cam] = label
+        self.log.append((i, labels["narrow"], labels["wide"]))
+        return i, labels
+
+    def coverage(self, cam: str, image_size: tuple[int, int], grid: tuple[int, int] = (6, 8)
+                 ) -> dict[str, Any]:
+        """The camera's kept corners per cell of ``grid`` (rows, cols), and whether each image
+        corner holds some."""
+        return _coverage(self.states[cam].corners, image_size, grid)
+
+    def views(self, cam: str) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(ids, pixels) of every view of ``cam`` kept or seeded so far."""
+        st = self.states[cam]
+        return list(zip(st.ids, st.corners, strict=True))
+
+    def progress(self, cam: str) -> dict[str, float]:
+        """ROS-style bars in [0, 1]: the span of each view parameter over the kept views, over
+        the span wanted (:data:`PARAM_RANGES`) [ROS camera_calibration, calibrator.py]."""
+        kept = self.states[cam].kept
+        if not kept:
+            return dict.fromkeys(PARAM_NAMES, 0.0)
+        p = np.array(kept)
+        span = p.max(axis=0) - p.min(axis=0)
+        return {n: float(min(1.0, s / r)) for n, s, r in zip(PARAM_NAMES, span, PARAM_RANGES, strict=True)}
 
 
 def select_board_frames(narrow: VideoInfo, wide: VideoInfo, spec: TargetSpec, write: Writer,
@@ -226,42 +340,12 @@ def select_board_frames(narrow: VideoInfo, wide: VideoInfo, spec: TargetSpec, wr
 
     A pair is written for every camera that sees the target sharp and still when either camera
     finds the view new, so that both cameras share instants (the rig extrinsics need them).
+    One processed pair is held back until the next one tells whether the board was still: two
+    pairs of images in memory at most.
     """
     pairing, sel = pairing or Pairing(), sel or BoardSelection()
     check_streams(narrow, wide, pairing)
-
-    states = {c: _CameraState() for c in CAMERAS}
-    reasons: dict[str, dict[str, int]] = {c: {} for c in CAMERAS}
-    kept: dict[str, list[int]] = {c: [] for c in CAMERAS}
-    log: list[tuple[int, str, str]] = []
-
-    def decide(i: int, imgs: dict[str, np.ndarray], dets: dict[str, Any],
-               after: tuple[int, dict[str, Any]] | None) -> None:
-        out = {cam: _board_verdict(states[cam], i, imgs[cam], dets[cam],
-                                   after[1][cam] if after else None, after[0] - i if after else 1,
-                                   spec, sel) for cam in CAMERAS}
-        new = any(r == "kept" for r, _ in out.values())
-        labels = {}
-        for cam, (reason, params) in out.items():
-            st = states[cam]
-            # a view new to one camera is written for the other too when its frame is good
-            # there (shared instants are what the rig's extrinsics are solved from), unless
-            # that camera already holds this very view (a pause it saw first)
-            shared = (new and reason == "not new" and params is not None
-                      and min(np.abs(params - k).sum() for k in st.kept) > sel.novelty / 4)
-            if reason == "kept" or shared:
-                st.kept.append(params)
-                st.corners.append(dets[cam][1].copy())
-                kept[cam].append(i)
-                write(cam, i, imgs[cam])
-            label = "kept (shared instant)" if shared else reason
-            reasons[cam][label] = reasons[cam].get(label, 0) + 1
-            labels[cam] = label
-        log.append((i, labels["narrow"], labels["wide"]))
-
-    # one processed pair is held back until the next one tells whether the board was still:
-    # two pairs of images in memory at most
-    pending: tuple[int, dict[str, np.ndarray], dict[str, Any]] | None = None
+    chooser = BoardSelector(spec, write, sel)
     read = processed = 0
     for i, a, b in paired_frames(narrow, wide, pairing):
         read += 1
@@ -271,17 +355,14 @@ def select_board_frames(narrow: VideoInfo, wide: VideoInfo, spec: TargetSpec, wr
             continue
         processed += 1
         imgs = {"narrow": a, "wide": b}
-        dets = {cam: detect_in_image(img, spec, refine=False)[:2] for cam, img in imgs.items()}
-        if pending is not None:
-            decide(*pending, (i, dets))
-        pending = (i, imgs, dets)
-    if pending is not None:
-        decide(*pending, None)
+        chooser.feed(i, imgs, detect_pair(imgs, spec))
+    chooser.finish()
     if read == 0:
         raise CaptureError("no frame pairs could be read", narrow.path)
     sizes = {"narrow": (narrow.width, narrow.height), "wide": (wide.width, wide.height)}
-    coverage = {c: _coverage(states[c].corners, sizes[c]) for c in CAMERAS}
-    return ExtractionReport("boards", read, processed, kept, reasons, coverage, tuple(log))
+    coverage = {c: chooser.coverage(c, sizes[c]) for c in CAMERAS}
+    return ExtractionReport("boards", read, processed, chooser.kept, chooser.reasons, coverage,
+                            tuple(chooser.log))
 
 
 # ------------------------------------------------------------------ scene frames

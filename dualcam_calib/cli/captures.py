@@ -10,11 +10,26 @@ from rich.table import Table
 
 from ..errors import DualcamError, OutputExistsError
 from .common import (
+    _cache_dir,
+    _err,
     _fail,
     _out,
     _progress,
     app,
 )
+
+# the options extract and capture share (one text, one default)
+RigOption = Annotated[Path | None, typer.Option(
+    help="rig.yaml to write into OUT (default: OUT/rig.yaml must exist).")]
+PairByOption = Annotated[str, typer.Option(help="Pair frames by 'index' or 'timestamp'.")]
+OffsetFramesOption = Annotated[int, typer.Option(help="By index: wide frame i + N pairs narrow frame i.")]
+OffsetMsOption = Annotated[float, typer.Option(help="By timestamp: wide time = narrow time + X.")]
+StrideOption = Annotated[int, typer.Option(help="Boards: look at every n-th pair.")]
+NoveltyOption = Annotated[float, typer.Option(help="Boards: how different a kept view must be "
+                                                   "(L1 over x, y, size, skew, tilt).")]
+MaxBlurOption = Annotated[float, typer.Option(help="Boards: widest edge accepted (px).")]
+MaxMotionOption = Annotated[float, typer.Option(help="Boards: fastest corner motion accepted "
+                                                     "(px per frame).")]
 
 
 @app.command()
@@ -97,20 +112,15 @@ def extract(
     out: Annotated[Path, typer.Option(help="Capture folder to write into (see the layout).")],
     kind: Annotated[str, typer.Option(help="boards (target views) or scene (pairs for SIFT).")
                     ] = "boards",
-    rig: Annotated[Path | None, typer.Option(
-        help="rig.yaml to write into OUT (default: OUT/rig.yaml must exist).")] = None,
-    pair_by: Annotated[str, typer.Option(help="Pair frames by 'index' or 'timestamp'.")] = "index",
-    offset_frames: Annotated[int, typer.Option(
-        help="By index: wide frame i + N pairs narrow frame i.")] = 0,
-    offset_ms: Annotated[float, typer.Option(help="By timestamp: wide time = narrow time + X.")
-                         ] = 0.0,
-    stride: Annotated[int, typer.Option(help="Boards: look at every n-th pair.")] = 3,
+    rig: RigOption = None,
+    pair_by: PairByOption = "index",
+    offset_frames: OffsetFramesOption = 0,
+    offset_ms: OffsetMsOption = 0.0,
+    stride: StrideOption = 3,
     max_views: Annotated[int, typer.Option(help="Boards: at most this many views per camera.")] = 100,
-    novelty: Annotated[float, typer.Option(help="Boards: how different a kept view must be "
-                                                "(L1 over x, y, size, skew, tilt).")] = 0.2,
-    max_blur_px: Annotated[float, typer.Option(help="Boards: widest edge accepted (px).")] = 4.0,
-    max_motion_px: Annotated[float, typer.Option(help="Boards: fastest corner motion accepted "
-                                                      "(px per frame).")] = 2.0,
+    novelty: NoveltyOption = 0.2,
+    max_blur_px: MaxBlurOption = 4.0,
+    max_motion_px: MaxMotionOption = 2.0,
     max_scenes: Annotated[int, typer.Option(help="Scene: at most this many pairs.")] = 10,
     force: Annotated[bool, typer.Option("--force", help="Replace OUT's boards/ (or scene/) and "
                                                         "rig.yaml.")] = False,
@@ -122,9 +132,8 @@ def extract(
 
     from ..calib.selection import BoardSelection, SceneSelection, select_board_frames, select_scene_frames
     from ..errors import CaptureError
-    from ..io.capture import RIG_FILE, load_rig
-    from ..io.fileio import atomic_directory, atomic_write_bytes, atomic_write_files, dump_yaml, lock_outputs
-    from ..io.targets import target_to_dict
+    from ..io.capture import RIG_FILE, load_rig, rig_to_text
+    from ..io.fileio import atomic_directory, atomic_write_bytes, atomic_write_files, lock_outputs
     from ..io.video import Pairing, check_streams, probe_video
 
     try:
@@ -142,8 +151,7 @@ def extract(
             if not rig_path.is_file():
                 raise CaptureError("no rig.yaml: give --rig (the rig's name and target)", rig_path)
             rig_cfg = load_rig(rig_path)
-            rig_text = dump_yaml({"name": rig_cfg.name, "target": target_to_dict(rig_cfg.target),
-                                  "cameras": {c: {"model": h.model} for c, h in rig_cfg.cameras.items()}})
+            rig_text = rig_to_text(rig_cfg)
             existing = out / RIG_FILE
             if rig is not None and existing.is_file() and not force and \
                     load_rig(existing) != rig_cfg:
@@ -192,3 +200,136 @@ def extract(
     _out.print(table)
     _out.print(f"read {rep.frames_read} frame pairs, looked at {rep.frames_processed}; "
                f"wrote {out / kind}")
+
+
+@app.command()
+def capture(
+    narrow: Annotated[str, typer.Option(help="Narrow camera: device index or /dev/videoN, a video "
+                                             "file, or a folder of images replayed in order.")],
+    wide: Annotated[str, typer.Option(help="Wide camera: as --narrow.")],
+    out: Annotated[Path, typer.Option(help="Capture folder to keep views in (resumed when it "
+                                           "holds some).")],
+    rig: RigOption = None,
+    port: Annotated[int, typer.Option(help="Port of the page on 127.0.0.1 (0: any free one).")] = 8765,
+    pair_by: PairByOption = "index",
+    offset_frames: OffsetFramesOption = 0,
+    offset_ms: OffsetMsOption = 0.0,
+    fps: Annotated[float, typer.Option(help="Frame rate of image folders (frames per second).")
+                   ] = 30.0,
+    speed: Annotated[float, typer.Option(help="Replay recordings and folders at this multiple of "
+                                              "their frame rate (0: as fast as they go).")] = 1.0,
+    stride: StrideOption = 3,
+    novelty: NoveltyOption = 0.2,
+    max_blur_px: MaxBlurOption = 4.0,
+    max_motion_px: MaxMotionOption = 2.0,
+    max_seconds: Annotated[float | None, typer.Option(help="Stop after this many seconds.")] = None,
+    max_views: Annotated[int | None, typer.Option(
+        help="Stop once both cameras hold this many views (and keep no more).")] = None,
+    outputs: Annotated[Path, typer.Option(help="Where the page's Calibrate writes "
+                                               "(<outputs>/<rig>/<UTC time>/).")] = Path("outputs"),
+    cache: Annotated[Path | None, typer.Option(help="Detection cache folder.")] = None,
+    no_cache: Annotated[bool, typer.Option("--no-cache", help="Do not read or write the cache.")] = False,
+    stay: Annotated[bool, typer.Option("--stay", help="Keep the page up after the capture ends "
+                                                      "(until Ctrl-C or the page's Stop).")] = False,
+) -> None:
+    """Capture board views live, with a page on localhost saying what the rig still needs.
+
+    Frames are kept by extract's rules and written into OUT/boards/ as they are kept; Ctrl-C,
+    --max-seconds, --max-views, the page's Stop or the end of a recording stop the run and
+    leave a valid capture. The page's Calibrate runs calibrate on the capture so far.
+    """
+    import threading
+
+    from ..calib.selection import BoardSelection
+    from ..io.video import Pairing, open_source
+    from ..pipeline.live import (
+        CaptureOptions,
+        LiveStatus,
+        calibrate_capture,
+        empty_corners,
+        prepare_capture,
+        run_capture,
+    )
+    from ..report.live_page import PageBackend, PageServer
+
+    try:
+        sel = BoardSelection(stride=stride, max_blur_px=max_blur_px, max_motion_px=max_motion_px,
+                             novelty=novelty, **({"max_views": max_views} if max_views else {}))
+        opt = CaptureOptions(pairing=Pairing(pair_by, offset_frames, offset_ms), selection=sel,
+                             max_seconds=max_seconds, max_views=max_views, replay_speed=speed)
+        src_n, src_w = open_source(narrow, fps), open_source(wide, fps)
+        rig_cfg = prepare_capture(out, rig)
+        cache_dir = _cache_dir(cache, no_cache)
+        status = LiveStatus(out, rig_cfg.target, opt.goals)
+        stop, leave = threading.Event(), threading.Event()
+        worker: list[threading.Thread] = []
+
+        def start_calibration() -> dict:
+            if any(t.is_alive() for t in worker):
+                return {"started": False, "why": "a calibration is running"}
+            t = threading.Thread(target=calibrate_capture, name="dualcam-calibrate", daemon=True,
+                                 args=(status, outputs, cache_dir, lambda m: _err.print(m, highlight=False)))
+            worker[:] = [t]
+            t.start()
+            return {"started": True}
+
+        def stop_capture() -> dict:
+            if stop.is_set() or status.phase == "ended":
+                leave.set()  # --stay: the second Stop (or one after the end) closes the page
+            stop.set()
+            return {"stopping": True}
+
+        def calibration_file(name: str) -> Path | None:
+            from ..pipeline.calibrate import OUTPUT_FILES
+
+            folder = status.calibration.get("folder")
+            return Path(folder) / name if folder and name in OUTPUT_FILES else None
+
+        backend = PageBackend(status.data, status.preview,
+                              {"calibrate": start_calibration, "stop": stop_capture}, calibration_file)
+        with PageServer(backend, port) as server:
+            _out.print(f"capture page: {server.url}  (Ctrl-C stops and keeps what was kept)")
+            with _progress() as bar:
+                task = bar.add_task("capture", total=None, item="")
+                last_hint = [""]
+
+                def update(st: LiveStatus) -> None:
+                    d = st.data()
+                    cams = ", ".join(f"{c} {d['views'][c]} ({4 - len(empty_corners(cd['coverage']['grid']))}"
+                                     "/4 corners)" for c, cd in d["cameras"].items())
+                    bar.update(task, completed=d["frames_read"],
+                               item=f"{cams}, {d['shared_instants']} shared")
+                    if d["hint"]["text"] != last_hint[0] and d["running"]:
+                        last_hint[0] = d["hint"]["text"]
+                        bar.console.print(f"hint: {last_hint[0]}", highlight=False)
+
+                result = run_capture(src_n, src_w, out, rig_cfg, opt, status, stop, cache_dir, update)
+            for t in worker:  # a calibration started from the page finishes (and shows) first
+                if t.is_alive():
+                    _out.print("waiting for the calibration started from the page ...")
+                t.join()
+            if stay:
+                _out.print(f"capture ended ({result.stop_reason}); the page stays up at {server.url} "
+                           "(Ctrl-C or the page's Stop to leave)", highlight=False)
+                while not leave.wait(0.2):
+                    pass
+                for t in worker:
+                    t.join()
+    except DualcamError as exc:
+        _fail(exc)
+    except KeyboardInterrupt:  # before the capture began, or while waiting for a calibration
+        _err.print("interrupted: the views kept so far stay in the capture", highlight=False)
+        raise typer.Exit(130) from None
+    rep = result.report
+    table = Table("camera", "views", "of which resumed", "corners covered")
+    for cam in ("narrow", "wide"):
+        table.add_row(cam, str(rep["views"][cam]), str(rep["resumed_views"][cam]),
+                      "yes" if rep["coverage"][cam]["corners_covered"] else "NO")
+    _out.print(table)
+    _out.print(f"{result.stop_reason}; {rep['shared_instants']} shared instants; wrote {out}",
+               highlight=False)
+    if result.error:
+        _err.print(f"[bold red]error:[/] {result.error}", highlight=False, soft_wrap=True)
+        raise typer.Exit(2)
+    if result.stop_reason.startswith("interrupted"):
+        raise typer.Exit(130)

@@ -11,6 +11,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from .. import __version__
 from ..errors import DualcamError, OutputExistsError
+from ..io.fileio import utc_stamp as _utc_stamp  # noqa: F401  (the commands import it from here)
 
 app = typer.Typer(
     name="dualcam-calib",
@@ -120,14 +121,6 @@ def _default_capture() -> Path:
     bundled = Path(__file__).resolve().parents[2] / rel  # a source checkout's own sample
     _warn(f"no CAPTURE given and no {rel} here: calibrating the bundled sample capture {bundled}")
     return bundled
-
-
-def _utc_stamp() -> tuple[str, str]:
-    """(ISO time, folder stamp) of now, UTC, to the second."""
-    import datetime as dt
-
-    now = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
-    return now.isoformat(), now.strftime("%Y%m%dT%H%M%SZ")
 
 
 def _default_output(parent: Path, rig: str, stamp: str, source: Path) -> tuple[Path, Any]:

@@ -268,6 +268,17 @@ def load_rig(path: str | Path) -> RigConfig:
     return RigConfig(name=name, target=target, cameras=cameras, depth_range_m=depth_range)
 
 
+def rig_to_text(rig: RigConfig) -> str:
+    """rig.yaml's text for ``rig`` (the target inline, so the capture stands alone)."""
+    from .fileio import dump_yaml
+
+    data: dict[str, Any] = {"name": rig.name, "target": target_to_dict(rig.target),
+                            "cameras": {c: {"model": h.model} for c, h in rig.cameras.items()}}
+    if tuple(rig.depth_range_m) != tuple(DEFAULT_DEPTH_RANGE_M):
+        data["depth_range_m"] = [float(v) for v in rig.depth_range_m]
+    return dump_yaml(data)
+
+
 def _scan_images(folder: Path) -> dict[str, Path]:
     """Images in ``folder`` keyed by stem, sorted by stem; hidden/non-image entries ignored."""
     found: dict[str, Path] = {}

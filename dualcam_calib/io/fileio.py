@@ -451,3 +451,11 @@ def lock_new_folder(parent: Path, name: str) -> tuple[Path, OutputLocks]:
             continue
         return candidate, locks
     raise OutputError(f"no free output folder name like {name}", parent)
+
+
+def utc_stamp() -> tuple[str, str]:
+    """(ISO time, folder stamp) of now, UTC, to the second."""
+    import datetime as dt
+
+    now = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
+    return now.isoformat(), now.strftime("%Y%m%dT%H%M%SZ")

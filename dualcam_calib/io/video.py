@@ -5,19 +5,30 @@ The two videos are read frame by frame (never held in memory) and paired by fram
 (``offset_ms`` added to the narrow timestamps; nearest wide frame within half a frame period).
 Both streams must have the same frame rate, and by index the same length once offset. Which
 pairs to keep is decided in :mod:`dualcam_calib.calib.selection`.
+
+``capture`` reads the same way from any :class:`FrameSource`: a video file, a folder of images
+replayed in name order (timestamps ``k / fps``), or a camera device. Two devices are read in
+lockstep (``grab`` both, then ``retrieve`` both, as OpenCV advises for cameras without a shared
+trigger) by a thread that keeps only the newest pair, so a slow consumer drops pairs instead of
+falling behind; their pairs are numbered as grabbed.
 """
 
 from __future__ import annotations
 
 import os
+import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
 from ..errors import CaptureError
+from .capture import IMAGE_SUFFIXES
+from .images import read_grey
 
 
 @dataclass(frozen=True)
@@ -106,7 +117,15 @@ def _frames(path: Path) -> Iterator[tuple[int, float, np.ndarray]]:
 def paired_frames(narrow: VideoInfo, wide: VideoInfo, pairing: Pairing
                   ) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
     """(narrow frame index, narrow grey, wide grey) for every synchronised pair, streamed."""
-    fn, fw = _frames(narrow.path), _frames(wide.path)
+    return pair_streams(_frames(narrow.path), _frames(wide.path), pairing, narrow.fps)
+
+
+Frames = Iterator[tuple[int, float, "np.ndarray | None"]]  # (index, timestamp ms, grey or None)
+
+
+def pair_streams(fn: Frames, fw: Frames, pairing: Pairing, fps: float) -> Iterator[tuple[int, Any, Any]]:
+    """Pairs of two (index, timestamp ms, image) streams by ``pairing``; ``fps``: the narrow
+    stream's rate (half a period is the timestamp tolerance)."""
     if pairing.by == "index":
         # a negative offset means the narrow recording started first
         skip_n, skip_w = max(-pairing.offset_frames, 0), max(pairing.offset_frames, 0)
@@ -116,7 +135,7 @@ def paired_frames(narrow: VideoInfo, wide: VideoInfo, pairing: Pairing
             if i >= skip_n:
                 yield i, a, b
         return
-    half = 500.0 / narrow.fps
+    half = 500.0 / fps
     w = next(fw, None)
     for i, t, a in fn:
         target = t + pairing.offset_ms
@@ -129,3 +148,156 @@ def paired_frames(narrow: VideoInfo, wide: VideoInfo, pairing: Pairing
 
 
 # ------------------------------------------------------------------ board frames
+
+
+# ------------------------------------------------------------------ live sources (capture)
+@dataclass(frozen=True)
+class FrameSource:
+    """Where one camera's frames come from: ``kind`` is "video", "folder" or "device"."""
+
+    spec: str  # as the user gave it
+    kind: str
+    path: Path | None = None  # video file or image folder
+    device: int | str | None = None  # index or /dev/videoN
+    fps: float = 30.0  # the video's own rate; for a folder, the replay rate
+    files: tuple[Path, ...] = ()  # a folder's images, in name order
+
+    @property
+    def live(self) -> bool:
+        return self.kind == "device"
+
+    @property
+    def name(self) -> str:
+        return self.path.name if self.path is not None else str(self.device)
+
+
+def open_source(spec: str | Path, fps: float = 30.0) -> FrameSource:
+    """A camera device (an index such as ``0``, or ``/dev/video2``), a video file, or a folder of
+    images; CaptureError naming it when it is none of these."""
+    text = str(spec)
+    if not (np.isfinite(fps) and fps > 0):
+        raise CaptureError(f"frame rate must be positive, not {fps:g}", text)
+    if text.isdigit():
+        return FrameSource(text, "device", device=int(text), fps=fps)
+    path = Path(text)
+    if text.startswith("/dev/"):
+        if not path.exists():
+            raise CaptureError("no such camera device", path)
+        return FrameSource(text, "device", device=text, fps=fps)
+    if path.is_dir():
+        files = tuple(sorted(p for p in path.iterdir() if p.is_file() and not p.name.startswith(".")
+                             and p.suffix.lower() in IMAGE_SUFFIXES))
+        if not files:
+            raise CaptureError("no images (.png, .jpg) to replay", path)
+        return FrameSource(text, "folder", path=path, fps=fps, files=files)
+    if not path.exists():
+        raise CaptureError("not a camera device, a video file or a folder of images", path)
+    info = probe_video(path)
+    return FrameSource(text, "video", path=path, fps=info.fps)
+
+
+def source_frames(src: FrameSource) -> Frames:
+    """(index, timestamp ms, grey) of a video or folder, streamed; a folder's unreadable image
+    comes as None (the caller skips and counts it). Devices: :class:`LivePairs`."""
+    if src.kind == "video":
+        yield from _frames(src.path)
+    elif src.kind == "folder":
+        for k, p in enumerate(src.files):
+            try:
+                grey = read_grey(p)
+            except CaptureError:
+                grey = None
+            yield k, 1000.0 * k / src.fps, grey
+    else:
+        raise CaptureError("a camera device is read through LivePairs", src.spec)
+
+
+def _open_device(src: FrameSource) -> cv2.VideoCapture:
+    cap = cv2.VideoCapture(src.device)
+    if not cap.isOpened():
+        raise CaptureError("cannot open the camera device (in use, or no permission?)", src.spec)
+    cap.set(cv2.CAP_PROP_BUFFERSIZE, 1)  # the newest frame, not a queue of old ones
+    return cap
+
+
+class LivePairs:
+    """Two camera devices read in lockstep by a background thread; ``pairs()`` yields the newest
+    pair each time (older ones are dropped: the consumer decides its own pace)."""
+
+    def __init__(self, narrow: FrameSource, wide: FrameSource, offset_frames: int = 0) -> None:
+        self._caps = (_open_device(narrow), _open_device(wide))
+        self._srcs = (narrow, wide)
+        self._skip = offset_frames
+        self._cond = threading.Condition()
+        self._pair: tuple[int, np.ndarray, np.ndarray] | None = None
+        self._error: CaptureError | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="dualcam-grab", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        n = 0
+        try:
+            for _ in range(abs(self._skip)):  # a recording started early on one side
+                self._caps[0 if self._skip < 0 else 1].grab()
+            while not self._stop.is_set():
+                for cap, src in zip(self._caps, self._srcs, strict=True):
+                    if not cap.grab():
+                        raise CaptureError("the camera stopped delivering frames", src.spec)
+                frames = []
+                for cap, src in zip(self._caps, self._srcs, strict=True):
+                    ok, frame = cap.retrieve()
+                    if not ok or frame is None:
+                        raise CaptureError("the camera delivered a frame that cannot be decoded",
+                                           src.spec)
+                    frames.append(frame if frame.ndim == 2 else cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
+                with self._cond:
+                    self._pair = (n, frames[0], frames[1])
+                    self._cond.notify_all()
+                n += 1
+        except CaptureError as exc:
+            with self._cond:
+                self._error = exc
+                self._cond.notify_all()
+
+    def pairs(self) -> Iterator[tuple[int, np.ndarray, np.ndarray]]:
+        last = -1
+        while True:
+            with self._cond:
+                while (self._pair is None or self._pair[0] == last) and self._error is None:
+                    self._cond.wait(timeout=1.0)
+                if self._error is not None:
+                    raise self._error
+                pair = self._pair
+            last = pair[0]
+            yield pair
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        for cap in self._caps:
+            cap.release()
+
+
+def source_pairs(narrow: FrameSource, wide: FrameSource, pairing: Pairing
+                 ) -> tuple[Iterator[tuple[int, Any, Any]], Any]:
+    """(pairs, close) of two sources: files and folders paired as ``extract`` pairs videos
+    (every pair, in order), devices in lockstep (the newest pair, by index and offset only)."""
+    live = narrow.live or wide.live
+    if live:
+        if not (narrow.live and wide.live):
+            raise CaptureError("give two camera devices, or two recordings: a live camera cannot be "
+                               "paired with a recording", wide.spec if narrow.live else narrow.spec)
+        if pairing.by != "index":
+            raise CaptureError("camera devices are paired as grabbed (--pair-by index)", narrow.spec)
+        lp = LivePairs(narrow, wide, pairing.offset_frames)
+        return lp.pairs(), lp.close
+    if abs(narrow.fps - wide.fps) > pairing.fps_tolerance * max(narrow.fps, wide.fps):
+        raise CaptureError(f"frame rates differ: {narrow.name} is {narrow.fps:g} fps, {wide.name} "
+                           f"is {wide.fps:g} fps (re-encode one, or record both at one rate)", wide.spec)
+    return pair_streams(source_frames(narrow), source_frames(wide), pairing, narrow.fps), lambda: None
+
+
+def wall_clock() -> float:
+    """Seconds, monotonic (one clock for every rate and latency the capture reports)."""
+    return time.monotonic()

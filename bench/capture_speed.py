@@ -1,0 +1,135 @@
+"""Live capture throughput and preview latency on two 1080p streams, against extract in the same run.
+
+    python bench/capture_speed.py [DWELL]
+
+Two MPEG-4 videos (1920 x 1080, 30 fps) are made from a rendered capture (rig seed 0, 30 board
+instants) by the test suite's writer (tests/videos.py: each pose held DWELL frames, default 12,
+then 6 frames of fast motion). On both cores, with nothing else running:
+
+* baseline: ``select_board_frames`` (what ``extract`` runs: read both videos, detect in every
+  3rd pair, keep by the rules);
+* ours: ``run_capture`` on the same videos, as fast as they go, with the page's server up and a
+  client thread doing what the page does (``/status.json`` every 100 ms, each camera's preview
+  JPEG when the status names a newer one);
+* ours at the recordings' own pace (``--speed 1``): a camera's real rate, where the question is
+  whether detection keeps up.
+
+Printed: pairs read and looked at per second, their ratio to the baseline, the page's updates
+per second (new previews the client received), the status request time, and the preview
+latency (a pair read -> its JPEG ready; and read -> the client holding it).
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import sys
+import tempfile
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+from common import rendered_capture
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from videos import write_board_videos
+
+from dualcam_calib.calib.selection import BoardSelection, select_board_frames
+from dualcam_calib.io.capture import load_rig
+from dualcam_calib.io.video import open_source, probe_video
+from dualcam_calib.pipeline.live import CaptureOptions, LiveStatus, run_capture
+from dualcam_calib.report.live_page import PageBackend, PageServer
+
+
+def baseline(narrow: Path, wide: Path, rig_yaml: Path) -> dict[str, float]:
+    spec = load_rig(rig_yaml).target
+    t = time.perf_counter()
+    rep = select_board_frames(probe_video(narrow), probe_video(wide), spec, lambda *_: None,
+                              sel=BoardSelection())
+    dt = time.perf_counter() - t
+    return {"read_per_s": rep.frames_read / dt, "looked_per_s": rep.frames_processed / dt, "s": dt,
+            "views": sum(len(v) for v in rep.kept.values())}
+
+
+class PageClient(threading.Thread):
+    """Polls like the page: status every 100 ms, a preview per camera when a newer one exists."""
+
+    def __init__(self, url: str) -> None:
+        super().__init__(daemon=True)
+        self.url, self.stop = url, threading.Event()
+        self.status_ms: list[float] = []
+        self.received: list[tuple[float, int]] = []  # (time, seq) of each preview pair received
+        self.seen = -1
+
+    def _get(self, path: str) -> bytes:
+        with urllib.request.urlopen(self.url + path, timeout=10) as r:
+            return r.read()
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            t = time.perf_counter()
+            try:
+                s = json.loads(self._get("status.json"))
+            except OSError:
+                break
+            self.status_ms.append(1000 * (time.perf_counter() - t))
+            if s["preview_seq"] > max(self.seen, 0):
+                for cam in ("narrow", "wide"):
+                    self._get(f"preview/{cam}.jpg?seq={s['preview_seq']}")
+                self.seen = s["preview_seq"]
+                self.received.append((time.perf_counter(), self.seen))
+            self.stop.wait(0.1)
+
+
+def ours(narrow: Path, wide: Path, rig_yaml: Path, work: Path, speed: float) -> dict[str, float]:
+    out = work / f"capture-{speed:g}"
+    out.mkdir()
+    (out / "rig.yaml").write_text(rig_yaml.read_text())
+    rig = load_rig(out / "rig.yaml")
+    opt = CaptureOptions(replay_speed=speed)
+    status = LiveStatus(out, rig.target, opt.goals)
+    backend = PageBackend(status.data, status.preview, {}, lambda _n: None)
+    with PageServer(backend, 0) as server:
+        client = PageClient(server.url)
+        client.start()
+        t = time.perf_counter()
+        run_capture(open_source(narrow), open_source(wide), out, rig, opt, status)
+        dt = time.perf_counter() - t
+        client.stop.set()
+        client.join()
+    d = status.data()
+    rec = client.received
+    span = rec[-1][0] - rec[0][0] if len(rec) >= 2 else float("nan")
+    return {"read_per_s": d["frames_read"] / dt, "looked_per_s": d["frames_looked_at"] / dt, "s": dt,
+            "views": sum(d["views"].values()), "page_updates_per_s": (len(rec) - 1) / span,
+            "status_ms": statistics.median(client.status_ms),
+            "latency_ms": float(d["latency_ms"] or float("nan"))}
+
+
+def main() -> None:
+    dwell = int(sys.argv[1]) if len(sys.argv) > 1 else 12
+    import cv2
+
+    cap = rendered_capture(0)
+    with tempfile.TemporaryDirectory(prefix="dualcam-capture-bench-") as tmp:
+        work = Path(tmp)
+        vid = write_board_videos(cap, work / "videos", dwell=dwell, transition=6, seed=0)
+        n_frames = len(vid.pose_of_frame)
+        h, w = cv2.imread(str(next((cap / "boards" / "narrow").iterdir()))).shape[:2]
+        print(f"two {w}x{h} videos, {n_frames} frames each, 30 fps; {cv2.getNumberOfCPUs()} cores")
+        base = baseline(vid.narrow, vid.wide, cap / "rig.yaml")
+        fast = ours(vid.narrow, vid.wide, cap / "rig.yaml", work, 0.0)
+        paced = ours(vid.narrow, vid.wide, cap / "rig.yaml", work, 1.0)
+    print(f"{'run':34s} {'pairs read/s':>12s} {'looked at/s':>12s} {'ratio':>6s} {'views':>6s} "
+          f"{'page upd/s':>10s} {'status ms':>9s} {'latency ms':>10s}")
+    for name, r in (("extract (select_board_frames)", base), ("capture, as fast as it goes", fast),
+                    ("capture, at the videos' 30 fps", paced)):
+        extra = (f"{r['page_updates_per_s']:10.1f} {r['status_ms']:9.1f} {r['latency_ms']:10.1f}"
+                 if "status_ms" in r else f"{'-':>10s} {'-':>9s} {'-':>10s}")
+        print(f"{name:34s} {r['read_per_s']:12.1f} {r['looked_per_s']:12.1f} "
+              f"{r['looked_per_s'] / base['looked_per_s']:6.2f} {r['views']:6d} {extra}")
+
+
+if __name__ == "__main__":
+    main()
