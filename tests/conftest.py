@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,30 +19,46 @@ import pytest
 from dualcam_calib.sim.render import SimOptions, write_capture
 
 
-def rendered_once(tmp_path_factory: pytest.TempPathFactory, name: str, opt: SimOptions) -> Path:
-    """A capture rendered once per test run, even with the tests spread over xdist workers.
+def made_once(tmp_path_factory: pytest.TempPathFactory, name: str, make: Callable[[Path], Any]) -> Any:
+    """``make(folder)``'s result, made once per test run even with the tests spread over xdist
+    workers (read-only for tests).
 
-    Each worker holds its own session fixtures; a render takes a minute here, so the first
-    worker to need one renders it under a file lock in the folder all workers of the run share
-    (pytest's base temp's parent) and the others wait for it and read it. Read-only for tests.
+    Each worker holds its own session fixtures, and a render or a calibration takes a minute
+    here: the first worker to need one makes it under a file lock, in a folder all workers of
+    the run share (pytest's base temp's parent), and leaves the result pickled beside it; the
+    others wait for the lock and read it.
     """
     import fcntl
+    import pickle
     import shutil
 
     root = tmp_path_factory.getbasetemp()
     if os.environ.get("PYTEST_XDIST_WORKER"):
         root = root.parent
-    shared = root / "rendered"
+    shared = root / "made_once"
     shared.mkdir(exist_ok=True)
-    out = shared / name
+    done = shared / f"{name}.pickle"
     with open(shared / f"{name}.lock", "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
-        if not out.is_dir():
-            part = shared / f"{name}.part"
-            shutil.rmtree(part, ignore_errors=True)
-            write_capture(part, opt)
-            part.rename(out)
-    return out
+        if done.is_file():
+            return pickle.loads(done.read_bytes())
+        folder = shared / name
+        shutil.rmtree(folder, ignore_errors=True)  # what a failed attempt left
+        folder.mkdir()
+        value = make(folder)
+        part = shared / f"{name}.part"
+        part.write_bytes(pickle.dumps(value))
+        part.rename(done)
+        return value
+
+
+def rendered_once(tmp_path_factory: pytest.TempPathFactory, name: str, opt: SimOptions) -> Path:
+    """A capture rendered once per test run (:func:`made_once`)."""
+    def render(folder: Path) -> Path:
+        write_capture(folder / "capture", opt)
+        return folder / "capture"
+
+    return made_once(tmp_path_factory, name, render)
 
 
 @pytest.fixture(scope="session")
@@ -81,15 +98,16 @@ class Calibrated:
         return (self.cwd / "outputs" / self.run.calibration.rig / "latest").resolve()
 
 
-def calibrate_capture(capture: Path, tmp_path_factory: pytest.TempPathFactory) -> Calibrated:
-    """What ``calibrate CAPTURE`` does, through the pipeline functions it calls."""
+def calibrate_capture(capture: Path, work: Path) -> Calibrated:
+    """What ``calibrate CAPTURE`` does, through the pipeline functions it calls (in ``work``)."""
     import datetime as dt
 
     from dualcam_calib.io.capture import load_capture
     from dualcam_calib.pipeline.calibrate import run_calibration, write_run
 
-    cwd = tmp_path_factory.mktemp("calibrate_cwd")
-    cache = tmp_path_factory.mktemp("calibrate_cache")
+    cwd, cache = work / "cwd", work / "cache"
+    cwd.mkdir()
+    cache.mkdir()
     now = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
     t0 = time.perf_counter()
     run = run_calibration(load_capture(capture, require_scene=True), cache, now.isoformat())
@@ -101,14 +119,15 @@ def calibrate_capture(capture: Path, tmp_path_factory: pytest.TempPathFactory) -
 @pytest.fixture(scope="session")
 def small_calibrated(small_capture: Path, tmp_path_factory: pytest.TempPathFactory) -> Calibrated:
     """The calibration of ``small_capture`` (read-only for tests: copy before changing anything)."""
-    return calibrate_capture(small_capture, tmp_path_factory)
+    return made_once(tmp_path_factory, "small_calibrated", lambda w: calibrate_capture(small_capture, w))
 
 
 @pytest.fixture(scope="session")
 def same_rig_calibrated(same_rig_capture: Path, tmp_path_factory: pytest.TempPathFactory
                         ) -> Calibrated:
     """The calibration of ``same_rig_capture`` (read-only for tests)."""
-    return calibrate_capture(same_rig_capture, tmp_path_factory)
+    return made_once(tmp_path_factory, "same_rig_calibrated",
+                     lambda w: calibrate_capture(same_rig_capture, w))
 
 
 # ------------------------------------------------------------------ the CLI on the sample
@@ -162,9 +181,12 @@ class SampleRun:
 
 @pytest.fixture(scope="session")
 def sample_cli(tmp_path_factory: pytest.TempPathFactory) -> SampleRun:
+    return made_once(tmp_path_factory, "sample_cli", _sample_cli)
+
+
+def _sample_cli(base: Path) -> SampleRun:
     import shutil
 
-    base = tmp_path_factory.mktemp("sample_cli")
     cap, cwd, cache = base / "capture", base / "cwd", base / "cache"
     shutil.copytree(SAMPLE, cap)
     cwd.mkdir()

@@ -22,6 +22,7 @@ from dualcam_calib.io.capture import (
     describe,
     load_capture,
     load_rig,
+    rig_to_text,
 )
 from dualcam_calib.io.targets import CharucoSpec, ChessboardSpec
 
@@ -160,6 +161,20 @@ def test_load_rig_direct(tmp_path: Path) -> None:
     assert isinstance(rig, RigConfig)
     assert rig.cameras["narrow"].model == "opencv-rational"
     assert rig.cameras["wide"].model == "auto"
+
+
+def test_rig_text_round_trips_every_key(tmp_path: Path) -> None:
+    """What extract and capture write as rig.yaml reads back as the rig given (the depth range
+    included: extract once dropped it)."""
+    for extra in ({}, {"depth_range_m": [60.0, 300.0]}):
+        rig = load_rig(write_rig(tmp_path, cameras={"narrow": {"model": "opencv-rational"}, "wide": {}},
+                                 **extra))
+        (tmp_path / "copy").mkdir(exist_ok=True)
+        (tmp_path / "copy" / "rig.yaml").write_text(rig_to_text(rig))
+        again = load_rig(tmp_path / "copy" / "rig.yaml")
+        assert again == rig
+        assert again.depth_range_m == tuple(extra.get("depth_range_m", rig.depth_range_m))
+        assert ("depth_range_m" in yaml.safe_load(rig_to_text(rig))) == bool(extra)
 
 
 def test_boards_optional_and_scene_optional(tmp_path: Path) -> None:

@@ -285,7 +285,7 @@ def rigsim_calibrated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Calibra
 
     truth = Truth(cam(gt["narrow"]), cam(gt["wide"]), np.array(gt["wide_R_narrow"], float),
                   np.array(gt["wide_t_narrow_m"], float))
-    return calibrate_capture(cap, tmp_path_factory), truth
+    return calibrate_capture(cap, tmp_path_factory.mktemp("calibrate")), truth
 
 
 def test_written_homography_on_rigsim(rigsim_calibrated: tuple[Calibrated, Truth]) -> None:

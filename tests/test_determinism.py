@@ -40,7 +40,7 @@ def _metrics(folder: Path) -> dict[str, Any]:
 
 def test_calibrate_twice_gives_the_same_file(small_calibrated: Calibrated, small_capture: Path,
                                              tmp_path_factory: pytest.TempPathFactory) -> None:
-    again = calibrate_capture(small_capture, tmp_path_factory)
+    again = calibrate_capture(small_capture, tmp_path_factory.mktemp("calibrate"))
     a, b = small_calibrated.folder, again.folder
     text_a = (a / "calib.yaml").read_text(encoding="utf-8")
     text_b = (b / "calib.yaml").read_text(encoding="utf-8")

@@ -67,6 +67,9 @@ class RigConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "cameras", MappingProxyType(dict(self.cameras)))
 
+    def __reduce__(self) -> tuple[Any, ...]:  # a read-only mapping does not pickle; its dict does
+        return (RigConfig, (self.name, self.target, dict(self.cameras), self.depth_range_m))
+
 
 @dataclass(frozen=True)
 class ImagePair:
@@ -99,6 +102,9 @@ class Capture:
             self, "boards", MappingProxyType({cam: tuple(p) for cam, p in self.boards.items()})
         )
         object.__setattr__(self, "scene", tuple(self.scene))
+
+    def __reduce__(self) -> tuple[Any, ...]:  # as RigConfig's (image sizes are read again)
+        return (Capture, (self.root, self.rig, dict(self.boards), self.scene))
 
     def board_stems(self, camera: str) -> tuple[str, ...]:
         """Stems of ``camera``'s board images, sorted."""
