@@ -545,6 +545,24 @@ class RayGrid:
             gx, gy = np.meshgrid(xs, ys[r0:r0 + block])
             pix = np.stack([gx.ravel(), gy.ravel()], axis=1)
             self.rays[r0:r0 + block] = camera.unproject(pix).reshape((*gy.shape, 3))
+        self.rays.flags.writeable = False  # shared by every view and capture of this camera
+
+
+_GRIDS: dict[tuple[Any, ...], RayGrid] = {}  # the last rig's two grids (100 MB each at 1080p, s = 2)
+
+
+def ray_grid(camera: CameraModel, supersample: int) -> RayGrid:
+    """The :class:`RayGrid` of ``camera``, reused across captures of one rig (the same rig is
+    rendered again and again by the tests and benchmarks; a grid is ~14 s of Newton steps at
+    1080p and s = 2)."""
+    key = (camera.model, camera.width, camera.height, camera.camera_matrix.tobytes(),
+           camera.distortion.tobytes(), supersample)
+    grid = _GRIDS.get(key)
+    if grid is None:
+        if len(_GRIDS) >= 2:
+            _GRIDS.pop(next(iter(_GRIDS)))
+        grid = _GRIDS[key] = RayGrid(camera, supersample)
+    return grid
 
 
 Sampler = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
@@ -841,7 +859,7 @@ def render_capture(
         rig = turn_wide(rig, opt.wide_rotation_deg)
     rng = np.random.default_rng([opt.seed, 0xB0A2D])
     ext = ".png" if opt.jpeg_quality == 0 else ".jpg"
-    grids = {cam: RayGrid(rig.camera(cam), opt.supersample) for cam in ("narrow", "wide")}
+    grids = {cam: ray_grid(rig.camera(cam), opt.supersample) for cam in ("narrow", "wide")}
     sensors = {
         "narrow": SensorOptions(opt.noise_dn, opt.blur_px, 1.0, opt.vignetting, opt.jpeg_quality),
         "wide": SensorOptions(opt.noise_dn, opt.blur_px, opt.exposure_ratio, opt.vignetting,
