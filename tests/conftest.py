@@ -200,14 +200,3 @@ def _sample_cli(base: Path) -> SampleRun:
                          "--cache", str(cache)], base)
     return SampleRun(cap, cwd, cache, calibrated, validated, base / "val")
 
-
-# the modules that take minutes, longest first: started first, they do not leave one xdist
-# worker busy at the end while the other idles (longest-processing-time-first scheduling)
-LONG_MODULES = ("test_video.py", "test_homography.py", "test_workshop.py", "test_diff.py",
-                "test_report.py", "test_simulate.py", "test_live_capture.py", "test_validate.py",
-                "test_corpus.py", "test_simulate_scene.py", "test_depth.py")
-
-
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    rank = {name: k for k, name in enumerate(LONG_MODULES)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: order within kept
