@@ -371,4 +371,7 @@ def test_a_taken_port_is_one_line(tmp_path: Path) -> None:
         assert b"dualcam-calib capture" in _get(first.url)
         with pytest.raises(urllib.error.HTTPError):
             _get(first.url + "preview/narrow.jpg")
+    bad = PageBackend(lambda: {"x": float("nan")}, lambda _c: None, {}, lambda _n: None)
+    with PageServer(bad, 0) as server, pytest.raises(urllib.error.HTTPError, match="500"):
+        _get(server.url + "status.json")
 

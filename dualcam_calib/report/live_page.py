@@ -55,7 +55,12 @@ def _handler(backend: PageBackend) -> type[BaseHTTPRequestHandler]:
             self.wfile.write(body)
 
         def _json(self, data: Any, code: int = 200) -> None:
-            self._send(code, json.dumps(data, allow_nan=False).encode(), _TYPES[".json"])
+            try:
+                body = json.dumps(data, allow_nan=False).encode()
+            except ValueError as exc:  # a non-finite number: the page says so, the terminal stays clean
+                self._send(500, f"status not serialisable: {exc}".encode(), _TYPES[".txt"])
+                return
+            self._send(code, body, _TYPES[".json"])
 
         def do_GET(self) -> None:
             path = self.path.split("?", 1)[0]
