@@ -199,4 +199,3 @@ def _sample_cli(base: Path) -> SampleRun:
     validated = run_cli(["validate", str(out / "calib.yaml"), str(cap), "--out", str(base / "val"),
                          "--cache", str(cache)], base)
     return SampleRun(cap, cwd, cache, calibrated, validated, base / "val")
-
