@@ -87,3 +87,20 @@ def dom_of(url: str, budget_ms: int = 1500, timeout_s: float = 120.0) -> str:
     if "<body" not in res.stdout:
         raise AssertionError(f"Chromium printed no DOM (exit {res.returncode}): {res.stderr[-2000:]}")
     return res.stdout
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now (for a server the test starts next)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def fetch(url: str, data: bytes | None = None, timeout_s: float = 10.0) -> bytes:
+    """GET ``url`` (POST with ``data``); HTTP errors raise urllib's HTTPError."""
+    import urllib.request
+
+    with urllib.request.urlopen(urllib.request.Request(url, data=data), timeout=timeout_s) as r:
+        return r.read()

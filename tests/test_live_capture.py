@@ -19,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from browser import fetch, free_port
 
 from dualcam_calib.calib.analysis import COVERAGE_GRID, count_cells
 from dualcam_calib.calib.detect import detect_in_image
@@ -249,19 +250,6 @@ def test_camera_devices_are_read_in_lockstep_and_a_dead_camera_stops_the_run(sma
         source_pairs(srcs[0], open_source(paths[1]), Pairing())
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _get(url: str, data: bytes | None = None) -> bytes:
-    with urllib.request.urlopen(urllib.request.Request(url, data=data), timeout=10) as r:
-        return r.read()
-
-
 def test_resume_and_calibrate_from_the_page(small_capture: Path, same_rig_capture: Path,
                                             tmp_path: Path) -> None:
     """A capture holding 10 instants gets more from a replay; the page's Calibrate calibrates it."""
@@ -273,7 +261,7 @@ def test_resume_and_calibrate_from_the_page(small_capture: Path, same_rig_captur
             shutil.copy(p, out / "boards" / cam / p.name)
     shutil.copy(small_capture / "rig.yaml", out / "rig.yaml")
     n, w = _folders(tmp_path, _instants(same_rig_capture)[:8])
-    port = _free_port()
+    port = free_port()
     url = f"http://127.0.0.1:{port}/"
     proc = subprocess.Popen([sys.executable, "-m", "dualcam_calib", "capture", "--narrow", str(n), "--wide",
                              str(w), "--out", str(out), "--port", str(port), "--fps", "8", "--stride", "1",
@@ -283,7 +271,7 @@ def test_resume_and_calibrate_from_the_page(small_capture: Path, same_rig_captur
         first = None
         for _ in range(300):
             try:
-                first = json.loads(_get(url + "status.json"))
+                first = json.loads(fetch(url + "status.json"))
                 if first["phase"] != "starting" and first["phase"] != "resuming":
                     break
             except OSError:
@@ -292,21 +280,21 @@ def test_resume_and_calibrate_from_the_page(small_capture: Path, same_rig_captur
         assert first is not None
         assert first["cameras"]["narrow"]["resumed_views"] == RESUMED, first["cameras"]["narrow"]
         assert first["views"]["narrow"] >= RESUMED and first["shared_instants"] >= RESUMED
-        assert json.loads(_get(url + "calibrate", b""))["started"] is True
+        assert json.loads(fetch(url + "calibrate", b""))["started"] is True
         status = first
         for _ in range(3000):
-            status = json.loads(_get(url + "status.json"))
+            status = json.loads(fetch(url + "status.json"))
             if status["calibration"]["state"] in ("done", "failed"):
                 break
             time.sleep(0.1)
         assert status["calibration"]["state"] == "done", status["calibration"]
-        page = _get(url + "calibration/report.html")
+        page = fetch(url + "calibration/report.html")
         assert b"<html" in page[:2000].lower() and len(page) > 10_000
         for _ in range(600):  # --stay: the page outlives the replay until Stop
-            if json.loads(_get(url + "status.json"))["phase"] == "ended":
+            if json.loads(fetch(url + "status.json"))["phase"] == "ended":
                 break
             time.sleep(0.1)
-        _get(url + "stop", b"")
+        fetch(url + "stop", b"")
     finally:
         output, _ = proc.communicate(timeout=900)
     assert proc.returncode == 0, output
@@ -368,10 +356,10 @@ def test_a_taken_port_is_one_line(tmp_path: Path) -> None:
         port = int(first.url.rsplit(":", 1)[1].strip("/"))
         with pytest.raises(OptionError, match=f"cannot serve the page on 127.0.0.1:{port}"):
             PageServer(backend, port)
-        assert b"dualcam-calib capture" in _get(first.url)
+        assert b"dualcam-calib capture" in fetch(first.url)
         with pytest.raises(urllib.error.HTTPError):
-            _get(first.url + "preview/narrow.jpg")
+            fetch(first.url + "preview/narrow.jpg")
     bad = PageBackend(lambda: {"x": float("nan")}, lambda _c: None, {}, lambda _n: None)
     with PageServer(bad, 0) as server, pytest.raises(urllib.error.HTTPError, match="500"):
-        _get(server.url + "status.json")
+        fetch(server.url + "status.json")
 

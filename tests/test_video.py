@@ -281,21 +281,6 @@ def test_scene_pairs_are_textured_and_spread(tmp_path: Path) -> None:
 
 
 # ------------------------------------------------------------------ capture (live page)
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _get_json(url: str) -> dict:
-    import urllib.request
-
-    with urllib.request.urlopen(url, timeout=10) as r:
-        return json.loads(r.read())
-
-
 def _board_files(capture: Path, cam: str) -> int:
     folder = capture / "boards" / cam
     return len([p for p in folder.iterdir() if p.suffix == ".png"]) if folder.is_dir() else 0
@@ -311,11 +296,11 @@ def test_capture_page_updates_in_a_browser_and_keeps_what_extract_keeps(
     import sys
     import time
 
-    from browser import dom_of, screenshot
+    from browser import dom_of, fetch, free_port, screenshot
 
     ext_out, _, ext_rep = extracted
     out = tmp_path / "live"
-    port = _free_port()
+    port = free_port()
     url = f"http://127.0.0.1:{port}/"
     proc = subprocess.Popen([sys.executable, "-m", "dualcam_calib", "capture", "--narrow", str(videos.narrow),
                              "--wide", str(videos.wide), "--out", str(out), "--rig", str(source / "rig.yaml"),
@@ -325,7 +310,7 @@ def test_capture_page_updates_in_a_browser_and_keeps_what_extract_keeps(
         status = None
         for _ in range(600):
             try:
-                status = _get_json(url + "status.json")
+                status = json.loads(fetch(url + "status.json"))
                 if status["frames_looked_at"] >= 20:
                     break
             except OSError:
@@ -334,9 +319,9 @@ def test_capture_page_updates_in_a_browser_and_keeps_what_extract_keeps(
         assert status is not None and status["running"], status
         shots = [screenshot(url, tmp_path / f"page{k}.png") for k in range(2)]
         # the status the page reads is the capture folder: counts taken around a listing
-        before = _get_json(url + "status.json")
+        before = json.loads(fetch(url + "status.json"))
         files = {cam: _board_files(out, cam) for cam in ("narrow", "wide")}
-        after = _get_json(url + "status.json")
+        after = json.loads(fetch(url + "status.json"))
         for cam in ("narrow", "wide"):
             assert before["views"][cam] <= files[cam] <= after["views"][cam], (cam, before, files, after)
         dom = dom_of(url)

@@ -155,6 +155,11 @@ class _CameraState:
     corners: list[np.ndarray] = field(default_factory=list)  # pixels of each kept view
     ids: list[np.ndarray] = field(default_factory=list)  # their corner ids
 
+    def add(self, params: np.ndarray, ids: np.ndarray, points: np.ndarray) -> None:
+        self.kept.append(params)
+        self.corners.append(points.copy())
+        self.ids.append(ids.copy())
+
 
 def _motion_px(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], frames: int,
                min_common: int) -> float | None:
@@ -262,9 +267,7 @@ class BoardSelector:
         """A view already kept (a resumed capture); False when it shows too little target."""
         if ids.size < self.sel.min_corners:
             return False
-        self.states[cam].kept.append(view_params(points, image_size, ids, self.spec))
-        self.states[cam].corners.append(points.copy())
-        self.states[cam].ids.append(ids.copy())
+        self.states[cam].add(view_params(points, image_size, ids, self.spec), ids, points)
         return True
 
     def feed(self, i: int, imgs: dict[str, np.ndarray | None], dets: Detections
@@ -300,9 +303,7 @@ class BoardSelector:
             shared = (new and reason == "not new" and params is not None
                       and min(np.abs(params - k).sum() for k in st.kept) > sel.novelty / 4)
             if reason == "kept" or shared:
-                st.kept.append(params)
-                st.corners.append(dets[cam][1].copy())
-                st.ids.append(dets[cam][0].copy())
+                st.add(params, *dets[cam])
                 self.kept[cam].append(i)
                 self._write(cam, i, imgs[cam])
             label = "kept (shared instant)" if shared else reason

@@ -285,7 +285,7 @@ def rig_to_text(rig: RigConfig) -> str:
     return dump_yaml(data)
 
 
-def _scan_images(folder: Path) -> dict[str, Path]:
+def scan_images(folder: Path) -> dict[str, Path]:
     """Images in ``folder`` keyed by stem, sorted by stem; hidden/non-image entries ignored."""
     found: dict[str, Path] = {}
     try:
@@ -325,7 +325,7 @@ def _load_boards(root: Path, required: tuple[str, ...]) -> dict[str, tuple[Path,
             boards[cam] = ()
             continue
         _require_dir(folder)
-        images = tuple(_scan_images(folder).values())
+        images = tuple(scan_images(folder).values())
         if cam in required and not images:
             raise CaptureError(_NO_IMAGES, folder)
         boards[cam] = images
@@ -342,7 +342,7 @@ def _load_scene(root: Path, required: bool) -> tuple[ImagePair, ...]:
     folders = {cam: scene_dir / cam for cam in CAMERAS}
     for folder in folders.values():
         _require_dir(folder)
-    images = {cam: _scan_images(folder) for cam, folder in folders.items()}
+    images = {cam: scan_images(folder) for cam, folder in folders.items()}
     for cam, other in (("narrow", "wide"), ("wide", "narrow")):
         for stem, path in images[cam].items():
             if stem not in images[other]:

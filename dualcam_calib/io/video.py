@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import os
 import threading
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,12 +79,18 @@ class Pairing:
             raise CaptureError("offset_ms must be finite")
 
 
+def _check_rates(narrow: tuple[str, float], wide: tuple[str, float], pairing: Pairing,
+                 where: str | Path) -> None:
+    """The two streams' (name, fps) agree within the pairing's tolerance."""
+    (n_name, n_fps), (w_name, w_fps) = narrow, wide
+    if abs(n_fps - w_fps) > pairing.fps_tolerance * max(n_fps, w_fps):
+        raise CaptureError(f"frame rates differ: {n_name} is {n_fps:g} fps, {w_name} is {w_fps:g} fps "
+                           "(re-encode one, or record both at one rate)", where)
+
+
 def check_streams(narrow: VideoInfo, wide: VideoInfo, pairing: Pairing) -> int:
     """Same frame rate, and (by index) the same length once offset; returns the pair count."""
-    if abs(narrow.fps - wide.fps) > pairing.fps_tolerance * max(narrow.fps, wide.fps):
-        raise CaptureError(f"frame rates differ: {narrow.path.name} is {narrow.fps:g} fps, "
-                           f"{wide.path.name} is {wide.fps:g} fps (re-encode one, or record both at "
-                           "one rate)", wide.path)
+    _check_rates((narrow.path.name, narrow.fps), (wide.path.name, wide.fps), pairing, wide.path)
     if pairing.by == "index":
         n_w = wide.frames - pairing.offset_frames
         if n_w != narrow.frames:
@@ -292,12 +297,5 @@ def source_pairs(narrow: FrameSource, wide: FrameSource, pairing: Pairing
             raise CaptureError("camera devices are paired as grabbed (--pair-by index)", narrow.spec)
         lp = LivePairs(narrow, wide, pairing.offset_frames)
         return lp.pairs(), lp.close
-    if abs(narrow.fps - wide.fps) > pairing.fps_tolerance * max(narrow.fps, wide.fps):
-        raise CaptureError(f"frame rates differ: {narrow.name} is {narrow.fps:g} fps, {wide.name} "
-                           f"is {wide.fps:g} fps (re-encode one, or record both at one rate)", wide.spec)
+    _check_rates((narrow.name, narrow.fps), (wide.name, wide.fps), pairing, wide.spec)
     return pair_streams(source_frames(narrow), source_frames(wide), pairing, narrow.fps), lambda: None
-
-
-def wall_clock() -> float:
-    """Seconds, monotonic (one clock for every rate and latency the capture reports)."""
-    return time.monotonic()

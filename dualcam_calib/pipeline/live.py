@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import re
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -34,10 +35,10 @@ from ..calib.analysis import COVERAGE_GRID
 from ..calib.detect import detect_file
 from ..calib.selection import PARAM_NAMES, BoardSelection, BoardSelector, detect_pair
 from ..errors import CaptureError, DualcamError, OutputExistsError
-from ..io.capture import CAMERAS, IMAGE_SUFFIXES, RIG_FILE, RigConfig, load_capture, load_rig, rig_to_text
+from ..io.capture import CAMERAS, RIG_FILE, RigConfig, load_capture, load_rig, rig_to_text, scan_images
 from ..io.fileio import atomic_write_bytes, atomic_write_text, lock_new_folder, lock_outputs, utc_stamp
 from ..io.targets import TargetSpec
-from ..io.video import FrameSource, Pairing, source_pairs, wall_clock
+from ..io.video import FrameSource, Pairing, source_pairs
 
 REPORT_FILE = "capture.json"
 _RUN = re.compile(r"^r(\d+)-")
@@ -224,7 +225,7 @@ class LiveStatus:
         self.stems: dict[str, set[str]] = {c: set() for c in CAMERAS}
         self.frames_read = self.frames_looked_at = 0
         self.resumed_views = {c: 0 for c in CAMERAS}
-        self.started = wall_clock()
+        self.started = time.monotonic()
         self.rate_window: deque = deque(maxlen=20)
         self.latency_ms: deque = deque(maxlen=20)
         self.previews: dict[str, tuple[int, bytes]] = {}
@@ -259,7 +260,7 @@ class LiveStatus:
         rate = (len(t) - 1) / (t[-1] - t[0]) if len(t) >= 2 and t[-1] > t[0] else 0.0
         out = {"capture": str(self.capture), "running": self.running, "phase": self.phase,
                "ended": self.ended,
-               "elapsed_s": round(wall_clock() - self.started, 3), "frames_read": self.frames_read,
+               "elapsed_s": round(time.monotonic() - self.started, 3), "frames_read": self.frames_read,
                "frames_looked_at": self.frames_looked_at, "pairs_per_s": round(rate, 2),
                "latency_ms": round(float(np.median(self.latency_ms)), 1) if self.latency_ms else None,
                "views": {c: self.cams[c].views for c in CAMERAS},
@@ -326,14 +327,8 @@ def prepare_capture(out: Path, rig: Path | None) -> RigConfig:
 
 
 def _existing_boards(out: Path) -> dict[str, dict[str, Path]]:
-    found: dict[str, dict[str, Path]] = {c: {} for c in CAMERAS}
-    for c in CAMERAS:
-        folder = out / "boards" / c
-        if folder.is_dir():
-            for p in sorted(folder.iterdir()):
-                if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_SUFFIXES:
-                    found[c][p.stem] = p
-    return found
+    """The board images already in the capture, by camera and stem (the layout's own scan)."""
+    return {c: scan_images(out / "boards" / c) if (out / "boards" / c).is_dir() else {} for c in CAMERAS}
 
 
 def run_capture(narrow: FrameSource, wide: FrameSource, out: Path, rig: RigConfig,
@@ -385,12 +380,12 @@ def run_capture(narrow: FrameSource, wide: FrameSource, out: Path, rig: RigConfi
         total = len(spec.corner_points_m())
         reason, error = "", ""
         pace = 0.0 if narrow.live or opt.replay_speed == 0 else 1.0 / (narrow.fps * opt.replay_speed)
-        t_first = wall_clock()
+        t_first = time.monotonic()
         try:
             for k, (i, a, b) in enumerate(pairs):
-                if pace and (wait := t_first + k * pace - wall_clock()) > 0:
+                if pace and (wait := t_first + k * pace - time.monotonic()) > 0:
                     stop.wait(wait)  # a recording replayed at its own pace; never faster
-                t_read = wall_clock()
+                t_read = time.monotonic()
                 status.frames_read += 1
                 if stop.is_set():
                     reason = "stopped from the page"
@@ -420,7 +415,7 @@ def run_capture(narrow: FrameSource, wide: FrameSource, out: Path, rig: RigConfi
                 kept = {c: bool(decided) and decided[1][c].startswith("kept") for c in CAMERAS}
                 previews = {c: draw_preview(imgs[c], *dets[c], opt.preview_width, opt.jpeg_quality, kept[c])
                             for c in CAMERAS}
-                now = wall_clock()
+                now = time.monotonic()
                 with status.lock:
                     status.preview_seq += 1
                     for c in CAMERAS:
