@@ -2,8 +2,9 @@
 
 Layers, lowest first: ``geometry`` -> ``runtime`` -> ``io`` -> ``calib`` -> ``report`` | ``export``
 | ``sim`` (one layer) -> ``pipeline`` -> ``cli``. A module may import its own layer and those
-below it, never one above, and the imports between modules form no cycle. ``errors`` and the
-package root sit below everything. The runtime a detector loads needs numpy alone.
+below it, never one above, and the imports between modules form no cycle. ``errors``,
+``verdict`` (the checks the pipeline judges and the report draws) and the package root sit
+below everything. The runtime a detector loads needs numpy alone.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "dualcam_calib"
-LAYERS = {"errors": -1, "__init__": -1, "__main__": 7, "geometry": 0, "runtime": 1, "io": 2,
+LAYERS = {"errors": -1, "verdict": -1, "__init__": -1, "__main__": 7, "geometry": 0, "runtime": 1, "io": 2,
           "calib": 3, "report": 4, "export": 4, "sim": 4, "pipeline": 5, "cli": 6}
 
 

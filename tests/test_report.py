@@ -21,8 +21,8 @@ from typer.testing import CliRunner
 from dualcam_calib.cli import app
 from dualcam_calib.pipeline.metrics import METRICS_SCHEMA, ReportThresholds, distortion_displacement, evaluate
 from dualcam_calib.report.calibration import render_report
-from dualcam_calib.report.html import Check, grade, worst
 from dualcam_calib.runtime.calibfile import read_calibration
+from dualcam_calib.verdict import Check, grade, worst
 
 runner = CliRunner()
 

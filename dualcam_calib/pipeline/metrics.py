@@ -32,9 +32,9 @@ from ..geometry.homography import best_plane_depth, plane_from_homography, plane
 from ..geometry.polygon import Region
 from ..io.capture import Capture
 from ..io.targets import target_to_dict
-from ..report.html import Check, grade, worst
 from ..runtime.calibfile import plain_data
 from ..runtime.mapping import map_narrow_to_wide
+from ..verdict import Check, grade, worst
 from .results import HomographyStage, RigCalibrationRun
 
 

@@ -49,10 +49,10 @@ from ..geometry.camera import CameraModel
 from ..geometry.poses import rotvec_from_rotation
 from ..io.capture import CAMERAS, Capture
 from ..io.fileio import OutputLocks, atomic_write_files
-from ..report.html import Check, grade, worst
 from ..report.validation import render_validation_html
 from ..runtime.calibfile import CalibrationFile
 from ..runtime.mapping import map_narrow_to_wide
+from ..verdict import Check, grade, worst
 from .calibrate import detect_boards, read_scene_pairs
 
 SCHEMA = "dualcam-calib-validation/1"

@@ -21,7 +21,7 @@ from ..calib.workers import SubprocessWorker, worker_count
 from ..geometry.camera import CameraModel
 from ..io.cache import write_cache
 from ..io.images import read_colour
-from .html import Check
+from ..verdict import Check
 from .plotting import heat_map, image_axes, nan_array
 
 

@@ -90,7 +90,8 @@ def render_diff_html(data: dict[str, Any], png: bytes | None = None,
     ``png`` is the figure already rendered (default: :func:`diff_figure` rendered here);
     ``max_diff_px``, when given, adds the check of the mapping difference's maximum.
     """
-    from ..report.html import Check, figure_png, grade, image, page, paragraph, section, table, verdict_table
+    from ..report.html import figure_png, image, page, paragraph, section, table, verdict_table
+    from ..verdict import Check, grade
 
     if png is None:
         png = figure_png(diff_figure(data))

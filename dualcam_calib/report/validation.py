@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import CaptureError
 from ..io.images import read_grey
-from .html import Check
+from ..verdict import Check
 
 #: at most this many arrows in a transfer plot (every k-th match beyond it)
 _MAX_ARROWS = 1200
