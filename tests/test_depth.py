@@ -22,7 +22,7 @@ import pytest
 import yaml
 from conftest import Calibrated, calibrate_capture
 
-from dualcam_calib.calib.homography import (
+from dualcam_calib.calib.depth import (
     best_depth_homography,
     choose_homography,
     depth_samples,

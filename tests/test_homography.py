@@ -21,19 +21,19 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
+from dualcam_calib.calib.depth import depth_budget
 from dualcam_calib.calib.homography import (
     ESTIMATORS,
     HomographyOptions,
     HomographyResult,
     PairImages,
     check_spread,
-    depth_budget,
     fit_plane_pair,
     fit_rig_homography,
-    mapping_uncertainty,
     refine_homography,
     robust_homography,
 )
+from dualcam_calib.calib.mapping_uncertainty import chain_mapping_uncertainty, mapping_uncertainty
 from dualcam_calib.cli import app
 from dualcam_calib.errors import EstimationError, InputError
 from dualcam_calib.geometry.camera import CameraModel
@@ -427,8 +427,6 @@ def test_chain_mapping_uncertainty_matches_monte_carlo(synth_rig: RigTruth) -> N
     prediction must account for (implicit-function response of H), or it over-predicts.
     """
     from dualcam_calib.calib.bundle import camera_from_params, params_from_camera
-    from dualcam_calib.calib.homography import chain_mapping_uncertainty
-
     rig = synth_rig
     H_true = rig.plane_homography(NORMAL, DEPTH_M)
     grid = rig.narrow.pixel_grid(80.0, margin_px=0.5)

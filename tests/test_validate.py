@@ -26,13 +26,13 @@ from conftest import Calibrated
 from typer.testing import CliRunner
 
 from dualcam_calib.calib.detect import Detection
+from dualcam_calib.calib.heldout import validate_boards
 from dualcam_calib.calib.rig import fit_view_fixed
 from dualcam_calib.cli import app
 from dualcam_calib.errors import CalibrationError
 from dualcam_calib.io.capture import load_capture
 from dualcam_calib.pipeline import validate as validate_mod
 from dualcam_calib.pipeline.calibrate import detect_boards
-from dualcam_calib.pipeline.validate import validate_boards
 from dualcam_calib.runtime.calibfile import read_calibration
 
 runner = CliRunner()

@@ -19,19 +19,16 @@ from typing import Any
 
 import numpy as np
 
+from ..calib.depth import PLANE_AT_BEST_DEPTH, choose_homography
 from ..calib.detect import BLANK_CONTRAST_DN, Detection, detect_images, local_contrast, refuse_unusable
 from ..calib.features import Features, features_cached
-from ..calib.homography import (
-    PLANE_AT_BEST_DEPTH,
-    HomographyOptions,
-    PairImages,
+from ..calib.homography import HomographyOptions, PairImages, fit_rig_homography
+from ..calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
+from ..calib.mapping_uncertainty import (
     chain_mapping_uncertainty,
-    choose_homography,
-    fit_rig_homography,
     mapping_uncertainty,
     plane_mapping_uncertainty,
 )
-from ..calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
 from ..calib.region import region_r0
 from ..calib.rig import Extrinsics, JointOutcome, refine_jointly, solve_extrinsics
 from ..calib.workers import SubprocessWorker, WorkerError, parallel_map, worker_count

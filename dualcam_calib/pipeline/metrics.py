@@ -23,7 +23,8 @@ from typing import Any
 import numpy as np
 
 from ..calib.analysis import projection_uncertainty
-from ..calib.homography import HomographyResult, depth_budget
+from ..calib.depth import depth_budget
+from ..calib.homography import HomographyResult
 from ..calib.intrinsics import IntrinsicsResult
 from ..calib.rig import Extrinsics
 from ..errors import SchemaError

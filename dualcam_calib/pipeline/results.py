@@ -6,7 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from ..calib.homography import HomographyChoice, HomographyResult
+from ..calib.depth import HomographyChoice
+from ..calib.homography import HomographyResult
 from ..calib.intrinsics import IntrinsicsResult
 from ..calib.rig import Extrinsics, JointOutcome
 from ..geometry.polygon import Region
