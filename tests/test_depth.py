@@ -170,7 +170,8 @@ def _lights(truth: Truth, depth_m: float, height_m: float, n: int, seed: int
 def test_size_prior_maps_traffic_lights_at_every_depth(seed: int, tmp_path: Path) -> None:
     truth = _truth(make_rig(seed))
     grid = frame_grid(truth.narrow, 40.0)
-    d, H_best, worst_best = best_depth_homography(truth.narrow, truth.wide, truth.R, truth.t, RANGE, grid)
+    d, H_best = best_depth_homography(truth.narrow, truth.wide, truth.R, truth.t, RANGE, grid)
+    worst_best = _worst(truth, H_best, grid, depth_samples(RANGE, also=[d]))
     path = tmp_path / "calib.yaml"
     path.write_text(_file_of(truth, H_best).dumps())
     cal = RigCalibration.load(path)
@@ -244,7 +245,7 @@ def _check_written(cal_path: Path, truth: Truth, label: str) -> None:
     cal = read_calibration(cal_path)
     grid = frame_grid(truth.narrow, 20.0)
     depths = depth_samples(RANGE, 40)
-    d, H_best, _ = best_depth_homography(truth.narrow, truth.wide, truth.R, truth.t, RANGE, grid)
+    d, H_best = best_depth_homography(truth.narrow, truth.wide, truth.R, truth.t, RANGE, grid)
     best = _worst(truth, H_best, grid, depths)
     written = _worst(truth, cal.H_wide_from_narrow, grid, depths)
     q = cal.quality

@@ -217,8 +217,9 @@ def test_plane_geometry(synth_rig: RigTruth) -> None:
         best_plane_depth(200, 20)
 
     depths = np.array([10.0, 20.0, DEPTH_M, 50.0, 200.0, 1e6])
-    budget = depth_budget(n, w, R, t, H_true, DEPTH_M, depths)
+    budget = depth_budget(n, w, R, t, H_true, DEPTH_M, depths, n.pixel_grid(60.0)).to_dict()
     assert budget["baseline_m"] == pytest.approx(0.042, abs=2e-3)
+    assert budget["worst_px"] == max(row["max_px"] for row in budget["rows"])
     for row in budget["rows"]:
         print(f"Z {row['depth_m']:9.1f} m: exact max {row['max_px']:.4f} rms {row['rms_px']:.4f}, "
               f"approx {row['approx_px']:.4f} px")
@@ -339,12 +340,15 @@ def test_run_homography_summary(small_capture: Path) -> None:
     rig, truth = _truth(small_capture)
     stage = run_homography(load_capture(small_capture), rig.narrow, rig.wide, None)
     s = stage.summary
-    for key in ("H_wide_from_narrow", "R0", "matching", "mapping_uncertainty", "wide_from_narrow",
-                "plane", "depth_budget", "H_wide_from_narrow_best_depth"):
+    for key in ("H_wide_from_narrow", "H_wide_from_narrow_sift", "R0", "matching", "mapping_uncertainty",
+                "wide_from_narrow", "plane", "depth_budget", "H_wide_from_narrow_best_depth", "written"):
         assert key in s, key
     json.dumps(s, allow_nan=False)  # plain data
     assert set(s["R0"]) >= {"polygon_px", "bbox_px"} and len(s["R0"]["bbox_px"]) == 4
-    rms, mx = _e2e(rig, np.array(s["H_wide_from_narrow"]), np.array(truth["H_wide_from_narrow"]))
+    # the homography written is the stage's choice, and R0 is its region
+    assert s["H_wide_from_narrow"] == stage.choice.H_wide_from_narrow.tolist()
+    assert s["R0"] == stage.region.to_dict()
+    rms, mx = _e2e(rig, np.array(s["H_wide_from_narrow_sift"]), np.array(truth["H_wide_from_narrow"]))
     assert rms < 0.03 and mx < 0.1
     assert s["matching"]["inliers"] > 1000
     assert 0 < s["mapping_uncertainty"]["rms_px"] <= s["mapping_uncertainty"]["max_px"] < 0.1
@@ -353,7 +357,13 @@ def test_run_homography_summary(small_capture: Path) -> None:
     assert s["wide_from_narrow"]["baseline_m"] == pytest.approx(0.042, abs=2e-3)
     assert s["plane"]["distance_m"] == pytest.approx(DEPTH_M, rel=0.05)
     assert s["plane"]["normal"][2] > 0.99
-    assert s["depth_budget"]["best_plane_depth_m"] == pytest.approx(400 / 11)
+    # the best depth is found over the whole frame: near the harmonic midpoint of 20-200 m
+    assert s["written"]["plane_depth_m"] == pytest.approx(400 / 11, rel=0.02)
+    b = s["depth_budget"]
+    assert b["source"] == s["written"]["source"]
+    assert b[b["source"]]["worst_px"] == s["written"]["worst_px_written"]
+    assert b["sift"]["worst_px"] == s["written"]["worst_px_sift"]
+    assert s["sift_vs_extrinsics_plane"]["max_px"] == s["written"]["rotation_check_px"]
     assert np.array(s["H_wide_from_narrow_best_depth"]).shape == (3, 3)
     print(f"stage: end-to-end {rms:.4f}/{mx:.4f} px, baseline {s['wide_from_narrow']['baseline_m']:.5f} m, "
           f"plane {s['plane']['distance_m']:.2f} m, uncertainty {s['mapping_uncertainty']}")
@@ -376,7 +386,7 @@ def test_cli_homography_writes_yaml_and_json(small_capture: Path, tmp_path: Path
     result = runner.invoke(app, args)
     assert result.exit_code == 0, result.output
     data = yaml.safe_load(out.read_text())
-    rms, mx = _e2e(rig, np.array(data["H_wide_from_narrow"]), np.array(truth["H_wide_from_narrow"]))
+    rms, mx = _e2e(rig, np.array(data["H_wide_from_narrow_sift"]), np.array(truth["H_wide_from_narrow"]))
     assert rms < 0.03 and mx < 0.1
     assert data["plane"]["distance_m"] == pytest.approx(DEPTH_M, rel=0.05)
     full = json.loads(out.with_suffix(".json").read_text())

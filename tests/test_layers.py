@@ -93,6 +93,12 @@ def test_no_upward_import_and_no_cycle() -> None:
     assert violations() == []
 
 
+def test_the_verdict_model_imports_nothing_of_the_package() -> None:
+    """Both the pipeline (which judges) and the report (which draws) build on it."""
+    assert imports_of(PACKAGE / "verdict.py") == set()
+    assert layer_of("dualcam_calib.verdict") < min(LAYERS["pipeline"], LAYERS["report"])
+
+
 def _fake_package(tmp_path: Path, files: dict[str, str]) -> Path:
     root = tmp_path / "dualcam_calib"
     for rel, text in {"__init__.py": "", "errors.py": "", **files}.items():

@@ -123,7 +123,7 @@ def test_verdict_reflects_the_thresholds(metrics: dict[str, Any]) -> None:
     strict = ReportThresholds(reprojection_rms_px=(1e-4, 1e9), parallax_worst_px=(1e-4, 2e-4))
     redone = {c.name: c for c in evaluate(metrics, strict)}
     assert redone["narrow: reprojection RMS"].status == "warn"
-    assert redone["parallax 20-200 m with the best plane"].status == "fail"
+    assert redone["parallax 20-200 m with the written homography"].status == "fail"
     assert worst(c.status for c in redone.values()) == "fail"
 
 

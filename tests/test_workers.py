@@ -102,9 +102,10 @@ def _budget(scale: float = 1.0) -> dict:
     rows = [{"depth_m": z, "rms_px": scale * abs(1 / z - 1 / 36.4) * 21.0,
              "max_px": scale * abs(1 / z - 1 / 36.4) * 25.0, "approx_px": abs(1 / z - 1 / 36.4) * 24.0}
             for z in depths]
-    block = {"baseline_m": 0.042, "plane_depth_m": 36.4, "rows": rows}
-    return {"depth_budget": {"fitted": dict(block, plane_depth_m=25.1), "best": block,
-                             "depth_range_m": [20.0, 200.0], "best_plane_depth_m": 36.4}}
+    block = {"baseline_m": 0.042, "plane_depth_m": 36.4, "worst_px": max(r["max_px"] for r in rows),
+             "rows": rows}
+    return {"depth_budget": {"sift": dict(block, plane_depth_m=25.1), "plane_at_best_depth": block,
+                             "depth_range_m": [20.0, 200.0], "source": "plane_at_best_depth"}}
 
 
 def test_figures_drawn_by_the_worker_equal_those_drawn_here() -> None:

@@ -80,7 +80,7 @@ def robust_homography(src: np.ndarray, dst: np.ndarray, opt: HomographyOptions,
                                      maxIters=opt.max_iters, confidence=opt.confidence)
         inl = mask.ravel().astype(bool) if mask is not None else np.zeros(src.shape[0], bool)
     else:
-        import pycolmap
+        import pycolmap  # an optional dependency: imported only when asked for
 
         ro = pycolmap.RANSACOptions()
         ro.max_error = opt.threshold_px

@@ -107,10 +107,9 @@ def calibrate(
     table.add_row("homography", f"{q['homography_inliers']} inliers, rms "
                   f"{q['homography_inlier_rms_px']:.3f} px, mapping uncertainty "
                   f"{q['mapping_uncertainty_rms_px']:.4f} px")
-    if "best_plane_depth_m" in q:
-        table.add_row("depth budget", f"plane {q['plane_distance_m']:.1f} m; best plane "
-                      f"{q['best_plane_depth_m']:.1f} m, worst parallax "
-                      f"{q['parallax_worst_px_at_best_plane']:.2f} px")
+    if "plane_distance_m" in q:
+        table.add_row("scene plane", f"{q['plane_distance_m']:.1f} m (the SIFT homography's, "
+                      "through the extrinsics)")
     w = run.homography.choice
     worst = ""
     if w.worst_px_plane is not None:

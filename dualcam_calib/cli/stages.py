@@ -128,7 +128,7 @@ def homography(
     from ..io.capture import load_capture
     from ..io.fileio import atomic_write_files, dump_yaml, lock_outputs
     from ..pipeline.calibrate import run_homography
-    from ..pipeline.metrics import homography_json, worst_px
+    from ..pipeline.metrics import homography_json
 
     try:
         opt = HomographyOptions(estimator=estimator, threshold_px=threshold_px)
@@ -154,12 +154,11 @@ def homography(
                   f"{stage.summary['mapping_uncertainty']['rms_px']:.4f}",
                   " ".join(f"{v:.1f}" for v in stage.summary["R0"]["bbox_px"]))
     _out.print(table)
-    if "depth_budget" in stage.summary:
-        b = stage.summary["depth_budget"]
-        _out.print(f"plane fitted at {stage.summary['plane']['distance_m']:.1f} m; best plane for "
-                   f"{b['depth_range_m'][0]:g}-{b['depth_range_m'][1]:g} m is at "
-                   f"{b['best_plane_depth_m']:.1f} m, worst-case parallax "
-                   f"{worst_px(b['best']['rows']):.2f} px")
+    w = stage.summary["written"]
+    if w["worst_px_written"] is not None:
+        z0, z1 = w["depth_range_m"]
+        _out.print(f"plane fitted at {stage.summary['plane']['distance_m']:.1f} m; written: "
+                   f"{w['source']}, worst-case parallax over {z0:g}-{z1:g} m {w['worst_px_written']:.2f} px")
     _out.print(f"wrote {out} and {data_path}")
 
 

@@ -19,23 +19,16 @@ from typing import Any
 
 import numpy as np
 
-from ..calib.depth import PLANE_AT_BEST_DEPTH, choose_homography
 from ..calib.detect import BLANK_CONTRAST_DN, Detection, detect_images, local_contrast, refuse_unusable
 from ..calib.features import Features, features_cached
-from ..calib.homography import HomographyOptions, PairImages, fit_rig_homography
+from ..calib.homography import HomographyOptions, PairImages
 from ..calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
-from ..calib.mapping_uncertainty import (
-    chain_mapping_uncertainty,
-    mapping_uncertainty,
-    plane_mapping_uncertainty,
-)
-from ..calib.region import region_r0
-from ..calib.rig import Extrinsics, JointOutcome, refine_jointly, solve_extrinsics
+from ..calib.rig import Extrinsics, JointOutcome, refine_jointly
+from ..calib.rig_mapping import solve_rig_mapping
 from ..calib.workers import SubprocessWorker, WorkerError, parallel_map, worker_count
 from ..errors import CalibrationError, CaptureError, DualcamError, EstimationError
 from ..export.formats import export_files
 from ..geometry.camera import CameraModel
-from ..geometry.homography import plane_homography
 from ..io.capture import CAMERAS, Capture
 from ..io.fileio import OutputLocks, atomic_directory, atomic_symlink, atomic_write_text
 from ..io.images import read_grey
@@ -193,16 +186,15 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
                    covariances: tuple[np.ndarray, np.ndarray] | None = None,
                    scene: ScenePairs | None = None,
                    detections: dict[str, list[Detection]] | None = None) -> HomographyStage:
-    """SIFT homography over the capture's scene pairs, R0, extrinsics, plane and depth budget.
+    """The rig-mapping stage over the capture's scene pairs
+    (:func:`~dualcam_calib.calib.rig_mapping.solve_rig_mapping`) and its plain data.
 
     Extrinsics are solved from the board views both cameras saw (intrinsics fixed) unless
     given; without shared boards the stage still fits H but reports no plane or depth budget.
     ``scene``: the pairs and their features when already read (:func:`scene_features`);
-    ``detections``: the board detections when already made. The homography written (and R0)
-    is :func:`~dualcam_calib.calib.homography.choose_homography`'s over ``depth_range_m``
-    (default: the capture's rig.yaml): with extrinsics, usually the plane at the best depth.
+    ``detections``: the board detections when already made. ``depth_range_m`` defaults to the
+    capture's rig.yaml.
     """
-    opt = opt or HomographyOptions()
     say = progress or (lambda _msg: None)
     if not capture.scene:
         raise EstimationError("no scene pairs (scene/narrow, scene/wide)", capture.root / "scene")
@@ -211,70 +203,24 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
             raise EstimationError(
                 f"{cam} images are {capture.image_size(cam)} but the {cam} calibration is for "
                 f"{model.image_size}", capture.root)
+    boards = None
     if extrinsics is None and capture.board_pairs():
         say("extrinsics from shared board views")
         try:
             dets = detections or {}
-            dn = dets.get("narrow") or detect_boards(capture, "narrow", cache_dir)
-            dw = dets.get("wide") or detect_boards(capture, "wide", cache_dir)
-            extrinsics = solve_extrinsics(narrow, wide, dn, dw)
+            boards = (dets.get("narrow") or detect_boards(capture, "narrow", cache_dir),
+                      dets.get("wide") or detect_boards(capture, "wide", cache_dir))
         except CalibrationError as exc:
             say(f"no extrinsics: {exc.detail}")
-    prior = None
-    if extrinsics is not None:
-        prior = plane_homography(narrow, wide, extrinsics.R_wide_from_narrow,
-                                 extrinsics.t_wide_from_narrow_m, None, np.inf)
     if scene is None:
         pairs, skipped = read_scene_pairs(capture)
         features = None
     else:
         pairs, skipped, features = scene.pairs, scene.skipped, scene.features
-    say(f"SIFT on {len(pairs)} scene pairs")
-    res = fit_rig_homography(narrow, wide, pairs, opt, prior_H=prior, cache_dir=cache_dir,
-                             features=features)
-    depth_range_m = capture.rig.depth_range_m if depth_range_m is None else depth_range_m
-    choice = choose_homography(narrow, wide, res.H_wide_from_narrow,
-                               None if extrinsics is None else extrinsics.R_wide_from_narrow,
-                               None if extrinsics is None else extrinsics.t_wide_from_narrow_m,
-                               depth_range_m)
-    say(f"homography written: {choice.reason}")
-    region = region_r0(narrow, wide, choice.H_wide_from_narrow)
-    grid = narrow.pixel_grid(40.0, margin_px=0.5)  # the whole narrow frame: the detector's domain
-    plane_written = choice.source == PLANE_AT_BEST_DEPTH and extrinsics is not None
-    if covariances is not None and plane_written and np.all(np.isfinite(extrinsics.covariance)):
-        # the written homography is the extrinsics' plane: its uncertainty is theirs
-        unc = plane_mapping_uncertainty(narrow, covariances[0], wide, covariances[1],
-                                        extrinsics.R_wide_from_narrow, extrinsics.t_wide_from_narrow_m,
-                                        extrinsics.covariance, choice.plane_depth_m, grid,
-                                        _scaled_joint(extrinsics, covariances))
-    elif covariances is not None:
-        unc = chain_mapping_uncertainty(narrow, covariances[0], wide, covariances[1], res, grid)
-    else:  # cameras without their covariance (a camera block file): H's match noise alone
-        unc = {"matches": mapping_uncertainty(narrow, wide, res.refinement, grid)}
-        unc["total"] = unc["matches"]
-    summary = homography_summary(narrow, wide, res, region, unc, grid, skipped, extrinsics,
-                                 depth_range_m)
-    summary["written"] = choice.to_dict()
-    return HomographyStage(res, region, extrinsics, summary, choice)
-
-
-def _scaled_joint(ext: Extrinsics, covariances: tuple[np.ndarray, np.ndarray]) -> np.ndarray | None:
-    """The joint covariance (cameras and rig) scaled as the cameras' headline covariances are
-    (by the mean of their two factors, one scale for the whole matrix: scaling blocks apart
-    would break the correlations that make a camera's error and the rig's cancel), or None
-    without a joint solve."""
-    C = ext.joint_covariance
-    if C is None:
-        return None
-    kn, kw = covariances[0].shape[0], covariances[1].shape[0]
-    if C.shape[0] != kn + kw + 6:
-        return None
-    factors = []
-    for sl, cov in ((slice(0, kn), covariances[0]), (slice(kn, kn + kw), covariances[1])):
-        base = np.diag(C)[sl]
-        ok = base > 0
-        factors.append(float(np.median(np.diag(cov)[ok] / base[ok])) if ok.any() else 1.0)
-    return C * float(np.mean(factors))
+    mapping = solve_rig_mapping(narrow, wide, pairs,
+                                capture.rig.depth_range_m if depth_range_m is None else depth_range_m,
+                                opt, extrinsics, boards, covariances, features, cache_dir, skipped, say)
+    return HomographyStage(mapping, homography_summary(mapping))
 
 
 def headline_covariance(result: IntrinsicsResult) -> np.ndarray:

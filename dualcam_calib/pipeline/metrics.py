@@ -23,25 +23,16 @@ from typing import Any
 import numpy as np
 
 from ..calib.analysis import projection_uncertainty
-from ..calib.depth import depth_budget
-from ..calib.homography import HomographyResult
+from ..calib.depth import PLANE_AT_BEST_DEPTH, SIFT
 from ..calib.intrinsics import IntrinsicsResult
-from ..calib.rig import Extrinsics
+from ..calib.rig_mapping import RigMapping
 from ..errors import SchemaError
 from ..geometry.camera import CameraModel
-from ..geometry.homography import best_plane_depth, plane_from_homography, plane_homography
-from ..geometry.polygon import Region
 from ..io.capture import Capture
 from ..io.targets import target_to_dict
 from ..runtime.calibfile import plain_data
-from ..runtime.mapping import map_narrow_to_wide
 from ..verdict import Check, grade, worst
 from .results import HomographyStage, RigCalibrationRun
-
-
-def worst_px(rows: list[dict[str, Any]]) -> float:
-    """The largest ``max_px`` of a depth budget's rows: its worst case over the depth range."""
-    return max(r["max_px"] for r in rows)
 
 
 # ------------------------------------------------------------------ cameras
@@ -117,67 +108,59 @@ def camera_report(result: IntrinsicsResult) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------ homography
-def _rms_max(v: np.ndarray) -> dict[str, float]:
-    n = np.linalg.norm(v, axis=1) if v.ndim == 2 else np.abs(v)
-    return {"rms_px": float(np.sqrt(np.nanmean(n**2))), "max_px": float(np.nanmax(n))}
+def _matrix(H: np.ndarray) -> list[list[float]]:
+    return [[float(v) for v in row] for row in H]
 
 
-def _uncertainty_data(unc: dict[str, np.ndarray], grid: np.ndarray) -> dict[str, Any]:
-    total = unc["total"]
-    xs, ys = np.unique(grid[:, 0]), np.unique(grid[:, 1])
-    return {"rms_px": float(np.sqrt(np.mean(total**2))), "max_px": float(total.max()),
+def _grid_axes(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The column and row positions of a regular grid (N, 2), rows then columns."""
+    return np.unique(grid[:, 0]), np.unique(grid[:, 1])
+
+
+def _uncertainty_data(mapping: RigMapping) -> dict[str, Any]:
+    unc, total = mapping.uncertainty, mapping.uncertainty["total"]
+    xs, ys = _grid_axes(mapping.grid_px)
+    return {"homography": mapping.uncertainty_of,
+            "rms_px": float(np.sqrt(np.mean(total**2))), "max_px": float(total.max()),
             "parts": {k: {"rms_px": float(np.sqrt(np.mean(v**2))), "max_px": float(v.max())}
                       for k, v in unc.items() if k != "total"},
             "map": {"x_px": xs.tolist(), "y_px": ys.tolist(),
                     "total_px": np.round(total.reshape(ys.size, xs.size), 5).tolist()}}
 
 
-def homography_summary(narrow: CameraModel, wide: CameraModel, res: HomographyResult, region: Region,
-                       unc: dict[str, np.ndarray], grid: np.ndarray, skipped: dict[str, str],
-                       extrinsics: Extrinsics | None, depth_range_m: tuple[float, float]
-                       ) -> dict[str, Any]:
-    """The homography stage as plain data (``homography.json`` without the matches).
+def homography_summary(mapping: RigMapping) -> dict[str, Any]:
+    """The rig mapping as plain data (``homography.json`` without the matches).
 
-    ``unc`` the mapping uncertainty (px) on ``grid`` (narrow pixels, the whole frame): its
-    ``total`` and its parts (:func:`~dualcam_calib.calib.homography.chain_mapping_uncertainty`);
-    with extrinsics, also the plane the SIFT homography induces, its difference from the
-    extrinsics' plane homography, and the depth budget for the fitted and the best plane.
+    ``H_wide_from_narrow`` and ``R0`` are calib.yaml's, ``written`` says which homography that
+    is and why, ``H_wide_from_narrow_sift`` is the SIFT fit; the mapping uncertainty is the
+    written one's over the whole narrow frame. With extrinsics, also the plane SIFT saw, the
+    rotation check's distances (``sift_vs_extrinsics_plane``) and both candidates' depth budgets
+    on the same grid (``depth_budget``; ``source`` names the written one). The mapping
+    uncertainty names the homography it is of (the written one unless the extrinsics have no
+    covariance, or the cameras none).
     """
-    H = res.H_wide_from_narrow
+    fit, choice = mapping.fit, mapping.choice
     summary: dict[str, Any] = {
-        "H_wide_from_narrow": [[float(v) for v in row] for row in H],
-        "R0": region.to_dict(),
-        "matching": res.stats(),
-        "skipped_pairs": [{"name": k, "reason": v} for k, v in skipped.items()],
-        "mapping_uncertainty": _uncertainty_data(unc, grid),
+        "H_wide_from_narrow": _matrix(choice.H_wide_from_narrow),
+        "R0": mapping.region.to_dict(),
+        "written": choice.to_dict(),
+        "H_wide_from_narrow_sift": _matrix(fit.H_wide_from_narrow),
+        "matching": fit.stats(),
+        "skipped_pairs": [{"name": k, "reason": v} for k, v in mapping.skipped.items()],
+        "mapping_uncertainty": _uncertainty_data(mapping),
     }
-    if extrinsics is not None:
-        R, t = extrinsics.R_wide_from_narrow, extrinsics.t_wide_from_narrow_m
-        plane = plane_from_homography(H, narrow, wide, R, t)
-        d = plane["distance_m"]
-        n = np.array(plane["normal"]) if plane["normal"] is not None else None
-        H_plane = plane_homography(narrow, wide, R, t, n, d)
-        H_inf = plane_homography(narrow, wide, R, t, None, np.inf)
-        diff = map_narrow_to_wide(narrow, wide, H_plane, grid) - map_narrow_to_wide(
-            narrow, wide, H, grid)
-        zmin, zmax = depth_range_m
-        d_best = best_plane_depth(zmin, zmax)
-        H_best = plane_homography(narrow, wide, R, t, np.array([0.0, 0.0, 1.0]), d_best)
-        # dense enough to show the zero at each plane's own depth
-        planes = [z for z in (d, d_best) if zmin < z < zmax]
-        depths = np.unique(np.concatenate([np.geomspace(zmin, zmax, 25), planes]))
+    if mapping.extrinsics is not None:
+        diff = choice.sift_vs_plane_px
         summary.update({
-            "wide_from_narrow": extrinsics.to_dict(),
-            "plane": plane,
-            "sift_vs_extrinsics_plane": _rms_max(diff),
-            "H_wide_from_narrow_at_infinity": [[float(v) for v in row] for row in H_inf],
-            "depth_budget": {
-                "depth_range_m": [float(zmin), float(zmax)],
-                "fitted": depth_budget(narrow, wide, R, t, H, d, depths) if np.isfinite(d) else None,
-                "best_plane_depth_m": float(d_best),
-                "best": depth_budget(narrow, wide, R, t, H_best, d_best, depths),
-            },
-            "H_wide_from_narrow_best_depth": [[float(v) for v in row] for row in H_best],
+            "wide_from_narrow": mapping.extrinsics.to_dict(),
+            "plane": dict(choice.scene_plane),
+            "sift_vs_extrinsics_plane": {"rms_px": float(np.sqrt(np.nanmean(diff**2))),
+                                         "max_px": choice.rotation_check_px},
+            "H_wide_from_narrow_at_infinity": _matrix(mapping.H_at_infinity),
+            "H_wide_from_narrow_best_depth": _matrix(choice.H_best_depth),
+            "depth_budget": {"depth_range_m": [float(v) for v in choice.depth_range_m],
+                             "source": choice.source,
+                             **{k: b.to_dict() for k, b in choice.budgets.items()}},
         })
     return summary
 
@@ -196,7 +179,6 @@ def calibration_quality(intr: dict[str, IntrinsicsResult], summary: dict[str, An
         extra[cam] = {"rms_px": s["rms_px"], "heldout_rms_px": s["heldout_rms_px"],
                       "projection_uncertainty_rms_px": s["projection_uncertainty_rms_px"],
                       "views_used": s["views_used"], "outlier_share": s["outlier_share"]}
-    budget = summary.get("depth_budget")
     quality: dict[str, Any] = {
         "narrow_rms_px": extra["narrow"]["rms_px"], "wide_rms_px": extra["wide"]["rms_px"],
         "homography_inliers": summary["matching"]["inliers"],
@@ -204,22 +186,17 @@ def calibration_quality(intr: dict[str, IntrinsicsResult], summary: dict[str, An
         "mapping_uncertainty_rms_px": summary["mapping_uncertainty"]["rms_px"],
         "mapping_uncertainty_max_px": summary["mapping_uncertainty"]["max_px"],
     }
-    written = summary.get("written")
-    if written is not None:
-        quality["homography_source"] = written["source"]
-        quality["depth_range_m"] = written["depth_range_m"]
-        if written["plane_depth_m"] is not None:
-            quality["homography_plane_depth_m"] = written["plane_depth_m"]
-            quality["worst_mapping_px_over_depth_range"] = {
-                "written": written["worst_px_written"], "sift": written["worst_px_sift"],
-                "plane_at_best_depth": written["worst_px_plane_at_best_depth"]}
-            quality["rotation_check_px"] = written["rotation_check_px"]
-    if budget is not None:
+    written = summary["written"]
+    quality["homography_source"] = written["source"]
+    quality["depth_range_m"] = written["depth_range_m"]
+    if written["plane_depth_m"] is not None:
+        quality["homography_plane_depth_m"] = written["plane_depth_m"]
+        quality["worst_mapping_px_over_depth_range"] = {
+            "written": written["worst_px_written"], "sift": written["worst_px_sift"],
+            "plane_at_best_depth": written["worst_px_plane_at_best_depth"]}
+        quality["rotation_check_px"] = written["rotation_check_px"]
+    if "plane" in summary:
         quality["plane_distance_m"] = summary["plane"]["distance_m"]
-        quality["parallax_worst_px_at_fitted_plane"] = (
-            worst_px(budget["fitted"]["rows"]) if budget["fitted"] else None)
-        quality["best_plane_depth_m"] = budget["best_plane_depth_m"]
-        quality["parallax_worst_px_at_best_plane"] = worst_px(budget["best"]["rows"])
     return extra, quality
 
 
@@ -299,23 +276,17 @@ def _camera_metrics(result: IntrinsicsResult, step_px: float) -> dict[str, Any]:
     return data
 
 
-def _homography_metrics(run: RigCalibrationRun, capture: Capture, step_px: float) -> dict[str, Any]:
+def _homography_metrics(run: RigCalibrationRun, capture: Capture) -> dict[str, Any]:
     stage = run.homography
-    narrow, wide = run.intrinsics["narrow"].camera, run.intrinsics["wide"].camera
     data = dict(stage.summary)
     data["matches"] = stage.result.matches_data()
     data["scene_pairs"] = [{"stem": p.stem, "narrow": str(Path(p.narrow).resolve()),
                             "wide": str(Path(p.wide).resolve())} for p in capture.scene]
-    ext, plane = stage.extrinsics, stage.summary.get("plane")
-    if ext is not None and plane is not None and plane.get("normal") is not None:
-        xs, ys, pix = _grid(narrow, step_px)
-        H_plane = plane_homography(narrow, wide, ext.R_wide_from_narrow, ext.t_wide_from_narrow_m,
-                                   np.array(plane["normal"]), plane["distance_m"])
-        diff = (map_narrow_to_wide(narrow, wide, H_plane, pix)
-                - map_narrow_to_wide(narrow, wide, stage.result.H_wide_from_narrow, pix))
-        data["maps"] = {"step_px": step_px, "x_px": xs, "y_px": ys,
-                        "sift_vs_extrinsics_plane_px": np.round(
-                            np.linalg.norm(diff, axis=1).reshape(ys.size, xs.size), 5)}
+    diff = stage.choice.sift_vs_plane_px
+    if diff is not None:  # the rotation check over the frame, on the stage's one grid
+        xs, ys = _grid_axes(stage.mapping.grid_px)
+        data["maps"] = {"x_px": xs, "y_px": ys,
+                        "sift_vs_extrinsics_plane_px": np.round(diff.reshape(ys.size, xs.size), 5)}
     return data
 
 
@@ -335,7 +306,7 @@ def build_metrics(run: RigCalibrationRun, thresholds: ReportThresholds | None = 
         "cameras": {cam: _camera_metrics(res, step_px) for cam, res in run.intrinsics.items()},
         "joint_refinement": run.intrinsics["narrow"].joint,
         "joint_reason": run.joint.reason,
-        "homography": _homography_metrics(run, capture, step_px),
+        "homography": _homography_metrics(run, capture),
         "target": target_to_dict(capture.rig.target),
         "thresholds": asdict(th),
         "files": dict(files or {}),
@@ -420,54 +391,75 @@ def evaluate(metrics: dict[str, Any], th: ReportThresholds) -> list[Check]:
         checks.append(Check(f"{cam}: distortion monotonic", bool(mono["ok"]), "",
                             "no fold inside the image", "pass" if mono["ok"] else "fail",
                             f"smallest outward step {mono['min_step_px']:.3g} px"))
-    h = metrics["homography"]
+    unseen = unobserved_regions(np.array(metrics["cameras"]["narrow"]["coverage"]["grid"]))
+    return checks + _homography_checks(metrics["homography"], th, unseen)
+
+
+def _homography_checks(h: dict[str, Any], th: ReportThresholds, unseen: list[str]) -> list[Check]:
+    """The verdict's rows on the homography stage (``h``: metrics.json's ``homography``);
+    ``unseen``: the parts of the narrow image where no corner was observed."""
     m = h["matching"]
     lo_pass, lo_warn = th.homography_min_inliers
     n = m["inliers"]
-    checks.append(Check("homography: SIFT inliers", n, "", _rule((lo_pass, lo_warn), "", True),
-                        "pass" if n >= lo_pass else "warn" if n >= lo_warn else "fail",
-                        f"of {m['matches']} matches over {len(m['pairs'])} scene pairs"))
-    checks.append(Check("homography: inlier transfer RMS", m["inlier_rms_px"], "px",
-                        _rule(th.homography_inlier_rms_px, "px"),
-                        grade(m["inlier_rms_px"], *th.homography_inlier_rms_px),
-                        f"match noise sigma {m['noise_sigma_px']:.3g} px"))
+    checks = [
+        Check("homography: SIFT inliers", n, "", _rule((lo_pass, lo_warn), "", True),
+              "pass" if n >= lo_pass else "warn" if n >= lo_warn else "fail",
+              f"of {m['matches']} matches over {len(m['pairs'])} scene pairs"),
+        Check("homography: inlier transfer RMS", m["inlier_rms_px"], "px",
+              _rule(th.homography_inlier_rms_px, "px"),
+              grade(m["inlier_rms_px"], *th.homography_inlier_rms_px),
+              f"match noise sigma {m['noise_sigma_px']:.3g} px")]
     unc = h["mapping_uncertainty"]
     mu = unc["max_px"]
     parts = unc.get("parts", {})
     largest = max(parts, key=lambda k: parts[k]["max_px"]) if parts else ""
-    unseen = unobserved_regions(np.array(metrics["cameras"]["narrow"]["coverage"]["grid"]))
-    note = ("1-sigma over the whole narrow frame (the detector's domain), both cameras' "
-            f"intrinsics and the matches; largest part: {largest.replace('_', ' ')}")
+    of, written = unc["homography"], h["written"]["source"]
+    whose = "calib.yaml's" if of == written else f"not calib.yaml's {written.replace('_', ' ')}"
+    note = (f"1-sigma of the {of.replace('_', ' ')} homography ({whose}) over the whole narrow frame "
+            f"(the detector's domain); largest part: {largest.replace('_', ' ')}")
     if unseen:
         note += (f"; the narrow camera never saw the target in its {', '.join(unseen)}: the "
                  "mapping there is extrapolated - capture boards there")
     checks.append(Check("mapping uncertainty (max over the narrow frame)", mu, "px",
                         _rule(th.mapping_uncertainty_max_px, "px"),
                         grade(mu, *th.mapping_uncertainty_max_px), note))
-    if "sift_vs_extrinsics_plane" in h:
-        d = h["sift_vs_extrinsics_plane"]["max_px"]
-        checks.append(Check("SIFT H vs extrinsics-plane H (max)", d, "px",
-                            _rule(th.sift_vs_extrinsics_plane_max_px, "px"),
-                            grade(d, *th.sift_vs_extrinsics_plane_max_px),
-                            "boards (extrinsics) and scene (SIFT) agree on the plane"))
-        budget = h["depth_budget"]
-        zmin, zmax = budget["depth_range_m"]
-        worst_best = worst_px(budget["best"]["rows"])
-        checks.append(Check(f"parallax {zmin:g}-{zmax:g} m with the best plane", worst_best, "px",
-                            _rule(th.parallax_worst_px, "px"), grade(worst_best, *th.parallax_worst_px),
-                            f"best plane at {budget['best_plane_depth_m']:.1f} m"))
-        if budget.get("fitted"):
-            worst_fit = worst_px(budget["fitted"]["rows"])
-            checks.append(Check(f"parallax {zmin:g}-{zmax:g} m with the fitted plane", worst_fit, "px",
-                                "reported", "info",
-                                f"scene plane at {h['plane']['distance_m']:.1f} m; calib.yaml uses "
-                                "the SIFT homography of that plane"))
-        e = h["wide_from_narrow"]
-        base = _plausible("extrinsics: baseline", e["baseline_m"], th.baseline_m, "mm", 1000.0,
-                          "implausible for a two-camera rig: check the target's size units")
-        spread = (f"+- {e['std_translation_mm']:.2f} mm, rotation +- {e['std_rotation_deg']:.3f} "
-                  f"deg, {e['shared_instants']} shared views")
-        checks.append(replace(base, note="; ".join(n for n in (base.note, spread) if n)))
+    if "depth_budget" in h:
+        checks += _rig_checks(h, th)
+    return checks
+
+
+def _rig_checks(h: dict[str, Any], th: ReportThresholds) -> list[Check]:
+    """The rows that need the extrinsics: the rotation check, the written homography's
+    parallax over the depth range (the other candidate's reported), the baseline."""
+    d = h["sift_vs_extrinsics_plane"]["max_px"]
+    checks = [Check("SIFT H vs extrinsics-plane H (max)", d, "px",
+                    _rule(th.sift_vs_extrinsics_plane_max_px, "px"),
+                    grade(d, *th.sift_vs_extrinsics_plane_max_px),
+                    "boards (extrinsics) and scene (SIFT) agree on the plane: the rotation check")]
+    budget, written = h["depth_budget"], h["written"]
+    zmin, zmax = budget["depth_range_m"]
+    scene = f"scene plane at {h['plane']['distance_m']:.1f} m"
+    best = f"plane at the best depth, {written['plane_depth_m']:.1f} m from the extrinsics"
+    if budget["source"] == PLANE_AT_BEST_DEPTH:
+        what, other, other_key = best, "the SIFT homography", SIFT
+        why = f"{scene}; not written: the plane at the best depth is no worse, the rotation check included"
+    else:
+        what, other = f"SIFT homography ({scene})", "the plane at the best depth"
+        other_key = PLANE_AT_BEST_DEPTH
+        why = (f"{best}; not written: with the rotation check ({written['rotation_check_px']:.3f} px) "
+               "it is worse than the SIFT homography")
+    worst_w = budget[budget["source"]]["worst_px"]
+    checks.append(Check(f"parallax {zmin:g}-{zmax:g} m with the written homography", worst_w, "px",
+                        _rule(th.parallax_worst_px, "px"), grade(worst_w, *th.parallax_worst_px),
+                        f"calib.yaml's: the {what}; worst over the whole narrow frame"))
+    checks.append(Check(f"parallax {zmin:g}-{zmax:g} m with {other}", budget[other_key]["worst_px"], "px",
+                        "reported", "info", why))
+    e = h["wide_from_narrow"]
+    base = _plausible("extrinsics: baseline", e["baseline_m"], th.baseline_m, "mm", 1000.0,
+                      "implausible for a two-camera rig: check the target's size units")
+    spread = (f"+- {e['std_translation_mm']:.2f} mm, rotation +- {e['std_rotation_deg']:.3f} "
+              f"deg, {e['shared_instants']} shared views")
+    checks.append(replace(base, note="; ".join(n for n in (base.note, spread) if n)))
     return checks
 
 

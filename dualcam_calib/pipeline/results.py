@@ -10,6 +10,7 @@ from ..calib.depth import HomographyChoice
 from ..calib.homography import HomographyResult
 from ..calib.intrinsics import IntrinsicsResult
 from ..calib.rig import Extrinsics, JointOutcome
+from ..calib.rig_mapping import RigMapping
 from ..geometry.polygon import Region
 from ..io.capture import Capture
 from ..runtime.calibfile import CalibrationFile
@@ -17,13 +18,31 @@ from ..runtime.calibfile import CalibrationFile
 
 @dataclass(frozen=True, eq=False)
 class HomographyStage:
-    """Everything the homography stage produced (see :func:`run_homography`)."""
+    """The homography stage (:func:`.calibrate.run_homography`): the rig mapping, computed once
+    (:class:`~dualcam_calib.calib.rig_mapping.RigMapping`), and its plain data
+    (:func:`.metrics.homography_summary`)."""
 
-    result: HomographyResult
-    region: Region  # R0 of the written homography
-    extrinsics: Extrinsics | None
+    mapping: RigMapping
     summary: dict[str, Any]
-    choice: HomographyChoice  # the homography calib.yaml carries (the SIFT fit or the best plane)
+
+    @property
+    def result(self) -> HomographyResult:
+        """The SIFT homography of the scene pairs and its matches."""
+        return self.mapping.fit
+
+    @property
+    def region(self) -> Region:
+        """R0 of the written homography."""
+        return self.mapping.region
+
+    @property
+    def extrinsics(self) -> Extrinsics | None:
+        return self.mapping.extrinsics
+
+    @property
+    def choice(self) -> HomographyChoice:
+        """The homography calib.yaml carries (the SIFT fit or the best plane), and why."""
+        return self.mapping.choice
 
 
 @dataclass(frozen=True, eq=False)

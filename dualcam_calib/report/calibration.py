@@ -1,9 +1,10 @@
 """``report.html``: the calibration report, drawn from ``metrics.json``'s data alone.
 
 The data (and the verdict) come from :mod:`dualcam_calib.pipeline.metrics`; :func:`render_report`
-draws the plots from them (plus the capture's scene images when they are still where the
-metrics say), so ``dualcam-calib report OUT`` re-renders a report from ``OUT/metrics.json`` at
-any time. matplotlib is used without pyplot and only inside the plotting functions.
+draws the plots (:mod:`.calibration_plots`) from them (plus the capture's scene images when they
+are still where the metrics say), so ``dualcam-calib report OUT`` re-renders a report from
+``OUT/metrics.json`` at any time. matplotlib is used without pyplot and only inside the
+plotting functions.
 """
 
 from __future__ import annotations
@@ -18,380 +19,10 @@ from typing import Any
 import numpy as np
 
 from ..calib.workers import SubprocessWorker, worker_count
-from ..geometry.camera import CameraModel
 from ..io.cache import write_cache
-from ..io.images import read_colour
 from ..verdict import Check
-from .plotting import heat_map, image_axes, nan_array
-
-
-# ------------------------------------------------------------------ plots
-def _figure(w: float = 7.0, h: float = 4.2, bottom_in: float = 0.55, top_in: float = 0.4) -> Any:
-    """A figure with fixed margins (inches): a layout engine measures every label again on
-    each draw, which made the report's figures take seconds."""
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(w, h))
-    fig.subplots_adjust(left=0.8 / w, right=1 - 0.15 / w, bottom=bottom_in / h, top=1 - top_in / h,
-                        wspace=0.9 / w * 2)
-    return fig
-
-
-def plot_view_rms(cam: str, data: dict[str, Any]) -> Any:
-    views = data["views"]
-    fig = _figure(7.0, 3.2, bottom_in=1.1 if len(views) <= 40 else 0.55)
-    ax = fig.add_subplot()
-    rms = np.array([np.nan if v["rms_px"] is None else v["rms_px"] for v in views])
-    used = np.array([v["used"] for v in views], dtype=bool)
-    x = np.arange(len(views))
-    ax.bar(x[used], rms[used], color="tab:blue", label="used")
-    if (~used).any():
-        ax.bar(x[~used], np.nan_to_num(rms[~used]), color="tab:red", label="dropped (outlier view)")
-    ax.axhline(data["camera"]["rms_px"], color="k", lw=0.8, ls="--", label="overall RMS")
-    ax.set_xlabel("board view")
-    ax.set_ylabel("RMS reprojection error (px)")
-    ax.set_title(f"{cam}: per-view RMS ({int(used.sum())} of {len(views)} views used)")
-    if len(views) <= 40:
-        ax.set_xticks(x, [v["name"] for v in views], rotation=90, fontsize=6)
-    ax.legend(fontsize=8)
-    return fig
-
-
-def _corners(data: dict[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Corners of the views the solve used: observed px, residual px, inlier mask."""
-    c = data["corners"]
-    used = np.array([v["used"] for v in data["views"]], dtype=bool)
-    keep = used[np.array(c["view"], dtype=np.int64)] if used.size else np.zeros(0, bool)
-    return (np.array(c["observed_px"], dtype=np.float64).reshape(-1, 2)[keep],
-            np.array(c["residual_px"], dtype=np.float64).reshape(-1, 2)[keep],
-            np.array(c["inlier"], dtype=bool)[keep])
-
-
-def plot_residual_vectors(cam: str, data: dict[str, Any]) -> Any:
-    size = data["model"]["image_size"]
-    p, r, inl = _corners(data)
-    fig = _figure(7.0, 4.4)
-    ax = fig.add_subplot()
-    rmag = np.linalg.norm(r[inl], axis=1)
-    scale_px = float(np.percentile(rmag, 95)) if rmag.size else 1.0
-    # arrows drawn so that the 95th-percentile residual is 60 image pixels long
-    gain = 60.0 / max(scale_px, 1e-9)
-    ax.quiver(p[inl, 0], p[inl, 1], r[inl, 0] * gain, r[inl, 1] * gain, angles="xy",
-              scale_units="xy", scale=1.0, width=0.0015, color="tab:blue")
-    if (~inl).any():
-        ax.plot(p[~inl, 0], p[~inl, 1], "x", color="tab:red", ms=4, label=f"outliers ({(~inl).sum()})")
-        ax.legend(fontsize=8, loc="lower right")
-    image_axes(ax, size["width"], size["height"])
-    ax.set_title(f"{cam}: residual vectors, x{gain:.0f} (60 px arrow = {scale_px:.3f} px)")
-    return fig
-
-
-def plot_residual_radius(cam: str, data: dict[str, Any]) -> Any:
-    K = np.array(data["model"]["camera_matrix"])
-    p, r, inl = _corners(data)
-    rad = np.hypot(p[:, 0] - K[0, 2], p[:, 1] - K[1, 2])
-    mag = np.linalg.norm(r, axis=1)
-    fig = _figure(7.0, 3.4)
-    ax = fig.add_subplot()
-    ax.plot(rad[inl], mag[inl], ".", ms=2, alpha=0.4, color="tab:blue", label="inlier corners")
-    if (~inl).any():
-        ax.plot(rad[~inl], mag[~inl], "x", ms=4, color="tab:red", label="outliers")
-    if inl.sum() > 20:
-        edges = np.linspace(0, rad[inl].max() + 1e-9, 13)
-        idx = np.digitize(rad[inl], edges) - 1
-        centres, vals = [], []
-        for k in range(edges.size - 1):
-            sel = idx == k
-            if sel.sum() >= 5:
-                centres.append(0.5 * (edges[k] + edges[k + 1]))
-                vals.append(np.sqrt(np.mean(mag[inl][sel] ** 2)))
-        ax.plot(centres, vals, "-o", color="k", ms=3, label="RMS per radius bin")
-    top = np.percentile(mag[inl], 99.5) * 1.3 if inl.any() else 1.0
-    ax.set_ylim(0, top)
-    above = int((mag > top).sum())
-    if above:
-        ax.text(0.01, 0.97, f"{above} outliers above the plot", transform=ax.transAxes, va="top",
-                fontsize=8, color="tab:red")
-    ax.set_xlabel("distance from the principal point (px)")
-    ax.set_ylabel("|residual| (px)")
-    ax.set_title(f"{cam}: residual against radius (lean models fail at the edges)")
-    ax.legend(fontsize=8)
-    return fig
-
-
-def plot_coverage(cam: str, data: dict[str, Any]) -> Any:
-    size = data["model"]["image_size"]
-    grid = np.array(data["coverage"]["grid"], dtype=np.float64)
-    fig = _figure(6.2, 3.8)
-    ax = fig.add_subplot()
-    im = ax.imshow(grid, extent=(-0.5, size["width"] - 0.5, size["height"] - 0.5, -0.5),
-                   cmap="viridis", interpolation="nearest")
-    for (i, j), v in np.ndenumerate(grid):
-        cx = (j + 0.5) * size["width"] / grid.shape[1]
-        cy = (i + 0.5) * size["height"] / grid.shape[0]
-        ax.text(cx, cy, f"{int(v)}", ha="center", va="center", fontsize=6,
-                color="w" if v < grid.max() / 2 else "k")
-    fig.colorbar(im, ax=ax, label="inlier corners per cell")
-    image_axes(ax, size["width"], size["height"])
-    ok = data["coverage"]["corners_covered"]
-    ax.set_title(f"{cam}: coverage (image corners {'covered' if ok else 'NOT covered'})")
-    return fig
-
-
-def _heat(ax: Any, fig: Any, maps: dict[str, Any], key: str, size: dict[str, int], label: str,
-          log: bool = False, cmap: str = "magma") -> None:
-    heat_map(fig, ax, maps["x_px"], maps["y_px"], nan_array(maps[key]), label, log=log, cmap=cmap)
-    image_axes(ax, size["width"], size["height"])
-
-
-def plot_uncertainty(cam: str, data: dict[str, Any]) -> Any:
-    size = data["model"]["image_size"]
-    fig = _figure(6.6, 3.8)
-    ax = fig.add_subplot()
-    _heat(ax, fig, data["maps"], "projection_uncertainty_px", size, "1-sigma (px)", log=True,
-          cmap="viridis")
-    obs = np.array(data["uncertainty"]["pixels"], dtype=np.float64).reshape(-1, 2)
-    if obs.size:
-        ax.plot(obs[:, 0], obs[:, 1], ".", ms=1, color="w", alpha=0.5)
-    ax.set_title(f"{cam}: projection uncertainty, 1-sigma\n(dots: where the target was seen; "
-                 f"RMS there {data['uncertainty']['rms_px']:.4f} px)", fontsize=9)
-    return fig
-
-
-def plot_mapping_uncertainty(h: dict[str, Any], size: dict[str, int],
-                             narrow: dict[str, Any]) -> Any | None:
-    """The whole mapping's 1-sigma over the narrow frame, with where the narrow camera saw the
-    target (outside those dots the narrow model is extrapolated)."""
-    unc = h["mapping_uncertainty"]
-    m = unc.get("map")
-    if not m:
-        return None
-    fig = _figure(6.6, 4.2, top_in=0.75)
-    ax = fig.add_subplot()
-    heat_map(fig, ax, m["x_px"], m["y_px"], nan_array(m["total_px"]), "1-sigma (wide px)", log=True,
-             cmap="viridis")
-    image_axes(ax, size["width"], size["height"])
-    obs = np.array(narrow["uncertainty"]["pixels"], dtype=np.float64).reshape(-1, 2)
-    if obs.size:
-        ax.plot(obs[:, 0], obs[:, 1], ".", ms=1, color="w", alpha=0.5)
-    parts = ", ".join(f"{k.replace('_', ' ')} {v['max_px']:.3f}" for k, v in unc.get("parts", {}).items())
-    ax.set_title(f"narrow -> wide mapping uncertainty, whole narrow frame (max {unc['max_px']:.3f} px)"
-                 f"\nmax by source: {parts} px\ndots: narrow observations", fontsize=8)
-    return fig
-
-
-def plot_distortion(cam: str, data: dict[str, Any]) -> Any:
-    size = data["model"]["image_size"]
-    mono = data["monotonic"]
-    fig = _figure(6.6, 3.8)
-    ax = fig.add_subplot()
-    _heat(ax, fig, data["maps"], "distortion_px", size, "|distorted - pinhole| (px)", log=True)
-    if mono.get("fold_at_px"):
-        ax.plot(*mono["fold_at_px"], "c*", ms=12, label="fold")
-        ax.legend(fontsize=8)
-    verdict = "monotonic" if mono["ok"] else "NOT monotonic"
-    ax.set_title(f"{cam} ({data['model']['model']}): how far distortion moves each pixel\n"
-                 f"({verdict} over the image)", fontsize=9)
-    return fig
-
-
-# images of the scene pairs, read when the metrics' paths still exist
-def _thumb(img: np.ndarray, max_width: int = 800) -> np.ndarray:
-    """``img`` reduced (area average) to at most ``max_width`` columns: about twice what a
-    figure panel shows, so that matplotlib does not resample a full frame on every draw (the
-    caller keeps the full-size extent)."""
-    if img.shape[1] <= max_width:
-        return img
-    import cv2
-
-    f = max_width / img.shape[1]
-    return cv2.resize(img, (max_width, max(round(img.shape[0] * f), 1)),
-                      interpolation=cv2.INTER_AREA)
-
-
-def _read_colour(path: str) -> np.ndarray | None:
-    """The capture's image as RGB for a figure; None when it is gone or unreadable."""
-    img = read_colour(path) if Path(path).is_file() else None
-    return None if img is None else img[:, :, ::-1]
-
-
-def _pair_images(h: dict[str, Any]) -> tuple[str, np.ndarray | None, np.ndarray | None]:
-    pairs = h.get("scene_pairs") or []
-    if not pairs:
-        return "", None, None
-    stats = h["matching"]["pairs"]
-    best = max(pairs, key=lambda p: stats.get(p["stem"], {}).get("inliers", 0))
-    return best["stem"], _read_colour(best["narrow"]), _read_colour(best["wide"])
-
-
-def plot_matches(h: dict[str, Any], stem: str, img_n: np.ndarray | None, img_w: np.ndarray | None,
-                 sizes: dict[str, dict[str, int]], seed: int = 0) -> Any:
-    m = h["matches"]
-    sel = np.array([p == stem for p in m["pair"]], dtype=bool)
-    n = np.array(m["narrow_px"], dtype=np.float64).reshape(-1, 2)[sel]
-    w = np.array(m["wide_px"], dtype=np.float64).reshape(-1, 2)[sel]
-    inl = np.array(m["inlier"], dtype=bool)[sel]
-    fig = _figure(10.0, 3.2)
-    axes = fig.subplots(1, 2)
-    for ax, img, cam in ((axes[0], img_n, "narrow"), (axes[1], img_w, "wide")):
-        if img is not None:
-            ax.imshow(_thumb(img), extent=(-0.5, img.shape[1] - 0.5, img.shape[0] - 0.5, -0.5))
-        image_axes(ax, sizes[cam]["width"], sizes[cam]["height"])
-        ax.set_title(f"{cam} {stem}", fontsize=9)
-    from matplotlib.patches import ConnectionPatch
-
-    rng = np.random.default_rng(seed)  # which lines to draw: a fixed, explicit choice
-    idx = np.nonzero(inl)[0]
-    for k in rng.permutation(idx)[:60]:
-        fig.add_artist(ConnectionPatch(n[k], w[k], "data", "data", axesA=axes[0], axesB=axes[1],
-                                       color="lime", lw=0.5, alpha=0.7))
-    shown_in = rng.permutation(idx)[:600]
-    shown_out = rng.permutation(np.nonzero(~inl)[0])[:200]
-    for ax, pts in ((axes[0], n), (axes[1], w)):
-        ax.plot(pts[shown_out, 0], pts[shown_out, 1], "x", ms=3, color="red", alpha=0.8)
-        ax.plot(pts[shown_in, 0], pts[shown_in, 1], ".", ms=2, color="lime")
-    fig.suptitle(f"SIFT matches of scene pair {stem}: {int(inl.sum())} inliers (green; "
-                 f"{shown_in.size} drawn, 60 linked), {int((~inl).sum())} rejected (red; "
-                 f"{shown_out.size} drawn)", fontsize=9)
-    return fig
-
-
-def plot_transfer(h: dict[str, Any], size: dict[str, int]) -> Any:
-    m = h["matches"]
-    n = np.array(m["narrow_px"], dtype=np.float64).reshape(-1, 2)
-    t = np.array(m["transfer_px"], dtype=np.float64).reshape(-1, 2)
-    inl = np.array(m["inlier"], dtype=bool)
-    mag = np.linalg.norm(t[inl], axis=1)
-    fig = _figure(11.0, 3.6)
-    ax, ax2 = fig.subplots(1, 2)
-    sc = ax.scatter(n[inl, 0], n[inl, 1], c=mag, s=3, cmap="plasma",
-                    vmax=float(np.percentile(mag, 99)) if mag.size else None)
-    fig.colorbar(sc, ax=ax, label="|mapped - matched| (wide px)")
-    ax.set_title(f"transfer residuals of the inliers (RMS {h['matching']['inlier_rms_px']:.3f} px)",
-                 fontsize=9)
-    # the mean residual per cell: a systematic pattern (a wrong H or lens model) stands out
-    # of the match noise, which averages away as 1/sqrt(matches per cell)
-    cols, rows = 8, 5
-    ci = np.clip((n[inl, 0] + 0.5) / size["width"] * cols, 0, cols - 1e-9).astype(int)
-    ri = np.clip((n[inl, 1] + 0.5) / size["height"] * rows, 0, rows - 1e-9).astype(int)
-    cells = []
-    for r in range(rows):
-        for c in range(cols):
-            sel = (ri == r) & (ci == c)
-            if sel.sum() >= 5:
-                cells.append(((c + 0.5) * size["width"] / cols, (r + 0.5) * size["height"] / rows,
-                              *t[inl][sel].mean(axis=0), sel.sum()))
-    if cells:
-        a = np.array(cells)
-        longest = max(float(np.hypot(a[:, 2], a[:, 3]).max()), 1e-9)
-        gain = 0.4 * size["width"] / cols / longest
-        ax2.quiver(a[:, 0], a[:, 1], a[:, 2] * gain, a[:, 3] * gain, angles="xy", scale_units="xy",
-                   scale=1.0, color="tab:purple", width=0.004)
-        ax2.set_title(f"mean residual per cell (longest arrow {longest:.3f} px)", fontsize=9)
-    for a_ in (ax, ax2):
-        image_axes(a_, size["width"], size["height"])
-    return fig
-
-
-def plot_h_difference(h: dict[str, Any], size: dict[str, int]) -> Any:
-    fig = _figure(6.6, 3.8)
-    ax = fig.add_subplot()
-    _heat(ax, fig, h["maps"], "sift_vs_extrinsics_plane_px", size, "difference (wide px)",
-          cmap="viridis")
-    d = h["sift_vs_extrinsics_plane"]
-    ax.set_title(f"SIFT H vs extrinsics-plane H over the narrow image: RMS {d['rms_px']:.3f}, "
-                 f"max {d['max_px']:.3f} px", fontsize=9)
-    return fig
-
-
-def _warp_narrow_into_wide(cal: dict[str, Any], img_n: np.ndarray,
-                           box: tuple[int, int, int, int]) -> np.ndarray:
-    """The narrow image resampled at the wide pixels of ``box`` (x0, y0, x1, y1), inverse mapping."""
-    import cv2
-
-    from ..runtime.mapping import apply_homography
-
-    narrow = CameraModel.from_dict(cal["cameras"]["narrow"])
-    wide = CameraModel.from_dict(cal["cameras"]["wide"])
-    H = np.array(cal["H_wide_from_narrow"], dtype=np.float64)
-    x0, y0, x1, y1 = box
-    gx, gy = np.meshgrid(np.arange(x0, x1, dtype=np.float64), np.arange(y0, y1, dtype=np.float64))
-    pix = np.stack([gx.ravel(), gy.ravel()], 1)
-    src = narrow.distort_points(apply_homography(np.linalg.inv(H), wide.undistort_points(pix)))
-    maps = src.reshape(y1 - y0, x1 - x0, 2).astype(np.float32)
-    maps[~np.isfinite(maps)] = -1e4
-    return cv2.remap(img_n, maps[..., 0], maps[..., 1], cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-
-
-def plot_r0(metrics: dict[str, Any], img_n: np.ndarray | None, img_w: np.ndarray | None) -> Any:
-    cal = metrics["calibration"]
-    size = cal["cameras"]["wide"]["image_size"]
-    poly = np.array(cal["R0"]["polygon_px"], dtype=np.float64)
-    fig = _figure(10.0, 3.5, top_in=0.55)
-    axes = fig.subplots(1, 2)
-    if img_w is not None:
-        axes[0].imshow(_thumb(img_w), extent=(-0.5, img_w.shape[1] - 0.5, img_w.shape[0] - 0.5, -0.5))
-    closed = np.vstack([poly, poly[:1]])
-    axes[0].plot(closed[:, 0], closed[:, 1], "-", color="yellow", lw=1.2)
-    axes[0].set_title(f"R0 on the wide image ({len(poly)} vertices)", fontsize=9)
-    for ax in axes:
-        image_axes(ax, size["width"], size["height"])
-    if img_w is not None and img_n is not None:
-        # full resolution over R0's box, as an anaglyph: red = the narrow image warped by the
-        # calibration, green + blue = the wide image; aligned detail is grey, a misalignment
-        # shows as red / cyan fringes
-        x0, y0, x1, y1 = (int(v) for v in np.round(cal["R0"]["bbox_px"]))
-        x0, y0 = max(x0 - 20, 0), max(y0 - 20, 0)
-        x1, y1 = min(x1 + 20, img_w.shape[1]), min(y1 + 20, img_w.shape[0])
-        warped = _warp_narrow_into_wide(cal, img_n, (x0, y0, x1, y1)).mean(axis=2)
-        crop = img_w[y0:y1, x0:x1].mean(axis=2)
-        inside = warped > 0
-        if inside.any():  # match the exposures, so that brightness does not read as colour
-            warped = warped * (crop[inside].mean() / max(warped[inside].mean(), 1e-9))
-        red = np.where(inside, warped, crop)
-        anaglyph = np.clip(np.stack([red, crop, crop], axis=2), 0, 255).astype(np.uint8)
-        axes[1].imshow(anaglyph, extent=(x0 - 0.5, x1 - 0.5, y1 - 0.5, y0 - 0.5))
-        axes[1].plot(closed[:, 0], closed[:, 1], "-", color="yellow", lw=0.8)
-        axes[1].set_xlim(x0 - 0.5, x1 - 0.5)
-        axes[1].set_ylim(y1 - 0.5, y0 - 0.5)
-        axes[1].set_title("inside R0: red = narrow warped by the calibration, cyan = wide\n"
-                          "(aligned: grey; misaligned: colour fringes)", fontsize=8)
-    else:
-        axes[1].set_axis_off()
-        axes[1].text(0.5, 0.5, "scene images not found", ha="center", transform=axes[1].transAxes)
-    return fig
-
-
-
-def plot_depth_budget(h: dict[str, Any]) -> Any:
-    budget = h["depth_budget"]
-    fig = _figure(7.0, 3.8)
-    ax = fig.add_subplot()
-    series = [("best", f"best plane {budget['best_plane_depth_m']:.1f} m", "tab:green")]
-    if budget.get("fitted"):
-        series.insert(0, ("fitted", f"fitted plane {budget['fitted']['plane_depth_m']:.1f} m",
-                          "tab:blue"))
-    for key, label, colour in series:
-        rows = budget[key]["rows"]
-        z = [r["depth_m"] for r in rows]
-        ax.plot(z, [r["max_px"] for r in rows], "-o", ms=3, color=colour, label=f"{label}: max")
-        ax.plot(z, [r["rms_px"] for r in rows], "--", color=colour, label=f"{label}: RMS")
-        ax.plot(z, [r["approx_px"] for r in rows], ":", color=colour,
-                label=f"{label}: f_w b |1/Z - 1/d|")
-    from matplotlib.ticker import ScalarFormatter
-
-    ax.set_xscale("log")
-    ax.xaxis.set_major_formatter(ScalarFormatter())
-    ax.xaxis.set_minor_formatter(ScalarFormatter())
-    ax.tick_params(axis="x", which="minor", labelsize=7)
-    ax.set_xlabel("depth Z of the object (m, narrow camera axis)")
-    ax.set_ylabel("mapping error from parallax (px)")
-    ax.set_title(f"error budget against depth (baseline {1000 * budget['best']['baseline_m']:.1f} mm)",
-                 fontsize=9)
-    ax.legend(fontsize=7)
-    ax.grid(True, which="both", alpha=0.3)
-    return fig
+from . import calibration_plots as plots
+from . import html as hp
 
 
 # ------------------------------------------------------------------ HTML
@@ -435,6 +66,10 @@ def _joint_text(j: dict[str, Any] | None) -> str:
             f"{j.get('allowed_rms_px', float('nan')):.4f})")
 
 
+#: a figure placeholder's maker: (builder, its arguments, alt text) -> the placeholder
+Figure = Callable[..., str]
+
+
 def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | None = None,
                   cache_dir: Path | None = None) -> str:
     """The HTML report of ``metrics`` (one self-contained file).
@@ -442,8 +77,6 @@ def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | Non
     ``cache_dir``: the run's cache; each figure's PNG is kept there under the hash of its
     builder and data, so a rerun whose data did not change redraws nothing.
     """
-    from . import html as hp
-
     say = progress or (lambda _m: None)
     jobs: list[tuple[str, tuple[Any, ...], str, str]] = []
 
@@ -455,77 +88,16 @@ def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | Non
 
     cal = metrics["calibration"]
     h = metrics["homography"]
-    sizes = {c: cal["cameras"][c]["image_size"] for c in ("narrow", "wide")}
     body = [hp.section("Verdict", hp.verdict_table([Check.from_dict(c) for c in metrics["checks"]]),
                        hp.paragraph(f"Joint refinement: {metrics.get('joint_reason', 'not recorded')}."))]
-    for cam in ("narrow", "wide"):
-        data = metrics["cameras"][cam]
-        sel = data["model_selection"]
-        models = [[m, e.get("train_rms_px"), e.get("heldout_rms_px"), e.get("n_params"),
-                   e.get("error") or e.get("skipped") or ""] for m, e in sel.items()]
-        skipped = [[v["name"], v["reason"]] for v in data.get("skipped", [])]
-        body.append(hp.section(
-            f"{cam} camera",
-            hp.table(["quantity", "value"], _camera_rows(data["camera"])),
-            hp.table(["model", "train RMS (px)", "held-out RMS (px)", "parameters", "note"], models),
-            (hp.paragraph(f"{len(skipped)} board image(s) skipped:")
-             + hp.table(["image", "reason"], skipped)) if skipped else "",
-            fig(plot_view_rms, (cam, data), f"{cam} per-view RMS"),
-            fig(plot_residual_vectors, (cam, data), f"{cam} residual vectors"),
-            fig(plot_residual_radius, (cam, data), f"{cam} residual against radius"),
-            fig(plot_coverage, (cam, data), f"{cam} coverage"),
-            fig(plot_uncertainty, (cam, data), f"{cam} projection uncertainty"),
-            fig(plot_distortion, (cam, data), f"{cam} distortion"),
-        ))
-    stem, img_n, img_w = _pair_images(h)
-    missing = ("" if img_n is not None and img_w is not None else
-               hp.paragraph(f"The scene images of the capture ({metrics['capture']}) were not found: "
-                            "plots are drawn without them."))
-    m = h["matching"]
-    rows = [["estimator", m["estimator"]], ["threshold (px)", m["threshold_px"]],
-            ["matches / inliers", f"{m['matches']} / {m['inliers']}"],
-            ["inlier transfer RMS (px)", m["inlier_rms_px"]],
-            ["mapping uncertainty RMS / max (px)",
-             f"{h['mapping_uncertainty']['rms_px']:.4f} / {h['mapping_uncertainty']['max_px']:.4f}"]]
-    rows += [[f"pair {k}", f"{v['inliers']} of {v['matches']}"] for k, v in m["pairs"].items()]
-    rows += [[f"pair {v['name']}", f"skipped: {v['reason']}"] for v in h.get("skipped_pairs", [])]
-    parts = [missing, hp.table(["quantity", "value"], rows)]
-    if stem:
-        parts.append(fig(plot_matches, (h, stem, img_n, img_w, sizes), "SIFT inliers on a scene pair"))
-    parts.append(fig(plot_transfer, (h, sizes["narrow"]), "transfer residuals"))
-    if h["mapping_uncertainty"].get("map"):
-        parts.append(fig(plot_mapping_uncertainty, (h, sizes["narrow"], metrics["cameras"]["narrow"]),
-                         "mapping uncertainty over the narrow frame"))
-    if "maps" in h:
-        parts.append(fig(plot_h_difference, (h, sizes["narrow"]), "SIFT vs extrinsics-plane homography"))
-    if "written" in h:
-        w = h["written"]
-        text = f"calib.yaml carries the {w['source'].replace('_', ' ')} homography: {w['reason']}."
-        if w["plane_depth_m"] is not None:
-            z0, z1 = w["depth_range_m"]
-            text += (f" Worst mapping error over {z0:g}-{z1:g} m and the whole narrow frame: written "
-                     f"{w['worst_px_written']:.3f} px, SIFT {w['worst_px_sift']:.3f} px, plane at the best "
-                     f"depth {w['worst_px_plane_at_best_depth']:.3f} px. The extrinsics and the SIFT "
-                     f"homography disagree by {w['rotation_check_px']:.3f} px beyond a plane. Box "
-                     f"mapping at a known depth or from an object "
-                     f"size (the runtime's depth_m / object_height_m) is exact at every depth.")
-        parts.insert(0, hp.paragraph(text))
-    body.append(hp.section("Homography H_wide_from_narrow", *parts))
+    body += [_camera_section(fig, cam, metrics["cameras"][cam]) for cam in ("narrow", "wide")]
+    stem, img_n, img_w = plots.pair_images(h)
+    body.append(_homography_section(fig, metrics, stem, img_n, img_w))
     body.append(hp.section(
         "Region R0", hp.paragraph("R0 bbox (px): " + ", ".join(f"{v:.1f}" for v in cal["R0"]["bbox_px"])),
-        fig(plot_r0, (metrics, img_n, img_w), "R0 on the wide image")))
+        fig(plots.plot_r0, (metrics, img_n, img_w), "R0 on the wide image")))
     if "depth_budget" in h:
-        b = h["depth_budget"]
-        rows = [[r["depth_m"], r["rms_px"], r["max_px"], r["approx_px"]] for r in b["best"]["rows"]]
-        body.append(hp.section(
-            "Parallax: mapping error against depth",
-            hp.paragraph(f"A planar homography is exact only on its plane. With the baseline b = "
-                         f"{1000 * b['best']['baseline_m']:.1f} mm, a point at depth Z mapped with the "
-                         f"homography of a plane at depth d is off by about f_wide * b * |1/Z - 1/d| px. "
-                         f"The best plane for {b['depth_range_m'][0]:g}-{b['depth_range_m'][1]:g} m is "
-                         f"at {b['best_plane_depth_m']:.1f} m (1/d = mean of 1/Z_min, 1/Z_max)."),
-            hp.table(["depth (m)", "RMS (px)", "max (px)", "approx (px)"], rows),
-            fig(plot_depth_budget, (h,), "depth budget")))
+        body.append(_parallax_section(fig, h))
     if metrics.get("files"):
         body.append(hp.section("Files", hp.table(["file", "content"], sorted(metrics["files"].items()))))
     title = f"dualcam-calib report: {metrics['rig']}"
@@ -538,11 +110,96 @@ def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | Non
     return re.sub("\x00figure (\\d+)\x00", lambda m: images[int(m.group(1))], page)
 
 
-def _render_job(name: str, args: tuple[Any, ...]) -> bytes:
-    """PNG bytes of the figure builder ``name`` of this module on ``args``."""
-    from . import html as hp
+def _camera_section(fig: Figure, cam: str, data: dict[str, Any]) -> str:
+    sel = data["model_selection"]
+    models = [[m, e.get("train_rms_px"), e.get("heldout_rms_px"), e.get("n_params"),
+               e.get("error") or e.get("skipped") or ""] for m, e in sel.items()]
+    skipped = [[v["name"], v["reason"]] for v in data.get("skipped", [])]
+    return hp.section(
+        f"{cam} camera",
+        hp.table(["quantity", "value"], _camera_rows(data["camera"])),
+        hp.table(["model", "train RMS (px)", "held-out RMS (px)", "parameters", "note"], models),
+        (hp.paragraph(f"{len(skipped)} board image(s) skipped:")
+         + hp.table(["image", "reason"], skipped)) if skipped else "",
+        fig(plots.plot_view_rms, (cam, data), f"{cam} per-view RMS"),
+        fig(plots.plot_residual_vectors, (cam, data), f"{cam} residual vectors"),
+        fig(plots.plot_residual_radius, (cam, data), f"{cam} residual against radius"),
+        fig(plots.plot_coverage, (cam, data), f"{cam} coverage"),
+        fig(plots.plot_uncertainty, (cam, data), f"{cam} projection uncertainty"),
+        fig(plots.plot_distortion, (cam, data), f"{cam} distortion"),
+    )
 
-    return hp.figure_png(globals()[name](*args))
+
+def _written_text(w: dict[str, Any]) -> str:
+    """Which homography calib.yaml carries, why, and the worst cases the choice compared."""
+    text = f"calib.yaml carries the {w['source'].replace('_', ' ')} homography: {w['reason']}."
+    if w["plane_depth_m"] is not None:
+        z0, z1 = w["depth_range_m"]
+        text += (f" Worst mapping error over {z0:g}-{z1:g} m and the whole narrow frame: written "
+                 f"{w['worst_px_written']:.3f} px, SIFT {w['worst_px_sift']:.3f} px, plane at the best "
+                 f"depth {w['worst_px_plane_at_best_depth']:.3f} px. The extrinsics and the SIFT "
+                 f"homography disagree by {w['rotation_check_px']:.3f} px beyond a plane. Box "
+                 f"mapping at a known depth or from an object "
+                 f"size (the runtime's depth_m / object_height_m) is exact at every depth.")
+    return text
+
+
+def _homography_section(fig: Figure, metrics: dict[str, Any], stem: str, img_n: np.ndarray | None,
+                        img_w: np.ndarray | None) -> str:
+    h = metrics["homography"]
+    cal = metrics["calibration"]
+    sizes = {c: cal["cameras"][c]["image_size"] for c in ("narrow", "wide")}
+    missing = ("" if img_n is not None and img_w is not None else
+               hp.paragraph(f"The scene images of the capture ({metrics['capture']}) were not found: "
+                            "plots are drawn without them."))
+    m = h["matching"]
+    rows = [["estimator", m["estimator"]], ["threshold (px)", m["threshold_px"]],
+            ["matches / inliers", f"{m['matches']} / {m['inliers']}"],
+            ["inlier transfer RMS (px)", m["inlier_rms_px"]],
+            [f"mapping uncertainty RMS / max (px), {h['mapping_uncertainty']['homography']} homography",
+             f"{h['mapping_uncertainty']['rms_px']:.4f} / {h['mapping_uncertainty']['max_px']:.4f}"]]
+    rows += [[f"pair {k}", f"{v['inliers']} of {v['matches']}"] for k, v in m["pairs"].items()]
+    rows += [[f"pair {v['name']}", f"skipped: {v['reason']}"] for v in h.get("skipped_pairs", [])]
+    parts = [hp.paragraph(_written_text(h["written"])), missing, hp.table(["quantity", "value"], rows)]
+    if stem:
+        parts.append(fig(plots.plot_matches, (h, stem, img_n, img_w, sizes), "SIFT inliers on a scene pair"))
+    parts.append(fig(plots.plot_transfer, (h, sizes["narrow"]), "transfer residuals"))
+    if h["mapping_uncertainty"].get("map"):
+        parts.append(fig(plots.plot_mapping_uncertainty, (h, sizes["narrow"], metrics["cameras"]["narrow"]),
+                         "mapping uncertainty over the narrow frame"))
+    if "maps" in h:
+        parts.append(fig(plots.plot_h_difference, (h, sizes["narrow"]),
+                         "SIFT vs extrinsics-plane homography"))
+    return hp.section("Homography H_wide_from_narrow", *parts)
+
+
+def _parallax_section(fig: Figure, h: dict[str, Any]) -> str:
+    """The written homography's error against depth, and why its plane is where it is."""
+    b = h["depth_budget"]
+    written = b[b["source"]]
+    z0, z1 = b["depth_range_m"]
+    d = written["plane_depth_m"]
+    text = (f"A planar homography is exact only on its plane. With the baseline b = "
+            f"{1000 * written['baseline_m']:.1f} mm, a point at depth Z mapped with the homography of "
+            f"a plane at depth d is off by about f_wide * b * |1/Z - 1/d| px. calib.yaml carries the "
+            f"{b['source'].replace('_', ' ')} homography (plane at "
+            + (f"{d:.1f} m" if d is not None else "infinity")
+            + f"): its worst error over {z0:g}-{z1:g} m and the whole narrow frame is "
+            f"{written['worst_px']:.3f} px (the table: its error at each depth; the figure: both "
+            "candidates).")
+    if b["source"] == "plane_at_best_depth":
+        text += (" That depth minimises the worst case over the range and the frame (a bounded "
+                 "search over 1/d: near the harmonic midpoint of the range, which lens distortion "
+                 "moves).")
+    rows = [[r["depth_m"], r["rms_px"], r["max_px"], r["approx_px"]] for r in written["rows"]]
+    return hp.section("Parallax: mapping error against depth", hp.paragraph(text),
+                      hp.table(["depth (m)", "RMS (px)", "max (px)", "approx (px)"], rows),
+                      fig(plots.plot_depth_budget, (h,), "depth budget"))
+
+
+def _render_job(name: str, args: tuple[Any, ...]) -> bytes:
+    """PNG bytes of the figure builder ``name`` of :mod:`.calibration_plots` on ``args``."""
+    return hp.figure_png(getattr(plots, name)(*args))
 
 
 #: bump when a figure changes for the same data (the figure cache's key)
