@@ -75,7 +75,7 @@ def main() -> None:
             e_sep = rms(projection_diff(sep.camera, true, pix)[0])
             e_joint = rms(projection_diff(jr.camera, true, pix)[0])
             print(f"{seed:>5} {cam:7} {len(sep.view_names):>5} {e_base:>10.4f} {e_sep:>9.4f} "
-                  f"{e_joint:>8.4f} {e_base / e_joint:>12.2f} {jr.uncertainty['rms_px']:>9.4f} "
+                  f"{e_joint:>8.4f} {e_base / e_joint:>12.2f} {jr.uncertainty.rms_px:>9.4f} "
                   f"{autos[cam]:>16} {secs[cam] + t_joint / 2:>7.1f}")
         if joint.joint:
             info = joint.rig

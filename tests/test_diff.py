@@ -20,9 +20,8 @@ from browser import images_in_browser
 from conftest import Calibrated
 from typer.testing import CliRunner
 
-from dualcam_calib.calib.analysis import projection_diff
+from dualcam_calib.calib.analysis import convert_model, projection_diff
 from dualcam_calib.calib.bundle import rotation_from_rotvec
-from dualcam_calib.calib.intrinsics import convert_model
 from dualcam_calib.cli import app
 from dualcam_calib.errors import CalibrationError
 from dualcam_calib.geometry.camera import CameraModel

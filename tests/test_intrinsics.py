@@ -13,21 +13,25 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dualcam_calib.calib.analysis import observed_pixels, projection_diff, projection_uncertainty
+from dualcam_calib.calib.analysis import (
+    corners_covered,
+    coverage_grid,
+    observed_pixels,
+    projection_diff,
+    projection_uncertainty,
+)
 from dualcam_calib.calib.bundle import intrinsics_covariance
 from dualcam_calib.calib.detect import Detection
 from dualcam_calib.calib.intrinsics import (
     IntrinsicsOptions,
     IntrinsicsResult,
     calibrate_intrinsics,
-    check_monotonic,
-    corners_covered,
-    coverage_grid,
-    fit_model,
     observations_from_detections,
 )
+from dualcam_calib.calib.lens_fit import fit_model
+from dualcam_calib.calib.model_choice import Candidate
 from dualcam_calib.errors import CalibrationError
-from dualcam_calib.geometry.camera import CameraModel
+from dualcam_calib.geometry.camera import CameraModel, check_monotonic
 from dualcam_calib.pipeline.metrics import camera_block, camera_report
 from dualcam_calib.sim.render import DEFAULT_TARGET, board_poses, make_rig
 
@@ -158,7 +162,7 @@ def test_accuracy_against_ground_truth(explicit_fits: dict, name: str) -> None:
     assert res.fit.sigma_px == pytest.approx(SIGMA, rel=0.1)
     assert res.outlier_share < 0.005
     assert res.warnings == ()
-    err, pred = truth_error(res, truth), res.uncertainty["rms_px"]
+    err, pred = truth_error(res, truth), res.uncertainty.rms_px
     msg = f"{name}: error vs truth {err:.4f} px, predicted {pred:.4f} px"
     print(msg, f"fx {res.camera.fx - truth.fx:+.3f} px, std {res.std()['fx']:.3f}")
     assert err < 3 * pred, msg
@@ -208,20 +212,21 @@ def test_predicted_uncertainty_matches_monte_carlo(name: str) -> None:
 
 
 # ------------------------------------------------------------------ 3. model selection
-def _check_selection_entries(selection: dict) -> None:
+def _check_selection_entries(selection: dict[str, Candidate]) -> None:
     for model, entry in selection.items():
-        assert np.isfinite(entry["quick_p90_px"]), (model, entry)
-        if "dropped before its solve" in entry.get("skipped", ""):  # no full solve, no errors
-            assert entry["heldout_rms_px"] is None and "train_rms_px" not in entry, (model, entry)
+        assert entry.error is None and np.isfinite(entry.quick_p90_px), (model, entry)
+        if "dropped before its solve" in (entry.skipped or ""):  # no full solve, no errors
+            assert entry.heldout_rms_px is None and entry.train_rms_px is None, (model, entry)
+            assert "train_rms_px" not in entry.to_dict(), (model, entry)
             continue
-        assert "train_rms_px" in entry and np.isfinite(entry["train_rms_px"]), (model, entry)
-        assert "heldout_rms_px" in entry, (model, entry)
-        if entry["heldout_rms_px"] is None:
-            assert entry.get("skipped"), (model, entry)
+        assert entry.train_rms_px is not None and np.isfinite(entry.train_rms_px), (model, entry)
+        assert "heldout_rms_px" in entry.to_dict(), (model, entry)
+        if entry.heldout_rms_px is None:
+            assert entry.skipped, (model, entry)
         else:
-            assert np.isfinite(entry["heldout_rms_px"]), (model, entry)
+            assert np.isfinite(entry.heldout_rms_px), (model, entry)
             # held-out error is not below the training error (up to solver noise)
-            assert entry["heldout_rms_px"] >= 0.99 * entry["train_rms_px"], (model, entry)
+            assert entry.heldout_rms_px >= 0.99 * entry.train_rms_px, (model, entry)
 
 
 def test_auto_selects_a_fisheye_capable_model_for_the_wide_camera(full_detections: dict) -> None:
@@ -232,14 +237,14 @@ def test_auto_selects_a_fisheye_capable_model_for_the_wide_camera(full_detection
     _check_selection_entries(sel)
     assert set(sel) == {"opencv-radtan", "opencv-fisheye", "opencv-rational"}
     assert res.camera.model in ("opencv-fisheye", "opencv-rational"), sel
-    held = sel[res.camera.model]["heldout_rms_px"]
+    held = sel[res.camera.model].heldout_rms_px
     assert np.isfinite(held) and held < 1.5 * SIGMA * np.sqrt(2), sel
     # radtan cannot bend a 125 deg lens: its quick solve already leaves a tail of errors far
     # above the noise, so it is dropped before its full solve (the time goes to contenders)
     radtan = sel["opencv-radtan"]
-    assert radtan["quick_p90_px"] > 2 * sel[res.camera.model]["quick_p90_px"], sel
-    assert radtan["quick_p90_px"] > 3 * SIGMA * np.sqrt(2), sel
-    assert radtan["heldout_rms_px"] is None and "dropped before its solve" in radtan["skipped"], sel
+    assert radtan.quick_p90_px > 2 * sel[res.camera.model].quick_p90_px, sel
+    assert radtan.quick_p90_px > 3 * SIGMA * np.sqrt(2), sel
+    assert radtan.heldout_rms_px is None and "dropped before its solve" in radtan.skipped, sel
     assert truth_error(res, truth) < ACCURACY_BOUND_PX["wide"]
 
 
@@ -250,7 +255,7 @@ def test_auto_selects_radtan_for_the_narrow_camera(full_detections: dict) -> Non
     sel = res.model_selection
     print(res.camera.model, sel)
     _check_selection_entries(sel)
-    held = sel[res.camera.model]["heldout_rms_px"]
+    held = sel[res.camera.model].heldout_rms_px
     assert held < 1.5 * SIGMA * np.sqrt(2), sel
     assert res.camera.model == "opencv-radtan", sel
 
@@ -274,7 +279,7 @@ def test_two_percent_gross_errors_are_rejected(full_detections: dict, explicit_f
     assert not np.any(res.fit.inlier & np.concatenate(used))
     assert res.rms_px == pytest.approx(SIGMA * np.sqrt(2), rel=0.1)
     # the same fit as without the gross errors, less 2% of its corners
-    assert shift < 0.3 * clean.uncertainty["rms_px"], msg
+    assert shift < 0.3 * clean.uncertainty.rms_px, msg
     assert err < ACCURACY_BOUND_PX["wide"], msg
 
 
@@ -312,7 +317,7 @@ def test_full_coverage_covers_the_corners(explicit_fits: dict, name: str) -> Non
 @pytest.mark.parametrize("name", ["narrow", "wide"])
 def test_true_cameras_are_monotonic(name: str) -> None:
     mono = check_monotonic(RIG.camera(name))
-    assert mono["ok"] is True and mono["min_step_px"] > 0 and mono["fold_at_px"] is None, mono
+    assert mono.ok is True and mono.min_step_px > 0 and mono.fold_at_px is None, mono
 
 
 def test_strong_barrel_radtan_folds_inside_the_image() -> None:
@@ -333,8 +338,8 @@ def test_strong_barrel_radtan_folds_inside_the_image() -> None:
     assert inside(px[peak], cam), f"profile peaks at {px[peak]}, outside the image"
 
     mono = check_monotonic(cam)
-    assert mono["ok"] is False and mono["min_step_px"] <= 0, mono
-    assert mono["fold_at_px"] is not None and inside(mono["fold_at_px"], cam), mono
+    assert mono.ok is False and mono.min_step_px <= 0, mono
+    assert mono.fold_at_px is not None and inside(mono.fold_at_px, cam), mono
 
 
 # ------------------------------------------------------------------ 7. too few views
@@ -398,12 +403,12 @@ def test_per_corner_sigmas_weight_the_solve(full_detections: dict) -> None:
         sq_w.append(truth_error(weighted, truth) ** 2)
         sq_p.append(truth_error(unweighted, truth) ** 2)
         print(f"seed {seed}: weighted error {np.sqrt(sq_w[-1]):.4f} px (predicted "
-              f"{weighted.uncertainty['rms_px']:.4f}, noise scale {weighted.fit.scale:.2f}); plain "
-              f"{np.sqrt(sq_p[-1]):.4f} px (predicted {unweighted.uncertainty['rms_px']:.4f})")
+              f"{weighted.uncertainty.rms_px:.4f}, noise scale {weighted.fit.scale:.2f}); plain "
+              f"{np.sqrt(sq_p[-1]):.4f} px (predicted {unweighted.uncertainty.rms_px:.4f})")
         # the sigmas are right: the normalised residuals have unit scale, nothing is rejected
         assert 0.9 < weighted.fit.scale < 1.1
         assert weighted.outlier_share < 0.005
-        assert weighted.uncertainty["rms_px"] < 0.45 * unweighted.uncertainty["rms_px"]
+        assert weighted.uncertainty.rms_px < 0.45 * unweighted.uncertainty.rms_px
     # measured 0.065 against 0.115 px RMS over the three noise draws
     assert np.sqrt(np.mean(sq_w)) < 0.7 * np.sqrt(np.mean(sq_p))
 

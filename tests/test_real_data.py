@@ -34,13 +34,8 @@ from dualcam_calib.calib.bundle import (
     rotation_from_rotvec,
 )
 from dualcam_calib.calib.detect import Detection, detect_images, detect_in_image
-from dualcam_calib.calib.intrinsics import (
-    IntrinsicsOptions,
-    IntrinsicsResult,
-    calibrate_intrinsics,
-    fit_model,
-    pnp_poses,
-)
+from dualcam_calib.calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
+from dualcam_calib.calib.lens_fit import fit_model, pnp_poses
 from dualcam_calib.geometry.camera import CameraModel
 from dualcam_calib.io.targets import CharucoSpec, ChessboardSpec
 
@@ -188,10 +183,10 @@ def test_stereo_left_cross_validation_agrees_with_the_covariance(left_default):
     # 0.211 px is predicted, ratio 0.93 pooled over 4 splits; propagated 0.114 px,
     # cross-validated 0.106 px)
     cv = left_default.cross_validation
-    assert cv is not None and sorted(cv["views"]) == [6, 7]
-    prop = left_default.uncertainty["rms_px"]
-    assert 0.5 < prop / cv["uncertainty_rms_px"] < 2.0
-    assert left_default.headline_uncertainty_px == max(prop, cv["uncertainty_rms_px"])
+    assert cv is not None and sorted(cv.views) == [6, 7]
+    prop = left_default.uncertainty.rms_px
+    assert 0.5 < prop / cv.uncertainty_rms_px < 2.0
+    assert left_default.headline_uncertainty_px == max(prop, cv.uncertainty_rms_px)
 
 
 def test_stereo_left_against_bouguet(left_default, left_plain):
@@ -208,10 +203,10 @@ def test_stereo_left_against_bouguet(left_default, left_plain):
 def test_stereo_left_auto_model(left_detections):
     res = calibrate_intrinsics(left_detections, STEREO_SIZE, IntrinsicsOptions(model="auto"))
     chosen = res.model_selection[res.camera.model]
-    held = chosen["heldout_rms_px"]
+    held = chosen.heldout_rms_px
     assert held is not None and np.isfinite(held)
     # held-out error is not below the training error, and stays at the detector's noise level
-    assert chosen["train_rms_px"] <= held < 0.5
+    assert chosen.train_rms_px <= held < 0.5
     assert res.camera.model in ("opencv-radtan", "opencv-rational", "opencv-fisheye")
 
 
@@ -296,12 +291,12 @@ def test_fisheye_cross_validation_is_the_headline_when_larger(fisheye_detections
     res = calibrate_intrinsics(fisheye_detections, FISHEYE_SIZE,
                                IntrinsicsOptions(model="opencv-fisheye"))
     cv = res.cross_validation
-    assert cv is not None and cv["views"] == [17, 17]
-    prop = res.uncertainty["rms_px"]
-    assert 0.1 < prop < cv["uncertainty_rms_px"] < 1.0
-    assert 1.5 < cv["ratio"] < 4.0
-    assert cv["uncertainty_rms_px"] == pytest.approx(cv["ratio"] * prop)
-    assert res.headline_uncertainty_px == cv["uncertainty_rms_px"]
+    assert cv is not None and cv.views == (17, 17)
+    prop = res.uncertainty.rms_px
+    assert 0.1 < prop < cv.uncertainty_rms_px < 1.0
+    assert 1.5 < cv.ratio < 4.0
+    assert cv.uncertainty_rms_px == pytest.approx(cv.ratio * prop)
+    assert res.headline_uncertainty_px == cv.uncertainty_rms_px
     assert res.headline_source == "cross-validation"
 
 
@@ -505,13 +500,13 @@ def test_charuco_calibration_against_tutorial(charuco_detections):
     assert abs(plain.camera.fy - TUTORIAL_K[1, 1]) < 3 * std["fy"]
     assert abs(plain.camera.cx - TUTORIAL_K[0, 2]) < 3 * std["cx"]
     assert abs(plain.camera.cy - TUTORIAL_K[1, 2]) < 4 * std["cy"]
-    assert _tutorial_diff_px(plain) < 2 * np.sqrt(2) * plain.uncertainty["rms_px"]
+    assert _tutorial_diff_px(plain) < 2 * np.sqrt(2) * plain.uncertainty.rms_px
     # our detector refines OpenCV's ChArUco corners by their point symmetry: the views fit at
     # ~0.177 px, against 0.188 px with OpenCV's own corners (SOURCE.md's OpenCV 5.1 run)
     assert plain.rms_px < OPENCV51_RMS - 0.005
     assert abs(plain.rms_px - TUTORIAL_RMS) < 0.02
     # too few views to split into two calibratable halves: the cross-validation says so
-    assert "too few" in plain.cross_validation["skipped"]
+    assert "too few" in plain.cross_validation.skipped
     # the default options (Huber loss, gross-error cut) reject none of the corners here
     default = calibrate_intrinsics(charuco_detections, CHARUCO_SIZE,
                                    IntrinsicsOptions(model="opencv-radtan"))
@@ -519,7 +514,7 @@ def test_charuco_calibration_against_tutorial(charuco_detections):
     assert default.outlier_share < 0.05
     assert abs(default.camera.fx - TUTORIAL_K[0, 0]) < 3 * dstd["fx"]
     assert abs(default.camera.fy - TUTORIAL_K[1, 1]) < 3 * dstd["fy"]
-    assert _tutorial_diff_px(default) < 2 * np.sqrt(2) * default.uncertainty["rms_px"]
+    assert _tutorial_diff_px(default) < 2 * np.sqrt(2) * default.uncertainty.rms_px
     assert abs(default.rms_px - TUTORIAL_RMS) < 0.05
 
 

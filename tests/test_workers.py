@@ -31,7 +31,7 @@ def test_worker_call_equals_the_local_call_and_reports_errors() -> None:
         cam = _camera()
         pts = np.random.default_rng(3).uniform([-0.5, -0.5], [1919.5, 1079.5], (500, 2))
         there = worker.call("dualcam_calib.geometry.camera", "check_monotonic", cam)
-        assert there == check_monotonic(cam) and there["ok"]
+        assert there == check_monotonic(cam) and there.ok
         # a method through a module function: undistortion of 500 pixels, bit for bit
         rays = worker.call("numpy", "asarray", cam.unproject(pts))
         np.testing.assert_array_equal(rays, cam.unproject(pts))

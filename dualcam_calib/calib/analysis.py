@@ -9,6 +9,7 @@ measure :func:`projection_diff` applies to two models).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -112,14 +113,29 @@ def observed_pixels(camera: CameraModel, counts: np.ndarray, step_px: float = 40
     return g[counts[r, c] > 0]
 
 
+@dataclass(frozen=True, eq=False)
+class ProjectionUncertainty:
+    """Projection uncertainty over the observed part of an image (:func:`uncertainty_summary`):
+    ``pixels`` (G, 2), their 1-sigma ``sigma_px`` (G,), and its RMS and maximum, px."""
+
+    pixels: np.ndarray
+    sigma_px: np.ndarray
+    rms_px: float
+    max_px: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """The form of ``intrinsics_<camera>.json`` (pixels to 0.01 px, sigmas to 1e-5 px)."""
+        return {"pixels": np.round(self.pixels, 2).tolist(), "sigma_px": np.round(self.sigma_px, 5).tolist(),
+                "rms_px": self.rms_px, "max_px": self.max_px}
+
+
 def uncertainty_summary(camera: CameraModel, covariance: np.ndarray, counts: np.ndarray
-                        ) -> dict[str, Any]:
+                        ) -> ProjectionUncertainty:
     """Projection uncertainty on the observed part of the image (coverage cells with corners):
     the pixels, their 1-sigma (px) and its RMS and maximum."""
     pix = observed_pixels(camera, counts)
     sig = projection_uncertainty(camera, covariance, pix)
-    return {"pixels": np.round(pix, 2).tolist(), "sigma_px": np.round(sig, 5).tolist(),
-            "rms_px": float(np.sqrt(np.mean(sig**2))), "max_px": float(sig.max())}
+    return ProjectionUncertainty(pix, sig, float(np.sqrt(np.mean(sig**2))), float(sig.max()))
 
 
 def refit_model(camera: CameraModel, model: str, rays: np.ndarray, theta0: np.ndarray,

@@ -1,26 +1,20 @@
-"""Intrinsic calibration of one camera from board detections.
+"""The intrinsics stage: one camera calibrated from its board detections.
 
-OpenCV's calibration is the engine that starts each lens model (``cv2.calibrateCamera`` for
-radtan and rational, ``cv2.fisheye.calibrate`` for Kannala-Brandt, seeded from a range of
-fields of view because the fisheye solver diverges from a poor start); our bundle adjustment
-(:mod:`.bundle`) then refines it with the same lens-model code the rest of the tool uses, and
-supplies what OpenCV does not: iterative outlier rejection, the full covariance, and held-out
-model selection.
-
-The model ``auto`` is chosen by k-fold cross-validation over views (held-out reprojection
-error with the intrinsics fixed and only the pose fitted), not by training RMS, which always
-favours the model with more parameters.
+:func:`calibrate_intrinsics` refuses what cannot be calibrated (too few usable views; corners
+covering too little of the image, :func:`check_coverage`; every board head-on,
+:func:`check_tilt`), fits the candidate lens models and chooses one (:mod:`.model_choice`; one
+model's fit is :mod:`.lens_fit`), propagates the chosen fit's covariance to pixels, and checks
+that covariance by calibrating two halves of the views apart (:func:`cross_validation`).
 
 Projection uncertainty follows mrcal's reasoning: a calibration is free to trade a small
 rotation of the camera against its intrinsics, and a rotation changes nothing that matters, so
 the covariance is propagated to pixels *after* removing the best-fit rotation (the same
-measure :func:`projection_diff` applies to two models).
+measure :func:`.analysis.projection_diff` applies to two models).
 """
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -28,9 +22,9 @@ import cv2
 import numpy as np
 
 from ..errors import CalibrationError, CaptureError
-from ..geometry.camera import MODEL_N_COEFFS, CameraModel, check_monotonic
+from ..geometry.camera import CameraModel, Monotonicity
 from .analysis import (
-    convert_model,
+    ProjectionUncertainty,
     corners_covered,
     coverage_grid,
     observed_pixels,
@@ -38,106 +32,46 @@ from .analysis import (
     projection_uncertainty,
     uncertainty_summary,
 )
-from .bundle import (
-    BundleResult,
-    Observations,
-    bundle_adjust,
-    intrinsic_names,
-    intrinsics_covariance,
-    project_views,
-    rotation_from_rotvec,
-)
-from .detect import (
-    MIN_VIEW_CORNERS,
-    Detection,
-    refuse_unusable,
-    view_problem,
-)
+from .bundle import Observations, intrinsic_names, rotation_from_rotvec
+from .detect import MIN_VIEW_CORNERS, Detection, refuse_unusable, view_problem
+from .lens_fit import Fit, IntrinsicsOptions, fit_covariance, refit_subset
+from .model_choice import Candidate, choose_model
 from .workers import parallel_map
-
-#: Candidate models of ``auto``, in tie-break order (see ``parsimony``).
-AUTO_MODELS = ("opencv-radtan", "opencv-fisheye", "opencv-rational")
-_FOV_SEEDS_DEG = (90.0, 125.0, 60.0, 160.0, 40.0, 190.0)
-_START_MAX_VIEWS = 20
-#: the order the quick costs of ``auto`` are taken in (see calibrate_intrinsics)
-_QUICK_ORDER = {"opencv-fisheye": 0, "opencv-rational": 1, "opencv-radtan": 2}
 
 
 @dataclass(frozen=True)
-class IntrinsicsOptions:
-    """Options of :func:`calibrate_intrinsics`.
+class CrossValidation:
+    """Two disjoint halves of the views calibrated apart and compared (:func:`cross_validation`).
 
-    Each corner is weighted by its own standard deviation (from the detector); a Huber loss
-    (``huber_k`` normalised units) takes the tails and only gross misdetections, beyond
-    ``gross_sigma`` robust standard deviations, are rejected. Views whose normalised RMS
-    exceeds ``view_rms_factor`` times the median are set aside (a wrong pose, a moved board).
+    ``skipped``: why they were not (too few views, a half that could not be calibrated); then
+    nothing else is set. Otherwise ``views`` the two halves' sizes (of the first split),
+    ``splits`` the balanced splits pooled, the halves' projection difference (RMS and maximum,
+    px) and the RMS difference their covariances predict, ``ratio`` measured over predicted, and
+    ``uncertainty_rms_px`` the propagated uncertainty scaled by that ratio.
     """
 
-    model: str = "auto"
-    huber_k: float = 3.0
-    gross_sigma: float = 12.0
-    view_rms_factor: float = 3.0
-    max_outlier_rounds: int = 6
-    folds: int = 5
-    cv_splits: int = 4  # balanced two-half splits pooled by cross_validation
-    min_corners_per_view: int = 8
-    min_views: int = 4
-    seed: int = 0
-    parsimony: float = 0.02  # a simpler model within 2% of the best held-out error wins
-    #: model choice spends time on contenders only: a candidate whose quick cost (90th
-    #: percentile error after a short solve) is above ``drop_factor`` times the best is
-    #: dropped unfitted, and the candidates other than the quick leader are solved with at
-    #: most ``loser_max_iter`` iterations per bundle adjustment (the chosen one is then
-    #: solved in full)
-    drop_factor: float = 2.0
-    loser_max_iter: int = 25
-    # degenerate captures are refused, not fitted (see check_coverage, check_tilt)
-    min_tilt_deg: float = 5.0
-    min_coverage: float = 0.08
-    #: smallest corner sigma the weights believe, px: no corner outweighs the rest by more than
-    #: the lens model's own accuracy allows
-    sigma_floor_px: float = 0.005
+    skipped: str | None = None
+    views: tuple[int, int] | None = None
+    splits: int | None = None
+    diff_rms_px: float | None = None
+    diff_max_px: float | None = None
+    predicted_diff_rms_px: float | None = None
+    ratio: float | None = None
+    uncertainty_rms_px: float | None = None
 
-    def __post_init__(self) -> None:
-        if self.model != "auto" and self.model not in MODEL_N_COEFFS:
-            raise CalibrationError(f"unknown lens model {self.model!r}")
-        if not (self.huber_k > 0 and self.gross_sigma > self.huber_k and self.view_rms_factor > 1):
-            raise CalibrationError("need huber_k > 0, gross_sigma > huber_k and view_rms_factor > 1")
-        if self.folds < 2 or self.cv_splits < 1:
-            raise CalibrationError("folds must be >= 2 and cv_splits >= 1")
-        if not (self.drop_factor > 1 and self.loser_max_iter >= 1):
-            raise CalibrationError("need drop_factor > 1 and loser_max_iter >= 1")
-        if not (0 <= self.min_tilt_deg < 90 and 0 <= self.min_coverage < 1):
-            raise CalibrationError("min_tilt_deg must be in [0, 90) and min_coverage in [0, 1)")
-        if not self.sigma_floor_px > 0:
-            raise CalibrationError("sigma_floor_px must be positive")
-
-
-@dataclass(frozen=True, eq=False)
-class Fit:
-    """One model fitted by weighted, robust least squares.
-
-    ``inlier`` (M,): corners not rejected as gross misdetections, in a used view; ``weights``
-    (M,): the final weight of each (1 / sigma times the Huber factor; 0 where not an inlier);
-    ``scale``: the normalised residuals' standard deviation (1 when the detector's sigmas are
-    right), the factor of the covariance; ``sigma_px``: the typical corner noise, px.
-    """
-
-    camera: CameraModel
-    rvecs: np.ndarray  # (V, 3) for every view; NaN for views that were dropped
-    tvecs: np.ndarray
-    inlier: np.ndarray  # (M,) corner mask over all observations
-    view_used: np.ndarray  # (V,)
-    residuals: np.ndarray  # (M, 2) px, every corner (dropped views: NaN)
-    sigma_px: float
-    bundle: BundleResult
-    weights: np.ndarray
-    scale: float
+    def to_dict(self) -> dict[str, Any]:
+        """The form of the report files: ``{"skipped"}`` or the figures."""
+        if self.skipped is not None:
+            return {"skipped": self.skipped}
+        return {"views": list(self.views), "splits": self.splits, "diff_rms_px": self.diff_rms_px,
+                "diff_max_px": self.diff_max_px, "predicted_diff_rms_px": self.predicted_diff_rms_px,
+                "ratio": self.ratio, "uncertainty_rms_px": self.uncertainty_rms_px}
 
 
 @dataclass(frozen=True, eq=False)
 class IntrinsicsResult:
-    """Everything the intrinsics stage found; plain data via :meth:`summary` and :meth:`report`."""
+    """Everything the intrinsics stage found (the pipeline's metrics turn it into the report
+    files' data, the parts through their ``to_dict``)."""
 
     camera: CameraModel
     fit: Fit
@@ -145,23 +79,23 @@ class IntrinsicsResult:
     view_names: tuple[str, ...]
     covariance: np.ndarray
     param_names: tuple[str, ...]
-    model_selection: dict[str, dict[str, Any]]
+    model_selection: Mapping[str, Candidate]  # model -> what the model choice did with it
     coverage: np.ndarray  # (rows, cols) inlier corner counts
     corners_covered: bool
-    monotonic: dict[str, Any]
-    uncertainty: dict[str, Any]
+    monotonic: Monotonicity  # of the fitted distortion
+    uncertainty: ProjectionUncertainty  # propagated from ``covariance``
     skipped: Mapping[str, str]  # image name -> why it was not used (see detect.view_problem)
     warnings: tuple[str, ...] = field(default=())
     joint: dict[str, Any] | None = None  # set when refined jointly with the other camera
     #: two disjoint halves of the views calibrated apart and compared (:func:`cross_validation`)
-    cross_validation: dict[str, Any] | None = None
+    cross_validation: CrossValidation | None = None
 
     @property
     def headline_uncertainty_px(self) -> float:
         """The camera's projection uncertainty, RMS px over the observed image: the propagated
         one, scaled up by the cross-validation ratio when the two halves of the views differ
         more than their covariances predict (never below what the data themselves show)."""
-        return float(self.uncertainty["rms_px"]) * max(1.0, self._cv_ratio)
+        return float(self.uncertainty.rms_px) * max(1.0, self._cv_ratio)
 
     @property
     def headline_source(self) -> str:
@@ -171,7 +105,7 @@ class IntrinsicsResult:
     @property
     def _cv_ratio(self) -> float:
         """Measured over predicted difference of the two halves (0 when not cross-validated)."""
-        ratio = (self.cross_validation or {}).get("ratio")
+        ratio = None if self.cross_validation is None else self.cross_validation.ratio
         return float(ratio) if ratio is not None and np.isfinite(ratio) else 0.0
 
     @property
@@ -198,332 +132,7 @@ class IntrinsicsResult:
                                             strict=True)}
 
 
-# ------------------------------------------------------------------ initialisation
-def pnp_poses(camera: CameraModel, obs: Observations) -> tuple[np.ndarray, np.ndarray]:
-    """Per-view board poses for a given camera: rays -> normalized points -> planar PnP."""
-    rv = np.zeros((obs.n_views, 3))
-    tv = np.zeros((obs.n_views, 3))
-    rays = camera.unproject(obs.image_points)
-    for v in range(obs.n_views):
-        sel = (obs.view == v) & (rays[:, 2] > 0.05)
-        if sel.sum() < 4:
-            tv[v] = [0.0, 0.0, 1.0]
-            continue
-        xy = rays[sel, :2] / rays[sel, 2:3]
-        ok, r, t = cv2.solvePnP(obs.object_points[sel], xy, np.eye(3), None,
-                                flags=cv2.SOLVEPNP_IPPE)
-        if not ok:
-            ok, r, t = cv2.solvePnP(obs.object_points[sel], xy, np.eye(3), None)
-        rv[v], tv[v] = r.ravel(), t.ravel()
-    return rv, tv
-
-
-def _opencv_start(model: str, obs: Observations, size: tuple[int, int],
-                  guess: CameraModel | None) -> CameraModel | None:
-    """A first estimate from OpenCV's own calibration, or None when it fails.
-
-    At most ``_START_MAX_VIEWS`` views, spread over the capture, are given to OpenCV: this is
-    only the start of the bundle adjustment over all views, and OpenCV's solvers grow faster
-    than linearly with the views (``cv2.fisheye.calibrate``: ~10 s on 450 views).
-    """
-    views = np.arange(obs.n_views)
-    if views.size > _START_MAX_VIEWS:
-        views = np.unique(np.round(np.linspace(0, obs.n_views - 1, _START_MAX_VIEWS)).astype(int))
-    objs = [obs.object_points[obs.view == v].astype(np.float32) for v in views]
-    imgs = [obs.image_points[obs.view == v].astype(np.float32) for v in views]
-    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 60, 1e-9)
-    try:
-        if model == "opencv-fisheye":
-            K0 = guess.camera_matrix.copy() if guess is not None else None
-            flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
-            if K0 is not None:
-                flags |= cv2.fisheye.CALIB_USE_INTRINSIC_GUESS
-            _, K, D, _, _ = cv2.fisheye.calibrate(
-                [o.reshape(-1, 1, 3).astype(np.float64) for o in objs],
-                [i.reshape(-1, 1, 2).astype(np.float64) for i in imgs],
-                size, K0, np.zeros(4), flags=flags, criteria=crit)
-            D = D.ravel()
-        else:
-            flags = cv2.CALIB_RATIONAL_MODEL if model == "opencv-rational" else 0
-            K0 = None
-            if guess is not None:
-                K0 = guess.camera_matrix.copy()
-                flags |= cv2.CALIB_USE_INTRINSIC_GUESS
-            _, K, D, _, _ = cv2.calibrateCamera(objs, imgs, size, K0, None, flags=flags,
-                                                criteria=crit)
-            D = D.ravel()[: MODEL_N_COEFFS[model]]
-        K[0, 1] = 0.0
-        return CameraModel(model, size[0], size[1], K, D)
-    except (cv2.error, ValueError, Exception):
-        return None
-
-
-def _fov_seed(size: tuple[int, int], hfov_deg: float, model: str) -> CameraModel:
-    half = np.radians(hfov_deg) / 2
-    w, h = size
-    f = (w / 2) / half if model == "opencv-fisheye" else (w / 2) / np.tan(min(half, 1.4))
-    K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
-    return CameraModel(model, w, h, K, np.zeros(MODEL_N_COEFFS[model]))
-
-
-def _starts(model: str, obs: Observations, size: tuple[int, int],
-            others: Sequence[CameraModel]) -> Iterator[CameraModel]:
-    """Candidate starting cameras for ``model``, best guesses first (lazily: the caller stops
-    at the first that converges, and each OpenCV start costs a solve)."""
-    if model == "opencv-fisheye":
-        for hfov in _FOV_SEEDS_DEG:
-            cam = _opencv_start(model, obs, size, _fov_seed(size, hfov, model))
-            if cam is not None:
-                yield cam
-            yield _fov_seed(size, hfov, model)
-    else:
-        cam = _opencv_start(model, obs, size, None)
-        if cam is not None:
-            yield cam
-        # OpenCV's closed-form start fails on near-degenerate views: pinhole guesses as backup
-        yield from (_fov_seed(size, hfov, model) for hfov in _FOV_SEEDS_DEG if hfov < 150)
-    for other in others:  # a fitted camera of another model, converted
-        with contextlib.suppress(CalibrationError, ValueError):
-            yield convert_model(other, model)
-
-
-# ------------------------------------------------------------------ robust fitting
-def _rms(r: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.sum(r * r, axis=1)))) if r.size else float("nan")
-
-
-def _quick_cost(camera: CameraModel, obs: Observations) -> tuple[float, BundleResult | None]:
-    """90th percentile of the reprojection error after a short bundle adjustment from ``camera``.
-
-    Not the median: a lens model that fits only the image centre (a perspective model on a
-    fisheye) has a small median and a large tail.
-    """
-    try:
-        rv, tv = pnp_poses(camera, obs)
-        res = bundle_adjust(camera, rv, tv, obs, max_nfev=30)
-    except (CalibrationError, ValueError, np.linalg.LinAlgError):
-        return float("inf"), None
-    norm = np.linalg.norm(res.residuals, axis=1)
-    return float(np.percentile(np.where(np.isfinite(norm), norm, np.inf), 90)), res
-
-
-def _refresh_dropped_poses(camera: CameraModel, obs: Observations, view_used: np.ndarray,
-                           rvecs: np.ndarray, tvecs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Poses of the views not in the last solve, fitted with the intrinsics fixed."""
-    dropped = np.nonzero(~view_used)[0]
-    if dropped.size == 0:
-        return rvecs, tvecs
-    sel = np.isin(obs.view, dropped)
-    sub = obs.subset(sel)
-    order = np.unique(obs.view[sel])
-    rvecs, tvecs = rvecs.copy(), tvecs.copy()
-    try:
-        rv, tv = pnp_poses(camera, sub)
-        res = bundle_adjust(camera, rv, tv, sub, fix_intrinsics=True, max_nfev=50)
-        rvecs[order], tvecs[order] = res.rvecs, res.tvecs
-    except (CalibrationError, np.linalg.LinAlgError, ValueError):
-        pass  # they stay set aside
-    return rvecs, tvecs
-
-
-def _noise_scale(resid: np.ndarray, weights: np.ndarray, base: np.ndarray, n_params: int
-                 ) -> tuple[float, float]:
-    """(scale, sigma_px) of a weighted solve over the corners ``resid`` (M, 2) px: the weighted
-    residuals' standard deviation (chi^2 over its degrees of freedom; 1 when the corner sigmas
-    are right) and the typical corner noise it implies, px (``base``: the corners' base
-    weights, 1 / sigma)."""
-    chi2 = float(np.sum((resid * weights[:, None]) ** 2))
-    scale = float(np.sqrt(chi2 / max(2 * resid.shape[0] - n_params, 1)))
-    return scale, scale * float(np.median(1.0 / base))
-
-
-def corner_weights(obs: Observations, floor_px: float) -> np.ndarray:
-    """(M,) base weights: 1 / each corner's sigma (floored), ones when the detector gave none."""
-    if obs.sigma_px is None:
-        return np.ones(obs.view.size)
-    sigma = np.asarray(obs.sigma_px, dtype=np.float64)
-    return 1.0 / np.maximum(np.where(np.isfinite(sigma), sigma, np.inf), floor_px)
-
-
-def _robust_scale(z: np.ndarray) -> float:
-    """Per-axis robust standard deviation (MAD) of normalised residual components."""
-    comp = z[np.all(np.isfinite(z), axis=1)].ravel()
-    if comp.size < 8:
-        return float("nan")
-    return max(1.4826 * float(np.median(np.abs(comp - np.median(comp)))), 1e-9)
-
-
-def best_start(model: str, obs: Observations, size: tuple[int, int],
-               others: Sequence[CameraModel] = (), start: CameraModel | None = None,
-               give_up_above: float = float("inf")) -> tuple[float, BundleResult]:
-    """(quick cost, short solve) of the best starting point of ``model``.
-
-    Without ``start``, OpenCV's solvers and converted ``others`` are tried and the one with the
-    lowest quick cost (:func:`_quick_cost`) is kept (the search stops at the first
-    that reaches the detector's noise level, or when the best so far is above
-    ``give_up_above``: another model is already far better). The quick cost also ranks the
-    candidates of ``auto`` before any full solve.
-    """
-    best: tuple[float, BundleResult | None] = (float("inf"), None)
-    for cand in [start] if start is not None else _starts(model, obs, size, others):
-        cost, res = _quick_cost(cand, obs)
-        if cost < best[0]:
-            best = (cost, res)
-        if best[0] < 1.0 or best[0] > give_up_above:  # converged, or hopeless: stop here
-            break
-    if best[1] is None or not np.isfinite(best[0]):
-        raise CalibrationError(f"{model}: no starting point converged")
-    return best[0], best[1]
-
-
-def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: IntrinsicsOptions,
-              others: Sequence[CameraModel] = (), start: CameraModel | None = None,
-              initial: BundleResult | None = None, max_iter: int = 200) -> Fit:
-    """Fit ``model`` to all views by weighted, robust least squares (IRLS with a Huber loss).
-
-    The solve starts from ``initial`` (a short solve of :func:`best_start`), else from the
-    best start found from ``start`` or, without it, from OpenCV's solvers and ``others``. Each
-    corner counts by 1 / its sigma; residuals beyond ``huber_k`` robust sigmas are down-weighted
-    (Huber, IRLS: Holland & Welsch 1977), beyond ``gross_sigma`` rejected as misdetections.
-    ``max_iter`` caps the Levenberg-Marquardt iterations of each bundle adjustment.
-    """
-    if initial is None:
-        initial = best_start(model, obs, size, others, start)[1]
-    camera, rvecs, tvecs = initial.camera, initial.rvecs.copy(), initial.tvecs.copy()
-
-    V, M = obs.n_views, obs.view.size
-    base = corner_weights(obs, opt.sigma_floor_px)
-    inlier = np.ones(M, dtype=bool)
-    view_used = np.ones(V, dtype=bool)
-    huber = np.ones(M)
-    converged = False
-    for _round in range(opt.max_outlier_rounds + 1):
-        keep = inlier & view_used[obs.view]
-        used = np.nonzero(view_used)[0]
-        result = bundle_adjust(camera, rvecs[used], tvecs[used], obs.subset(keep),
-                               weights=(base * np.sqrt(huber))[keep], max_nfev=max_iter)
-        camera = result.camera
-        rvecs[used], tvecs[used] = result.rvecs, result.tvecs
-        if converged or _round == opt.max_outlier_rounds:
-            break
-        # views set aside get a fresh pose from the current intrinsics, so that a view dropped
-        # for a bad start (a flipped planar pose, say) can come back
-        rvecs, tvecs = _refresh_dropped_poses(camera, obs, view_used, rvecs, tvecs)
-        resid = project_views(camera, rvecs, tvecs, obs) - obs.image_points
-        z = resid * base[:, None]  # normalised: unit variance where the sigmas are right
-        scale = _robust_scale(z[keep])
-        if not np.isfinite(scale):
-            raise CalibrationError(f"{model}: the solve diverged (no corner projects)")
-        with np.errstate(invalid="ignore"):
-            u = np.linalg.norm(z, axis=1) / scale
-        finite = np.isfinite(u)
-        new_inlier = finite & (u <= opt.gross_sigma)
-        new_huber = np.where(finite & (u > opt.huber_k), opt.huber_k / np.where(finite, u, 1.0), 1.0)
-        zz = np.where(new_inlier[:, None], z, 0.0)
-        n_in = np.bincount(obs.view[new_inlier], minlength=V)
-        view_ms = np.bincount(obs.view, weights=np.sum(zz * zz, axis=1), minlength=V) / np.maximum(n_in, 1)
-        view_rms = np.where(n_in > 0, np.sqrt(view_ms), np.nan)
-        med = float(np.nanmedian(view_rms[view_used]))
-        with np.errstate(invalid="ignore"):
-            new_used = (n_in >= opt.min_corners_per_view) & ~(view_rms > opt.view_rms_factor * med)
-        if new_used.sum() < opt.min_views:
-            raise CalibrationError(
-                f"{model}: only {int(new_used.sum())} usable views after outlier rejection "
-                f"(need {opt.min_views}); capture more views of the target")
-        converged = (np.array_equal(new_inlier, inlier) and np.array_equal(new_used, view_used)
-                     and float(np.max(np.abs(new_huber - huber))) < 0.02)
-        inlier, view_used, huber = new_inlier, new_used, new_huber
-    resid = project_views(camera, rvecs, tvecs, obs) - obs.image_points
-    resid[~view_used[obs.view]] = np.nan
-    final = inlier & view_used[obs.view]
-    weights = np.where(final, base * np.sqrt(huber), 0.0)
-    scale, sigma_px = _noise_scale(resid[final], weights[final], base[final], result.jac.shape[1])
-    rvecs[~view_used], tvecs[~view_used] = np.nan, np.nan
-    return Fit(camera, rvecs, tvecs, final, view_used, resid, sigma_px, result, weights, scale)
-
-
-def heldout_by_view(obs: Observations, opt: IntrinsicsOptions, full_fit: Fit,
-                    max_iter: int = 200, tested: np.ndarray | None = None
-                    ) -> dict[int, tuple[float, int]] | None:
-    """Held-out reprojection error per view (k-fold over views, intrinsics fixed): view index
-    -> (sum of squared corner errors, px^2; corners); None when a fold fails.
-
-    Each fold refits the model on the other views (one bundle adjustment from the full fit,
-    on the full fit's inliers and weights), then fits only the pose of each held-out view; the
-    folds run on both cores. ``tested`` (M,): the corners scored (default: the fit's own
-    inliers). Models are compared on the same corners, so that one which set aside the views
-    it cannot fit (a perspective model on a fisheye's edges) is scored on them too.
-    """
-    tested = full_fit.inlier if tested is None else tested
-    views = np.unique(obs.view[tested])
-    order = np.random.default_rng(opt.seed).permutation(views)
-    k = min(opt.folds, views.size // 2)
-    if k < 2:
-        return None
-
-    def fold(i: int) -> dict[int, tuple[float, int]] | None:
-        is_test = np.isin(obs.view, order[i::k])
-        train_keep = ~is_test & full_fit.inlier
-        train_views = np.unique(obs.view[train_keep])
-        try:
-            res = bundle_adjust(full_fit.camera, full_fit.rvecs[train_views],
-                                full_fit.tvecs[train_views], obs.subset(train_keep),
-                                weights=full_fit.weights[train_keep], max_nfev=max_iter)
-            test_keep = is_test & tested
-            test = obs.subset(test_keep)
-            rv, tv = pnp_poses(res.camera, test)
-            held = bundle_adjust(res.camera, rv, tv, test, fix_intrinsics=True,
-                                 weights=corner_weights(obs, opt.sigma_floor_px)[test_keep])
-        except (CalibrationError, np.linalg.LinAlgError, ValueError):
-            return None
-        views = obs.view[test_keep]
-        sq = np.sum(held.residuals * held.residuals, axis=1)
-        return {int(v): (float(sq[views == v].sum()), int((views == v).sum()))
-                for v in np.unique(views)}
-
-    parts = parallel_map(fold, list(range(k)))
-    if not parts or any(p is None for p in parts):
-        return None
-    return {v: e for p in parts for v, e in p.items()}
-
-
-def significantly_worse(a: dict[int, tuple[float, int]], b: dict[int, tuple[float, int]],
-                        z: float = 2.0) -> bool:
-    """Is held-out error ``a`` worse than ``b`` beyond its sampling noise?
-
-    A paired comparison over the views both were tested on: per view, the difference of the
-    mean squared errors; worse when their mean exceeds ``z`` standard errors (views, not
-    corners, are the independent samples: a view's corners share its pose and its board).
-    """
-    common = sorted(set(a) & set(b))
-    if len(common) < 4:
-        return True
-    d = np.array([a[v][0] / a[v][1] - b[v][0] / b[v][1] for v in common])
-    return float(d.mean()) > z * float(d.std(ddof=1)) / np.sqrt(d.size)
-
-
-def refit_subset(fit: Fit, obs: Observations, keep: np.ndarray) -> Fit:
-    """``fit``'s model refitted to the corners ``keep`` (M,) of ``obs``: one weighted bundle
-    adjustment from the full solution, with its inliers and weights (the robust rounds were
-    the full fit's; a subset only has to move the parameters)."""
-    keep = keep & fit.inlier
-    views = np.unique(obs.view[keep])
-    sub = obs.subset(keep)
-    res = bundle_adjust(fit.camera, fit.rvecs[views], fit.tvecs[views], sub,
-                        weights=fit.weights[keep])
-    w = fit.weights[keep]
-    scale, sigma_px = _noise_scale(res.residuals, w, w[w > 0], res.jac.shape[1])
-    V = obs.n_views
-    rvecs, tvecs = np.full((V, 3), np.nan), np.full((V, 3), np.nan)
-    rvecs[views], tvecs[views] = res.rvecs, res.tvecs
-    used = np.zeros(V, dtype=bool)
-    used[views] = True
-    resid = np.full((obs.view.size, 2), np.nan)
-    resid[keep] = res.residuals
-    weights = np.where(keep, fit.weights, 0.0)
-    return Fit(res.camera, rvecs, tvecs, keep, used, resid, sigma_px, res, weights, scale)
-
-
+# ------------------------------------------------------------------ cross-validation
 def balanced_halves(obs: Observations, views: np.ndarray, camera: CameraModel, seed: int
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Split ``views`` into two halves that cover the image alike.
@@ -553,7 +162,7 @@ def balanced_halves(obs: Observations, views: np.ndarray, camera: CameraModel, s
     return np.sort(np.array(a)), np.sort(np.array(b))
 
 
-def cross_validation(result: IntrinsicsResult, opt: IntrinsicsOptions) -> dict[str, Any]:
+def cross_validation(result: IntrinsicsResult, opt: IntrinsicsOptions) -> CrossValidation:
     """Calibrate two disjoint halves of the views apart and compare their projections.
 
     The views are split into halves that cover the image alike (:func:`balanced_halves`), each
@@ -574,8 +183,8 @@ def cross_validation(result: IntrinsicsResult, opt: IntrinsicsOptions) -> dict[s
     obs, fit = result.observations, result.fit
     used = np.nonzero(fit.view_used)[0]
     if used.size < 2 * opt.min_views:
-        return {"skipped": f"{used.size} views: too few to split into two halves of "
-                           f"{opt.min_views}"}
+        return CrossValidation(skipped=f"{used.size} views: too few to split into two halves of "
+                                       f"{opt.min_views}")
     splits = [balanced_halves(obs, used, result.camera, opt.seed + 1 + i)
               for i in range(opt.cv_splits)]
 
@@ -588,7 +197,7 @@ def cross_validation(result: IntrinsicsResult, opt: IntrinsicsOptions) -> dict[s
     fitted = parallel_map(half_fit, [h for pair in splits for h in pair])
     bad = next((f for f in fitted if isinstance(f, str)), None)
     if bad is not None:
-        return {"skipped": f"a half could not be calibrated ({bad})"}
+        return CrossValidation(skipped=f"a half could not be calibrated ({bad})")
     diff2, pred2, views, worst = [], [], [], 0.0
     for i, halves in enumerate(splits):
         fits = fitted[2 * i: 2 * i + 2]
@@ -600,14 +209,14 @@ def cross_validation(result: IntrinsicsResult, opt: IntrinsicsOptions) -> dict[s
         diff2.append(float(np.mean(n2)))
         worst = max(worst, float(np.sqrt(n2.max())))
         pred2.append(float(np.mean(sum(
-            projection_uncertainty(f.camera, intrinsics_covariance(f.bundle, f.scale), pixels) ** 2
+            projection_uncertainty(f.camera, fit_covariance(f), pixels) ** 2
             for f in fits))))
         views.append([int(h.size) for h in halves])
     rms, predicted = float(np.sqrt(np.mean(diff2))), float(np.sqrt(np.mean(pred2)))
     ratio = rms / predicted if predicted > 0 else float("inf")
-    return {"views": views[0], "splits": len(views), "diff_rms_px": rms, "diff_max_px": worst,
-            "predicted_diff_rms_px": predicted, "ratio": ratio,
-            "uncertainty_rms_px": ratio * float(result.uncertainty["rms_px"])}
+    return CrossValidation(views=(views[0][0], views[0][1]), splits=len(views), diff_rms_px=rms,
+                           diff_max_px=worst, predicted_diff_rms_px=predicted, ratio=ratio,
+                           uncertainty_rms_px=ratio * float(result.uncertainty.rms_px))
 
 
 # ------------------------------------------------------------------ degenerate captures
@@ -682,151 +291,36 @@ def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int,
         raise CalibrationError(exc.detail) from None
     obs, names, skipped = observations_from_detections(detections, opt.min_corners_per_view)
     check_coverage(obs, image_size, opt.min_coverage)
-    models = AUTO_MODELS if opt.model == "auto" else (opt.model,)
-    selection: dict[str, dict[str, Any]] = {}
-    # every candidate's best start and quick cost first: they rank the candidates, and the
-    # ones far behind are dropped before any full solve
-    quick: dict[str, tuple[float, BundleResult]] = {}
-    # the models that bend the most first: a perspective model is then tried past its first
-    # start only while it is not far behind (on a fisheye it never converges, start after start)
-    for model in sorted(models, key=lambda m: _QUICK_ORDER.get(m, len(_QUICK_ORDER))):
-        best_so_far = min((c for c, _ in quick.values()), default=float("inf"))
-        try:
-            quick[model] = best_start(model, obs, image_size,
-                                      others=tuple(r.camera for _, r in quick.values()),
-                                      give_up_above=opt.drop_factor * best_so_far)
-        except CalibrationError as exc:
-            if len(models) == 1:
-                raise
-            selection[model] = {"error": str(exc)}
-    if not quick:
-        raise CalibrationError("no lens model could be fitted: " + "; ".join(
-            str(v.get("error")) for v in selection.values()))
-    q_best = min(c for c, _ in quick.values())
-    # the leader: the first model (tie-break order) whose quick cost is about the best; it is
-    # solved in full, the other contenders with capped iterations
-    lead = next(m for m in models if m in quick and quick[m][0] <= 1.1 * q_best)
-    fits: dict[str, Fit] = {}
-    for model in [lead] + [m for m in models if m in quick and m != lead]:
-        entry: dict[str, Any] = {"quick_p90_px": quick[model][0],
-                                 "n_params": 4 + MODEL_N_COEFFS[model]}
-        selection[model] = entry
-        if quick[model][0] > opt.drop_factor * q_best:
-            entry["heldout_rms_px"] = None
-            entry["skipped"] = (f"dropped before its solve: quick 90th-percentile error "
-                                f"{quick[model][0]:.3g} px, above {opt.drop_factor:g}x the best "
-                                f"({q_best:.3g} px)")
-            continue
-        try:
-            fits[model] = fit_model(model, obs, image_size, opt, initial=quick[model][1],
-                                    max_iter=200 if model == lead else opt.loser_max_iter)
-        except CalibrationError as exc:
-            if len(models) == 1:
-                raise
-            selection[model] = {"error": str(exc)}
-            continue
-        entry["solve"] = "full" if model == lead else f"capped at {opt.loser_max_iter} iterations"
-        if len(fits) == 1:  # the poses of the first fit tell; the other models would agree
-            check_tilt(fits[model], opt.min_tilt_deg)
-    if not fits:
-        raise CalibrationError("no lens model could be fitted: " + "; ".join(
-            str(v.get("error")) for v in selection.values() if "error" in v))
-    # cross-validate in tie-break order: a later model wins only with a held-out error below
-    # the best so far by the parsimony margin, so one whose *training* error is not below that
-    # cannot win (held-out error is not below training error) and is not cross-validated
-    ranked = [m for m in models if m in fits]
-    best_held = float("inf")
-    by_view: dict[str, dict[int, tuple[float, int]] | None] = {}
-    reserve: list[str] = []  # not cross-validated (they cannot win), unless the winner folds
+    choice = choose_model(obs, image_size, opt,
+                          check_first_fit=lambda fit: check_tilt(fit, opt.min_tilt_deg))
+    fit = choice.fit
+    cov = fit_covariance(fit)
+    counts = coverage_grid(fit.camera, obs.image_points[fit.inlier])
+    result = IntrinsicsResult(fit.camera, fit, obs, names, cov, intrinsic_names(choice.model),
+                              choice.candidates, counts, corners_covered(counts), choice.monotonic,
+                              uncertainty_summary(fit.camera, cov, counts), skipped)
+    cv = cross_validation(result, opt)
+    return replace(result, cross_validation=cv, warnings=_warnings(result, cv))
 
-    def cross_validate(model: str) -> None:
-        by_view[model] = held = heldout_by_view(
-            obs, opt, fits[model], max_iter=200 if model == lead else opt.loser_max_iter,
-            tested=fits[least].inlier)
-        if held:
-            sq, n = np.array(list(held.values())).T
-            selection[model]["heldout_rms_px"] = float(np.sqrt(sq.sum() / n.sum()))
-        else:
-            selection[model]["heldout_rms_px"] = float("inf")
-        selection[model].pop("skipped", None)
-    shares = {m: float(1 - f.inlier.mean()) for m, f in fits.items()}
-    least = min(shares, key=shares.__getitem__)
-    for model in ranked:
-        fit = fits[model]
-        train = _rms(fit.residuals[fit.inlier])
-        entry = selection[model]
-        entry.update({"train_rms_px": train, "outlier_share": shares[model]})
-        if train >= best_held / (1 + opt.parsimony):
-            entry["heldout_rms_px"] = None
-            entry["skipped"] = ("training error not below the best held-out error by the "
-                                "parsimony margin: it cannot win")
-            reserve.append(model)
-        else:
-            cross_validate(model)
-            best_held = min(best_held, entry["heldout_rms_px"])
-    fitted = [m for m in models if m in fits and selection[m]["heldout_rms_px"] is not None
-              and np.isfinite(selection[m]["heldout_rms_px"])]
-    if not fitted:
-        raise CalibrationError("held-out validation failed for every model")
-    while True:
-        best_model = min(fitted, key=lambda m: selection[m]["heldout_rms_px"])
-        best = selection[best_model]["heldout_rms_px"]
-        # parsimony: the first of AUTO_MODELS (radtan, the conventional model of a perspective
-        # lens; then fisheye; then rational) whose held-out error is within (1 + parsimony) of
-        # the best, or not worse than it beyond the views' sampling noise (with few views a
-        # model with more coefficients can win by chance, and then extrapolates what it cannot
-        # identify)
-        chosen = next(m for m in models if m in fitted and (
-            selection[m]["heldout_rms_px"] <= best * (1 + opt.parsimony)
-            or not significantly_worse(by_view[m], by_view[best_model])))
-        if chosen != best_model and selection[chosen]["heldout_rms_px"] > best * (1 + opt.parsimony):
-            selection[chosen]["chosen_because"] = (
-                f"held-out error within the views' sampling noise of {best_model}'s, with fewer "
-                "coefficients")
-        if chosen != lead and selection[chosen].get("solve") != "full (chosen)":
-            # it was solved with capped iterations: now in full
-            fits[chosen] = fit_model(chosen, obs, image_size, opt, initial=quick[chosen][1])
-            selection[chosen]["solve"] = "full (chosen)"
-        # a real lens does not fold: a model whose fitted distortion folds inside the image
-        # fits the corners by an extrapolation no lens makes (an over-parameterised rational
-        # model on central views); the next candidate is taken while one is left
-        mono = check_monotonic(fits[chosen].camera)
-        if mono["ok"]:
-            break
-        for model in reserve:  # the winner is out: those left aside compete now
-            cross_validate(model)
-            if np.isfinite(selection[model]["heldout_rms_px"]):
-                fitted.append(model)
-        reserve.clear()
-        if len(fitted) == 1:
-            break
-        selection[chosen]["skipped"] = (f"its distortion folds inside the image (near "
-                                        f"{mono['fold_at_px']} px): no lens does")
-        selection[chosen].pop("chosen_because", None)
-        fitted.remove(chosen)
-    fit = fits[chosen]
-    cam = fit.camera
-    cov = intrinsics_covariance(fit.bundle, fit.scale)
-    counts = coverage_grid(cam, obs.image_points[fit.inlier])
-    covered = corners_covered(counts)
-    uncertainty = uncertainty_summary(cam, cov, counts)
+
+def _warnings(result: IntrinsicsResult, cv: CrossValidation) -> tuple[str, ...]:
+    """What a user should know of a calibration that was not refused."""
     warnings = []
-    share = float(1 - fit.inlier.mean())
+    share = float(1 - result.fit.inlier.mean())
     if share > 0.03:
         warnings.append(f"{share:.1%} of corners rejected as gross misdetections (more than 3%)")
-    if not covered:
+    if not result.corners_covered:
         warnings.append("image corners not covered by observations: add views with the board "
                         "in each corner of the image")
-    if not mono["ok"]:
+    if not result.monotonic.ok:
         warnings.append(f"fitted distortion is not monotonic over the image (folds near "
-                        f"{mono['fold_at_px']}); capture views closer to the image edges")
-    result = IntrinsicsResult(cam, fit, obs, names, cov, intrinsic_names(chosen), selection,
-                              counts, covered, mono, uncertainty, skipped, tuple(warnings))
-    cv = cross_validation(result, opt)
-    if cv.get("ratio", 0.0) > 2.5:  # beyond the pooled ratio's spread on a right covariance (<= 2.2)
-        warnings.append(f"two halves of the views differ by {cv['diff_rms_px']:.3f} px RMS, "
-                        f"{cv['ratio']:.1f}x what their covariances predict: the headline "
+                        f"{result.monotonic.to_dict()['fold_at_px']}); capture views closer to the "
+                        "image edges")
+    # 2.5: beyond the pooled ratio's spread on a right covariance (<= 2.2)
+    if cv.ratio is not None and cv.ratio > 2.5:
+        warnings.append(f"two halves of the views differ by {cv.diff_rms_px:.3f} px RMS, "
+                        f"{cv.ratio:.1f}x what their covariances predict: the headline "
                         f"uncertainty is the propagated one scaled by that "
-                        f"({cv['uncertainty_rms_px']:.3f} px); the lens model or the corners "
+                        f"({cv.uncertainty_rms_px:.3f} px); the lens model or the corners "
                         "carry errors the residual does not show")
-    return replace(result, cross_validation=cv, warnings=tuple(warnings))
+    return tuple(warnings)

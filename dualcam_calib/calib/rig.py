@@ -26,7 +26,8 @@ from ..geometry.poses import Pose, mean_rotation, rotation_from_rotvec, rotvec_f
 from .analysis import observed_pixels, projection_diff, uncertainty_summary
 from .bundle import Observations, bundle_adjust, project_views, rig_bundle_adjust
 from .detect import Detection, view_problem
-from .intrinsics import IntrinsicsResult, _rms, pnp_poses
+from .intrinsics import IntrinsicsResult
+from .lens_fit import pnp_poses, residual_rms
 
 
 def initial_rig(poses_ref: dict[str, Pose], poses_other: dict[str, Pose]) -> tuple[Pose, list[str]]:
@@ -221,9 +222,9 @@ def _with_camera(result: IntrinsicsResult, camera: CameraModel, rvecs: np.ndarra
     unc = uncertainty_summary(camera, covariance, result.coverage)
     mono = check_monotonic(camera)
     cv = result.cross_validation
-    if cv and cv.get("ratio") is not None:
+    if cv is not None and cv.ratio is not None:
         # the halves' ratio checks the covariance model, whichever solution it belongs to
-        cv = {**cv, "uncertainty_rms_px": float(cv["ratio"]) * float(unc["rms_px"])}
+        cv = replace(cv, uncertainty_rms_px=float(cv.ratio) * float(unc.rms_px))
     return replace(result, camera=camera, fit=new_fit, covariance=covariance, monotonic=mono,
                    uncertainty=unc, cross_validation=cv,
                    warnings=tuple(result.warnings) + tuple(extra_warnings))
@@ -298,7 +299,7 @@ def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared:
                             (inst_of_view[0], inst_of_view[1]), pose_r, pose_t,
                             rotvec_from_rotation(R_rig), t_rig,
                             tuple(_corner_sigmas(r) for r in results))
-    joint_rms = {n: _rms(sol.residuals[c]) for c, n in enumerate(("narrow", "wide"))}
+    joint_rms = {n: residual_rms(sol.residuals[c]) for c, n in enumerate(("narrow", "wide"))}
     indiv_rms = {n: r.rms_px for n, r in zip(("narrow", "wide"), results, strict=True)}
     worse = [n for n in joint_rms if joint_rms[n] > 1.25 * indiv_rms[n] + 0.01]
     if worse:
@@ -326,7 +327,7 @@ def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared:
         out[c] = replace(out[c], joint={
             "with": ("wide", "narrow")[c], "shared_instants": len(shared),
             "separate_rms_px": float(r.rms_px),
-            "separate_projection_uncertainty_rms_px": float(r.uncertainty["rms_px"]),
+            "separate_projection_uncertainty_rms_px": float(r.uncertainty.rms_px),
             **checks[n]})
     moved = [n for n in checks if not checks[n]["consistent"]]
     if moved:

@@ -471,8 +471,23 @@ class CameraModel:
         return cls(data["model"], size["width"], size["height"], K, D)
 
 
+@dataclass(frozen=True)
+class Monotonicity:
+    """What :func:`check_monotonic` found: ``ok`` (no fold), the smallest outward step between
+    samples, px, and on a fold the pixel ``(x, y)`` where it happens."""
+
+    ok: bool
+    min_step_px: float
+    fold_at_px: tuple[float, float] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"ok", "min_step_px", "fold_at_px"}``, the form of the report files."""
+        fold = None if self.fold_at_px is None else list(self.fold_at_px)
+        return {"ok": self.ok, "min_step_px": self.min_step_px, "fold_at_px": fold}
+
+
 def check_monotonic(camera: CameraModel, n_dirs: int = 180, n_samples: int = 4000,
-                    margin_px: float = 0.0) -> dict[str, Any]:
+                    margin_px: float = 0.0) -> Monotonicity:
     """Is the distortion monotonic along every ray from the principal point to the image edge?
 
     Along each of ``n_dirs`` directions the undistorted radius (or, for the fisheye, the angle
@@ -480,8 +495,8 @@ def check_monotonic(camera: CameraModel, n_dirs: int = 180, n_samples: int = 400
     the image grown by ``margin_px``. A fold inside the image means two scene directions land
     on one pixel, which no lens does and which breaks undistortion.
 
-    Returns ``{"ok", "min_step_px", "fold_at_px"}``: the smallest outward step between samples
-    and, on a fold, the pixel where it happens.
+    Returns whether it is, the smallest outward step between samples and, on a fold, the pixel
+    where it happens.
     """
     phis = np.linspace(0, 2 * np.pi, n_dirs, endpoint=False)
     if camera.is_fisheye:
@@ -489,7 +504,7 @@ def check_monotonic(camera: CameraModel, n_dirs: int = 180, n_samples: int = 400
     else:
         s = np.tan(np.linspace(0.0, np.radians(88.0), n_samples))
     worst = np.inf
-    fold_at_px: list[float] | None = None
+    fold_at_px: tuple[float, float] | None = None
     lo, hi_x, hi_y = -0.5 - margin_px, camera.width - 0.5 + margin_px, camera.height - 0.5 + margin_px
     for phi in phis:
         d = np.array([np.cos(phi), np.sin(phi)])
@@ -507,5 +522,6 @@ def check_monotonic(camera: CameraModel, n_dirs: int = 180, n_samples: int = 400
         if steps.size and steps.min() < worst:
             worst = float(steps.min())
             if worst <= 0:
-                fold_at_px = [float(v) for v in px[int(np.argmin(steps))]]
-    return {"ok": bool(worst > 0), "min_step_px": float(worst), "fold_at_px": fold_at_px}
+                x, y = px[int(np.argmin(steps))]
+                fold_at_px = (float(x), float(y))
+    return Monotonicity(bool(worst > 0), float(worst), fold_at_px)

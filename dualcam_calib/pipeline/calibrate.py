@@ -283,7 +283,7 @@ def _scaled_joint(ext: Extrinsics, covariances: tuple[np.ndarray, np.ndarray]) -
 def headline_covariance(result: IntrinsicsResult) -> np.ndarray:
     """The intrinsics' covariance scaled to the camera's headline uncertainty: when two halves of
     the views disagree by more than the covariance predicts, the data win."""
-    propagated = float(result.uncertainty["rms_px"])
+    propagated = float(result.uncertainty.rms_px)
     factor = result.headline_uncertainty_px / propagated if propagated > 0 else 1.0
     return result.covariance * factor**2
 

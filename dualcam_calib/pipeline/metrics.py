@@ -25,6 +25,7 @@ import numpy as np
 from ..calib.analysis import projection_uncertainty
 from ..calib.homography import HomographyResult, depth_budget
 from ..calib.intrinsics import IntrinsicsResult
+from ..calib.model_choice import selection_to_dict
 from ..calib.rig import Extrinsics
 from ..errors import SchemaError
 from ..geometry.camera import CameraModel
@@ -55,15 +56,15 @@ def camera_block(result: IntrinsicsResult) -> dict[str, Any]:
         "corners_used": int(result.fit.inlier.sum()),
         "outlier_share": result.outlier_share,
         "std": result.std(),
-        "heldout_rms_px": float(result.model_selection[result.camera.model]["heldout_rms_px"]),
+        "heldout_rms_px": float(result.model_selection[result.camera.model].heldout_rms_px),
         "projection_uncertainty_rms_px": result.headline_uncertainty_px,
         "projection_uncertainty_source": result.headline_source,
-        "propagated_uncertainty_rms_px": float(result.uncertainty["rms_px"]),
-        "cross_validation": result.cross_validation,
+        "propagated_uncertainty_rms_px": float(result.uncertainty.rms_px),
+        "cross_validation": None if result.cross_validation is None else result.cross_validation.to_dict(),
         "noise_scale": float(result.fit.scale),
         "corner_sigma_median_px": _median_sigma(result),
         "corners_covered": bool(result.corners_covered),
-        "distortion_monotonic": bool(result.monotonic["ok"]),
+        "distortion_monotonic": bool(result.monotonic.ok),
         "joint_refinement": result.joint,
         "warnings": list(result.warnings),
     })
@@ -101,14 +102,14 @@ def camera_report(result: IntrinsicsResult) -> dict[str, Any]:
     }
     return {
         "camera": camera_block(result),
-        "model_selection": result.model_selection,
+        "model_selection": selection_to_dict(result.model_selection),
         "views": views,
         "undetected": list(result.undetected),
         "skipped": [{"name": n, "reason": r} for n, r in result.skipped.items()],
         "corners": corners,
         "coverage": {"grid": result.coverage.tolist(), "corners_covered": result.corners_covered},
-        "monotonic": result.monotonic,
-        "uncertainty": result.uncertainty,
+        "monotonic": result.monotonic.to_dict(),
+        "uncertainty": result.uncertainty.to_dict(),
         "covariance": {"names": list(result.param_names), "matrix": result.covariance.tolist()},
     }
 

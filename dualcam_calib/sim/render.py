@@ -140,7 +140,7 @@ def make_rig(
             probe = CameraModel(wide_model, width, height,
                                 np.array([[f_w, 0, half_w - 0.5], [0, f_w, height / 2 - 0.5],
                                           [0, 0, 1.0]]), D_w)
-            if check_monotonic(probe, n_dirs=16, n_samples=2000, margin_px=40.0)["ok"]:
+            if check_monotonic(probe, n_dirs=16, n_samples=2000, margin_px=40.0).ok:
                 break
     elif wide_model == "opencv-rational":
         # the rational model a careful user would fit to a near-equidistant 125 deg lens:
