@@ -198,9 +198,9 @@ def choose_model(obs: Observations, size: tuple[int, int], opt: IntrinsicsOption
         reserve.clear()
         if len(fitted) == 1:
             break
-        near = list(mono.fold_at_px) if mono.fold_at_px is not None else None
         selection[chosen] = replace(selection[chosen], chosen_because=None, skipped=(
-            f"its distortion folds inside the image (near {near} px): no lens does"))
+            f"its distortion folds inside the image (near {mono.to_dict()['fold_at_px']} px): "
+            "no lens does"))
         fitted.remove(chosen)
     return ModelChoice(chosen, fits[chosen], selection, mono)
 
