@@ -7,6 +7,7 @@ predicted uncertainty, outlier share, coverage) can be checked against the truth
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -374,6 +375,41 @@ def test_summary_and_report_are_plain_data(explicit_fits: dict, name: str) -> No
     assert len(back["views"]) + len(back["undetected"]) == N_VIEWS == s["views_total"]
     assert s["views_used"] == sum(v["used"] for v in back["views"])
     assert back["undetected"] == list(res.undetected)
+    # the parts the report and the verdict read by key, in the layout the files have always had
+    assert list(back["monotonic"]) == ["ok", "min_step_px", "fold_at_px"]
+    assert back["monotonic"]["ok"] is True and back["monotonic"]["fold_at_px"] is None
+    assert list(back["uncertainty"]) == ["pixels", "sigma_px", "rms_px", "max_px"]
+    assert back["uncertainty"]["rms_px"] == res.uncertainty.rms_px == s["propagated_uncertainty_rms_px"]
+    assert len(back["uncertainty"]["pixels"]) == len(back["uncertainty"]["sigma_px"]) > 0
+    assert list(s["cross_validation"]) == ["views", "splits", "diff_rms_px", "diff_max_px",
+                                           "predicted_diff_rms_px", "ratio", "uncertainty_rms_px"]
+    assert s["cross_validation"]["ratio"] == res.cross_validation.ratio > 0
+    assert back["model_selection"] == {MODELS[name]: {
+        "quick_p90_px": res.model_selection[MODELS[name]].quick_p90_px,
+        "n_params": 4 + truth.distortion.size, "solve": "full",
+        "train_rms_px": pytest.approx(res.rms_px), "outlier_share": res.outlier_share,
+        "heldout_rms_px": s["heldout_rms_px"]}}
+    assert list(back["model_selection"][MODELS[name]]) == [
+        "quick_p90_px", "n_params", "solve", "train_rms_px", "outlier_share", "heldout_rms_px"]
+
+
+def test_selection_entries_keep_the_files_layout() -> None:
+    """Each kind of model-selection entry serialises with the keys, and the key order, of the
+    files written before Candidate replaced the plain dicts."""
+    dropped = Candidate(quick_p90_px=1.56, n_params=9, skipped="dropped before its solve")
+    assert dropped.to_dict() == {"quick_p90_px": 1.56, "n_params": 9, "heldout_rms_px": None,
+                                 "skipped": "dropped before its solve"}
+    assert list(dropped.to_dict()) == ["quick_p90_px", "n_params", "heldout_rms_px", "skipped"]
+    reserved = Candidate(0.011, 12, "capped at 25 iterations", 0.0075, 0.0, None, "it cannot win")
+    assert list(reserved.to_dict()) == ["quick_p90_px", "n_params", "solve", "train_rms_px",
+                                        "outlier_share", "heldout_rms_px", "skipped"]
+    won = dataclasses.replace(reserved, solve="full (chosen)", heldout_rms_px=0.0076, skipped=None,
+                              chosen_because="within the sampling noise")
+    assert list(won.to_dict()) == ["quick_p90_px", "n_params", "solve", "train_rms_px",
+                                   "outlier_share", "heldout_rms_px", "chosen_because"]
+    assert won.to_dict()["solve"] == "full (chosen)" and won.to_dict()["heldout_rms_px"] == 0.0076
+    assert Candidate(error="opencv-radtan: no starting point converged").to_dict() == {
+        "error": "opencv-radtan: no starting point converged"}
 
 
 # ------------------------------------------------------------------ 9. weights and the joint rule
@@ -381,8 +417,6 @@ def test_per_corner_sigmas_weight_the_solve(full_detections: dict) -> None:
     """Corners of known, unequal noise (half 0.1 px, half 0.6 px): weighting each by its sigma
     beats the plain least squares that treats all alike, as the theory says (for this mixture
     the weighted estimate's standard deviation is ~1/3 of the plain one's)."""
-    import dataclasses
-
     truth = RIG.camera("wide")
     weighted_opt = IntrinsicsOptions(model="opencv-fisheye", cv_splits=1)
     plain_opt = IntrinsicsOptions(model="opencv-fisheye", cv_splits=1, huber_k=1e6, gross_sigma=1e7,
@@ -415,8 +449,6 @@ def test_per_corner_sigmas_weight_the_solve(full_detections: dict) -> None:
 
 def test_joint_consistency_refuses_a_projection_moved_beyond_the_uncertainties(explicit_fits: dict
                                                                                ) -> None:
-    import dataclasses
-
     from dualcam_calib.calib.bundle import camera_from_params, params_from_camera
     from dualcam_calib.calib.rig import joint_consistency
 
