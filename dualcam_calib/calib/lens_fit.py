@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from ..errors import CalibrationError
+from ..errors import CalibrationError, CameraModelError
 from ..geometry.camera import MODEL_N_COEFFS, CameraModel
 from .analysis import convert_model
 from .bundle import BundleResult, Observations, bundle_adjust, intrinsics_covariance, project_views
@@ -212,7 +212,9 @@ def _quick_cost(camera: CameraModel, obs: Observations) -> tuple[float, BundleRe
     try:
         rv, tv = pnp_poses(camera, obs)
         res = bundle_adjust(camera, rv, tv, obs, max_nfev=30)
-    except (CalibrationError, ValueError, np.linalg.LinAlgError):
+    # CameraModelError: the short solve left no camera (a focal length below zero, say): a
+    # failed start like any other
+    except (CalibrationError, CameraModelError, ValueError, np.linalg.LinAlgError):
         return float("inf"), None
     norm = np.linalg.norm(res.residuals, axis=1)
     return float(np.percentile(np.where(np.isfinite(norm), norm, np.inf), 90)), res
