@@ -7,27 +7,32 @@ predicted uncertainty, outlier share, coverage) can be checked against the truth
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from dualcam_calib.calib.analysis import observed_pixels, projection_diff, projection_uncertainty
+from dualcam_calib.calib.analysis import (
+    corners_covered,
+    coverage_grid,
+    observed_pixels,
+    projection_diff,
+    projection_uncertainty,
+)
 from dualcam_calib.calib.bundle import intrinsics_covariance
 from dualcam_calib.calib.detect import Detection
 from dualcam_calib.calib.intrinsics import (
     IntrinsicsOptions,
     IntrinsicsResult,
     calibrate_intrinsics,
-    check_monotonic,
-    corners_covered,
-    coverage_grid,
-    fit_model,
     observations_from_detections,
 )
+from dualcam_calib.calib.lens_fit import fit_model
+from dualcam_calib.calib.model_choice import Candidate
 from dualcam_calib.errors import CalibrationError
-from dualcam_calib.geometry.camera import CameraModel
+from dualcam_calib.geometry.camera import CameraModel, check_monotonic
 from dualcam_calib.pipeline.metrics import camera_block, camera_report
 from dualcam_calib.sim.render import DEFAULT_TARGET, board_poses, make_rig
 
@@ -158,7 +163,7 @@ def test_accuracy_against_ground_truth(explicit_fits: dict, name: str) -> None:
     assert res.fit.sigma_px == pytest.approx(SIGMA, rel=0.1)
     assert res.outlier_share < 0.005
     assert res.warnings == ()
-    err, pred = truth_error(res, truth), res.uncertainty["rms_px"]
+    err, pred = truth_error(res, truth), res.uncertainty.rms_px
     msg = f"{name}: error vs truth {err:.4f} px, predicted {pred:.4f} px"
     print(msg, f"fx {res.camera.fx - truth.fx:+.3f} px, std {res.std()['fx']:.3f}")
     assert err < 3 * pred, msg
@@ -208,20 +213,21 @@ def test_predicted_uncertainty_matches_monte_carlo(name: str) -> None:
 
 
 # ------------------------------------------------------------------ 3. model selection
-def _check_selection_entries(selection: dict) -> None:
+def _check_selection_entries(selection: dict[str, Candidate]) -> None:
     for model, entry in selection.items():
-        assert np.isfinite(entry["quick_p90_px"]), (model, entry)
-        if "dropped before its solve" in entry.get("skipped", ""):  # no full solve, no errors
-            assert entry["heldout_rms_px"] is None and "train_rms_px" not in entry, (model, entry)
+        assert entry.error is None and np.isfinite(entry.quick_p90_px), (model, entry)
+        if "dropped before its solve" in (entry.skipped or ""):  # no full solve, no errors
+            assert entry.heldout_rms_px is None and entry.train_rms_px is None, (model, entry)
+            assert "train_rms_px" not in entry.to_dict(), (model, entry)
             continue
-        assert "train_rms_px" in entry and np.isfinite(entry["train_rms_px"]), (model, entry)
-        assert "heldout_rms_px" in entry, (model, entry)
-        if entry["heldout_rms_px"] is None:
-            assert entry.get("skipped"), (model, entry)
+        assert entry.train_rms_px is not None and np.isfinite(entry.train_rms_px), (model, entry)
+        assert "heldout_rms_px" in entry.to_dict(), (model, entry)
+        if entry.heldout_rms_px is None:
+            assert entry.skipped, (model, entry)
         else:
-            assert np.isfinite(entry["heldout_rms_px"]), (model, entry)
+            assert np.isfinite(entry.heldout_rms_px), (model, entry)
             # held-out error is not below the training error (up to solver noise)
-            assert entry["heldout_rms_px"] >= 0.99 * entry["train_rms_px"], (model, entry)
+            assert entry.heldout_rms_px >= 0.99 * entry.train_rms_px, (model, entry)
 
 
 def test_auto_selects_a_fisheye_capable_model_for_the_wide_camera(full_detections: dict) -> None:
@@ -232,14 +238,14 @@ def test_auto_selects_a_fisheye_capable_model_for_the_wide_camera(full_detection
     _check_selection_entries(sel)
     assert set(sel) == {"opencv-radtan", "opencv-fisheye", "opencv-rational"}
     assert res.camera.model in ("opencv-fisheye", "opencv-rational"), sel
-    held = sel[res.camera.model]["heldout_rms_px"]
+    held = sel[res.camera.model].heldout_rms_px
     assert np.isfinite(held) and held < 1.5 * SIGMA * np.sqrt(2), sel
     # radtan cannot bend a 125 deg lens: its quick solve already leaves a tail of errors far
     # above the noise, so it is dropped before its full solve (the time goes to contenders)
     radtan = sel["opencv-radtan"]
-    assert radtan["quick_p90_px"] > 2 * sel[res.camera.model]["quick_p90_px"], sel
-    assert radtan["quick_p90_px"] > 3 * SIGMA * np.sqrt(2), sel
-    assert radtan["heldout_rms_px"] is None and "dropped before its solve" in radtan["skipped"], sel
+    assert radtan.quick_p90_px > 2 * sel[res.camera.model].quick_p90_px, sel
+    assert radtan.quick_p90_px > 3 * SIGMA * np.sqrt(2), sel
+    assert radtan.heldout_rms_px is None and "dropped before its solve" in radtan.skipped, sel
     assert truth_error(res, truth) < ACCURACY_BOUND_PX["wide"]
 
 
@@ -250,7 +256,7 @@ def test_auto_selects_radtan_for_the_narrow_camera(full_detections: dict) -> Non
     sel = res.model_selection
     print(res.camera.model, sel)
     _check_selection_entries(sel)
-    held = sel[res.camera.model]["heldout_rms_px"]
+    held = sel[res.camera.model].heldout_rms_px
     assert held < 1.5 * SIGMA * np.sqrt(2), sel
     assert res.camera.model == "opencv-radtan", sel
 
@@ -274,7 +280,7 @@ def test_two_percent_gross_errors_are_rejected(full_detections: dict, explicit_f
     assert not np.any(res.fit.inlier & np.concatenate(used))
     assert res.rms_px == pytest.approx(SIGMA * np.sqrt(2), rel=0.1)
     # the same fit as without the gross errors, less 2% of its corners
-    assert shift < 0.3 * clean.uncertainty["rms_px"], msg
+    assert shift < 0.3 * clean.uncertainty.rms_px, msg
     assert err < ACCURACY_BOUND_PX["wide"], msg
 
 
@@ -312,7 +318,7 @@ def test_full_coverage_covers_the_corners(explicit_fits: dict, name: str) -> Non
 @pytest.mark.parametrize("name", ["narrow", "wide"])
 def test_true_cameras_are_monotonic(name: str) -> None:
     mono = check_monotonic(RIG.camera(name))
-    assert mono["ok"] is True and mono["min_step_px"] > 0 and mono["fold_at_px"] is None, mono
+    assert mono.ok is True and mono.min_step_px > 0 and mono.fold_at_px is None, mono
 
 
 def test_strong_barrel_radtan_folds_inside_the_image() -> None:
@@ -333,8 +339,8 @@ def test_strong_barrel_radtan_folds_inside_the_image() -> None:
     assert inside(px[peak], cam), f"profile peaks at {px[peak]}, outside the image"
 
     mono = check_monotonic(cam)
-    assert mono["ok"] is False and mono["min_step_px"] <= 0, mono
-    assert mono["fold_at_px"] is not None and inside(mono["fold_at_px"], cam), mono
+    assert mono.ok is False and mono.min_step_px <= 0, mono
+    assert mono.fold_at_px is not None and inside(mono.fold_at_px, cam), mono
 
 
 # ------------------------------------------------------------------ 7. too few views
@@ -369,6 +375,41 @@ def test_summary_and_report_are_plain_data(explicit_fits: dict, name: str) -> No
     assert len(back["views"]) + len(back["undetected"]) == N_VIEWS == s["views_total"]
     assert s["views_used"] == sum(v["used"] for v in back["views"])
     assert back["undetected"] == list(res.undetected)
+    # the parts the report and the verdict read by key, in the layout the files have always had
+    assert list(back["monotonic"]) == ["ok", "min_step_px", "fold_at_px"]
+    assert back["monotonic"]["ok"] is True and back["monotonic"]["fold_at_px"] is None
+    assert list(back["uncertainty"]) == ["pixels", "sigma_px", "rms_px", "max_px"]
+    assert back["uncertainty"]["rms_px"] == res.uncertainty.rms_px == s["propagated_uncertainty_rms_px"]
+    assert len(back["uncertainty"]["pixels"]) == len(back["uncertainty"]["sigma_px"]) > 0
+    assert list(s["cross_validation"]) == ["views", "splits", "diff_rms_px", "diff_max_px",
+                                           "predicted_diff_rms_px", "ratio", "uncertainty_rms_px"]
+    assert s["cross_validation"]["ratio"] == res.cross_validation.ratio > 0
+    assert back["model_selection"] == {MODELS[name]: {
+        "quick_p90_px": res.model_selection[MODELS[name]].quick_p90_px,
+        "n_params": 4 + truth.distortion.size, "solve": "full",
+        "train_rms_px": pytest.approx(res.rms_px), "outlier_share": res.outlier_share,
+        "heldout_rms_px": s["heldout_rms_px"]}}
+    assert list(back["model_selection"][MODELS[name]]) == [
+        "quick_p90_px", "n_params", "solve", "train_rms_px", "outlier_share", "heldout_rms_px"]
+
+
+def test_selection_entries_keep_the_files_layout() -> None:
+    """Each kind of model-selection entry serialises with the keys, and the key order, of the
+    files written before Candidate replaced the plain dicts."""
+    dropped = Candidate(quick_p90_px=1.56, n_params=9, skipped="dropped before its solve")
+    assert dropped.to_dict() == {"quick_p90_px": 1.56, "n_params": 9, "heldout_rms_px": None,
+                                 "skipped": "dropped before its solve"}
+    assert list(dropped.to_dict()) == ["quick_p90_px", "n_params", "heldout_rms_px", "skipped"]
+    reserved = Candidate(0.011, 12, "capped at 25 iterations", 0.0075, 0.0, None, "it cannot win")
+    assert list(reserved.to_dict()) == ["quick_p90_px", "n_params", "solve", "train_rms_px",
+                                        "outlier_share", "heldout_rms_px", "skipped"]
+    won = dataclasses.replace(reserved, solve="full (chosen)", heldout_rms_px=0.0076, skipped=None,
+                              chosen_because="within the sampling noise")
+    assert list(won.to_dict()) == ["quick_p90_px", "n_params", "solve", "train_rms_px",
+                                   "outlier_share", "heldout_rms_px", "chosen_because"]
+    assert won.to_dict()["solve"] == "full (chosen)" and won.to_dict()["heldout_rms_px"] == 0.0076
+    assert Candidate(error="opencv-radtan: no starting point converged").to_dict() == {
+        "error": "opencv-radtan: no starting point converged"}
 
 
 # ------------------------------------------------------------------ 9. weights and the joint rule
@@ -376,8 +417,6 @@ def test_per_corner_sigmas_weight_the_solve(full_detections: dict) -> None:
     """Corners of known, unequal noise (half 0.1 px, half 0.6 px): weighting each by its sigma
     beats the plain least squares that treats all alike, as the theory says (for this mixture
     the weighted estimate's standard deviation is ~1/3 of the plain one's)."""
-    import dataclasses
-
     truth = RIG.camera("wide")
     weighted_opt = IntrinsicsOptions(model="opencv-fisheye", cv_splits=1)
     plain_opt = IntrinsicsOptions(model="opencv-fisheye", cv_splits=1, huber_k=1e6, gross_sigma=1e7,
@@ -398,20 +437,18 @@ def test_per_corner_sigmas_weight_the_solve(full_detections: dict) -> None:
         sq_w.append(truth_error(weighted, truth) ** 2)
         sq_p.append(truth_error(unweighted, truth) ** 2)
         print(f"seed {seed}: weighted error {np.sqrt(sq_w[-1]):.4f} px (predicted "
-              f"{weighted.uncertainty['rms_px']:.4f}, noise scale {weighted.fit.scale:.2f}); plain "
-              f"{np.sqrt(sq_p[-1]):.4f} px (predicted {unweighted.uncertainty['rms_px']:.4f})")
+              f"{weighted.uncertainty.rms_px:.4f}, noise scale {weighted.fit.scale:.2f}); plain "
+              f"{np.sqrt(sq_p[-1]):.4f} px (predicted {unweighted.uncertainty.rms_px:.4f})")
         # the sigmas are right: the normalised residuals have unit scale, nothing is rejected
         assert 0.9 < weighted.fit.scale < 1.1
         assert weighted.outlier_share < 0.005
-        assert weighted.uncertainty["rms_px"] < 0.45 * unweighted.uncertainty["rms_px"]
+        assert weighted.uncertainty.rms_px < 0.45 * unweighted.uncertainty.rms_px
     # measured 0.065 against 0.115 px RMS over the three noise draws
     assert np.sqrt(np.mean(sq_w)) < 0.7 * np.sqrt(np.mean(sq_p))
 
 
 def test_joint_consistency_refuses_a_projection_moved_beyond_the_uncertainties(explicit_fits: dict
                                                                                ) -> None:
-    import dataclasses
-
     from dualcam_calib.calib.bundle import camera_from_params, params_from_camera
     from dualcam_calib.calib.rig import joint_consistency
 

@@ -226,7 +226,7 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
 def headline_covariance(result: IntrinsicsResult) -> np.ndarray:
     """The intrinsics' covariance scaled to the camera's headline uncertainty: when two halves of
     the views disagree by more than the covariance predicts, the data win."""
-    propagated = float(result.uncertainty["rms_px"])
+    propagated = float(result.uncertainty.rms_px)
     factor = result.headline_uncertainty_px / propagated if propagated > 0 else 1.0
     return result.covariance * factor**2
 
