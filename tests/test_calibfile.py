@@ -657,11 +657,11 @@ def test_map_points_agrees_with_an_opencv_chain(tmp_path: Path, seed: int) -> No
     c = cal.calibration
     np.testing.assert_array_equal(ours, map_narrow_to_wide(c.narrow, c.wide, c.H_wide_from_narrow, pts))
 
-    lut = RigCalibration.load(path)  # the default: a lookup table within 0.005 px
-    assert lut.lut is not None and 0 < lut.lut.max_error_px <= 0.005
-    # the coarsest such table: twice its step would miss the bound (error ~ step^2)
+    lut = RigCalibration.load(path)  # the default: a bicubic lookup table within 0.0005 px
+    assert lut.lut is not None and 0 < lut.lut.max_error_px <= 0.0005
+    # the coarsest such table: twice its step would miss the bound (error ~ step^4)
     coarser = MappingLUT.build(c.narrow, c.wide, c.H_wide_from_narrow, 2 * lut.lut.step_px)
-    assert coarser.max_error_px > 0.005, (lut.lut.step_px, coarser.max_error_px)
+    assert coarser.max_error_px > 0.0005, (lut.lut.step_px, coarser.max_error_px)
     lut_err = np.hypot(*(lut.map_points(pts) - ours).T)
     assert lut_err.max() <= lut.lut.max_error_px, (lut_err.max(), lut.lut.max_error_px)
     assert np.hypot(*(lut.map_points(pts) - ref).T).max() <= lut.lut.max_error_px + 1e-3

@@ -295,7 +295,9 @@ def test_written_homography_on_rigsim(rigsim_calibrated: tuple[Calibrated, Truth
 
 # ------------------------------------------------------------------ old files
 def test_files_before_depth_ranges_load_and_map_identically() -> None:
-    """A calib.yaml written before depth_range_m existed, and the numbers that version mapped."""
+    """A calib.yaml written before depth_range_m existed, and the numbers that version mapped
+    (its lookup table, bilinear within 0.005 px, has since become a bicubic one within 0.0005 px:
+    the table now maps within its own bound of that version's exact numbers)."""
     path = CORPUS / "calib_before_depth.yaml"
     want = json.loads((CORPUS / "calib_before_depth.expected.json").read_text())
     assert "depth_range_m" not in path.read_text()
@@ -304,8 +306,14 @@ def test_files_before_depth_ranges_load_and_map_identically() -> None:
         cal = RigCalibration.load(path, lookup_table=lut)
         assert cal.calibration.depth_range_m is None and cal.depth_range_m == RANGE
         w = want["lut" if lut else "exact"]
-        np.testing.assert_array_equal(cal.map_points(pts), w["map_points"])
-        np.testing.assert_array_equal(cal.map_boxes(boxes), w["map_boxes"])
+        if lut:
+            bound = cal.lut.max_error_px
+            assert 0 < bound <= 0.0005
+            assert np.hypot(*(cal.map_points(pts) - want["exact"]["map_points"]).T).max() <= bound
+            assert np.abs(cal.map_boxes(boxes) - want["exact"]["map_boxes"]).max() <= bound
+        else:
+            np.testing.assert_array_equal(cal.map_points(pts), w["map_points"])
+            np.testing.assert_array_equal(cal.map_boxes(boxes), w["map_boxes"])
         res = cal.fuse(boxes, wide)
         assert res.index.tolist() == w["fuse_index"] and res.source.tolist() == w["fuse_source"]
     c = read_calibration(path)

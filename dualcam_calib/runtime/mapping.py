@@ -91,19 +91,63 @@ def map_boxes(narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any, b
     return bbox_of_outlines(x, y, b.shape[0])
 
 
+#: Lagrange's cubic through the nodes -1, 0, 1, 2, in the power basis of t in [0, 1]: row k holds
+#: the coefficients of t^0 .. t^3 of node (k - 1)'s weight. On a cell whose 4 x 4 stencil holds
+#: the node values F (rows v, columns u) the interpolant is ``sum C[b, a] v^b u^a`` with
+#: ``C = _CUBIC.T @ F @ _CUBIC``; per axis it errs by ``h^4 f'''' w(t) / 24``, ``w = (t + 1) t
+#: (t - 1) (t - 2)``, largest (9/16) at the cell's middle [Atkinson, An Introduction to Numerical
+#: Analysis, 2nd ed., eq. 3.2.11].
+_CUBIC = np.array([[0.0, -1.0 / 3.0, 0.5, -1.0 / 6.0],
+                   [1.0, -0.5, -1.0, 0.5],
+                   [0.0, 1.0, 0.5, -0.5],
+                   [0.0, -1.0 / 6.0, 0.0, 1.0 / 6.0]])
+_CUBIC.flags.writeable = False
+
+
+def _cell_coefficients(table: np.ndarray) -> np.ndarray:
+    """(32, cells) bicubic coefficients of every cell of ``table`` (ny, nx, 2) that has a full
+    stencil: cell ``(i, j)`` for ``1 <= i <= ny - 3``, ``1 <= j <= nx - 3``, flat index
+    ``(i - 1) (nx - 3) + j - 1``; rows ``(power of u, power of v, component)``."""
+    ny, nx = table.shape[:2]
+    win = np.lib.stride_tricks.sliding_window_view(table, (4, 4), axis=(0, 1))  # (ny-3, nx-3, 2, 4, 4)
+    coef = np.einsum("lb,ijclk,ka->abcij", _CUBIC, win, _CUBIC)
+    return np.ascontiguousarray(coef.reshape(32, (ny - 3) * (nx - 3)))
+
+
+def _bicubic(c: np.ndarray, fu: np.ndarray, fv: np.ndarray) -> np.ndarray:
+    """Gathered cell coefficients ``c`` (4, 4, K, *P) (powers of u, of v; K components) at the
+    cell fractions ``fu, fv`` (*P): Horner in u, then in v; (K, *P)."""
+    r = c[3] * fu
+    r += c[2]
+    r *= fu
+    r += c[1]
+    r *= fu
+    r += c[0]  # (4, K, *P): per power of v
+    out = r[3] * fv
+    out += r[2]
+    out *= fv
+    out += r[1]
+    out *= fv
+    out += r[0]
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class MappingLUT:
     """The narrow-to-wide mapping tabulated on a regular grid of narrow pixels.
 
     Node ``(i, j)`` sits at narrow pixel ``origin_px + (j, i) * step_px`` and holds the exact
-    distorted wide pixel of that point; in between, the table is interpolated bilinearly (what
-    ``cv2.remap`` with ``INTER_LINEAR`` does, but in float64: OpenCV quantises the weights to
-    1/32 of a cell). Points outside the grid, or in a cell with a NaN node, fall back to the
-    exact chain, so the table is never less defined than :func:`map_narrow_to_wide`.
+    distorted wide pixel of that point; in between, the table is interpolated bicubically: per
+    cell, the tensor product of Lagrange's cubics through its 4 x 4 surrounding nodes (error
+    ``O(h^4)``, where bilinear interpolation errs by ``O(h^2)``: the same accuracy from a far
+    coarser grid). The outermost ring of nodes only completes the stencils of the cells next
+    to it: the interpolated grid is nodes 1 .. n - 2 along each axis. Points outside it, or in
+    a cell whose stencil has a NaN node, fall back to the exact chain, so the table is never
+    less defined than :func:`map_narrow_to_wide`.
 
-    ``max_error_px`` is measured by :meth:`build` against the exact chain at every grid
-    mid-point (cell centres and edge midpoints, where the interpolation error of a smooth map,
-    ``h^2 / 8`` times its second derivative, peaks).
+    ``max_error_px`` is measured by :meth:`build` against the exact chain at every mid-point
+    of the interpolated grid (cell centres and edge midpoints, where the cubic's error weight
+    peaks).
 
     Attributes:
         narrow, wide, H_wide_from_narrow: what the table was built for.
@@ -122,25 +166,22 @@ class MappingLUT:
     max_error_px: float
 
     def __post_init__(self) -> None:
-        t = self.table
-        # per cell, (8, cells): the top-left node's value, d/du, d/dv and the bilinear cross term (x, y each)
-        a, b, c, d = t[:-1, :-1], t[:-1, 1:], t[1:, :-1], t[1:, 1:]
-        coef = np.concatenate([a, b - a, c - a, a - b - c + d], axis=-1).reshape(-1, 8)
-        coef = np.ascontiguousarray(coef.T)
-        object.__setattr__(self, "_coef", coef)
-        object.__setattr__(self, "_coef4", coef.reshape(4, 2, -1))  # value, d/du, d/dv, cross; (x, y)
+        if self.table.ndim != 3 or min(self.table.shape[:2]) < 4 or self.table.shape[2] != 2:
+            raise InputError(f"a lookup table needs (ny, nx, 2) nodes, ny, nx >= 4, got {self.table.shape}")
+        coef = _cell_coefficients(self.table)
+        object.__setattr__(self, "_coef", coef)  # (32, cells): gathered per point
         object.__setattr__(self, "_finite", bool(np.isfinite(coef).all()))
         object.__setattr__(self, "_outlines", {})
 
     @classmethod
     def build(cls, narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any,
-              step_px: float = 4.0, margin_px: float | None = None) -> MappingLUT:
+              step_px: float = 32.0, margin_px: float | None = None) -> MappingLUT:
         """Tabulate the mapping over the narrow image grown by ``margin_px`` (default: one step).
 
-        The grid spans ``-0.5 - margin_px .. size - 0.5 + margin_px`` (the image's outer edge,
-        see :mod:`dualcam_calib.geometry.camera`). Costs one exact mapping of the ``(size / step_px)^2``
-        nodes and one of three times as many mid-points (about a second at 4 px on a
-        1920 x 1080 image). Build tables with this, not with the constructor.
+        The interpolated grid spans ``-0.5 - margin_px .. size - 0.5 + margin_px`` (the image's
+        outer edge, see :mod:`dualcam_calib.geometry.camera`), plus one ring of nodes for the
+        stencils. Costs one exact mapping of the ``(size / step_px)^2`` nodes and one of three
+        times as many mid-points. Build tables with this, not with the constructor.
         """
         if not (isinstance(step_px, (int, float, np.floating)) and np.isfinite(step_px) and step_px > 0):
             raise InputError(f"step_px must be a positive number, got {step_px!r}")
@@ -152,18 +193,18 @@ class MappingLUT:
             check_homography(H)
         H.flags.writeable = False
         step = float(step_px)
-        ox = oy = -0.5 - float(margin)
-        nx = int(np.ceil((narrow.width + 2 * margin) / step)) + 1
-        ny = int(np.ceil((narrow.height + 2 * margin) / step)) + 1
+        ox = oy = -0.5 - float(margin) - step
+        nx = int(np.ceil((narrow.width + 2 * margin) / step)) + 3
+        ny = int(np.ceil((narrow.height + 2 * margin) / step)) + 3
         gx, gy = np.meshgrid(ox + step * np.arange(nx), oy + step * np.arange(ny))
         nodes = np.stack([gx.ravel(), gy.ravel()], axis=1)
         table = map_narrow_to_wide(narrow, wide, H, nodes).reshape(ny, nx, 2)
         table.flags.writeable = False
         lut = cls(narrow, wide, H, step, (ox, oy), table, np.inf)
-        # mid-points: the half-step grid without the nodes
-        hx, hy = np.meshgrid(ox + 0.5 * step * np.arange(2 * nx - 1),
-                             oy + 0.5 * step * np.arange(2 * ny - 1))
-        is_node = (np.arange(2 * ny - 1)[:, None] % 2 == 0) & (np.arange(2 * nx - 1)[None, :] % 2 == 0)
+        # mid-points: the half-step grid of the interpolated nodes (1 .. n - 2) without the nodes
+        kx, ky = np.arange(2 * nx - 5), np.arange(2 * ny - 5)
+        hx, hy = np.meshgrid(ox + step * (1 + 0.5 * kx), oy + step * (1 + 0.5 * ky))
+        is_node = (ky[:, None] % 2 == 0) & (kx[None, :] % 2 == 0)
         mid = np.stack([hx[~is_node], hy[~is_node]], axis=1)
         exact = map_narrow_to_wide(narrow, wide, H, mid)
         err = np.hypot(*(lut.map_points(mid) - exact).T)
@@ -173,21 +214,27 @@ class MappingLUT:
 
     @classmethod
     def build_within(cls, narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any,
-                     max_error_px: float = 0.005, coarse_step_px: float = 64.0) -> MappingLUT:
+                     max_error_px: float = 0.0005, coarse_step_px: float = 64.0) -> MappingLUT:
         """The coarsest table whose measured error is at most ``max_error_px``.
 
-        Bilinear interpolation of a smooth map errs by ``h^2 / 8`` times its second derivative,
-        so one coarse table's measured error predicts the step that meets the bound; that
-        step (less 10%) is built, and halved again in the rare case that it still misses. Tens
-        of milliseconds on a 1920 x 1080 narrow image (4 px, what the tolerance of 0.005 px
-        rarely needs, costs a second).
+        Bicubic interpolation of a smooth map errs by ``h^4`` times its fourth derivative, so
+        one table's measured error predicts the step that meets the bound: that step (less 10%;
+        at most twice ``coarse_step_px``) is built, kept if it meets the bound, and halved
+        again in the rare case that it still misses. Tens of milliseconds on a 1920 x 1080
+        narrow image.
         """
         if not (isinstance(max_error_px, (int, float, np.floating)) and max_error_px > 0):
             raise InputError(f"max_error_px must be a positive number, got {max_error_px!r}")
         lut = cls.build(narrow, wide, H_wide_from_narrow, coarse_step_px)
         step = coarse_step_px
+        if 0.0 < lut.max_error_px < max_error_px:
+            grow = min(0.9 * (max_error_px / lut.max_error_px) ** 0.25, 2.0)
+            if grow > 1.0:
+                coarser = cls.build(narrow, wide, H_wide_from_narrow, step * grow)
+                if coarser.max_error_px <= max_error_px:
+                    lut, step = coarser, step * grow
         while lut.max_error_px > max_error_px and step > 0.5:
-            ratio = np.sqrt(max_error_px / lut.max_error_px) if np.isfinite(lut.max_error_px) else 0.5
+            ratio = (max_error_px / lut.max_error_px) ** 0.25 if np.isfinite(lut.max_error_px) else 0.5
             step = step * min(0.9 * ratio, 0.5)
             lut = cls.build(narrow, wide, H_wide_from_narrow, step)
         return lut
@@ -212,18 +259,31 @@ class MappingLUT:
 
     def _outline(self, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """For ``s`` samples per edge: the outline matrix ``[Mx | My]`` (4, 8s), and per column
-        the grid origin, 1 / step, the last cell's float and integer index."""
+        the grid origin, 1 / step, the last interpolated node's float and the last cell's
+        integer index."""
         got = self._outlines.get(s)  # type: ignore[attr-defined]
         if got is None:
             Mx, My = _outline_matrices(s)
             m = Mx.shape[1]
             ny, nx = self.shape
-            per = [np.repeat(v, m) for v in ((self.origin_px[0], self.origin_px[1]), (nx - 1, ny - 1),
-                                            (nx - 2, ny - 2))]
+            per = [np.repeat(v, m) for v in ((self.origin_px[0], self.origin_px[1]), (nx - 2, ny - 2),
+                                            (nx - 3, ny - 3))]
             got = (np.concatenate([Mx, My], axis=1), per[0], np.full(2 * m, 1.0 / self.step_px),
                    per[1].astype(np.float64), per[2].astype(np.intp))
             self._outlines[s] = got  # type: ignore[attr-defined]
         return got
+
+    def _cells(self, b: np.ndarray, s: int) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The outline points of valid boxes (N, 4) on the grid: each point's flat cell index
+        and its fractions ``fu, fv`` in the cell, (N, 4s) each; None when a point leaves it."""
+        M, origin, inv, last, last_i = self._outline(s)
+        uv = (b @ M - origin) * inv  # (N, 8s): u of the outline points, then v
+        if not (uv.min() >= 1.0 and (uv <= last).all()):
+            return None
+        ij = np.minimum(uv.astype(np.intp), last_i)  # uv >= 1: truncation is floor
+        f = uv - ij
+        m = 4 * s
+        return (ij[:, m:] - 1) * (self.shape[1] - 3) + ij[:, :m] - 1, f[:, :m], f[:, m:]
 
     def _map_boxes(self, b: np.ndarray, s: int) -> np.ndarray | None:
         """:func:`map_boxes` of valid boxes (N, 4), N > 0, through the table, in one pass over
@@ -231,16 +291,12 @@ class MappingLUT:
         the grid or the table has NaN nodes (then :meth:`_map_xy` with its exact fallback)."""
         if not self._finite:  # type: ignore[attr-defined]
             return None
-        M, origin, inv, last, last_i = self._outline(s)
-        uv = (b @ M - origin) * inv  # (N, 8s): u of the outline points, then v
-        if not (uv.min() >= 0.0 and (uv <= last).all()):
+        got = self._cells(b, s)
+        if got is None:
             return None
-        ij = np.minimum(uv.astype(np.intp), last_i)  # uv >= 0: truncation is floor
-        f = uv - ij
-        m = 4 * s
-        fu, fv = f[:, :m], f[:, m:]
-        c = self._coef4.take(ij[:, m:] * (self.shape[1] - 1) + ij[:, :m], axis=2)  # type: ignore[attr-defined]
-        xy = c[0] + fu * c[1] + fv * (c[2] + fu * c[3])  # (2, N, 4s)
+        cell, fu, fv = got
+        c = self._coef.take(cell, axis=1).reshape(4, 4, 2, *cell.shape)  # type: ignore[attr-defined]
+        xy = _bicubic(c, fu, fv)  # (2, N, 4s)
         return np.concatenate([xy.min(axis=2), xy.max(axis=2)]).T.copy()
 
     def _map_xy(self, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -249,18 +305,15 @@ class MappingLUT:
         u = (px - self.origin_px[0]) * inv
         v = (py - self.origin_px[1]) * inv
         # NaN fails every comparison, so it takes the slow path too
-        fast = u.size > 0 and bool(u.min() >= 0 and u.max() <= nx - 1 and v.min() >= 0 and v.max() <= ny - 1)
+        fast = u.size > 0 and bool(u.min() >= 1 and u.max() <= nx - 2 and v.min() >= 1 and v.max() <= ny - 2)
         if not fast:
-            inside = (u >= 0) & (u <= nx - 1) & (v >= 0) & (v <= ny - 1)
-            u[~inside] = 0.0
-            v[~inside] = 0.0
-        j = np.minimum(u.astype(np.intp), nx - 2)  # u >= 0: truncation is floor
-        i = np.minimum(v.astype(np.intp), ny - 2)
-        fu = u - j
-        fv = v - i
-        c = np.take(self._coef, i * (nx - 1) + j, axis=1)  # type: ignore[attr-defined]
-        x = c[0] + fu * c[2] + fv * (c[4] + fu * c[6])
-        y = c[1] + fu * c[3] + fv * (c[5] + fu * c[7])
+            inside = (u >= 1) & (u <= nx - 2) & (v >= 1) & (v <= ny - 2)
+            u[~inside] = 1.0
+            v[~inside] = 1.0
+        j = np.minimum(u.astype(np.intp), nx - 3)  # u >= 1: truncation is floor
+        i = np.minimum(v.astype(np.intp), ny - 3)
+        c = np.take(self._coef, (i - 1) * (nx - 3) + j - 1, axis=1).reshape(4, 4, 2, -1)  # type: ignore[attr-defined]
+        x, y = _bicubic(c, u - j, v - i)
         if fast and self._finite:  # type: ignore[attr-defined]
             return x, y
         fallback = np.isnan(x) | np.isnan(y)
@@ -371,7 +424,7 @@ def map_boxes_at_depth(narrow: CameraModel, wide: CameraModel, R_wide_from_narro
 class DepthLUT:
     """:func:`map_at_depth` tabulated for depths in a range: three :class:`MappingLUT` of the
     plane-induced homographies at the Chebyshev nodes of the inverse depth ``s = 1 / Z`` over
-    the range, interpolated quadratically in ``s`` (Lagrange) and bilinearly in the pixel.
+    the range, interpolated quadratically in ``s`` (Lagrange) and bicubically in the pixel.
 
     The depth term moves an ideal wide pixel by ``K_w t s`` (about ``f_wide * baseline / Z``,
     a few pixels at most), over which the wide distortion is nearly linear: the mapped pixel
@@ -400,7 +453,8 @@ class DepthLUT:
         ideal = self.narrow.undistort_points(np.stack([gx.ravel(), gy.ravel()], axis=1)).reshape(ny, nx, 2)
         object.__setattr__(self, "_ideal", MappingLUT(self.narrow, self.narrow, np.eye(3), first.step_px,
                                                       first.origin_px, ideal, np.nan))
-        object.__setattr__(self, "_coef12", np.stack([t._coef4 for t in self.tables]))  # type: ignore[attr-defined]
+        coef = np.concatenate([t._coef.reshape(4, 4, 2, -1) for t in self.tables], axis=2)  # type: ignore[attr-defined]
+        object.__setattr__(self, "_coef12", coef.reshape(96, -1))
 
     def ideal_narrow(self, pixels: np.ndarray) -> np.ndarray:
         """Distorted narrow pixels (N, 2) -> ideal narrow pixels, interpolated on the grid
@@ -423,16 +477,12 @@ class DepthLUT:
         z0, z1 = self.depth_range_m
         if not bool(np.all((depth_m >= z0) & (depth_m <= z1))):
             return None
-        M, origin, inv, last, last_i = first._outline(s)
-        uv = (b @ M - origin) * inv
-        if not (uv.min() >= 0.0 and (uv <= last).all()):
+        got = first._cells(b, s)
+        if got is None:
             return None
-        ij = np.minimum(uv.astype(np.intp), last_i)
-        f = uv - ij
-        m = 4 * s
-        fu, fv = f[:, :m], f[:, m:]
-        c = self._coef12.take(ij[:, m:] * (first.shape[1] - 1) + ij[:, :m], axis=3)  # type: ignore[attr-defined]
-        xy = c[:, 0] + fu * c[:, 1] + fv * (c[:, 2] + fu * c[:, 3])  # (3, 2, N, 4s)
+        cell, fu, fv = got
+        c = self._coef12.take(cell, axis=1).reshape(4, 4, 6, *cell.shape)  # type: ignore[attr-defined]
+        xy = _bicubic(c, fu, fv).reshape(3, 2, *cell.shape)  # (3, 2, N, 4s)
         ss = 1.0 / depth_m
         n0, n1, n2 = self.s_nodes
         w = np.stack([(ss - n1) * (ss - n2) / ((n0 - n1) * (n0 - n2)),
@@ -459,8 +509,9 @@ class DepthLUT:
         lut = cls(narrow, wide, R, t, (float(z0), float(z1)), nodes, tables, np.inf)
         first = tables[0]
         ny, nx = first.shape
-        cx, cy = np.meshgrid(first.origin_px[0] + first.step_px * (np.arange(nx - 1) + 0.5),
-                             first.origin_px[1] + first.step_px * (np.arange(ny - 1) + 0.5))
+        # the centres of the interpolated cells (1 .. n - 3)
+        cx, cy = np.meshgrid(first.origin_px[0] + first.step_px * (np.arange(1, nx - 2) + 0.5),
+                             first.origin_px[1] + first.step_px * (np.arange(1, ny - 2) + 0.5))
         px, py = cx.ravel(), cy.ravel()
         err = []
         for s in (s_lo, 0.5 * (nodes[0] + nodes[1]), 0.5 * (nodes[1] + nodes[2]), s_hi):

@@ -60,7 +60,7 @@ class RigCalibration:
 
     @classmethod
     def load(cls, path: str | Path, lookup_table: bool = True, lut_step_px: float | None = None,
-             lut_max_error_px: float = 0.005) -> RigCalibration:
+             lut_max_error_px: float = 0.0005) -> RigCalibration:
         """Read ``calib.yaml``, ready for the detector.
 
         By default the mapping runs through a lookup table (:meth:`.MappingLUT.build_within`:
