@@ -1,0 +1,110 @@
+// Timing of dualcam_runtime.hpp for bench/cpp_runtime.py: load, box mapping, fusion and
+// per-point mapping on one frame pair; prints one JSON object (microseconds, medians).
+//
+//   runtime_bench CALIB FRAME REPEATS
+// FRAME: raw float64 [n, m, n x 4 narrow boxes, m x 4 wide boxes, P, P x 2 points].
+#include <algorithm>
+#include <chrono>
+#include <cstdio>
+#include <cstdlib>
+#include <vector>
+
+#include "dualcam_runtime.hpp"
+
+namespace {
+
+std::vector<double> read_f64(const char* path) {
+  std::vector<double> v;
+  std::FILE* f = std::fopen(path, "rb");
+  if (!f) return v;
+  double buf[4096];
+  std::size_t got;
+  while ((got = std::fread(buf, sizeof(double), 4096, f)) > 0) v.insert(v.end(), buf, buf + got);
+  std::fclose(f);
+  return v;
+}
+
+volatile double sink = 0.0;  // keeps the optimiser from dropping the timed work
+
+// median wall time of fn() in microseconds, over `repeats` runs of `inner` calls each
+template <class F>
+double median_us(F&& fn, int repeats, int inner = 1) {
+  std::vector<double> t;
+  fn();  // warm-up
+  for (int r = 0; r < repeats; ++r) {
+    auto a = std::chrono::steady_clock::now();
+    for (int k = 0; k < inner; ++k) fn();
+    auto b = std::chrono::steady_clock::now();
+    t.push_back(std::chrono::duration<double, std::micro>(b - a).count() / inner);
+  }
+  std::sort(t.begin(), t.end());
+  return getenv("BENCH_MIN") ? t[0] : t[t.size() / 2];
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  if (argc < 4) return 2;
+  int repeats = std::atoi(argv[3]);
+  std::vector<double> f = read_f64(argv[2]);
+  std::size_t n = static_cast<std::size_t>(f[0]), m = static_cast<std::size_t>(f[1]);
+  std::vector<dualcam::Box> narrow(n), wide(m);
+  for (std::size_t i = 0; i < n; ++i) narrow[i] = {f[2 + 4 * i], f[3 + 4 * i], f[4 + 4 * i], f[5 + 4 * i]};
+  const double* w = &f[2 + 4 * n];
+  for (std::size_t j = 0; j < m; ++j) wide[j] = {w[4 * j], w[4 * j + 1], w[4 * j + 2], w[4 * j + 3]};
+  const double* pp = w + 4 * m;
+  std::size_t np = static_cast<std::size_t>(pp[0]);
+  std::vector<dualcam::Point> pts(np);
+  for (std::size_t i = 0; i < np; ++i) pts[i] = {pp[1 + 2 * i], pp[2 + 2 * i]};
+
+  dualcam::Error err;
+  dualcam::Rig rig = dualcam::Rig::load(argv[1], err);
+  if (err) {
+    std::fprintf(stderr, "%s\n", err.message().c_str());
+    return 3;
+  }
+  dualcam::LoadOptions exact_opt;
+  exact_opt.lookup_table = false;
+  dualcam::Rig exact = dualcam::Rig::load(argv[1], err, exact_opt);
+
+  std::vector<dualcam::Box> mapped, mapped_exact;
+  rig.map_boxes(narrow, mapped);
+  exact.map_boxes_exact(narrow, mapped_exact);
+  double lut_vs_exact = 0.0;
+  for (std::size_t i = 0; i < n; ++i)
+    lut_vs_exact = std::max({lut_vs_exact, std::fabs(mapped[i].x0 - mapped_exact[i].x0), std::fabs(mapped[i].y0 - mapped_exact[i].y0),
+                             std::fabs(mapped[i].x1 - mapped_exact[i].x1), std::fabs(mapped[i].y1 - mapped_exact[i].y1)});
+  dualcam::FusionResult res, res_exact;
+  rig.fuse({narrow, {}, {}}, {wide, {}, {}}, res);
+  exact.fuse({narrow, {}, {}}, {wide, {}, {}}, res_exact);
+  std::size_t kept_n = 0, kept_w = 0;
+  for (auto s : res.source) (s == dualcam::kNarrow ? kept_n : kept_w)++;
+
+  double t_load = median_us([&] { dualcam::Rig r = dualcam::Rig::load(argv[1], err); sink = sink + r.zeta; }, std::max(5, repeats / 20));
+  double t_load_exact =
+      median_us([&] { dualcam::Rig r = dualcam::Rig::load(argv[1], err, exact_opt); sink = sink + r.zeta; }, std::max(5, repeats / 20));
+  double t_map = median_us([&] { rig.map_boxes(narrow, mapped); sink = sink + mapped[0].x0; }, repeats, 10);
+  double t_map_exact = median_us([&] { exact.map_boxes_exact(narrow, mapped_exact); sink = sink + mapped_exact[0].x0; }, repeats, 2);
+  double t_fuse = median_us([&] { dualcam::fuse_mapped({mapped, {}, {}}, {wide, {}, {}}, rig.region, rig.zeta, res); sink = sink + res.index.size(); },
+                            repeats, 10);
+  double t_all = median_us([&] { rig.fuse({narrow, {}, {}}, {wide, {}, {}}, res); sink = sink + res.index.size(); }, repeats, 10);
+  double t_all_exact = median_us([&] { exact.fuse({narrow, {}, {}}, {wide, {}, {}}, res_exact); sink = sink + res_exact.index.size(); }, repeats, 2);
+  double t_point = median_us([&] { for (const auto& p : pts) { dualcam::Point q = rig.map_point(p); sink = sink + q.x; } }, repeats / 10 + 5) / static_cast<double>(np);
+  const auto& lut = rig.lut();
+  double t_point_lut = median_us([&] {
+                         for (const auto& p : pts) {
+                           double x, y;
+                           if (!lut.interpolate(p.x, p.y, x, y)) x = rig.map_point(p).x;
+                           sink = sink + x;
+                         }
+                       }, repeats / 10 + 5) / static_cast<double>(np);
+  std::printf("{\"narrow\": %zu, \"wide\": %zu, \"kept_narrow\": %zu, \"kept_wide\": %zu, \"lut_nodes\": [%d, %d], "
+              "\"lut_step_px\": %.6g, \"lut_max_error_px\": %.6g, \"lut_vs_exact_boxes_px\": %.6g, "
+              "\"same_kept_lut_exact\": %s, \"load_us\": %.3f, \"load_exact_us\": %.3f, \"map_us\": %.3f, "
+              "\"map_exact_us\": %.3f, \"fuse_us\": %.3f, \"map_fuse_us\": %.3f, \"map_fuse_exact_us\": %.3f, "
+              "\"point_exact_us\": %.5f, \"point_lut_us\": %.5f, \"points\": %zu}\n",
+              n, m, kept_n, kept_w, lut.ny, lut.nx, lut.step_px, lut.max_error_px, lut_vs_exact,
+              res.index == res_exact.index && res.source == res_exact.source ? "true" : "false", t_load, t_load_exact, t_map,
+              t_map_exact, t_fuse, t_all, t_all_exact, t_point, t_point_lut, np);
+  return 0;
+}

@@ -1,0 +1,87 @@
+"""Calibration files of every lens pairing the runtime supports, without rendering a capture.
+
+A calib.yaml needs only the cameras, ``H_wide_from_narrow``, R0 and the extrinsics: each file
+here is written from a rig's true cameras (both renderers' rig definitions), the plane
+homography at the harmonic midpoint of the depth range, R0 of that homography and the rig's
+``wide_from_narrow``. Names are ``<renderer>-<narrow model>-<wide model>``; ``sample`` is the
+sample capture's own calibration (tests/corpus/calib_before_depth.yaml, radtan x fisheye, from
+before ``depth_range_m``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from dualcam_calib.calib.region import region_r0
+from dualcam_calib.geometry.camera import CameraModel, check_monotonic
+from dualcam_calib.geometry.homography import best_plane_depth
+from dualcam_calib.runtime.calibfile import CalibrationFile
+from dualcam_calib.sim.render import RigTruth, make_rig
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLE = ROOT / "tests" / "corpus" / "calib_before_depth.yaml"
+RANGE = (20.0, 200.0)
+
+#: a rational narrow lens (k4..k6 beside radtan's terms), monotonic over the image
+RATIONAL_NARROW = [-0.12, 0.09, 0.0005, -0.0003, 0.0, 0.02, -0.01, 0.003]
+
+
+def rigsim_rig(seed: int, narrow_dist: list[float] | None = None) -> RigTruth:
+    """The rig ``shared/tools/rigsim/render.py --seed SEED`` renders (its defaults: 48/125 deg,
+    KB4 wide; ``narrow_dist`` as its ``--narrow-dist``), as that script draws it."""
+    rng = np.random.default_rng(seed)
+    fn = 960 / math.tan(math.radians(48.0 / 2))
+    fw = 960 / math.radians(125.0 / 2)
+    c = rng.uniform(-15, 15, 4)
+    Dn = np.array(narrow_dist or [-0.12, 0.09, 0.0005, -0.0003, 0.0])
+    Kn = np.array([[fn * (1 + 1e-3 * c[0] / 15), 0, 960 + c[1]], [0, fn, 540 + c[2]], [0, 0, 1]])
+    Kw = np.array([[fw, 0, 960 - c[2]], [0, fw * (1 - 5e-4 * c[3] / 15), 540 + c[3]], [0, 0, 1]])
+    R, _ = cv2.Rodrigues(rng.uniform(-0.006, 0.006, 3))
+    t = np.array([rng.uniform(-1e-3, 1e-3), -0.042, rng.uniform(-1e-3, 1e-3)])
+    narrow = CameraModel("opencv-radtan" if Dn.size == 5 else "opencv-rational", 1920, 1080, Kn, Dn)
+    wide = CameraModel("opencv-fisheye", 1920, 1080, Kw, np.array([0.02, -0.013, 0.004, -0.0011]))
+    return RigTruth(narrow, wide, R, t)
+
+
+def _with_narrow(rig: RigTruth, model: str, distortion: list[float]) -> RigTruth:
+    narrow = CameraModel(model, rig.narrow.width, rig.narrow.height, rig.narrow.camera_matrix, distortion)
+    assert check_monotonic(narrow, n_dirs=32, n_samples=2000, margin_px=40.0)["ok"]
+    return dataclasses.replace(rig, narrow=narrow)
+
+
+def rigs() -> dict[str, RigTruth]:
+    """Every pairing (narrow radtan or rational, wide fisheye or rational), from both renderers."""
+    fisheye, rational = make_rig(0), make_rig(3, wide_model="opencv-rational")
+    return {
+        "project-radtan-fisheye": fisheye,
+        "project-radtan-rational": rational,
+        "project-rational-fisheye": _with_narrow(make_rig(7), "opencv-rational", RATIONAL_NARROW),
+        "project-rational-rational": _with_narrow(make_rig(11, wide_model="opencv-rational"), "opencv-rational",
+                                                  RATIONAL_NARROW),
+        "rigsim-radtan-fisheye": rigsim_rig(31),
+        "rigsim-rational-fisheye": rigsim_rig(12, RATIONAL_NARROW),
+    }
+
+
+def calibration(rig: RigTruth, extrinsics: bool = True, zeta: float = 0.5) -> CalibrationFile:
+    """calib.yaml's content for a rig: H of the plane at the best single depth over RANGE."""
+    H = rig.plane_homography(np.array([0.0, 0.0, 1.0]), best_plane_depth(*RANGE))
+    return CalibrationFile("pairing", "2026-01-01T00:00:00+00:00", "test", rig.narrow, rig.wide, H,
+                           region_r0(rig.narrow, rig.wide, H), zeta,
+                           rig.R_wide_from_narrow if extrinsics else None,
+                           rig.t_wide_from_narrow_m if extrinsics else None, depth_range_m=RANGE)
+
+
+def write_calibrations(folder: Path) -> dict[str, Path]:
+    """Write every pairing's calib.yaml into ``folder``; with the sample's own file, by name."""
+    out = {"sample": SAMPLE}
+    for name, rig in rigs().items():
+        path = folder / f"{name}.yaml"
+        path.write_text(calibration(rig).dumps(), encoding="utf-8")
+        out[name] = path
+    return out

@@ -1,0 +1,680 @@
+"""The C++ runtime (dualcam_calib/runtime/cpp/dualcam_runtime.hpp) against the Python runtime.
+
+A driver (tests/cpp/runtime_driver.cpp) is compiled once per session with the system C++
+compiler, ``-std=c++17 -Wall -Wextra -Werror``, and once more under
+``-fsanitize=address,undefined``; each test hands it raw float64 files (numpy's ``tofile``) and
+compares what it writes with the Python runtime's numbers on calib.yaml files of every lens
+pairing (tests/pairings.py: the sample's calibration and both renderers' rigs). The docs/cpp
+examples are built and run the same way.
+
+Tolerances: the exact chain within 1e-6 px (relative 1e-12 for off-image points that land a
+million pixels away, where float64 rounding alone is larger); fusion and every reader verdict
+identical.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from pairings import RANGE, SAMPLE, calibration, rigs, write_calibrations
+
+from dualcam_calib.errors import DualcamError, InputError
+from dualcam_calib.geometry.polygon import Region
+from dualcam_calib.runtime import RigCalibration, cpp_include_dir
+from dualcam_calib.runtime.calibfile import dump_text, parse_text, read_calibration
+from dualcam_calib.runtime.fusion import boxes_inside_region, fuse
+from dualcam_calib.runtime.mapping import map_narrow_to_wide
+
+ROOT = Path(__file__).resolve().parents[1]
+CORPUS = ROOT / "tests" / "corpus"
+HEADER = Path(cpp_include_dir()) / "dualcam_runtime.hpp"
+STRICT = ["-std=c++17", "-Wall", "-Wextra", "-Werror"]
+SANITIZE = ["-O1", "-g", "-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer"]
+TOL_PX = 1e-6
+
+
+def _compiler() -> str:
+    for name in (os.environ.get("CXX", ""), "g++", "c++"):
+        if name and shutil.which(name):
+            return name
+    pytest.skip("no C++ compiler (.ci/run installs g++)")
+
+
+def _compile(source: Path, out: Path, flags: list[str]) -> Path:
+    cmd = [_compiler(), *STRICT, *flags, f"-I{cpp_include_dir()}", str(source), "-o", str(out)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=1200)
+    assert res.returncode == 0 and not res.stderr, f"{' '.join(cmd)}\n{res.stderr}"
+    return out
+
+
+@pytest.fixture(scope="session")
+def build(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("cpp")
+
+
+@pytest.fixture(scope="session")
+def driver(build: Path) -> Path:
+    return _compile(ROOT / "tests" / "cpp" / "runtime_driver.cpp", build / "driver", ["-O2"])
+
+
+@pytest.fixture(scope="session")
+def driver_asan(build: Path) -> Path:
+    return _compile(ROOT / "tests" / "cpp" / "runtime_driver.cpp", build / "driver_asan", SANITIZE)
+
+
+@pytest.fixture(scope="session")
+def calibs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    return write_calibrations(tmp_path_factory.mktemp("pairings"))
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("io")
+
+
+class Driver:
+    """One driver binary and its scratch folder: ``run`` returns (error or None, output array)."""
+
+    def __init__(self, exe: Path, folder: Path) -> None:
+        self.exe, self.folder = exe, folder
+
+    def run(self, cmd: str, target: Path, data: np.ndarray | None = None, *args: Any
+            ) -> tuple[tuple[str, str] | None, np.ndarray]:
+        src, dst = self.folder / "in.f64", self.folder / "out.f64"
+        dst.unlink(missing_ok=True)
+        extra: list[str] = []
+        if data is not None:
+            np.ascontiguousarray(data, dtype=np.float64).tofile(src)
+            extra = [str(src), str(dst)]
+        res = subprocess.run([str(self.exe), cmd, str(target), *extra, *map(str, args)], capture_output=True,
+                             text=True, timeout=600)
+        assert res.returncode == 0 and not res.stderr, (cmd, res.returncode, res.stderr)
+        status = res.stdout.splitlines()[0]
+        err = None if status == "ok" else tuple(status.split("\t")[1:3])
+        return err, (np.fromfile(dst) if dst.exists() else np.empty(0))
+
+    def load(self, target: Path) -> tuple[tuple[str, str] | None, dict[str, list[str]]]:
+        res = subprocess.run([str(self.exe), "load", str(target)], capture_output=True, text=True, timeout=600)
+        assert res.returncode == 0 and not res.stderr, res.stderr
+        lines = res.stdout.splitlines()
+        if lines[0] != "ok":
+            return tuple(lines[0].split("\t")[1:3]), {}  # type: ignore[return-value]
+        return None, {ln.split()[0]: ln.split()[1:] for ln in lines[1:]}
+
+
+@pytest.fixture(scope="module")
+def cpp(driver: Path, work: Path) -> Driver:
+    return Driver(driver, work)
+
+
+def _exact(path: Path) -> RigCalibration:
+    return RigCalibration.load(path, lookup_table=False)
+
+
+def _python_error(path: Path, monkeypatch: pytest.MonkeyPatch) -> str | None:
+    """The Python reader's verdict in the runtime's environment (no PyYAML: the strict reader)."""
+    monkeypatch.setitem(sys.modules, "yaml", None)
+    try:
+        read_calibration(path)
+    except DualcamError as exc:
+        return str(exc)
+    finally:
+        monkeypatch.delitem(sys.modules, "yaml")
+    return None
+
+
+def _close(got: np.ndarray, want: np.ndarray) -> None:
+    """Same NaN pattern, finite values within TOL_PX (1e-12 relative beyond a million px)."""
+    assert got.shape == want.shape, (got.shape, want.shape)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    ok = ~np.isnan(want)
+    err = np.abs(got[ok] - want[ok])
+    tol = np.maximum(TOL_PX, 1e-12 * np.abs(want[ok]))
+    assert np.all(err <= tol), (err.max(), want[ok][np.argmax(err - tol)])
+
+
+# ------------------------------------------------------------------ the header and its build
+def test_header_is_package_data_beside_the_runtime() -> None:
+    assert HEADER.is_file() and HEADER.parent == ROOT / "dualcam_calib" / "runtime" / "cpp"
+    text = (ROOT / "pyproject.toml").read_text()
+    assert re.search(r'dualcam_calib = \[[^\]]*"runtime/cpp/\*\.hpp"', text)
+    includes = set(re.findall(r"#include <([^>]+)>", HEADER.read_text()))
+    assert includes <= {"algorithm", "array", "cctype", "cerrno", "charconv", "cmath", "cstdint", "cstdio",
+                        "cstring", "filesystem", "limits", "string", "system_error", "unordered_map", "utility",
+                        "vector", "stdexcept"}, includes  # the standard library only
+
+
+def test_header_compiles_without_exceptions_and_refuses_fast_math(build: Path) -> None:
+    src = build / "tu.cpp"
+    src.write_text('#include "dualcam_runtime.hpp"\nint main() { dualcam::Error e; '
+                   'dualcam::Rig r = dualcam::Rig::load("none.yaml", e); return e ? 0 : 1; }\n')
+    exe = _compile(src, build / "tu", ["-O2", "-fno-exceptions", "-Wpedantic", "-Wshadow", "-Wconversion"])
+    assert subprocess.run([str(exe)], timeout=60).returncode == 0
+    res = subprocess.run([_compiler(), *STRICT, "-ffast-math", f"-I{cpp_include_dir()}", "-c", str(src), "-o",
+                          str(build / "fast.o")], capture_output=True, text=True, timeout=600)
+    assert res.returncode != 0 and "-ffast-math" in res.stderr
+
+
+# ------------------------------------------------------------------ the reader
+def test_every_pairing_loads_as_in_python(cpp: Driver, calibs: dict[str, Path]) -> None:
+    for name, path in calibs.items():
+        err, info = cpp.load(path)
+        assert err is None, (name, err)
+        py = RigCalibration.load(path)
+        c = py.calibration
+        assert float(info["zeta"][0]) == c.zeta
+        assert [float(v) for v in info["depth_range"][:2]] == list(py.depth_range_m)
+        assert info["depth_range"][2] == ("0" if c.depth_range_m is None else "1")
+        assert info["extrinsics"] == ["1"]
+        assert info["models"] == [c.narrow.model, c.wide.model]
+        assert int(info["region"][0]) == c.region.polygon_px.shape[0]
+        ny, nx, step, max_err = info["lut"]
+        assert 0 < float(max_err) <= 0.0005 and float(step) > 0
+    models = {tuple(cpp.load(p)[1]["models"]) for p in calibs.values()}
+    assert models == {(n, w) for n in ("opencv-radtan", "opencv-rational")
+                      for w in ("opencv-fisheye", "opencv-rational")}
+
+
+@pytest.mark.parametrize("path", sorted(CORPUS.glob("calib_*.yaml")), ids=lambda p: p.stem)
+def test_corpus_verdicts_as_in_python(cpp: Driver, path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    err, _ = cpp.load(path)
+    want = _python_error(path, monkeypatch)
+    assert (err is None) == (want is None), (err, want)
+    if want is not None:
+        assert err[1] == want, (err, want)
+        assert err[0] and err[0] in want
+
+
+_ADVERSARIAL: list[Any] = [
+    None, True, False, 0, -1, 3, 1920, 10**20, 2**63, 2**63 + 1, 10**400, 0.0, -0.0, 1e-320, 1e308, 0.5, 1.0,
+    1.0000001, 36.5, "abc", "1.5", " 2 ", "1_0", "nan", "inf", "", "opencv-fisheye", "opencv-rational",
+    "dualcam-calib/1", [], [[]], [0.0] * 3, [1.0, 2.0], [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 0]],
+    [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], [[0.0, 0.0]] * 3, [[0.0, 0.0], [1.0, 1.0]], [[1, 2], [3]], [1, [2]],
+    {}, {"width": 0, "height": 1080}, {"width": 1920.0, "height": 1080}, {"width": 70000, "height": 1080},
+    {"zeta": 0.5, "x": 1}, [200.0, 20.0], [20, 200], [[1e9, 0, 960], [0, 1e9, 540], [0, 0, 1]],
+]
+_TEXTS = ["abc", "NaN", "nan", "inf", "-Infinity", "null", "true", "'x'", '"x"', "[", "]", "{", "}", ":", "- 1",
+          "#", "", " ", "x: 1", "\t", "0x1F", "1_000", "\u00e9", "\\", "'", '"', "1e400", "-0", "01", "1.", ".5",
+          "[1,]", '{"a" 1}', '"\\u00e9"', '"\\q"', '"a\tb"', "\ufeff1", "9" * 30]
+_NUMBER = re.compile(r"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
+
+
+def _leaves(value: Any, path: tuple = ()) -> list[tuple]:
+    out = [path]
+    if isinstance(value, dict):
+        for k, v in value.items():
+            out += _leaves(v, (*path, k))
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            out += _leaves(v, (*path, i))
+    return out
+
+
+def _variants(text: str, seed: int, n: int) -> list[str]:
+    """Seeded edits of a good file: values anywhere replaced or removed (written in the regular
+    form), and text edits (lines deleted, duplicated, numbers replaced by odd words, cuts)."""
+    rng = np.random.default_rng(seed)
+    data = parse_text(text)
+    out = []
+    for k in range(n):
+        if k % 2 == 0:
+            d = copy.deepcopy(data)
+            for _ in range(int(rng.integers(1, 3))):
+                paths = [p for p in _leaves(d) if p]
+                path = paths[int(rng.integers(len(paths)))]
+                parent = d
+                for key in path[:-1]:
+                    parent = parent[key]
+                if rng.random() < 0.25:
+                    del parent[path[-1]]
+                else:
+                    parent[path[-1]] = copy.deepcopy(_ADVERSARIAL[int(rng.integers(len(_ADVERSARIAL)))])
+            out.append(dump_text(d))
+        else:
+            t = text
+            for _ in range(int(rng.integers(1, 3))):
+                kind = rng.choice(["delete", "duplicate", "replace", "replace", "truncate", "indent"])
+                lines = t.splitlines(keepends=True)
+                i = int(rng.integers(len(lines))) if lines else 0
+                if kind in ("delete", "duplicate") and lines:
+                    lines[i:i + 1] = [] if kind == "delete" else [lines[i], lines[i]]
+                    t = "".join(lines)
+                elif kind == "indent" and lines:
+                    lines[i] = "  " + lines[i]
+                    t = "".join(lines)
+                elif kind == "replace":
+                    numbers = list(_NUMBER.finditer(t))
+                    if numbers:
+                        m = numbers[int(rng.integers(len(numbers)))]
+                        t = t[:m.start()] + _TEXTS[int(rng.integers(len(_TEXTS)))] + t[m.end():]
+                else:
+                    t = t[:int(rng.integers(len(t) + 1))]
+            out.append(t)
+    return out
+
+
+@pytest.mark.parametrize("source", ["sample", "project-radtan-rational"])
+def test_edited_files_get_the_python_verdict(cpp: Driver, calibs: dict[str, Path], work: Path, source: str,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """Hundreds of seeded edits of a good file: the C++ reader accepts exactly what the Python
+    one accepts, and refuses the rest naming the same key with the same words."""
+    text = calibs[source].read_text(encoding="utf-8")
+    path = work / "edited.yaml"
+    refused = 0
+    for k, variant in enumerate(_variants(text, seed=29 + len(source), n=300)):
+        path.write_text(variant, encoding="utf-8")
+        err, _ = cpp.load(path)
+        want = _python_error(path, monkeypatch)
+        if err is not None and "beyond this runtime's limit" in err[1]:
+            continue  # an image side over 65,536 px: refused by the C++ reader alone (its bound)
+        assert (err is None) == (want is None), (k, err, want)
+        if want is not None:
+            refused += 1
+            assert err[1] == want, (k, err[1], want)
+    assert 100 < refused < 300, refused
+
+
+@pytest.mark.parametrize("content", [b"", b"\n# a comment\n", b"\xff\xfe not UTF-8", b"\xef\xbb\xbfschema: 1\n",
+                                     b"schema: \"dualcam-calib/1\"\r\nrig: \"x\"\r\n", "\u00e9t\u00e9: 1\n".encode(),
+                                     b"a:\n  b:\n    c: " + b"[" * 70 + b"]" * 70 + b"\n"],
+                         ids=["empty", "comment", "binary", "bom", "crlf", "unicode-key", "deep"])
+def test_odd_files_get_the_python_verdict(cpp: Driver, work: Path, content: bytes,
+                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    path = work / "odd.yaml"
+    path.write_bytes(content)
+    err, _ = cpp.load(path)
+    want = _python_error(path, monkeypatch)
+    assert err is not None and want is not None
+    if b"[" * 70 in content:  # nesting beyond the C++ reader's 64 levels: its own words
+        assert "nesting deeper than 64 levels" in err[1]
+    else:
+        assert err[1] == want, (err, want)
+
+
+def test_missing_and_unreadable_files(cpp: Driver, work: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    for path in (work / "nope" / "calib.yaml", work):
+        err, _ = cpp.load(path)
+        assert err is not None and err[1] == _python_error(path, monkeypatch)
+
+
+def test_bounds_of_the_cpp_reader(cpp: Driver, calibs: dict[str, Path], work: Path) -> None:
+    """What the C++ reader refuses beyond the Python rules: files over 16 MiB, image sides over
+    65,536 px (a lookup table over them would not fit in memory)."""
+    text = calibs["sample"].read_text(encoding="utf-8")
+    path = work / "big.yaml"
+    path.write_text(text.replace('"width": 1920', '"width": 70000', 1), encoding="utf-8")
+    err, _ = cpp.load(path)
+    assert err is not None and err[0] == "cameras.narrow.image_size" and "65536 px" in err[1]
+    path.write_text(text + "#" * (17 << 20) + "\n", encoding="utf-8")
+    err, _ = cpp.load(path)
+    assert err is not None and "larger than 16777216 bytes" in err[1]
+
+
+# ------------------------------------------------------------------ mapping
+def _points(seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.concatenate([
+        rng.uniform([-0.5, -0.5], [1919.5, 1079.5], (20000, 2)),  # in the image
+        rng.uniform([-400, -400], [2320, 1480], (5000, 2)),  # around it
+        rng.uniform(-1e5, 1e5, (500, 2)),  # far off it
+        [[-0.5, -0.5], [1919.5, -0.5], [1919.5, 1079.5], [-0.5, 1079.5]],
+        [[np.nan, 3.0], [3.0, np.nan], [np.inf, 0.0], [0.0, -np.inf], [1e300, 1e300], [-1e308, 5e-324]],
+    ])
+
+
+def test_map_points_match_the_exact_chain(cpp: Driver, calibs: dict[str, Path]) -> None:
+    for k, (name, path) in enumerate(calibs.items()):
+        pts = _points(k)
+        c = read_calibration(path)
+        want = map_narrow_to_wide(c.narrow, c.wide, c.H_wide_from_narrow, pts)
+        err, got = cpp.run("map_points", path, pts, "exact")
+        assert err is None
+        _close(got.reshape(-1, 2), want)
+        # through the table (every point of the image, corners included), within its bound
+        err, lut = cpp.run("map_points", path, pts[:20004], "lut")
+        bound = float(cpp.load(path)[1]["lut"][3])
+        e = np.hypot(*(lut.reshape(-1, 2) - want[:20004]).T)
+        # the bound is the peak measured at the cells' mid-points; the error's variation over a
+        # cell moves the true peak by a few parts in 1e5
+        assert e.max() <= 1.001 * bound <= 0.0005, (name, e.max(), bound)
+
+
+def _boxes(seed: int, n: int = 3000) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    p0 = rng.uniform([-300, -300], [2200, 1350], (n, 2))
+    size = rng.exponential(60.0, (n, 2)) * (rng.random((n, 2)) > 0.05)  # some of zero width or height
+    boxes = np.concatenate([p0, p0 + size], axis=1)
+    boxes[:4] = [[-0.5, -0.5, 1919.5, 1079.5], [3.0, 3.0, 3.0, 3.0], [-5e4, -5e4, 5e4, 5e4], [100, -0.5, 1800, 30]]
+    return boxes
+
+
+@pytest.mark.parametrize("samples", [8, 3])
+def test_map_boxes_match_the_exact_chain(cpp: Driver, calibs: dict[str, Path], samples: int) -> None:
+    for k, (name, path) in enumerate(calibs.items()):
+        boxes = _boxes(k)
+        want = _exact(path).map_boxes(boxes, samples)
+        err, got = cpp.run("map_boxes", path, boxes, samples, "exact")
+        assert err is None
+        _close(got.reshape(-1, 4), want)
+        err, lut = cpp.run("map_boxes", path, boxes, samples, "lut")
+        lut = lut.reshape(-1, 4)
+        np.testing.assert_array_equal(np.isnan(lut), np.isnan(want))
+        bound = float(cpp.load(path)[1]["lut"][3])
+        ok = ~np.isnan(want[:, 0])
+        assert np.abs(lut[ok] - want[ok]).max() <= 1.001 * bound, name
+
+
+@pytest.mark.parametrize(("boxes", "samples"), [
+    ([[0, 0, 1, 1], [0, np.nan, 1, 1]], 8),
+    ([[0, 0, 1, 1], [0, 0, np.inf, 1]], 8),
+    ([[5, 0, 4, 1]], 8),
+    ([[0, 3, 1, 2]], 8),
+    ([[0, 0, 1, 1]], 0),
+])
+def test_bad_boxes_are_refused_in_python_words(cpp: Driver, boxes: list[list[float]], samples: int) -> None:
+    with pytest.raises(InputError) as info:
+        _exact(SAMPLE).map_boxes(np.array(boxes, dtype=np.float64), samples)
+    for mode in ("exact", "lut"):
+        err, _ = cpp.run("map_boxes", SAMPLE, np.array(boxes), samples, mode)
+        assert err is not None and err[1] == str(info.value)
+
+
+def test_depth_and_object_height_match(cpp: Driver, calibs: dict[str, Path]) -> None:
+    for k, (name, path) in enumerate(calibs.items()):
+        cal = _exact(path)
+        rng = np.random.default_rng(100 + k)
+        pts = _points(k)[::5]
+        d = 1.0 / rng.uniform(1 / 900.0, 1 / 2.0, pts.shape[0])  # inside the depth range and beyond it
+        d[::17] = np.nan  # no depth: a NaN row
+        err, got = cpp.run("map_points_depth", path, np.concatenate([pts, d[:, None]], axis=1))
+        assert err is None
+        _close(got.reshape(-1, 2), cal.map_points(pts, depth_m=d))
+
+        boxes = _boxes(k, 2000)
+        boxes = boxes[(boxes[:, 2] < 1e4) & (boxes[:, 0] > -1e4)]
+        bd = 1.0 / rng.uniform(1 / 900.0, 1 / 2.0, boxes.shape[0])
+        bd[::7] = np.nan  # no depth: the homography
+        err, got = cpp.run("map_boxes_depth", path, np.concatenate([boxes, bd[:, None]], axis=1), 8)
+        assert err is None
+        _close(got.reshape(-1, 4), cal.map_boxes(boxes, depth_m=bd))
+
+        h = rng.uniform(0.2, 1.5, boxes.shape[0])
+        h[::11] = np.nan  # a class without a height
+        err, got = cpp.run("map_boxes_height", path, np.concatenate([boxes, h[:, None]], axis=1), 8)
+        assert err is None
+        got = got.reshape(-1, 5)
+        z = cal.box_depths(boxes, h)
+        assert np.isnan(z).sum() > boxes.shape[0] // 11  # cut by the frame, no height, no span
+        np.testing.assert_array_equal(np.isnan(got[:, 4]), np.isnan(z))
+        np.testing.assert_allclose(got[~np.isnan(z), 4], z[~np.isnan(z)], rtol=1e-9, atol=0)
+        assert (z[~np.isnan(z)] == RANGE[0]).any() and (z[~np.isnan(z)] == RANGE[1]).any()  # clamped
+        _close(got[:, :4], cal.map_boxes(boxes, object_height_m=h))
+
+
+def test_depth_errors_in_python_words(cpp: Driver, calibs: dict[str, Path], work: Path) -> None:
+    cal = _exact(calibs["sample"])
+    pts = np.array([[10.0, 20.0], [30.0, 40.0]])
+    for depth in (-3.0, 0.0, np.inf):
+        with pytest.raises(InputError) as info:
+            cal.map_points(pts, depth_m=[depth, 5.0])
+        err, _ = cpp.run("map_points_depth", calibs["sample"], np.array([[10.0, 20.0, depth], [30.0, 40.0, 5.0]]))
+        assert err is not None and err[1] == str(info.value)
+    flat = work / "no_extrinsics.yaml"
+    flat.write_text(calibration(rigs()["project-radtan-fisheye"], extrinsics=False).dumps(), encoding="utf-8")
+    with pytest.raises(InputError) as info:
+        _exact(flat).map_boxes(np.array([[10.0, 10.0, 20.0, 40.0]]), object_height_m=1.0)
+    err, _ = cpp.run("map_boxes_height", flat, np.array([[10.0, 10.0, 20.0, 40.0, 1.0]]), 8)
+    assert err is not None and err[1] == str(info.value)
+
+
+# ------------------------------------------------------------------ fusion
+NOTCH = Region.from_polygon([(0, 0), (100, 0), (100, 100), (60, 100), (50, 40), (40, 100), (0, 100)])
+SQUARE = Region.from_polygon([(0, 0), (100, 0), (100, 100), (0, 100)])
+#: an edge too steep for the areas' float filter (its tolerance is 0: the exact tests alone)
+STEEP = Region.from_polygon([(0, 0), (100, 0), (100 + 1e-13, 100), (0, 100)])
+
+
+def _region_file(region: Region, path: Path) -> Path:
+    p = region.polygon_px
+    np.concatenate([[p.shape[0]], p.ravel(), region.bbox_px]).tofile(path)
+    return path
+
+
+def _region_boxes(rng: np.random.Generator, region: Region, n: int) -> np.ndarray:
+    """Boxes made to meet R0's boundary: corners on its vertices and on edge points, edges along
+    its edges, zero-area boxes, coordinates from a pool of the polygon's own, and free ones."""
+    p = region.polygon_px
+    k = p.shape[0]
+    x0, y0, x1, y1 = region.bbox_px
+    mx, my = 0.15 * (x1 - x0), 0.15 * (y1 - y0)
+    xs = np.unique(np.concatenate([p[:, 0], [x0, x1, 0.5 * (x0 + x1), -0.5, 1919.5]]))
+    ys = np.unique(np.concatenate([p[:, 1], [y0, y1, 0.5 * (y0 + y1), -0.5, 1079.5]]))
+
+    def coord(pool: np.ndarray, lo: float, hi: float) -> float:
+        return float(rng.choice(pool)) if rng.random() < 0.5 else float(rng.uniform(lo, hi))
+
+    out = []
+    for _ in range(n):
+        kind = rng.choice(["free", "free", "vertices", "at_vertex", "on_edge", "flat", "far"])
+        if kind == "vertices":  # corners at two polygon vertices
+            a, d = int(rng.integers(k)), int(rng.integers(1, 4))
+            q = p[[a, (a + d) % k]]
+        elif kind in ("at_vertex", "on_edge"):  # one corner on a vertex or an edge's point, any quadrant
+            a = int(rng.integers(k))
+            v = p[a] if kind == "at_vertex" else p[a] + rng.choice([0.5, 0.25, 0.125]) * (p[(a + 1) % k] - p[a])
+            size = rng.choice([0.0, 1e-9, 0.5, 3.0, 40.0], 2) * rng.choice([-1.0, 1.0], 2)
+            q = np.array([v, v + size])
+        else:
+            lo_x, hi_x, lo_y, hi_y = ((-300, 2200, -300, 1400) if kind == "far"
+                                      else (x0 - mx, x1 + mx, y0 - my, y1 + my))
+            a, b = coord(xs, lo_x, hi_x), coord(xs, lo_x, hi_x)
+            c, d = coord(ys, lo_y, hi_y), coord(ys, lo_y, hi_y)
+            if kind == "flat":
+                b = a if rng.random() < 0.5 else b
+                d = c if b != a or rng.random() < 0.5 else d
+            q = np.array([[a, c], [b, d]])
+        out.append([*q.min(axis=0), *q.max(axis=0)])
+    return np.array(out, dtype=np.float64).reshape(-1, 4)
+
+
+def _frame(rng: np.random.Generator, region: Region) -> tuple[np.ndarray, np.ndarray, float]:
+    wb = _region_boxes(rng, region, int(rng.integers(0, 12)))
+    nb = []
+    for _ in range(int(rng.integers(0, 12))):
+        how = rng.choice(["free", "from_wide", "from_wide", "half", "nan"])
+        if how == "nan":  # unmappable
+            nb.append([np.nan] * 4)
+        elif how != "free" and wb.shape[0]:
+            b = wb[int(rng.integers(wb.shape[0]))].copy()  # a narrow view of a wide box, clipped to the bbox
+            b[:2] = np.maximum(b[:2], region.bbox_px[:2])
+            b[2:] = np.minimum(b[2:], region.bbox_px[2:])
+            if how == "half":  # half of it: IoU exactly 0.5 where the box lies in R0
+                b[2] = 0.5 * (b[0] + b[2])
+            else:
+                b = b + rng.choice([0.0, 0.0, 0.3, -2.0, 5.0], 4)
+            nb.append([min(b[0], b[2]), min(b[1], b[3]), max(b[0], b[2]), max(b[1], b[3])])
+        else:
+            nb.append(_region_boxes(rng, region, 1)[0])
+    zeta = float(rng.choice([0.25, 0.5, 0.75, 1.0])) if rng.random() < 0.6 else float(rng.uniform(0.01, 1.0))
+    return np.array(nb, dtype=np.float64).reshape(-1, 4), wb, zeta
+
+
+@pytest.mark.parametrize("which", ["sample", "project-rational-rational", "NOTCH", "SQUARE", "STEEP"])
+def test_fusion_keeps_exactly_the_python_boxes(cpp: Driver, calibs: dict[str, Path], work: Path,
+                                               which: str) -> None:
+    """Thousands of seeded frame pairs of boxes on and about R0's boundary: the same boxes
+    kept, in the same order, the same unmappable ones."""
+    if which in calibs:
+        target = calibs[which]
+        region = read_calibration(target).region
+    else:
+        region = {"NOTCH": NOTCH, "SQUARE": SQUARE, "STEEP": STEEP}[which]
+        target = _region_file(region, work / f"{which}.region")
+    rng = np.random.default_rng(2900 + len(which))
+    frames = [_frame(rng, region) for _ in range(2500)]
+    buf = np.concatenate([np.concatenate([[nb.shape[0], wb.shape[0], z], nb.ravel(), wb.ravel()])
+                          for nb, wb, z in frames])
+    err, out = cpp.run("fuse_mapped", target, buf)
+    assert err is None
+    pos = kept = ties = 0
+    for nb, wb, zeta in frames:
+        k = int(out[pos])
+        pairs = out[pos + 1:pos + 1 + 2 * k].reshape(-1, 2).astype(int)
+        pos += 1 + 2 * k
+        u = int(out[pos])
+        unmappable = out[pos + 1:pos + 1 + u].astype(int)
+        pos += 1 + u
+        res = fuse(nb, wb, region, zeta)
+        assert pairs[:, 0].tolist() == res.source.tolist() and pairs[:, 1].tolist() == res.index.tolist(), \
+            (nb.tolist(), wb.tolist(), zeta)
+        assert unmappable.tolist() == res.dropped_unmappable.tolist()
+        kept += k
+        ties += zeta == 0.5 and nb.shape[0] > res.index[res.source == 0].size
+    assert pos == out.size and kept > 10000 and ties > 100
+    boxes = np.concatenate([wb for _, wb, _ in frames])
+    err, inside = cpp.run("inside", target, boxes)
+    np.testing.assert_array_equal(inside.astype(bool), boxes_inside_region(boxes, region))
+    assert 0.1 < inside.mean() < 0.6
+
+
+def _detections(rng: np.random.Generator, cal: RigCalibration, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A frame pair: narrow boxes anywhere (some cut by the frame), the wide detections of some
+    (their mapped boxes jittered) and others elsewhere."""
+    p0 = rng.uniform([-100, -100], [1900, 1060], (n, 2))
+    narrow = np.concatenate([p0, p0 + rng.uniform(3, 150, (n, 2))], axis=1)
+    narrow = np.clip(narrow, -0.5, [1919.5, 1079.5, 1919.5, 1079.5])  # some cut by the frame
+    mapped = cal.map_boxes(narrow)
+    mapped = mapped[~np.isnan(mapped[:, 0])][: max(n // 2, 1)]
+    mapped = mapped + rng.normal(0, 1.5, mapped.shape)
+    other = rng.uniform([0, 0], [1800, 1000], (n // 2, 2))
+    wide = np.concatenate([mapped, np.concatenate([other, other + rng.uniform(5, 90, (n // 2, 2))], axis=1)])
+    return narrow, np.concatenate([np.minimum(wide[:, :2], wide[:, 2:]), np.maximum(wide[:, :2], wide[:, 2:])], 1)
+
+
+@pytest.mark.parametrize("mode", ["exact", "lut"])
+def test_map_and_fuse_as_the_python_runtime(cpp: Driver, calibs: dict[str, Path], mode: str) -> None:
+    """``Rig::fuse`` (map the narrow boxes, then Algorithm 1) with scores and classes carried."""
+    for k, (name, path) in enumerate(calibs.items()):
+        cal = RigCalibration.load(path, lookup_table=mode == "lut")
+        rng = np.random.default_rng(700 + k)
+        frames = []
+        for _ in range(60):
+            nb, wb = _detections(rng, cal, int(rng.integers(1, 31)))
+            frames.append((nb, rng.random(nb.shape[0]), rng.integers(0, 5, nb.shape[0]),
+                           wb, rng.random(wb.shape[0]), rng.integers(0, 5, wb.shape[0])))
+        buf = np.concatenate([np.concatenate([[nb.shape[0], wb.shape[0]],
+                                              np.column_stack([nb, ns, nc]).ravel(), np.column_stack([wb, ws, wc]).ravel()])
+                              for nb, ns, nc, wb, ws, wc in frames])
+        err, out = cpp.run("fuse", path, buf, mode)
+        assert err is None
+        pos = 0
+        for nb, ns, nc, wb, ws, wc in frames:
+            res = cal.fuse(nb, wb, narrow_scores=ns, wide_scores=ws, narrow_classes=nc, wide_classes=wc)
+            kept = int(out[pos])
+            rows = out[pos + 1:pos + 1 + 8 * kept].reshape(-1, 8)
+            pos += 1 + 8 * kept
+            u = int(out[pos])
+            pos += 1 + u
+            assert rows[:, 0].tolist() == res.source.tolist() and rows[:, 1].tolist() == res.index.tolist(), name
+            np.testing.assert_array_equal(rows[:, 2], res.scores)
+            np.testing.assert_array_equal(rows[:, 3], res.classes)
+            wide = res.source == 1
+            np.testing.assert_array_equal(rows[wide, 4:], res.boxes[wide])
+            tol = TOL_PX if mode == "exact" else 2 * 0.0005  # two tables, each within its bound
+            assert np.all(np.abs(rows[~wide, 4:] - res.boxes[~wide]) <= tol), name
+        assert pos == out.size
+
+
+# ------------------------------------------------------------------ sanitizers
+def test_sanitizers_find_nothing(driver_asan: Path, cpp: Driver, calibs: dict[str, Path], tmp_path: Path) -> None:
+    """Every operation under -fsanitize=address,undefined: no report, the same numbers."""
+    asan = Driver(driver_asan, tmp_path)
+    for path in [*calibs.values(), *sorted(CORPUS.glob("calib_*.yaml"))]:
+        assert asan.load(path) == cpp.load(path)
+    path = calibs["project-rational-fisheye"]
+    pts = _points(3)[::20]
+    boxes = _boxes(4, 200)
+    d = np.concatenate([boxes, np.linspace(2.0, 900.0, boxes.shape[0])[:, None]], axis=1)
+    rng = np.random.default_rng(5)
+    region = read_calibration(path).region
+    frames = [_frame(rng, region) for _ in range(150)]
+    fused = np.concatenate([np.concatenate([[nb.shape[0], wb.shape[0], z], nb.ravel(), wb.ravel()])
+                            for nb, wb, z in frames])
+    cases = [("map_points", path, pts, "exact"), ("map_points", path, pts, "lut"),
+             ("map_boxes", path, boxes, 8, "exact"), ("map_boxes", path, boxes, 5, "lut"),
+             ("map_boxes", path, np.array([[5.0, 0, 4, 1]]), 8, "lut"),
+             ("map_points_depth", path, np.concatenate([pts, np.full((pts.shape[0], 1), 30.0)], 1)),
+             ("map_boxes_depth", path, d, 8), ("map_boxes_height", path, d, 8), ("fuse_mapped", path, fused),
+             ("fuse_mapped", _region_file(NOTCH, tmp_path / "notch.region"), fused), ("inside", path, boxes)]
+    for cmd, target, data, *args in cases:
+        err, got = asan.run(cmd, target, data, *args)
+        err_o2, want = cpp.run(cmd, target, data, *args)
+        assert err == err_o2
+        np.testing.assert_array_equal(got, want)
+
+
+# ------------------------------------------------------------------ the examples
+def test_example_map_points_prints_what_python_maps(build: Path, calibs: dict[str, Path]) -> None:
+    exe = _compile(ROOT / "docs" / "cpp" / "map_points.cpp", build / "map_points", ["-O2"])
+    for k, path in enumerate(calibs.values()):
+        pts = _points(k)[::10]
+        text = "\n".join(f"{x!r} {y!r}" for x, y in pts.tolist()) + "\n"
+        res = subprocess.run([str(exe), str(path)], input=text, capture_output=True, text=True, timeout=300)
+        assert res.returncode == 0 and not res.stderr, res.stderr
+        lines = res.stdout.splitlines()
+        want = _exact(path).map_points(pts)
+        assert len(lines) == want.shape[0]
+        for line, (u, v) in zip(lines, want.tolist(), strict=True):
+            if np.isnan(u):
+                assert line == "nan nan"
+            else:
+                assert re.fullmatch(r"-?\d+\.\d{9} -?\d+\.\d{9}", line), line
+                got = np.array([float(s) for s in line.split()])
+                assert np.all(np.abs(got - [u, v]) <= np.maximum(TOL_PX, 1e-12 * np.abs([u, v]))), (line, u, v)
+    res = subprocess.run([str(exe), str(SAMPLE)], input="1 2\nthree 4\n", capture_output=True, text=True,
+                         timeout=60)
+    assert res.returncode == 2 and "line 2" in res.stderr
+
+
+def test_example_fuse_prints_the_python_fusion(build: Path, calibs: dict[str, Path], tmp_path: Path) -> None:
+    exe = _compile(ROOT / "docs" / "cpp" / "fuse_example.cpp", build / "fuse_example", ["-O2"])
+    path = calibs["sample"]
+    cal = RigCalibration.load(path)
+    rng = np.random.default_rng(11)
+    for _ in range(5):
+        nb, wb = _detections(rng, cal, 30)
+        nc, wc = rng.integers(0, 3, nb.shape[0]), rng.integers(0, 3, wb.shape[0])
+        ns, ws = rng.random(nb.shape[0]).round(6), rng.random(wb.shape[0]).round(6)
+        for name, b, s, c in (("narrow", nb, ns, nc), ("wide", wb, ws, wc)):
+            (tmp_path / f"{name}.txt").write_text("".join(f"{ci} {si!r} {' '.join(map(repr, bi))}\n"
+                                                          for bi, si, ci in zip(b.tolist(), s.tolist(), c.tolist(),
+                                                                                strict=True)))
+        res = subprocess.run([str(exe), str(path), str(tmp_path / "narrow.txt"), str(tmp_path / "wide.txt")],
+                             capture_output=True, text=True, timeout=120)
+        assert res.returncode == 0 and not res.stderr, res.stderr
+        want = cal.fuse(nb, wb, narrow_scores=ns, wide_scores=ws, narrow_classes=nc, wide_classes=wc)
+        lines = res.stdout.splitlines()
+        assert lines[-1].split() == ["unmappable", *map(str, want.dropped_unmappable.tolist())]
+        rows = [ln.split() for ln in lines[:-1]]
+        assert [r[0] for r in rows] == ["narrow" if s == 0 else "wide" for s in want.source.tolist()]
+        assert [int(r[1]) for r in rows] == want.index.tolist()
+        assert [int(r[2]) for r in rows] == want.classes.tolist()
+        np.testing.assert_allclose([float(r[3]) for r in rows], want.scores, atol=1e-6)
+        np.testing.assert_allclose(np.array([[float(v) for v in r[4:]] for r in rows]), want.boxes, atol=1e-3)
+
+
+def test_readme_shows_the_cpp_use_with_its_compile_line() -> None:
+    readme = (ROOT / "README.md").read_text()
+    assert "#include \"dualcam_runtime.hpp\"" in readme and "cpp_include_dir()" in readme
+    assert re.search(r"g\+\+ -std=c\+\+17 .*-I", readme)
+
