@@ -61,8 +61,8 @@ def rigs() -> dict[str, RigTruth]:
         "project-radtan-fisheye": fisheye,
         "project-radtan-rational": rational,
         "project-rational-fisheye": _with_narrow(make_rig(7), "opencv-rational", RATIONAL_NARROW),
-        "project-rational-rational": _with_narrow(make_rig(11, wide_model="opencv-rational"), "opencv-rational",
-                                                  RATIONAL_NARROW),
+        "project-rational-rational": _with_narrow(make_rig(11, wide_model="opencv-rational"),
+                                                  "opencv-rational", RATIONAL_NARROW),
         "rigsim-radtan-fisheye": rigsim_rig(31),
         "rigsim-rational-fisheye": rigsim_rig(12, RATIONAL_NARROW),
     }

@@ -15,7 +15,6 @@ identical.
 from __future__ import annotations
 
 import copy
-import json
 import os
 import re
 import shutil
@@ -39,7 +38,8 @@ ROOT = Path(__file__).resolve().parents[1]
 CORPUS = ROOT / "tests" / "corpus"
 HEADER = Path(cpp_include_dir()) / "dualcam_runtime.hpp"
 STRICT = ["-std=c++17", "-Wall", "-Wextra", "-Werror"]
-SANITIZE = ["-O1", "-g", "-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer"]
+SANITIZE = ["-O1", "-g", "-fsanitize=address,undefined", "-fno-sanitize-recover=all",
+            "-fno-omit-frame-pointer"]
 TOL_PX = 1e-6
 
 
@@ -47,7 +47,7 @@ def _compiler() -> str:
     for name in (os.environ.get("CXX", ""), "g++", "c++"):
         if name and shutil.which(name):
             return name
-    pytest.skip("no C++ compiler (.ci/run installs g++)")
+    pytest.fail("no C++ compiler (g++ or c++; .ci/run installs Debian's g++ package)")
 
 
 def _compile(source: Path, out: Path, flags: list[str]) -> Path:
@@ -104,7 +104,8 @@ class Driver:
         return err, (np.fromfile(dst) if dst.exists() else np.empty(0))
 
     def load(self, target: Path) -> tuple[tuple[str, str] | None, dict[str, list[str]]]:
-        res = subprocess.run([str(self.exe), "load", str(target)], capture_output=True, text=True, timeout=600)
+        res = subprocess.run([str(self.exe), "load", str(target)], capture_output=True, text=True,
+                             timeout=600)
         assert res.returncode == 0 and not res.stderr, res.stderr
         lines = res.stdout.splitlines()
         if lines[0] != "ok":
@@ -149,9 +150,9 @@ def test_header_is_package_data_beside_the_runtime() -> None:
     text = (ROOT / "pyproject.toml").read_text()
     assert re.search(r'dualcam_calib = \[[^\]]*"runtime/cpp/\*\.hpp"', text)
     includes = set(re.findall(r"#include <([^>]+)>", HEADER.read_text()))
-    assert includes <= {"algorithm", "array", "cctype", "cerrno", "charconv", "cmath", "cstdint", "cstdio",
-                        "cstring", "filesystem", "limits", "string", "system_error", "unordered_map", "utility",
-                        "vector", "stdexcept"}, includes  # the standard library only
+    assert includes <= {"algorithm", "array", "cctype", "cerrno", "charconv", "cmath", "cstdint",
+                        "cstdio", "cstring", "filesystem", "limits", "string", "system_error",
+                        "unordered_map", "utility", "vector", "stdexcept"}, includes  # the standard library
 
 
 def test_header_compiles_without_exceptions_and_refuses_fast_math(build: Path) -> None:
@@ -178,7 +179,7 @@ def test_every_pairing_loads_as_in_python(cpp: Driver, calibs: dict[str, Path]) 
         assert info["extrinsics"] == ["1"]
         assert info["models"] == [c.narrow.model, c.wide.model]
         assert int(info["region"][0]) == c.region.polygon_px.shape[0]
-        ny, nx, step, max_err = info["lut"]
+        _, _, step, max_err = info["lut"]
         assert 0 < float(max_err) <= 0.0005 and float(step) > 0
     models = {tuple(cpp.load(p)[1]["models"]) for p in calibs.values()}
     assert models == {(n, w) for n in ("opencv-radtan", "opencv-rational")
@@ -199,13 +200,14 @@ _ADVERSARIAL: list[Any] = [
     None, True, False, 0, -1, 3, 1920, 10**20, 2**63, 2**63 + 1, 10**400, 0.0, -0.0, 1e-320, 1e308, 0.5, 1.0,
     1.0000001, 36.5, "abc", "1.5", " 2 ", "1_0", "nan", "inf", "", "opencv-fisheye", "opencv-rational",
     "dualcam-calib/1", [], [[]], [0.0] * 3, [1.0, 2.0], [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 0]],
-    [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], [[0.0, 0.0]] * 3, [[0.0, 0.0], [1.0, 1.0]], [[1, 2], [3]], [1, [2]],
+    [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], [[0.0, 0.0]] * 3, [[0.0, 0.0], [1.0, 1.0]], [[1, 2], [3]],
+    [1, [2]],
     {}, {"width": 0, "height": 1080}, {"width": 1920.0, "height": 1080}, {"width": 70000, "height": 1080},
     {"zeta": 0.5, "x": 1}, [200.0, 20.0], [20, 200], [[1e9, 0, 960], [0, 1e9, 540], [0, 0, 1]],
 ]
-_TEXTS = ["abc", "NaN", "nan", "inf", "-Infinity", "null", "true", "'x'", '"x"', "[", "]", "{", "}", ":", "- 1",
-          "#", "", " ", "x: 1", "\t", "0x1F", "1_000", "\u00e9", "\\", "'", '"', "1e400", "-0", "01", "1.", ".5",
-          "[1,]", '{"a" 1}', '"\\u00e9"', '"\\q"', '"a\tb"', "\ufeff1", "9" * 30]
+_TEXTS = ["abc", "NaN", "nan", "inf", "-Infinity", "null", "true", "'x'", '"x"', "[", "]", "{", "}", ":",
+          "- 1", "#", "", " ", "x: 1", "\t", "0x1F", "1_000", "\u00e9", "\\", "'", '"', "1e400", "-0", "01",
+          "1.", ".5", "[1,]", '{"a" 1}', '"\\u00e9"', '"\\q"', '"a\tb"', "\ufeff1", "9" * 30]
 _NUMBER = re.compile(r"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
 
 
@@ -284,8 +286,10 @@ def test_edited_files_get_the_python_verdict(cpp: Driver, calibs: dict[str, Path
     assert 100 < refused < 300, refused
 
 
-@pytest.mark.parametrize("content", [b"", b"\n# a comment\n", b"\xff\xfe not UTF-8", b"\xef\xbb\xbfschema: 1\n",
-                                     b"schema: \"dualcam-calib/1\"\r\nrig: \"x\"\r\n", "\u00e9t\u00e9: 1\n".encode(),
+@pytest.mark.parametrize("content", [b"", b"\n# a comment\n", b"\xff\xfe not UTF-8",
+                                     b"\xef\xbb\xbfschema: 1\n",
+                                     b"schema: \"dualcam-calib/1\"\r\nrig: \"x\"\r\n",
+                                     "\u00e9t\u00e9: 1\n".encode(),
                                      b"a:\n  b:\n    c: " + b"[" * 70 + b"]" * 70 + b"\n"],
                          ids=["empty", "comment", "binary", "bom", "crlf", "unicode-key", "deep"])
 def test_odd_files_get_the_python_verdict(cpp: Driver, work: Path, content: bytes,
@@ -354,7 +358,8 @@ def _boxes(seed: int, n: int = 3000) -> np.ndarray:
     p0 = rng.uniform([-300, -300], [2200, 1350], (n, 2))
     size = rng.exponential(60.0, (n, 2)) * (rng.random((n, 2)) > 0.05)  # some of zero width or height
     boxes = np.concatenate([p0, p0 + size], axis=1)
-    boxes[:4] = [[-0.5, -0.5, 1919.5, 1079.5], [3.0, 3.0, 3.0, 3.0], [-5e4, -5e4, 5e4, 5e4], [100, -0.5, 1800, 30]]
+    boxes[:4] = [[-0.5, -0.5, 1919.5, 1079.5], [3.0, 3.0, 3.0, 3.0], [-5e4, -5e4, 5e4, 5e4],
+                 [100, -0.5, 1800, 30]]
     return boxes
 
 
@@ -390,7 +395,7 @@ def test_bad_boxes_are_refused_in_python_words(cpp: Driver, boxes: list[list[flo
 
 
 def test_depth_and_object_height_match(cpp: Driver, calibs: dict[str, Path]) -> None:
-    for k, (name, path) in enumerate(calibs.items()):
+    for k, path in enumerate(calibs.values()):
         cal = _exact(path)
         rng = np.random.default_rng(100 + k)
         pts = _points(k)[::5]
@@ -427,7 +432,8 @@ def test_depth_errors_in_python_words(cpp: Driver, calibs: dict[str, Path], work
     for depth in (-3.0, 0.0, np.inf):
         with pytest.raises(InputError) as info:
             cal.map_points(pts, depth_m=[depth, 5.0])
-        err, _ = cpp.run("map_points_depth", calibs["sample"], np.array([[10.0, 20.0, depth], [30.0, 40.0, 5.0]]))
+        err, _ = cpp.run("map_points_depth", calibs["sample"],
+                         np.array([[10.0, 20.0, depth], [30.0, 40.0, 5.0]]))
         assert err is not None and err[1] == str(info.value)
     flat = work / "no_extrinsics.yaml"
     flat.write_text(calibration(rigs()["project-radtan-fisheye"], extrinsics=False).dumps(), encoding="utf-8")
@@ -471,7 +477,8 @@ def _region_boxes(rng: np.random.Generator, region: Region, n: int) -> np.ndarra
             q = p[[a, (a + d) % k]]
         elif kind in ("at_vertex", "on_edge"):  # one corner on a vertex or an edge's point, any quadrant
             a = int(rng.integers(k))
-            v = p[a] if kind == "at_vertex" else p[a] + rng.choice([0.5, 0.25, 0.125]) * (p[(a + 1) % k] - p[a])
+            v = p[a] if kind == "at_vertex" else p[a] + rng.choice([0.5, 0.25, 0.125]) * (p[(a + 1) % k]
+                                                                                          - p[a])
             size = rng.choice([0.0, 1e-9, 0.5, 3.0, 40.0], 2) * rng.choice([-1.0, 1.0], 2)
             q = np.array([v, v + size])
         else:
@@ -558,7 +565,8 @@ def _detections(rng: np.random.Generator, cal: RigCalibration, n: int) -> tuple[
     mapped = mapped + rng.normal(0, 1.5, mapped.shape)
     other = rng.uniform([0, 0], [1800, 1000], (n // 2, 2))
     wide = np.concatenate([mapped, np.concatenate([other, other + rng.uniform(5, 90, (n // 2, 2))], axis=1)])
-    return narrow, np.concatenate([np.minimum(wide[:, :2], wide[:, 2:]), np.maximum(wide[:, :2], wide[:, 2:])], 1)
+    lo, hi = np.minimum(wide[:, :2], wide[:, 2:]), np.maximum(wide[:, :2], wide[:, 2:])
+    return narrow, np.concatenate([lo, hi], axis=1)
 
 
 @pytest.mark.parametrize("mode", ["exact", "lut"])
@@ -573,7 +581,8 @@ def test_map_and_fuse_as_the_python_runtime(cpp: Driver, calibs: dict[str, Path]
             frames.append((nb, rng.random(nb.shape[0]), rng.integers(0, 5, nb.shape[0]),
                            wb, rng.random(wb.shape[0]), rng.integers(0, 5, wb.shape[0])))
         buf = np.concatenate([np.concatenate([[nb.shape[0], wb.shape[0]],
-                                              np.column_stack([nb, ns, nc]).ravel(), np.column_stack([wb, ws, wc]).ravel()])
+                                              np.column_stack([nb, ns, nc]).ravel(),
+                                              np.column_stack([wb, ws, wc]).ravel()])
                               for nb, ns, nc, wb, ws, wc in frames])
         err, out = cpp.run("fuse", path, buf, mode)
         assert err is None
@@ -585,7 +594,8 @@ def test_map_and_fuse_as_the_python_runtime(cpp: Driver, calibs: dict[str, Path]
             pos += 1 + 8 * kept
             u = int(out[pos])
             pos += 1 + u
-            assert rows[:, 0].tolist() == res.source.tolist() and rows[:, 1].tolist() == res.index.tolist(), name
+            assert rows[:, 0].tolist() == res.source.tolist(), name
+            assert rows[:, 1].tolist() == res.index.tolist(), name
             np.testing.assert_array_equal(rows[:, 2], res.scores)
             np.testing.assert_array_equal(rows[:, 3], res.classes)
             wide = res.source == 1
@@ -596,7 +606,8 @@ def test_map_and_fuse_as_the_python_runtime(cpp: Driver, calibs: dict[str, Path]
 
 
 # ------------------------------------------------------------------ sanitizers
-def test_sanitizers_find_nothing(driver_asan: Path, cpp: Driver, calibs: dict[str, Path], tmp_path: Path) -> None:
+def test_sanitizers_find_nothing(driver_asan: Path, cpp: Driver, calibs: dict[str, Path],
+                                 tmp_path: Path) -> None:
     """Every operation under -fsanitize=address,undefined: no report, the same numbers."""
     asan = Driver(driver_asan, tmp_path)
     for path in [*calibs.values(), *sorted(CORPUS.glob("calib_*.yaml"))]:
@@ -640,7 +651,8 @@ def test_example_map_points_prints_what_python_maps(build: Path, calibs: dict[st
             else:
                 assert re.fullmatch(r"-?\d+\.\d{9} -?\d+\.\d{9}", line), line
                 got = np.array([float(s) for s in line.split()])
-                assert np.all(np.abs(got - [u, v]) <= np.maximum(TOL_PX, 1e-12 * np.abs([u, v]))), (line, u, v)
+                tol = np.maximum(TOL_PX, 1e-12 * np.abs([u, v]))
+                assert np.all(np.abs(got - [u, v]) <= tol), (line, u, v)
     res = subprocess.run([str(exe), str(SAMPLE)], input="1 2\nthree 4\n", capture_output=True, text=True,
                          timeout=60)
     assert res.returncode == 2 and "line 2" in res.stderr
@@ -656,9 +668,9 @@ def test_example_fuse_prints_the_python_fusion(build: Path, calibs: dict[str, Pa
         nc, wc = rng.integers(0, 3, nb.shape[0]), rng.integers(0, 3, wb.shape[0])
         ns, ws = rng.random(nb.shape[0]).round(6), rng.random(wb.shape[0]).round(6)
         for name, b, s, c in (("narrow", nb, ns, nc), ("wide", wb, ws, wc)):
+            rows = zip(b.tolist(), s.tolist(), c.tolist(), strict=True)
             (tmp_path / f"{name}.txt").write_text("".join(f"{ci} {si!r} {' '.join(map(repr, bi))}\n"
-                                                          for bi, si, ci in zip(b.tolist(), s.tolist(), c.tolist(),
-                                                                                strict=True)))
+                                                          for bi, si, ci in rows))
         res = subprocess.run([str(exe), str(path), str(tmp_path / "narrow.txt"), str(tmp_path / "wide.txt")],
                              capture_output=True, text=True, timeout=120)
         assert res.returncode == 0 and not res.stderr, res.stderr

@@ -6,8 +6,11 @@ References: the mapping chain rebuilt from OpenCV calls; the fusion rule rebuilt
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
+import pairings
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -195,6 +198,31 @@ def test_lut_error_below_reported_bound(rig: RigTruth, H: np.ndarray, lut: Mappi
     pts = rng.uniform([-0.5, -0.5], [rig.narrow.width - 0.5, rig.narrow.height - 0.5], (200_000, 2))
     err = np.hypot(*(lut.map_points(pts) - map_narrow_to_wide(rig.narrow, rig.wide, H, pts)).T)
     assert err.max() <= lut.max_error_px, (err.max(), lut.max_error_px)
+
+
+@pytest.mark.parametrize("name", ["sample", *sorted(pairings.rigs())])
+def test_default_table_maps_within_1e3_px_everywhere(name: str, tmp_path: Path) -> None:
+    """The default load's table (bicubic, within 0.0005 px measured at its mid-points) against
+    the exact chain on a dense grid of the whole narrow image, its edges and corners included,
+    for every lens pairing."""
+    path = pairings.SAMPLE
+    if name != "sample":
+        path = tmp_path / "calib.yaml"
+        path.write_text(pairings.calibration(pairings.rigs()[name]).dumps(), encoding="utf-8")
+    cal = RigCalibration.load(path)
+    c = cal.calibration
+    assert 0 < cal.lut.max_error_px <= 0.0005
+    w, h = c.narrow.width, c.narrow.height
+    gx, gy = np.meshgrid(np.linspace(-0.5, w - 0.5, 4 * w // 10 + 1),
+                         np.linspace(-0.5, h - 0.5, 4 * h // 10 + 1))  # 2.5 px apart
+    pts = np.concatenate([np.stack([gx.ravel(), gy.ravel()], axis=1),
+                          [[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]]])
+    err = np.hypot(*(cal.map_points(pts) - map_narrow_to_wide(c.narrow, c.wide, c.H_wide_from_narrow, pts)).T)
+    assert np.all(np.isfinite(err))
+    assert err.max() <= 1e-3, err.max()
+    # the measured bound is the mid-points' peak: the error's variation over a cell moves the
+    # true peak by a few parts in 1e5
+    assert err.max() <= 1.001 * cal.lut.max_error_px, (err.max(), cal.lut.max_error_px)
 
 
 def test_lut_falls_back_to_exact_outside_grid(rig: RigTruth, H: np.ndarray, lut: MappingLUT) -> None:
