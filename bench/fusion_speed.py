@@ -9,7 +9,7 @@ R0), 5 grown copies of mapped edge boxes (straddling R0's border: the whole obje
 random elsewhere in the wide image.
 
 Ours: what the detector runtime does, ``RigCalibration.load(calib.yaml)`` (the default: a lookup
-table within 0.005 px; and ``lookup_table=False``: the exact chain), then per frame pair
+table within 0.0005 px; and ``lookup_table=False``: the exact chain), then per frame pair
 ``cal.fuse(narrow, wide)`` (``map_boxes`` + ``fuse``); "size": ``cal.fuse(narrow, wide,
 object_height_m=0.3)``, each narrow box at the depth its height gives. Baseline: what a
 straightforward implementation does box by box in Python: each outline point mapped on its

@@ -1,5 +1,6 @@
 // Timing of dualcam_runtime.hpp for bench/cpp_runtime.py: load, box mapping, fusion and
-// per-point mapping on one frame pair; prints one JSON object (microseconds, medians).
+// per-point mapping on one frame pair; prints one JSON object (microseconds, medians; the boxes
+// each way keeps, as [source, index] pairs).
 //
 //   runtime_bench CALIB FRAME REPEATS
 // FRAME: raw float64 [n, m, n x 4 narrow boxes, m x 4 wide boxes, P, P x 2 points].
@@ -7,6 +8,7 @@
 #include <chrono>
 #include <cstdio>
 #include <cstdlib>
+#include <string>
 #include <vector>
 
 #include "dualcam_runtime.hpp"
@@ -37,8 +39,8 @@ double median_us(F&& fn, int repeats, int inner = 1) {
     auto b = std::chrono::steady_clock::now();
     t.push_back(std::chrono::duration<double, std::micro>(b - a).count() / inner);
   }
-  std::sort(t.begin(), t.end());
-  return getenv("BENCH_MIN") ? t[0] : t[t.size() / 2];
+  std::nth_element(t.begin(), t.begin() + static_cast<long>(t.size() / 2), t.end());
+  return t[t.size() / 2];
 }
 
 }  // namespace
@@ -89,22 +91,39 @@ int main(int argc, char** argv) {
                             repeats, 10);
   double t_all = median_us([&] { rig.fuse({narrow, {}, {}}, {wide, {}, {}}, res); sink = sink + res.index.size(); }, repeats, 10);
   double t_all_exact = median_us([&] { exact.fuse({narrow, {}, {}}, {wide, {}, {}}, res_exact); sink = sink + res_exact.index.size(); }, repeats, 2);
-  double t_point = median_us([&] { for (const auto& p : pts) { dualcam::Point q = rig.map_point(p); sink = sink + q.x; } }, repeats / 10 + 5) / static_cast<double>(np);
+  dualcam::FuseOptions size;
+  const double height_m[1] = {0.3};
+  size.object_height_m = height_m;
+  if (dualcam::Error e = rig.fuse({narrow, {}, {}}, {wide, {}, {}}, res, size)) {
+    std::fprintf(stderr, "%s\n", e.message().c_str());
+    return 3;
+  }
+  double t_size = median_us([&] { rig.fuse({narrow, {}, {}}, {wide, {}, {}}, res, size); sink = sink + res.index.size(); },
+                            std::max(5, repeats / 10));
+  double t_point_exact =
+      median_us([&] { for (const auto& p : pts) { dualcam::Point q = rig.map_point_exact(p); sink = sink + q.x; } },
+                repeats / 10 + 5) / static_cast<double>(np);
+  double t_point_lut =
+      median_us([&] { for (const auto& p : pts) { dualcam::Point q = rig.map_point(p); sink = sink + q.x; } },
+                repeats / 10 + 5) / static_cast<double>(np);
   const auto& lut = rig.lut();
-  double t_point_lut = median_us([&] {
-                         for (const auto& p : pts) {
-                           double x, y;
-                           if (!lut.interpolate(p.x, p.y, x, y)) x = rig.map_point(p).x;
-                           sink = sink + x;
-                         }
-                       }, repeats / 10 + 5) / static_cast<double>(np);
+  rig.fuse({narrow, {}, {}}, {wide, {}, {}}, res);
+  exact.fuse({narrow, {}, {}}, {wide, {}, {}}, res_exact);
+  auto kept = [](const dualcam::FusionResult& r) {
+    std::string s = "[";
+    for (std::size_t k = 0; k < r.index.size(); ++k)
+      s += (k ? ", [" : "[") + std::to_string(static_cast<int>(r.source[k])) + ", " + std::to_string(r.index[k]) + "]";
+    return s + "]";
+  };
   std::printf("{\"narrow\": %zu, \"wide\": %zu, \"kept_narrow\": %zu, \"kept_wide\": %zu, \"lut_nodes\": [%d, %d], "
               "\"lut_step_px\": %.6g, \"lut_max_error_px\": %.6g, \"lut_vs_exact_boxes_px\": %.6g, "
               "\"same_kept_lut_exact\": %s, \"load_us\": %.3f, \"load_exact_us\": %.3f, \"map_us\": %.3f, "
               "\"map_exact_us\": %.3f, \"fuse_us\": %.3f, \"map_fuse_us\": %.3f, \"map_fuse_exact_us\": %.3f, "
-              "\"point_exact_us\": %.5f, \"point_lut_us\": %.5f, \"points\": %zu}\n",
+              "\"map_fuse_size_exact_us\": %.3f, \"point_exact_us\": %.5f, \"point_lut_us\": %.5f, \"points\": %zu, "
+              "\"kept\": %s, \"kept_exact\": %s}\n",
               n, m, kept_n, kept_w, lut.ny, lut.nx, lut.step_px, lut.max_error_px, lut_vs_exact,
               res.index == res_exact.index && res.source == res_exact.source ? "true" : "false", t_load, t_load_exact, t_map,
-              t_map_exact, t_fuse, t_all, t_all_exact, t_point, t_point_lut, np);
+              t_map_exact, t_fuse, t_all, t_all_exact, t_size, t_point_exact, t_point_lut, np, kept(res).c_str(),
+              kept(res_exact).c_str());
   return 0;
 }

@@ -819,8 +819,8 @@ inline void radial(const double* D, double r2, double& g, double& dg) {
   dg = (dnum * den - num * dden) / (den * den);
 }
 
-inline void distort_rational(const double* D, double x, double y, double& xd, double& yd) {
-  double g, dg;
+// the distortion of normalised (x, y), and the radial factor g and dg/d(r^2) it used
+inline void distort_rational(const double* D, double x, double y, double& xd, double& yd, double& g, double& dg) {
   radial(D, x * x + y * y, g, dg);
   double p1 = D[2], p2 = D[3];
   xd = x * g + 2 * p1 * x * y + p2 * (x * x + y * y + 2 * x * x);
@@ -832,22 +832,21 @@ inline void project_rational(const double* D, double X, double Y, double Z, doub
     xd = yd = nan();
     return;
   }
-  distort_rational(D, X / Z, Y / Z, xd, yd);
+  double g, dg;
+  distort_rational(D, X / Z, Y / Z, xd, yd, g, dg);
 }
 
 inline void unproject_rational(const double* D, double xd, double yd, double& xo, double& yo) {
   double p1 = D[2], p2 = D[3];
   double x = xd, y = yd;
-  double rx, ry;
-  distort_rational(D, x, y, rx, ry);
+  double rx, ry, g, dg;  // g, dg: the radial factor at (x, y), kept for the Jacobian there
+  distort_rational(D, x, y, rx, ry, g, dg);
   rx -= xd;
   ry -= yd;
   double err = rx * rx + ry * ry;
   const double tol = kNewtonTol * kNewtonTol;
   if (std::isfinite(err) && err > tol) {
     for (int it = 0; it < kNewtonMaxIter; ++it) {
-      double g, dg;
-      radial(D, x * x + y * y, g, dg);
       double j11 = g + 2 * x * x * dg + 2 * p1 * y + 6 * p2 * x;
       double j12 = 2 * x * y * dg + 2 * p1 * x + 2 * p2 * y;
       double j22 = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x;
@@ -859,13 +858,13 @@ inline void unproject_rational(const double* D, double xd, double yd, double& xo
       bool moved = false;
       for (int k = 0; k < 20; ++k) {
         double cx = x - lam * sx, cy = y - lam * sy;
-        double cxd, cyd;
-        distort_rational(D, cx, cy, cxd, cyd);
+        double cxd, cyd, cg, cdg;
+        distort_rational(D, cx, cy, cxd, cyd, cg, cdg);
         cxd -= xd;
         cyd -= yd;
         double cerr = cxd * cxd + cyd * cyd;
         if (cerr < err) {
-          x = cx; y = cy; rx = cxd; ry = cyd; err = cerr;
+          x = cx; y = cy; rx = cxd; ry = cyd; err = cerr; g = cg; dg = cdg;
           moved = true;
           break;
         }
@@ -882,10 +881,13 @@ inline void unproject_rational(const double* D, double xd, double yd, double& xo
 // [Kannala & Brandt, PAMI 2006, eq. 6]
 inline void project_fisheye(const double* D, double X, double Y, double Z, double& xd, double& yd) {
   double r = std::hypot(X, Y);
-  double theta = std::atan2(r, Z);
+  // on the plane z = 1 (a distorted ideal pixel) as CameraModel.distort_points computes it,
+  // else as CameraModel.project does: the same angle
+  const bool plane = Z == 1.0;
+  double theta = plane ? std::atan(r) : std::atan2(r, Z);
   double t2 = theta * theta;
   double theta_d = theta * (1 + t2 * (D[0] + t2 * (D[1] + t2 * (D[2] + t2 * D[3]))));
-  double scale = r > 0 ? theta_d / r : 0.0;
+  double scale = plane ? (r > 1e-12 ? theta_d / r : 1.0) : (r > 0 ? theta_d / r : 0.0);
   xd = X * scale;
   yd = Y * scale;
   if (r == 0 && Z <= 0) xd = yd = nan();  // the backward axis

@@ -1,0 +1,215 @@
+"""The C++ runtime (``dualcam_runtime.hpp``, -O2) against the Python runtime in the same run.
+
+    python bench/cpp_runtime.py [REPEATS]
+
+The frame pair of ``bench/fusion_speed.py`` (rig seed 0, plane at 25 m; 30 narrow boxes, 20
+anywhere in the narrow image and 10 cut by its edge; 30 wide boxes, 15 jittered copies of
+mapped narrow boxes inside R0, 5 grown copies straddling its border, 10 elsewhere) and its
+calib.yaml. C++: ``bench/cpp/runtime_bench.cpp``, compiled here with ``g++ -std=c++17 -O2``
+(single-threaded); Python: ``RigCalibration`` on one core (threadpoolctl and
+``cv2.setNumThreads(1)``). Each time is a median over REPEATS runs (default 300; the C++ runs
+of 10 calls each). "default" is what ``load`` gives by default in both runtimes, the bicubic
+lookup table within 0.0005 px; "exact" the exact chain for every point. Per point: 20,000
+random pixels of the narrow image. "size": each narrow box at the depth its 0.3 m height gives
+(Python through its depth tables, C++ by the exact chain at that depth). Both runtimes must
+keep the same boxes.
+
+Targets (issue 29): map + fuse <= 20 us per frame pair on one core, >= 25x the Python runtime
+and >= 50x the DualCam authors' ~1 ms fusion; per point <= 0.2 us; load <= 50 ms.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from common import median_s
+from fusion_speed import ZETA, make_frame
+from threadpoolctl import threadpool_limits
+
+from dualcam_calib.calib.region import region_r0
+from dualcam_calib.runtime import RigCalibration, cpp_include_dir
+from dualcam_calib.runtime.calibfile import CalibrationFile
+from dualcam_calib.runtime.fusion import fuse
+from dualcam_calib.runtime.mapping import map_narrow_to_wide
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+RECORD = HERE / "results" / "cpp_runtime.json"
+RESULTS_MD = HERE / "RESULTS.md"
+BEGIN, END = "<!-- bench:cpp_runtime begin -->", "<!-- bench:cpp_runtime end -->"
+PAPER_US = 1000.0  # the DualCam authors' fusion per frame pair
+
+
+def compiler() -> str:
+    cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++")
+    if not cxx:
+        sys.exit("no C++ compiler: install g++")
+    return cxx
+
+
+def cpp_times(folder: Path, calib: Path, frame: Path, repeats: int) -> dict[str, Any]:
+    """Compile bench/cpp/runtime_bench.cpp with -O2 and run it: its JSON (microseconds)."""
+    exe = folder / "runtime_bench"
+    subprocess.run([compiler(), "-std=c++17", "-O2", "-Wall", "-Wextra", "-Werror", f"-I{cpp_include_dir()}",
+                    str(HERE / "cpp" / "runtime_bench.cpp"), "-o", str(exe)], check=True)
+    out = subprocess.run([str(exe), str(calib), str(frame), str(repeats)], capture_output=True, text=True,
+                         check=True)
+    return json.loads(out.stdout)
+
+
+def python_times(path: Path, narrow: np.ndarray, wide: np.ndarray, points: np.ndarray,
+                 repeats: int) -> tuple[dict[str, float], dict[str, list[list[int]]]]:
+    """Microseconds per step of the Python runtime, and the boxes it keeps ([source, index])."""
+    cal, exact = RigCalibration.load(path), RigCalibration.load(path, lookup_table=False)
+    c = cal.calibration
+    mapped = cal.map_boxes(narrow)
+    cal.depth_lut()  # built on first use: not part of a frame's time
+    few, fewer = max(5, repeats // 10), max(5, repeats // 30)
+    seconds = {
+        "load": median_s(lambda: RigCalibration.load(path), max(5, repeats // 20)),
+        "load_exact": median_s(lambda: RigCalibration.load(path, lookup_table=False), max(5, repeats // 20)),
+        "map": median_s(lambda: cal.map_boxes(narrow), repeats),
+        "map_exact": median_s(lambda: exact.map_boxes(narrow), few),
+        "fuse": median_s(lambda: fuse(mapped, wide, c.region, ZETA), repeats),
+        "map_fuse": median_s(lambda: cal.fuse(narrow, wide), repeats),
+        "map_fuse_exact": median_s(lambda: exact.fuse(narrow, wide), few),
+        "map_fuse_size": median_s(lambda: cal.fuse(narrow, wide, object_height_m=0.3), few),
+        "point_lut": median_s(lambda: cal.map_points(points), few) / points.shape[0],
+        "point_exact": median_s(lambda: map_narrow_to_wide(c.narrow, c.wide, c.H_wide_from_narrow, points),
+                                fewer) / points.shape[0],
+    }
+    kept = {name: np.stack([r.source, r.index], axis=1).tolist()
+            for name, r in (("default", cal.fuse(narrow, wide)), ("exact", exact.fuse(narrow, wide)))}
+    return {k: v * 1e6 for k, v in seconds.items()}, kept
+
+
+def targets(cpp: dict[str, Any], py: dict[str, float]) -> dict[str, dict[str, Any]]:
+    mf = cpp["map_fuse_us"]
+    return {
+        "map + fuse <= 20 us": {"measured": mf, "met": mf <= 20.0, "unit": "us"},
+        ">= 25x Python": {"measured": py["map_fuse"] / mf, "met": py["map_fuse"] / mf >= 25.0, "unit": "x"},
+        ">= 50x the paper's 1 ms": {"measured": PAPER_US / mf, "met": PAPER_US / mf >= 50.0, "unit": "x"},
+        "per point <= 0.2 us (exact chain)": {"measured": cpp["point_exact_us"],
+                                              "met": cpp["point_exact_us"] <= 0.2, "unit": "us"},
+        "per point <= 0.2 us (table)": {"measured": cpp["point_lut_us"], "met": cpp["point_lut_us"] <= 0.2,
+                                        "unit": "us"},
+        "load <= 50 ms": {"measured": cpp["load_us"] / 1e3, "met": cpp["load_us"] <= 50e3, "unit": "ms"},
+    }
+
+
+def markdown_table(t: dict[str, Any]) -> list[str]:
+    def cell(v: Any, fmt: str) -> str:
+        return "-" if v is None else (format(v, fmt) if fmt and not isinstance(v, str) else str(v))
+
+    lines = ["| " + " | ".join(c[0] for c in t["columns"]) + " |", "|" + "---|" * len(t["columns"])]
+    for row in t["rows"]:
+        lines.append("| " + " | ".join(cell(v, c[1]) for v, c in zip(row, t["columns"], strict=True)) + " |")
+    return lines
+
+
+def section(record: dict[str, Any]) -> str:
+    """This record's section of RESULTS.md (between its markers; the benches' record layout)."""
+    env = record["environment"]
+    modified = " (package modified)" if env["package_modified"] else ""
+    lines = [BEGIN, f"## {record['title']} (`{record['command']}`)", "", record["about"], "",
+             f"*Generated from `bench/results/cpp_runtime.json` by `python bench/cpp_runtime.py`;* measured "
+             f"{env['date']} at commit {env['commit']}{modified}, Python {env['python']}, "
+             f"numpy {env['numpy']}, OpenCV {env['cv2']}, {env['compiler']}, {env['cores']} cores, "
+             f"load average {env['load_average_before']} before, {env['load_average']} after.", ""]
+    for t in record["tables"]:
+        lines += [*markdown_table(t), ""]
+    lines += ["```", *record["notes"], "```", END]
+    return "\n".join(lines) + "\n"
+
+
+def write_results(record: dict[str, Any]) -> None:
+    """bench/results/cpp_runtime.json, and its section of RESULTS.md replaced (or appended)."""
+    RECORD.parent.mkdir(parents=True, exist_ok=True)
+    tmp = RECORD.with_name(RECORD.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=1) + "\n")
+    tmp.replace(RECORD)
+    text = RESULTS_MD.read_text(encoding="utf-8")
+    if BEGIN in text:
+        a, b = text.index(BEGIN), text.index(END) + len(END) + 1
+        text = text[:a] + section(record) + text[b:]
+    else:
+        text = text.rstrip("\n") + "\n\n" + section(record)
+    tmp = RESULTS_MD.with_name(RESULTS_MD.name + ".tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(RESULTS_MD)
+    print(f"wrote {RECORD.relative_to(ROOT)} and its section of {RESULTS_MD.relative_to(ROOT)}")
+
+
+def environment(load_before: float) -> dict[str, Any]:
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(ROOT), *args], capture_output=True, text=True, timeout=30,
+                              check=False).stdout.strip()
+
+    version = subprocess.run([compiler(), "--version"], capture_output=True, text=True).stdout.splitlines()
+    return {"date": dt.date.today().isoformat(), "commit": git("rev-parse", "--short", "HEAD") or None,
+            "package_modified": bool(git("status", "--porcelain", "dualcam_calib")),
+            "python": platform.python_version(), "numpy": np.__version__, "cv2": cv2.__version__,
+            "compiler": version[0] if version else compiler(), "cores": os.cpu_count(),
+            "load_average": round(os.getloadavg()[0], 2), "load_average_before": round(load_before, 2)}
+
+
+def main() -> None:
+    repeats = int(sys.argv[1]) if len(sys.argv) > 1 else 300
+    load_before = os.getloadavg()[0]
+    cv2.setNumThreads(1)
+    with threadpool_limits(1), tempfile.TemporaryDirectory(prefix="dualcam-cpp-") as tmp:
+        folder = Path(tmp)
+        rig, H, narrow, wide = make_frame()
+        path = folder / "calib.yaml"
+        path.write_text(CalibrationFile("bench", "2026-01-01T00:00:00+00:00", "bench", rig.narrow, rig.wide,
+                                        H, region_r0(rig.narrow, rig.wide, H), ZETA, rig.R_wide_from_narrow,
+                                        rig.t_wide_from_narrow_m).dumps())
+        points = np.random.default_rng(0).uniform([-0.5, -0.5], [1919.5, 1079.5], (20000, 2))
+        frame = folder / "frame.f64"
+        np.concatenate([[narrow.shape[0], wide.shape[0]], narrow.ravel(), wide.ravel(), [points.shape[0]],
+                        points.ravel()]).tofile(frame)
+        cpp = cpp_times(folder, path, frame, repeats)
+        py, kept = python_times(path, narrow, wide, points, repeats)
+    same = cpp["kept"] == kept["default"] and cpp["kept_exact"] == kept["exact"]
+    steps = [("load (default)", "load_us", "load"), ("load (exact chain)", "load_exact_us", "load_exact"),
+             ("map (default)", "map_us", "map"), ("map (exact chain)", "map_exact_us", "map_exact"),
+             ("fuse", "fuse_us", "fuse"), ("map + fuse (default)", "map_fuse_us", "map_fuse"),
+             ("map + fuse (exact chain)", "map_fuse_exact_us", "map_fuse_exact"),
+             ("map + fuse (size)", "map_fuse_size_exact_us", "map_fuse_size"),
+             ("per point (default)", "point_lut_us", "point_lut"),
+             ("per point (exact chain)", "point_exact_us", "point_exact")]
+    table = {"title": "", "columns": [["step", ""], ["C++ us", ".3f"], ["Python us", ".2f"],
+                                      ["Python / C++", ".1f"]],
+             "rows": [[name, cpp[c], py[p], py[p] / cpp[c]] for name, c, p in steps]}
+    goals = targets(cpp, py)
+    notes = [
+        f"lookup table: {cpp['lut_nodes'][0]} x {cpp['lut_nodes'][1]} nodes, "
+        f"step {cpp['lut_step_px']:.1f} px, max_error_px {cpp['lut_max_error_px']:.2e}; "
+        f"mapped boxes, table - exact chain: {cpp['lut_vs_exact_boxes_px']:.1e} px",
+        f"kept: narrow {cpp['kept_narrow']}/30, wide {cpp['kept_wide']}/30; "
+        f"C++ == Python (default and exact chain): {same}",
+        "targets: " + "; ".join(f"{name} ({'met' if g['met'] else 'MISSED'}: {g['measured']:.3g} {g['unit']})"
+                                for name, g in goals.items()),
+    ]
+    about = "\n\n".join(p for p in (__doc__ or "").strip().split("\n\n") if not p.startswith("    "))
+    record = {"bench": "cpp_runtime", "title": "C++ runtime against the Python runtime (issue 29)",
+              "command": " ".join(["python", "bench/cpp_runtime.py", *sys.argv[1:]]),
+              "about": about.replace("``", "`"), "environment": environment(load_before), "tables": [table],
+              "notes": notes, "data": {"cpp": cpp, "python_us": py, "targets": goals, "same_kept": same}}
+    print(section(record))
+    write_results(record)
+
+
+if __name__ == "__main__":
+    main()
