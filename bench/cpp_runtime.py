@@ -176,9 +176,10 @@ def main() -> None:
                                         H, region_r0(rig.narrow, rig.wide, H), ZETA, rig.R_wide_from_narrow,
                                         rig.t_wide_from_narrow_m).dumps())
         points = np.random.default_rng(0).uniform([-0.5, -0.5], [1919.5, 1079.5], (20000, 2))
-        frame = folder / "frame.f64"
-        np.concatenate([[narrow.shape[0], wide.shape[0]], narrow.ravel(), wide.ravel(), [points.shape[0]],
-                        points.ravel()]).tofile(frame)
+        frame = folder / "frame.txt"
+        numbers = np.concatenate([[narrow.shape[0], wide.shape[0]], narrow.ravel(), wide.ravel(),
+                                  [points.shape[0]], points.ravel()])
+        frame.write_text(" ".join(map(repr, numbers.tolist())) + "\n")
         cpp = cpp_times(folder, path, frame, repeats)
         py, kept = python_times(path, narrow, wide, points, repeats)
     same = cpp["kept"] == kept["default"] and cpp["kept_exact"] == kept["exact"]

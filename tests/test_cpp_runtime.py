@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 import pytest
 from pairings import RANGE, SAMPLE, calibration, rigs, write_calibrations
+from test_calibfile import _leaves
 
 from dualcam_calib.errors import DualcamError, InputError
 from dualcam_calib.geometry.polygon import Region
@@ -209,17 +210,6 @@ _TEXTS = ["abc", "NaN", "nan", "inf", "-Infinity", "null", "true", "'x'", '"x"',
           "- 1", "#", "", " ", "x: 1", "\t", "0x1F", "1_000", "\u00e9", "\\", "'", '"', "1e400", "-0", "01",
           "1.", ".5", "[1,]", '{"a" 1}', '"\\u00e9"', '"\\q"', '"a\tb"', "\ufeff1", "9" * 30]
 _NUMBER = re.compile(r"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
-
-
-def _leaves(value: Any, path: tuple = ()) -> list[tuple]:
-    out = [path]
-    if isinstance(value, dict):
-        for k, v in value.items():
-            out += _leaves(v, (*path, k))
-    elif isinstance(value, list):
-        for i, v in enumerate(value):
-            out += _leaves(v, (*path, i))
-    return out
 
 
 def _variants(text: str, seed: int, n: int) -> list[str]:

@@ -3,7 +3,7 @@
 // each way keeps, as [source, index] pairs).
 //
 //   runtime_bench CALIB FRAME REPEATS
-// FRAME: raw float64 [n, m, n x 4 narrow boxes, m x 4 wide boxes, P, P x 2 points].
+// FRAME: text, the numbers n, m, n x 4 narrow boxes, m x 4 wide boxes, P, P x 2 points.
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
@@ -15,13 +15,12 @@
 
 namespace {
 
-std::vector<double> read_f64(const char* path) {
+// the frame's numbers, whitespace-separated (written with repr: they read back exactly)
+std::vector<double> read_numbers(const char* path) {
   std::vector<double> v;
-  std::FILE* f = std::fopen(path, "rb");
+  std::FILE* f = std::fopen(path, "r");
   if (!f) return v;
-  double buf[4096];
-  std::size_t got;
-  while ((got = std::fread(buf, sizeof(double), 4096, f)) > 0) v.insert(v.end(), buf, buf + got);
+  for (double x; std::fscanf(f, "%lf", &x) == 1;) v.push_back(x);
   std::fclose(f);
   return v;
 }
@@ -48,7 +47,7 @@ double median_us(F&& fn, int repeats, int inner = 1) {
 int main(int argc, char** argv) {
   if (argc < 4) return 2;
   int repeats = std::atoi(argv[3]);
-  std::vector<double> f = read_f64(argv[2]);
+  std::vector<double> f = read_numbers(argv[2]);
   std::size_t n = static_cast<std::size_t>(f[0]), m = static_cast<std::size_t>(f[1]);
   std::vector<dualcam::Box> narrow(n), wide(m);
   for (std::size_t i = 0; i < n; ++i) narrow[i] = {f[2 + 4 * i], f[3 + 4 * i], f[4 + 4 * i], f[5 + 4 * i]};

@@ -3,12 +3,12 @@
 // the wide camera, fuse the two detectors' boxes (Algorithm 1). The same rules and numbers as the
 // Python runtime (dualcam_calib.runtime: calibfile.py, mapping.py, fusion.py, rig.py).
 //
-//     #include "dualcam_runtime.hpp"        // g++ -std=c++17 -O2 -I$(python -c "import
-//                                           //   dualcam_calib.runtime as r; print(r.cpp_include_dir())")
+//     // g++ -std=c++17 -O2 -I"$(python -c 'import dualcam_calib.runtime as r; print(r.cpp_include_dir())')"
+//     #include "dualcam_runtime.hpp"
 //     dualcam::Error err;
-//     dualcam::Rig rig = dualcam::Rig::load("calib.yaml", err);          // no exceptions
+//     const dualcam::Rig rig = dualcam::Rig::load("calib.yaml", err);    // no exceptions
 //     if (err) { std::fprintf(stderr, "%s\n", err.message().c_str()); return 2; }
-//     dualcam::FusionResult fused;
+//     dualcam::FusionResult fused;                // boxes, source, index, scores, classes
 //     err = rig.fuse({narrow_boxes, narrow_scores, narrow_classes},
 //                    {wide_boxes, wide_scores, wide_classes}, fused);
 //
@@ -55,9 +55,9 @@
 namespace dualcam {
 
 inline constexpr const char* kSchema = "dualcam-calib/1";
-//: the IoU tie tolerance of the fusion rule (fusion.TIE_RTOL)
+// the IoU tie tolerance of the fusion rule (fusion.TIE_RTOL)
 inline constexpr double kTieRtol = 1e-12;
-//: the objects' depth range when a calibration gives none (mapping.DEFAULT_DEPTH_RANGE_M)
+// the objects' depth range when a calibration gives none (mapping.DEFAULT_DEPTH_RANGE_M)
 inline constexpr double kDefaultDepthRangeM[2] = {20.0, 200.0};
 
 struct Point {
@@ -325,7 +325,7 @@ inline std::string repr(const Json& v) {
   return "";
 }
 
-//: nesting deeper than this is refused (the project writes 4 levels; Python's json recurses)
+// nesting deeper than this is refused (the project writes 4 levels; Python's json recurses)
 inline constexpr int kMaxDepth = 64;
 
 // json.loads(text, parse_constant=<refuse>) of one value, as Python's C scanner reads it; on
@@ -1112,7 +1112,7 @@ inline int orient_exact(double ax, double ay, double bx, double by, double cx, d
   return det.sign;
 }
 
-//: Shewchuk's ccwerrboundA for orient2d ["Adaptive precision floating-point arithmetic", DCG 18(3), 1997]
+// Shewchuk's ccwerrboundA for orient2d ["Adaptive precision floating-point arithmetic", DCG 18(3), 1997]
 inline constexpr double kCcwErrBound = (3.0 + 16.0 * 0x1p-53) * 0x1p-53;
 
 }  // namespace detail
@@ -1218,6 +1218,10 @@ class Region {
 
   // Is the box (positive area or not) a subset of the closed polygon? (fusion.boxes_inside_region)
   bool contains_box(const Box& b) const;
+  // The same for a box of positive area within the bbox, given area(box & polygon) and the
+  // float filter's touch (rect_area) [fusion._inside]: no edge meets the open box, and it is
+  // inside rather than outside.
+  bool box_inside(const Box& b, double area_inside, double touch) const;
 
   // area(rect & polygon) by Green's theorem (predicates.rect_areas_t), and with tol > 0 the float
   // filter of "a non-vertical edge meets the open rect" (>= 1 surely, 0 surely not, else unsure)
@@ -1409,22 +1413,26 @@ class Region {
 inline bool Region::contains_box(const Box& b) const {
   if (!(b.x0 >= bbox_.x0 && b.y0 >= bbox_.y0 && b.x1 <= bbox_.x1 && b.y1 <= bbox_.y1)) return false;
   if (b.x1 == b.x0 || b.y1 == b.y0) return segment_inside(b.x0, b.y0, b.x1, b.y1);
-  Box r{std::max(b.x0, bbox_.x0), std::max(b.y0, bbox_.y0), std::min(b.x1, bbox_.x1), std::min(b.y1, bbox_.y1)};
   double t = 0.0;
-  double g = rect_area(r, tol_, &t);
+  double g = rect_area(b, tol_, &t);  // within the bbox: the box is its own clipped rect
+  return box_inside(b, g, t);
+}
+
+inline bool Region::box_inside(const Box& b, double g, double touch) const {
   double a = (b.x1 - b.x0) * (b.y1 - b.y0);
   double ratio = g / (a > 0 ? a : 1.0);
   bool tiny = a < 1e-250;
   bool clear;
   if (tol_ > 0.0) {
-    clear = t < 1.0;
+    clear = touch < 1.0;
     if (clear && has_vertical_edges() && vertical_edge_meets(b)) clear = false;
-    if (clear && t > 0.0) clear = misses_boundary(b);
+    if (clear && touch > 0.0) clear = misses_boundary(b);
   } else {
-    if (!(tiny || ratio > 0.25)) return false;
+    if (!(tiny || ratio > 0.25)) return false;  // outside whether or not it meets the boundary
     clear = misses_boundary(b);
   }
-  // the open box misses the boundary: wholly inside or outside, and the area tells which
+  // the open box misses the boundary: wholly inside or wholly outside, and its area inside
+  // (area(B) or 0, to ~1e-15 relative) tells which; for sub-ulp boxes the centre's exact test
   bool verdict = ratio > 0.5;
   if (clear && (tiny || (ratio > 0.25 && ratio < 0.75)))
     verdict = point_inside(0.5 * (b.x0 + b.x1), 0.5 * (b.y0 + b.y1));
@@ -1569,26 +1577,8 @@ inline Error fuse_mapped(const Detections& narrow_mapped, const Detections& wide
     bool within = b.x0 >= bb.x0 && b.y0 >= bb.y0 && b.x1 <= bb.x1 && b.y1 <= bb.y1;
     while (at < wj.size() && wj[at] < k) ++at;
     if (!within) continue;
-    if (b.x1 == b.x0 || b.y1 == b.y0) {
-      inside[k] = region.segment_inside(b.x0, b.y0, b.x1, b.y1);
-      continue;
-    }
-    double a = (b.x1 - b.x0) * (b.y1 - b.y0);
-    double ratio = g[at] / (a > 0 ? a : 1.0);
-    bool tiny = a < 1e-250, clear;
-    if (tol > 0.0) {
-      double t = touch[at];
-      clear = t < 1.0;
-      if (clear && region.has_vertical_edges() && region.vertical_edge_meets(b)) clear = false;
-      if (clear && t > 0.0) clear = region.misses_boundary(b);
-    } else {
-      if (!(tiny || ratio > 0.25)) continue;
-      clear = region.misses_boundary(b);
-    }
-    bool verdict = ratio > 0.5;
-    if (clear && (tiny || (ratio > 0.25 && ratio < 0.75)))
-      verdict = region.point_inside(0.5 * (b.x0 + b.x1), 0.5 * (b.y0 + b.y1));
-    inside[k] = clear && verdict;
+    inside[k] = (b.x1 == b.x0 || b.y1 == b.y0) ? region.segment_inside(b.x0, b.y0, b.x1, b.y1)
+                                                : region.box_inside(b, g[at], touch[at]);
   }
   // step 2: the pairs (narrow box, live wide box) overlapping with positive area
   std::vector<Box>& live = S.live;
@@ -1919,8 +1909,9 @@ struct LoadOptions {
   int max_image_side_px = 1 << 16;
 };
 
-// A loaded calibration, ready to map and fuse (rig.RigCalibration). Immutable after load: every
-// method is const and may be called from several threads at once.
+// A loaded calibration, ready to map and fuse (rig.RigCalibration). Every method is const and may
+// be called from several threads at once; the fields are the file's, to read (the lookup table
+// was built for them: changing them would not rebuild it).
 class Rig {
  public:
   std::string rig_name, created_utc, generator;
@@ -1988,24 +1979,13 @@ class Rig {
   // exact): the lookup table where the rig has one, the exact chain elsewhere; a box any of whose
   // outline points has no wide pixel is a NaN row (mapping.map_boxes).
   Error map_boxes(Span<Box> boxes, std::vector<Box>& out, int samples_per_edge = 8) const {
-    out.clear();
-    if (Error e = detail::check_boxes(boxes, "boxes", false)) return e;
-    if (Error e = check_samples(samples_per_edge)) return e;
-    out.resize(boxes.size);
-    const OutlineWeights w(samples_per_edge);
-    for (std::size_t i = 0; i < boxes.size; ++i) out[i] = map_box(boxes[i], w);
-    return Error();
+    return map_each(boxes, out, samples_per_edge, [this](const Box& b, const OutlineWeights& w) { return map_box(b, w); });
   }
   // The same through the exact chain for every point (the reference).
   Error map_boxes_exact(Span<Box> boxes, std::vector<Box>& out, int samples_per_edge = 8) const {
-    out.clear();
-    if (Error e = detail::check_boxes(boxes, "boxes", false)) return e;
-    if (Error e = check_samples(samples_per_edge)) return e;
-    out.resize(boxes.size);
-    const OutlineWeights w(samples_per_edge);
-    for (std::size_t i = 0; i < boxes.size; ++i)
-      out[i] = map_outline(boxes[i], w, [this](Point p) { return map_point_exact(p); });
-    return Error();
+    return map_each(boxes, out, samples_per_edge, [this](const Box& b, const OutlineWeights& w) {
+      return map_outline(b, w, [this](Point p) { return map_point_exact(p); });
+    });
   }
   // Each box at its depth (one number or one per box; a NaN depth: the homography instead), exact.
   Error map_boxes_at_depth(Span<Box> boxes, Span<double> depth_m, std::vector<Box>& out, int samples_per_edge = 8) const {
@@ -2015,7 +1995,7 @@ class Rig {
     if (Error e = check_depths(depth_m, boxes.size, "depth_m")) return e;
     if (Error e = check_extrinsics()) return e;
     out.resize(boxes.size);
-    const OutlineWeights w(samples_per_edge);
+    const OutlineWeights& w = weights(samples_per_edge);
     for (std::size_t i = 0; i < boxes.size; ++i) {
       double d = depth_m.size == 1 ? depth_m[0] : depth_m[i];
       if (std::isnan(d)) out[i] = map_box(boxes[i], w);
@@ -2090,6 +2070,23 @@ class Rig {
 
   static double p_dot(const double* row, Point p) { return p.x * row[0] + p.y * row[1]; }
 
+  // validated boxes, each mapped by map(box, weights)
+  template <class Map>
+  Error map_each(Span<Box> boxes, std::vector<Box>& out, int samples_per_edge, const Map& map) const {
+    out.clear();
+    if (Error e = detail::check_boxes(boxes, "boxes", false)) return e;
+    if (Error e = check_samples(samples_per_edge)) return e;
+    out.resize(boxes.size);
+    const OutlineWeights& w = weights(samples_per_edge);
+    for (std::size_t i = 0; i < boxes.size; ++i) out[i] = map(boxes[i], w);
+    return Error();
+  }
+  // the outline weights of s samples per edge, kept per thread for the last s asked for
+  static const OutlineWeights& weights(int s) {
+    static thread_local OutlineWeights w(8);
+    if (w.s != s) w = OutlineWeights(s);
+    return w;
+  }
   // a box through the homography: the table where there is one, else the exact chain
   Box map_box(const Box& b, const OutlineWeights& w) const {
     auto exact = [this](Point p) { return map_point_exact(p); };
