@@ -87,6 +87,7 @@ struct Span {
   Span() = default;
   Span(const T* d, std::size_t n) : data(d), size(n) {}
   Span(const std::vector<T>& v) : data(v.data()), size(v.size()) {}  // NOLINT: implicit on purpose
+  Span(const std::vector<T>&&) = delete;  // a view of a temporary would dangle
   template <std::size_t N>
   Span(const T (&a)[N]) : data(a), size(N) {}  // NOLINT
   const T& operator[](std::size_t i) const { return data[i]; }
