@@ -99,12 +99,19 @@ int main(int argc, char** argv) {
   }
   double t_size = median_us([&] { rig.fuse({narrow, {}, {}}, {wide, {}, {}}, res, size); sink = sink + res.index.size(); },
                             std::max(5, repeats / 10));
-  double t_point_exact =
-      median_us([&] { for (const auto& p : pts) { dualcam::Point q = rig.map_point_exact(p); sink = sink + q.x; } },
-                repeats / 10 + 5) / static_cast<double>(np);
-  double t_point_lut =
-      median_us([&] { for (const auto& p : pts) { dualcam::Point q = rig.map_point(p); sink = sink + q.x; } },
-                repeats / 10 + 5) / static_cast<double>(np);
+  // per point: batches of 1,000 of the points in turn (a batch of ~0.2 ms is rarely preempted on
+  // a shared machine, all 20,000 at once often is)
+  const std::size_t batch = std::min<std::size_t>(1000, np);
+  std::size_t at = 0;
+  auto next = [&] { return at = (at + batch) % (np - batch + 1); };
+  double t_point_exact = median_us([&] {
+                           const std::size_t a = next();
+                           for (std::size_t i = a; i < a + batch; ++i) sink = sink + rig.map_point_exact(pts[i]).x;
+                         }, std::max(50, repeats)) / static_cast<double>(batch);
+  double t_point_lut = median_us([&] {
+                         const std::size_t a = next();
+                         for (std::size_t i = a; i < a + batch; ++i) sink = sink + rig.map_point(pts[i]).x;
+                       }, std::max(50, repeats), 10) / static_cast<double>(batch);
   const auto& lut = rig.lut();
   rig.fuse({narrow, {}, {}}, {wide, {}, {}}, res);
   exact.fuse({narrow, {}, {}}, {wide, {}, {}}, res_exact);
