@@ -476,7 +476,8 @@ def test_model_is_immutable() -> None:
         cam.camera_matrix[0, 0] = 1.0
     with pytest.raises(ValueError, match="read-only"):
         cam.distortion[0] = 1.0
-    assert set(MODELS) == {"opencv-radtan", "opencv-rational", "opencv-fisheye"}
+    assert set(MODELS) == {"opencv-radtan", "opencv-rational", "opencv-fisheye", "opencv-thinprism",
+                           "opencv-tilted", "fisheye-radtan-thinprism"}  # tests/test_lens_models.py
 
 
 @pytest.mark.parametrize("fx", [800.0, 2150.0, 5000.0])

@@ -2,8 +2,10 @@
 
 ``CameraModel.project_with_jacobians`` and the bundle's block Jacobian (intrinsics, then per
 view rvec and tvec) must equal what ``cv2.projectPoints`` / ``cv2.fisheye.projectPoints``
-return for the same model (their Jacobians are analytic too, written apart from ours), and the
-rig Jacobian (two cameras, the rig transform, one pose per instant) must equal central
+return for the same model (their Jacobians are analytic too, written apart from ours; the 12-
+and 14-coefficient models included, their tilt derivatives too), every model's (also
+``fisheye-radtan-thinprism``, which OpenCV lacks) must equal central differences, and the rig
+Jacobian (two cameras, the rig transform, one pose per instant) must equal central
 differences of the rig residual.
 """
 
@@ -12,7 +14,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
-from test_camera import CAMERAS
+from test_camera import CAMERAS as OLD_CAMERAS
+from test_lens_models import NEW_CAMERAS
 
 from dualcam_calib.calib import bundle
 from dualcam_calib.calib.bundle import Observations, bundle_adjust, project_views, rig_bundle_adjust
@@ -20,6 +23,7 @@ from dualcam_calib.geometry.camera import CameraModel
 from dualcam_calib.geometry.poses import rotated_jacobian, rotation_from_rotvec
 
 SEED = 7
+CAMERAS = {**OLD_CAMERAS, **NEW_CAMERAS}
 
 
 def _points(camera: CameraModel, rng: np.random.Generator, n: int = 400) -> np.ndarray:
@@ -96,7 +100,8 @@ def _views(camera: CameraModel, rng: np.random.Generator, n_views: int = 5
     return rv, tv, Observations.from_views([obj] * n_views, list(img.reshape(n_views, -1, 2)))
 
 
-@pytest.mark.parametrize("name", ["radtan", "rational", "fisheye", "fisheye-strong125"])
+@pytest.mark.parametrize("name", ["radtan", "rational", "fisheye", "fisheye-strong125", "thinprism",
+                                  "tilted", "tilted-wide"])
 def test_bundle_jacobian_equals_opencv(name: str) -> None:
     cam = CAMERAS[name]
     if cam.camera_matrix[0, 1] != 0:

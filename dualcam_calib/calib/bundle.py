@@ -24,7 +24,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from ..errors import CalibrationError
-from ..geometry.camera import MODEL_N_COEFFS, CameraModel
+from ..geometry.camera import DISTORTION_NAMES, CameraModel
 from ..geometry.poses import rotated_jacobian, rotation_from_rotvec
 
 #: residual given to a point that cannot be projected (behind a perspective camera)
@@ -33,9 +33,7 @@ _INVALID_RESIDUAL_PX = 1e3
 
 def intrinsic_names(model: str) -> tuple[str, ...]:
     """Names of the intrinsic parameters in solver order."""
-    dist = ("k1", "k2", "k3", "k4") if model == "opencv-fisheye" else (
-        ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")[: MODEL_N_COEFFS[model]])
-    return ("fx", "fy", "cx", "cy", *dist)
+    return ("fx", "fy", "cx", "cy", *DISTORTION_NAMES[model])
 
 
 def camera_from_params(model: str, size: tuple[int, int], theta: np.ndarray) -> CameraModel:

@@ -31,7 +31,8 @@ def intrinsics(
     out: Annotated[Path, typer.Option(help="Camera block YAML to write (JSON data beside it).")] = Path(
         "camera.yaml"),
     model: Annotated[str, typer.Option(help="Override rig.yaml: auto, opencv-radtan, "
-                                            "opencv-rational, opencv-fisheye.")] = "",
+                                            "opencv-rational, opencv-fisheye, opencv-thinprism, "
+                                            "opencv-tilted, fisheye-radtan-thinprism.")] = "",
     cache: Annotated[Path | None, typer.Option(help="Detection cache folder "
                                                     "(default $DUALCAM_CACHE or ~/.cache).")] = None,
     no_cache: Annotated[bool, typer.Option("--no-cache", help="Do not read or write the cache.")] = False,

@@ -17,16 +17,38 @@ Three spaces appear for every camera:
 Models (distortion in OpenCV's coefficient order):
     * ``opencv-radtan``: ``k1 k2 p1 p2 k3`` (Brown-Conrady, ``cv2.projectPoints`` with 5 terms);
     * ``opencv-rational``: ``k1 k2 p1 p2 k3 k4 k5 k6`` (rational radial, 8 terms);
+    * ``opencv-thinprism``: ``k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4`` (12 terms,
+      ``cv2.CALIB_THIN_PRISM_MODEL``);
+    * ``opencv-tilted``: ``k1 k2 p1 p2 k3 k4 k5 k6 s1 s2 s3 s4 tauX tauY`` (14 terms,
+      ``cv2.CALIB_TILTED_MODEL``: a sensor tilted against the lens);
     * ``opencv-fisheye``: ``k1 k2 k3 k4`` (Kannala-Brandt equidistant polynomial,
       ``cv2.fisheye``): ``theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)``
-      [Kannala & Brandt, PAMI 2006, eq. 6].
+      [Kannala & Brandt, PAMI 2006, eq. 6];
+    * ``fisheye-radtan-thinprism``: ``k1 k2 k3 k4 p1 p2 s1 s2 s3 s4``, a decentred fisheye:
+      Kannala-Brandt as ``opencv-fisheye``, then Brown's tangential and the thin-prism terms on
+      the Kannala-Brandt point. It is COLMAP's ``RAD_TAN_THIN_PRISM_FISHEYE`` (Meta's Project
+      Aria "Fisheye624") with its radial terms k4, k5 zero; COLMAP's ``k0..k3, p0, p1, s0..s3``
+      are our ``k1..k4, p2, p1, s1..s4`` (COLMAP's p0 multiplies ``r^2 + 2 x^2``, as OpenCV's p2
+      does). With ``s = 0`` it is the ``fisheye_t`` lens of ``shared/tools/rigsim``. It is *not*
+      COLMAP's ``THIN_PRISM_FISHEYE``, which applies its tangential and prism terms to the
+      equidistant point ``theta (x, y) / r`` before the radial polynomial, not after it.
 
-``camera_matrix`` is applied as the full upper-triangular matrix (skew included, which only
-the fisheye calibration can estimate).
+With ``(x, y) = (X/Z, Y/Z)`` and ``r^2 = x^2 + y^2``, the perspective models are [OpenCV,
+``cv::projectPoints``]::
 
-Undistortion is solved by Newton's method with a backtracking line search to machine
-precision, not by OpenCV's fixed-point iteration, which stops early (5 iterations by default)
-and drifts in the corners of strongly distorted images.
+    g  = (1 + k1 r^2 + k2 r^4 + k3 r^6) / (1 + k4 r^2 + k5 r^4 + k6 r^6)
+    x' = x g + 2 p1 x y + p2 (r^2 + 2 x^2) + s1 r^2 + s2 r^4
+    y' = y g + p1 (r^2 + 2 y^2) + 2 p2 x y + s3 r^2 + s4 r^4
+    (u, v, w) = T(tauX, tauY) (x', y', 1);   x_d = u / w,  y_d = v / w
+
+(coefficients a model does not have are zero; ``T`` is the identity unless tilted:
+``T = [[R22, 0, -R02], [0, R22, -R12], [0, 0, 1]] R`` with ``R = R_y(tauY) R_x(tauX)``,
+``R_x(a) = [[1, 0, 0], [0, cos a, sin a], [0, -sin a, cos a]]``,
+``R_y(b) = [[cos b, 0, -sin b], [0, 1, 0], [sin b, 0, cos b]]``, OpenCV's
+``computeTiltProjectionMatrix``). The fisheye models take ``theta = atan2(sqrt(X^2 + Y^2), Z)``,
+``(x', y') = theta_d (X, Y) / sqrt(X^2 + Y^2)`` and, for ``fisheye-radtan-thinprism``, the same
+tangential and prism terms on ``(x', y')`` with ``g = 1`` and ``r^2 = x'^2 + y'^2``. Pixels are
+``K (x_d, y_d, 1)``.
 """
 
 from __future__ import annotations
@@ -43,8 +65,25 @@ MODEL_N_COEFFS: dict[str, int] = {
     "opencv-radtan": 5,
     "opencv-rational": 8,
     "opencv-fisheye": 4,
+    "opencv-thinprism": 12,
+    "opencv-tilted": 14,
+    "fisheye-radtan-thinprism": 10,
 }
 MODELS = tuple(MODEL_N_COEFFS)
+#: The models that map the angle from the axis (Kannala-Brandt): they project rays at and
+#: beyond 90 deg, and their undistortion returns NaN there.
+FISHEYE_MODELS = frozenset({"opencv-fisheye", "fisheye-radtan-thinprism"})
+_RATIONAL = ("k1", "k2", "p1", "p2", "k3", "k4", "k5", "k6")
+_PRISM = ("s1", "s2", "s3", "s4")
+#: Lens-model name -> names of its distortion coefficients, in order.
+DISTORTION_NAMES: dict[str, tuple[str, ...]] = {
+    "opencv-radtan": _RATIONAL[:5],
+    "opencv-rational": _RATIONAL,
+    "opencv-fisheye": ("k1", "k2", "k3", "k4"),
+    "opencv-thinprism": (*_RATIONAL, *_PRISM),
+    "opencv-tilted": (*_RATIONAL, *_PRISM, "tauX", "tauY"),
+    "fisheye-radtan-thinprism": ("k1", "k2", "k3", "k4", "p1", "p2", *_PRISM),
+}
 
 _NEWTON_MAX_ITER = 60
 _NEWTON_TOL = 1e-13  # normalized units: 2e-10 px at f = 2000 px, far below any need
@@ -95,6 +134,114 @@ def _newton(x: np.ndarray, target: np.ndarray, forward: Any, step_fn: Any, norm:
         active = active[moved]
         active = active[err[active] > tol]
     return x
+
+
+def _brown(x: np.ndarray, y: np.ndarray, g: Any, dg: Any, p1: float, p2: float,
+           prism: np.ndarray | None, jac: bool = True) -> tuple[np.ndarray, ...]:
+    """Radial factor ``g``, Brown's tangential and the thin-prism terms (module docstring).
+
+    Returns ``(x', y')`` and, with ``jac``, ``d(x', y')/d(x, y)`` as ``j11, j12, j21, j22``
+    (``dg`` is ``dg/d(r^2)``; ``j21`` is ``j12`` itself without prism terms).
+    """
+    r2 = x * x + y * y
+    xd = x * g + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * g + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    if prism is not None:
+        s1, s2, s3, s4 = prism
+        xd = xd + r2 * (s1 + s2 * r2)
+        yd = yd + r2 * (s3 + s4 * r2)
+    if not jac:
+        return xd, yd
+    j11 = g + 2 * x * x * dg + 2 * p1 * y + 6 * p2 * x
+    j12 = 2 * x * y * dg + 2 * p1 * x + 2 * p2 * y
+    j22 = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x
+    j21 = j12
+    if prism is not None:
+        cx, cy = 2 * (s1 + 2 * s2 * r2), 2 * (s3 + 2 * s4 * r2)  # d(prism)/d(r^2) times 2
+        j11, j12, j21, j22 = j11 + cx * x, j12 + cx * y, j21 + cy * x, j22 + cy * y
+    return xd, yd, j11, j12, j21, j22
+
+
+def _brown_coefficient_jacobian(x: np.ndarray, y: np.ndarray, prism: bool
+                                ) -> tuple[np.ndarray, ...]:
+    """d(x', y')/d(p1, p2[, s1..s4]) of :func:`_brown`: (N, 2, 2) or (N, 2, 6)."""
+    r2 = x * x + y * y
+    cols = [(2 * x * y, r2 + 2 * y * y), (r2 + 2 * x * x, 2 * x * y)]
+    if prism:
+        zero = np.zeros_like(r2)
+        cols += [(r2, zero), (r2 * r2, zero), (zero, r2), (zero, r2 * r2)]
+    return np.stack([np.stack(c, axis=1) for c in cols], axis=2)
+
+
+def tilt_matrices(tau_x: float, tau_y: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """OpenCV's tilted-sensor projection ``T`` and ``dT/dtauX``, ``dT/dtauY`` (each 3x3).
+
+    ``T = [[R22, 0, -R02], [0, R22, -R12], [0, 0, 1]] R``, ``R = R_y(tauY) R_x(tauX)``
+    (``computeTiltProjectionMatrix`` in OpenCV's calib3d/src/distortion_model.hpp).
+    """
+    cx, sx, cy, sy = np.cos(tau_x), np.sin(tau_x), np.cos(tau_y), np.sin(tau_y)
+    rx = np.array([[1, 0, 0], [0, cx, sx], [0, -sx, cx]])
+    ry = np.array([[cy, 0, -sy], [0, 1, 0], [sy, 0, cy]])
+    drx = np.array([[0, 0, 0], [0, -sx, cx], [0, -cx, -sx]])
+    dry = np.array([[-sy, 0, -cy], [0, 0, 0], [cy, 0, -sy]])
+
+    def proj(R: np.ndarray, one: float) -> np.ndarray:  # linear in R but for the 1
+        return np.array([[R[2, 2], 0, -R[0, 2]], [0, R[2, 2], -R[1, 2]], [0, 0, one]])
+
+    R = ry @ rx
+    dRx, dRy = ry @ drx, dry @ rx
+    return (proj(R, 1.0) @ R, proj(dRx, 0.0) @ R + proj(R, 1.0) @ dRx,
+            proj(dRy, 0.0) @ R + proj(R, 1.0) @ dRy)
+
+
+def _solve2(j: tuple[np.ndarray, ...] | list[np.ndarray], res: np.ndarray) -> np.ndarray:
+    """Newton step ``J^-1 res`` for per-point 2x2 Jacobians ``j = (j11, j12, j21, j22)``;
+    0 where J is singular."""
+    j11, j12, j21, j22 = j
+    det = j11 * j22 - j12 * j21
+    with np.errstate(invalid="ignore", divide="ignore"):
+        step = np.stack([(j22 * res[:, 0] - j12 * res[:, 1]) / det,
+                         (j11 * res[:, 1] - j21 * res[:, 0]) / det], axis=1)
+    step[~np.isfinite(step)] = 0.0
+    return step
+
+
+def _sqnorm(r: np.ndarray) -> np.ndarray:
+    return r[:, 0] * r[:, 0] + r[:, 1] * r[:, 1]
+
+
+def _apply_tilt(T: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """The homography ``T`` on normalized points (N, 2), as OpenCV applies it (``1 / w``,
+    with w = 0 left unscaled)."""
+    u = T[0, 0] * xy[:, 0] + T[0, 1] * xy[:, 1] + T[0, 2]
+    v = T[1, 0] * xy[:, 0] + T[1, 1] * xy[:, 1] + T[1, 2]
+    w = T[2, 0] * xy[:, 0] + T[2, 1] * xy[:, 1] + T[2, 2]
+    with np.errstate(divide="ignore"):
+        inv = np.where(w != 0, 1.0 / w, 1.0)
+    return np.stack([u * inv, v * inv], axis=1)
+
+
+def _tilt_with_jacobians(tilt: tuple[np.ndarray, np.ndarray, np.ndarray], xd: np.ndarray,
+                         yd: np.ndarray, J_pt: np.ndarray, J_d: np.ndarray
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The sensor tilt after the lens terms, chained onto their Jacobians (N, 2, k); the last
+    two columns of ``J_d`` (tauX, tauY) are filled."""
+    T, dTx, dTy = tilt
+    u = T[0, 0] * xd + T[0, 1] * yd + T[0, 2]
+    v = T[1, 0] * xd + T[1, 1] * yd + T[1, 2]
+    iw = 1.0 / (T[2, 0] * xd + T[2, 1] * yd + T[2, 2])
+    xt, yt = u * iw, v * iw
+    # d(u/w, v/w)/d(xd, yd) = ([[T00, T01], [T10, T11]] - (xt, yt) (T20, T21)) / w
+    A = np.empty((xd.shape[0], 2, 2))
+    A[:, 0, 0], A[:, 0, 1] = (T[0, 0] - xt * T[2, 0]) * iw, (T[0, 1] - xt * T[2, 1]) * iw
+    A[:, 1, 0], A[:, 1, 1] = (T[1, 0] - yt * T[2, 0]) * iw, (T[1, 1] - yt * T[2, 1]) * iw
+    J_pt, J_d = A @ J_pt, A @ J_d
+    for col, dT in ((12, dTx), (13, dTy)):
+        du = dT[0, 0] * xd + dT[0, 1] * yd + dT[0, 2]
+        dv = dT[1, 0] * xd + dT[1, 1] * yd + dT[1, 2]
+        dw = dT[2, 0] * xd + dT[2, 1] * yd + dT[2, 2]
+        J_d[:, 0, col], J_d[:, 1, col] = (du - xt * dw) * iw, (dv - yt * dw) * iw
+    return xt, yt, J_pt, J_d
 
 
 @dataclass(frozen=True, eq=False)
@@ -164,7 +311,21 @@ class CameraModel:
 
     @property
     def is_fisheye(self) -> bool:
-        return self.model == "opencv-fisheye"
+        """A Kannala-Brandt model (:data:`FISHEYE_MODELS`): angle-mapping, rays beyond 90 deg."""
+        return self.model in FISHEYE_MODELS
+
+    @property
+    def _prism(self) -> np.ndarray | None:
+        """s1..s4 of the models that have them, else None."""
+        n = self.distortion.shape[0]
+        if self.model == "fisheye-radtan-thinprism":
+            return self.distortion[6:10]
+        return self.distortion[8:12] if n >= 12 and not self.is_fisheye else None
+
+    @property
+    def _tilt(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """:func:`tilt_matrices` of the tilted model, else None."""
+        return tilt_matrices(*self.distortion[12:14]) if self.model == "opencv-tilted" else None
 
     @property
     def fx(self) -> float:
@@ -183,7 +344,15 @@ class CameraModel:
         return float(self.camera_matrix[1, 2])
 
     def opencv_distortion(self) -> np.ndarray:
-        """Distortion as OpenCV wants it: (1, n) for cv2.*, (4,) for cv2.fisheye.*."""
+        """Distortion as OpenCV wants it: (1, n) for cv2.*, (4,) for cv2.fisheye.*.
+
+        ``fisheye-radtan-thinprism`` has no OpenCV equivalent (cv2.fisheye has no tangential
+        terms): a :class:`CameraModelError`; refit it to ``opencv-fisheye`` instead
+        (:func:`dualcam_calib.calib.analysis.convert_model`).
+        """
+        if self.model == "fisheye-radtan-thinprism":
+            raise CameraModelError(f"{self.model} has no OpenCV equivalent (cv2.fisheye has no "
+                                   "tangential or thin-prism terms)")
         return self.distortion.copy() if self.is_fisheye else self.distortion[None, :].copy()
 
     # ------------------------------------------------ ideal pixels <-> normalized
@@ -215,18 +384,31 @@ class CameraModel:
             theta_d = theta * (1 + t2 * (D[0] + t2 * (D[1] + t2 * (D[2] + t2 * D[3]))))
             with np.errstate(invalid="ignore", divide="ignore"):
                 scale = np.where(r > 1e-12, theta_d / r, 1.0)
-            return xy * scale[:, None]
+            return self._decentre(xy * scale[:, None])
+        out = self._lens_normalized(xy)
+        return out if self._tilt is None else _apply_tilt(self._tilt[0], out)
+
+    def _decentre(self, xy: np.ndarray) -> np.ndarray:
+        """The tangential and prism terms of ``fisheye-radtan-thinprism`` on Kannala-Brandt
+        points (N, 2); other fisheyes: unchanged."""
+        if self.model != "fisheye-radtan-thinprism":
+            return xy
+        D = self.distortion
+        return np.stack(_brown(xy[:, 0], xy[:, 1], 1.0, 0.0, D[4], D[5], D[6:10], jac=False),
+                        axis=1)
+
+    def _lens_normalized(self, xy: np.ndarray) -> np.ndarray:
+        """The perspective models before the sensor tilt: normalized (N, 2) -> (x', y')."""
+        D = self.distortion
+        x, y = xy[:, 0], xy[:, 1]
         g, _ = self._radial(x * x + y * y)
-        p1, p2 = D[2], D[3]
-        xd = x * g + 2 * p1 * x * y + p2 * (x * x + y * y + 2 * x * x)
-        yd = y * g + p1 * (x * x + y * y + 2 * y * y) + 2 * p2 * x * y
-        return np.stack([xd, yd], axis=1)
+        return np.stack(_brown(x, y, g, 0.0, D[2], D[3], self._prism, jac=False), axis=1)
 
     def _radial(self, r2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Radial factor g(r^2) of the radtan/rational models and dg/d(r^2)."""
+        """Radial factor g(r^2) of the perspective models and dg/d(r^2)."""
         D = self.distortion
         k1, k2, k3 = D[0], D[1], D[4]
-        k4, k5, k6 = (D[5], D[6], D[7]) if D.shape[0] == 8 else (0.0, 0.0, 0.0)
+        k4, k5, k6 = (D[5], D[6], D[7]) if D.shape[0] >= 8 else (0.0, 0.0, 0.0)
         num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
         den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
         dnum = k1 + r2 * (2 * k2 + 3 * k3 * r2)
@@ -234,32 +416,35 @@ class CameraModel:
         return num / den, (dnum * den - num * dden) / (den * den)
 
     def _undistort_normalized_radtan(self, xyd: np.ndarray) -> np.ndarray:
-        """Invert the radtan/rational map by 2-D Newton, backtracking where a step overshoots."""
+        """Invert the perspective models by 2-D Newton, backtracking where a step overshoots
+        (the sensor tilt, a homography, first and in closed form)."""
         D = self.distortion
-        p1, p2 = D[2], D[3]
+        p1, p2, prism = D[2], D[3], self._prism
+        if self._tilt is not None:
+            xyd = _apply_tilt(np.linalg.inv(self._tilt[0]), xyd)
 
         def newton_step(xy: np.ndarray, res: np.ndarray) -> np.ndarray:
             x, y = xy[:, 0], xy[:, 1]
             g, dg = self._radial(x * x + y * y)
-            j11 = g + 2 * x * x * dg + 2 * p1 * y + 6 * p2 * x
-            j12 = 2 * x * y * dg + 2 * p1 * x + 2 * p2 * y
-            j22 = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x
-            det = j11 * j22 - j12 * j12
-            with np.errstate(invalid="ignore", divide="ignore"):
-                step = np.stack([(j22 * res[:, 0] - j12 * res[:, 1]) / det,
-                                 (j11 * res[:, 1] - j12 * res[:, 0]) / det], axis=1)
-            step[~np.isfinite(step)] = 0.0
-            return step
+            return _solve2(_brown(x, y, g, dg, p1, p2, prism)[2:], res)
 
-        def sqnorm(r: np.ndarray) -> np.ndarray:
-            return r[:, 0] * r[:, 0] + r[:, 1] * r[:, 1]
-
-        return _newton(xyd.copy(), xyd, self._distort_normalized, newton_step, sqnorm,
+        return _newton(xyd.copy(), xyd, self._lens_normalized, newton_step, _sqnorm,
                        _NEWTON_TOL**2)
+
+    def _undecentre(self, xyd: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`_decentre` by 2-D Newton (the terms are small: a few steps)."""
+        if self.model != "fisheye-radtan-thinprism":
+            return xyd
+        D = self.distortion
+
+        def newton_step(xy: np.ndarray, res: np.ndarray) -> np.ndarray:
+            return _solve2(_brown(xy[:, 0], xy[:, 1], 1.0, 0.0, D[4], D[5], D[6:10])[2:], res)
+
+        return _newton(xyd.copy(), xyd, self._decentre, newton_step, _sqnorm, _NEWTON_TOL**2)
 
     def _theta_from_theta_d(self, theta_d: np.ndarray) -> np.ndarray:
         """Invert the Kannala-Brandt polynomial by 1-D Newton on theta, kept in [0, pi]."""
-        k1, k2, k3, k4 = self.distortion
+        k1, k2, k3, k4 = self.distortion[:4]
 
         def forward(t: np.ndarray) -> np.ndarray:
             t = np.clip(t, 0.0, np.pi)
@@ -296,6 +481,7 @@ class CameraModel:
         xyd = self.normalized_from_ideal(as_points(pixels, 2, "pixels"))
         if not self.is_fisheye:
             return self._undistort_normalized_radtan(xyd)
+        xyd = self._undecentre(xyd)
         theta_d = np.hypot(xyd[:, 0], xyd[:, 1])
         theta = self._theta_from_theta_d(theta_d)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -306,7 +492,7 @@ class CameraModel:
     def project(self, points_cam: Any) -> np.ndarray:
         """Camera-frame points (N, 3) -> distorted pixels (N, 2).
 
-        Points with z <= 0 are NaN for the perspective models; the fisheye model projects any
+        Points with z <= 0 are NaN for the perspective models; the fisheye models project any
         direction off the backward axis (theta = atan2(r, z) in [0, pi)).
         """
         P = as_points(points_cam, 3, "points_cam")
@@ -314,14 +500,14 @@ class CameraModel:
         if self.is_fisheye:
             r = np.hypot(X, Y)
             theta = np.arctan2(r, Z)
-            k1, k2, k3, k4 = self.distortion
+            k1, k2, k3, k4 = self.distortion[:4]
             t2 = theta * theta
             theta_d = theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
             with np.errstate(invalid="ignore", divide="ignore"):
                 scale = np.where(r > 0, theta_d / r, 0.0)
             xyd = np.stack([X * scale, Y * scale], axis=1)
             xyd[(r == 0) & (Z <= 0)] = np.nan  # the backward axis and the centre itself
-            return self.ideal_from_normalized(xyd)
+            return self.ideal_from_normalized(self._decentre(xyd))
         with np.errstate(invalid="ignore", divide="ignore"):
             xy = np.stack([X / Z, Y / Z], axis=1)
         xy[Z <= 0] = np.nan
@@ -348,7 +534,7 @@ class CameraModel:
                 r = np.sqrt(r2)
                 theta = np.arctan2(r, Z)
                 t2 = theta * theta
-                k1, k2, k3, k4 = D
+                k1, k2, k3, k4 = D[:4]
                 theta_d = theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
                 dtd = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
                 rho2 = r2 + Z * Z
@@ -369,24 +555,28 @@ class CameraModel:
                 for i in range(4):
                     power = power * t2
                     J_d[:, 0, i], J_d[:, 1, i] = X * power, Y * power
+                if self.model == "fisheye-radtan-thinprism":
+                    # then (x', y') = B(xd, yd): chain B's 2x2 Jacobian onto the KB part
+                    qx, qy = xd, yd
+                    xd, yd, *jb = _brown(qx, qy, 1.0, 0.0, D[4], D[5], D[6:10])
+                    J_b = np.stack([np.stack(jb[:2], axis=1), np.stack(jb[2:], axis=1)], axis=1)
+                    J_pt = J_b @ J_pt
+                    J_d[:, :, :4] = J_b @ J_d[:, :, :4]
+                    J_d[:, :, 4:] = _brown_coefficient_jacobian(qx, qy, prism=True)
                 bad = (r == 0) & (Z <= 0)
             else:
                 x, y = X / Z, Y / Z
                 r2 = x * x + y * y
                 g, dg = self._radial(r2)
-                p1, p2 = D[2], D[3]
-                xd = x * g + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-                yd = y * g + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-                j11 = g + 2 * x * x * dg + 2 * p1 * y + 6 * p2 * x
-                j12 = 2 * x * y * dg + 2 * p1 * x + 2 * p2 * y
-                j22 = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x
+                prism = self._prism
+                xd, yd, j11, j12, j21, j22 = _brown(x, y, g, dg, D[2], D[3], prism)
                 iz = 1.0 / Z
                 # d(xd, yd)/d(x, y) times d(x, y)/d(X, Y, Z) = [[1, 0, -x], [0, 1, -y]] / Z
                 J_pt[:, 0, 0], J_pt[:, 0, 1] = j11 * iz, j12 * iz
                 J_pt[:, 0, 2] = -(j11 * x + j12 * y) * iz
-                J_pt[:, 1, 0], J_pt[:, 1, 1] = j12 * iz, j22 * iz
-                J_pt[:, 1, 2] = -(j12 * x + j22 * y) * iz
-                k4, k5, k6 = (D[5], D[6], D[7]) if D.shape[0] == 8 else (0.0, 0.0, 0.0)
+                J_pt[:, 1, 0], J_pt[:, 1, 1] = j21 * iz, j22 * iz
+                J_pt[:, 1, 2] = -(j21 * x + j22 * y) * iz
+                k4, k5, k6 = (D[5], D[6], D[7]) if D.shape[0] >= 8 else (0.0, 0.0, 0.0)
                 den = 1 + r2 * (k4 + r2 * (k5 + r2 * k6))
                 num = g * den
                 radial = [(0, r2), (1, r2 * r2), (4, r2 * r2 * r2)]
@@ -394,10 +584,14 @@ class CameraModel:
                     J_d[:, 0, i], J_d[:, 1, i] = x * pw / den, y * pw / den
                 J_d[:, 0, 2], J_d[:, 1, 2] = 2 * x * y, r2 + 2 * y * y
                 J_d[:, 0, 3], J_d[:, 1, 3] = r2 + 2 * x * x, 2 * x * y
-                if D.shape[0] == 8:
+                if D.shape[0] >= 8:
                     for i, pw in ((5, r2), (6, r2 * r2), (7, r2 * r2 * r2)):
                         f = -num * pw / (den * den)
                         J_d[:, 0, i], J_d[:, 1, i] = x * f, y * f
+                if prism is not None:
+                    J_d[:, :, 8:12] = _brown_coefficient_jacobian(x, y, prism=True)[:, :, 2:]
+                if self._tilt is not None:
+                    xd, yd, J_pt, J_d = _tilt_with_jacobians(self._tilt, xd, yd, J_pt, J_d)
                 bad = Z <= 0
         K = self.camera_matrix
         fx, skew, fy = K[0, 0], K[0, 1], K[1, 1]
@@ -420,6 +614,7 @@ class CameraModel:
         """Distorted pixels (N, 2) -> unit rays in the camera frame (N, 3)."""
         xyd = self.normalized_from_ideal(as_points(pixels, 2, "pixels"))
         if self.is_fisheye:
+            xyd = self._undecentre(xyd)
             theta_d = np.hypot(xyd[:, 0], xyd[:, 1])
             theta = self._theta_from_theta_d(theta_d)
             with np.errstate(invalid="ignore", divide="ignore"):

@@ -27,13 +27,14 @@ from typing import Any
 from PIL import Image, UnidentifiedImageError
 
 from ..errors import CaptureError, TargetError
+from ..geometry.camera import MODELS
 from ..geometry.homography import depth_range_problem
 from ..runtime.mapping import DEFAULT_DEPTH_RANGE_M
 from .fileio import load_yaml, path_component_problem
 from .targets import TargetSpec, load_target, target_from_dict, target_to_dict
 
 CAMERAS: tuple[str, ...] = ("narrow", "wide")
-LENS_MODELS: tuple[str, ...] = ("auto", "opencv-radtan", "opencv-rational", "opencv-fisheye")
+LENS_MODELS: tuple[str, ...] = ("auto", *MODELS)
 IMAGE_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg")
 
 RIG_FILE = "rig.yaml"
