@@ -24,7 +24,7 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
-from test_camera import CORNERS, STRICT, H, W, make_K
+from test_camera import CORNERS, H, W, make_K
 
 from dualcam_calib.calib.bundle import intrinsic_names
 from dualcam_calib.errors import CameraModelError

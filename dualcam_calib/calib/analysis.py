@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
-from ..geometry.camera import MODEL_N_COEFFS, CameraModel
+from ..geometry.camera import FISHEYE_MODELS, MODEL_N_COEFFS, CameraModel
 from ..geometry.poses import rotation_from_rotvec
 from .bundle import camera_from_params, params_from_camera
 
@@ -163,7 +163,7 @@ def convert_model(camera: CameraModel, model: str, max_angle_deg: float | None =
     rays = camera.unproject(grid)
     if max_angle_deg is not None:
         rays = rays[rays[:, 2] > np.cos(np.radians(max_angle_deg))]
-    if model != "opencv-fisheye":
+    if model not in FISHEYE_MODELS:  # a perspective model cannot reach 90 deg
         rays = rays[rays[:, 2] > 0.2]
     theta0 = np.concatenate([[camera.fx, camera.fy, camera.cx, camera.cy],
                              np.zeros(MODEL_N_COEFFS[model])])

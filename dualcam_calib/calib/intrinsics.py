@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from ..errors import CalibrationError, CaptureError
-from ..geometry.camera import MODEL_N_COEFFS, CameraModel, check_monotonic
+from ..geometry.camera import FISHEYE_MODELS, MODEL_N_COEFFS, CameraModel, check_monotonic
 from .analysis import (
     convert_model,
     corners_covered,
@@ -218,6 +218,16 @@ def pnp_poses(camera: CameraModel, obs: Observations) -> tuple[np.ndarray, np.nd
     return rv, tv
 
 
+#: cv2.calibrateCamera's flags for the perspective models beyond radtan; thin prism and tilt
+#: start with k4..k6 at zero (no CALIB_RATIONAL_MODEL: on a mild lens they are nearly
+#: degenerate with k1..k3), which the bundle adjustment then frees
+_OPENCV_FLAGS = {
+    "opencv-rational": cv2.CALIB_RATIONAL_MODEL,
+    "opencv-thinprism": cv2.CALIB_THIN_PRISM_MODEL,
+    "opencv-tilted": cv2.CALIB_THIN_PRISM_MODEL | cv2.CALIB_TILTED_MODEL,
+}
+
+
 def _opencv_start(model: str, obs: Observations, size: tuple[int, int],
                   guess: CameraModel | None) -> CameraModel | None:
     """A first estimate from OpenCV's own calibration, or None when it fails.
@@ -233,7 +243,7 @@ def _opencv_start(model: str, obs: Observations, size: tuple[int, int],
     imgs = [obs.image_points[obs.view == v].astype(np.float32) for v in views]
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 60, 1e-9)
     try:
-        if model == "opencv-fisheye":
+        if model in FISHEYE_MODELS:  # fisheye-radtan-thinprism starts as a plain fisheye
             K0 = guess.camera_matrix.copy() if guess is not None else None
             flags = cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
             if K0 is not None:
@@ -242,9 +252,9 @@ def _opencv_start(model: str, obs: Observations, size: tuple[int, int],
                 [o.reshape(-1, 1, 3).astype(np.float64) for o in objs],
                 [i.reshape(-1, 1, 2).astype(np.float64) for i in imgs],
                 size, K0, np.zeros(4), flags=flags, criteria=crit)
-            D = D.ravel()
+            D = np.concatenate([D.ravel(), np.zeros(MODEL_N_COEFFS[model] - 4)])
         else:
-            flags = cv2.CALIB_RATIONAL_MODEL if model == "opencv-rational" else 0
+            flags = _OPENCV_FLAGS.get(model, 0)
             K0 = None
             if guess is not None:
                 K0 = guess.camera_matrix.copy()
@@ -261,7 +271,7 @@ def _opencv_start(model: str, obs: Observations, size: tuple[int, int],
 def _fov_seed(size: tuple[int, int], hfov_deg: float, model: str) -> CameraModel:
     half = np.radians(hfov_deg) / 2
     w, h = size
-    f = (w / 2) / half if model == "opencv-fisheye" else (w / 2) / np.tan(min(half, 1.4))
+    f = (w / 2) / half if model in FISHEYE_MODELS else (w / 2) / np.tan(min(half, 1.4))
     K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
     return CameraModel(model, w, h, K, np.zeros(MODEL_N_COEFFS[model]))
 
@@ -270,7 +280,7 @@ def _starts(model: str, obs: Observations, size: tuple[int, int],
             others: Sequence[CameraModel]) -> Iterator[CameraModel]:
     """Candidate starting cameras for ``model``, best guesses first (lazily: the caller stops
     at the first that converges, and each OpenCV start costs a solve)."""
-    if model == "opencv-fisheye":
+    if model in FISHEYE_MODELS:
         for hfov in _FOV_SEEDS_DEG:
             cam = _opencv_start(model, obs, size, _fov_seed(size, hfov, model))
             if cam is not None:
