@@ -8,11 +8,11 @@ model, and no model of its own holds OpenCV's thin prism (FULL_OPENCV stops at k
 the 12/14-coefficient code paths where they reduce to FULL_OPENCV.
 
 Measured when this file was written (opencv 5.1.0, pycolmap 4.2.1), max over the image grids:
-    * project vs cv2.projectPoints (12, 14 coefficients): <= 1.2e-12 px;
-    * project vs pycolmap img_from_cam (fisheye-radtan-thinprism): <= 1.4e-12 px;
-    * our round trips (undistort/distort, unproject/project): <= 2.3e-10 px;
-    * cv2.undistortPoints (200 iterations, eps 1e-15) vs ours: <= 7e-10 px;
-    * pycolmap cam_from_img vs ours: see test_undistortion_matches_pycolmap.
+    * project vs cv2.projectPoints (12, 14 coefficients): <= 9.1e-13 px;
+    * project vs pycolmap img_from_cam (fisheye-radtan-thinprism): <= 9.1e-13 px;
+    * our round trips (undistort/distort, unproject/project): <= 2.2e-10 px;
+    * cv2.undistortPoints (200 iterations, eps 1e-15) vs ours: <= 2.3e-10 px;
+    * pycolmap cam_from_img vs ours: see PYCOLMAP_UNDISTORT_BOUND_PX.
 """
 
 from __future__ import annotations
@@ -193,38 +193,32 @@ def test_long_vectors_reduce_to_full_opencv(name: str) -> None:
 
 
 # ------------------------------------------------------------------ against pycolmap
+# pycolmap's cam_from_img iterates to a tolerance of its own, coarser than ours: measured over
+# pixel_grid(8, 0.5) as |ours - pycolmap| in normalized units times fx, 4.3e-9 (fisheye-rtp) and
+# 1.3e-6 (fisheye-rtp-strong, 75-80 deg off axis in the corners, where d(normalized)/d(pixel) is
+# ~20x its centre value); pushed through our forward model its answer lands within 4.8e-8 px
+# of the pixel (ours: 2.2e-10 px).
+PYCOLMAP_UNDISTORT_BOUND_PX = {"fisheye-rtp": 1e-8, "fisheye-rtp-strong": 5e-6}
+
+
 @pytest.mark.parametrize("name", FISHEYE)
-def test_project_matches_pycolmap_over_the_image(name: str) -> None:
-    cam = NEW_CAMERAS[name]
+def test_pycolmap_both_ways_over_the_image(name: str) -> None:
+    cam, col = NEW_CAMERAS[name], colmap_camera(NEW_CAMERAS[name])
     g, pts = rays_over_image(cam)
-    ref = np.asarray(colmap_camera(cam).img_from_cam(pts)) - 0.5
+    ref = np.asarray(col.img_from_cam(pts)) - 0.5
     assert max_px_err(cam.project(pts), ref) <= TOL_PX
     assert max_px_err(ref, g) <= TOL_PX
     # rays out to 89 deg from the axis, beyond the image's corners (COLMAP's fisheyes take the
     # angle as atan(r / z), so z must stay positive)
     rng = np.random.default_rng(6)
     th, ph = np.radians(rng.uniform(0, 89.0, 3000)), rng.uniform(-np.pi, np.pi, 3000)
-    rays = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], 1)
-    ref = np.asarray(colmap_camera(cam).img_from_cam(rays * 3.0)) - 0.5
-    assert max_px_err(cam.project(rays * 3.0), ref) <= TOL_PX
-
-
-# pycolmap's cam_from_img iterates to a tolerance of its own, coarser than ours: measured over
-# pixel_grid(8, 0.5) as |ours - pycolmap| in normalized units times fx, 3.7e-9 (fisheye-rtp) and
-# 1.3e-6 (fisheye-rtp-strong, 75-80 deg off axis in the corners, where d(normalized)/d(pixel) is
-# ~20x its centre value); pushed through our forward model its answer lands within 1e-7 px
-# of the pixel (ours: 2e-10 px).
-PYCOLMAP_UNDISTORT_BOUND_PX = {"fisheye-rtp": 1e-8, "fisheye-rtp-strong": 5e-6}
-
-
-@pytest.mark.parametrize("name", FISHEYE)
-def test_undistortion_matches_pycolmap(name: str) -> None:
-    cam = NEW_CAMERAS[name]
-    g = cam.pixel_grid(8, margin_px=0.5)
-    ref = np.asarray(colmap_camera(cam).cam_from_img(g + 0.5))
-    ours = cam.normalized_from_ideal(cam.undistort_points(g))
-    assert max_px_err(ours, ref) * cam.fx <= PYCOLMAP_UNDISTORT_BOUND_PX[name]
-    assert max_px_err(cam.distort_points(cam.ideal_from_normalized(ref)), g) <= 1e-7
+    rays = np.stack([np.sin(th) * np.cos(ph), np.sin(th) * np.sin(ph), np.cos(th)], 1) * 3.0
+    assert max_px_err(cam.project(rays), np.asarray(col.img_from_cam(rays)) - 0.5) <= TOL_PX
+    # and back: pycolmap's undistortion against ours
+    back = np.asarray(col.cam_from_img(g + 0.5))
+    assert max_px_err(cam.normalized_from_ideal(cam.undistort_points(g)), back) * cam.fx <= (
+        PYCOLMAP_UNDISTORT_BOUND_PX[name])
+    assert max_px_err(cam.distort_points(cam.ideal_from_normalized(back)), g) <= 1e-7
 
 
 # ------------------------------------------------------------------ round trips

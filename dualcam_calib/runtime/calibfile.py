@@ -28,7 +28,8 @@ homography of the scene pairs (``sift``). ``depth_range_m`` (absent in files bef
 default 20-200 m applies) bounds the depths the runtime derives from object sizes.
 
 A camera block is ``{model, image_size: {width, height}, camera_matrix, distortion, rms_px,
-...}``; keys beyond those are carried as the camera's extra data.
+...}`` (``model`` one of :data:`..geometry.camera.MODELS`, ``distortion`` its coefficients in
+OpenCV's order); keys beyond those are carried as the camera's extra data.
 """
 
 from __future__ import annotations
