@@ -32,6 +32,16 @@ MaxMotionOption = Annotated[float, typer.Option(help="Boards: fastest corner mot
                                                      "(px per frame).")]
 
 
+def _floats(text: str, option: str) -> tuple[float, ...]:
+    """Comma-separated numbers (empty: none)."""
+    from ..errors import OptionError
+
+    try:
+        return tuple(float(v) for v in text.split(",")) if text.strip() else ()
+    except ValueError:
+        raise OptionError(f"expected comma-separated numbers, got {text!r}", option) from None
+
+
 @app.command()
 def simulate(
     out_dir: Annotated[Path, typer.Argument(help="Folder to write the capture into (new or empty).")],
@@ -47,6 +57,14 @@ def simulate(
     jpeg_quality: Annotated[int, typer.Option(help="JPEG quality; 0 writes PNG.")] = 92,
     wide_model: Annotated[str, typer.Option(help="opencv-fisheye or opencv-rational.")] = "opencv-fisheye",
     strong_distortion: Annotated[bool, typer.Option(help="Stronger lens distortion.")] = False,
+    narrow_distortion: Annotated[str, typer.Option(
+        help="The narrow lens's coefficients, comma-separated in OpenCV's order: 4-5 radtan, "
+             "8 rational, 12 + thin prism s1..s4, 14 + sensor tilt tauX,tauY (default: drawn).")
+    ] = "",
+    wide_tangential: Annotated[str, typer.Option(
+        help="P1,P2: decentre the wide fisheye (tangential terms after Kannala-Brandt).")] = "",
+    wide_thin_prism: Annotated[str, typer.Option(
+        help="S1,S2,S3,S4: thin-prism terms of the wide fisheye.")] = "",
     scene_facade: Annotated[bool, typer.Option(help="Repetitive window grid on the scene.")] = False,
     scene_pole: Annotated[bool, typer.Option(help="A pole off the scene plane, in front.")] = False,
     scene_lighting: Annotated[float, typer.Option(help="Lighting difference between the cameras "
@@ -70,7 +88,10 @@ def simulate(
                          jpeg_quality=jpeg_quality, wide_model=wide_model,
                          strong_distortion=strong_distortion, scene_facade=scene_facade,
                          scene_pole=scene_pole, scene_lighting=scene_lighting, rig_seed=rig_seed,
-                         wide_rotation_deg=tuple(wide_rotation_deg))
+                         wide_rotation_deg=tuple(wide_rotation_deg),
+                         narrow_distortion=_floats(narrow_distortion, "--narrow-distortion"),
+                         wide_tangential=_floats(wide_tangential, "--wide-tangential") or (0.0, 0.0),
+                         wide_thin_prism=_floats(wide_thin_prism, "--wide-thin-prism") or (0.0,) * 4)
         total = 2 * (opt.n_boards + opt.n_scenes) + 2
         with lock_outputs([out_dir]) as locks, atomic_directory(out_dir, force=force, locks=locks) as tmp, \
                 _progress() as bar:

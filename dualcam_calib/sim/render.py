@@ -88,6 +88,38 @@ def _fisheye_focal_for_hfov(k: np.ndarray, half_width_px: float, hfov_deg: float
     return half_width_px / theta_d
 
 
+#: number of narrow_distortion coefficients -> the lens model (OpenCV's vector lengths)
+_NARROW_MODELS = {4: "opencv-radtan", 5: "opencv-radtan", 8: "opencv-rational",
+                  12: "opencv-thinprism", 14: "opencv-tilted"}
+
+
+def _checked_lens(camera: CameraModel, name: str) -> CameraModel:
+    """``camera`` if its distortion does not fold inside the image (with a margin), else an
+    error: a folding lens has no unique ray per pixel to render."""
+    mono = check_monotonic(camera, n_dirs=16, n_samples=2000, margin_px=40.0)
+    if not mono["ok"]:
+        raise DualcamError(f"simulate: the {name} lens given folds inside the image (near "
+                           f"{mono['fold_at_px']} px); use smaller coefficients")
+    return camera
+
+
+def _narrow_outside_family(drawn: CameraModel, coefficients: tuple[float, ...], r_edge: float
+                           ) -> CameraModel:
+    """The drawn narrow camera with ``coefficients`` as its lens, the focal length rescaled so
+    that the distorted image edge stays where the drawn lens put it (the field of view)."""
+    D = np.array(coefficients, dtype=np.float64)
+    if D.size == 4:
+        D = np.append(D, 0.0)
+    model = _NARROW_MODELS[len(coefficients)]
+    probe = CameraModel(model, drawn.width, drawn.height, np.eye(3), D)
+    old = CameraModel(drawn.model, drawn.width, drawn.height, np.eye(3), drawn.distortion)
+    scale = old.distort_points([[r_edge, 0.0]])[0, 0] / probe.distort_points([[r_edge, 0.0]])[0, 0]
+    K = drawn.camera_matrix.copy()
+    K[0, 0] *= scale
+    K[1, 1] *= scale
+    return _checked_lens(CameraModel(model, drawn.width, drawn.height, K, D), "narrow")
+
+
 def make_rig(
     seed: int = 0,
     width: int = 1920,
@@ -97,11 +129,19 @@ def make_rig(
     baseline_m: float = 0.042,
     wide_model: str = "opencv-fisheye",
     strong_distortion: bool = False,
+    narrow_distortion: tuple[float, ...] = (),
+    wide_tangential: tuple[float, float] = (0.0, 0.0),
+    wide_thin_prism: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0),
 ) -> RigTruth:
     """A DualCam-like rig with lens parameters drawn around their nominal values.
 
     The narrow camera is radtan, the wide one fisheye (or rational); the wide camera sits
     ``baseline_m`` below the narrow one (+y in the narrow frame) with a small random rotation.
+    Lenses outside those families (the parameters are drawn all the same, so that the rest of
+    the rig does not change): ``narrow_distortion`` replaces the narrow lens's coefficients
+    (OpenCV's order; 4 or 5: radtan, 8: rational, 12: thin prism, 14: tilted sensor; the focal
+    length keeps the field of view), ``wide_tangential`` (p1, p2) and ``wide_thin_prism``
+    (s1..s4) decentre the fisheye (``fisheye-radtan-thinprism``).
     """
     rng = np.random.default_rng([seed, 0x5EED])
     half_w = width / 2
@@ -125,6 +165,8 @@ def make_rig(
         [0.0, 0.0, 1.0],
     ])
     narrow = CameraModel("opencv-radtan", width, height, K_n, D_n)
+    if narrow_distortion:
+        narrow = _narrow_outside_family(narrow, narrow_distortion, r_edge)
 
     hfov_w = wide_hfov_deg + rng.uniform(-1.0, 1.0)
     if wide_model == "opencv-fisheye":
@@ -163,6 +205,12 @@ def make_rig(
         [0.0, 0.0, 1.0],
     ])
     wide = CameraModel(wide_model, width, height, K_w, D_w)
+    if any(wide_tangential) or any(wide_thin_prism):
+        if wide_model != "opencv-fisheye":
+            raise DualcamError("simulate: tangential and thin-prism terms need the opencv-fisheye "
+                               f"wide lens, not {wide_model}")
+        wide = _checked_lens(CameraModel("fisheye-radtan-thinprism", width, height, K_w,
+                                         [*D_w, *wide_tangential, *wide_thin_prism]), "wide")
 
     R = rotation_from_rotvec(np.radians(rng.uniform(-1.0, 1.0, size=3)))[0]
     centre_wide_in_narrow = np.array([rng.uniform(-2e-3, 2e-3), baseline_m, rng.uniform(-2e-3, 2e-3)])
@@ -789,6 +837,11 @@ class SimOptions:
     jpeg_quality: int = 92  # 0 writes PNG
     wide_model: str = "opencv-fisheye"
     strong_distortion: bool = False
+    # lenses outside the calibrator's families (see make_rig): the narrow lens's coefficients
+    # (4, 5, 8, 12 or 14, OpenCV's order; empty: drawn), the wide fisheye's decentring
+    narrow_distortion: tuple[float, ...] = ()
+    wide_tangential: tuple[float, float] = (0.0, 0.0)
+    wide_thin_prism: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
     max_tilt_deg: float = 45.0
     board_facing: str = "camera"  # or "axis": boards parallel to the image plane before the tilt
     # harder scene pairs (all off by default; off, the images are exactly the plain scene's)
@@ -812,6 +865,13 @@ class SimOptions:
             (0 <= self.vignetting < 1, "vignetting must be in [0, 1)"),
             (self.jpeg_quality == 0 or 1 <= self.jpeg_quality <= 100,
              "jpeg_quality must be 0 (PNG) or 1..100"),
+            (_finite(self.narrow_distortion) and len(self.narrow_distortion) in (0, *_NARROW_MODELS),
+             "narrow_distortion must be 4, 5, 8, 12 or 14 finite coefficients (OpenCV's order), "
+             f"not {self.narrow_distortion!r}"),
+            (_finite(self.wide_tangential) and len(self.wide_tangential) == 2,
+             f"wide_tangential must be 2 finite numbers (p1, p2), not {self.wide_tangential!r}"),
+            (_finite(self.wide_thin_prism) and len(self.wide_thin_prism) == 4,
+             f"wide_thin_prism must be 4 finite numbers (s1..s4), not {self.wide_thin_prism!r}"),
             (0 <= self.max_tilt_deg <= 70, "max_tilt_deg must be in [0, 70]"),
             (self.board_facing in ("camera", "axis"),
              f"board_facing must be 'camera' or 'axis', not {self.board_facing!r}"),
@@ -829,6 +889,12 @@ class SimOptions:
         for ok, message in checks:
             if not ok:
                 raise DualcamError(f"simulate: {message}")
+
+
+def _finite(values: Any) -> bool:
+    """A tuple of finite real numbers (no bools)."""
+    return isinstance(values, tuple) and all(
+        isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in values)
 
 
 DEFAULT_TARGET = CharucoSpec(14, 10, 0.05, 0.037, "DICT_5X5_250")
@@ -855,7 +921,9 @@ def render_capture(
     """
     if rig is None:
         rig = make_rig(opt.seed if opt.rig_seed is None else opt.rig_seed,
-                       wide_model=opt.wide_model, strong_distortion=opt.strong_distortion)
+                       wide_model=opt.wide_model, strong_distortion=opt.strong_distortion,
+                       narrow_distortion=opt.narrow_distortion, wide_tangential=opt.wide_tangential,
+                       wide_thin_prism=opt.wide_thin_prism)
         rig = turn_wide(rig, opt.wide_rotation_deg)
     rng = np.random.default_rng([opt.seed, 0xB0A2D])
     ext = ".png" if opt.jpeg_quality == 0 else ".jpg"
