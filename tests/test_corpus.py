@@ -436,6 +436,20 @@ CASES: list[Callable[[Path], Case]] = [
     box_huge_class, labels_nan_map, labels_empty_folder, detections_empty_folder,
 ]
 
+# the renderer's lens options (issue 26)
+def simulate_distortion_count(root: Path) -> Case:
+    return Case(["simulate", str(root / "sim"), "--narrow-distortion=-0.1,0.05,0"],
+                Path("--narrow-distortion"), re.escape("expected 4 or 5 or 8 or 12 or 14 comma-separated"))
+
+
+def simulate_folding_lens(root: Path) -> Case:
+    return Case(["simulate", str(root / "sim"), "--n-boards", "0", "--n-scenes", "0",
+                 "--narrow-distortion=-0.9,0,0,0,0"], Path("simulate"),
+                re.escape("the narrow lens given folds inside the image"))
+
+
+CASES += [simulate_distortion_count, simulate_folding_lens]
+
 
 # ------------------------------------------------------------------ the three properties
 def snapshot(root: Path) -> dict[str, bytes]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated
 
@@ -32,14 +33,20 @@ MaxMotionOption = Annotated[float, typer.Option(help="Boards: fastest corner mot
                                                      "(px per frame).")]
 
 
-def _floats(text: str, option: str) -> tuple[float, ...]:
-    """Comma-separated numbers (empty: none)."""
+def _floats(text: str, option: str, counts: tuple[int, ...]) -> tuple[float, ...]:
+    """``counts`` comma-separated finite numbers (empty: none)."""
     from ..errors import OptionError
 
+    if not text.strip():
+        return ()
     try:
-        return tuple(float(v) for v in text.split(",")) if text.strip() else ()
+        values = tuple(float(v) for v in text.split(","))
     except ValueError:
-        raise OptionError(f"expected comma-separated numbers, got {text!r}", option) from None
+        values = ()
+    if len(values) not in counts or not all(math.isfinite(v) for v in values):
+        want = " or ".join(str(n) for n in counts)
+        raise OptionError(f"expected {want} comma-separated finite numbers, got {text!r}", option)
+    return values
 
 
 @app.command()
@@ -89,9 +96,10 @@ def simulate(
                          strong_distortion=strong_distortion, scene_facade=scene_facade,
                          scene_pole=scene_pole, scene_lighting=scene_lighting, rig_seed=rig_seed,
                          wide_rotation_deg=tuple(wide_rotation_deg),
-                         narrow_distortion=_floats(narrow_distortion, "--narrow-distortion"),
-                         wide_tangential=_floats(wide_tangential, "--wide-tangential") or (0.0, 0.0),
-                         wide_thin_prism=_floats(wide_thin_prism, "--wide-thin-prism") or (0.0,) * 4)
+                         narrow_distortion=_floats(narrow_distortion, "--narrow-distortion",
+                                                   (4, 5, 8, 12, 14)),
+                         wide_tangential=_floats(wide_tangential, "--wide-tangential", (2,)) or (0.0, 0.0),
+                         wide_thin_prism=_floats(wide_thin_prism, "--wide-thin-prism", (4,)) or (0.0,) * 4)
         total = 2 * (opt.n_boards + opt.n_scenes) + 2
         with lock_outputs([out_dir]) as locks, atomic_directory(out_dir, force=force, locks=locks) as tmp, \
                 _progress() as bar:
