@@ -104,7 +104,7 @@ def rays_over_image(cam: CameraModel, step_px: float = 8.0, margin_px: float = 0
 @pytest.mark.parametrize("name", NEW_CAMERAS)
 def test_catalog_lenses_are_monotonic_and_plain_data(name: str) -> None:
     cam = NEW_CAMERAS[name]
-    assert check_monotonic(cam)["ok"]
+    assert check_monotonic(cam).ok
     data = cam.to_dict()
     assert len(data["distortion"]) == MODEL_N_COEFFS[cam.model] == len(DISTORTION_NAMES[cam.model])
     back = CameraModel.from_dict(data)
@@ -241,7 +241,7 @@ def test_decentred_fisheye_beyond_90_degrees() -> None:
     """The fisheye paths: rays beyond 90 deg project and unproject, undistortion is NaN there."""
     D = [0.01, -0.002, 0.0, 0.0, 2e-4, -1e-4, 3e-4, 0.0, -2e-4, 0.0]
     cam = CameraModel("fisheye-radtan-thinprism", W, H, make_K(520.0, 520.0, 959.5, 539.5), D)
-    assert check_monotonic(cam)["ok"]
+    assert check_monotonic(cam).ok
     rays = cam.unproject(CORNERS)
     assert np.all(rays[:, 2] < 0)  # the corners are beyond 90 deg
     assert max_px_err(cam.project(rays), CORNERS) <= TOL_PX
@@ -264,7 +264,7 @@ def test_a_folding_prism_is_found() -> None:
     D = cam.distortion.copy()
     D[8] = -0.6
     mono = check_monotonic(CameraModel(cam.model, W, H, cam.camera_matrix, D))
-    assert not mono["ok"] and mono["fold_at_px"] is not None
+    assert not mono.ok and mono.fold_at_px is not None
 
 
 # ------------------------------------------------------------------ rigsim's decentred fisheye

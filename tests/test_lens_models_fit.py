@@ -33,7 +33,7 @@ from test_lens_models import NEW_CAMERAS
 from dualcam_calib.calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
 from dualcam_calib.geometry.camera import CameraModel
 from dualcam_calib.pipeline.metrics import _camera_metrics, camera_block
-from dualcam_calib.report.calibration import plot_distortion, plot_uncertainty
+from dualcam_calib.report.calibration_plots import plot_distortion, plot_uncertainty
 from dualcam_calib.runtime.calibfile import plain_data
 
 N, WIDE = RIG.narrow, RIG.wide
@@ -73,8 +73,8 @@ def test_the_true_lens_is_recovered(fits: dict, name: str) -> None:
     # no warning (at most one view set aside: its planar pose flips, as with any model)
     assert own.outlier_share < 0.03 and own.fit.view_used.sum() >= N_VIEWS - 1
     if name != "tilted-narrow":  # there the near-degenerate k4..k6 put a pole in a corner
-        assert own.monotonic["ok"] and own.warnings == ()
-    err, pred, fam_err = truth_error(own, truth), own.uncertainty["rms_px"], truth_error(fam, truth)
+        assert own.monotonic.ok and own.warnings == ()
+    err, pred, fam_err = truth_error(own, truth), own.uncertainty.rms_px, truth_error(fam, truth)
     msg = f"{name}: error {err:.4f} px (predicted {pred:.4f}), {fam.camera.model} {fam_err:.4f} px"
     print(msg)
     assert err < 3 * pred, msg

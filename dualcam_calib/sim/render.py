@@ -97,9 +97,9 @@ def _checked_lens(camera: CameraModel, name: str) -> CameraModel:
     """``camera`` if its distortion does not fold inside the image (with a margin), else an
     error: a folding lens has no unique ray per pixel to render."""
     mono = check_monotonic(camera, n_dirs=16, n_samples=2000, margin_px=40.0)
-    if not mono["ok"]:
+    if not mono.ok:
         raise DualcamError(f"simulate: the {name} lens given folds inside the image (near "
-                           f"{mono['fold_at_px']} px); use smaller coefficients")
+                           f"{mono.fold_at_px} px); use smaller coefficients")
     return camera
 
 
@@ -182,7 +182,7 @@ def make_rig(
             probe = CameraModel(wide_model, width, height,
                                 np.array([[f_w, 0, half_w - 0.5], [0, f_w, height / 2 - 0.5],
                                           [0, 0, 1.0]]), D_w)
-            if check_monotonic(probe, n_dirs=16, n_samples=2000, margin_px=40.0)["ok"]:
+            if check_monotonic(probe, n_dirs=16, n_samples=2000, margin_px=40.0).ok:
                 break
     elif wide_model == "opencv-rational":
         # the rational model a careful user would fit to a near-equidistant 125 deg lens:
