@@ -50,7 +50,7 @@ def rigsim_rig(seed: int, narrow_dist: list[float] | None = None) -> RigTruth:
 
 def _with_narrow(rig: RigTruth, model: str, distortion: list[float]) -> RigTruth:
     narrow = CameraModel(model, rig.narrow.width, rig.narrow.height, rig.narrow.camera_matrix, distortion)
-    assert check_monotonic(narrow, n_dirs=32, n_samples=2000, margin_px=40.0)["ok"]
+    assert check_monotonic(narrow, n_dirs=32, n_samples=2000, margin_px=40.0).ok
     return dataclasses.replace(rig, narrow=narrow)
 
 
