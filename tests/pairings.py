@@ -29,11 +29,24 @@ RANGE = (20.0, 200.0)
 
 #: a rational narrow lens (k4..k6 beside radtan's terms), monotonic over the image
 RATIONAL_NARROW = [-0.12, 0.09, 0.0005, -0.0003, 0.0, 0.02, -0.01, 0.003]
+#: the lenses outside the families (issue 26): a narrow lens behind a windshield (thin prism,
+#: s1..s4 of 1e-3 to 6e-3), the same on a sensor tilted by 0.34 and 0.23 deg (tauX, tauY), the
+#: 125 deg rational wide lens with prism terms of ~1e-4 (1e-3 folds it inside the image) and a
+#: tilt, and a decentred fisheye (p1, p2 and s1..s4 of ~1e-4 after Kannala-Brandt)
+THINPRISM_NARROW = [*RATIONAL_NARROW, 4e-3, -1e-3, -2.5e-3, 6e-3]
+TILTED_NARROW = [*RATIONAL_NARROW, 3e-3, -1.5e-3, -2e-3, 1e-3, 0.006, -0.004]
+RIGSIM_TILTED_NARROW = [-0.12, 0.09, 0.0005, -0.0003, 0.0, 0.0, 0.0, 0.0, 2e-3, 0.0, -1e-3, 0.0, 0.01, 0.002]
+TILTED_WIDE_EXTRA = [2e-4, -5e-5, -1.5e-4, 3e-5, 0.004, 0.008]  # s1..s4, tauX, tauY after the rational terms
+WIDE_TANGENTIAL = (1.5e-4, -1e-4)
+WIDE_THIN_PRISM = (1e-4, -5e-5, -1.2e-4, 4e-5)
 
 
-def rigsim_rig(seed: int, narrow_dist: list[float] | None = None) -> RigTruth:
+def rigsim_rig(seed: int, narrow_dist: list[float] | None = None,
+               wide_tangential: tuple[float, float] | None = None) -> RigTruth:
     """The rig ``shared/tools/rigsim/render.py --seed SEED`` renders (its defaults: 48/125 deg,
-    KB4 wide; ``narrow_dist`` as its ``--narrow-dist``), as that script draws it."""
+    KB4 wide; ``narrow_dist`` as its ``--narrow-dist``, up to 14 coefficients; ``wide_tangential``
+    as its ``--wide-tangential``: KB4 then p1, p2, ``fisheye-radtan-thinprism`` without prism
+    terms), as that script draws it."""
     rng = np.random.default_rng(seed)
     fn = 960 / math.tan(math.radians(48.0 / 2))
     fw = 960 / math.radians(125.0 / 2)
@@ -43,28 +56,47 @@ def rigsim_rig(seed: int, narrow_dist: list[float] | None = None) -> RigTruth:
     Kw = np.array([[fw, 0, 960 - c[2]], [0, fw * (1 - 5e-4 * c[3] / 15), 540 + c[3]], [0, 0, 1]])
     R, _ = cv2.Rodrigues(rng.uniform(-0.006, 0.006, 3))
     t = np.array([rng.uniform(-1e-3, 1e-3), -0.042, rng.uniform(-1e-3, 1e-3)])
-    narrow = CameraModel("opencv-radtan" if Dn.size == 5 else "opencv-rational", 1920, 1080, Kn, Dn)
-    wide = CameraModel("opencv-fisheye", 1920, 1080, Kw, np.array([0.02, -0.013, 0.004, -0.0011]))
-    return RigTruth(narrow, wide, R, t)
+    narrow_model = {5: "opencv-radtan", 8: "opencv-rational", 12: "opencv-thinprism", 14: "opencv-tilted"}
+    narrow = CameraModel(narrow_model[Dn.size], 1920, 1080, Kn, Dn)
+    Dw = [0.02, -0.013, 0.004, -0.0011]
+    wide = (CameraModel("opencv-fisheye", 1920, 1080, Kw, Dw) if wide_tangential is None else
+            CameraModel("fisheye-radtan-thinprism", 1920, 1080, Kw, [*Dw, *wide_tangential, 0, 0, 0, 0]))
+    return RigTruth(_monotonic(narrow), _monotonic(wide), R, t)
 
 
-def _with_narrow(rig: RigTruth, model: str, distortion: list[float]) -> RigTruth:
-    narrow = CameraModel(model, rig.narrow.width, rig.narrow.height, rig.narrow.camera_matrix, distortion)
-    assert check_monotonic(narrow, n_dirs=32, n_samples=2000, margin_px=40.0)["ok"]
-    return dataclasses.replace(rig, narrow=narrow)
+def _monotonic(camera: CameraModel) -> CameraModel:
+    mono = check_monotonic(camera, n_dirs=32, n_samples=2000, margin_px=40.0)
+    assert mono.ok, (camera.model, mono)
+    return camera
+
+
+def _with(rig: RigTruth, which: str, model: str, distortion: list[float]) -> RigTruth:
+    """``rig`` with the ``which`` camera's lens replaced (its K kept)."""
+    cam = getattr(rig, which)
+    new = _monotonic(CameraModel(model, cam.width, cam.height, cam.camera_matrix, distortion))
+    return dataclasses.replace(rig, **{which: new})
 
 
 def rigs() -> dict[str, RigTruth]:
-    """Every pairing (narrow radtan or rational, wide fisheye or rational), from both renderers."""
+    """Every pairing (narrow radtan, rational, thin prism or tilted; wide fisheye, decentred
+    fisheye, rational or tilted), from both renderers."""
     fisheye, rational = make_rig(0), make_rig(3, wide_model="opencv-rational")
+    prism_rational = make_rig(19, wide_model="opencv-rational", narrow_distortion=tuple(THINPRISM_NARROW))
     return {
         "project-radtan-fisheye": fisheye,
         "project-radtan-rational": rational,
-        "project-rational-fisheye": _with_narrow(make_rig(7), "opencv-rational", RATIONAL_NARROW),
-        "project-rational-rational": _with_narrow(make_rig(11, wide_model="opencv-rational"),
-                                                  "opencv-rational", RATIONAL_NARROW),
+        "project-rational-fisheye": _with(make_rig(7), "narrow", "opencv-rational", RATIONAL_NARROW),
+        "project-rational-rational": _with(make_rig(11, wide_model="opencv-rational"), "narrow",
+                                           "opencv-rational", RATIONAL_NARROW),
+        "project-thinprism-fisheye": make_rig(23, narrow_distortion=tuple(THINPRISM_NARROW)),
+        "project-tilted-fisheye-radtan-thinprism": make_rig(
+            29, narrow_distortion=tuple(TILTED_NARROW), wide_tangential=WIDE_TANGENTIAL,
+            wide_thin_prism=WIDE_THIN_PRISM),
+        "project-thinprism-tilted": _with(prism_rational, "wide", "opencv-tilted",
+                                          [*prism_rational.wide.distortion, *TILTED_WIDE_EXTRA]),
         "rigsim-radtan-fisheye": rigsim_rig(31),
         "rigsim-rational-fisheye": rigsim_rig(12, RATIONAL_NARROW),
+        "rigsim-tilted-fisheye-radtan-thinprism": rigsim_rig(37, RIGSIM_TILTED_NARROW, WIDE_TANGENTIAL),
     }
 
 

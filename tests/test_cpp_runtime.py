@@ -29,6 +29,7 @@ from pairings import RANGE, SAMPLE, calibration, rigs, write_calibrations
 from test_calibfile import _leaves
 
 from dualcam_calib.errors import DualcamError, InputError
+from dualcam_calib.geometry.camera import MODEL_N_COEFFS, MODELS
 from dualcam_calib.geometry.polygon import Region
 from dualcam_calib.runtime import RigCalibration, cpp_include_dir
 from dualcam_calib.runtime.calibfile import dump_text, parse_text, read_calibration
@@ -183,8 +184,53 @@ def test_every_pairing_loads_as_in_python(cpp: Driver, calibs: dict[str, Path]) 
         _, _, step, max_err = info["lut"]
         assert 0 < float(max_err) <= 0.0005 and float(step) > 0
     models = {tuple(cpp.load(p)[1]["models"]) for p in calibs.values()}
-    assert models == {(n, w) for n in ("opencv-radtan", "opencv-rational")
+    assert models >= {(n, w) for n in ("opencv-radtan", "opencv-rational")
                       for w in ("opencv-fisheye", "opencv-rational")}
+    # every lens model of the Python side, each new one narrow and wide (its unprojection and
+    # its projection)
+    assert {n for n, _ in models} | {"opencv-fisheye", "fisheye-radtan-thinprism"} == set(MODELS)
+    assert {w for _, w in models} | {"opencv-radtan", "opencv-thinprism"} == set(MODELS)
+
+
+def _with_lens(text: str, camera: str, model: Any, distortion: Any) -> str:
+    data = parse_text(text)
+    data["cameras"][camera]["model"] = model
+    data["cameras"][camera]["distortion"] = distortion
+    return dump_text(data)
+
+
+def test_lens_model_verdicts_as_in_python(cpp: Driver, calibs: dict[str, Path], work: Path,
+                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every model on either camera with its own number of coefficients loads, with any other
+    number it is refused, and a name Python does not know is refused listing MODELS in order."""
+    text = calibs["sample"].read_text(encoding="utf-8")
+    path = work / "lens.yaml"
+    coeffs = {"narrow": [-0.1, 0.05, 3e-4, -2e-4, 0.0, 0.01, -0.005, 0.001, 2e-3, -1e-3, -1.5e-3, 5e-4,
+                         0.004, -0.003],
+              "wide": [0.02, -0.013, 0.004, -0.0011, 1e-4, -1e-4, 1e-4, -5e-5, -1e-4, 4e-5, 0.0, 0.0,
+                       0.0, 0.0]}
+    loaded = refused = 0
+    for camera in ("narrow", "wide"):
+        for model in [*MODELS, "opencv-Tilted", "fisheye-radtan", "opencv-thinprism ", 12]:
+            for n in sorted({*MODEL_N_COEFFS.values(), 3, 13}):
+                path.write_text(_with_lens(text, camera, model, coeffs[camera][:n]), encoding="utf-8")
+                err, _ = cpp.load(path)
+                want = _python_error(path, monkeypatch)
+                good = MODEL_N_COEFFS.get(str(model)) == n
+                assert (err is None) == (want is None) == good, (model, n, err, want)
+                if want is not None:
+                    refused += 1
+                    assert err[1] == want and err[0] == f"cameras.{camera}." + (
+                        "distortion" if model in MODELS else "model"), (model, n, err, want)
+                else:
+                    loaded += 1
+        # null reads as NaN: not finite
+        path.write_text(_with_lens(text, camera, "opencv-tilted", [*coeffs[camera][:13], None]),
+                        encoding="utf-8")
+        assert cpp.load(path)[0][1] == _python_error(path, monkeypatch)
+    assert loaded == 2 * len(MODELS) and refused > 100
+    assert "(expected one of ('opencv-radtan', 'opencv-rational', 'opencv-fisheye', 'opencv-thinprism', " \
+           "'opencv-tilted', 'fisheye-radtan-thinprism'))" in want
 
 
 @pytest.mark.parametrize("path", sorted(CORPUS.glob("calib_*.yaml")), ids=lambda p: p.stem)
@@ -200,7 +246,9 @@ def test_corpus_verdicts_as_in_python(cpp: Driver, path: Path, monkeypatch: pyte
 _ADVERSARIAL: list[Any] = [
     None, True, False, 0, -1, 3, 1920, 10**20, 2**63, 2**63 + 1, 10**400, 0.0, -0.0, 1e-320, 1e308, 0.5, 1.0,
     1.0000001, 36.5, "abc", "1.5", " 2 ", "1_0", "nan", "inf", "", "opencv-fisheye", "opencv-rational",
-    "dualcam-calib/1", [], [[]], [0.0] * 3, [1.0, 2.0], [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 0]],
+    "dualcam-calib/1", "opencv-thinprism", "opencv-tilted", "fisheye-radtan-thinprism", [], [[]], [0.0] * 3,
+    [1.0, 2.0], [0.0] * 4, [0.0] * 5, [1e-3] * 10, [1e-3] * 12, [1e-3] * 14,
+    [0.0] * 13 + [1.5707963267948966], [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 0]],
     [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], [[0.0, 0.0]] * 3, [[0.0, 0.0], [1.0, 1.0]], [[1, 2], [3]],
     [1, [2]],
     {}, {"width": 0, "height": 1080}, {"width": 1920.0, "height": 1080}, {"width": 70000, "height": 1080},
@@ -255,7 +303,8 @@ def _variants(text: str, seed: int, n: int) -> list[str]:
     return out
 
 
-@pytest.mark.parametrize("source", ["sample", "project-radtan-rational"])
+@pytest.mark.parametrize("source", ["sample", "project-radtan-rational",
+                                    "project-tilted-fisheye-radtan-thinprism"])
 def test_edited_files_get_the_python_verdict(cpp: Driver, calibs: dict[str, Path], work: Path, source: str,
                                              monkeypatch: pytest.MonkeyPatch) -> None:
     """Hundreds of seeded edits of a good file: the C++ reader accepts exactly what the Python
@@ -506,7 +555,8 @@ def _frame(rng: np.random.Generator, region: Region) -> tuple[np.ndarray, np.nda
     return np.array(nb, dtype=np.float64).reshape(-1, 4), wb, zeta
 
 
-@pytest.mark.parametrize("which", ["sample", "project-rational-rational", "NOTCH", "SQUARE", "STEEP"])
+@pytest.mark.parametrize("which", ["sample", "project-rational-rational",
+                                   "project-tilted-fisheye-radtan-thinprism", "NOTCH", "SQUARE", "STEEP"])
 def test_fusion_keeps_exactly_the_python_boxes(cpp: Driver, calibs: dict[str, Path], work: Path,
                                                which: str) -> None:
     """Thousands of seeded frame pairs of boxes on and about R0's boundary: the same boxes
@@ -602,21 +652,26 @@ def test_sanitizers_find_nothing(driver_asan: Path, cpp: Driver, calibs: dict[st
     asan = Driver(driver_asan, tmp_path)
     for path in [*calibs.values(), *sorted(CORPUS.glob("calib_*.yaml"))]:
         assert asan.load(path) == cpp.load(path)
-    path = calibs["project-rational-fisheye"]
     pts = _points(3)[::20]
     boxes = _boxes(4, 200)
     d = np.concatenate([boxes, np.linspace(2.0, 900.0, boxes.shape[0])[:, None]], axis=1)
+    cases: list[tuple[Any, ...]] = []
+    # every lens model, narrow (unprojection) and wide (projection)
+    for name in ("project-rational-fisheye", "project-tilted-fisheye-radtan-thinprism",
+                 "project-thinprism-tilted"):
+        path = calibs[name]
+        cases += [("map_points", path, pts, "exact"), ("map_points", path, pts, "lut"),
+                  ("map_boxes", path, boxes, 8, "exact"), ("map_boxes", path, boxes, 5, "lut"),
+                  ("map_points_depth", path, np.concatenate([pts, np.full((pts.shape[0], 1), 30.0)], 1)),
+                  ("map_boxes_depth", path, d, 8), ("map_boxes_height", path, d, 8), ("inside", path, boxes)]
+    path = calibs["project-rational-fisheye"]
     rng = np.random.default_rng(5)
     region = read_calibration(path).region
     frames = [_frame(rng, region) for _ in range(150)]
     fused = np.concatenate([np.concatenate([[nb.shape[0], wb.shape[0], z], nb.ravel(), wb.ravel()])
                             for nb, wb, z in frames])
-    cases = [("map_points", path, pts, "exact"), ("map_points", path, pts, "lut"),
-             ("map_boxes", path, boxes, 8, "exact"), ("map_boxes", path, boxes, 5, "lut"),
-             ("map_boxes", path, np.array([[5.0, 0, 4, 1]]), 8, "lut"),
-             ("map_points_depth", path, np.concatenate([pts, np.full((pts.shape[0], 1), 30.0)], 1)),
-             ("map_boxes_depth", path, d, 8), ("map_boxes_height", path, d, 8), ("fuse_mapped", path, fused),
-             ("fuse_mapped", _region_file(NOTCH, tmp_path / "notch.region"), fused), ("inside", path, boxes)]
+    cases += [("map_boxes", path, np.array([[5.0, 0, 4, 1]]), 8, "lut"), ("fuse_mapped", path, fused),
+              ("fuse_mapped", _region_file(NOTCH, tmp_path / "notch.region"), fused)]
     for cmd, target, data, *args in cases:
         err, got = asan.run(cmd, target, data, *args)
         err_o2, want = cpp.run(cmd, target, data, *args)

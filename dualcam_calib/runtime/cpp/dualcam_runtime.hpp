@@ -790,16 +790,26 @@ inline std::array<double, 3> singular_values3(const double H[3][3]) {
 }  // namespace detail
 
 // ================================================================ lens models
-// A lens model is one function pair on normalised coordinates (distortion coefficients in
-// OpenCV's order, zero-padded to 14): `project` takes a camera-frame direction (X, Y, Z) to
-// distorted normalised coordinates (NaN where the lens sees no such direction), `unproject`
-// takes distorted normalised coordinates back to the undistorted ones on the plane z = 1 (NaN
-// where the ray has none). Adding a model is one such pair and a row of lens_models().
+// A lens's parameters as its model reads them: the distortion coefficients (OpenCV's order,
+// zero-padded to 14) and what the model derives from them once, at load (the tilted sensor's
+// projective tilt T and its inverse; the identity for the other models).
+struct LensParams {
+  std::array<double, 14> D{};
+  double T[3][3] = {{1, 0, 0}, {0, 1, 0}, {0, 0, 1}};
+  double T_inv[3][3] = {{1, 0, 0}, {0, 1, 0}, {0, 0, 1}};
+};
+
+// A lens model is one function pair on normalised coordinates: `project` takes a camera-frame
+// direction (X, Y, Z) to distorted normalised coordinates (NaN where the lens sees no such
+// direction), `unproject` takes distorted normalised coordinates back to the undistorted ones on
+// the plane z = 1 (NaN where the ray has none); `derive` (or nullptr) fills what the pair reads
+// beyond D. Adding a model is one such pair and a row of lens_models().
 struct LensModel {
   const char* name;
   int n_coeffs;
-  void (*project)(const double* D, double X, double Y, double Z, double& xd, double& yd);
-  void (*unproject)(const double* D, double xd, double yd, double& x, double& y);
+  void (*project)(const LensParams& L, double X, double Y, double Z, double& xd, double& yd);
+  void (*unproject)(const LensParams& L, double xd, double yd, double& x, double& y);
+  void (*derive)(LensParams& L);
 };
 
 namespace detail {
@@ -809,7 +819,8 @@ namespace detail {
 inline constexpr int kNewtonMaxIter = 60;
 inline constexpr double kNewtonTol = 1e-13;
 
-// radtan (k1 k2 p1 p2 k3) and rational (+ k4 k5 k6): g(r^2) and dg/d(r^2) [CameraModel._radial]
+// the perspective models' radial factor g(r^2) = (1 + k1 r^2 + k2 r^4 + k3 r^6) /
+// (1 + k4 r^2 + k5 r^4 + k6 r^6) and dg/d(r^2) [CameraModel._radial]
 inline void radial(const double* D, double r2, double& g, double& dg) {
   double k1 = D[0], k2 = D[1], k3 = D[4], k4 = D[5], k5 = D[6], k6 = D[7];
   double num = 1 + r2 * (k1 + r2 * (k2 + r2 * k3));
@@ -820,52 +831,75 @@ inline void radial(const double* D, double r2, double& g, double& dg) {
   dg = (dnum * den - num * dden) / (den * den);
 }
 
-// the distortion of normalised (x, y), and the radial factor g and dg/d(r^2) it used
-inline void distort_rational(const double* D, double x, double y, double& xd, double& yd, double& g, double& dg) {
-  radial(D, x * x + y * y, g, dg);
-  double p1 = D[2], p2 = D[3];
-  xd = x * g + 2 * p1 * x * y + p2 * (x * x + y * y + 2 * x * x);
-  yd = y * g + p1 * (x * x + y * y + 2 * y * y) + 2 * p2 * x * y;
-}
+// Brown's tangential terms p1, p2 and the thin-prism terms s1..s4 of a model
+struct BrownTerms {
+  double p1, p2, s1, s2, s3, s4;
+};
 
-inline void project_rational(const double* D, double X, double Y, double Z, double& xd, double& yd) {
-  if (!(Z > 0)) {  // behind the camera (NaN too)
-    xd = yd = nan();
-    return;
+// (x', y') of normalised (x, y) and radial factor g [CameraModel._brown]:
+// x' = x g + 2 p1 x y + p2 (r^2 + 2 x^2) [+ r^2 (s1 + s2 r^2)],
+// y' = y g + p1 (r^2 + 2 y^2) + 2 p2 x y [+ r^2 (s3 + s4 r^2)], the prism terms with Prism
+template <bool Prism>
+inline void brown(const BrownTerms& c, double x, double y, double g, double& xd, double& yd) {
+  double r2 = x * x + y * y;
+  xd = x * g + 2 * c.p1 * x * y + c.p2 * (r2 + 2 * x * x);
+  yd = y * g + c.p1 * (r2 + 2 * y * y) + 2 * c.p2 * x * y;
+  if (Prism) {
+    xd = xd + r2 * (c.s1 + c.s2 * r2);
+    yd = yd + r2 * (c.s3 + c.s4 * r2);
   }
-  double g, dg;
-  distort_rational(D, X / Z, Y / Z, xd, yd, g, dg);
 }
 
-inline void unproject_rational(const double* D, double xd, double yd, double& xo, double& yo) {
-  double p1 = D[2], p2 = D[3];
-  double x = xd, y = yd;
-  double rx, ry, g, dg;  // g, dg: the radial factor at (x, y), kept for the Jacobian there
-  distort_rational(D, x, y, rx, ry, g, dg);
-  rx -= xd;
-  ry -= yd;
+// d(x', y')/d(x, y) of brown() (dg = dg/d(r^2)) [CameraModel._brown with jac]
+template <bool Prism>
+inline void brown_jacobian(const BrownTerms& c, double x, double y, double g, double dg, double& j11, double& j12,
+                           double& j21, double& j22) {
+  j11 = g + 2 * x * x * dg + 2 * c.p1 * y + 6 * c.p2 * x;
+  j12 = 2 * x * y * dg + 2 * c.p1 * x + 2 * c.p2 * y;
+  j22 = g + 2 * y * y * dg + 6 * c.p1 * y + 2 * c.p2 * x;
+  j21 = j12;
+  if (Prism) {
+    double r2 = x * x + y * y;
+    double cx = 2 * (c.s1 + 2 * c.s2 * r2), cy = 2 * (c.s3 + 2 * c.s4 * r2);  // d(prism)/d(r^2) times 2
+    j11 = j11 + cx * x;
+    j12 = j12 + cx * y;
+    j21 = j21 + cy * x;
+    j22 = j22 + cy * y;
+  }
+}
+
+// Solve F(x, y) = (tx, ty) from (x, y) = (tx, ty) [CameraModel._newton with _solve2 and _sqnorm].
+// `forward(x, y, fx, fy, s)` evaluates F and the state s its Jacobian needs there;
+// `jacobian(x, y, s, j11, j12, j21, j22)`; a singular Jacobian's step is 0.
+template <class State, class Forward, class Jacobian>
+inline void newton2(double tx, double ty, double& xo, double& yo, const Forward& forward, const Jacobian& jacobian) {
+  double x = tx, y = ty, rx, ry;
+  State s;
+  forward(x, y, rx, ry, s);
+  rx -= tx;
+  ry -= ty;
   double err = rx * rx + ry * ry;
   const double tol = kNewtonTol * kNewtonTol;
   if (std::isfinite(err) && err > tol) {
     for (int it = 0; it < kNewtonMaxIter; ++it) {
-      double j11 = g + 2 * x * x * dg + 2 * p1 * y + 6 * p2 * x;
-      double j12 = 2 * x * y * dg + 2 * p1 * x + 2 * p2 * y;
-      double j22 = g + 2 * y * y * dg + 6 * p1 * y + 2 * p2 * x;
-      double det = j11 * j22 - j12 * j12;
-      double sx = (j22 * rx - j12 * ry) / det, sy = (j11 * ry - j12 * rx) / det;
+      double j11, j12, j21, j22;
+      jacobian(x, y, s, j11, j12, j21, j22);
+      double det = j11 * j22 - j12 * j21;
+      double sx = (j22 * rx - j12 * ry) / det, sy = (j11 * ry - j21 * rx) / det;
       if (!std::isfinite(sx)) sx = 0.0;
       if (!std::isfinite(sy)) sy = 0.0;
       double lam = 1.0;
       bool moved = false;
       for (int k = 0; k < 20; ++k) {
         double cx = x - lam * sx, cy = y - lam * sy;
-        double cxd, cyd, cg, cdg;
-        distort_rational(D, cx, cy, cxd, cyd, cg, cdg);
-        cxd -= xd;
-        cyd -= yd;
-        double cerr = cxd * cxd + cyd * cyd;
+        double cfx, cfy;
+        State cs;
+        forward(cx, cy, cfx, cfy, cs);
+        cfx -= tx;
+        cfy -= ty;
+        double cerr = cfx * cfx + cfy * cfy;
         if (cerr < err) {
-          x = cx; y = cy; rx = cxd; ry = cyd; err = cerr; g = cg; dg = cdg;
+          x = cx; y = cy; rx = cfx; ry = cfy; err = cerr; s = cs;
           moved = true;
           break;
         }
@@ -878,9 +912,92 @@ inline void unproject_rational(const double* D, double xd, double yd, double& xo
   yo = y;
 }
 
+// ---------------------------------------------------------------- perspective models
+// radtan (k1 k2 p1 p2 k3), rational (+ k4 k5 k6), thin prism (+ s1..s4), tilted (+ tauX tauY)
+// [cv::projectPoints]: the lens terms, then the sensor tilt T on (x', y', 1), dehomogenised
+inline BrownTerms perspective_terms(const double* D) { return {D[2], D[3], D[8], D[9], D[10], D[11]}; }
+
+struct RadialState {
+  double g, dg;
+};
+
+// (x', y') of undistorted normalised (x, y), before the tilt [CameraModel._lens_normalized]
+template <bool Prism>
+inline void lens_perspective(const double* D, const BrownTerms& c, double x, double y, double& xd, double& yd,
+                             RadialState& s) {
+  radial(D, x * x + y * y, s.g, s.dg);
+  brown<Prism>(c, x, y, s.g, xd, yd);
+}
+
+// the homography T on a normalised point, as OpenCV applies it: 1 / w, w = 0 left unscaled
+// [camera._apply_tilt]
+inline void apply_tilt(const double T[3][3], double x, double y, double& xo, double& yo) {
+  double u = T[0][0] * x + T[0][1] * y + T[0][2];
+  double v = T[1][0] * x + T[1][1] * y + T[1][2];
+  double w = T[2][0] * x + T[2][1] * y + T[2][2];
+  double inv = w != 0 ? 1.0 / w : 1.0;
+  xo = u * inv;
+  yo = v * inv;
+}
+
+template <bool Prism, bool Tilt>
+inline void project_perspective(const LensParams& L, double X, double Y, double Z, double& xd, double& yd) {
+  if (!(Z > 0)) {  // behind the camera (NaN too)
+    xd = yd = nan();
+    return;
+  }
+  RadialState s;
+  lens_perspective<Prism>(L.D.data(), perspective_terms(L.D.data()), X / Z, Y / Z, xd, yd, s);
+  if (Tilt) apply_tilt(L.T, xd, yd, xd, yd);
+}
+
+// the tilt undone in closed form (T^-1), then the lens terms by 2-D Newton
+// [CameraModel._undistort_normalized_radtan]
+template <bool Prism, bool Tilt>
+inline void unproject_perspective(const LensParams& L, double xd, double yd, double& x, double& y) {
+  if (Tilt) apply_tilt(L.T_inv, xd, yd, xd, yd);
+  const double* D = L.D.data();
+  const BrownTerms c = perspective_terms(D);
+  newton2<RadialState>(
+      xd, yd, x, y,
+      [D, &c](double px, double py, double& fx, double& fy, RadialState& s) { lens_perspective<Prism>(D, c, px, py, fx, fy, s); },
+      [&c](double px, double py, const RadialState& s, double& j11, double& j12, double& j21, double& j22) {
+        brown_jacobian<Prism>(c, px, py, s.g, s.dg, j11, j12, j21, j22);
+      });
+}
+
+inline void matmul3(const double A[3][3], const double B[3][3], double C[3][3]) {
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) C[i][j] = A[i][0] * B[0][j] + A[i][1] * B[1][j] + A[i][2] * B[2][j];
+}
+
+// OpenCV's tilted-sensor projection T = [[R22, 0, -R02], [0, R22, -R12], [0, 0, 1]] R,
+// R = R_y(tauY) R_x(tauX) (computeTiltProjectionMatrix; camera.tilt_matrices), and T^-1
+// (the adjugate over det T = R22^2, which is never 0: cos of a double is never 0)
+inline void derive_tilt(LensParams& L) {
+  double cx = std::cos(L.D[12]), sx = std::sin(L.D[12]), cy = std::cos(L.D[13]), sy = std::sin(L.D[13]);
+  const double rx[3][3] = {{1, 0, 0}, {0, cx, sx}, {0, -sx, cx}};
+  const double ry[3][3] = {{cy, 0, -sy}, {0, 1, 0}, {sy, 0, cy}};
+  double R[3][3];
+  matmul3(ry, rx, R);
+  const double P[3][3] = {{R[2][2], 0, -R[0][2]}, {0, R[2][2], -R[1][2]}, {0, 0, 1}};
+  matmul3(P, R, L.T);
+  const auto& a = L.T;
+  double adj[3][3] = {{a[1][1] * a[2][2] - a[1][2] * a[2][1], a[0][2] * a[2][1] - a[0][1] * a[2][2],
+                       a[0][1] * a[1][2] - a[0][2] * a[1][1]},
+                      {a[1][2] * a[2][0] - a[1][0] * a[2][2], a[0][0] * a[2][2] - a[0][2] * a[2][0],
+                       a[0][2] * a[1][0] - a[0][0] * a[1][2]},
+                      {a[1][0] * a[2][1] - a[1][1] * a[2][0], a[0][1] * a[2][0] - a[0][0] * a[2][1],
+                       a[0][0] * a[1][1] - a[0][1] * a[1][0]}};
+  double det = a[0][0] * adj[0][0] + a[0][1] * adj[1][0] + a[0][2] * adj[2][0];
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) L.T_inv[i][j] = adj[i][j] / det;
+}
+
+// ---------------------------------------------------------------- fisheye models
 // Kannala-Brandt: theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)
-// [Kannala & Brandt, PAMI 2006, eq. 6]
-inline void project_fisheye(const double* D, double X, double Y, double Z, double& xd, double& yd) {
+// [Kannala & Brandt, PAMI 2006, eq. 6]; (x', y') = theta_d (X, Y) / r, theta = atan2(r, Z)
+inline void kb_project(const double* D, double X, double Y, double Z, double& xd, double& yd) {
   double r = std::hypot(X, Y);
   // on the plane z = 1 (a distorted ideal pixel) as CameraModel.distort_points computes it,
   // else as CameraModel.project does: the same angle
@@ -894,7 +1011,9 @@ inline void project_fisheye(const double* D, double X, double Y, double Z, doubl
   if (r == 0 && Z <= 0) xd = yd = nan();  // the backward axis
 }
 
-inline void unproject_fisheye(const double* D, double xd, double yd, double& x, double& y) {
+// the Kannala-Brandt polynomial inverted by 1-D Newton on theta, kept in [0, pi]; NaN at and
+// beyond 90 deg [CameraModel._theta_from_theta_d, _normalized_from_pixels]
+inline void kb_unproject(const double* D, double xd, double yd, double& x, double& y) {
   const double pi = 3.141592653589793;
   double k1 = D[0], k2 = D[1], k3 = D[2], k4 = D[3];
   double theta_d = std::hypot(xd, yd);
@@ -937,14 +1056,50 @@ inline void unproject_fisheye(const double* D, double xd, double yd, double& x, 
   y = yd * scale;
 }
 
+inline void project_fisheye(const LensParams& L, double X, double Y, double Z, double& xd, double& yd) {
+  kb_project(L.D.data(), X, Y, Z, xd, yd);
+}
+
+inline void unproject_fisheye(const LensParams& L, double xd, double yd, double& x, double& y) {
+  kb_unproject(L.D.data(), xd, yd, x, y);
+}
+
+// fisheye-radtan-thinprism (k1..k4 p1 p2 s1..s4): Kannala-Brandt, then the tangential and prism
+// terms on the Kannala-Brandt point with g = 1 [CameraModel._decentre]
+inline BrownTerms decentre_terms(const double* D) { return {D[4], D[5], D[6], D[7], D[8], D[9]}; }
+
+struct NoState {};
+
+inline void project_fisheye_decentred(const LensParams& L, double X, double Y, double Z, double& xd, double& yd) {
+  double qx, qy;
+  kb_project(L.D.data(), X, Y, Z, qx, qy);
+  brown<true>(decentre_terms(L.D.data()), qx, qy, 1.0, xd, yd);
+}
+
+// the decentring undone by 2-D Newton [CameraModel._undecentre], then Kannala-Brandt's inverse
+inline void unproject_fisheye_decentred(const LensParams& L, double xd, double yd, double& x, double& y) {
+  const BrownTerms c = decentre_terms(L.D.data());
+  double qx, qy;
+  newton2<NoState>(
+      xd, yd, qx, qy, [&c](double px, double py, double& fx, double& fy, NoState&) { brown<true>(c, px, py, 1.0, fx, fy); },
+      [&c](double px, double py, const NoState&, double& j11, double& j12, double& j21, double& j22) {
+        brown_jacobian<true>(c, px, py, 1.0, 0.0, j11, j12, j21, j22);
+      });
+  kb_unproject(L.D.data(), qx, qy, x, y);
+}
+
 }  // namespace detail
 
-// The lens models calib.yaml names (camera.MODEL_N_COEFFS).
+// The lens models calib.yaml names, in camera.MODELS' order (camera.MODEL_N_COEFFS).
 inline const std::vector<LensModel>& lens_models() {
+  using namespace detail;
   static const std::vector<LensModel> models = {
-      {"opencv-radtan", 5, detail::project_rational, detail::unproject_rational},
-      {"opencv-rational", 8, detail::project_rational, detail::unproject_rational},
-      {"opencv-fisheye", 4, detail::project_fisheye, detail::unproject_fisheye},
+      {"opencv-radtan", 5, project_perspective<false, false>, unproject_perspective<false, false>, nullptr},
+      {"opencv-rational", 8, project_perspective<false, false>, unproject_perspective<false, false>, nullptr},
+      {"opencv-fisheye", 4, project_fisheye, unproject_fisheye, nullptr},
+      {"opencv-thinprism", 12, project_perspective<true, false>, unproject_perspective<true, false>, nullptr},
+      {"opencv-tilted", 14, project_perspective<true, true>, unproject_perspective<true, true>, derive_tilt},
+      {"fisheye-radtan-thinprism", 10, project_fisheye_decentred, unproject_fisheye_decentred, nullptr},
   };
   return models;
 }
@@ -954,10 +1109,17 @@ struct Camera {
   const LensModel* lens = nullptr;
   int width = 0, height = 0;
   double K[3][3] = {{0, 0, 0}, {0, 0, 0}, {0, 0, 1}};  // [[fx, s, cx], [0, fy, cy], [0, 0, 1]]
-  std::array<double, 14> D{};                         // OpenCV order, zero-padded
+  LensParams params;                                  // the distortion, OpenCV order, and what the model derives
 
   double fx() const { return K[0][0]; }
   double fy() const { return K[1][1]; }
+  // the lens model and its n distortion coefficients (OpenCV's order)
+  void set_lens(const LensModel* model, const double* coefficients, std::size_t n) {
+    lens = model;
+    params = LensParams();
+    std::copy(coefficients, coefficients + std::min(n, params.D.size()), params.D.begin());
+    if (lens->derive) lens->derive(params);
+  }
   // ideal pixels <-> normalised coordinates (the full upper-triangular K, skew included)
   void normalized_from_ideal(double px, double py, double& x, double& y) const {
     y = (py - K[1][2]) / K[1][1];
@@ -970,7 +1132,7 @@ struct Camera {
   void normalized_from_pixel(Point p, double& x, double& y) const {
     double xd, yd;
     normalized_from_ideal(p.x, p.y, xd, yd);
-    lens->unproject(D.data(), xd, yd, x, y);
+    lens->unproject(params, xd, yd, x, y);
   }
   // distorted pixel -> ideal pixel
   Point undistort(Point p) const {
@@ -982,13 +1144,13 @@ struct Camera {
   Point distort(Point ideal) const {
     double x, y, xd, yd;
     normalized_from_ideal(ideal.x, ideal.y, x, y);
-    lens->project(D.data(), x, y, 1.0, xd, yd);
+    lens->project(params, x, y, 1.0, xd, yd);
     return ideal_from_normalized(xd, yd);
   }
   // camera-frame point -> distorted pixel
   Point project(double X, double Y, double Z) const {
     double xd, yd;
-    lens->project(D.data(), X, Y, Z, xd, yd);
+    lens->project(params, X, Y, Z, xd, yd);
     return ideal_from_normalized(xd, yd);
   }
 };
@@ -2261,13 +2423,11 @@ struct Loader {
     const Json* rms = data->get("rms_px");
     if (rms->type != Json::Null && (!rms->is_number() || !std::isfinite(rms->num) || rms->num < 0))
       return fail(where + ".rms_px", where + ".rms_px must be a non-negative number");
-    cam.lens = lens;
     cam.width = static_cast<int>(size->get("width")->num);
     cam.height = static_cast<int>(size->get("height")->num);
     for (int i = 0; i < 3; ++i)
       for (int j = 0; j < 3; ++j) cam.K[i][j] = K[static_cast<std::size_t>(i * 3 + j)];
-    cam.D.fill(0.0);
-    std::copy(D.begin(), D.end(), cam.D.begin());
+    cam.set_lens(lens, D.data(), D.size());
     return true;
   }
 
