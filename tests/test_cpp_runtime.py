@@ -137,10 +137,11 @@ def _python_error(path: Path, monkeypatch: pytest.MonkeyPatch) -> str | None:
 
 
 def _close(got: np.ndarray, want: np.ndarray) -> None:
-    """Same NaN pattern, finite values within TOL_PX (1e-12 relative beyond a million px)."""
+    """Same NaN and infinities, finite values within TOL_PX (1e-12 relative beyond a million px)."""
     assert got.shape == want.shape, (got.shape, want.shape)
     np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
-    ok = ~np.isnan(want)
+    ok = np.isfinite(want)
+    np.testing.assert_array_equal(got[~ok], want[~ok])
     err = np.abs(got[ok] - want[ok])
     tol = np.maximum(TOL_PX, 1e-12 * np.abs(want[ok]))
     assert np.all(err <= tol), (err.max(), want[ok][np.argmax(err - tol)])
@@ -390,6 +391,58 @@ def test_map_points_match_the_exact_chain(cpp: Driver, calibs: dict[str, Path]) 
         # the bound is the peak measured at the cells' mid-points; the error's variation over a
         # cell moves the true peak by a few parts in 1e5
         assert e.max() <= 1.001 * bound <= 0.0005, (name, e.max(), bound)
+
+
+def _directions(seed: int) -> np.ndarray:
+    """Camera-frame points (N, 3): directions all round (behind the camera and at 90 deg too),
+    the axis both ways, the centre, far and non-finite ones."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(8000, 3))
+    d[:500, 2] = 0.0  # at 90 deg
+    d[500:1000] *= rng.uniform(1e-6, 1e6, (500, 1))
+    return np.concatenate([d, [[0, 0, 1.0], [0, 0, -1.0], [0, 0, 0], [0, 0, 2.0], [1e-300, 0, -1.0],
+                               [np.nan, 0, 1.0], [0, np.inf, 1.0], [1.0, 2.0, np.inf]]])
+
+
+@pytest.mark.parametrize("op", ["undistort", "distort", "project"])
+def test_every_lens_model_matches_camera_py(cpp: Driver, calibs: dict[str, Path], op: str) -> None:
+    """Each camera of every pairing alone (every lens model, on either side): pixels undistorted
+    (in, around and far off the image, non-finite), ideal pixels distorted, and directions all
+    round projected, within 1e-6 px of CameraModel's, with its NaN rows (a fisheye's rays at and
+    beyond 90 deg, a perspective camera's points behind it).
+
+    Off the image, beyond the fold of a perspective lens's polynomial, a pixel has no undistorted
+    point: both Newtons stop where no step decreases the residual, at points that distort
+    kilometres of pixels away from the input. Where the input differs by an ulp (a tilted
+    sensor's T^-1 against LAPACK's inverse) they stop at different such points, so there only
+    the NaN pattern is compared; in the image every pixel has its solution."""
+    seen: set[str] = set()
+    for k, path in enumerate(calibs.values()):
+        c = read_calibration(path)
+        for which in ("narrow", "wide"):
+            cam = getattr(c, which)
+            data = _directions(k) if op == "project" else _points(k)
+            with np.errstate(all="ignore"):
+                want = {"undistort": cam.undistort_points, "distort": cam.distort_points,
+                        "project": cam.project}[op](data)
+            err, got = cpp.run("camera", path, data, which, op)
+            assert err is None
+            got = got.reshape(-1, 2)
+            if op == "undistort":
+                with np.errstate(all="ignore"):
+                    solved = ~(np.abs(cam.distort_points(want) - data).max(axis=1) > 1e-6)
+                assert solved[:20004].all()  # the image, its corners included
+                np.testing.assert_array_equal(np.isnan(got[~solved]), np.isnan(want[~solved]))
+                got, want = got[solved], want[solved]
+            _close(got, want)
+            assert np.isfinite(want).all(axis=1).mean() > 0.4, (path.stem, which)
+            if op == "undistort" and cam.is_fisheye:
+                assert np.isnan(want[:-6, 0]).any()  # beyond 90 deg
+            if op == "project":
+                behind = data[:, 2] <= 0
+                assert np.isfinite(want[behind]).all(axis=1).any() == cam.is_fisheye
+            seen.add(cam.model)
+    assert seen == set(MODELS)
 
 
 def _boxes(seed: int, n: int = 3000) -> np.ndarray:

@@ -11,6 +11,8 @@
 //   runtime_driver fuse_mapped REGION IN OUT                 frames [n, m, zeta, n x 4, m x 4]
 //   runtime_driver fuse CALIB IN OUT exact|lut               frames [n, m, n x (4 + 2), m x (4 + 2)]
 //   runtime_driver inside REGION IN OUT                      IN: N x 4            OUT: N (0 or 1)
+//   runtime_driver camera CALIB IN OUT narrow|wide OP        one camera's lens model alone, OP:
+//       undistort (IN: N x 2 pixels), distort (IN: N x 2 ideal pixels), project (IN: N x 3)  OUT: N x 2
 // REGION is a calib.yaml (its R0) or a raw file [K, K x 2 vertices, bbox 4].
 #include <cstdio>
 #include <cstdlib>
@@ -201,6 +203,16 @@ int main(int argc, char** argv) {
                                res.boxes[k].y1});
       out.push_back(static_cast<double>(res.dropped_unmappable.size()));
       for (std::size_t u : res.dropped_unmappable) out.push_back(static_cast<double>(u));
+    }
+  } else if (cmd == "camera") {
+    const dualcam::Camera& cam = std::string(argv[5]) == "narrow" ? rig.narrow : rig.wide;
+    const std::string op = argv[6];
+    const std::size_t dim = op == "project" ? 3 : 2;
+    for (std::size_t i = 0; i + dim <= in.size(); i += dim) {
+      dualcam::Point q = op == "project"     ? cam.project(in[i], in[i + 1], in[i + 2])
+                         : op == "undistort" ? cam.undistort({in[i], in[i + 1]})
+                                             : cam.distort({in[i], in[i + 1]});
+      out.insert(out.end(), {q.x, q.y});
     }
   } else {
     return 2;
