@@ -14,6 +14,12 @@ random pixels of the narrow image. "size": each narrow box at the depth its 0.3 
 (Python through its depth tables, C++ by the exact chain at that depth). Both runtimes must
 keep the same boxes.
 
+Per point by lens pairing: the same rig (seed 0) and points with the narrow and wide lenses
+replaced by the other models (``make_rig``'s ``narrow_distortion``, ``wide_tangential``,
+``wide_thin_prism``; the coefficients of tests/pairings.py), the exact chain in both runtimes and
+the C++ default (table); the mapping undistorts with the narrow model (Newton) and distorts with
+the wide one (closed form).
+
 Targets (issue 29): map + fuse <= 20 us per frame pair on one core, >= 25x the Python runtime
 and >= 50x the DualCam authors' ~1 ms fusion; per point <= 0.2 us; load <= 50 ms.
 """
@@ -33,6 +39,9 @@ from typing import Any
 
 import cv2
 import numpy as np
+
+# this checkout's package and header (the ones its commit names), not an installed copy's
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from common import median_s
 from fusion_speed import ZETA, make_frame
 from threadpoolctl import threadpool_limits
@@ -42,6 +51,7 @@ from dualcam_calib.runtime import RigCalibration, cpp_include_dir
 from dualcam_calib.runtime.calibfile import CalibrationFile
 from dualcam_calib.runtime.fusion import fuse
 from dualcam_calib.runtime.mapping import map_narrow_to_wide
+from dualcam_calib.sim.render import RigTruth, make_rig
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -49,6 +59,19 @@ RECORD = HERE / "results" / "cpp_runtime.json"
 RESULTS_MD = HERE / "RESULTS.md"
 BEGIN, END = "<!-- bench:cpp_runtime begin -->", "<!-- bench:cpp_runtime end -->"
 PAPER_US = 1000.0  # the DualCam authors' fusion per frame pair
+RATIONAL = (-0.12, 0.09, 0.0005, -0.0003, 0.0, 0.02, -0.01, 0.003)
+THINPRISM = (*RATIONAL, 4e-3, -1e-3, -2.5e-3, 6e-3)
+TILTED = (*RATIONAL, 3e-3, -1.5e-3, -2e-3, 1e-3, 0.006, -0.004)
+#: lens pairing -> make_rig's lens options (tests/pairings.py's coefficients)
+LENS_PAIRINGS: dict[str, dict[str, Any]] = {
+    "opencv-radtan x opencv-fisheye": {},
+    "opencv-rational x opencv-fisheye": {"narrow_distortion": RATIONAL},
+    "opencv-thinprism x opencv-fisheye": {"narrow_distortion": THINPRISM},
+    "opencv-tilted x opencv-fisheye": {"narrow_distortion": TILTED},
+    "opencv-tilted x fisheye-radtan-thinprism": {"narrow_distortion": TILTED,
+                                                 "wide_tangential": (1.5e-4, -1e-4),
+                                                 "wide_thin_prism": (1e-4, -5e-5, -1.2e-4, 4e-5)},
+}
 
 
 def compiler() -> str:
@@ -66,6 +89,35 @@ def cpp_times(folder: Path, calib: Path, frame: Path, repeats: int) -> dict[str,
     out = subprocess.run([str(exe), str(calib), str(frame), str(repeats)], capture_output=True, text=True,
                          check=True)
     return json.loads(out.stdout)
+
+
+def write_calib(path: Path, rig: RigTruth, H: np.ndarray) -> Path:
+    path.write_text(CalibrationFile("bench", "2026-01-01T00:00:00+00:00", "bench", rig.narrow, rig.wide, H,
+                                    region_r0(rig.narrow, rig.wide, H), ZETA, rig.R_wide_from_narrow,
+                                    rig.t_wide_from_narrow_m).dumps())
+    return path
+
+
+def lens_pairing_times(folder: Path, exe: Path, points: np.ndarray, repeats: int) -> list[dict[str, Any]]:
+    """Per-point times of every lens pairing (LENS_PAIRINGS): C++ exact chain and table, Python
+    exact chain, microseconds."""
+    pts = folder / "points.txt"
+    pts.write_text(" ".join(map(repr, [points.shape[0], *points.ravel().tolist()])) + "\n")
+    out = []
+    for k, (name, options) in enumerate(LENS_PAIRINGS.items()):
+        rig = make_rig(0, **options)
+        H = rig.plane_homography(np.array([0.0, 0.0, 1.0]), 25.0)
+        path = write_calib(folder / f"lens{k}.yaml", rig, H)
+        run = subprocess.run([str(exe), "points", str(path), str(pts), str(repeats)], capture_output=True,
+                             text=True, check=True)
+        cpp = json.loads(run.stdout)
+        n, w = rig.narrow, rig.wide
+        py = median_s(lambda n=n, w=w, H=H: map_narrow_to_wide(n, w, H, points), max(5, repeats // 30))
+        out.append({"pairing": name, "narrow": n.model, "wide": w.model,
+                    "cpp_exact_us": cpp["point_exact_us"], "cpp_lut_us": cpp["point_lut_us"],
+                    "python_exact_us": py * 1e6 / points.shape[0],
+                    "lut_max_error_px": cpp["lut_max_error_px"]})
+    return out
 
 
 def python_times(path: Path, narrow: np.ndarray, wide: np.ndarray, points: np.ndarray,
@@ -128,7 +180,8 @@ def section(record: dict[str, Any]) -> str:
              f"numpy {env['numpy']}, OpenCV {env['cv2']}, {env['compiler']}, {env['cores']} cores, "
              f"load average {env['load_average_before']} before, {env['load_average']} after.", ""]
     for t in record["tables"]:
-        lines += [*markdown_table(t), ""]
+        title = [f"{t['title'][0].upper()}{t['title'][1:]}:", ""] if t["title"] else []
+        lines += [*title, *markdown_table(t), ""]
     lines += ["```", *record["notes"], "```", END]
     return "\n".join(lines) + "\n"
 
@@ -171,10 +224,7 @@ def main() -> None:
     with threadpool_limits(1), tempfile.TemporaryDirectory(prefix="dualcam-cpp-") as tmp:
         folder = Path(tmp)
         rig, H, narrow, wide = make_frame()
-        path = folder / "calib.yaml"
-        path.write_text(CalibrationFile("bench", "2026-01-01T00:00:00+00:00", "bench", rig.narrow, rig.wide,
-                                        H, region_r0(rig.narrow, rig.wide, H), ZETA, rig.R_wide_from_narrow,
-                                        rig.t_wide_from_narrow_m).dumps())
+        path = write_calib(folder / "calib.yaml", rig, H)
         points = np.random.default_rng(0).uniform([-0.5, -0.5], [1919.5, 1079.5], (20000, 2))
         frame = folder / "frame.txt"
         numbers = np.concatenate([[narrow.shape[0], wide.shape[0]], narrow.ravel(), wide.ravel(),
@@ -182,6 +232,7 @@ def main() -> None:
         frame.write_text(" ".join(map(repr, numbers.tolist())) + "\n")
         cpp = cpp_times(folder, path, frame, repeats)
         py, kept = python_times(path, narrow, wide, points, repeats)
+        lenses = lens_pairing_times(folder, folder / "runtime_bench", points, repeats)
     same = cpp["kept"] == kept["default"] and cpp["kept_exact"] == kept["exact"]
     steps = [("load (default)", "load_us", "load"), ("load (exact chain)", "load_exact_us", "load_exact"),
              ("map (default)", "map_us", "map"), ("map (exact chain)", "map_exact_us", "map_exact"),
@@ -193,6 +244,12 @@ def main() -> None:
     table = {"title": "", "columns": [["step", ""], ["C++ us", ".3f"], ["Python us", ".2f"],
                                       ["Python / C++", ".1f"]],
              "rows": [[name, cpp[c], py[p], py[p] / cpp[c]] for name, c, p in steps]}
+    base = lenses[0]["cpp_exact_us"]
+    lens_table = {"title": "per point by lens pairing (exact chain unless named)",
+                  "columns": [["narrow x wide", ""], ["C++ us", ".3f"], ["C++ / radtan x fisheye", ".2f"],
+                              ["C++ table us", ".3f"], ["Python us", ".2f"], ["Python / C++", ".1f"]],
+                  "rows": [[r["pairing"], r["cpp_exact_us"], r["cpp_exact_us"] / base, r["cpp_lut_us"],
+                            r["python_exact_us"], r["python_exact_us"] / r["cpp_exact_us"]] for r in lenses]}
     goals = targets(cpp, py)
     notes = [
         f"lookup table: {cpp['lut_nodes'][0]} x {cpp['lut_nodes'][1]} nodes, "
@@ -206,8 +263,10 @@ def main() -> None:
     about = "\n\n".join(p for p in (__doc__ or "").strip().split("\n\n") if not p.startswith("    "))
     record = {"bench": "cpp_runtime", "title": "C++ runtime against the Python runtime (issue 29)",
               "command": " ".join(["python", "bench/cpp_runtime.py", *sys.argv[1:]]),
-              "about": about.replace("``", "`"), "environment": environment(load_before), "tables": [table],
-              "notes": notes, "data": {"cpp": cpp, "python_us": py, "targets": goals, "same_kept": same}}
+              "about": about.replace("``", "`"), "environment": environment(load_before),
+              "tables": [table, lens_table],
+              "notes": notes, "data": {"cpp": cpp, "python_us": py, "targets": goals, "same_kept": same,
+                                       "lens_pairings": lenses}}
     print(section(record))
     write_results(record)
 

@@ -3,7 +3,9 @@
 // each way keeps, as [source, index] pairs).
 //
 //   runtime_bench CALIB FRAME REPEATS
-// FRAME: text, the numbers n, m, n x 4 narrow boxes, m x 4 wide boxes, P, P x 2 points.
+//   runtime_bench points CALIB POINTS REPEATS      (the per-point times alone)
+// FRAME: text, the numbers n, m, n x 4 narrow boxes, m x 4 wide boxes, P, P x 2 points;
+// POINTS: text, P, P x 2 points.
 #include <algorithm>
 #include <chrono>
 #include <cstdio>
@@ -42,9 +44,53 @@ double median_us(F&& fn, int repeats, int inner = 1) {
   return t[t.size() / 2];
 }
 
+struct PerPoint {
+  double exact_us, lut_us;
+};
+
+// per point: batches of 1,000 of the points in turn (a batch of ~0.2 ms is rarely preempted on
+// a shared machine, all 20,000 at once often is); the exact chain and the rig's default (table)
+PerPoint per_point_us(const dualcam::Rig& rig, const std::vector<dualcam::Point>& pts, int repeats) {
+  const std::size_t np = pts.size(), batch = std::min<std::size_t>(1000, np);
+  std::size_t at = 0;
+  auto next = [&] { return at = (at + batch) % (np - batch + 1); };
+  double exact = median_us([&] {
+                   const std::size_t a = next();
+                   for (std::size_t i = a; i < a + batch; ++i) sink = sink + rig.map_point_exact(pts[i]).x;
+                 }, std::max(50, repeats)) / static_cast<double>(batch);
+  double lut = median_us([&] {
+                 const std::size_t a = next();
+                 for (std::size_t i = a; i < a + batch; ++i) sink = sink + rig.map_point(pts[i]).x;
+               }, std::max(50, repeats), 10) / static_cast<double>(batch);
+  return {exact, lut};
+}
+
+std::vector<dualcam::Point> points_of(const double* pp) {
+  std::vector<dualcam::Point> pts(static_cast<std::size_t>(pp[0]));
+  for (std::size_t i = 0; i < pts.size(); ++i) pts[i] = {pp[1 + 2 * i], pp[2 + 2 * i]};
+  return pts;
+}
+
+int points_only(const char* calib, const char* points, int repeats) {
+  std::vector<double> f = read_numbers(points);
+  if (f.empty()) return 2;
+  dualcam::Error err;
+  dualcam::Rig rig = dualcam::Rig::load(calib, err);
+  if (err) {
+    std::fprintf(stderr, "%s\n", err.message().c_str());
+    return 3;
+  }
+  std::vector<dualcam::Point> pts = points_of(f.data());
+  PerPoint t = per_point_us(rig, pts, repeats);
+  std::printf("{\"point_exact_us\": %.5f, \"point_lut_us\": %.5f, \"points\": %zu, \"lut_max_error_px\": %.6g}\n",
+              t.exact_us, t.lut_us, pts.size(), rig.lut().max_error_px);
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
+  if (argc >= 5 && std::string(argv[1]) == "points") return points_only(argv[2], argv[3], std::atoi(argv[4]));
   if (argc < 4) return 2;
   int repeats = std::atoi(argv[3]);
   std::vector<double> f = read_numbers(argv[2]);
@@ -53,10 +99,7 @@ int main(int argc, char** argv) {
   for (std::size_t i = 0; i < n; ++i) narrow[i] = {f[2 + 4 * i], f[3 + 4 * i], f[4 + 4 * i], f[5 + 4 * i]};
   const double* w = &f[2 + 4 * n];
   for (std::size_t j = 0; j < m; ++j) wide[j] = {w[4 * j], w[4 * j + 1], w[4 * j + 2], w[4 * j + 3]};
-  const double* pp = w + 4 * m;
-  std::size_t np = static_cast<std::size_t>(pp[0]);
-  std::vector<dualcam::Point> pts(np);
-  for (std::size_t i = 0; i < np; ++i) pts[i] = {pp[1 + 2 * i], pp[2 + 2 * i]};
+  std::vector<dualcam::Point> pts = points_of(w + 4 * m);
 
   dualcam::Error err;
   dualcam::Rig rig = dualcam::Rig::load(argv[1], err);
@@ -99,19 +142,8 @@ int main(int argc, char** argv) {
   }
   double t_size = median_us([&] { rig.fuse({narrow, {}, {}}, {wide, {}, {}}, res, size); sink = sink + res.index.size(); },
                             std::max(5, repeats / 10));
-  // per point: batches of 1,000 of the points in turn (a batch of ~0.2 ms is rarely preempted on
-  // a shared machine, all 20,000 at once often is)
-  const std::size_t batch = std::min<std::size_t>(1000, np);
-  std::size_t at = 0;
-  auto next = [&] { return at = (at + batch) % (np - batch + 1); };
-  double t_point_exact = median_us([&] {
-                           const std::size_t a = next();
-                           for (std::size_t i = a; i < a + batch; ++i) sink = sink + rig.map_point_exact(pts[i]).x;
-                         }, std::max(50, repeats)) / static_cast<double>(batch);
-  double t_point_lut = median_us([&] {
-                         const std::size_t a = next();
-                         for (std::size_t i = a; i < a + batch; ++i) sink = sink + rig.map_point(pts[i]).x;
-                       }, std::max(50, repeats), 10) / static_cast<double>(batch);
+  const PerPoint per_point = per_point_us(rig, pts, repeats);
+  const double t_point_exact = per_point.exact_us, t_point_lut = per_point.lut_us;
   const auto& lut = rig.lut();
   rig.fuse({narrow, {}, {}}, {wide, {}, {}}, res);
   exact.fuse({narrow, {}, {}}, {wide, {}, {}}, res_exact);
@@ -129,7 +161,7 @@ int main(int argc, char** argv) {
               "\"kept\": %s, \"kept_exact\": %s}\n",
               n, m, kept_n, kept_w, lut.ny, lut.nx, lut.step_px, lut.max_error_px, lut_vs_exact,
               res.index == res_exact.index && res.source == res_exact.source ? "true" : "false", t_load, t_load_exact, t_map,
-              t_map_exact, t_fuse, t_all, t_all_exact, t_size, t_point_exact, t_point_lut, np, kept(res).c_str(),
+              t_map_exact, t_fuse, t_all, t_all_exact, t_size, t_point_exact, t_point_lut, pts.size(), kept(res).c_str(),
               kept(res_exact).c_str());
   return 0;
 }
