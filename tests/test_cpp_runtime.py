@@ -29,6 +29,7 @@ from pairings import RANGE, SAMPLE, calibration, rigs, write_calibrations
 from test_calibfile import _leaves
 
 from dualcam_calib.errors import DualcamError, InputError
+from dualcam_calib.geometry.camera import MODEL_N_COEFFS, MODELS
 from dualcam_calib.geometry.polygon import Region
 from dualcam_calib.runtime import RigCalibration, cpp_include_dir
 from dualcam_calib.runtime.calibfile import dump_text, parse_text, read_calibration
@@ -136,10 +137,11 @@ def _python_error(path: Path, monkeypatch: pytest.MonkeyPatch) -> str | None:
 
 
 def _close(got: np.ndarray, want: np.ndarray) -> None:
-    """Same NaN pattern, finite values within TOL_PX (1e-12 relative beyond a million px)."""
+    """Same NaN and infinities, finite values within TOL_PX (1e-12 relative beyond a million px)."""
     assert got.shape == want.shape, (got.shape, want.shape)
     np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
-    ok = ~np.isnan(want)
+    ok = np.isfinite(want)
+    np.testing.assert_array_equal(got[~ok], want[~ok])
     err = np.abs(got[ok] - want[ok])
     tol = np.maximum(TOL_PX, 1e-12 * np.abs(want[ok]))
     assert np.all(err <= tol), (err.max(), want[ok][np.argmax(err - tol)])
@@ -183,8 +185,53 @@ def test_every_pairing_loads_as_in_python(cpp: Driver, calibs: dict[str, Path]) 
         _, _, step, max_err = info["lut"]
         assert 0 < float(max_err) <= 0.0005 and float(step) > 0
     models = {tuple(cpp.load(p)[1]["models"]) for p in calibs.values()}
-    assert models == {(n, w) for n in ("opencv-radtan", "opencv-rational")
+    assert models >= {(n, w) for n in ("opencv-radtan", "opencv-rational")
                       for w in ("opencv-fisheye", "opencv-rational")}
+    # every lens model of the Python side, each new one narrow and wide (its unprojection and
+    # its projection)
+    assert {n for n, _ in models} | {"opencv-fisheye", "fisheye-radtan-thinprism"} == set(MODELS)
+    assert {w for _, w in models} | {"opencv-radtan", "opencv-thinprism"} == set(MODELS)
+
+
+def _with_lens(text: str, camera: str, model: Any, distortion: Any) -> str:
+    data = parse_text(text)
+    data["cameras"][camera]["model"] = model
+    data["cameras"][camera]["distortion"] = distortion
+    return dump_text(data)
+
+
+def test_lens_model_verdicts_as_in_python(cpp: Driver, calibs: dict[str, Path], work: Path,
+                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every model on either camera with its own number of coefficients loads, with any other
+    number it is refused, and a name Python does not know is refused listing MODELS in order."""
+    text = calibs["sample"].read_text(encoding="utf-8")
+    path = work / "lens.yaml"
+    coeffs = {"narrow": [-0.1, 0.05, 3e-4, -2e-4, 0.0, 0.01, -0.005, 0.001, 2e-3, -1e-3, -1.5e-3, 5e-4,
+                         0.004, -0.003],
+              "wide": [0.02, -0.013, 0.004, -0.0011, 1e-4, -1e-4, 1e-4, -5e-5, -1e-4, 4e-5, 0.0, 0.0,
+                       0.0, 0.0]}
+    loaded = refused = 0
+    for camera in ("narrow", "wide"):
+        for model in [*MODELS, "opencv-Tilted", "fisheye-radtan", "opencv-thinprism ", 12]:
+            for n in sorted({*MODEL_N_COEFFS.values(), 3, 13}):
+                path.write_text(_with_lens(text, camera, model, coeffs[camera][:n]), encoding="utf-8")
+                err, _ = cpp.load(path)
+                want = _python_error(path, monkeypatch)
+                good = MODEL_N_COEFFS.get(str(model)) == n
+                assert (err is None) == (want is None) == good, (model, n, err, want)
+                if want is not None:
+                    refused += 1
+                    assert err[1] == want and err[0] == f"cameras.{camera}." + (
+                        "distortion" if model in MODELS else "model"), (model, n, err, want)
+                else:
+                    loaded += 1
+        # null reads as NaN: not finite
+        path.write_text(_with_lens(text, camera, "opencv-tilted", [*coeffs[camera][:13], None]),
+                        encoding="utf-8")
+        assert cpp.load(path)[0][1] == _python_error(path, monkeypatch)
+    assert loaded == 2 * len(MODELS) and refused > 100
+    assert "(expected one of ('opencv-radtan', 'opencv-rational', 'opencv-fisheye', 'opencv-thinprism', " \
+           "'opencv-tilted', 'fisheye-radtan-thinprism'))" in want
 
 
 @pytest.mark.parametrize("path", sorted(CORPUS.glob("calib_*.yaml")), ids=lambda p: p.stem)
@@ -200,7 +247,9 @@ def test_corpus_verdicts_as_in_python(cpp: Driver, path: Path, monkeypatch: pyte
 _ADVERSARIAL: list[Any] = [
     None, True, False, 0, -1, 3, 1920, 10**20, 2**63, 2**63 + 1, 10**400, 0.0, -0.0, 1e-320, 1e308, 0.5, 1.0,
     1.0000001, 36.5, "abc", "1.5", " 2 ", "1_0", "nan", "inf", "", "opencv-fisheye", "opencv-rational",
-    "dualcam-calib/1", [], [[]], [0.0] * 3, [1.0, 2.0], [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 0]],
+    "dualcam-calib/1", "opencv-thinprism", "opencv-tilted", "fisheye-radtan-thinprism", [], [[]], [0.0] * 3,
+    [1.0, 2.0], [0.0] * 4, [0.0] * 5, [1e-3] * 10, [1e-3] * 12, [1e-3] * 14,
+    [0.0] * 13 + [1.5707963267948966], [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 0]],
     [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], [[0.0, 0.0]] * 3, [[0.0, 0.0], [1.0, 1.0]], [[1, 2], [3]],
     [1, [2]],
     {}, {"width": 0, "height": 1080}, {"width": 1920.0, "height": 1080}, {"width": 70000, "height": 1080},
@@ -255,7 +304,8 @@ def _variants(text: str, seed: int, n: int) -> list[str]:
     return out
 
 
-@pytest.mark.parametrize("source", ["sample", "project-radtan-rational"])
+@pytest.mark.parametrize("source", ["sample", "project-radtan-rational",
+                                    "project-tilted-fisheye-radtan-thinprism"])
 def test_edited_files_get_the_python_verdict(cpp: Driver, calibs: dict[str, Path], work: Path, source: str,
                                              monkeypatch: pytest.MonkeyPatch) -> None:
     """Hundreds of seeded edits of a good file: the C++ reader accepts exactly what the Python
@@ -341,6 +391,58 @@ def test_map_points_match_the_exact_chain(cpp: Driver, calibs: dict[str, Path]) 
         # the bound is the peak measured at the cells' mid-points; the error's variation over a
         # cell moves the true peak by a few parts in 1e5
         assert e.max() <= 1.001 * bound <= 0.0005, (name, e.max(), bound)
+
+
+def _directions(seed: int) -> np.ndarray:
+    """Camera-frame points (N, 3): directions all round (behind the camera and at 90 deg too),
+    the axis both ways, the centre, far and non-finite ones."""
+    rng = np.random.default_rng(seed)
+    d = rng.normal(size=(8000, 3))
+    d[:500, 2] = 0.0  # at 90 deg
+    d[500:1000] *= rng.uniform(1e-6, 1e6, (500, 1))
+    return np.concatenate([d, [[0, 0, 1.0], [0, 0, -1.0], [0, 0, 0], [0, 0, 2.0], [1e-300, 0, -1.0],
+                               [np.nan, 0, 1.0], [0, np.inf, 1.0], [1.0, 2.0, np.inf]]])
+
+
+@pytest.mark.parametrize("op", ["undistort", "distort", "project"])
+def test_every_lens_model_matches_camera_py(cpp: Driver, calibs: dict[str, Path], op: str) -> None:
+    """Each camera of every pairing alone (every lens model, on either side): pixels undistorted
+    (in, around and far off the image, non-finite), ideal pixels distorted, and directions all
+    round projected, within 1e-6 px of CameraModel's, with its NaN rows (a fisheye's rays at and
+    beyond 90 deg, a perspective camera's points behind it).
+
+    Off the image, beyond the fold of a perspective lens's polynomial, a pixel has no undistorted
+    point: both Newtons stop where no step decreases the residual, at points that distort
+    kilometres of pixels away from the input. Where the input differs by an ulp (a tilted
+    sensor's T^-1 against LAPACK's inverse) they stop at different such points, so there only
+    the NaN pattern is compared; in the image every pixel has its solution."""
+    seen: set[str] = set()
+    for k, path in enumerate(calibs.values()):
+        c = read_calibration(path)
+        for which in ("narrow", "wide"):
+            cam = getattr(c, which)
+            data = _directions(k) if op == "project" else _points(k)
+            with np.errstate(all="ignore"):
+                want = {"undistort": cam.undistort_points, "distort": cam.distort_points,
+                        "project": cam.project}[op](data)
+            err, got = cpp.run("camera", path, data, which, op)
+            assert err is None
+            got = got.reshape(-1, 2)
+            if op == "undistort":
+                with np.errstate(all="ignore"):
+                    solved = ~(np.abs(cam.distort_points(want) - data).max(axis=1) > 1e-6)
+                assert solved[:20004].all()  # the image, its corners included
+                np.testing.assert_array_equal(np.isnan(got[~solved]), np.isnan(want[~solved]))
+                got, want = got[solved], want[solved]
+            _close(got, want)
+            assert np.isfinite(want).all(axis=1).mean() > 0.4, (path.stem, which)
+            if op == "undistort" and cam.is_fisheye:
+                assert np.isnan(want[:-6, 0]).any()  # beyond 90 deg
+            if op == "project":
+                behind = data[:, 2] <= 0
+                assert np.isfinite(want[behind]).all(axis=1).any() == cam.is_fisheye
+            seen.add(cam.model)
+    assert seen == set(MODELS)
 
 
 def _boxes(seed: int, n: int = 3000) -> np.ndarray:
@@ -506,7 +608,8 @@ def _frame(rng: np.random.Generator, region: Region) -> tuple[np.ndarray, np.nda
     return np.array(nb, dtype=np.float64).reshape(-1, 4), wb, zeta
 
 
-@pytest.mark.parametrize("which", ["sample", "project-rational-rational", "NOTCH", "SQUARE", "STEEP"])
+@pytest.mark.parametrize("which", ["sample", "project-rational-rational",
+                                   "project-tilted-fisheye-radtan-thinprism", "NOTCH", "SQUARE", "STEEP"])
 def test_fusion_keeps_exactly_the_python_boxes(cpp: Driver, calibs: dict[str, Path], work: Path,
                                                which: str) -> None:
     """Thousands of seeded frame pairs of boxes on and about R0's boundary: the same boxes
@@ -602,21 +705,26 @@ def test_sanitizers_find_nothing(driver_asan: Path, cpp: Driver, calibs: dict[st
     asan = Driver(driver_asan, tmp_path)
     for path in [*calibs.values(), *sorted(CORPUS.glob("calib_*.yaml"))]:
         assert asan.load(path) == cpp.load(path)
-    path = calibs["project-rational-fisheye"]
     pts = _points(3)[::20]
     boxes = _boxes(4, 200)
     d = np.concatenate([boxes, np.linspace(2.0, 900.0, boxes.shape[0])[:, None]], axis=1)
+    cases: list[tuple[Any, ...]] = []
+    # every lens model, narrow (unprojection) and wide (projection)
+    for name in ("project-rational-fisheye", "project-tilted-fisheye-radtan-thinprism",
+                 "project-thinprism-tilted"):
+        path = calibs[name]
+        cases += [("map_points", path, pts, "exact"), ("map_points", path, pts, "lut"),
+                  ("map_boxes", path, boxes, 8, "exact"), ("map_boxes", path, boxes, 5, "lut"),
+                  ("map_points_depth", path, np.concatenate([pts, np.full((pts.shape[0], 1), 30.0)], 1)),
+                  ("map_boxes_depth", path, d, 8), ("map_boxes_height", path, d, 8), ("inside", path, boxes)]
+    path = calibs["project-rational-fisheye"]
     rng = np.random.default_rng(5)
     region = read_calibration(path).region
     frames = [_frame(rng, region) for _ in range(150)]
     fused = np.concatenate([np.concatenate([[nb.shape[0], wb.shape[0], z], nb.ravel(), wb.ravel()])
                             for nb, wb, z in frames])
-    cases = [("map_points", path, pts, "exact"), ("map_points", path, pts, "lut"),
-             ("map_boxes", path, boxes, 8, "exact"), ("map_boxes", path, boxes, 5, "lut"),
-             ("map_boxes", path, np.array([[5.0, 0, 4, 1]]), 8, "lut"),
-             ("map_points_depth", path, np.concatenate([pts, np.full((pts.shape[0], 1), 30.0)], 1)),
-             ("map_boxes_depth", path, d, 8), ("map_boxes_height", path, d, 8), ("fuse_mapped", path, fused),
-             ("fuse_mapped", _region_file(NOTCH, tmp_path / "notch.region"), fused), ("inside", path, boxes)]
+    cases += [("map_boxes", path, np.array([[5.0, 0, 4, 1]]), 8, "lut"), ("fuse_mapped", path, fused),
+              ("fuse_mapped", _region_file(NOTCH, tmp_path / "notch.region"), fused)]
     for cmd, target, data, *args in cases:
         err, got = asan.run(cmd, target, data, *args)
         err_o2, want = cpp.run(cmd, target, data, *args)
