@@ -24,6 +24,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from ..errors import CalibrationError
+from ..geometry.board import sag_basis
 from ..geometry.camera import DISTORTION_NAMES, CameraModel
 from ..geometry.poses import rotated_jacobian, rotation_from_rotvec
 
@@ -53,7 +54,9 @@ class Observations:
     ``view`` (M,) view index of each corner; ``object_points`` (M, 3) board coordinates (m);
     ``image_points`` (M, 2) detected pixels; ``corner_id`` (M,) target corner ids;
     ``sigma_px`` (M,) each corner's standard deviation per axis from the detector (None when
-    the detector gave none: every corner then counts alike).
+    the detector gave none: every corner then counts alike); ``sag_basis`` (M, 2) the board
+    shape's two parabolas at each corner (:func:`..geometry.board.sag_basis`; None when the
+    board's size is not known: it is then flat).
     """
 
     view: np.ndarray
@@ -62,11 +65,13 @@ class Observations:
     corner_id: np.ndarray
     n_views: int
     sigma_px: np.ndarray | None = None
+    sag_basis: np.ndarray | None = None
 
     @classmethod
     def from_views(cls, object_points: Sequence[np.ndarray], image_points: Sequence[np.ndarray],
                    corner_ids: Sequence[np.ndarray] | None = None,
-                   sigmas: Sequence[np.ndarray | None] | None = None) -> Observations:
+                   sigmas: Sequence[np.ndarray | None] | None = None,
+                   board_size_m: tuple[float, float] | None = None) -> Observations:
         if len(object_points) != len(image_points):
             raise CalibrationError("object and image point lists differ in length")
         views = [np.full(len(p), i) for i, p in enumerate(image_points)]
@@ -74,13 +79,15 @@ class Observations:
         sigma = None
         if sigmas is not None and all(sg is not None for sg in sigmas) and len(sigmas) == len(image_points):
             sigma = np.concatenate([np.asarray(sg, np.float64).reshape(-1) for sg in sigmas])
+        obj = np.concatenate([np.asarray(o, np.float64).reshape(-1, 3) for o in object_points])
         return cls(
             np.concatenate(views).astype(np.int64),
-            np.concatenate([np.asarray(o, np.float64).reshape(-1, 3) for o in object_points]),
+            obj,
             np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for p in image_points]),
             np.concatenate([np.asarray(i).reshape(-1) for i in ids]).astype(np.int64),
             len(image_points),
             sigma,
+            None if board_size_m is None else sag_basis(obj, board_size_m),
         )
 
     def subset(self, keep: np.ndarray) -> Observations:
@@ -90,14 +97,23 @@ class Observations:
         remap[used] = np.arange(used.size)
         return Observations(remap[self.view[keep]], self.object_points[keep],
                             self.image_points[keep], self.corner_id[keep], used.size,
-                            None if self.sigma_px is None else self.sigma_px[keep])
+                            None if self.sigma_px is None else self.sigma_px[keep],
+                            None if self.sag_basis is None else self.sag_basis[keep])
+
+    def board_points(self, sag_m: np.ndarray | None) -> np.ndarray:
+        """(M, 3) each corner on the board bent by ``sag_m`` (2,) metres (flat: None or 0)."""
+        if sag_m is None or self.sag_basis is None or not np.any(sag_m):
+            return self.object_points
+        pts = self.object_points.copy()
+        pts[:, 2] += self.sag_basis @ np.asarray(sag_m, dtype=np.float64)
+        return pts
 
 
 def project_views(camera: CameraModel, rvecs: np.ndarray, tvecs: np.ndarray,
-                  obs: Observations) -> np.ndarray:
-    """Projected pixels (M, 2) of every observed corner."""
+                  obs: Observations, sag_m: np.ndarray | None = None) -> np.ndarray:
+    """Projected pixels (M, 2) of every observed corner (on the board bent by ``sag_m``)."""
     R = rotation_from_rotvec(rvecs)
-    X = np.einsum("mij,mj->mi", R[obs.view], obs.object_points) + tvecs[obs.view]
+    X = np.einsum("mij,mj->mi", R[obs.view], obs.board_points(sag_m)) + tvecs[obs.view]
     return camera.project(X)
 
 
@@ -113,6 +129,12 @@ class BundleResult:
     n_intrinsics: int
     cost: float
     success: bool
+    #: (2M,) the weighted residual rows the solve minimised, in ``jac``'s row order (0 where a
+    #: corner cannot project: its Jacobian rows are 0 too)
+    weighted: np.ndarray | None = None
+    #: (2,) the board's sag (m), fitted (``jac``'s two global columns after the intrinsics) or
+    #: held; None: flat
+    sag_m: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -159,6 +181,24 @@ class BlockJacobian:
         """``J^T J`` of the global parameters with the poses marginalised (Schur complement)."""
         sys_ = self.normal_equations(np.zeros(self.globals_.shape[0]))
         return sys_.U - np.einsum("bij,bkj->ik", sys_.W @ np.linalg.inv(sys_.V), sys_.W)
+
+    def block_evidence(self, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """What each block (a board view, an instant) says about the global parameters, its
+        own pose eliminated: ``(A_b (B, G, G), g_b (B, G))``, the block's marginal information
+        ``G_b^T G_b - W_b V_b^-1 W_b^T`` and score ``G_b^T r_b - W_b V_b^-1 P_b^T r_b`` at the
+        residual rows ``r`` (their sums over the blocks are :meth:`marginal_information` and
+        the marginal gradient)."""
+        order, lo, hi = self._sorted()
+        G, P, rs = self.globals_[order], self.blocks[order], r[order]
+        n_b, n_g = self.cols.shape[0], G.shape[1]
+        A, g = np.zeros((n_b, n_g, n_g)), np.zeros((n_b, n_g))
+        for b in range(n_b):
+            sl = slice(lo[b], hi[b])
+            Gb, Pb = G[sl], P[sl]
+            WVi = (Gb.T @ Pb) @ np.linalg.pinv(Pb.T @ Pb)  # a pose the block cannot fix: pinv
+            A[b] = Gb.T @ Gb - WVi @ (Pb.T @ Gb)
+            g[b] = Gb.T @ rs[sl] - WVi @ (Pb.T @ rs[sl])
+        return A, g
 
 
 @dataclass(frozen=True, eq=False)
@@ -287,56 +327,71 @@ def _block_jacobian(J_global: np.ndarray, J_pose: np.ndarray, row_weights: np.nd
 
 def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
                   obs: Observations, fix_intrinsics: bool = False, max_nfev: int = 200,
-                  weights: np.ndarray | None = None) -> BundleResult:
+                  weights: np.ndarray | None = None, sag_m: np.ndarray | None = None,
+                  fit_sag: bool = False) -> BundleResult:
     """Minimise the squared reprojection error over intrinsics (unless fixed) and poses.
 
     ``weights`` (M,): each corner's residual is multiplied by its weight (1 / its standard
     deviation, times a robust factor), so the solve is the weighted least squares of
     maximum likelihood for Gaussian corner noise of those sizes; ``residuals`` stay in px.
+    ``sag_m`` (2,): the board's shape (:mod:`..geometry.board`), held unless ``fit_sag``, which
+    solves it too (from ``sag_m`` or flat; it needs ``obs.sag_basis``): two global parameters
+    after the intrinsics, shared by every view (one physical board).
     """
     model, size = camera0.model, camera0.image_size
     theta0 = params_from_camera(camera0)
     n_int = 0 if fix_intrinsics else theta0.size
+    if fit_sag and obs.sag_basis is None:
+        raise CalibrationError("the board's shape cannot be fitted without its size")
+    n_sag = 2 if fit_sag else 0
+    sag0 = np.zeros(2) if sag_m is None else np.asarray(sag_m, dtype=np.float64).reshape(2)
+    n_glob = n_int + n_sag
     V, M = obs.n_views, obs.view.size
     if M < 4 * V:
         raise CalibrationError(f"too few corners ({M}) for {V} views")
-    x0 = np.concatenate([theta0[:n_int], np.asarray(rvecs0).ravel(), np.asarray(tvecs0).ravel()])
+    x0 = np.concatenate([theta0[:n_int], sag0[:n_sag], np.asarray(rvecs0).ravel(),
+                         np.asarray(tvecs0).ravel()])
     w = None if weights is None else np.repeat(np.asarray(weights, dtype=np.float64).reshape(M), 2)
 
-    def unpack(x: np.ndarray) -> tuple[CameraModel, np.ndarray, np.ndarray]:
+    def unpack(x: np.ndarray) -> tuple[CameraModel, np.ndarray, np.ndarray, np.ndarray]:
         cam = camera0 if fix_intrinsics else camera_from_params(model, size, x[:n_int])
-        rv = x[n_int:n_int + 3 * V].reshape(V, 3)
-        tv = x[n_int + 3 * V:].reshape(V, 3)
-        return cam, rv, tv
+        sag = x[n_int:n_glob] if fit_sag else sag0
+        rv = x[n_glob:n_glob + 3 * V].reshape(V, 3)
+        tv = x[n_glob + 3 * V:].reshape(V, 3)
+        return cam, sag, rv, tv
 
     def fun(x: np.ndarray) -> np.ndarray:
         try:
-            cam, rv, tv = unpack(x)
+            cam, sag, rv, tv = unpack(x)
         except Exception:  # an invalid step (e.g. negative focal): make it expensive
             return np.full(2 * M, _INVALID_RESIDUAL_PX)
-        r = (project_views(cam, rv, tv, obs) - obs.image_points).ravel()
+        r = (project_views(cam, rv, tv, obs, sag) - obs.image_points).ravel()
         if w is not None:
             r = r * w
         r[~np.isfinite(r)] = _INVALID_RESIDUAL_PX
         return r
 
     views = np.arange(V)
-    pose_cols = n_int + np.stack([3 * views, 3 * views + 1, 3 * views + 2, 3 * V + 3 * views,
-                                  3 * V + 3 * views + 1, 3 * V + 3 * views + 2], axis=1)
+    pose_cols = n_glob + np.stack([3 * views, 3 * views + 1, 3 * views + 2, 3 * V + 3 * views,
+                                   3 * V + 3 * views + 1, 3 * V + 3 * views + 2], axis=1)
     row_view = np.repeat(obs.view, 2)
 
     def jac(x: np.ndarray) -> BlockJacobian:
-        cam, rv, tv = unpack(x)
+        cam, sag, rv, tv = unpack(x)
         R = rotation_from_rotvec(rv)
-        RX = np.einsum("mij,mj->mi", R[obs.view], obs.object_points)
+        RX = np.einsum("mij,mj->mi", R[obs.view], obs.board_points(sag))
         _, J_point, J_intr = cam.project_with_jacobians(RX + tv[obs.view])
         # a corner depends on its own view's pose only: (rvec, tvec) -> 6 columns per row
         J_pose = np.concatenate(
             [J_point @ rotated_jacobian(rv, R, RX, obs.view), J_point], axis=2)
-        return _block_jacobian(J_intr[:, :, :n_int], J_pose, w, row_view, pose_cols, x.size)
+        J_glob = J_intr[:, :, :n_int]
+        if fit_sag:  # d X / d sag_k = R_v e_z basis_k
+            J_sag = (J_point @ R[obs.view][:, :, 2:3]) * obs.sag_basis[:, None, :]
+            J_glob = np.concatenate([J_glob, J_sag], axis=2)
+        return _block_jacobian(J_glob, J_pose, w, row_view, pose_cols, x.size)
 
     res = levenberg_marquardt(fun, jac, x0, max_iter=max_nfev)
-    cam, rv, tv = unpack(res.x)
+    cam, sag, rv, tv = unpack(res.x)
     # the solver's stand-in for an unprojectable corner is not a residual: NaN, so that it
     # can never enter an RMS unnoticed
     resid = res.fun.reshape(-1, 2).copy()
@@ -345,11 +400,58 @@ def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
         with np.errstate(divide="ignore", invalid="ignore"):
             resid = resid / w.reshape(-1, 2)
     resid[invalid | ~np.all(np.isfinite(resid), axis=1)] = np.nan
-    return BundleResult(cam, rv, tv, resid, res.jac, n_int, float(res.cost), bool(res.success))
+    return BundleResult(cam, rv, tv, resid, res.jac, n_int, float(res.cost), bool(res.success),
+                        _solved_rows(res.fun), None if sag_m is None and not fit_sag else sag.copy())
+
+
+def _solved_rows(fun: np.ndarray) -> np.ndarray:
+    """The weighted residual rows of a solve, with the stand-in of a corner that cannot
+    project set to 0 (its Jacobian rows are 0: it carries no evidence)."""
+    r = fun.reshape(-1, 2).copy()
+    r[np.any(r == _INVALID_RESIDUAL_PX, axis=1) | ~np.all(np.isfinite(r), axis=1)] = 0.0
+    return r.ravel()
+
+
+def cluster_covariance(jac: BlockJacobian, r: np.ndarray) -> np.ndarray:
+    """Covariance (G, G) of a solve's global parameters from the spread of its blocks' evidence
+    (cluster-robust, each block's leverage corrected for).
+
+    Block b (a view of the board, or an instant of the rig: what has its own pose) brings the
+    information ``A_b`` and the score ``g_b`` at the weighted residual rows ``r`` the solve
+    minimised, its pose eliminated (:meth:`BlockJacobian.block_evidence`). The sandwich
+    ``A^-1 (sum_b g_b g_b^T) A^-1`` [White, Econometrica 1980; Liang & Zeger, Biometrika 1986]
+    assumes only that blocks are independent: not that the weights (the detector's corner
+    sigmas) are right, nor one noise level for all corners, nor independent corners within a
+    view, nor Gaussian tails (the Huber weights are in ``jac`` and ``r``); the residual's own
+    scale is not used. A residual is smaller than the error it stands for by the block's
+    share of the fit (its leverage, a few tenths with a dozen views), so each score is first
+    scaled up by ``(I - H_b)^-1/2``, ``H_b`` the block's hat matrix: in the parameters,
+    ``A^1/2 (I - B_b)^-1/2 A^-1/2`` with ``B_b = A^-1/2 A_b A^-1/2`` (the bias-reduced CR2
+    estimator of Bell & McCaffrey, Surv. Methodol. 2002, unbiased when the weights are right).
+    The delete-one jackknife (CR3, ``(I - B_b)^-1``) over-corrects wherever one block carries
+    a direction nearly alone, as the rational model's nearly collinear coefficients do (3x too
+    large there, measured).
+    """
+    A_b, g_b = jac.block_evidence(r)
+    A = A_b.sum(axis=0)
+    d = np.sqrt(np.clip(np.diag(A), 1e-300, None))  # Jacobi scaling, as scaled_inverse
+    scale = np.outer(d, d)
+    w, V = np.linalg.eigh(A / scale)
+    w = np.clip(w, w.max() * 1e-15, None)
+    root, inv_root = (V * np.sqrt(w)) @ V.T, (V / np.sqrt(w)) @ V.T
+    meat = np.zeros_like(A)
+    for Ab, gb in zip(A_b, g_b, strict=True):
+        lev, U = np.linalg.eigh(inv_root @ (Ab / scale) @ inv_root)
+        lev = np.clip(lev, 0.0, 1.0 - 1e-9)  # 1: a direction this block alone determines
+        adj = root @ ((U / np.sqrt(1.0 - lev)) @ (U.T @ (inv_root @ (gb / d))))
+        meat += np.outer(adj, adj)
+    bread = inv_root @ inv_root
+    return (bread @ meat @ bread) / scale
 
 
 def intrinsics_covariance(result: BundleResult, sigma_px: float) -> np.ndarray:
-    """Covariance of the intrinsics, ``sigma^2 (J^T J)^-1`` marginalised over the poses."""
+    """Covariance of the intrinsics, ``sigma^2 (J^T J)^-1`` marginalised over the poses (the
+    model's: right when each corner's noise is ``sigma_px`` over its weight)."""
     # Schur complement of the pose block: marginal information of the intrinsics
     info = result.jac.marginal_information()
     return sigma_px**2 * scaled_inverse(info)
@@ -373,7 +475,11 @@ class RigBundleResult:
     ``pose_rvecs``/``pose_tvecs`` (I, 3) are ``ref_from_board`` per instant; ``rig_rvec``,
     ``rig_t`` give ``cam1_from_ref``; ``residuals[c]`` (M_c, 2) px (unweighted);
     ``covariance`` is the covariance of the global parameters (``layout``'s ``cam0``, ``cam1``
-    and ``rig``) with the poses marginalised; ``n_params`` counts every parameter.
+    and ``rig``) with the poses marginalised, from the spread of the instants' evidence
+    (:func:`cluster_covariance`: an instant is a board pose both cameras share, the unit whose
+    errors are independent); ``model_covariance`` the same from the weights alone
+    (``(J^T W J)^-1``: right when each camera's corners have the noise ``sigma_px`` says);
+    ``n_params`` counts every parameter.
     """
 
     cameras: tuple[CameraModel, CameraModel]
@@ -386,6 +492,8 @@ class RigBundleResult:
     layout: dict[str, slice]
     success: bool
     n_params: int
+    model_covariance: np.ndarray | None = None
+    sag_m: np.ndarray | None = None  # (2,) the board's sag (m), fitted or held; None: flat
 
 
 def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
@@ -394,7 +502,8 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
                       pose_rvecs0: np.ndarray, pose_tvecs0: np.ndarray,
                       rig_rvec0: np.ndarray, rig_t0: np.ndarray,
                       sigma_px: tuple[float | np.ndarray, float | np.ndarray], max_nfev: int = 100,
-                      fix_intrinsics: bool = False) -> RigBundleResult:
+                      fix_intrinsics: bool = False, sag_m: np.ndarray | None = None,
+                      fit_sag: bool = False) -> RigBundleResult:
     """Joint bundle adjustment of two rigidly mounted cameras that see the same boards.
 
     A board at instant i has one pose ``ref_from_board`` (the reference is camera 0); camera 1
@@ -403,15 +512,25 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
     ``1 / sigma_px[c]`` (a number, or one per corner (M_c,)) so that the covariance is the
     maximum-likelihood one for independent corner noise of those sizes. With ``fix_intrinsics``
     only the rig and the poses move (the ``cam0``/``cam1`` blocks of ``layout`` are then empty).
+    ``sag_m`` / ``fit_sag``: the board's shape, one for both cameras (one physical board), held
+    or solved as :func:`bundle_adjust` does (``layout["sag"]``, empty when held).
     """
     n0, n1 = (0, 0) if fix_intrinsics else (params_from_camera(c).size for c in cameras)
+    if fit_sag and any(o.sag_basis is None for o in obs):
+        raise CalibrationError("the board's shape cannot be fitted without its size")
+    n_sag = 2 if fit_sag else 0
+    sag0 = np.zeros(2) if sag_m is None else np.asarray(sag_m, dtype=np.float64).reshape(2)
     n_inst = pose_rvecs0.shape[0]
+    n_global = n0 + n1 + 6 + n_sag
     layout = {"cam0": slice(0, n0), "cam1": slice(n0, n0 + n1),
-              "rig": slice(n0 + n1, n0 + n1 + 6),
-              "pose_r": slice(n0 + n1 + 6, n0 + n1 + 6 + 3 * n_inst),
-              "pose_t": slice(n0 + n1 + 6 + 3 * n_inst, n0 + n1 + 6 + 6 * n_inst)}
+              "rig": slice(n0 + n1, n0 + n1 + 6), "sag": slice(n0 + n1 + 6, n_global),
+              "pose_r": slice(n_global, n_global + 3 * n_inst),
+              "pose_t": slice(n_global + 3 * n_inst, n_global + 6 * n_inst)}
     x0 = np.concatenate([params_from_camera(cameras[0])[:n0], params_from_camera(cameras[1])[:n1],
-                         rig_rvec0, rig_t0, pose_rvecs0.ravel(), pose_tvecs0.ravel()])
+                         rig_rvec0, rig_t0, sag0[:n_sag], pose_rvecs0.ravel(), pose_tvecs0.ravel()])
+
+    def sag_of(x: np.ndarray) -> np.ndarray:
+        return x[layout["sag"]] if fit_sag else sag0
 
     def cams_of(x: np.ndarray) -> list[CameraModel]:
         if fix_intrinsics:
@@ -431,7 +550,7 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
         R_rig = rotation_from_rotvec(rig[:3])[0]
         out = []
         for c in (0, 1):
-            X = np.einsum("mij,mj->mi", R[inst[c]], obs[c].object_points) + t[inst[c]]
+            X = np.einsum("mij,mj->mi", R[inst[c]], obs[c].board_points(sag_of(x))) + t[inst[c]]
             if c == 1:
                 X = X @ R_rig.T + rig[3:]
             out.append(cams[c].project(X) - obs[c].image_points)
@@ -447,7 +566,6 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
         return flat
 
     row_inst = np.repeat(np.concatenate(inst), 2)
-    n_global = n0 + n1 + 6
     pose_cols = np.stack([(layout["pose_r"].start if k < 3 else layout["pose_t"].start)
                           + 3 * np.arange(n_inst) + (k % 3) for k in range(6)], axis=1)
 
@@ -460,21 +578,25 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
         G_parts, P_parts = [], []
         for c in (0, 1):
             R = rotation_from_rotvec(r_pose)
-            RX = np.einsum("mij,mj->mi", R[inst[c]], obs[c].object_points)
+            RX = np.einsum("mij,mj->mi", R[inst[c]], obs[c].board_points(sag_of(x)))
             X_ref = RX + t_pose[inst[c]]
             dX_dr = rotated_jacobian(r_pose, R, RX, inst[c])
             dX_dt = np.broadcast_to(np.eye(3), dX_dr.shape)
+            dX_dz = R[inst[c]][:, :, 2:3]  # a board point's move along the board normal
             G = np.zeros((M[c], 2, n_global))
             if c == 1:  # X_1 = R_rig X_ref + t_rig
                 RX_ref = X_ref @ R_rig[0].T
                 d_rig_r = rotated_jacobian(rig[:3], R_rig, RX_ref)
                 X_ref = RX_ref + rig[3:]
                 dX_dr, dX_dt = R_rig @ dX_dr, np.broadcast_to(R_rig, dX_dr.shape)
+                dX_dz = R_rig @ dX_dz
             _, J_point, J_intr = cams[c].project_with_jacobians(X_ref)
             if not fix_intrinsics:
                 G[:, :, layout[f"cam{c}"]] = J_intr
             if c == 1:
                 G[:, :, layout["rig"]] = np.concatenate([J_point @ d_rig_r, J_point], axis=2)
+            if fit_sag:
+                G[:, :, layout["sag"]] = (J_point @ dX_dz) * obs[c].sag_basis[:, None, :]
             G_parts.append(G)
             P_parts.append(np.concatenate([J_point @ dX_dr, J_point @ dX_dt], axis=2))
         w = np.concatenate([np.broadcast_to(np.asarray(weights[c], dtype=np.float64).reshape(-1, 1),
@@ -484,10 +606,12 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
 
     res = levenberg_marquardt(fun, jac, x0, max_iter=max_nfev)
     x = res.x
-    # weighted residuals have unit variance; the poses' block is marginalised
-    cov = np.linalg.pinv(res.jac.marginal_information())
+    # the poses' blocks are marginalised in both
+    model = np.linalg.pinv(res.jac.marginal_information())
+    cov = cluster_covariance(res.jac, _solved_rows(res.fun))
     cams = tuple(cams_of(x))
     r = residuals(x)
     return RigBundleResult(cams, x[layout["rig"]][:3].copy(), x[layout["rig"]][3:].copy(),
                            x[layout["pose_r"]].reshape(-1, 3), x[layout["pose_t"]].reshape(-1, 3),
-                           (r[0], r[1]), cov, layout, bool(res.success), x.size)
+                           (r[0], r[1]), cov, layout, bool(res.success), x.size, model,
+                           None if sag_m is None and not fit_sag else sag_of(x).copy())

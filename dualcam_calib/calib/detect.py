@@ -194,7 +194,9 @@ def local_contrast(image: np.ndarray) -> float:
 
 def _cache_key(data: bytes, spec: TargetSpec, refine: bool) -> str:
     h = hashlib.sha256(data)
-    h.update(json.dumps([target_to_dict(spec), refine, DETECTOR_VERSION, cv2.__version__],
+    # what the detector sees of the target: whether it is flat is the solver's business
+    printed = {k: v for k, v in target_to_dict(spec).items() if k != "flat"}
+    h.update(json.dumps([printed, refine, DETECTOR_VERSION, cv2.__version__],
                         sort_keys=True).encode())
     return h.hexdigest()
 

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from ..errors import CalibrationError, CaptureError
-from ..geometry.camera import CameraModel, Monotonicity
+from ..geometry.camera import CameraModel, Monotonicity, check_monotonic
 from .analysis import (
     ProjectionUncertainty,
     corners_covered,
@@ -32,6 +32,7 @@ from .analysis import (
     projection_uncertainty,
     uncertainty_summary,
 )
+from .board_shape import FLAT, BoardShape, decide_board_shape
 from .bundle import Observations, intrinsic_names, rotation_from_rotvec
 from .detect import MIN_VIEW_CORNERS, Detection, refuse_unusable, view_problem
 from .lens_fit import Fit, IntrinsicsOptions, fit_covariance, refit_subset
@@ -89,6 +90,8 @@ class IntrinsicsResult:
     joint: dict[str, Any] | None = None  # set when refined jointly with the other camera
     #: two disjoint halves of the views calibrated apart and compared (:func:`cross_validation`)
     cross_validation: CrossValidation | None = None
+    #: the board's shape the fit used, and why (:mod:`.board_shape`)
+    board_shape: BoardShape = FLAT
 
     @property
     def headline_uncertainty_px(self) -> float:
@@ -257,11 +260,13 @@ def check_tilt(fit: Fit, min_tilt_deg: float) -> float:
 
 # ------------------------------------------------------------------ the stage
 def observations_from_detections(detections: Sequence[Detection],
-                                 min_corners: int = MIN_VIEW_CORNERS
+                                 min_corners: int = MIN_VIEW_CORNERS,
+                                 board_size_m: tuple[float, float] | None = None
                                  ) -> tuple[Observations, tuple[str, ...], dict[str, str]]:
     """Observations of the usable views; (obs, view names, skipped: name -> reason).
 
     Usable is decided by :func:`.detect.view_problem`, the package's one view filter.
+    ``board_size_m``: the board's physical size, for its shape (:mod:`.board_shape`).
     """
     found, skipped = [], {}
     for d in detections:
@@ -275,7 +280,7 @@ def observations_from_detections(detections: Sequence[Detection],
                                + (f" ({next(iter(skipped.values()))}, ...)" if skipped else ""))
     obs = Observations.from_views([d.object_points for d in found],
                                   [d.image_points for d in found], [d.ids for d in found],
-                                  [d.sigma_px for d in found])
+                                  [d.sigma_px for d in found], board_size_m)
     return obs, tuple(d.path.name for d in found), skipped
 
 
@@ -289,16 +294,19 @@ def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int,
                         hint="capture more views covering the whole image, tilted up to ~45 deg")
     except CaptureError as exc:
         raise CalibrationError(exc.detail) from None
-    obs, names, skipped = observations_from_detections(detections, opt.min_corners_per_view)
+    obs, names, skipped = observations_from_detections(detections, opt.min_corners_per_view,
+                                                       opt.board_size_m)
     check_coverage(obs, image_size, opt.min_coverage)
     choice = choose_model(obs, image_size, opt,
                           check_first_fit=lambda fit: check_tilt(fit, opt.min_tilt_deg))
-    fit = choice.fit
+    fit, shape = decide_board_shape(obs, image_size, opt, choice)
     cov = fit_covariance(fit)
     counts = coverage_grid(fit.camera, obs.image_points[fit.inlier])
+    mono = choice.monotonic if fit is choice.fit else check_monotonic(fit.camera)
     result = IntrinsicsResult(fit.camera, fit, obs, names, cov, intrinsic_names(choice.model),
-                              choice.candidates, counts, corners_covered(counts), choice.monotonic,
-                              uncertainty_summary(fit.camera, cov, counts), skipped)
+                              choice.candidates, counts, corners_covered(counts), mono,
+                              uncertainty_summary(fit.camera, cov, counts), skipped,
+                              board_shape=shape)
     cv = cross_validation(result, opt)
     return replace(result, cross_validation=cv, warnings=_warnings(result, cv))
 

@@ -29,7 +29,14 @@ import numpy as np
 from ..errors import CalibrationError, CameraModelError
 from ..geometry.camera import FISHEYE_MODELS, MODEL_N_COEFFS, CameraModel
 from .analysis import convert_model
-from .bundle import BundleResult, Observations, bundle_adjust, intrinsics_covariance, project_views
+from .bundle import (
+    BundleResult,
+    Observations,
+    bundle_adjust,
+    cluster_covariance,
+    intrinsics_covariance,
+    project_views,
+)
 
 _FOV_SEEDS_DEG = (90.0, 125.0, 60.0, 160.0, 40.0, 190.0)
 _START_MAX_VIEWS = 20
@@ -70,6 +77,11 @@ class IntrinsicsOptions:
     #: smallest corner sigma the weights believe, px: no corner outweighs the rest by more than
     #: the lens model's own accuracy allows
     sigma_floor_px: float = 0.005
+    #: the board's physical size (W, H), m: its shape (:mod:`..geometry.board`) is estimated
+    #: when the data support it (:mod:`.board_shape`); None: a plane, as with ``flat_board``
+    board_size_m: tuple[float, float] | None = None
+    #: the board is flat (rig.yaml ``target.flat: true``): no shape is estimated
+    flat_board: bool = False
 
     def __post_init__(self) -> None:
         if self.model != "auto" and self.model not in MODEL_N_COEFFS:
@@ -84,6 +96,9 @@ class IntrinsicsOptions:
             raise CalibrationError("min_tilt_deg must be in [0, 90) and min_coverage in [0, 1)")
         if not self.sigma_floor_px > 0:
             raise CalibrationError("sigma_floor_px must be positive")
+        if self.board_size_m is not None and not (
+                len(self.board_size_m) == 2 and all(np.isfinite(v) and v > 0 for v in self.board_size_m)):
+            raise CalibrationError(f"board_size_m must be two positive sizes, got {self.board_size_m!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -106,6 +121,8 @@ class Fit:
     bundle: BundleResult
     weights: np.ndarray
     scale: float
+    #: (2,) the board's sag (m) solved with the intrinsics (:mod:`..geometry.board`); None: flat
+    sag_m: np.ndarray | None = None
 
 
 # ------------------------------------------------------------------ starts
@@ -231,8 +248,10 @@ def _quick_cost(camera: CameraModel, obs: Observations) -> tuple[float, BundleRe
 
 
 def _refresh_dropped_poses(camera: CameraModel, obs: Observations, view_used: np.ndarray,
-                           rvecs: np.ndarray, tvecs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Poses of the views not in the last solve, fitted with the intrinsics fixed."""
+                           rvecs: np.ndarray, tvecs: np.ndarray, sag_m: np.ndarray | None = None
+                           ) -> tuple[np.ndarray, np.ndarray]:
+    """Poses of the views not in the last solve, fitted with the intrinsics (and the board's
+    sag) fixed."""
     dropped = np.nonzero(~view_used)[0]
     if dropped.size == 0:
         return rvecs, tvecs
@@ -242,7 +261,7 @@ def _refresh_dropped_poses(camera: CameraModel, obs: Observations, view_used: np
     rvecs, tvecs = rvecs.copy(), tvecs.copy()
     try:
         rv, tv = pnp_poses(camera, sub)
-        res = bundle_adjust(camera, rv, tv, sub, fix_intrinsics=True, max_nfev=50)
+        res = bundle_adjust(camera, rv, tv, sub, fix_intrinsics=True, max_nfev=50, sag_m=sag_m)
         rvecs[order], tvecs[order] = res.rvecs, res.tvecs
     except (CalibrationError, np.linalg.LinAlgError, ValueError):
         pass  # they stay set aside
@@ -301,7 +320,8 @@ def best_start(model: str, obs: Observations, size: tuple[int, int],
 
 def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: IntrinsicsOptions,
               others: Sequence[CameraModel] = (), start: CameraModel | None = None,
-              initial: BundleResult | None = None, max_iter: int = 200) -> Fit:
+              initial: BundleResult | Fit | None = None, max_iter: int = 200,
+              fit_sag: bool = False) -> Fit:
     """Fit ``model`` to all views by weighted, robust least squares (IRLS with a Huber loss).
 
     The solve starts from ``initial`` (a short solve of :func:`best_start`), else from the
@@ -309,11 +329,16 @@ def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: Intrins
     corner counts by 1 / its sigma; residuals beyond ``huber_k`` robust sigmas are down-weighted
     (Huber, IRLS: Holland & Welsch 1977), beyond ``gross_sigma`` rejected as misdetections
     (:func:`_reweight`). ``max_iter`` caps the Levenberg-Marquardt iterations of each bundle
-    adjustment.
+    adjustment. ``fit_sag``: the board's shape is solved too (two parabolas,
+    :mod:`..geometry.board`; from ``initial``'s when it is a fit that had one, else flat).
+    ``initial`` may be another :class:`Fit` (of this model: a refit with the shape, say).
     """
     if initial is None:
         initial = best_start(model, obs, size, others, start)[1]
     camera, rvecs, tvecs = initial.camera, initial.rvecs.copy(), initial.tvecs.copy()
+    sag = None if not fit_sag else np.zeros(2) if initial.sag_m is None else initial.sag_m.copy()
+    if isinstance(initial, Fit):  # its set-aside views have no pose: fresh ones
+        rvecs, tvecs = _refresh_dropped_poses(camera, obs, initial.view_used, rvecs, tvecs, sag)
 
     V, M = obs.n_views, obs.view.size
     base = corner_weights(obs, opt.sigma_floor_px)
@@ -325,27 +350,28 @@ def fit_model(model: str, obs: Observations, size: tuple[int, int], opt: Intrins
         keep = inlier & view_used[obs.view]
         used = np.nonzero(view_used)[0]
         result = bundle_adjust(camera, rvecs[used], tvecs[used], obs.subset(keep),
-                               weights=(base * np.sqrt(huber))[keep], max_nfev=max_iter)
-        camera = result.camera
+                               weights=(base * np.sqrt(huber))[keep], max_nfev=max_iter,
+                               sag_m=sag, fit_sag=fit_sag)
+        camera, sag = result.camera, result.sag_m
         rvecs[used], tvecs[used] = result.rvecs, result.tvecs
         if converged or _round == opt.max_outlier_rounds:
             break
         # views set aside get a fresh pose from the current intrinsics, so that a view dropped
         # for a bad start (a flipped planar pose, say) can come back
-        rvecs, tvecs = _refresh_dropped_poses(camera, obs, view_used, rvecs, tvecs)
-        resid = project_views(camera, rvecs, tvecs, obs) - obs.image_points
+        rvecs, tvecs = _refresh_dropped_poses(camera, obs, view_used, rvecs, tvecs, sag)
+        resid = project_views(camera, rvecs, tvecs, obs, sag) - obs.image_points
         z = resid * base[:, None]  # normalised: unit variance where the sigmas are right
         new_inlier, new_huber, new_used = _reweight(model, z, keep, view_used, obs.view, opt)
         converged = (np.array_equal(new_inlier, inlier) and np.array_equal(new_used, view_used)
                      and float(np.max(np.abs(new_huber - huber))) < 0.02)
         inlier, view_used, huber = new_inlier, new_used, new_huber
-    resid = project_views(camera, rvecs, tvecs, obs) - obs.image_points
+    resid = project_views(camera, rvecs, tvecs, obs, sag) - obs.image_points
     resid[~view_used[obs.view]] = np.nan
     final = inlier & view_used[obs.view]
     weights = np.where(final, base * np.sqrt(huber), 0.0)
     scale, sigma_px = _noise_scale(resid[final], weights[final], base[final], result.jac.shape[1])
     rvecs[~view_used], tvecs[~view_used] = np.nan, np.nan
-    return Fit(camera, rvecs, tvecs, final, view_used, resid, sigma_px, result, weights, scale)
+    return Fit(camera, rvecs, tvecs, final, view_used, resid, sigma_px, result, weights, scale, sag)
 
 
 def _reweight(model: str, z: np.ndarray, keep: np.ndarray, view_used: np.ndarray, view: np.ndarray,
@@ -383,14 +409,42 @@ def _reweight(model: str, z: np.ndarray, keep: np.ndarray, view_used: np.ndarray
 
 
 def fit_covariance(fit: Fit) -> np.ndarray:
-    """Covariance (K, K) of a fit's intrinsics, in :func:`.bundle.intrinsic_names` order.
+    """Covariance (K, K) of a fit's intrinsics, in :func:`.bundle.intrinsic_names` order: every
+    covariance of a fitted camera is formed here.
 
-    The weighted solve's ``(J^T W J)^-1`` with the board poses marginalised out (the Schur
-    complement, :func:`.bundle.intrinsics_covariance`), times the squared noise scale
-    ``fit.scale`` (the weighted residuals' standard deviation, :func:`_noise_scale`: 1 when the
-    detector's corner sigmas are right). Every covariance of a fitted camera is formed here.
+    From the spread of the views' own evidence (:func:`.bundle.cluster_covariance`, the views
+    the units, each board pose marginalised), not from the weights: the weighted solve's
+    ``scale^2 (J^T W J)^-1`` (:func:`model_covariance`) is right only when every corner's noise
+    is its detector sigma times one common factor. Real corners are not so: their scatter is
+    flatter than the detector's sigmas (the weights favour corners that are not that much
+    better), and with wrong weights the estimator's covariance is the sandwich, not the
+    inverse information [White, Econometrica 1980]; measured on exact corners with such noise,
+    the model's covariance is 1.23x too small in RMS projection error, the views' 1.10x.
     """
-    return intrinsics_covariance(fit.bundle, fit.scale)
+    return _intrinsics_block(fit, cluster_covariance(fit.bundle.jac, fit.bundle.weighted))
+
+
+def sag_covariance(fit: Fit) -> np.ndarray | None:
+    """(2, 2) covariance (m^2) of the board's sag solved with the intrinsics (their
+    :func:`fit_covariance`'s other block), or None for a flat board."""
+    if fit.sag_m is None or fit.bundle.jac.globals_.shape[1] <= fit.bundle.n_intrinsics:
+        return None
+    k = fit.bundle.n_intrinsics
+    return cluster_covariance(fit.bundle.jac, fit.bundle.weighted)[k:k + 2, k:k + 2]
+
+
+def _intrinsics_block(fit: Fit, cov: np.ndarray) -> np.ndarray:
+    """The intrinsics' block of a covariance over the solve's globals (the sag, when solved,
+    marginalised: it is the block of the joint covariance)."""
+    k = fit.bundle.n_intrinsics
+    return cov[:k, :k]
+
+
+def model_covariance(fit: Fit) -> np.ndarray:
+    """The covariance the weights predict: ``scale^2 (J^T W J)^-1`` with the poses marginalised
+    (:func:`.bundle.intrinsics_covariance`; ``fit.scale`` the weighted residuals' standard
+    deviation, :func:`_noise_scale`). Reported beside :func:`fit_covariance` for comparison."""
+    return _intrinsics_block(fit, intrinsics_covariance(fit.bundle, fit.scale))
 
 
 def refit_subset(fit: Fit, obs: Observations, keep: np.ndarray) -> Fit:
@@ -401,7 +455,7 @@ def refit_subset(fit: Fit, obs: Observations, keep: np.ndarray) -> Fit:
     views = np.unique(obs.view[keep])
     sub = obs.subset(keep)
     res = bundle_adjust(fit.camera, fit.rvecs[views], fit.tvecs[views], sub,
-                        weights=fit.weights[keep])
+                        weights=fit.weights[keep], sag_m=fit.sag_m, fit_sag=fit.sag_m is not None)
     w = fit.weights[keep]
     scale, sigma_px = _noise_scale(res.residuals, w, w[w > 0], res.jac.shape[1])
     V = obs.n_views
@@ -412,4 +466,4 @@ def refit_subset(fit: Fit, obs: Observations, keep: np.ndarray) -> Fit:
     resid = np.full((obs.view.size, 2), np.nan)
     resid[keep] = res.residuals
     weights = np.where(keep, fit.weights, 0.0)
-    return Fit(res.camera, rvecs, tvecs, keep, used, resid, sigma_px, res, weights, scale)
+    return Fit(res.camera, rvecs, tvecs, keep, used, resid, sigma_px, res, weights, scale, res.sag_m)

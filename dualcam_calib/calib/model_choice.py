@@ -94,6 +94,10 @@ class ModelChoice:
     fit: Fit
     candidates: Mapping[str, Candidate]
     monotonic: Monotonicity
+    #: the chosen fit's held-out error per view (:func:`heldout_by_view`) on the corners
+    #: ``tested`` (M,) every candidate was scored on
+    heldout: ByView | None = None
+    tested: np.ndarray | None = None
 
 
 # ------------------------------------------------------------------ held-out error
@@ -123,12 +127,14 @@ def heldout_by_view(obs: Observations, opt: IntrinsicsOptions, full_fit: Fit,
         try:
             res = bundle_adjust(full_fit.camera, full_fit.rvecs[train_views],
                                 full_fit.tvecs[train_views], obs.subset(train_keep),
-                                weights=full_fit.weights[train_keep], max_nfev=max_iter)
+                                weights=full_fit.weights[train_keep], max_nfev=max_iter,
+                                sag_m=full_fit.sag_m, fit_sag=full_fit.sag_m is not None)
             test_keep = is_test & tested
             test = obs.subset(test_keep)
             rv, tv = pnp_poses(res.camera, test)
             held = bundle_adjust(res.camera, rv, tv, test, fix_intrinsics=True,
-                                 weights=corner_weights(obs, opt.sigma_floor_px)[test_keep])
+                                 weights=corner_weights(obs, opt.sigma_floor_px)[test_keep],
+                                 sag_m=res.sag_m)
         except (CalibrationError, np.linalg.LinAlgError, ValueError):
             return None
         views = obs.view[test_keep]
@@ -202,7 +208,8 @@ def choose_model(obs: Observations, size: tuple[int, int], opt: IntrinsicsOption
             f"its distortion folds inside the image (near {mono.to_dict()['fold_at_px']} px): "
             "no lens does"))
         fitted.remove(chosen)
-    return ModelChoice(chosen, fits[chosen], selection, mono)
+    return ModelChoice(chosen, fits[chosen], selection, mono, contest.by_view.get(chosen),
+                       fits[contest.least].inlier)
 
 
 def _quick_costs(models: Sequence[str], obs: Observations, size: tuple[int, int], opt: IntrinsicsOptions

@@ -24,7 +24,8 @@ from ..errors import CalibrationError
 from ..geometry.camera import CameraModel, check_monotonic
 from ..geometry.poses import Pose, mean_rotation, rotation_from_rotvec, rotvec_from_rotation
 from .analysis import observed_pixels, projection_diff, uncertainty_summary
-from .bundle import Observations, bundle_adjust, project_views, rig_bundle_adjust
+from .board_shape import BoardShape
+from .bundle import Observations, RigBundleResult, bundle_adjust, project_views, rig_bundle_adjust
 from .detect import Detection, view_problem
 from .intrinsics import IntrinsicsResult
 from .lens_fit import pnp_poses, residual_rms
@@ -87,6 +88,22 @@ class Extrinsics:
                 "std_translation_mm": float(1000 * np.linalg.norm(std[3:])),
                 "shared_instants": self.shared_instants,
                 "rms_px": {k: float(v) for k, v in self.rms_px.items()}}
+
+
+@dataclass(frozen=True, eq=False)
+class BoardBend:
+    """A bent board's physical size (W, H) and sag coefficients (2,), m
+    (:mod:`..geometry.board`)."""
+
+    size_m: tuple[float, float]
+    sag_m: np.ndarray
+
+    @classmethod
+    def of(cls, results: Sequence[IntrinsicsResult], size_m: tuple[float, float] | None
+           ) -> BoardBend | None:
+        """The bend the cameras' own fits found (their mean: one physical board), or None."""
+        bent = [np.array(r.board_shape.sag_mm) * 1e-3 for r in results if r.board_shape.kept]
+        return cls(size_m, np.mean(bent, axis=0)) if bent and size_m is not None else None
 
 
 def _stem(path: Any) -> str:
@@ -176,8 +193,9 @@ def _poses_fixed_each(camera: CameraModel, detections: Sequence[Detection], outl
 
 def solve_extrinsics(narrow: CameraModel, wide: CameraModel, narrow_dets: Sequence[Detection],
                      wide_dets: Sequence[Detection], min_shared: int = 3,
-                     outlier_px: float = 2.0) -> Extrinsics:
-    """The rig from board views, both cameras' intrinsics fixed."""
+                     outlier_px: float = 2.0, board: BoardBend | None = None) -> Extrinsics:
+    """The rig from board views, both cameras' intrinsics fixed (and the board's shape,
+    ``board``, when the intrinsics found it bent)."""
     pn, dn = _poses_fixed(narrow, narrow_dets, outlier_px)
     pw, dw = _poses_fixed(wide, wide_dets, outlier_px)
     rig, shared = initial_rig(pn, pw)
@@ -192,15 +210,14 @@ def solve_extrinsics(narrow: CameraModel, wide: CameraModel, narrow_dets: Sequen
         stems = sorted(dets)
         obs.append(Observations.from_views([dets[s].object_points for s in stems],
                                            [dets[s].image_points for s in stems],
-                                           [dets[s].ids for s in stems]))
+                                           [dets[s].ids for s in stems],
+                                           board_size_m=None if board is None else board.size_m))
         inst.append(np.array([index[s] for s in stems]))
     sol = rig_bundle_adjust((narrow, wide), (obs[0], obs[1]), (inst[0], inst[1]), rv, tv,
                             rotvec_from_rotation(rig[0]), rig[1], (1.0, 1.0),
-                            fix_intrinsics=True)
-    # the solve used unit weights: scale the covariance by the residual variance
-    r = np.concatenate([sol.residuals[0].ravel(), sol.residuals[1].ravel()])
-    dof = max(r.size - sol.n_params, 1)
-    cov = sol.covariance[sol.layout["rig"], sol.layout["rig"]] * float(r @ r) / dof
+                            fix_intrinsics=True, sag_m=None if board is None else board.sag_m)
+    # from the instants' spread (rig_bundle_adjust): unit weights need no noise level
+    cov = sol.covariance[sol.layout["rig"], sol.layout["rig"]]
     rms = {n: float(np.sqrt(np.mean(np.sum(sol.residuals[c] ** 2, axis=1))))
            for c, n in enumerate(("narrow", "wide"))}
     return Extrinsics(rotation_from_rotvec(sol.rig_rvec)[0], sol.rig_t.copy(), cov, len(shared), rms)
@@ -212,13 +229,16 @@ def _stem_of(name: str) -> str:
 
 
 def _with_camera(result: IntrinsicsResult, camera: CameraModel, rvecs: np.ndarray,
-                 tvecs: np.ndarray, covariance: np.ndarray, extra_warnings: Sequence[str]
-                 ) -> IntrinsicsResult:
-    """``result`` with a new camera, poses and covariance; residuals and maps recomputed."""
+                 tvecs: np.ndarray, covariance: np.ndarray, extra_warnings: Sequence[str],
+                 shape: BoardShape | None = None, sag_m: np.ndarray | None = None) -> IntrinsicsResult:
+    """``result`` with a new camera, poses and covariance (and board shape, ``sag_m`` its
+    coefficients, m); residuals and maps recomputed."""
     fit, obs = result.fit, result.observations
-    resid = project_views(camera, np.nan_to_num(rvecs), np.nan_to_num(tvecs), obs) - obs.image_points
+    sag_m = fit.sag_m if shape is None else sag_m
+    resid = (project_views(camera, np.nan_to_num(rvecs), np.nan_to_num(tvecs), obs, sag_m)
+             - obs.image_points)
     resid[~fit.view_used[obs.view]] = np.nan
-    new_fit = replace(fit, camera=camera, rvecs=rvecs, tvecs=tvecs, residuals=resid)
+    new_fit = replace(fit, camera=camera, rvecs=rvecs, tvecs=tvecs, residuals=resid, sag_m=sag_m)
     unc = uncertainty_summary(camera, covariance, result.coverage)
     mono = check_monotonic(camera)
     cv = result.cross_validation
@@ -226,7 +246,7 @@ def _with_camera(result: IntrinsicsResult, camera: CameraModel, rvecs: np.ndarra
         # the halves' ratio checks the covariance model, whichever solution it belongs to
         cv = replace(cv, uncertainty_rms_px=float(cv.ratio) * float(unc.rms_px))
     return replace(result, camera=camera, fit=new_fit, covariance=covariance, monotonic=mono,
-                   uncertainty=unc, cross_validation=cv,
+                   uncertainty=unc, cross_validation=cv, board_shape=shape or result.board_shape,
                    warnings=tuple(result.warnings) + tuple(extra_warnings))
 
 
@@ -295,10 +315,15 @@ def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared:
         subs.append(r.observations.subset(keep))
         kept_views = np.unique(r.observations.view[keep])
         inst_of_view.append(np.array([index[stems[c][v]] for v in kept_views]))
+    # one physical board: bent for both when either camera's own fit found it bent
+    bent = [np.array(r.board_shape.sag_mm) * 1e-3 for r in results if r.board_shape.kept]
+    fit_sag = bool(bent) and all(sub.sag_basis is not None for sub in subs)
     sol = rig_bundle_adjust((narrow.camera, wide.camera), (subs[0], subs[1]),
                             (inst_of_view[0], inst_of_view[1]), pose_r, pose_t,
                             rotvec_from_rotation(R_rig), t_rig,
-                            tuple(_corner_sigmas(r) for r in results))
+                            tuple(_corner_sigmas(r) for r in results),
+                            sag_m=np.mean(bent, axis=0) if fit_sag else None, fit_sag=fit_sag)
+    shape = _joint_shape(sol, results) if fit_sag else None
     joint_rms = {n: residual_rms(sol.residuals[c]) for c, n in enumerate(("narrow", "wide"))}
     indiv_rms = {n: r.rms_px for n, r in zip(("narrow", "wide"), results, strict=True)}
     worse = [n for n in joint_rms if joint_rms[n] > 1.25 * indiv_rms[n] + 0.01]
@@ -320,7 +345,7 @@ def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared:
             rv[v] = rotvec_from_rotation(R)
             tv[v] = t
         cov = sol.covariance[sol.layout[f"cam{c}"], sol.layout[f"cam{c}"]]
-        out.append(_with_camera(r, sol.cameras[c], rv, tv, cov, ()))
+        out.append(_with_camera(r, sol.cameras[c], rv, tv, cov, (), shape, sol.sag_m))
     checks = {n: joint_consistency(sep, jnt) for n, sep, jnt in zip(("narrow", "wide"), results, out,
                                                                       strict=True)}
     for c, (r, n) in enumerate(zip(results, ("narrow", "wide"), strict=True)):
@@ -343,6 +368,15 @@ def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared:
                         "camera's projection within 2x its uncertainty of its own solution ("
                         + ", ".join(f"{n} {checks[n]['moved_rms_px']:.3f} <= "
                                     f"{checks[n]['allowed_rms_px']:.3f} px" for n in checks) + ")")
+
+
+def _joint_shape(sol: RigBundleResult, results: Sequence[IntrinsicsResult]) -> BoardShape:
+    """The board's shape the joint solve found (one for both cameras), with its 1-sigma."""
+    std = 1e3 * np.sqrt(np.maximum(np.diag(sol.covariance[sol.layout["sag"], sol.layout["sag"]]), 0.0))
+    sag = 1e3 * sol.sag_m
+    why = "; ".join(f"{n}: {r.board_shape.reason}" for n, r in zip(("narrow", "wide"), results, strict=True))
+    return BoardShape(True, f"bent, solved with both cameras ({why})", (float(sag[0]), float(sag[1])),
+                      (float(std[0]), float(std[1])), (float(sag[0]), float(sag[1])))
 
 
 def _corner_sigmas(result: IntrinsicsResult) -> np.ndarray:

@@ -29,7 +29,7 @@ from .features import Features
 from .homography import HomographyOptions, HomographyResult, PairImages, fit_rig_homography
 from .mapping_uncertainty import chain_mapping_uncertainty, mapping_uncertainty, plane_mapping_uncertainty
 from .region import region_r0
-from .rig import Extrinsics, solve_extrinsics
+from .rig import BoardBend, Extrinsics, solve_extrinsics
 
 #: the step (px) of the grid over the narrow frame every figure of the stage is taken on
 GRID_STEP_PX = 40.0
@@ -77,7 +77,8 @@ def solve_rig_mapping(narrow: CameraModel, wide: CameraModel, pairs: Sequence[Pa
                       covariances: tuple[np.ndarray, np.ndarray] | None = None,
                       features: Sequence[tuple[Features, Features]] | None = None,
                       cache_dir: Path | None = None, skipped: Mapping[str, str] | None = None,
-                      progress: Callable[[str], None] | None = None) -> RigMapping:
+                      progress: Callable[[str], None] | None = None,
+                      board: BoardBend | None = None) -> RigMapping:
     """The stage (see the module docstring) over the usable scene ``pairs``.
 
     ``boards`` (narrow, wide detections): solve the extrinsics from them when ``extrinsics``
@@ -85,11 +86,12 @@ def solve_rig_mapping(narrow: CameraModel, wide: CameraModel, pairs: Sequence[Pa
     homography and reports no plane or depth budget). ``covariances``: both cameras' intrinsics
     covariances (headline-scaled), for the uncertainty; without them the matches' part alone.
     ``features``: the pairs' keypoints when already found; ``skipped``: pairs left out, reported.
+    ``board``: the board's bend the intrinsics found (the extrinsics' solve holds it).
     """
     say = progress or (lambda _msg: None)
     if extrinsics is None and boards is not None:
         try:
-            extrinsics = solve_extrinsics(narrow, wide, *boards)
+            extrinsics = solve_extrinsics(narrow, wide, *boards, board=board)
         except CalibrationError as exc:
             say(f"no extrinsics: {exc.detail}")
     R = None if extrinsics is None else extrinsics.R_wide_from_narrow

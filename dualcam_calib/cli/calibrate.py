@@ -47,6 +47,7 @@ def calibrate(
     from ..io.capture import load_capture
     from ..io.fileio import lock_outputs
     from ..pipeline.calibrate import run_calibration, write_run
+    from ..report.summary import summary_rows
     from ..runtime.fusion import zeta_problem
 
     try:
@@ -84,43 +85,17 @@ def calibrate(
         _fail(exc)
     metrics = written.metrics
     for cam in ("narrow", "wide"):
-        _print_skipped(f"boards/{cam}", run.intrinsics[cam].skipped)
-        _print_set_aside(f"boards/{cam}", run.intrinsics[cam].views_set_aside)
-    _print_skipped("scene", {s["name"]: s["reason"] for s in run.homography.summary["skipped_pairs"]})
+        data = metrics["cameras"][cam]
+        _print_skipped(f"boards/{cam}", {s["name"]: s["reason"] for s in data["skipped"]})
+        _print_set_aside(f"boards/{cam}", tuple(v["name"] for v in data["views"] if not v["used"]))
+    _print_skipped("scene", {s["name"]: s["reason"] for s in metrics["homography"]["skipped_pairs"]})
     for w in written.warnings:
         _warn(w)
-    q = run.calibration.quality
     table = Table("stage", "result")
-    for cam in ("narrow", "wide"):
-        s = metrics["cameras"][cam]["camera"]
-        cv = (s.get("cross_validation") or {}).get("uncertainty_rms_px")
-        halves = f", halves {cv:.4f}" if cv is not None else ""
-        table.add_row(f"{cam} intrinsics", f"{s['model']}, rms {s['rms_px']:.4f} px, uncertainty "
-                      f"{s['projection_uncertainty_rms_px']:.4f} px, "
-                      f"{s['projection_uncertainty_source']} (propagated "
-                      f"{s['propagated_uncertainty_rms_px']:.4f}{halves}), {s['views_used']} of "
-                      f"{s['views_total']} views used")
-    if run.homography.extrinsics is not None:
-        e = run.homography.extrinsics.to_dict()
-        table.add_row("extrinsics", f"baseline {1000 * e['baseline_m']:.2f} mm from "
-                      f"{e['shared_instants']} shared board views")
-    table.add_row("homography", f"{q['homography_inliers']} inliers, rms "
-                  f"{q['homography_inlier_rms_px']:.3f} px, mapping uncertainty "
-                  f"{q['mapping_uncertainty_rms_px']:.4f} px")
-    if "plane_distance_m" in q:
-        table.add_row("scene plane", f"{q['plane_distance_m']:.1f} m (the SIFT homography's, "
-                      "through the extrinsics)")
-    w = run.homography.choice
-    worst = ""
-    if w.worst_px_plane is not None:
-        z0, z1 = w.depth_range_m
-        worst = (f"; worst over {z0:g}-{z1:g} m: written {w.worst_px_written:.3f} px, SIFT "
-                 f"{w.worst_px_sift:.3f} px, plane at best depth {w.worst_px_plane:.3f} px")
-    table.add_row("H written", f"{w.source}{worst}")
-    bbox = run.calibration.region.bbox_px
-    table.add_row("R0", "bbox " + " ".join(f"{v:.1f}" for v in bbox))
+    for stage, result in summary_rows(metrics):
+        table.add_row(stage, result)
     _out.print(table)
-    _out.print(f"joint refinement: {run.joint.reason}", highlight=False)
+    _out.print(f"joint refinement: {metrics['joint_reason']}", highlight=False)
     verdict = written.verdict
     failed = [c for c in metrics["checks"] if c["status"] == "fail"]
     for c in failed:

@@ -47,11 +47,10 @@ def intrinsics(
     """
     import json
 
-    from ..calib.intrinsics import IntrinsicsOptions
     from ..errors import CalibrationError, CaptureError
     from ..io.capture import LENS_MODELS, load_capture
     from ..io.fileio import atomic_write_files, dump_yaml, lock_outputs
-    from ..pipeline.calibrate import run_intrinsics, run_rig_intrinsics
+    from ..pipeline.calibrate import intrinsics_options, run_intrinsics, run_rig_intrinsics
     from ..pipeline.metrics import camera_block, camera_report
 
     try:
@@ -90,7 +89,7 @@ def intrinsics(
                 if result is None:
                     result = run_intrinsics(cap, camera, cache_dir,
                                             lambda p, cached: report(camera, p, cached),
-                                            IntrinsicsOptions(model=hint))
+                                            intrinsics_options(cap, camera, hint))
             block = camera_block(result)
             atomic_write_files({report_path: json.dumps(camera_report(result), indent=1, allow_nan=False),
                                 out: dump_yaml(block)}, locks=locks)

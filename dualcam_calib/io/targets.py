@@ -50,6 +50,7 @@ class CharucoSpec(_SquareGrid):
     marker_size_m: float
     dictionary: str = "DICT_5X5_250"
     type: str = "charuco"
+    flat: bool = False  # the board is known flat: its shape is not estimated (calib.board_shape)
 
     def board(self) -> cv2.aruco.CharucoBoard:
         dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
@@ -70,6 +71,7 @@ class ChessboardSpec(_SquareGrid):
     squares_y: int
     square_size_m: float
     type: str = "chessboard"
+    flat: bool = False  # the board is known flat: its shape is not estimated (calib.board_shape)
 
     def corner_points_m(self) -> np.ndarray:
         """Inner corners row by row (OpenCV's order), (N, 3) float64."""
@@ -144,6 +146,8 @@ def target_from_dict(data: Any, source: str | Path | None = None) -> TargetSpec:
             value = float(value)
         elif name == "dictionary" and value not in ARUCO_DICTIONARIES:
             raise TargetError(f"unknown ArUco dictionary {value!r}", source)
+        elif name == "flat" and not isinstance(value, bool):
+            raise TargetError(f"flat must be true or false, got {value!r}", source)
         values[name] = value
     spec = cls(**values)
     if isinstance(spec, CharucoSpec):
@@ -169,6 +173,9 @@ def load_target(path: str | Path) -> TargetSpec:
 
 
 def target_to_dict(spec: TargetSpec) -> dict[str, Any]:
-    """Plain-data form of a spec (the inverse of :func:`target_from_dict`)."""
+    """Plain-data form of a spec (the inverse of :func:`target_from_dict`); ``flat`` only when
+    true (files written before it existed stay as they were)."""
     data = {f.name: getattr(spec, f.name) for f in fields(spec)}
+    if not data["flat"]:
+        del data["flat"]
     return {"type": data.pop("type"), **data}

@@ -23,7 +23,7 @@ from ..calib.detect import BLANK_CONTRAST_DN, Detection, detect_images, local_co
 from ..calib.features import Features, features_cached
 from ..calib.homography import HomographyOptions, PairImages
 from ..calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
-from ..calib.rig import Extrinsics, JointOutcome, refine_jointly
+from ..calib.rig import BoardBend, Extrinsics, JointOutcome, refine_jointly
 from ..calib.rig_mapping import solve_rig_mapping
 from ..calib.workers import SubprocessWorker, WorkerError, parallel_map, worker_count
 from ..errors import CalibrationError, CaptureError, DualcamError, EstimationError
@@ -68,13 +68,21 @@ def _detections(capture: Capture, camera: str, cache_dir: Path | None,
     return detect_boards(capture, camera, cache_dir, progress)
 
 
+def intrinsics_options(capture: Capture, camera: str, model: str | None = None) -> IntrinsicsOptions:
+    """The intrinsics stage's options from rig.yaml: the camera's lens-model hint (``model``
+    overrides it), the target's size (for its shape) and whether it is declared flat."""
+    target = capture.rig.target
+    return IntrinsicsOptions(model=model or capture.rig.cameras[camera].model,
+                             board_size_m=target.size_m, flat_board=target.flat)
+
+
 def solve_intrinsics(capture: Capture, camera: str, dets: list[Detection],
                      options: IntrinsicsOptions | None = None,
                      worker: SubprocessWorker | None = None) -> IntrinsicsResult:
     """The intrinsic solve of one camera's detections (in ``worker`` when given: the same
     function in a second process, so that two cameras' solves use two cores)."""
     size = capture.image_size(camera)
-    opt = options or IntrinsicsOptions(model=capture.rig.cameras[camera].model)
+    opt = options or intrinsics_options(capture, camera)
     try:
         if worker is not None:
             try:
@@ -112,7 +120,7 @@ def run_rig_intrinsics(capture: Capture, cache_dir: Path | None,
 
         def one(cam: str) -> IntrinsicsResult:
             model = (models or {}).get(cam) or capture.rig.cameras[cam].model
-            return solve_intrinsics(capture, cam, dets[cam], IntrinsicsOptions(model=model),
+            return solve_intrinsics(capture, cam, dets[cam], intrinsics_options(capture, cam, model),
                                     worker if cam == "wide" else None)
 
         results = dict(zip(CAMERAS, parallel_map(one, CAMERAS), strict=True))
@@ -185,7 +193,8 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
                    progress: Callable[[str], None] | None = None,
                    covariances: tuple[np.ndarray, np.ndarray] | None = None,
                    scene: ScenePairs | None = None,
-                   detections: dict[str, list[Detection]] | None = None) -> HomographyStage:
+                   detections: dict[str, list[Detection]] | None = None,
+                   board: BoardBend | None = None) -> HomographyStage:
     """The rig-mapping stage over the capture's scene pairs
     (:func:`~dualcam_calib.calib.rig_mapping.solve_rig_mapping`) and its plain data.
 
@@ -219,7 +228,8 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
         pairs, skipped, features = scene.pairs, scene.skipped, scene.features
     mapping = solve_rig_mapping(narrow, wide, pairs,
                                 capture.rig.depth_range_m if depth_range_m is None else depth_range_m,
-                                opt, extrinsics, boards, covariances, features, cache_dir, skipped, say)
+                                opt, extrinsics, boards, covariances, features, cache_dir, skipped, say,
+                                board)
     return HomographyStage(mapping, homography_summary(mapping))
 
 
@@ -267,7 +277,8 @@ def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
                                progress=lambda msg: say("homography", msg, 0.5),
                                covariances=(headline_covariance(intr["narrow"]),
                                             headline_covariance(intr["wide"])),
-                               scene=_scene_or_none(scene), detections=dets)
+                               scene=_scene_or_none(scene), detections=dets,
+                               board=BoardBend.of((joint.narrow, joint.wide), capture.rig.target.size_m))
     finally:
         stop.set()
         pre.shutdown(wait=False, cancel_futures=True)

@@ -58,9 +58,25 @@ def camera_block(result: IntrinsicsResult) -> dict[str, Any]:
         "corners_covered": bool(result.corners_covered),
         "distortion_monotonic": bool(result.monotonic.ok),
         "joint_refinement": result.joint,
+        "board_shape": result.board_shape.to_dict(),
         "warnings": list(result.warnings),
     })
     return block
+
+
+def board_sag(intr: dict[str, IntrinsicsResult]) -> dict[str, Any]:
+    """The board's shape the calibration used (``board_sag_mm`` of metrics.json): the two
+    parabolas' coefficients (mm, [0, 0] for a plane) and their 1-sigma, the displacement of the
+    board's centre, and each camera's own decision. The joint solve finds one shape for both
+    cameras; separate solves each their own (the mean is the board's)."""
+    shapes = {cam: res.board_shape for cam, res in intr.items()}
+    bent = [sh for sh in shapes.values() if sh.kept]
+    sag = np.mean([sh.sag_mm for sh in bent], axis=0) if bent else np.zeros(2)
+    std = (np.sqrt(np.mean([np.square(sh.std_mm) for sh in bent], axis=0)) if bent
+           else np.full(2, np.nan))
+    return {"kept": bool(bent), "sag_mm": [float(v) for v in sag], "std_mm": [float(v) for v in std],
+            "centre_mm": float(sag.sum()), "centre_std_mm": float(np.hypot(*std)),
+            "cameras": {cam: sh.to_dict() for cam, sh in shapes.items()}}
 
 
 def _median_sigma(result: IntrinsicsResult) -> float | None:
@@ -198,6 +214,7 @@ def calibration_quality(intr: dict[str, IntrinsicsResult], summary: dict[str, An
         quality["rotation_check_px"] = written["rotation_check_px"]
     if "plane" in summary:
         quality["plane_distance_m"] = summary["plane"]["distance_m"]
+    quality["board_sag_mm"] = board_sag(intr)["sag_mm"]
     return extra, quality
 
 
@@ -232,6 +249,9 @@ class ReportThresholds:
     # metres makes the baseline 1000x), not the calibration
     baseline_m: tuple[float, float] = (0.002, 2.0)
     board_size_m: tuple[float, float] = (0.02, 5.0)
+    #: the board's fitted bend at its centre, mm: modelled, so no failure, but above this a
+    #: stiffer backing is worth its cost (a bend the model misses costs pixels)
+    board_sag_mm: float = 1.0
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ReportThresholds:
@@ -239,7 +259,7 @@ class ReportThresholds:
         unknown = set(data) - known
         if unknown:
             raise SchemaError(f"unknown thresholds {sorted(unknown)}")
-        return cls(**{k: tuple(v) for k, v in data.items()})
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
 # ------------------------------------------------------------------ data
@@ -309,6 +329,7 @@ def build_metrics(run: RigCalibrationRun, thresholds: ReportThresholds | None = 
         "joint_reason": run.joint.reason,
         "homography": _homography_metrics(run, capture),
         "target": target_to_dict(capture.rig.target),
+        "board_sag_mm": board_sag(run.intrinsics),
         "thresholds": asdict(th),
         "files": dict(files or {}),
     }
@@ -350,6 +371,22 @@ def _plausible(name: str, value: float, limits: tuple[float, float], unit: str, 
                  "pass" if ok else "fail", "" if ok else note)
 
 
+def _sag_check(sag: dict[str, Any], limit_mm: float) -> Check:
+    """The board's flatness: its fitted bend at the centre (a WARN with advice when large)."""
+    centre = sag["centre_mm"]
+    if not sag["kept"]:
+        why = "; ".join(f"{cam}: {c['reason']}" for cam, c in sag["cameras"].items())
+        return Check("target: board bend at its centre", 0.0, "mm", f"<= {limit_mm:g} mm", "pass",
+                     f"modelled as a plane ({why})")
+    note = (f"two parabolas {sag['sag_mm'][0]:+.2f}, {sag['sag_mm'][1]:+.2f} mm "
+            f"(+- {sag['std_mm'][0]:.2f}, {sag['std_mm'][1]:.2f}), estimated with the cameras")
+    if abs(centre) > limit_mm:
+        note += ("; the board bends more than a millimetre: mount it on a stiffer backing "
+                 "(aluminium composite, glass) - the model corrects a smooth bend, not a warp")
+    return Check("target: board bend at its centre", centre, "mm", f"<= {limit_mm:g} mm",
+                 "pass" if abs(centre) <= limit_mm else "warn", note)
+
+
 def evaluate(metrics: dict[str, Any], th: ReportThresholds) -> list[Check]:
     """The verdict table: each check, its number, its threshold and pass / warn / fail."""
     checks: list[Check] = []
@@ -358,6 +395,8 @@ def evaluate(metrics: dict[str, Any], th: ReportThresholds) -> list[Check]:
         side = max(target["squares_x"], target["squares_y"]) * target["square_size_m"]
         checks.append(_plausible("target: board size", side, th.board_size_m, "m", 1.0,
                                  "implausible for a printed target: is square_size_m in metres?"))
+    if (sag := metrics.get("board_sag_mm")) is not None:
+        checks.append(_sag_check(sag, th.board_sag_mm))
     for cam in ("narrow", "wide"):
         s = metrics["cameras"][cam]["camera"]
         rms, held = s["rms_px"], s.get("heldout_rms_px")
