@@ -9,6 +9,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import os
 import re
 import subprocess
 import sys
@@ -665,3 +666,120 @@ def test_map_points_agrees_with_an_opencv_chain(tmp_path: Path, seed: int) -> No
     lut_err = np.hypot(*(lut.map_points(pts) - ours).T)
     assert lut_err.max() <= lut.lut.max_error_px, (lut_err.max(), lut.lut.max_error_px)
     assert np.hypot(*(lut.map_points(pts) - ref).T).max() <= lut.lut.max_error_px + 1e-3
+
+
+# ------------------------------------------------------------------ hostile files (the reader's limits)
+_HOSTILE_CHILD = """
+import json, os, resource, sys, time
+from dualcam_calib.errors import SchemaError
+from dualcam_calib.runtime import RigCalibration
+def vm_bytes():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmSize:"):
+            return int(line.split()[1]) * 1024
+limit = vm_bytes() + 200 * 2**20  # 200 MB above what the interpreter and numpy hold already
+resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+out = {}
+for name, path in json.loads(sys.argv[1]).items():
+    t0 = time.process_time()
+    try:
+        rig = RigCalibration.load(path)
+        what = "loaded, " + ("exact chain" if rig.lut is None else f"table step {rig.lut.step_px:.1f} px")
+    except SchemaError as exc:
+        what = str(exc)
+    except BaseException as exc:  # MemoryError, RecursionError, ...: the failure this test is for
+        what = f"{exc.__class__.__name__}: {str(exc)[:200]}"
+    out[name] = [what, time.process_time() - t0]
+print(json.dumps(out))
+"""
+
+
+def _alias_bomb(levels: int) -> str:
+    lines = ['schema: "dualcam-calib/1"', "quality:", "  a0: &a0 [1, 1, 1, 1, 1, 1, 1, 1, 1]"]
+    for k in range(1, levels + 1):
+        lines.append(f"  a{k}: &a{k} [" + ", ".join([f"*a{k - 1}"] * 9) + "]")
+    return "\n".join(lines) + "\n"
+
+
+def test_hostile_files_are_refused_at_once_within_200_mb(tmp_path: Path, text: str,
+                                                          data: dict[str, Any]) -> None:
+    """Each file that used to exhaust the reader (issue 27: minutes, gigabytes, tracebacks, a
+    FIFO blocking forever) is refused with one line, in a child limited to 200 MB more address
+    space than it started with; the CPU time of each refusal is printed and bounded far above
+    what it takes (milliseconds), so that a reader growing with the input cannot pass."""
+    assert text.count('image_size: {"width": 1920, "height": 1080}') == 2
+    deep = 100_000
+    files: dict[str, tuple[Path | str, str]] = {
+        "huge_width": (_write(tmp_path, text.replace('{"width": 1920, "height": 1080}',
+                                                     '{"width": 100000000, "height": 1080}', 1),
+                              "huge_width.yaml"),
+                       r"cameras\.narrow\.image_size 100000000x1080 is larger than 65536 px a side"),
+        "too_many_pixels": (_write(tmp_path, text.replace('{"width": 1920, "height": 1080}',
+                                                          '{"width": 65536, "height": 65536}', 1),
+                                   "many_pixels.yaml"),
+                            r"65536x65536 has more than 268435456 pixels"),
+        "alias_bomb": (_write(tmp_path, _alias_bomb(9), "alias_bomb.yaml"),
+                       r"line 3: YAML anchors and aliases are not allowed"),
+        "long_integer": (_write(tmp_path, text.replace("H_wide_from_narrow: [[",
+                                                       "H_wide_from_narrow: [[" + "7" * 5000 + ", ", 1),
+                                "long_integer.yaml"),
+                         r"a number of 5000 characters \(at most 40\)"),
+        "deep_list": (_write(tmp_path, text.replace("quality:\n", "quality:\n  deep: " + "[" * deep
+                                                    + "]" * deep + "\n", 1), "deep_list.yaml"),
+                      r"nested deeper than 16 levels"),
+        "deep_indent": (_write(tmp_path, text + "".join(f"{' ' * k}a{k}:\n" for k in range(1, 1500))
+                               + " " * 1500 + "z: 1\n", "deep_indent.yaml"),
+                        r"nested deeper than 16 levels"),
+        "deep_yaml": (_write(tmp_path, yaml.safe_dump(data, sort_keys=False) + "deep: " + "[" * deep
+                             + "]" * deep + "\n", "deep_yaml.yaml"), r"nested deeper than 16 levels"),
+        "big_file": (_write(tmp_path, text + "#" * (3 * 2**20) + "\n", "big.yaml"),
+                     r"is \d+ bytes, larger than this file can be \(2097152 bytes at most\)"),
+        "dev_zero": ("/dev/zero", r"cannot read file \(not a regular file: a character device\)"),
+        "folder": (tmp_path, r"cannot read file \(not a regular file: a folder\)"),
+    }
+    fifo = tmp_path / "fifo.yaml"
+    os.mkfifo(fifo)
+    files["fifo"] = (fifo, r"cannot read file \(not a regular file: a FIFO\)")
+    # within the limits but costly to tabulate: loaded with the exact chain, at once
+    big = copy.deepcopy(data)
+    cam = big["cameras"]["narrow"]
+    cam["image_size"] = {"width": 16384, "height": 16384}
+    cam["camera_matrix"] = (np.array(cam["camera_matrix"]) * [[8.0], [8.0], [1.0]]).tolist()
+    folding = _with(data, "cameras.narrow.distortion", [-5.0, 0.0, 0.0, 0.0, 0.0])
+    loaded = {"huge_image": _write(tmp_path, big, "huge_image.yaml"),
+              "folding_lens": _write(tmp_path, folding, "folding.yaml"),
+              "sample_like": _write(tmp_path, text, "fine.yaml")}
+    files.update({k: (p, "") for k, p in loaded.items()})
+    proc = subprocess.run([sys.executable, "-c", _HOSTILE_CHILD,
+                           json.dumps({k: str(p) for k, (p, _) in files.items()})],
+                          capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    got = json.loads(proc.stdout)
+    for name, (path, pattern) in files.items():
+        message, cpu_s = got[name]
+        print(f"{name}: {cpu_s * 1000:.1f} ms CPU: {message[:120]}")
+        if name in loaded:
+            assert message.startswith("loaded, ") and ("table" in message) == (name == "sample_like"), message
+        else:
+            assert message.startswith(f"{path}: ") and re.search(pattern, message), (name, message)
+        assert cpu_s < 1.0, (name, cpu_s)
+
+
+def test_an_unknown_key_in_a_camera_block_is_refused(tmp_path: Path, data: dict[str, Any]) -> None:
+    _raises(_write(tmp_path, _with(data, "cameras.wide.focal_mm", 1.8)),
+            r"cameras\.wide has unknown key\(s\) \['focal_mm'\]")
+    # what calibrate writes there loads (test_write_read_write_is_byte_identical: the rest)
+    ok = _with(data, "cameras.wide.projection_uncertainty_rms_px", 0.01)
+    assert read_calibration(_write(tmp_path, _with(ok, "cameras.wide.outlier_share", 0.0))).wide.fx > 0
+    _raises(_write(tmp_path, _with(data, "cameras.wide.views_used", -3)),
+            r"cameras\.wide\.views_used must be a non-negative number")
+
+
+def test_quality_verdict_is_read_when_there(tmp_path: Path, data: dict[str, Any]) -> None:
+    cal = read_calibration(_write(tmp_path, _with(data, "quality.verdict", "fail")))
+    assert cal.quality["verdict"] == "fail"
+    assert "verdict" not in read_calibration(_write(tmp_path, data)).quality  # files before it
+    _raises(_write(tmp_path, _with(data, "quality.verdict", "FAILED")),
+            r"quality\.verdict must be one of \['pass', 'warn', 'fail'\], got 'FAILED'")
+    _raises(_write(tmp_path, _with(data, "quality.failed_checks", "baseline")),
+            r"quality\.failed_checks must be a list of check names")

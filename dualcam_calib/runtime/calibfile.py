@@ -35,6 +35,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import re
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,6 +55,80 @@ REQUIRED_KEYS = ("schema", "rig", "created_utc", "generator", "cameras", "H_wide
                  "fusion")
 OPTIONAL_KEYS = ("wide_from_narrow", "depth_range_m", "quality")
 _CAMERA_KEYS = ("model", "image_size", "camera_matrix", "distortion", "rms_px")
+#: what a camera block may hold beyond those: the headline numbers calibrate writes there
+CAMERA_EXTRA_KEYS = ("heldout_rms_px", "projection_uncertainty_rms_px", "views_used", "outlier_share")
+#: ``quality.verdict``: the calibration's own verdict (files before it have none)
+VERDICTS = ("pass", "warn", "fail")
+
+
+# ------------------------------------------------------------------ the reader's limits
+# Every bound the reader puts on a file, in one place (a reader in another language mirrors
+# these): a file beyond one is refused with one line before any work that grows with it, so no
+# calib.yaml can exhaust the machine. What the writer produces is far inside each.
+#
+# 1. Only a regular file (not a folder, FIFO or device), checked with os.stat before opening,
+#    and opened non-blocking; at most MAX_FILE_BYTES (a calib.yaml is ~5 KB, R0's polygon
+#    most of it).
+# 2. No YAML anchors or aliases (the writer uses none; each alias can double what a reader
+#    walks).
+# 3. Mappings and lists nested at most MAX_NESTING deep (the writer's deepest is 3:
+#    R0.polygon_px[i][j]); checked without recursion.
+# 4. A number spelled with at most MAX_NUMBER_CHARS characters (repr of a float64 takes <= 24),
+#    integers within +-2**63.
+# 5. Image sizes the lens models make sense for: each side <= MAX_IMAGE_SIDE_PX, and
+#    width * height <= MAX_IMAGE_PIXELS (the lookup table and R0 grow with the pixels).
+MAX_FILE_BYTES = 2 * 1024 * 1024
+MAX_NESTING = 16
+MAX_NUMBER_CHARS = 40
+MAX_INT = 2**63
+MAX_IMAGE_SIDE_PX = 65536
+MAX_IMAGE_PIXELS = 2**28  # 268 Mpx, e.g. 16384 x 16384: above any sensor these models describe
+
+_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
+_BRACKETS = re.compile(r"[\[\]{}]")
+_LONG_NUMBER = re.compile(rf"[-+]?[0-9][0-9_.eE+-]{{{MAX_NUMBER_CHARS},}}")
+
+
+class BeyondLimitsError(SchemaError):
+    """A file beyond the reader's limits: refused as it is, never handed to another parser."""
+
+
+def nesting_problem(text: str) -> str:
+    """Why JSON ``text`` nests too deep, or "" (a linear scan: json.loads recurses)."""
+    depth = deepest = 0
+    for b in _BRACKETS.findall(_STRING.sub('""', text)):
+        depth += 1 if b in "[{" else -1
+        deepest = max(deepest, depth)
+        if deepest > MAX_NESTING:
+            return f"nested deeper than {MAX_NESTING} levels"
+    return ""
+
+
+def number_problem(text: str) -> str:
+    """Why a number in ``text`` (outside strings) is too long to be one the writer wrote, or ""."""
+    m = _LONG_NUMBER.search(_STRING.sub('""', text))
+    if m:
+        return f"a number of {len(m.group(0))} characters (at most {MAX_NUMBER_CHARS})"
+    return ""
+
+
+def image_size_problem(width: Any, height: Any) -> str:
+    """Why an image size is beyond what the reader accepts, or "" (types are the camera's check)."""
+    if isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0:
+        if max(width, height) > MAX_IMAGE_SIDE_PX:
+            return (f"image_size {width}x{height} is larger than {MAX_IMAGE_SIDE_PX} px a side")
+        if width * height > MAX_IMAGE_PIXELS:
+            return (f"image_size {width}x{height} has more than {MAX_IMAGE_PIXELS} pixels")
+    return ""
+
+
+def _file_kind(mode: int) -> str:
+    for test, name in ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a file"
 
 
 # ------------------------------------------------------------------ text form
@@ -154,6 +231,8 @@ def parse_text(text: str, source: str | Path | None = None) -> dict[str, Any]:
             parent[key] = child
             stack.append((indent, child))
             continue
+        if problem := nesting_problem(rest) or number_problem(rest):
+            raise BeyondLimitsError(f"line {lineno}: value of {key!r} is {problem}", source)
         try:
             parent[key] = json.loads(rest, parse_constant=_reject_constant)
         except (json.JSONDecodeError, ValueError) as exc:
@@ -228,6 +307,12 @@ def _camera(data: Any, name: str, source: Any) -> tuple[CameraModel, dict[str, A
     missing = [k for k in _CAMERA_KEYS if k not in data]
     if missing:
         raise SchemaError(f"cameras.{name} is missing {missing}", source)
+    unknown = sorted(set(data) - set(_CAMERA_KEYS) - set(CAMERA_EXTRA_KEYS))
+    if unknown:
+        raise SchemaError(f"cameras.{name} has unknown key(s) {unknown}", source)
+    size = data["image_size"]
+    if isinstance(size, dict) and (problem := image_size_problem(size.get("width"), size.get("height"))):
+        raise SchemaError(f"cameras.{name}.{problem}", source)
     for k in ("camera_matrix", "distortion"):
         arr = np.array(data[k], dtype=object)
         if arr.size and any(isinstance(v, float) and not math.isfinite(v) for v in arr.ravel()):
@@ -236,33 +321,39 @@ def _camera(data: Any, name: str, source: Any) -> tuple[CameraModel, dict[str, A
         cam = CameraModel.from_dict(data)
     except CameraModelError as exc:
         raise SchemaError(f"cameras.{name}: {exc.detail}", source) from None
-    rms = data["rms_px"]
-    if rms is not None and (isinstance(rms, bool) or not isinstance(rms, (int, float))
-                            or not math.isfinite(rms) or rms < 0):
-        raise SchemaError(f"cameras.{name}.rms_px must be a non-negative number", source)
+    for k in ("rms_px", *CAMERA_EXTRA_KEYS):
+        v = data.get(k)
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
+                              or not math.isfinite(v) or v < 0):
+            raise SchemaError(f"cameras.{name}.{k} must be a non-negative number", source)
     extra = {k: v for k, v in data.items() if k not in ("model", "image_size", "camera_matrix",
                                                          "distortion")}
     return cam, extra
 
 
 def _check_plain(value: Any, key: str, source: Any) -> None:
-    """Plain data only: string keys, finite numbers, strings, booleans, None, lists, mappings."""
-    if isinstance(value, dict):
-        for k, v in value.items():
-            if not isinstance(k, str):
-                raise SchemaError(f"{key}: key {k!r} is not a string", source)
-            _check_plain(v, f"{key}.{k}" if key else k, source)
-    elif isinstance(value, list):
-        for i, v in enumerate(value):
-            _check_plain(v, f"{key}[{i}]", source)
-    elif isinstance(value, float):
-        if not math.isfinite(value):
-            raise SchemaError(f"{key} contains NaN or infinity", source)
-    elif isinstance(value, int) and not isinstance(value, bool):
-        if abs(value) > 2**63:
-            raise SchemaError(f"{key} is out of range", source)
-    elif not (value is None or isinstance(value, (str, bool))):
-        raise SchemaError(f"{key} has a value of type {type(value).__name__}", source)
+    """Plain data only: string keys, finite numbers, strings, booleans, None, lists, mappings,
+    nested at most :data:`MAX_NESTING` deep (walked with a stack, not recursion)."""
+    todo: list[tuple[Any, str, int]] = [(value, key, 0)]
+    while todo:
+        value, key, depth = todo.pop()
+        if isinstance(value, (dict, list)) and depth >= MAX_NESTING:
+            raise SchemaError(f"{key or 'the file'} is nested deeper than {MAX_NESTING} levels", source)
+        if isinstance(value, dict):
+            for k, v in value.items():
+                if not isinstance(k, str):
+                    raise SchemaError(f"{key}: key {k!r} is not a string", source)
+                todo.append((v, f"{key}.{k}" if key else k, depth + 1))
+        elif isinstance(value, list):
+            todo.extend((v, f"{key}[{i}]", depth + 1) for i, v in enumerate(value))
+        elif isinstance(value, float):
+            if not math.isfinite(value):
+                raise SchemaError(f"{key} contains NaN or infinity", source)
+        elif isinstance(value, int) and not isinstance(value, bool):
+            if abs(value) > MAX_INT:
+                raise SchemaError(f"{key} is out of range", source)
+        elif not (value is None or isinstance(value, (str, bool))):
+            raise SchemaError(f"{key} has a value of type {type(value).__name__}", source)
 
 
 def from_data(data: Any, source: str | Path | None = None) -> CalibrationFile:
@@ -320,20 +411,37 @@ def from_data(data: Any, source: str | Path | None = None) -> CalibrationFile:
     quality = data.get("quality", {})
     if not isinstance(quality, dict):
         raise SchemaError("quality must be a mapping", source)
+    if "verdict" in quality and quality["verdict"] not in VERDICTS:
+        raise SchemaError(f"quality.verdict must be one of {list(VERDICTS)}, got {quality['verdict']!r}",
+                          source)
+    failed = quality.get("failed_checks", [])
+    if not (isinstance(failed, list) and all(isinstance(c, str) for c in failed)):
+        raise SchemaError("quality.failed_checks must be a list of check names", source)
     return CalibrationFile(data["rig"], data["created_utc"], data["generator"], narrow, wide, H,
                            region, float(zeta), R, t, {"narrow": n_extra, "wide": w_extra}, quality,
                            depth_range)
 
 
-def read_text(path: str | Path, error: type[DualcamError] = DualcamError) -> str:
+def read_text(path: str | Path, error: type[DualcamError] = DualcamError,
+              max_bytes: int | None = None) -> str:
     """A UTF-8 text file; a missing or unreadable file is raised as ``error`` naming ``path``.
 
-    Here, in the runtime, because calib.yaml is read with the standard library alone; the
-    rest of the package reads its text files with it too (:mod:`dualcam_calib.io.fileio`).
+    Only a regular file is read (a FIFO would block, ``/dev/zero`` never end): checked with
+    ``os.stat`` before opening, the file opened non-blocking and checked again. ``max_bytes``:
+    a larger file is refused unread. Here, in the runtime, because calib.yaml is read with the
+    standard library alone; the rest of the package reads its text files with it too
+    (:mod:`dualcam_calib.io.fileio`).
     """
     path = Path(path)
     try:
-        return path.read_text(encoding="utf-8")
+        _regular_file(os.stat(path), path, error, max_bytes)
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+        with os.fdopen(fd, "rb") as fh:
+            _regular_file(os.fstat(fh.fileno()), path, error, max_bytes)  # the file we opened
+            data = fh.read() if max_bytes is None else fh.read(max_bytes + 1)
+        if max_bytes is not None and len(data) > max_bytes:
+            raise error(f"is larger than {max_bytes} bytes", path)
+        return data.decode("utf-8")
     except FileNotFoundError:
         raise error("file not found", path) from None
     except UnicodeDecodeError:
@@ -342,12 +450,22 @@ def read_text(path: str | Path, error: type[DualcamError] = DualcamError) -> str
         raise error(f"cannot read file ({exc.__class__.__name__}: {exc.strerror})", path) from None
 
 
+def _regular_file(st: os.stat_result, path: Path, error: type[DualcamError], max_bytes: int | None) -> None:
+    if not stat.S_ISREG(st.st_mode):
+        raise error(f"cannot read file (not a regular file: {_file_kind(st.st_mode)})", path)
+    if max_bytes is not None and st.st_size > max_bytes:
+        raise error(f"is {st.st_size} bytes, larger than this file can be ({max_bytes} bytes at most)",
+                    path)
+
+
 def read_calibration(path: str | Path) -> CalibrationFile:
     """Read and validate ``calib.yaml`` (standard library + numpy only)."""
     path = Path(path)
-    text = read_text(path, SchemaError)
+    text = read_text(path, SchemaError, MAX_FILE_BYTES)
     try:
         data = parse_text(text, path)
+    except BeyondLimitsError:
+        raise
     except SchemaError as strict_error:
         # not the regular form this tool writes (edited by hand?): any YAML parser will do
         # when one is installed; the runtime alone has none and keeps the strict error
@@ -360,7 +478,27 @@ def read_calibration(path: str | Path) -> CalibrationFile:
 
 
 def _yaml_load_unique(yaml: Any, text: str, path: Path) -> Any:
-    """``yaml.safe_load`` that refuses duplicate keys (PyYAML silently keeps the last one)."""
+    """``yaml.safe_load`` that refuses duplicate keys (PyYAML silently keeps the last one),
+    within the reader's limits: no anchors or aliases, no deep nesting, no long numbers,
+    checked on the parser's events (a flat stream: PyYAML's composer would recurse)."""
+    try:
+        depth = 0
+        for event in yaml.parse(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader)):
+            where = f"line {event.start_mark.line + 1}: "
+            if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+                raise SchemaError(f"{where}YAML anchors and aliases are not allowed in a calibration "
+                                  "file", path)
+            if isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+                depth += 1
+                if depth > MAX_NESTING:
+                    raise SchemaError(f"{where}nested deeper than {MAX_NESTING} levels", path)
+            elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+                depth -= 1
+            elif isinstance(event, yaml.ScalarEvent) and not event.style and (
+                    problem := number_problem(event.value)):
+                raise SchemaError(f"{where}{problem}", path)
+    except yaml.YAMLError as exc:
+        raise SchemaError(f"not valid YAML ({exc.__class__.__name__})", path) from None
 
     class UniqueKeyLoader(yaml.SafeLoader):
         pass
@@ -377,3 +515,5 @@ def _yaml_load_unique(yaml: Any, text: str, path: Path) -> Any:
         return yaml.load(text, Loader=UniqueKeyLoader)
     except yaml.YAMLError as exc:
         raise SchemaError(f"not valid YAML ({exc.__class__.__name__})", path) from None
+    except (ValueError, OverflowError) as exc:  # a value PyYAML cannot construct (a huge int)
+        raise SchemaError(f"not valid YAML ({exc.__class__.__name__}: {str(exc)[:80]})", path) from None

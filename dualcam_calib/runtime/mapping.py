@@ -91,6 +91,11 @@ def map_boxes(narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any, b
     return bbox_of_outlines(x, y, b.shape[0])
 
 
+#: about the most nodes :meth:`MappingLUT.build_within` tabulates: a 1920 x 1080 image at a 5.6 px
+#: step (the sample's table has a 14 px step); a finer table would cost seconds to build
+MAX_LUT_NODES = 2**16
+
+
 @dataclass(frozen=True, eq=False)
 class MappingLUT:
     """The narrow-to-wide mapping tabulated on a regular grid of narrow pixels.
@@ -173,22 +178,29 @@ class MappingLUT:
 
     @classmethod
     def build_within(cls, narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any,
-                     max_error_px: float = 0.005, coarse_step_px: float = 64.0) -> MappingLUT:
+                     max_error_px: float = 0.005, coarse_step_px: float = 64.0,
+                     max_nodes: int = MAX_LUT_NODES) -> MappingLUT:
         """The coarsest table whose measured error is at most ``max_error_px``.
 
         Bilinear interpolation of a smooth map errs by ``h^2 / 8`` times its second derivative,
         so one coarse table's measured error predicts the step that meets the bound; that
         step (less 10%) is built, and halved again in the rare case that it still misses. Tens
         of milliseconds on a 1920 x 1080 narrow image (4 px, what the tolerance of 0.005 px
-        rarely needs, costs a second).
+        rarely needs, costs a second). No table has more than about ``max_nodes`` nodes: one
+        that would need more to meet the bound (a huge image, a lens that folds) is not built,
+        and the coarser one comes back with the error it measured, above ``max_error_px``
+        (the caller keeps the exact chain then).
         """
         if not (isinstance(max_error_px, (int, float, np.floating)) and max_error_px > 0):
             raise InputError(f"max_error_px must be a positive number, got {max_error_px!r}")
-        lut = cls.build(narrow, wide, H_wide_from_narrow, coarse_step_px)
-        step = coarse_step_px
-        while lut.max_error_px > max_error_px and step > 0.5:
+        finest = max(0.5, float(np.sqrt(narrow.width * narrow.height / max_nodes)))
+        step = max(float(coarse_step_px), finest)
+        lut = cls.build(narrow, wide, H_wide_from_narrow, step)
+        while lut.max_error_px > max_error_px:
             ratio = np.sqrt(max_error_px / lut.max_error_px) if np.isfinite(lut.max_error_px) else 0.5
             step = step * min(0.9 * ratio, 0.5)
+            if step < finest:
+                break
             lut = cls.build(narrow, wide, H_wide_from_narrow, step)
         return lut
 

@@ -66,15 +66,18 @@ class RigCalibration:
         By default the mapping runs through a lookup table (:meth:`.MappingLUT.build_within`:
         the coarsest grid whose measured interpolation error is at most ``lut_max_error_px``,
         tens of milliseconds to build; ``lut_step_px`` forces a step); ``lookup_table=False``
-        keeps the exact chain.
+        keeps the exact chain, and so does a file whose table would need more than
+        :data:`.mapping.MAX_LUT_NODES` nodes to meet the bound (a huge image, a lens folding
+        inside it): ``lut`` is None then.
         """
         cal = read_calibration(path)
         lut = None
-        if lookup_table:
-            lut = (MappingLUT.build(cal.narrow, cal.wide, cal.H_wide_from_narrow, step_px=lut_step_px)
-                   if lut_step_px is not None else
-                   MappingLUT.build_within(cal.narrow, cal.wide, cal.H_wide_from_narrow,
-                                           lut_max_error_px))
+        if lookup_table and lut_step_px is not None:
+            lut = MappingLUT.build(cal.narrow, cal.wide, cal.H_wide_from_narrow, step_px=lut_step_px)
+        elif lookup_table:
+            lut = MappingLUT.build_within(cal.narrow, cal.wide, cal.H_wide_from_narrow, lut_max_error_px)
+            if not lut.max_error_px <= lut_max_error_px:
+                lut = None
         return cls(cal, lut)
 
     @property
