@@ -9,7 +9,8 @@ exits 2. Anything else escaping is a bug. The kinds:
   spec (:class:`TargetError`), label files (:class:`LabelError`), an option
   (:class:`OptionError`);
 * :class:`EstimationError` - an estimate that failed or is degenerate: a homography, a pose, a
-  calibration (:class:`CalibrationError`);
+  calibration (:class:`CalibrationError`), one whose own verdict was FAIL
+  (:class:`FailedCalibrationError`);
 * :class:`SchemaError` - a file (calib.yaml, metrics.json, a camera block) that does not follow
   its schema;
 * :class:`OutputError` - an output that cannot be written: not a folder, not writable, already
@@ -60,6 +61,11 @@ class EstimationError(DualcamError):
 
 class CalibrationError(EstimationError):
     """A calibration that cannot be solved, or input too degenerate to solve it."""
+
+
+class FailedCalibrationError(CalibrationError):
+    """A calibration whose own verdict was FAIL, given where a usable one is needed (validate
+    refuses it; the CLI exits 1, as for any failed verdict)."""
 
 
 class SchemaError(DualcamError):

@@ -1,16 +1,19 @@
-"""Bad input through the CLI in a real process: exit 2, one line naming the file, nothing written.
+"""Bad input through the CLI in a real process: exit 2 (or the case's code), one line naming the
+file, nothing written.
 
 Static inputs live in ``tests/corpus/`` (one README line per file); the rest is made here, tiny
 (64 x 48 images). Every case runs ``python -m dualcam_calib ...`` (the user's path, with the
 entry point's signal handler and OpenCV's logging silenced) and checks the same three things:
-a non-zero exit; exactly one line of output, naming the offending file and the problem, and no
-traceback; and a snapshot (paths and bytes) of the case's folder, detection cache aside, equal
-before and after: nothing written, nothing changed. Where a command replaces outputs, the case
-gives ``--force`` over a previous result, which must survive the failed run.
+the case's exit code (2 unless it says otherwise); exactly one line of output, naming the
+offending file and the problem, and no traceback; and a snapshot (paths and bytes) of the case's
+folder, detection cache aside, equal before and after: nothing written, nothing changed. Where
+a command replaces outputs, the case gives ``--force`` over a previous result, which must
+survive the failed run.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -33,11 +36,13 @@ SIZE = (64, 48)
 
 @dataclass(frozen=True)
 class Case:
-    """A command line, the file its error must name, and the problem (a regex) it must state."""
+    """A command line, the file its error must name, the problem (a regex) it must state, and
+    the exit code (2: bad input; 1: a failed calibration refused)."""
 
     args: list[str]
     names: Path
     problem: str
+    code: int = 2
 
 
 # ------------------------------------------------------------------ inputs made at test time
@@ -353,10 +358,11 @@ def calib_wrong_schema(root: Path) -> Case:
 
 
 def calib_nan(root: Path) -> Case:
+    # the values print as they are: "[[nan, " is no markup (it used to lose the row)
     calib = CORPUS / "calib_nan.yaml"
     good = _good_calibration(root / "good.yaml")
     return Case(["diff", str(good), str(calib), "--out", str(root / "diff")], calib,
-                "camera_matrix must be a finite 3x3 matrix")
+                re.escape("camera_matrix must be a finite 3x3 matrix, got [[nan, 0.0, "))
 
 
 def calib_singular_h(root: Path) -> Case:
@@ -400,13 +406,19 @@ def box_huge_class(root: Path) -> Case:
     return Case(case.args, case.names, "line 1: class must be an integer")
 
 
-def labels_nan_map(root: Path) -> Case:
+def _map_labels(root: Path, text: str, *options: str) -> tuple[list[str], Path]:
+    """``map-labels`` of one label file ``labels/a.txt`` holding ``text``: (args, the file)."""
     good = _good_calibration(root / "calib.yaml")
     labels = root / "labels"
     labels.mkdir()
-    (labels / "a.txt").write_text("0 0.5 0.5 0.1 0.1\n1 0.5 0.5 nan 0.1\n")
-    return Case(["map-labels", str(good), "--labels", str(labels), "--out", str(root / "mapped")],
-                labels / "a.txt", re.escape("line 2: invalid box (not finite)"))
+    (labels / "a.txt").write_text(text)
+    return (["map-labels", str(good), "--labels", str(labels), "--out", str(root / "mapped"), *options],
+            labels / "a.txt")
+
+
+def labels_nan_map(root: Path) -> Case:
+    args, labels = _map_labels(root, "0 0.5 0.5 0.1 0.1\n1 0.5 0.5 nan 0.1\n")
+    return Case(args, labels, re.escape("line 2: invalid box (not finite)"))
 
 
 def labels_empty_folder(root: Path) -> Case:
@@ -424,6 +436,218 @@ def detections_empty_folder(root: Path) -> Case:
                  str(out), "--force"], root / "empty", "no detection file has a partner")
 
 
+# ------------------------------------------------------------------ issue 27: a hostile new user
+def _calibration_text(root: Path) -> str:
+    return _good_calibration(root / "good.yaml").read_text()
+
+
+def model_named_as_markup(root: Path) -> Case:
+    # text from a file prints literally, never as Rich markup
+    calib = root / "calib.yaml"
+    calib.write_text(_calibration_text(root).replace('"opencv-radtan"', '"[bold red]boom[/]"'))
+    return Case(_fuse_with(calib, root), calib, re.escape("unknown lens model '[bold red]boom[/]'"))
+
+
+def camera_block_extra_key(root: Path) -> Case:
+    calib = root / "calib.yaml"
+    text = _calibration_text(root)
+    calib.write_text(text.replace('  wide:\n    model:', '  wide:\n    focal_mm: 1.8\n    model:', 1))
+    return Case(_fuse_with(calib, root), calib, re.escape("cameras.wide has unknown key(s) ['focal_mm']"))
+
+
+def calib_huge_image(root: Path) -> Case:
+    calib = root / "calib.yaml"
+    text = _calibration_text(root)
+    calib.write_text(text.replace('{"width": 1920, "height": 1080}',
+                                  '{"width": 100000000, "height": 1080}', 1))
+    return Case(_fuse_with(calib, root), calib,
+                re.escape("cameras.narrow.image_size 100000000x1080 is larger than 65536 px a side"))
+
+
+def calib_alias_bomb(root: Path) -> Case:
+    calib = root / "calib.yaml"
+    lines = ["a0: &a0 [1, 1, 1, 1, 1, 1, 1, 1, 1]"]
+    lines += [f"a{k}: &a{k} [" + ", ".join([f"*a{k - 1}"] * 9) + "]" for k in range(1, 10)]
+    calib.write_text("\n".join(lines) + "\n")
+    return Case(_fuse_with(calib, root), calib, re.escape("line 1: YAML anchors and aliases are not allowed"))
+
+
+def calib_long_integer(root: Path) -> Case:
+    calib = root / "calib.yaml"
+    calib.write_text(_calibration_text(root).replace("H_wide_from_narrow: [[",
+                                                     "H_wide_from_narrow: [[" + "7" * 5000 + ", "))
+    return Case(_fuse_with(calib, root), calib,
+                re.escape("value of 'H_wide_from_narrow' is a number of 5000 characters"))
+
+
+def calib_deep_list(root: Path) -> Case:
+    calib = root / "calib.yaml"
+    deep = "[" * 100_000 + "]" * 100_000
+    calib.write_text(_calibration_text(root).replace("quality:\n", f"quality:\n  deep: {deep}\n"))
+    return Case(_fuse_with(calib, root), calib, re.escape("value of 'deep' is nested deeper than 16 levels"))
+
+
+def calib_is_a_fifo(root: Path) -> Case:
+    calib = root / "calib.yaml"
+    os.mkfifo(calib)
+    return Case(_fuse_with(calib, root), calib, re.escape("cannot read file (not a regular file: a FIFO)"))
+
+
+def calib_is_dev_zero(root: Path) -> Case:
+    return Case(_fuse_with(Path("/dev/zero"), root), Path("/dev/zero"),
+                re.escape("cannot read file (not a regular file: a character device)"))
+
+
+def fuse_too_many_boxes(root: Path) -> Case:
+    good = _good_calibration(root / "calib.yaml")
+    n, w, out = _detections(root, "\n".join(["0 0.5 0.5 0.01 0.01 0.9"] * 10_001))
+    return Case(["fuse", str(good), "--narrow", str(n), "--wide", str(w), "--out", str(out), "--force"],
+                n / "p.txt", re.escape("has 10001 boxes; one frame holds at most 10000"))
+
+
+def label_zero_size(root: Path) -> Case:
+    args, labels = _map_labels(root, "0 0.5 0.5 0.1 0.1\n0 0.5 0.5 0 0\n")
+    return Case(args, labels, re.escape("line 2: invalid box (zero width or height: it covers no pixel)"))
+
+
+def detection_zero_size(root: Path) -> Case:
+    case = _fuse_boxes(root, "0 0.5 0.5 0.1 0 0.9")
+    return Case(case.args, case.names, re.escape("line 1: invalid box (zero width or height"))
+
+
+def fuse_one_folder_for_both(root: Path) -> Case:
+    good = _good_calibration(root / "calib.yaml")
+    n, _, out = _detections(root, "0 0.5 0.5 0.1 0.1 0.9")
+    return Case(["fuse", str(good), "--narrow", str(n), "--wide", str(n), "--out", str(out), "--force"],
+                n, re.escape("--narrow and --wide are the same folder"))
+
+
+def class_heights_duplicate(root: Path) -> Case:
+    heights = root / "heights.yaml"
+    heights.write_text("0: 0.3\n1: 1.0\n0: 0.5\n")
+    args, _ = _map_labels(root, "0 0.5 0.5 0.1 0.1\n", "--class-heights", str(heights))
+    return Case(args, heights, re.escape("not valid YAML at line 3: key 0 appears twice"))
+
+
+def class_heights_same_class_twice(root: Path) -> Case:
+    case = class_heights_duplicate(root)
+    case.names.write_text("0: 0.3\n'0': 0.5\n")
+    return Case(case.args, case.names, re.escape("class 0 is given twice"))
+
+
+def dangling_board_symlink(root: Path) -> Case:
+    # a link to nothing among the board images: skipped and counted like any unreadable image
+    cap = _capture(root / "cap")
+    (cap / "boards" / "narrow" / "003.png").symlink_to(root / "gone.png")
+    return Case(_intrinsics(root, cap), cap / "boards" / "narrow",
+                r"only 0 of 4 images usable .*1 unreadable image \(e\.g\. 003\.png\)")
+
+
+def _video(path: Path, size: tuple[int, int], frames: int = 6) -> Path:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, size, isColor=False)
+    assert writer.isOpened()
+    rng = np.random.default_rng(len(path.name))
+    for _ in range(frames):
+        writer.write(rng.integers(0, 256, (size[1], size[0]), dtype=np.uint8))
+    writer.release()
+    return path
+
+
+def extract_scene_of_another_size(root: Path) -> Case:
+    # the capture's boards are 64 x 48: scenes of 32 x 24 would make it unreadable
+    cap = _capture(root / "cap", scene=())
+    n, w = _video(root / "n.avi", (32, 24)), _video(root / "w.avi", (32, 24))
+    return Case(["extract", str(n), str(w), "--out", str(cap), "--kind", "scene"], n,
+                re.escape(f"frames are 32x24, but boards/narrow of {cap} holds 64x48 images (e.g. 000.jpg)"))
+
+
+def extract_one_video_for_both(root: Path) -> Case:
+    cap = _capture(root / "cap", scene=())
+    v = _video(root / "v.avi", SIZE)
+    return Case(["extract", str(v), str(v), "--out", str(cap), "--kind", "scene"], v,
+                re.escape(f"is also the narrow video ({v})"))
+
+
+def _rig_outputs(root: Path) -> Path:
+    """``outputs/corpus/`` under the case's CWD (the default output of the corpus rig)."""
+    rig = root / "outputs" / "corpus"
+    rig.mkdir(parents=True)
+    (rig / "20240101T000000Z").mkdir()
+    (rig / "20240101T000000Z" / "calib.yaml").write_text("an earlier run\n")
+    return rig
+
+
+def latest_is_a_folder(root: Path) -> Case:
+    # checked before the work: nothing computed, nothing replaced
+    cap = _capture(root / "cap")
+    latest = _rig_outputs(root) / "latest"
+    latest.mkdir()
+    (latest / "notes.txt").write_text("someone's\n")
+    return Case(["calibrate", str(cap), "--cache", str(root / "cache")],
+                Path("outputs/corpus/latest"), re.escape("is a folder, not the link this tool writes there"))
+
+
+def latest_is_a_file(root: Path) -> Case:
+    cap = _capture(root / "cap")
+    (_rig_outputs(root) / "latest").write_text("someone's notes\n")
+    return Case(["calibrate", str(cap), "--cache", str(root / "cache")],
+                Path("outputs/corpus/latest"), re.escape("is a file, not the link this tool writes there"))
+
+
+def report_without_capture(root: Path) -> Case:
+    out = _previous_result(root / "out")
+    (out / "metrics.json").write_text(json.dumps(
+        {"schema": "dualcam-calib-metrics/1", "rig": "corpus", "created_utc": "2024-05-01T12:00:00+00:00",
+         "generator": "dualcam-calib 0.1.0", "cameras": {}, "homography": {}, "checks": [],
+         "calibration": {}}))
+    return Case(["report", str(out), "--force"], out / "metrics.json", re.escape("missing keys ['capture']"))
+
+
+def report_incomplete_metrics(root: Path) -> Case:
+    out = _previous_result(root / "out")
+    (out / "metrics.json").write_text(json.dumps(
+        {"schema": "dualcam-calib-metrics/1", "rig": "corpus", "created_utc": "2024-05-01T12:00:00+00:00",
+         "generator": "dualcam-calib 0.1.0", "capture": "cap", "cameras": {}, "homography": {},
+         "checks": [], "calibration": {}}))
+    return Case(["report", str(out), "--force"], out / "metrics.json",
+                re.escape("not a complete metrics file: missing key"))
+
+
+def simulate_negative_seed(root: Path) -> Case:
+    return Case(["simulate", str(root / "sim"), "--seed", "-1"], Path("simulate"),
+                re.escape("seed must be a non-negative integer, not -1"))
+
+
+def validate_a_failed_calibration(root: Path) -> Case:
+    # its own verdict was FAIL: refused before any work, exit 1 (a failed verdict), the reason said
+    calib = root / "calib.yaml"
+    calib.write_text(_calibration_text(root).replace(
+        "quality:\n", 'quality:\n  verdict: "fail"\n  failed_checks: ["target: board size", '
+        '"extrinsics: baseline"]\n'))
+    cap = _capture(root / "cap")
+    return Case(["validate", str(calib), str(cap), "--out", str(root / "val"), "--cache",
+                 str(root / "cache")], calib,
+                re.escape("the calibration's own verdict is FAIL (its quality.verdict: target: board "
+                          "size, extrinsics: baseline failed); it is not validated") + ".*--allow-failed",
+                code=1)
+
+
+def validate_a_failed_calibration_by_its_metrics(root: Path) -> Case:
+    # a file written before calib.yaml carried its verdict: the metrics.json of its run says it
+    run = root / "run"
+    run.mkdir()
+    calib = _good_calibration(run / "calib.yaml")
+    (run / "metrics.json").write_text(json.dumps(
+        {"calibration": {"created_utc": "2024-05-01T12:00:00+00:00"},
+         "checks": [{"name": "extrinsics: baseline", "status": "fail"},
+                    {"name": "narrow: reprojection RMS", "status": "pass"}]}))
+    cap = _capture(root / "cap")
+    return Case(["validate", str(calib), str(cap), "--out", str(root / "val"), "--cache",
+                 str(root / "cache")], calib,
+                re.escape("own verdict is FAIL (the checks of metrics.json beside it: extrinsics: "
+                          "baseline failed)"), code=1)
+
+
 CASES: list[Callable[[Path], Case]] = [
     empty_capture, empty_boards_folder, empty_scene_folders, zero_byte_jpg,
     zero_byte_jpg_default_layout, truncated_jpg,
@@ -434,6 +658,14 @@ CASES: list[Callable[[Path], Case]] = [
     target_millimetres, target_negative_inline, rig_not_yaml, calib_missing_key, calib_wrong_schema,
     calib_nan, calib_singular_h, calib_nan_validate, box_x1_before_x0, box_nan, box_overflowing,
     box_huge_class, labels_nan_map, labels_empty_folder, detections_empty_folder,
+    # issue 27
+    model_named_as_markup, camera_block_extra_key, calib_huge_image, calib_alias_bomb,
+    calib_long_integer, calib_deep_list, calib_is_a_fifo, calib_is_dev_zero, fuse_too_many_boxes,
+    label_zero_size, detection_zero_size, fuse_one_folder_for_both, class_heights_duplicate,
+    class_heights_same_class_twice, dangling_board_symlink, extract_scene_of_another_size,
+    extract_one_video_for_both, latest_is_a_folder, latest_is_a_file, report_without_capture,
+    report_incomplete_metrics, simulate_negative_seed, validate_a_failed_calibration,
+    validate_a_failed_calibration_by_its_metrics,
 ]
 
 
@@ -449,6 +681,8 @@ def snapshot(root: Path) -> dict[str, bytes]:
             out[rel] = b"-> " + os.fsencode(os.readlink(p))
         elif p.is_dir():
             out[rel + "/"] = b""
+        elif not p.is_file():  # a FIFO (a case's input): reading it would block
+            out[rel] = b"<not a regular file>"
         else:
             out[rel] = p.read_bytes()
     return out
@@ -467,7 +701,7 @@ def test_bad_input_is_one_line_and_writes_nothing(make: Callable[[Path], Case], 
     proc = run_cli(case.args, tmp_path)
     output = proc.stdout + proc.stderr
     lines = [line for line in output.splitlines() if line.strip()]
-    assert proc.returncode == 2, (proc.returncode, output)
+    assert proc.returncode == case.code, (proc.returncode, output)
     assert "Traceback" not in output, output
     assert len(lines) == 1, lines
     assert lines[0].startswith(f"error: {case.names}: "), (lines[0], str(case.names))

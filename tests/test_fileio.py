@@ -102,3 +102,70 @@ def test_atomic_symlink_replaces_in_one_step(tmp_path: Path) -> None:
     fileio.atomic_symlink(tmp_path / "latest", "b")
     assert os.readlink(tmp_path / "latest") == "b"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["latest"]
+
+
+def test_atomic_symlink_never_replaces_what_it_did_not_write(tmp_path: Path) -> None:
+    from dualcam_calib.errors import OutputExistsError
+
+    (tmp_path / "latest").write_text("someone's notes\n")
+    with pytest.raises(OutputExistsError, match=r"latest: is a file, not the link this tool writes"):
+        fileio.atomic_symlink(tmp_path / "latest", "run1")
+    assert (tmp_path / "latest").read_text() == "someone's notes\n"
+    (tmp_path / "latest").unlink()
+    (tmp_path / "latest").mkdir()
+    with pytest.raises(OutputExistsError, match=r"is a folder"):
+        fileio.atomic_symlink(tmp_path / "latest", "run1")
+    (tmp_path / "latest").rmdir()
+    (tmp_path / "latest").symlink_to("/etc")
+    with pytest.raises(OutputExistsError, match=r"is a link to /etc, outside its folder"):
+        fileio.atomic_symlink(tmp_path / "latest", "run1")
+    # a link into its own folder is ours, even when what it pointed at is gone
+    (tmp_path / "latest").unlink()
+    (tmp_path / "latest").symlink_to(tmp_path / "deleted-run")
+    fileio.atomic_symlink(tmp_path / "latest", "run1")
+    assert os.readlink(tmp_path / "latest") == "run1"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["latest"]  # no lock or temporary left
+
+
+_DEAD_RUN = """
+import os, sys, time
+from pathlib import Path
+from dualcam_calib.io.fileio import atomic_directory, lock_new_folder
+folder, locks = lock_new_folder(Path(sys.argv[1]), sys.argv[2])
+with locks, atomic_directory(folder, locks=locks) as tmp:
+    (tmp / "report.html").write_text("half a report")
+    print("writing", flush=True)
+    time.sleep(600)
+"""
+
+
+def test_a_run_taking_a_rigs_lock_removes_what_killed_runs_left(tmp_path: Path) -> None:
+    import signal
+    import subprocess
+    import sys
+
+    rig = tmp_path / "outputs" / "rig"
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    runs = [subprocess.Popen([sys.executable, "-c", _DEAD_RUN, str(rig), stamp], env=env,
+                             stdout=subprocess.PIPE, text=True)
+            for stamp in ("20261218T010203Z", "20261218T010204Z", "20261218T010205Z")]
+    try:
+        for run in runs:
+            assert run.stdout.readline().strip() == "writing"
+        for run in runs[:2]:  # two die by SIGKILL; the third is alive, writing
+            run.send_signal(signal.SIGKILL)
+            run.wait()
+        left = sorted(p.name for p in rig.iterdir())
+        assert len([n for n in left if n.endswith(".tmp")]) == 3 and len(
+            [n for n in left if n.endswith(".lock")]) == 3, left
+        _, locks = fileio.lock_new_folder(rig, "20261218T020000Z")  # a later run
+        with locks:
+            now = sorted(p.name for p in rig.iterdir())
+        # the dead runs' half-written folders and lock files are gone, the live run's stay
+        live = [n for n in now if "010205Z" in n]
+        assert len(live) == 2 and not any("010203Z" in n or "010204Z" in n for n in now), now
+        assert set(now) - set(live) == {".20261218T020000Z.lock"}, now
+    finally:
+        for run in runs:
+            run.kill()
+            run.wait()

@@ -6,6 +6,8 @@ References: the mapping chain rebuilt from OpenCV calls; the fusion rule rebuilt
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -608,6 +610,12 @@ def test_pair_candidates_from_the_grid_are_all_pairs(seed: int) -> None:
     ei, ek = ok.nonzero()
     assert np.array_equal(pi, ei) and np.array_equal(pk, ek)
     assert np.array_equal(both, np.concatenate([lo, hi])[:, ok])
+    # in blocks of a few candidates (memory bounded): the same pairs, in the same order
+    blocks = list(fusion.pair_rect_blocks(nb, rects, max_pairs=50))
+    assert len(blocks) > 5
+    assert np.array_equal(np.concatenate([b[0] for b in blocks]), ei)
+    assert np.array_equal(np.concatenate([b[1] for b in blocks]), ek)
+    assert np.array_equal(np.concatenate([b[2] for b in blocks], axis=1), both)
 
 
 def test_rect_area_on_a_nearly_flat_edge() -> None:
@@ -627,3 +635,139 @@ def test_rect_area_on_a_nearly_flat_edge() -> None:
              r / 2 * 250 - slope * (500**2 - 250**2) / 2]
     tol = 16 * np.finfo(float).eps * (rect[:, 2] - rect[:, 0]) * (rect[:, 3] - rect[:, 1])
     assert np.all(np.abs(got - np.array([float(v) for v in exact])) <= tol), (got, exact, tol)
+
+
+# ------------------------------------------------------------------ many boxes (issue 27)
+def _frame(rng: np.random.Generator, n: int, w: float, h: float, max_frac: float) -> np.ndarray:
+    size = rng.uniform(2.0, max_frac * w, (n, 2))
+    p0 = np.stack([rng.uniform(-0.5, w - 0.5 - size[:, 0]), rng.uniform(-0.5, h - 0.5 - size[:, 1])], 1)
+    return np.concatenate([p0, p0 + size], axis=1)
+
+
+def test_many_boxes_in_blocks_fuse_as_in_one_batch(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Above a frame's worth of pairs the pairs come in blocks of bounded size, and a narrow box
+    inside R0 skips the polygon integral (b & G = b & B): the same boxes kept, the same IoUs to
+    rounding, as the one-batch path (forced here by raising its limit), blocks of 200 pairs."""
+    from dualcam_calib.geometry import boxes as boxes_mod
+    from dualcam_calib.runtime import fusion as fusion_mod
+
+    rng = np.random.default_rng(4)
+    x0, y0, x1, y1 = R0.bbox_px
+    # narrow boxes inside R0, across its border and outside it; wide boxes everywhere
+    nb = _frame(rng, 300, x1 - x0 + 200, y1 - y0 + 200, 0.15) + [x0 - 100, y0 - 100] * 2
+    wb = _frame(rng, 300, 1920, 1080, 0.3)
+    assert nb.shape[0] * wb.shape[0] > fusion_mod._DENSE_PAIRS
+    blocks = fuse(nb, wb, R0, zeta=0.3), region_ious(nb, wb, R0)
+    monkeypatch.setattr(boxes_mod, "_BLOCK_PAIRS", 200)
+    small_blocks = fuse(nb, wb, R0, zeta=0.3), region_ious(nb, wb, R0)
+    monkeypatch.setattr(fusion_mod, "_DENSE_PAIRS", 10**9)
+    one = fuse(nb, wb, R0, zeta=0.3), region_ious(nb, wb, R0)
+    inside = boxes_inside_region(nb, R0)
+    assert 50 < inside.sum() < 250  # both kinds of narrow box
+    for got in (blocks, small_blocks):
+        np.testing.assert_array_equal(got[0].index, one[0].index)
+        np.testing.assert_array_equal(got[0].source, one[0].source)
+        np.testing.assert_allclose(got[1], one[1], rtol=1e-12, atol=1e-15)
+    assert (one[1] > 0).sum() > 5000 and one[0].source.tolist().count(NARROW) < 300
+
+
+_MANY_BOXES_CHILD = """
+import json, resource, sys, time
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from test_calibfile import _calibration
+from dualcam_calib.errors import InputError
+from dualcam_calib.runtime import RigCalibration
+from dualcam_calib.runtime.fusion import fuse
+def vm_bytes():
+    for line in open("/proc/self/status"):
+        if line.startswith("VmSize:"):
+            return int(line.split()[1]) * 1024
+cal = RigCalibration(_calibration())
+rng = np.random.default_rng(0)
+def frame(n, frac):
+    s = rng.uniform(5.0, frac * 1920, (n, 2))
+    p = np.stack([rng.uniform(0, 1920 - s[:, 0]), rng.uniform(0, 1080 - s[:, 1])], 1)
+    return np.concatenate([p, p + s], 1)
+huge_n, huge_w = frame(100_000, 0.05), frame(100_000, 0.05)
+busy_n, busy_w = frame(3000, 0.5), frame(3000, 0.5)  # boxes up to half the image: 3.4M pairs overlap
+limit = vm_bytes() + 2**30  # 1 GB above what the interpreter, numpy and the inputs hold
+resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+out = {}
+for name, call in (("runtime 100k + 100k", lambda: cal.fuse(huge_n, huge_w)),
+                   ("fusion rule 100k + 100k", lambda: fuse(huge_n, huge_w, cal.calibration.region)),
+                   ("runtime 3k + 3k, half-image boxes", lambda: cal.fuse(busy_n, busy_w))):
+    t0 = time.process_time()
+    try:
+        res = call()
+        what = f"fused: {res.boxes.shape[0]} boxes"
+    except InputError as exc:
+        what = f"refused: {exc}"
+    except MemoryError:
+        what = "MemoryError"
+    out[name] = [what, time.process_time() - t0]
+print(json.dumps(out))
+"""
+
+
+def test_many_boxes_are_refused_at_once_or_fused_within_1_gb(tmp_path: Path) -> None:
+    """One frame of 100k + 100k boxes (issue 27: killed by the OOM killer at 21.7 GB) is
+    refused at once; 3,000 + 3,000 boxes of up to half the image, 3.4 million overlapping
+    pairs, fuse within 1 GB more address space (all three were a MemoryError under this limit
+    before the pairs came in blocks)."""
+    import json
+    import subprocess
+    import sys
+
+    tests = Path(__file__).resolve().parent
+    proc = subprocess.run([sys.executable, "-c", _MANY_BOXES_CHILD, str(tests)], capture_output=True,
+                          text=True, timeout=900, cwd=tests.parent)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    got = json.loads(proc.stdout)
+    for name, (what, cpu_s) in got.items():
+        print(f"{name}: {what} ({cpu_s:.2f} s CPU)")
+    for name in ("runtime 100k + 100k", "fusion rule 100k + 100k"):
+        what, cpu_s = got[name]
+        assert what.startswith("refused: ") and "has 100000 boxes; one frame holds at most 10000" in what
+        assert cpu_s < 1.0, (name, cpu_s)  # before any mapping or pairing
+    assert got["runtime 3k + 3k, half-image boxes"][0].startswith("fused: ")
+
+
+def test_runtime_refuses_what_the_cli_refuses() -> None:
+    """NaN depths and heights, scores outside 0..1, class ids that are not whole numbers: the
+    runtime API refuses them as the CLI does (they used to give silent NaN rows or the file's H)."""
+    cal = RigCalibration(_calibration_with_extrinsics())
+    nb = np.array([[900.0, 500.0, 940.0, 560.0], [100.0, 100.0, 120.0, 150.0]])
+    wb = np.array([[10.0, 10.0, 40.0, 40.0]])
+    with pytest.raises(InputError, match=r"depth_m must be positive and finite \(metres\), got NaN at \[1\]"):
+        cal.map_boxes(nb, depth_m=[30.0, np.nan])
+    with pytest.raises(InputError, match=r"depth_m must be positive and finite"):
+        cal.map_points([[960.0, 540.0]], depth_m=np.nan)
+    with pytest.raises(InputError, match=r"object_height_m must be positive and finite"):
+        cal.map_boxes(nb, object_height_m=np.nan)
+    with pytest.raises(InputError, match=r"object_height_m\[0\] must be positive and finite"):
+        cal.map_boxes(nb, object_height_m={0: float("nan")}, classes=[0, 0])
+    with pytest.raises(InputError, match=r"object_height_m gives class 0 twice"):
+        cal.map_boxes(nb, object_height_m={0: 0.3, "0": 0.5}, classes=[0, 0])
+    with pytest.raises(InputError, match=r"classes\[1\] is 0\.5: class ids are whole numbers"):
+        cal.map_boxes(nb, object_height_m={0: 0.3}, classes=[0.0, 0.5])
+    with pytest.raises(InputError, match=r"narrow_scores\[0\] is 1\.5: scores are confidences in 0\.\.1"):
+        cal.fuse(nb, wb, narrow_scores=[1.5, 0.2], wide_scores=[0.5])
+    with pytest.raises(InputError, match=r"wide_scores\[0\] is nan"):
+        cal.fuse(nb, wb, narrow_scores=[0.5, 0.2], wide_scores=[np.nan])
+    with pytest.raises(InputError, match=r"wide_classes\[0\] is nan: class ids are whole numbers"):
+        cal.fuse(nb, wb, narrow_classes=[1, 2], wide_classes=[np.nan])
+    # what is fine stays fine: whole numbers as floats (a detector's tensors), labels, 0 and 1
+    res = cal.fuse(nb, wb, narrow_scores=[0.0, 1.0], wide_scores=[1.0], narrow_classes=[1.0, 2.0],
+                   wide_classes=np.array([3.0]))
+    assert res.classes.tolist() == [1.0, 2.0, 3.0]
+    assert cal.fuse(nb, wb, narrow_classes=["car", "light"], wide_classes=["light"]).boxes.shape[0] == 3
+    assert np.isfinite(cal.map_boxes(nb, object_height_m={0: 0.3}, classes=[0.0, 1.0])).all()
+
+
+def _calibration_with_extrinsics() -> CalibrationFile:
+    rig = make_rig(0)
+    H = rig.plane_homography(NORMAL, DEPTH_M)
+    return CalibrationFile("t", "2026-01-01T00:00:00+00:00", "test", rig.narrow, rig.wide, H,
+                           region_r0(rig.narrow, rig.wide, H), 0.5, rig.R_wide_from_narrow,
+                           rig.t_wide_from_narrow_m)

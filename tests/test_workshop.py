@@ -171,6 +171,44 @@ def test_a_live_runs_temporaries_are_kept(tmp_path: Path) -> None:
         holder.wait()
 
 
+_KILLED_RUN = """
+import sys, time
+from pathlib import Path
+from dualcam_calib.io.fileio import atomic_directory, lock_new_folder
+folder, locks = lock_new_folder(Path(sys.argv[1]), "20261218T010203Z")
+with locks, atomic_directory(folder, locks=locks) as tmp:
+    (tmp / "report.html").write_text("half a report" * 1000)
+    print("writing", flush=True)
+    time.sleep(600)
+"""
+
+
+def test_a_later_run_removes_what_a_killed_run_left_in_the_rigs_folder(tmp_path: Path) -> None:
+    # issue 27: the SIGKILL-ed run's .<stamp>.*.tmp/ and .lock stayed after four later runs
+    import signal
+
+    rig_dir = tmp_path / "outputs" / "junk-rig"
+    dead = subprocess.Popen([sys.executable, "-c", _KILLED_RUN, str(rig_dir)], stdout=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert dead.stdout.readline().strip() == "writing"
+    dead.send_signal(signal.SIGKILL)
+    dead.wait()
+    assert len([p for p in rig_dir.iterdir() if p.name.startswith(".")]) == 2  # .tmp/ and .lock
+    cap = tmp_path / "cap"  # a capture calibrate refuses at once, after taking its output lock
+    for cam in ("narrow", "wide"):
+        (cap / "boards" / cam).mkdir(parents=True)
+        for k in range(3):
+            cv2.imwrite(str(cap / "boards" / cam / f"{k}.png"), np.full((48, 64), 40 * k, np.uint8))
+        (cap / "scene" / cam).mkdir(parents=True)
+        cv2.imwrite(str(cap / "scene" / cam / "s.png"), np.full((48, 64), 90, np.uint8))
+    (cap / "rig.yaml").write_text(yaml.safe_dump({"name": "junk-rig", "target": {
+        "type": "charuco", "squares_x": 5, "squares_y": 4, "square_size_m": 0.04,
+        "marker_size_m": 0.03, "dictionary": "DICT_4X4_50"}}))
+    proc = cli(["calibrate", str(cap), "--cache", str(tmp_path / "cache")], tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert list(rig_dir.iterdir()) == [], list(rig_dir.iterdir())
+
+
 # ------------------------------------------------------------------ unwritable places
 @contextlib.contextmanager
 def unwritable(folder: Path) -> Iterator[None]:

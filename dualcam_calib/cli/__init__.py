@@ -10,7 +10,7 @@ import sys
 from typing import Any
 
 from . import calibrate, captures, checks, datasets, stages  # noqa: F401  (registers the commands)
-from .common import _err, _state, app
+from .common import _state, app, print_error
 
 __all__ = ["app", "main"]
 
@@ -40,8 +40,7 @@ def main() -> None:
         if _state["debug"]:
             raise
         where = f"{exc.filename}: " if exc.filename else ""
-        _err.print(f"[bold red]error:[/] {where}{exc.strerror or exc}", markup=True, highlight=False,
-                   soft_wrap=True)
+        print_error(f"{where}{exc.strerror or exc}")
         sys.exit(2)
 
 

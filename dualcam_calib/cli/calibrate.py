@@ -25,6 +25,7 @@ from .common import (
     _utc_stamp,
     _warn,
     app,
+    styled,
 )
 
 
@@ -45,7 +46,7 @@ def calibrate(
     """
     from ..errors import OptionError
     from ..io.capture import load_capture
-    from ..io.fileio import lock_outputs
+    from ..io.fileio import check_link, lock_outputs
     from ..pipeline.calibrate import run_calibration, write_run
     from ..runtime.fusion import zeta_problem
 
@@ -63,6 +64,8 @@ def calibrate(
         else:
             target, locks = out, lock_outputs([out])
         with locks:
+            if out is None:  # outputs/<rig>/latest will point at it: it must be ours to replace
+                check_link(target.parent / "latest")
             if (target / "calib.yaml").exists() and not force:
                 raise OutputExistsError("already exists (use --force to replace it)",
                                         target / "calib.yaml")
@@ -121,12 +124,12 @@ def calibrate(
     bbox = run.calibration.region.bbox_px
     table.add_row("R0", "bbox " + " ".join(f"{v:.1f}" for v in bbox))
     _out.print(table)
-    _out.print(f"joint refinement: {run.joint.reason}", highlight=False)
+    _out.print(f"joint refinement: {run.joint.reason}")
     verdict = written.verdict
     failed = [c for c in metrics["checks"] if c["status"] == "fail"]
     for c in failed:
-        _err.print(f"[red]FAIL[/] {c['name']}: {c['value']} {c['unit']} ({c['threshold']}) "
-                   f"{c['note']}".rstrip(), highlight=False, soft_wrap=True)
+        _err.print(styled(("FAIL", "red"), f" {c['name']}: {c['value']} {c['unit']} "
+                          f"({c['threshold']}) {c['note']}".rstrip()), soft_wrap=True)
     _out.print(f"verdict: {verdict.upper()} (report: {target / 'report.html'})")
     _out.print(f"wrote {target / 'calib.yaml'}"
                + (" - the verdict is FAIL: do not use it before you have read the report"
@@ -162,7 +165,14 @@ def report(
             metrics = check_metrics(data, source)
             with _progress() as bar:
                 task = bar.add_task("report", total=None, item="")
-                page = render_report(metrics, lambda what: bar.update(task, item=what))
+                try:
+                    page = render_report(metrics, lambda what: bar.update(task, item=what))
+                except (KeyError, IndexError, TypeError, ValueError, AttributeError) as exc:
+                    # the report reads every number of the file: one missing or of the wrong
+                    # kind is the file's problem, said in one line (check_metrics has the rest)
+                    what = f"missing key {exc.args[0]!r}" if isinstance(exc, KeyError) else \
+                        f"malformed data ({exc.__class__.__name__}: {str(exc)[:200]})".replace("\n", " ")
+                    raise SchemaError(f"not a complete metrics file: {what}", source) from None
             atomic_write_files({target: page}, locks=locks)
     except DualcamError as exc:
         _fail(exc)

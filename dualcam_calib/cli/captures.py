@@ -16,6 +16,8 @@ from .common import (
     _out,
     _progress,
     app,
+    print_error,
+    styled,
 )
 
 # the options extract and capture share (one text, one default)
@@ -93,8 +95,8 @@ def inspect(
     except DualcamError as exc:
         _fail(exc)
     target = info["target"]
-    _out.print(f"[bold]{info['name']}[/]  ({capture})")
-    _out.print("target: " + ", ".join(f"{k}={v}" for k, v in target.items()), highlight=False)
+    _out.print(styled((info["name"], "bold"), f"  ({capture})"))
+    _out.print("target: " + ", ".join(f"{k}={v}" for k, v in target.items()))
     table = Table("camera", "model", "image size", "board images")
     for cam, block in info["cameras"].items():
         size = block["image_size"]
@@ -132,7 +134,7 @@ def extract(
 
     from ..calib.selection import BoardSelection, SceneSelection, select_board_frames, select_scene_frames
     from ..errors import CaptureError
-    from ..io.capture import RIG_FILE, load_rig, rig_to_text
+    from ..io.capture import CAMERAS, RIG_FILE, folder_image_size, load_rig, rig_to_text
     from ..io.fileio import atomic_directory, atomic_write_bytes, atomic_write_files, lock_outputs
     from ..io.video import Pairing, check_streams, probe_video
 
@@ -147,6 +149,14 @@ def extract(
         with lock_outputs([out / kind, out / f"extract_{kind}.json", out / RIG_FILE]) as locks:
             infos = probe_video(narrow_video), probe_video(wide_video)
             check_streams(*infos, pairing)  # before anything is written
+            other = "scene" if kind == "boards" else "boards"
+            for cam, info in zip(CAMERAS, infos, strict=True):  # one size per camera (the layout)
+                held = folder_image_size(out / other / cam)
+                if held is not None and held[0] != (info.width, info.height):
+                    (w, h), example = held
+                    raise CaptureError(f"frames are {info.width}x{info.height}, but {other}/{cam} of "
+                                       f"{out} holds {w}x{h} images (e.g. {example.name}): all images "
+                                       "of one camera must have one size", info.path)
             rig_path = rig if rig is not None else out / RIG_FILE
             if not rig_path.is_file():
                 raise CaptureError("no rig.yaml: give --rig (the rig's name and target)", rig_path)
@@ -268,7 +278,7 @@ def capture(
             if any(t.is_alive() for t in worker):
                 return {"started": False, "why": "a calibration is running"}
             t = threading.Thread(target=calibrate_capture, name="dualcam-calibrate", daemon=True,
-                                 args=(status, outputs, cache_dir, lambda m: _err.print(m, highlight=False)))
+                                 args=(status, outputs, cache_dir, lambda m: _err.print(m)))
             worker[:] = [t]
             t.start()
             return {"started": True}
@@ -301,7 +311,7 @@ def capture(
                                item=f"{cams}, {d['shared_instants']} shared")
                     if d["hint"]["text"] != last_hint[0] and d["running"]:
                         last_hint[0] = d["hint"]["text"]
-                        bar.console.print(f"hint: {last_hint[0]}", highlight=False)
+                        bar.console.print(f"hint: {last_hint[0]}")
 
                 result = run_capture(src_n, src_w, out, rig_cfg, opt, status, stop, cache_dir, update)
             for t in worker:  # a calibration started from the page finishes (and shows) first
@@ -310,7 +320,7 @@ def capture(
                 t.join()
             if stay:
                 _out.print(f"capture ended ({result.stop_reason}); the page stays up at {server.url} "
-                           "(Ctrl-C or the page's Stop to leave)", highlight=False)
+                           "(Ctrl-C or the page's Stop to leave)")
                 while not leave.wait(0.2):
                     pass
                 for t in worker:
@@ -318,7 +328,7 @@ def capture(
     except DualcamError as exc:
         _fail(exc)
     except KeyboardInterrupt:  # before the capture began, or while waiting for a calibration
-        _err.print("interrupted: the views kept so far stay in the capture", highlight=False)
+        _err.print("interrupted: the views kept so far stay in the capture")
         raise typer.Exit(130) from None
     rep = result.report
     table = Table("camera", "views", "of which resumed", "corners covered")
@@ -326,10 +336,9 @@ def capture(
         table.add_row(cam, str(rep["views"][cam]), str(rep["resumed_views"][cam]),
                       "yes" if rep["coverage"][cam]["corners_covered"] else "NO")
     _out.print(table)
-    _out.print(f"{result.stop_reason}; {rep['shared_instants']} shared instants; wrote {out}",
-               highlight=False)
+    _out.print(f"{result.stop_reason}; {rep['shared_instants']} shared instants; wrote {out}")
     if result.error:
-        _err.print(f"[bold red]error:[/] {result.error}", highlight=False, soft_wrap=True)
+        print_error(result.error)
         raise typer.Exit(2)
     if result.stop_reason.startswith("interrupted"):
         raise typer.Exit(130)

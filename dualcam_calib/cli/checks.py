@@ -18,8 +18,11 @@ from .common import (
     _print_skipped,
     _progress,
     _refuse_existing,
+    _state,
     _utc_stamp,
     app,
+    print_error,
+    styled,
 )
 
 
@@ -33,22 +36,33 @@ def validate(
         help="Output folder (default: outputs/<rig>/validate-<UTC time>/).")] = None,
     cache: Annotated[Path | None, typer.Option(help="Detection cache folder.")] = None,
     force: Annotated[bool, typer.Option("--force", help="Replace validation.json in --out.")] = False,
+    allow_failed: Annotated[bool, typer.Option(
+        "--allow-failed", help="Validate a calibration whose own verdict was FAIL.")] = False,
 ) -> None:
     """Check a calibration on a held-out capture: board reprojection and scene transfer error.
 
-    Writes validation.json and validation.html; exits 0 on pass, 1 on fail, 2 on errors.
+    Writes validation.json and validation.html; exits 0 on pass, 1 on fail (also, before any
+    work, when the calibration's own verdict was FAIL, unless --allow-failed), 2 on errors.
     """
-
-    from rich.markup import escape
-
+    from ..errors import FailedCalibrationError
     from ..io.capture import load_capture
     from ..io.fileio import lock_outputs
-    from ..pipeline.validate import check_capture, check_max_error_px, validate_calibration, write_validation
+    from ..pipeline.validate import (
+        check_capture,
+        check_max_error_px,
+        own_verdict,
+        refuse_failed,
+        validate_calibration,
+        write_validation,
+    )
     from ..runtime.calibfile import read_calibration
 
     try:
         max_error_px = check_max_error_px(max_error_px)
         cal = read_calibration(calib)
+        own = own_verdict(cal, calib)  # calib.yaml's, else the metrics.json of its run
+        if not allow_failed:
+            refuse_failed(own, calib)
         cap = load_capture(capture, require_boards=False)
         _, stamp = _utc_stamp()
         if out is None:
@@ -65,8 +79,14 @@ def validate(
                 def progress(stage: str, msg: str, frac: float) -> None:
                     bar.update(task, description=stage, completed=frac, item=msg)
 
-                result = validate_calibration(cal, cap, cache_dir, max_error_px, progress)
+                result = validate_calibration(cal, cap, cache_dir, max_error_px, progress,
+                                              allow_failed=allow_failed, own=own)
             write_validation(result, target, calib, locks)
+    except FailedCalibrationError as exc:
+        if _state["debug"]:
+            raise
+        print_error(str(exc))
+        raise typer.Exit(1) from None
     except DualcamError as exc:
         _fail(exc)
     for cam, board in result.boards.items():
@@ -77,10 +97,10 @@ def validate(
         value = "-" if c.value is None else (f"{c.value:.4g}" if isinstance(c.value, float)
                                              else str(c.value))
         table.add_row(c.name, f"{value} {c.unit}".strip(), c.threshold,
-                      f"[{colour[c.status]}]{c.status.upper()}[/]", escape(c.note))
+                      styled((c.status.upper(), colour[c.status])), c.note)
     _out.print(table)
-    _out.print(f"verdict: [bold {colour[result.verdict]}]{result.verdict.upper()}[/]; wrote "
-               f"{target / 'validation.json'} and validation.html", highlight=False)
+    _out.print(styled("verdict: ", (result.verdict.upper(), f"bold {colour[result.verdict]}"),
+                      f"; wrote {target / 'validation.json'} and validation.html"))
     if not result.passed:
         raise typer.Exit(1)
 
@@ -136,10 +156,9 @@ def diff_cmd(
         _out.print(f"extrinsics: rotation {e['rotation_deg']:.4f} deg, translation "
                    f"{e['translation_mm']:.3f} mm")
     for note in data["notes"]:
-        _err.print(f"[yellow]note:[/] {note}", highlight=False)
+        _err.print(styled(("note:", "yellow"), " ", note))
     _out.print(f"wrote {paths[0]}, {paths[1].name}, {paths[2].name}")
     worst_px = result.mapping.max_px
     if max_diff_px is not None and (worst_px is None or worst_px > max_diff_px):
-        _err.print(f"mapping difference max {fmt(worst_px)} px exceeds --max-diff-px {max_diff_px:g}",
-                   highlight=False)
+        _err.print(f"mapping difference max {fmt(worst_px)} px exceeds --max-diff-px {max_diff_px:g}")
         raise typer.Exit(1)

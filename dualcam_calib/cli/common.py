@@ -8,6 +8,7 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.text import Text
 
 from .. import __version__
 from ..errors import DualcamError, OutputExistsError
@@ -22,9 +23,21 @@ app = typer.Typer(
 )
 _state = {"debug": False}
 # soft wrap: a message is never broken by a hard newline (a path in it stays one piece to copy);
-# tables still fit the terminal
-_err = Console(stderr=True, soft_wrap=True)
-_out = Console(soft_wrap=True)
+# tables still fit the terminal. No markup and no highlighting: what we print holds text from
+# files (names, values such as "[nan, ...]", a model named "[bold red]x[/]"), which must come
+# out as written; styles are given as Text spans (styled()), never inside the string
+_err = Console(stderr=True, soft_wrap=True, markup=False)
+_out = Console(soft_wrap=True, markup=False)
+
+
+def styled(*parts: str | tuple[str, str]) -> Text:
+    """Plain text with styled pieces: ``styled(("error:", "bold red"), " ", message)``."""
+    return Text.assemble(*parts)
+
+
+def print_error(message: str) -> None:
+    """The one error line: ``error: <message>`` on stderr, the message printed as it is."""
+    _err.print(styled(("error:", "bold red"), " ", message), soft_wrap=True)
 
 
 def _version(value: bool) -> None:
@@ -45,7 +58,7 @@ def _root(
 def _fail(exc: DualcamError) -> None:
     if _state["debug"]:
         raise exc
-    _err.print(f"[bold red]error:[/] {exc}", markup=True, highlight=False, soft_wrap=True)
+    print_error(str(exc))
     raise typer.Exit(2)
 
 
@@ -60,13 +73,14 @@ class _Progress(Progress):
 
 def _progress() -> Progress:
     return _Progress(
-        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-        TextColumn("{task.fields[item]}"), console=_err, transient=False,
+        TextColumn("{task.description}", markup=False), BarColumn(), MofNCompleteColumn(),
+        TimeElapsedColumn(), TextColumn("{task.fields[item]}", markup=False), console=_err,
+        transient=False,
     )
 
 
 def _warn(message: str) -> None:
-    _err.print(f"[yellow]warning:[/] {message}", highlight=False, soft_wrap=True)
+    _err.print(styled(("warning:", "yellow"), " ", message), soft_wrap=True)
 
 
 def _cache_dir(cache: Path | None, no_cache: bool = False) -> Path | None:
@@ -86,14 +100,14 @@ def _print_skipped(cam: str, skipped: dict[str, str] | Any, limit: int = 20) -> 
         return
     shown = "; ".join(f"{n}: {r}" for n, r in items[:limit])
     more = f"; and {len(items) - limit} more (see the JSON)" if len(items) > limit else ""
-    _err.print(f"[yellow]skipped[/] {cam}: {len(items)} image(s): {shown}{more}", highlight=False,
+    _err.print(styled(("skipped", "yellow"), f" {cam}: {len(items)} image(s): {shown}{more}"),
                soft_wrap=True)
 
 
 def _print_set_aside(cam: str, names: tuple[str, ...]) -> None:
     if names:
-        _err.print(f"[yellow]set aside[/] {cam}: {len(names)} view(s) that fit far worse than the "
-                   f"others (outliers): {', '.join(names)}", highlight=False, soft_wrap=True)
+        _err.print(styled(("set aside", "yellow"), f" {cam}: {len(names)} view(s) that fit far worse "
+                          f"than the others (outliers): {', '.join(names)}"), soft_wrap=True)
 
 
 def _refuse_existing(paths: list[Path], force: bool) -> None:

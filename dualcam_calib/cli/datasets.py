@@ -66,6 +66,8 @@ def map_labels_cmd(
             run = map_labels(rig, labels, out, force, locks=locks, object_height_m=heights)
     except DualcamError as exc:
         _fail(exc)
+    for note in run.notes:
+        _warn(note)
     _out.print(f"mapped {run.files} label files into {out}")
 
 

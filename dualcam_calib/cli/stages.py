@@ -21,6 +21,7 @@ from .common import (
     _refuse_existing,
     _warn,
     app,
+    styled,
 )
 
 
@@ -142,7 +143,7 @@ def homography(
             with _err.status("homography") as status:
                 stage = run_homography(cap, cams[0], cams[1], cache_dir, opt,
                                        (depth_min_m, depth_max_m),
-                                       progress=lambda msg: status.update(f"homography: {msg}"))
+                                       progress=lambda msg: status.update(styled(f"homography: {msg}")))
             atomic_write_files({data_path: homography_json(stage), out: dump_yaml(stage.summary)},
                                locks=locks)
     except DualcamError as exc:

@@ -17,6 +17,7 @@ import numpy as np
 from ..errors import CameraModelError, LabelError, OptionError
 from ..io.fileio import OutputLocks, atomic_write_files, load_yaml
 from ..runtime import RigCalibration
+from ..runtime.fusion import MAX_BOXES
 
 #: how far a normalised coordinate may stray outside [0, 1] (rounding of the writer); beyond
 #: it a box is not in the image, and mapping it would extrapolate the lens model
@@ -47,6 +48,8 @@ def read_yolo(path: Path, image_size: tuple[int, int], with_scores: bool | None)
     except (OSError, UnicodeDecodeError) as exc:
         raise LabelError(f"cannot read labels ({exc.__class__.__name__})", path) from None
     lines = [(k, line) for k, line in enumerate(text.splitlines(), start=1) if line.split()]
+    if len(lines) > MAX_BOXES:
+        raise LabelError(f"has {len(lines)} boxes; one frame holds at most {MAX_BOXES}", path)
     if with_scores is None:
         with_scores = bool(lines) and len(lines[0][1].split()) == 6
     n_fields = 6 if with_scores else 5
@@ -72,6 +75,9 @@ def read_yolo(path: Path, image_size: tuple[int, int], with_scores: bool | None)
         if bw < 0 or bh < 0:
             raise LabelError(f"line {lineno}: invalid box (negative width or height: x1 < x0 or "
                              f"y1 < y0): {shown!r}", path)
+        if bw == 0 or bh == 0:  # it would map to nothing and vanish from the output
+            raise LabelError(f"line {lineno}: invalid box (zero width or height: it covers no "
+                             f"pixel): {shown!r}", path)
         lo, hi = -_EDGE_SLACK, 1 + _EDGE_SLACK
         if not (lo <= cx - bw / 2 and cx + bw / 2 <= hi and lo <= cy - bh / 2 and cy + bh / 2 <= hi):
             raise LabelError(f"line {lineno}: invalid box (outside the image; normalised "
@@ -87,19 +93,29 @@ def read_yolo(path: Path, image_size: tuple[int, int], with_scores: bool | None)
                      np.array(scores, dtype=np.float64) if with_scores else None)
 
 
+def lost_boxes(boxes: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """(N,) bool: the boxes :func:`yolo_lines` leaves out, not finite (unmappable) or with no
+    area left once clipped to the image."""
+    w, h = image_size
+    with np.errstate(invalid="ignore"):
+        x0, x1 = np.clip(boxes[:, 0], -0.5, w - 0.5), np.clip(boxes[:, 2], -0.5, w - 0.5)
+        y0, y1 = np.clip(boxes[:, 1], -0.5, h - 0.5), np.clip(boxes[:, 3], -0.5, h - 0.5)
+        return ~np.isfinite(boxes).all(axis=1) | ~(x1 > x0) | ~(y1 > y0)
+
+
 def yolo_lines(classes: np.ndarray, boxes: np.ndarray, image_size: tuple[int, int],
                scores: np.ndarray | None = None) -> str:
-    """YOLO text for pixel boxes, clipped to the image; boxes left empty by the clip are dropped."""
+    """YOLO text for pixel boxes, clipped to the image; the :func:`lost_boxes` are left out
+    (the tools report them)."""
     w, h = image_size
     out = []
+    lost = lost_boxes(boxes, image_size)
     for k in range(boxes.shape[0]):
-        x0, y0, x1, y1 = boxes[k]
-        if not np.all(np.isfinite(boxes[k])):
+        if lost[k]:
             continue
+        x0, y0, x1, y1 = boxes[k]
         x0, x1 = np.clip([x0, x1], -0.5, w - 0.5)
         y0, y1 = np.clip([y0, y1], -0.5, h - 0.5)
-        if x1 <= x0 or y1 <= y0:
-            continue
         cx, cy = ((x0 + x1) / 2 + 0.5) / w, ((y0 + y1) / 2 + 0.5) / h
         line = f"{int(classes[k])} {cx:.6f} {cy:.6f} {(x1 - x0) / w:.6f} {(y1 - y0) / h:.6f}"
         if scores is not None:
@@ -120,6 +136,15 @@ def _not_an_input(out: Path, inputs: dict[str, Path]) -> None:
         if out.exists() and folder.exists() and out.resolve() == folder.resolve():
             raise LabelError(f"--out is the {option} folder: the outputs would overwrite the "
                              "inputs; give another folder", out)
+
+
+def _lost_note(lost: dict[str, int], what: str) -> list[str]:
+    """The note on boxes left out of the output, if any (file name -> how many)."""
+    if not lost:
+        return []
+    first = next(iter(lost))
+    return [f"{sum(lost.values())} {what} in {len(lost)} file(s) (e.g. {lost[first]} in {first}) "
+            "could not be mapped into the wide image or lie outside it once clipped: left out"]
 
 
 @dataclass(frozen=True)
@@ -161,6 +186,8 @@ def load_class_heights(path: Path) -> dict[int, float]:
         if isinstance(k, bool) or not (isinstance(k, int) or (isinstance(k, str) and k.strip().isdigit())):
             raise OptionError(f"class id {k!r} is not a non-negative integer", path)
         cls = int(k)
+        if cls in out:  # 0 and "0" are one class
+            raise OptionError(f"class {cls} is given twice", path)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < 1000):
             raise OptionError(f"height of class {cls} must be a positive number of metres, got {v!r}",
                               path)
@@ -182,7 +209,7 @@ def map_labels(cal: RigCalibration, labels: Path, out: Path, force: bool = False
         raise LabelError("no label files (.txt)", labels)
     _fresh_output(out, [p.name for p in files.values()], force)
     c = cal.calibration
-    texts = {}
+    texts, lost = {}, {}
     for stem, path in files.items():
         lab = read_yolo(path, c.narrow.image_size, with_scores=None)
         try:
@@ -191,9 +218,11 @@ def map_labels(cal: RigCalibration, labels: Path, out: Path, force: bool = False
         except CameraModelError as exc:
             raise _named(path, exc) from None
         texts[path.name] = yolo_lines(lab.classes, mapped, c.wide.image_size, lab.scores)
+        if n_lost := int(lost_boxes(mapped, c.wide.image_size).sum()):
+            lost[path.name] = n_lost
         if progress is not None:
             progress(stem)
-    return DatasetRun(_write_all(out, texts, locks))
+    return DatasetRun(_write_all(out, texts, locks), tuple(_lost_note(lost, "label(s)")))
 
 
 def fuse_detections(cal: RigCalibration, narrow: Path, wide: Path, out: Path, force: bool = False,
@@ -208,13 +237,16 @@ def fuse_detections(cal: RigCalibration, narrow: Path, wide: Path, out: Path, fo
     """
     _not_an_input(out, {"--narrow": narrow, "--wide": wide})
     n_files, w_files = _label_files(narrow), _label_files(wide)
+    if narrow.resolve() == wide.resolve():
+        raise LabelError("--narrow and --wide are the same folder: fusing needs each camera's own "
+                         "detections", wide)
     stems = sorted(n_files.keys() | w_files.keys())
     if not (n_files.keys() & w_files.keys()):
         raise LabelError("no detection file has a partner with the same stem in the wide folder",
                          narrow)
     _fresh_output(out, [f"{s}.txt" for s in stems], force)
     c = cal.calibration
-    texts = {}
+    texts, lost = {}, {}
     none = YoloBoxes(np.zeros(0, np.int64), np.zeros((0, 4)), np.zeros(0))
     for stem in stems:
         dn = read_yolo(n_files[stem], c.narrow.image_size, with_scores=True) if stem in n_files else none
@@ -227,9 +259,11 @@ def fuse_detections(cal: RigCalibration, narrow: Path, wide: Path, out: Path, fo
             raise LabelError(f"{exc.detail} (fused with {w_files.get(stem, 'no wide file')})",
                              where) from None
         texts[f"{stem}.txt"] = yolo_lines(res.classes, res.boxes, c.wide.image_size, res.scores)
+        if n_lost := res.dropped_unmappable.size + int(lost_boxes(res.boxes, c.wide.image_size).sum()):
+            lost[f"{stem}.txt"] = n_lost
         if progress is not None:
             progress(stem)
-    notes = []
+    notes = _lost_note(lost, "box(es)")
     for folder, only in ((narrow, sorted(n_files.keys() - w_files.keys())),
                          (wide, sorted(w_files.keys() - n_files.keys()))):
         if only:

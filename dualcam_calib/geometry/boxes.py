@@ -7,6 +7,7 @@ Boxes are ``(N, 4)`` float64 ``x0, y0, x1, y1`` in pixels (convention: see
 from __future__ import annotations
 
 import functools
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -108,26 +109,45 @@ def bbox_of_outlines(x: np.ndarray, y: np.ndarray, n: int) -> np.ndarray:
 
 
 _DENSE_PAIRS = 65536  # up to this many box x rect pairs (2 MB), test them all: no grid set-up cost
+#: candidate pairs (and box-cell incidences) per block of :func:`pair_rect_blocks`: ~50 MB
+_BLOCK_PAIRS = 2**20
 
 
 def pair_rects(nb: np.ndarray, rects: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Narrow boxes (4, N) and rects (4, R), rows x0, y0, x1, y1: the pairs overlapping with
-    positive area, ``(i, k, nb[i] & rects[k])`` (the last (4, P)), ordered by (i, k).
+    positive area, ``(i, k, nb[i] & rects[k])`` (the last (4, P)), ordered by (i, k): the
+    blocks of :func:`pair_rect_blocks` joined."""
+    blocks = list(pair_rect_blocks(nb, rects))
+    if len(blocks) == 1:
+        return blocks[0]
+    if not blocks:
+        return np.empty(0, np.intp), np.empty(0, np.intp), np.empty((4, 0))
+    return (np.concatenate([b[0] for b in blocks]), np.concatenate([b[1] for b in blocks]),
+            np.concatenate([b[2] for b in blocks], axis=1))
+
+
+def pair_rect_blocks(nb: np.ndarray, rects: np.ndarray, max_pairs: int | None = None
+                     ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The pairs of :func:`pair_rects` in blocks of consecutive boxes, each from at most about
+    ``max_pairs`` (default :data:`_BLOCK_PAIRS`) candidates: memory stays bounded however many
+    pairs overlap (a box with more candidates than that is a block of its own).
 
     Candidates come from a uniform grid of cells at least as large as the largest rect, so a
     rect sits in at most 2 x 2 cells and a box meets only the rects of the cells it covers
     [broad phase of collision detection; Ericson, Real-Time Collision Detection, ch. 7]: the
     work grows with the boxes and their overlaps, not with N x R. The exact test follows.
-    Small sets are tested pair by pair at once (the same pairs in the same order).
+    Small sets are tested pair by pair at once (the same pairs in the same order), one block.
     """
     n, r = nb.shape[1], rects.shape[1]
+    max_pairs = _BLOCK_PAIRS if max_pairs is None else max_pairs
     if n * r <= _DENSE_PAIRS:  # a frame's worth of boxes: all pairs at once is quicker
         both = np.empty((4, n, r))
         np.maximum(nb[:2, :, None], rects[:2, None, :], out=both[:2])
         np.minimum(nb[2:, :, None], rects[2:, None, :], out=both[2:])
         ok = (both[2] > both[0]) & (both[3] > both[1])
         pi, pk = ok.nonzero()
-        return pi, pk, both[:, ok]
+        yield pi, pk, both[:, ok]
+        return
     ox, oy = float(rects[0].min()), float(rects[1].min())
     span = max(float(rects[2].max()) - ox, float(rects[3].max()) - oy, 1e-300)
     # cells no smaller than the largest rect, and no more of them than ~4 per rect
@@ -154,16 +174,46 @@ def pair_rects(nb: np.ndarray, rects: np.ndarray) -> tuple[np.ndarray, np.ndarra
     bc0, bc1, br0, br1 = cells(nb[0], ox), cells(nb[2], ox), cells(nb[1], oy), cells(nb[3], oy)
     nc, nr = np.maximum(bc1 - bc0 + 1, 0), np.maximum(br1 - br0 + 1, 0)
     per = nc * nr
-    bi = np.repeat(np.arange(n), per)
-    local = np.arange(bi.size) - np.repeat(np.cumsum(per) - per, per)
-    cell_key = ((br0.take(bi) + local // nc.take(bi)) * (ncol + 2) + bc0.take(bi)
-                + local % nc.take(bi))
-    lo, hi = np.searchsorted(key, cell_key, "left"), np.searchsorted(key, cell_key, "right")
-    cnt = hi - lo
-    pi = np.repeat(bi, cnt)
-    pk = owner.take(np.repeat(lo - (np.cumsum(cnt) - cnt), cnt) + np.arange(pi.size))
-    # a rect in several cells a box covers is met several times: once is enough
-    pair = np.unique(pi * r + pk)
+    ends = np.cumsum(per)
+    lo_box = 0
+    while lo_box < n:  # boxes lo_box..hi_box: at most ~max_pairs box-cell incidences
+        base = int(ends[lo_box - 1]) if lo_box else 0
+        hi_box = max(int(np.searchsorted(ends, base + max_pairs, "right")), lo_box + 1)
+        bi = np.repeat(np.arange(lo_box, hi_box), per[lo_box:hi_box])
+        local = np.arange(bi.size) - np.repeat(ends[lo_box:hi_box] - per[lo_box:hi_box] - base,
+                                               per[lo_box:hi_box])
+        cell_key = ((br0.take(bi) + local // nc.take(bi)) * (ncol + 2) + bc0.take(bi)
+                    + local % nc.take(bi))
+        lo, hi = np.searchsorted(key, cell_key, "left"), np.searchsorted(key, cell_key, "right")
+        cnt = hi - lo
+        # sub-blocks of boxes with at most ~max_pairs candidates each
+        cand_end = np.cumsum(cnt)
+        at = 0
+        while at < bi.size:
+            done = int(cand_end[at - 1]) if at else 0
+            stop = int(np.searchsorted(cand_end, done + max_pairs, "right"))
+            # whole boxes only: up to the first incidence of the box at ``stop``
+            stop = int(np.searchsorted(bi, bi[stop], "left")) if stop < bi.size else bi.size
+            if stop <= at:  # one box beyond the bound alone: its own block
+                stop = int(np.searchsorted(bi, bi[at], "right"))
+            c = cnt[at:stop]
+            pi = np.repeat(bi[at:stop], c)
+            # candidate t of incidence j sits at key position lo_j + t
+            pk = owner.take(np.repeat(lo[at:stop] - (cand_end[at:stop] - c) + done, c)
+                            + np.arange(pi.size))
+            yield _exact_pairs(nb, rects, pi, pk, r)
+            at = stop
+        lo_box = hi_box
+
+
+def _exact_pairs(nb: np.ndarray, rects: np.ndarray, pi: np.ndarray, pk: np.ndarray, r: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The candidates ``(pi, pk)`` that overlap with positive area, once each, by (i, k)."""
+    # a rect in several cells a box covers is met several times: once is enough (a sort, not
+    # np.unique, whose hashing is many times slower on a million pairs)
+    pair = np.sort(pi * r + pk)
+    if pair.size > 1:
+        pair = pair[np.concatenate([[True], pair[1:] != pair[:-1]])]
     pi, pk = pair // r, pair % r
     both = np.empty((4, pi.size))
     np.maximum(nb[:2].take(pi, axis=1), rects[:2].take(pk, axis=1), out=both[:2])

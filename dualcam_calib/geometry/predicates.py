@@ -175,6 +175,11 @@ def rect_areas(r: np.ndarray, e: PreparedPolygon) -> np.ndarray:
     return rect_areas_t(np.ascontiguousarray(r.T), e)
 
 
+#: (rectangle, edge) tests per batch of :func:`rect_areas_t`: its memory stays ~150 MB however
+#: many rectangles come (each rect's sum is its own: batches give the same bits)
+_AREA_BATCH = 2**20
+
+
 def rect_areas_t(r: np.ndarray, e: PreparedPolygon, tol: float = 0.0) -> Any:
     """Areas (R,) of ``rect & polygon`` for rectangles (4, R), rows x0, y0, x1, y1.
 
@@ -183,6 +188,16 @@ def rect_areas_t(r: np.ndarray, e: PreparedPolygon, tol: float = 0.0) -> Any:
     float values cannot tell (the edge's y within ``tol`` of touching); ``tol`` must exceed
     the rounding error of the edge's y over its piece (``p``, ``p + d`` below).
     """
+    step = max(1, _AREA_BATCH // max(1, e.xl.size))
+    if r.shape[1] <= step:
+        return _rect_areas_batch(r, e, tol)
+    parts = [_rect_areas_batch(r[:, k:k + step], e, tol) for k in range(0, r.shape[1], step)]
+    if tol <= 0.0:
+        return np.concatenate(parts)
+    return np.concatenate([a for a, _ in parts]), np.concatenate([t for _, t in parts])
+
+
+def _rect_areas_batch(r: np.ndarray, e: PreparedPolygon, tol: float) -> Any:
     # only (rectangle, edge) pairs overlapping in x contribute
     ri, ei = ((e.xl < r[2, :, None]) & (e.xr > r[0, :, None])).nonzero()
     x0, y0, x1, y1 = r.take(ri, axis=1)

@@ -30,6 +30,7 @@ from ..errors import CaptureError, TargetError
 from ..geometry.homography import depth_range_problem
 from ..runtime.mapping import DEFAULT_DEPTH_RANGE_M
 from .fileio import load_yaml, path_component_problem
+from .images import missing_image
 from .targets import TargetSpec, load_target, target_from_dict, target_to_dict
 
 CAMERAS: tuple[str, ...] = ("narrow", "wide")
@@ -175,12 +176,16 @@ def _rel(path: Path, root: Path) -> str:
 def _read_size(path: Path) -> tuple[int, int]:
     """(width, height) from the image header; any failure is a CaptureError naming ``path``."""
     try:
-        if path.stat().st_size == 0:
-            raise CaptureError("unreadable image (empty file)", path)
+        size = path.stat().st_size
+    except FileNotFoundError:
+        raise missing_image(path) from None
+    except OSError as exc:
+        raise CaptureError(f"unreadable image ({exc.strerror or exc.__class__.__name__})", path) from None
+    if size == 0:
+        raise CaptureError("unreadable image (empty file)", path)
+    try:
         with Image.open(path) as im:
             width, height = im.size
-    except CaptureError:
-        raise
     except UnidentifiedImageError:
         raise CaptureError("unreadable image (not a recognised image format)", path) from None
     except Exception as exc:  # PIL raises many types for bad files; all mean "unreadable"
@@ -295,8 +300,8 @@ def scan_images(folder: Path) -> dict[str, Path]:
     for entry in entries:
         if entry.name.startswith(".") or entry.suffix.lower() not in IMAGE_SUFFIXES:
             continue
-        if not entry.is_file():
-            continue
+        if not entry.is_file() and not (entry.is_symlink() and not entry.exists()):
+            continue  # a folder; a dangling link is an image the stages skip and report
         if entry.stem in found:
             raise CaptureError(
                 f"stem '{entry.stem}' appears twice ({found[entry.stem].name} and {entry.name})",
@@ -304,6 +309,19 @@ def scan_images(folder: Path) -> dict[str, Path]:
             )
         found[entry.stem] = entry
     return {stem: found[stem] for stem in sorted(found)}
+
+
+def folder_image_size(folder: Path) -> tuple[tuple[int, int], Path] | None:
+    """The image size of a capture folder's first readable image and that image, or None
+    (no folder, no readable image)."""
+    if not folder.is_dir():
+        return None
+    for path in scan_images(folder).values():
+        try:
+            return _read_size(path), path
+        except CaptureError:
+            continue
+    return None
 
 
 def _require_dir(folder: Path) -> None:

@@ -28,12 +28,13 @@ import signal
 import sys
 import tempfile
 import threading
+import time
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 from ..errors import DualcamError, OutputBusyError, OutputError, OutputExistsError
-from ..runtime.calibfile import read_text
+from ..runtime.calibfile import DuplicateKeyError, read_text, unique_key_loader
 
 _HELD_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
@@ -77,12 +78,16 @@ def path_component_problem(name: str) -> str:
 
 
 def load_yaml(path: str | Path, error: type[DualcamError] = DualcamError) -> Any:
-    """Read a YAML file with ``yaml.safe_load``; any failure is raised as ``error`` naming ``path``."""
+    """Read a YAML file as ``yaml.safe_load`` does, but a key that appears twice in a mapping
+    is refused (PyYAML keeps the last one silently); any failure is raised as ``error``
+    naming ``path``."""
     import yaml  # here, not at import: the runtime reads calib.yaml without PyYAML
 
     text = read_text(path, error)
     try:
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=unique_key_loader(yaml))
+    except DuplicateKeyError as exc:
+        raise error(f"not valid YAML at line {exc.line}: key {exc.key!r} appears twice", path) from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
@@ -180,18 +185,55 @@ def atomic_write_files(files: Mapping[str | Path, str | bytes], locks: OutputLoc
         raise
 
 
-def atomic_symlink(path: str | Path, target: str) -> None:
-    """Point the symlink ``path`` at ``target`` (created or replaced in one rename)."""
+def link_problem(path: str | Path) -> str:
+    """Why the symlink ``path`` (a rig folder's ``latest``) is not ours to replace, or "".
+
+    Ours is a symlink to something in its own folder (what :func:`atomic_symlink` writes); a
+    folder, a file, or a link elsewhere was put there by someone else and is never replaced.
+    """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
-    with signals_held():
-        os.symlink(target, tmp)
+    if not os.path.lexists(path):
+        return ""
+    if not path.is_symlink():
+        kind = "a folder" if path.is_dir() else "a file"
+        return (f"is {kind}, not the link this tool writes there; nothing was replaced: move it "
+                "away or give --out")
+    folder = os.path.normpath(os.path.abspath(path.parent))
+    if os.path.dirname(os.path.normpath(os.path.join(folder, os.readlink(path)))) != folder:
+        return (f"is a link to {os.readlink(path)}, outside its folder: not the link this tool "
+                "writes there; nothing was replaced: move it away or give --out")
+    return ""
+
+
+def check_link(path: str | Path) -> None:
+    """:func:`link_problem` as an :class:`~.errors.OutputExistsError` naming ``path``."""
+    if problem := link_problem(path):
+        raise OutputExistsError(problem, path)
+
+
+def atomic_symlink(path: str | Path, target: str) -> None:
+    """Point the symlink ``path`` at ``target`` in its own folder (created or replaced in one
+    rename), under ``path``'s output lock; what is there must be ours (:func:`check_link`)."""
+    path = Path(path)
+    for attempt in range(100):  # another run pointing the link elsewhere holds it a moment
         try:
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
-            raise
+            locks = lock_outputs([path])
+            break
+        except OutputBusyError:
+            if attempt == 99:
+                raise
+            time.sleep(0.05)
+    with locks:
+        check_link(path)
+        tmp = path.with_name(f".{path.name}.{secrets.token_hex(4)}.tmp")
+        with signals_held():
+            os.symlink(target, tmp)
+            try:
+                os.replace(tmp, path)
+            except BaseException:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(tmp)
+                raise
 
 
 def _exchange(a: Path, b: Path) -> bool:
@@ -274,6 +316,32 @@ def _stale_pattern(name: str) -> re.Pattern[str]:
     return re.compile(rf"^\.{re.escape(name)}\.(?:[A-Za-z0-9_]{{8}}\.tmp|old-[0-9a-f]{{8}})$")
 
 
+#: a run's lock file beside its output: ``.<name>.lock``
+_LOCK_FILE = re.compile(r"^\.(?P<name>.+)\.lock$")
+
+
+def remove_dead_runs(folder: Path) -> list[Path]:
+    """Delete what killed runs left in ``folder`` (a rig's output folder): for every output
+    whose lock file is there but free, its temporaries and the lock file itself.
+
+    A run holds its output's lock while it has temporaries there (a lock file without a
+    holder is a run that died, by SIGKILL or a power cut); an output whose lock is held
+    belongs to a live run and is left alone.
+    """
+    removed: list[Path] = []
+    with contextlib.suppress(OSError):
+        names = sorted(m["name"] for e in os.listdir(folder) if (m := _LOCK_FILE.match(e)))
+        for name in names:
+            try:
+                locks = lock_outputs([Path(folder) / name])
+            except OutputError:
+                continue  # a live run's (or not ours to touch)
+            with locks:
+                removed += locks.removed
+            removed.append(lock_path(Path(folder) / name))
+    return removed
+
+
 def remove_stale_temporaries(path: Path) -> list[Path]:
     """Delete what dead runs left beside ``path``; the caller holds ``path``'s lock.
 
@@ -337,6 +405,7 @@ class OutputLocks:
     def __init__(self) -> None:
         self._held: dict[Path, int] = {}
         self._created: list[Path] = []
+        self.removed: list[Path] = []  # temporaries of dead runs removed when the locks were taken
 
     @property
     def paths(self) -> tuple[Path, ...]:
@@ -357,7 +426,7 @@ class OutputLocks:
                                   f"{_holder(lock_path(path))}; wait for it or choose another "
                                   "output", path)
         self._held[path] = fd
-        remove_stale_temporaries(path)
+        self.removed += remove_stale_temporaries(path)
 
     def check(self) -> None:
         """Refuse to swap outputs in when a lock is no longer ours (its file was replaced)."""
@@ -437,6 +506,8 @@ def lock_new_folder(parent: Path, name: str) -> tuple[Path, OutputLocks]:
     """A folder ``parent/name`` (or ``name-2``, ``name-3``, ...) that no run uses, locked.
 
     Two runs started in the same second with the same default output get different folders.
+    What killed runs left in ``parent`` (their temporaries and lock files) is removed
+    (:func:`remove_dead_runs`).
     """
     for k in range(1, 1000):
         candidate = Path(parent) / (name if k == 1 else f"{name}-{k}")
@@ -449,6 +520,7 @@ def lock_new_folder(parent: Path, name: str) -> tuple[Path, OutputLocks]:
         if os.path.lexists(candidate):  # made between the check and the lock
             locks.release(failed=True)
             continue
+        remove_dead_runs(Path(parent))  # what killed runs left beside it, their locks free
         return candidate, locks
     raise OutputError(f"no free output folder name like {name}", parent)
 

@@ -14,6 +14,7 @@ whether that frame is skipped (board views, scene pairs) or the command fails.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
@@ -24,12 +25,20 @@ from ..errors import CaptureError
 _FLAGS = cv2.IMREAD_ANYDEPTH | cv2.IMREAD_ANYCOLOR | cv2.IMREAD_IGNORE_ORIENTATION
 
 
+def missing_image(path: str | Path) -> CaptureError:
+    """The error for an image that is not there: a dangling symlink says where it points."""
+    if Path(path).is_symlink():
+        return CaptureError(f"unreadable image (a link to {os.readlink(path)}, which does not exist)",
+                            path)
+    return CaptureError("image not found", path)
+
+
 def read_bytes(path: str | Path) -> bytes:
     """The file's bytes; a missing or unreadable file is a CaptureError naming it."""
     try:
         return Path(path).read_bytes()
     except FileNotFoundError:
-        raise CaptureError("image not found", path) from None
+        raise missing_image(path) from None
     except OSError as exc:
         raise CaptureError(f"cannot read image ({exc.strerror or exc.__class__.__name__})",
                            path) from None

@@ -15,6 +15,7 @@ falling behind; their pairs are numbered as grabbed.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import threading
 from collections.abc import Iterator
@@ -89,7 +90,12 @@ def _check_rates(narrow: tuple[str, float], wide: tuple[str, float], pairing: Pa
 
 
 def check_streams(narrow: VideoInfo, wide: VideoInfo, pairing: Pairing) -> int:
-    """Same frame rate, and (by index) the same length once offset; returns the pair count."""
+    """Two recordings (not one file twice), the same frame rate, and (by index) the same length
+    once offset; returns the pair count."""
+    with contextlib.suppress(OSError):
+        if os.path.samefile(narrow.path, wide.path):
+            raise CaptureError(f"is also the narrow video ({narrow.path}): give each camera's own "
+                               "recording", wide.path)
     _check_rates((narrow.path.name, narrow.fps), (wide.path.name, wide.fps), pairing, wide.path)
     if pairing.by == "index":
         n_w = wide.frames - pairing.offset_frames

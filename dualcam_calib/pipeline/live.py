@@ -36,7 +36,14 @@ from ..calib.detect import detect_file
 from ..calib.selection import PARAM_NAMES, BoardSelection, BoardSelector, detect_pair
 from ..errors import CaptureError, DualcamError, OutputExistsError
 from ..io.capture import CAMERAS, RIG_FILE, RigConfig, load_capture, load_rig, rig_to_text, scan_images
-from ..io.fileio import atomic_write_bytes, atomic_write_text, lock_new_folder, lock_outputs, utc_stamp
+from ..io.fileio import (
+    atomic_write_bytes,
+    atomic_write_text,
+    check_link,
+    lock_new_folder,
+    lock_outputs,
+    utc_stamp,
+)
 from ..io.targets import TargetSpec
 from ..io.video import FrameSource, Pairing, source_pairs
 
@@ -521,6 +528,7 @@ def calibrate_capture(status: LiveStatus, outputs: Path, cache_dir: Path | None,
         created, stamp = utc_stamp()
         folder, locks = lock_new_folder(outputs / cap.rig.name, stamp)
         with locks:
+            check_link(folder.parent / "latest")  # before the work: latest must be ours
             def progress(stage: str, msg: str, _frac: float) -> None:
                 state(message=f"{stage}: {msg}")
 

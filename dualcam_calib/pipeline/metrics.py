@@ -33,7 +33,7 @@ from ..geometry.polygon import Region
 from ..io.capture import Capture
 from ..io.targets import target_to_dict
 from ..report.html import Check, grade, worst
-from ..runtime.calibfile import plain_data
+from ..runtime.calibfile import CalibrationFile, plain_data
 from ..runtime.mapping import map_narrow_to_wide
 from .results import HomographyStage, RigCalibrationRun
 
@@ -474,12 +474,21 @@ def overall_status(metrics: dict[str, Any]) -> str:
     return worst(c["status"] for c in metrics["checks"])
 
 
+def with_verdict(cal: CalibrationFile, metrics: dict[str, Any]) -> CalibrationFile:
+    """``cal`` with the run's verdict in its ``quality``: ``verdict`` (pass / warn / fail) and
+    ``failed_checks`` (names), so that the file itself says whether it may be used."""
+    failed = [c["name"] for c in metrics["checks"] if c["status"] == "fail"]
+    return replace(cal, quality={**cal.quality, "verdict": overall_status(metrics),
+                                 "failed_checks": failed})
+
+
 def check_metrics(data: Any, source: str | Path) -> dict[str, Any]:
     """``metrics.json`` content validated enough to render (SchemaError naming the file)."""
     if not isinstance(data, dict) or data.get("schema") != METRICS_SCHEMA:
         found = data.get("schema") if isinstance(data, dict) else type(data).__name__
         raise SchemaError(f"not a {METRICS_SCHEMA} file (schema: {found!r})", source)
-    missing = [k for k in ("rig", "cameras", "homography", "checks", "calibration") if k not in data]
+    missing = [k for k in ("rig", "created_utc", "generator", "capture", "cameras", "homography",
+                           "checks", "calibration") if k not in data]
     if missing:
         raise SchemaError(f"missing keys {missing}", source)
     return data

@@ -44,7 +44,7 @@ from ..calib.detect import Detection, refuse_unusable, skipped_summary, view_pro
 from ..calib.features import detect_features, match_features
 from ..calib.homography import HomographyOptions, check_spread, refine_homography, robust_homography
 from ..calib.rig import fit_view_fixed, solve_extrinsics
-from ..errors import CalibrationError, CaptureError, EstimationError
+from ..errors import CalibrationError, CaptureError, EstimationError, FailedCalibrationError
 from ..geometry.camera import CameraModel
 from ..geometry.poses import rotvec_from_rotation
 from ..io.capture import CAMERAS, Capture
@@ -54,6 +54,7 @@ from ..report.validation import render_validation_html
 from ..runtime.calibfile import CalibrationFile
 from ..runtime.mapping import map_narrow_to_wide
 from .calibrate import detect_boards, read_scene_pairs
+from .metrics import ReportThresholds
 
 SCHEMA = "dualcam-calib-validation/1"
 
@@ -425,7 +426,7 @@ def _board_check(cam: str, board: BoardResult | None, max_px: float) -> Check:
 
 
 def _scene_checks(result_pairs: Sequence[PairResult], pooled: dict[str, Any] | None,
-                  max_px: float) -> list[Check]:
+                  max_px: float, planned_px: float = 0.0) -> list[Check]:
     rule = f"<= {max_px:g} px"
     name = "scene transfer RMS (pooled)"
     if pooled is None:
@@ -451,12 +452,86 @@ def _scene_checks(result_pairs: Sequence[PairResult], pooled: dict[str, Any] | N
                   "sqrt(max(0, transfer RMS^2 - match noise^2))"),
         ]
         if pooled.get("homography_rms_px") is not None and pooled["homography_rms_px"] != pooled["rms_px"]:
+            # judged: it is what the runtime maps with; the plane it was chosen for is not the
+            # scene's, so it may be off by the parallax the file plans over its depth range
+            limit = max_px + planned_px
             checks.append(Check("the file's homography at these scenes", pooled["homography_rms_px"], "px",
-                                "", "info", "transfer RMS of calib.yaml's H_wide_from_narrow itself: "
-                                "the plane it was chosen for is not the scene's, so this includes the "
-                                "planned parallax at the scene's depth; the check above uses the "
-                                "file's cameras and extrinsics at the scene's plane"))
+                                f"<= {max_px:g} px + {planned_px:.2f} px planned parallax",
+                                grade(pooled["homography_rms_px"], limit),
+                                "transfer RMS of calib.yaml's H_wide_from_narrow itself, what the "
+                                "runtime maps with (the check above uses the file's cameras and "
+                                "extrinsics at the scene's plane); the planned parallax is the "
+                                "file's worst case over its depth range"))
     return checks
+
+
+def _planned_parallax_px(cal: CalibrationFile) -> float:
+    """The file's own worst mapping error of its homography over its depth range (0 when it
+    does not say): what a scene off the homography's plane may show without anything wrong."""
+    worst = cal.quality.get("worst_mapping_px_over_depth_range")
+    value = worst.get("written") if isinstance(worst, dict) else None
+    return float(value) if isinstance(value, (int, float)) and math.isfinite(value) and value >= 0 else 0.0
+
+
+def _baseline_check(cal: CalibrationFile) -> Check | None:
+    """The file's own baseline, plausible for a two-camera rig (metrics.ReportThresholds'
+    range): a target spec in millimetres given as metres makes it 1000x."""
+    if cal.t_wide_from_narrow_m is None:
+        return None
+    lo, hi = ReportThresholds().baseline_m
+    b = float(np.linalg.norm(cal.t_wide_from_narrow_m))
+    ok = lo <= b <= hi
+    return Check("the file's baseline", 1000 * b, "mm", f"{1000 * lo:g}-{1000 * hi:g} mm",
+                 "pass" if ok else "fail",
+                 "" if ok else "implausible for a two-camera rig: was the target's size in metres?")
+
+
+@dataclass(frozen=True)
+class OwnVerdict:
+    """What a calibration file says of itself: ``verdict`` (pass / warn / fail, None when it
+    does not say), the ``failed`` checks' names, and ``source``, where that was read."""
+
+    verdict: str | None = None
+    failed: tuple[str, ...] = ()
+    source: str = ""
+
+
+def own_verdict(cal: CalibrationFile, path: Path | None = None) -> OwnVerdict:
+    """The calibration's own verdict: calib.yaml's ``quality.verdict``, else (files written
+    before it) the checks of the ``metrics.json`` beside ``path`` when it is that run's."""
+    q = cal.quality
+    if q.get("verdict") is not None:
+        return OwnVerdict(q["verdict"], tuple(q.get("failed_checks", ())), "its quality.verdict")
+    beside = None if path is None else Path(path).parent / "metrics.json"
+    if beside is None or not beside.is_file():
+        return OwnVerdict()
+    try:
+        data = json.loads(beside.read_text(encoding="utf-8"))
+        if data["calibration"]["created_utc"] != cal.created_utc:
+            return OwnVerdict()  # another run's
+        checks = [(str(c["name"]), str(c["status"])) for c in data["checks"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return OwnVerdict()  # no usable metrics.json: the file says nothing
+    return OwnVerdict(worst(st for _, st in checks), tuple(n for n, st in checks if st == "fail"),
+                      f"the checks of {beside.name} beside it")
+
+
+def refuse_failed(own: OwnVerdict, path: Path | None = None) -> None:
+    """A calibration whose own verdict was FAIL is not validated (FailedCalibrationError)."""
+    if own.verdict == "fail":
+        failed = f": {', '.join(own.failed)} failed" if own.failed else ""
+        raise FailedCalibrationError(f"the calibration's own verdict is FAIL ({own.source}{failed}); "
+                                     "it is not validated: recalibrate, or give --allow-failed to "
+                                     "validate it anyway", path)
+
+
+def _own_verdict_check(own: OwnVerdict) -> Check:
+    note = {"fail": "validated anyway (--allow-failed)", None: "not recorded in the file"}.get(
+        own.verdict, "")
+    if own.failed:
+        note = f"{note}; failed: {', '.join(own.failed)}".lstrip("; ")
+    return Check("the calibration's own verdict", (own.verdict or "-").upper(), "",
+                 "reported", "info", "; ".join(x for x in (note, own.source) if x))
 
 
 def _extrinsics_checks(ext: ExtrinsicsComparison) -> list[Check]:
@@ -488,13 +563,21 @@ def check_capture(cal: CalibrationFile, capture: Capture) -> None:
 def validate_calibration(cal: CalibrationFile, capture: Capture, cache_dir: Path | None,
                          max_error_px: float = 1.0,
                          progress: Callable[[str, str, float], None] | None = None,
+                         allow_failed: bool = False, own: OwnVerdict | None = None,
                          ) -> ValidationResult:
     """Apply ``cal`` to the held-out ``capture`` (board views and/or scene pairs) and judge it.
 
     Passes iff every camera's board RMS and the pooled scene transfer RMS are at most
-    ``max_error_px``. ``progress(stage, message, fraction)`` reports what is running.
+    ``max_error_px``, the file's own homography transfers within that plus the parallax it
+    plans over its depth range, and the file's baseline is plausible. A calibration whose own
+    verdict (``own``, default :func:`own_verdict` of ``cal``) was FAIL is refused
+    (:class:`~.errors.FailedCalibrationError`) unless ``allow_failed``.
+    ``progress(stage, message, fraction)`` reports what is running.
     """
     max_error_px = check_max_error_px(max_error_px)
+    own = own if own is not None else own_verdict(cal)
+    if not allow_failed:
+        refuse_failed(own)
     check_capture(cal, capture)
     say = progress or (lambda _s, _m, _f: None)
     has_boards = {cam: bool(capture.boards.get(cam)) for cam in CAMERAS}
@@ -539,8 +622,12 @@ def validate_calibration(cal: CalibrationFile, capture: Capture, cache_dir: Path
         say("extrinsics", "held-out board pairs", 0.0)
         ext = compare_extrinsics(cal, dets["narrow"], dets["wide"])
 
-    checks = [_board_check(cam, boards.get(cam), max_error_px) for cam in CAMERAS]
-    checks += _scene_checks(pairs, pooled_stats(pairs) if pairs else None, max_error_px)
+    checks = [_own_verdict_check(own)]
+    checks += [_board_check(cam, boards.get(cam), max_error_px) for cam in CAMERAS]
+    checks += _scene_checks(pairs, pooled_stats(pairs) if pairs else None, max_error_px,
+                            _planned_parallax_px(cal))
+    if (baseline := _baseline_check(cal)) is not None:
+        checks.append(baseline)
     if ext is not None:
         checks += _extrinsics_checks(ext)
     if capture.rig.name != cal.rig:

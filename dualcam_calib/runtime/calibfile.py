@@ -477,6 +477,36 @@ def read_calibration(path: str | Path) -> CalibrationFile:
     return from_data(data, path)
 
 
+class DuplicateKeyError(ValueError):
+    """A key that appears twice in one YAML mapping (PyYAML would keep the last silently)."""
+
+    def __init__(self, key: Any, line: int) -> None:
+        super().__init__(f"key {key!r} appears twice")
+        self.key, self.line = key, line
+
+
+def unique_key_loader(yaml: Any) -> Any:
+    """A ``yaml.SafeLoader`` that raises :class:`DuplicateKeyError` on a repeated key: the
+    package's one YAML loader (calib.yaml's fallback here, every other YAML file in
+    :func:`dualcam_calib.io.fileio.load_yaml`)."""
+
+    class UniqueKeyLoader(yaml.SafeLoader):
+        pass
+
+    def construct_mapping(loader: Any, node: Any, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            k = loader.construct_object(key_node, deep=deep)
+            if isinstance(k, (str, int, float, bool)) and k in seen:
+                raise DuplicateKeyError(k, key_node.start_mark.line + 1)
+            if isinstance(k, (str, int, float, bool)):
+                seen.add(k)
+        return loader.construct_mapping(node, deep=deep)
+
+    UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, construct_mapping)
+    return UniqueKeyLoader
+
+
 def _yaml_load_unique(yaml: Any, text: str, path: Path) -> Any:
     """``yaml.safe_load`` that refuses duplicate keys (PyYAML silently keeps the last one),
     within the reader's limits: no anchors or aliases, no deep nesting, no long numbers,
@@ -500,19 +530,10 @@ def _yaml_load_unique(yaml: Any, text: str, path: Path) -> Any:
     except yaml.YAMLError as exc:
         raise SchemaError(f"not valid YAML ({exc.__class__.__name__})", path) from None
 
-    class UniqueKeyLoader(yaml.SafeLoader):
-        pass
-
-    def construct_mapping(loader: Any, node: Any, deep: bool = False) -> dict[Any, Any]:
-        keys = [loader.construct_object(k, deep=deep) for k, _ in node.value]
-        for i, k in enumerate(keys):
-            if isinstance(k, (str, int, float, bool)) and k in keys[:i]:
-                raise SchemaError(f"line {node.start_mark.line + 1}: key {k!r} appears twice", path)
-        return loader.construct_mapping(node, deep=deep)
-
-    UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, construct_mapping)
     try:
-        return yaml.load(text, Loader=UniqueKeyLoader)
+        return yaml.load(text, Loader=unique_key_loader(yaml))
+    except DuplicateKeyError as exc:
+        raise SchemaError(f"line {exc.line}: key {exc.key!r} appears twice", path) from None
     except yaml.YAMLError as exc:
         raise SchemaError(f"not valid YAML ({exc.__class__.__name__})", path) from None
     except (ValueError, OverflowError) as exc:  # a value PyYAML cannot construct (a huge int)

@@ -40,13 +40,21 @@ The geometry (exact predicates, areas by Green's theorem) lives in
 from __future__ import annotations
 
 import functools
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from ..errors import InputError
-from ..geometry.boxes import pair_ious, pair_rects, validate_boxes, validated_boxes
+from ..geometry.boxes import (
+    _DENSE_PAIRS,
+    pair_ious,
+    pair_rect_blocks,
+    pair_rects,
+    validate_boxes,
+    validated_boxes,
+)
 from ..geometry.polygon import _SIGNS, Region
 from ..geometry.predicates import (
     PreparedPolygon,
@@ -65,6 +73,16 @@ TIE_RTOL = 1e-12
 
 #: the fusion IoU threshold of Algorithm 1 when a calibration does not set one
 DEFAULT_ZETA = 0.5
+
+#: the most boxes one frame may hold, per camera: a detector gives tens to hundreds; the work
+#: grows with the pairs that overlap, which for absurd input grow with the product
+MAX_BOXES = 10_000
+
+
+def check_box_count(n: int, name: str) -> None:
+    """Refuse a frame of more than :data:`MAX_BOXES` boxes (InputError naming ``name``)."""
+    if n > MAX_BOXES:
+        raise InputError(f"{name} has {n} boxes; one frame holds at most {MAX_BOXES}")
 
 _all_rows = functools.partial(np.logical_and.reduce, axis=0)
 _any_rows = functools.partial(np.logical_or.reduce, axis=0)
@@ -140,47 +158,86 @@ def _inside(wb: np.ndarray, wj: np.ndarray, g: np.ndarray, e: PreparedPolygon, c
     return inside
 
 
+def _clipped(b: np.ndarray, region: Region) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Boxes (4, K) against R0's bbox: ``j``, the boxes meeting it with positive area, their
+    rects clipped to it (which changes no area inside R0), and ``cand`` (K,), the boxes wholly
+    within it (only those can lie inside R0)."""
+    # rows -x0, -y0, x1, y1 (negation is exact): both bbox tests are one comparison per row
+    meets_lim, cand_lim, lo, hi, _ = region.bbox_limits
+    bs = b * _SIGNS
+    j = _all_rows(bs > meets_lim).nonzero()[0]
+    w = b.take(j, axis=1)
+    return j, np.concatenate([np.maximum(w[:2], lo), np.minimum(w[2:], hi)]), _all_rows(bs <= cand_lim)
+
+
+def _areas(rects: np.ndarray, region: Region) -> tuple[np.ndarray, np.ndarray | None]:
+    """Areas of ``rects & R0`` and, when R0 needs it, the float filter of :func:`_inside`."""
+    tol = region.bbox_limits[4]
+    if tol > 0.0:
+        return rect_areas_t(rects, region.prepared, tol)
+    return rect_areas_t(rects, region.prepared), None
+
+
 def _geometry(nb: np.ndarray, wb: np.ndarray, region: Region, live_only: bool = False
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Step 1 and the IoUs of step 2 of :func:`fuse`, sharing one batch of areas.
+              ) -> tuple[np.ndarray, Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]]:
+    """Step 1 and the IoUs of step 2 of :func:`fuse`.
 
     ``nb`` (N, 4) finite narrow boxes, ``wb`` (M, 4) wide boxes. Returns ``inside`` (M,) (box
     subset of the closed polygon) and the pairs ``(i, j, iou)`` with positive IoU between
     ``nb[i]`` and ``G_j = wb[j] & polygon``, for every j (``live_only``: only the j with
-    ``inside[j]`` False, all :func:`fuse` needs); all other pairs have IoU 0.
+    ``inside[j]`` False, all :func:`fuse` needs), in blocks ordered by i; all other pairs have
+    IoU 0. A frame's worth of boxes is one block, its areas one batch; more come in blocks of
+    bounded size (:func:`.boxes.pair_rect_blocks`), so memory stays bounded however many pairs
+    overlap, and a pair whose narrow box lies inside R0 (all but those at its border) has
+    ``b & G = b & B``, a rectangle: no polygon integral for it.
     """
     nb, wb = np.ascontiguousarray(nb.T), np.ascontiguousarray(wb.T)  # rows x0, y0, x1, y1
+    e = region.prepared
     # wide boxes meeting R0's bbox with positive area (G is empty for the others), and the
     # narrow-wide pairs overlapping with positive area there
-    # rows -x0, -y0, x1, y1 (negation is exact): both bbox tests are one comparison per row
-    e = region.prepared
-    meets_lim, cand_lim, lo, hi, tol = region.bbox_limits
-    ws = wb * _SIGNS
-    meets_bbox = _all_rows(ws > meets_lim)
-    cand = _all_rows(ws <= cand_lim)  # wholly within R0's bbox
-    wj = meets_bbox.nonzero()[0]
-    # clipped to R0's bbox, which changes no area inside R0
-    w = wb.take(wj, axis=1)
-    rects = np.concatenate([np.maximum(w[:2], lo), np.minimum(w[2:], hi)])
-    pi = pk = np.empty(0, np.intp)
-    if nb.shape[1] and wj.size:
-        pi, pk, pr = pair_rects(nb, rects)
-        if pi.size:
-            rects = np.concatenate([rects, pr], axis=1)
-    if tol > 0.0:
-        areas, touch = rect_areas_t(rects, e, tol)
-        touch = touch[:wj.size]
-    else:
-        areas, touch = rect_areas_t(rects, e), None
-    g, inter = areas[:wj.size], areas[wj.size:]
+    wj, rects, cand = _clipped(wb, region)
+    if nb.shape[1] * wj.size <= _DENSE_PAIRS:
+        pi = pk = np.empty(0, np.intp)
+        if nb.shape[1] and wj.size:
+            pi, pk, pr = pair_rects(nb, rects)
+            if pi.size:
+                rects = np.concatenate([rects, pr], axis=1)
+        areas, touch = _areas(rects, region)
+        g, inter = areas[:wj.size], areas[wj.size:]
+        inside = _inside(wb, wj, g, e, cand, None if touch is None else touch[:wj.size])
+        return inside, iter([_pair_ious(nb, pi, pk, g, inter, inside, wj, live_only)])
+    g, touch = _areas(rects, region)
     inside = _inside(wb, wj, g, e, cand, touch)
+
+    def blocks() -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        nj, nrects, ncand = _clipped(nb, region)
+        n_g, n_touch = _areas(nrects, region)
+        n_in = _inside(nb, nj, n_g, e, ncand, n_touch)  # the narrow boxes inside R0
+        for pi, pk, pr in pair_rect_blocks(nb, rects):
+            if live_only and pi.size:
+                live = ~inside[wj[pk]]
+                pi, pk, pr = pi[live], pk[live], pr[:, live]
+            inter = (pr[2] - pr[0]) * (pr[3] - pr[1])  # b & G for b inside R0
+            border = ~n_in[pi]
+            if border.any():
+                inter[border] = _areas(pr[:, border], region)[0]
+            yield _pair_ious(nb, pi, pk, g, inter, inside, wj, False)
+
+    return inside, blocks()
+
+
+def _pair_ious(nb: np.ndarray, pi: np.ndarray, pk: np.ndarray, g: np.ndarray, inter: np.ndarray,
+               inside: np.ndarray, wj: np.ndarray, live_only: bool
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(i, j, iou)`` of the pairs ``(pi, pk)`` (``pk`` indexing ``wj``), ``inter`` their
+    areas ``b & G``; ``live_only``: without the wide boxes inside R0."""
     if live_only and pi.size:
         live = ~inside[wj[pk]]
         if not live.all():
             pi, pk, inter = pi[live], pk[live], inter[live]
     if pi.size == 0:
-        return inside, pi, pk, np.empty(0)
-    return inside, pi, wj[pk], pair_ious(nb, pi, g[pk], inter)
+        return pi, pi, np.empty(0)
+    return pi, wj[pk], pair_ious(nb, pi, g[pk], inter)
 
 
 def region_ious(narrow_boxes_mapped: Any, wide_boxes: Any, region: Region) -> np.ndarray:
@@ -197,8 +254,8 @@ def region_ious(narrow_boxes_mapped: Any, wide_boxes: Any, region: Region) -> np
     out = np.zeros((nb.shape[0], wb.shape[0]))
     out[~ok] = np.nan
     idx = np.nonzero(ok)[0]
-    _, pi, pj, iou = _geometry(nb[idx], wb, region)
-    out[idx[pi], pj] = iou
+    for pi, pj, iou in _geometry(nb[idx], wb, region)[1]:
+        out[idx[pi], pj] = iou
     return out
 
 
@@ -239,8 +296,25 @@ def _carried(narrow: Any, wide: Any, n: int, m: int, what: str, numeric: bool) -
             raise InputError(f"{name} is not a numeric array: {exc}") from None
         if arr.shape != (size,):
             raise InputError(f"{name} must have shape ({size},), one per box, got {arr.shape}")
+        if numeric:
+            bad = ~((arr >= 0.0) & (arr <= 1.0))  # NaN too
+            if bad.any():
+                i = int(np.argmax(bad))
+                raise InputError(f"{name}[{i}] is {arr[i].item()!r}: scores are confidences in 0..1")
+        else:
+            check_classes(arr, name)
         out.append(arr)
     return out[0], out[1]
+
+
+def check_classes(classes: np.ndarray, name: str) -> None:
+    """Class labels of any kind, but a number must be a whole one (``3.0`` is class 3; ``0.5``
+    or NaN is no class): the rule YOLO files follow too."""
+    if classes.dtype.kind == "f":
+        bad = ~np.isfinite(classes) | (classes != np.round(classes))
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise InputError(f"{name}[{i}] is {classes[i].item()!r}: class ids are whole numbers")
 
 
 def zeta_problem(zeta: Any) -> str:
@@ -275,10 +349,12 @@ def fuse(narrow_boxes_mapped: Any, wide_boxes: Any, region: Region, zeta: float 
         wide_boxes: (M, 4), finite.
         region: R0, from :func:`~dualcam_calib.geometry.polygon.region_r0`; any simple polygon works.
         zeta: IoU threshold in (0, 1].
-        narrow_scores, wide_scores: (N,), (M,) numbers, both or neither.
-        narrow_classes, wide_classes: (N,), (M,) labels of any dtype, both or neither.
+        narrow_scores, wide_scores: (N,), (M,) confidences in 0..1, both or neither.
+        narrow_classes, wide_classes: (N,), (M,) labels of any dtype (numbers whole), both or
+            neither.
     Raises:
-        InputError: on malformed boxes, scores, classes, region or zeta.
+        InputError: on malformed boxes, scores, classes, region or zeta, or more than
+            :data:`MAX_BOXES` boxes a side.
     """
     nb, all_mappable = validated_boxes(narrow_boxes_mapped, "narrow_boxes_mapped", True)
     wb = validated_boxes(wide_boxes, "wide_boxes", False)[0]
@@ -286,20 +362,25 @@ def fuse(narrow_boxes_mapped: Any, wide_boxes: Any, region: Region, zeta: float 
     if problem := zeta_problem(zeta):
         raise InputError(f"zeta {problem}")
     n, m = nb.shape[0], wb.shape[0]
+    check_box_count(n, "narrow_boxes_mapped")
+    check_box_count(m, "wide_boxes")
     sn, sw = _carried(narrow_scores, wide_scores, n, m, "scores", True)
     cn, cw = _carried(narrow_classes, wide_classes, n, m, "classes", False)
 
+    drops = zeta * (1.0 - TIE_RTOL)
     if all_mappable:
-        inside, pi, _, iou = _geometry(nb, wb, region, True)
+        inside, blocks = _geometry(nb, wb, region, True)
         keep_n = np.ones(n, dtype=bool)
-        keep_n[pi[iou >= zeta * (1.0 - TIE_RTOL)]] = False
+        for pi, _, iou in blocks:
+            keep_n[pi[iou >= drops]] = False
         unmappable = np.empty(0, np.intp)
     else:
         mappable = ~np.isnan(nb[:, 0])
         valid = mappable.nonzero()[0]
-        inside, pi, _, iou = _geometry(nb if valid.size == n else nb[valid], wb, region, True)
+        inside, blocks = _geometry(nb if valid.size == n else nb[valid], wb, region, True)
         keep_n = mappable.copy()
-        keep_n[valid[pi[iou >= zeta * (1.0 - TIE_RTOL)]]] = False
+        for pi, _, iou in blocks:
+            keep_n[valid[pi[iou >= drops]]] = False
         unmappable = (~mappable).nonzero()[0].astype(np.intp)
 
     kn, kw = keep_n.nonzero()[0], (~inside).nonzero()[0]

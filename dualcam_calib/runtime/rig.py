@@ -24,6 +24,7 @@ height (:func:`.mapping.depth_from_height`), clamped to the depth range; a box w
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +34,7 @@ import numpy as np
 
 from ..errors import InputError
 from .calibfile import CalibrationFile, read_calibration
-from .fusion import FusionResult, fuse
+from .fusion import FusionResult, check_box_count, check_classes, fuse
 from .mapping import (
     DEFAULT_DEPTH_RANGE_M,
     DepthLUT,
@@ -126,10 +127,16 @@ class RigCalibration:
             cls = np.asarray(classes)
             if cls.shape != (b.shape[0],):
                 raise InputError(f"classes must have shape ({b.shape[0]},), one per box, got {cls.shape}")
-            lookup = {_class_key(k): v for k, v in object_height_m.items()}
+            check_classes(cls, "classes")
+            lookup = {}
+            for k, v in object_height_m.items():
+                key = _class_key(k)
+                if key in lookup:
+                    raise InputError(f"object_height_m gives class {key!r} twice")
+                lookup[key] = float(_given(v, 1, f"object_height_m[{k!r}]")[0])
             heights = np.array([lookup.get(_class_key(k), np.nan) for k in cls.tolist()], dtype=np.float64)
         else:
-            heights = object_height_m
+            heights = _given(object_height_m, b.shape[0], "object_height_m")
         narrow = self.calibration.narrow
         lut = self.depth_lut() if self.lut is not None else None
         z = depth_from_height(narrow, b, heights, None if lut is None else lut.ideal_narrow)
@@ -144,12 +151,13 @@ class RigCalibration:
         if depth_m is not None:
             R, t = self._extrinsics()
             lut = self.depth_lut()
-            if lut is None:
-                return map_at_depth(c.narrow, c.wide, R, t, points_narrow, depth_m)
             from ..geometry.camera import as_points
 
             p = as_points(points_narrow, 2)
-            x, y = lut._map_xy(p[:, 0], p[:, 1], _depths(depth_m, p.shape[0]))
+            d = _given(depth_m, p.shape[0], "depth_m")
+            if lut is None:
+                return map_at_depth(c.narrow, c.wide, R, t, p, d)
+            x, y = lut._map_xy(p[:, 0], p[:, 1], d)
             return np.stack([x, y], axis=1)
         if self.lut is not None:
             return self.lut.map_points(points_narrow)
@@ -173,7 +181,7 @@ class RigCalibration:
         from ..geometry.boxes import validated_boxes
 
         b = validated_boxes(boxes_narrow, "boxes", False)[0]
-        d = (_depths(depth_m, b.shape[0]) if depth_m is not None
+        d = (_given(depth_m, b.shape[0], "depth_m") if depth_m is not None
              else self.box_depths(b, object_height_m, classes))
         c = self.calibration
         R, t = self._extrinsics()
@@ -192,11 +200,25 @@ class RigCalibration:
              zeta: float | None = None, depth_m: Any = None, object_height_m: Any = None) -> FusionResult:
         """Map the narrow boxes (at ``depth_m`` or from ``object_height_m``, see
         :meth:`map_boxes`) and fuse them with the wide ones (rule: :func:`.fusion.fuse`)."""
+        for name, boxes in (("narrow_boxes", narrow_boxes), ("wide_boxes", wide_boxes)):
+            with contextlib.suppress(TypeError):  # not a sequence: the box check says so
+                check_box_count(len(boxes), name)  # before any work
         mapped = self.map_boxes(narrow_boxes, depth_m=depth_m, object_height_m=object_height_m,
                                 classes=narrow_classes)
         return fuse(mapped, wide_boxes, self.calibration.region,
                     self.zeta if zeta is None else zeta, narrow_scores, wide_scores,
                     narrow_classes, wide_classes)
+
+
+def _given(value: Any, n: int, name: str) -> np.ndarray:
+    """A depth or height the caller gave (a number or one per box/point) as (n,): positive and
+    finite metres, NaN refused like the CLI's options (a missing depth is a class without a
+    height, never a NaN)."""
+    d = _depths(value, n, name)
+    if np.isnan(d).any():
+        i = int(np.argmax(np.isnan(d)))
+        raise InputError(f"{name} must be positive and finite (metres), got NaN at [{i}]")
+    return d
 
 
 def _class_key(value: Any) -> Any:

@@ -803,6 +803,10 @@ class SimOptions:
 
     def __post_init__(self) -> None:
         checks = [
+            # numpy's generators take non-negative seeds only
+            (_seed_ok(self.seed), f"seed must be a non-negative integer, not {self.seed!r}"),
+            (self.rig_seed is None or _seed_ok(self.rig_seed),
+             f"rig_seed must be a non-negative integer, not {self.rig_seed!r}"),
             (self.n_boards >= 0, "n_boards must be >= 0"),
             (self.n_scenes >= 0, "n_scenes must be >= 0"),
             (self.scene_depth_m > 0, "scene_depth_m must be positive"),
@@ -829,6 +833,10 @@ class SimOptions:
         for ok, message in checks:
             if not ok:
                 raise DualcamError(f"simulate: {message}")
+
+
+def _seed_ok(seed: Any) -> bool:
+    return isinstance(seed, (int, np.integer)) and not isinstance(seed, bool) and seed >= 0
 
 
 DEFAULT_TARGET = CharucoSpec(14, 10, 0.05, 0.037, "DICT_5X5_250")
