@@ -92,7 +92,12 @@ def test_pipeline_writes_what_calibrate_writes(calibrated: Calibrated) -> None:
     folder = _stamp_dir(calibrated.cwd)
     assert calibrated.folder == folder.resolve()
     _outputs(folder)
-    assert (folder / "calib.yaml").read_text(encoding="utf-8") == calibrated.run.calibration.dumps()
+    assert (folder / "calib.yaml").read_text(encoding="utf-8") == calibrated.written.calibration.dumps()
+    # the run's calibration with the verdict of its checks (issue 27: validate reads it)
+    q = calibrated.written.calibration.quality
+    assert q == {**calibrated.run.calibration.quality, "verdict": calibrated.written.verdict,
+                 "failed_checks": [c["name"] for c in calibrated.written.metrics["checks"]
+                                   if c["status"] == "fail"]}
     print(f"calibration took {calibrated.seconds:.1f} s")
 
 

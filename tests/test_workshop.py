@@ -311,7 +311,34 @@ def test_fail_verdict_exits_1_with_files_written(small_capture: Path, tmp_path: 
     assert "verdict: FAIL" in proc.stdout and "the verdict is FAIL" in proc.stdout
     assert re.search(r"FAIL extrinsics: baseline: 4\d{4}\.\d+ mm \(2-2000 mm\) implausible", proc.stderr)
     assert re.search(r"FAIL target: board size: 700\.0 m \(0\.02-5 m\) implausible", proc.stderr)
-    assert read_calibration(tmp_path / "out" / "calib.yaml").narrow.fx > 0  # written, loadable
+    cal = read_calibration(tmp_path / "out" / "calib.yaml")
+    assert cal.narrow.fx > 0  # written, loadable, and saying it failed
+    assert cal.quality["verdict"] == "fail"
+    assert {"target: board size", "extrinsics: baseline"} <= set(cal.quality["failed_checks"])
+
+    # validate refuses it, before any work, with the reason (issue 27: it passed, exit 0)
+    args = ["validate", str(tmp_path / "out" / "calib.yaml"), str(small_capture), "--cache",
+            str(tmp_path / "cache")]
+    refused = cli([*args, "--out", str(tmp_path / "v1")], tmp_path)
+    err = lines(refused)
+    assert refused.returncode == 1 and len(err) == 1 and not (tmp_path / "v1").exists(), err
+    assert err[0].startswith(f"error: {tmp_path / 'out' / 'calib.yaml'}: the calibration's own "
+                             "verdict is FAIL (its quality.verdict: ") and "--allow-failed" in err[0]
+    assert "extrinsics: baseline" in err[0]
+    # insisted on: it fails on its own numbers, the written homography and the baseline
+    proc = cli([*args, "--out", str(tmp_path / "v2"), "--allow-failed"], tmp_path)
+    assert proc.returncode == 1, proc.stdout[-3000:] + proc.stderr[-2000:]
+    data = json.loads((tmp_path / "v2" / "validation.json").read_text())
+    checks = {c["name"]: c for c in data["checks"]}
+    assert data["verdict"] == "fail"
+    print({k: (checks[k]["value"], checks[k]["status"]) for k in (
+        "the file's homography at these scenes", "the file's baseline", "scene transfer RMS (pooled)")})
+    assert checks["the file's homography at these scenes"]["status"] == "fail"
+    assert checks["the file's homography at these scenes"]["value"] > 100  # ~600 px off
+    baseline = checks["the file's baseline"]
+    assert baseline["status"] == "fail" and baseline["value"] > 10_000  # mm: 42 m
+    assert checks["the calibration's own verdict"]["value"] == "FAIL"
+    assert "verdict: FAIL" in proc.stdout
 
 
 # ------------------------------------------------------------------ small ones (API)

@@ -52,6 +52,7 @@ from .metrics import (
     homography_json,
     homography_summary,
     overall_status,
+    with_verdict,
 )
 from .results import HomographyStage, RigCalibrationRun
 
@@ -374,6 +375,7 @@ class WrittenRun:
     folder: Path
     metrics: dict[str, Any]
     warnings: tuple[str, ...]
+    calibration: CalibrationFile | None = None  # what calib.yaml holds: the run's, with its verdict
 
     @property
     def verdict(self) -> str:
@@ -397,9 +399,11 @@ def run_files(run: RigCalibrationRun, progress: Callable[[str], None] | None = N
     files.update(exported.files)
     notes = {n: OUTPUT_FILES.get(n, "") for n in [*files, "calib.yaml", "metrics.json", "report.html"]}
     metrics = build_metrics(run, files=notes)
+    calibration = with_verdict(run.calibration, metrics)  # calib.yaml says its own verdict
+    metrics["calibration"] = calibration.to_data()
     files["metrics.json"] = json.dumps(metrics, allow_nan=False)
     files["report.html"] = render_report(metrics, progress, cache_dir)
-    files["calib.yaml"] = run.calibration.dumps()
+    files["calib.yaml"] = calibration.dumps()
     return files, metrics, tuple(exported.warnings)
 
 
@@ -418,4 +422,4 @@ def write_run(run: RigCalibrationRun, folder: Path, locks: OutputLocks | None = 
             atomic_write_text(tmp / name, text)
     if latest:
         atomic_symlink(folder.parent / "latest", folder.name)
-    return WrittenRun(folder, metrics, warnings)
+    return WrittenRun(folder, metrics, warnings, with_verdict(run.calibration, metrics))
