@@ -658,11 +658,11 @@ def test_map_points_agrees_with_an_opencv_chain(tmp_path: Path, seed: int) -> No
     c = cal.calibration
     np.testing.assert_array_equal(ours, map_narrow_to_wide(c.narrow, c.wide, c.H_wide_from_narrow, pts))
 
-    lut = RigCalibration.load(path)  # the default: a lookup table within 0.005 px
-    assert lut.lut is not None and 0 < lut.lut.max_error_px <= 0.005
-    # the coarsest such table: twice its step would miss the bound (error ~ step^2)
+    lut = RigCalibration.load(path)  # the default: a bicubic lookup table within 0.0005 px
+    assert lut.lut is not None and 0 < lut.lut.max_error_px <= 0.0005
+    # the coarsest such table: twice its step would miss the bound (error ~ step^4)
     coarser = MappingLUT.build(c.narrow, c.wide, c.H_wide_from_narrow, 2 * lut.lut.step_px)
-    assert coarser.max_error_px > 0.005, (lut.lut.step_px, coarser.max_error_px)
+    assert coarser.max_error_px > 0.0005, (lut.lut.step_px, coarser.max_error_px)
     lut_err = np.hypot(*(lut.map_points(pts) - ours).T)
     assert lut_err.max() <= lut.lut.max_error_px, (lut_err.max(), lut.lut.max_error_px)
     assert np.hypot(*(lut.map_points(pts) - ref).T).max() <= lut.lut.max_error_px + 1e-3
@@ -740,7 +740,7 @@ def test_hostile_files_are_refused_at_once_within_200_mb(tmp_path: Path, text: s
     fifo = tmp_path / "fifo.yaml"
     os.mkfifo(fifo)
     files["fifo"] = (fifo, r"cannot read file \(not a regular file: a FIFO\)")
-    # within the limits but costly to tabulate: loaded with the exact chain, at once
+    # within the limits but costly to tabulate: loaded at once (a table of at most 2^15 nodes)
     big = copy.deepcopy(data)
     cam = big["cameras"]["narrow"]
     cam["image_size"] = {"width": 16384, "height": 16384}
@@ -758,8 +758,8 @@ def test_hostile_files_are_refused_at_once_within_200_mb(tmp_path: Path, text: s
     for name, (path, pattern) in files.items():
         message, cpu_s = got[name]
         print(f"{name}: {cpu_s * 1000:.1f} ms CPU: {message[:120]}")
-        if name in loaded:
-            assert message.startswith("loaded, ") and ("table" in message) == (name == "sample_like"), message
+        if name in loaded:  # a folding lens has no table within the bound
+            assert message.startswith("loaded, ") and ("table" in message) != (name == "folding_lens"), message
         else:
             assert message.startswith(f"{path}: ") and re.search(pattern, message), (name, message)
         assert cpu_s < 1.0, (name, cpu_s)

@@ -22,7 +22,7 @@ import pytest
 import yaml
 from conftest import Calibrated, calibrate_capture
 
-from dualcam_calib.calib.homography import (
+from dualcam_calib.calib.depth import (
     best_depth_homography,
     choose_homography,
     depth_samples,
@@ -170,7 +170,8 @@ def _lights(truth: Truth, depth_m: float, height_m: float, n: int, seed: int
 def test_size_prior_maps_traffic_lights_at_every_depth(seed: int, tmp_path: Path) -> None:
     truth = _truth(make_rig(seed))
     grid = frame_grid(truth.narrow, 40.0)
-    d, H_best, worst_best = best_depth_homography(truth.narrow, truth.wide, truth.R, truth.t, RANGE, grid)
+    d, H_best = best_depth_homography(truth.narrow, truth.wide, truth.R, truth.t, RANGE, grid)
+    worst_best = _worst(truth, H_best, grid, depth_samples(RANGE, also=[d]))
     path = tmp_path / "calib.yaml"
     path.write_text(_file_of(truth, H_best).dumps())
     cal = RigCalibration.load(path)
@@ -244,7 +245,7 @@ def _check_written(cal_path: Path, truth: Truth, label: str) -> None:
     cal = read_calibration(cal_path)
     grid = frame_grid(truth.narrow, 20.0)
     depths = depth_samples(RANGE, 40)
-    d, H_best, _ = best_depth_homography(truth.narrow, truth.wide, truth.R, truth.t, RANGE, grid)
+    d, H_best = best_depth_homography(truth.narrow, truth.wide, truth.R, truth.t, RANGE, grid)
     best = _worst(truth, H_best, grid, depths)
     written = _worst(truth, cal.H_wide_from_narrow, grid, depths)
     q = cal.quality
@@ -295,7 +296,9 @@ def test_written_homography_on_rigsim(rigsim_calibrated: tuple[Calibrated, Truth
 
 # ------------------------------------------------------------------ old files
 def test_files_before_depth_ranges_load_and_map_identically() -> None:
-    """A calib.yaml written before depth_range_m existed, and the numbers that version mapped."""
+    """A calib.yaml written before depth_range_m existed, and the numbers that version mapped
+    (its lookup table, bilinear within 0.005 px, has since become a bicubic one within 0.0005 px:
+    the table now maps within its own bound of that version's exact numbers)."""
     path = CORPUS / "calib_before_depth.yaml"
     want = json.loads((CORPUS / "calib_before_depth.expected.json").read_text())
     assert "depth_range_m" not in path.read_text()
@@ -304,8 +307,14 @@ def test_files_before_depth_ranges_load_and_map_identically() -> None:
         cal = RigCalibration.load(path, lookup_table=lut)
         assert cal.calibration.depth_range_m is None and cal.depth_range_m == RANGE
         w = want["lut" if lut else "exact"]
-        np.testing.assert_array_equal(cal.map_points(pts), w["map_points"])
-        np.testing.assert_array_equal(cal.map_boxes(boxes), w["map_boxes"])
+        if lut:
+            bound = cal.lut.max_error_px
+            assert 0 < bound <= 0.0005
+            assert np.hypot(*(cal.map_points(pts) - want["exact"]["map_points"]).T).max() <= bound
+            assert np.abs(cal.map_boxes(boxes) - want["exact"]["map_boxes"]).max() <= bound
+        else:
+            np.testing.assert_array_equal(cal.map_points(pts), w["map_points"])
+            np.testing.assert_array_equal(cal.map_boxes(boxes), w["map_boxes"])
         res = cal.fuse(boxes, wide)
         assert res.index.tolist() == w["fuse_index"] and res.source.tolist() == w["fuse_source"]
     c = read_calibration(path)
