@@ -476,8 +476,8 @@ def calib_long_integer(root: Path) -> Case:
     calib = root / "calib.yaml"
     calib.write_text(_calibration_text(root).replace("H_wide_from_narrow: [[",
                                                      "H_wide_from_narrow: [[" + "7" * 5000 + ", "))
-    return Case(_fuse_with(calib, root), calib,
-                re.escape("value of 'H_wide_from_narrow' is a number of 5000 characters"))
+    # never converted (Python's int() refuses 5000 digits with a traceback): out of range
+    return Case(_fuse_with(calib, root), calib, re.escape("H_wide_from_narrow[0][0] is out of range"))
 
 
 def calib_deep_list(root: Path) -> Case:

@@ -390,10 +390,15 @@ def test_depth_and_object_height_match(cpp: Driver, calibs: dict[str, Path]) -> 
         rng = np.random.default_rng(100 + k)
         pts = _points(k)[::5]
         d = 1.0 / rng.uniform(1 / 900.0, 1 / 2.0, pts.shape[0])  # inside the depth range and beyond it
-        d[::17] = np.nan  # no depth: a NaN row
+        d[::17] = np.nan  # no depth: a NaN row in C++; Python refuses a NaN depth (issue 27)
         err, got = cpp.run("map_points_depth", path, np.concatenate([pts, d[:, None]], axis=1))
         assert err is None
-        _close(got.reshape(-1, 2), cal.map_points(pts, depth_m=d))
+        has = ~np.isnan(d)
+        got = got.reshape(-1, 2)
+        _close(got[has], cal.map_points(pts[has], depth_m=d[has]))
+        assert np.isnan(got[~has]).all()
+        with pytest.raises(InputError, match="got NaN"):
+            cal.map_points(pts, depth_m=d)
 
         boxes = _boxes(k, 2000)
         boxes = boxes[(boxes[:, 2] < 1e4) & (boxes[:, 0] > -1e4)]
@@ -401,19 +406,24 @@ def test_depth_and_object_height_match(cpp: Driver, calibs: dict[str, Path]) -> 
         bd[::7] = np.nan  # no depth: the homography
         err, got = cpp.run("map_boxes_depth", path, np.concatenate([boxes, bd[:, None]], axis=1), 8)
         assert err is None
-        _close(got.reshape(-1, 4), cal.map_boxes(boxes, depth_m=bd))
+        has = ~np.isnan(bd)
+        got = got.reshape(-1, 4)
+        _close(got[has], cal.map_boxes(boxes[has], depth_m=bd[has]))
+        _close(got[~has], cal.map_boxes(boxes[~has]))
 
         h = rng.uniform(0.2, 1.5, boxes.shape[0])
-        h[::11] = np.nan  # a class without a height
+        h[::11] = np.nan  # a class without a height: in Python, a class missing from the mapping
         err, got = cpp.run("map_boxes_height", path, np.concatenate([boxes, h[:, None]], axis=1), 8)
         assert err is None
         got = got.reshape(-1, 5)
-        z = cal.box_depths(boxes, h)
+        cls = np.arange(boxes.shape[0])
+        per_class = {int(c): float(v) for c, v in zip(cls, h, strict=True) if np.isfinite(v)}
+        z = cal.box_depths(boxes, per_class, cls)
         assert np.isnan(z).sum() > boxes.shape[0] // 11  # cut by the frame, no height, no span
         np.testing.assert_array_equal(np.isnan(got[:, 4]), np.isnan(z))
         np.testing.assert_allclose(got[~np.isnan(z), 4], z[~np.isnan(z)], rtol=1e-9, atol=0)
         assert (z[~np.isnan(z)] == RANGE[0]).any() and (z[~np.isnan(z)] == RANGE[1]).any()  # clamped
-        _close(got[:, :4], cal.map_boxes(boxes, object_height_m=h))
+        _close(got[:, :4], cal.map_boxes(boxes, object_height_m=per_class, classes=cls))
 
 
 def test_depth_errors_in_python_words(cpp: Driver, calibs: dict[str, Path], work: Path) -> None:

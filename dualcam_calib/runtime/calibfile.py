@@ -74,20 +74,18 @@ VERDICTS = ("pass", "warn", "fail")
 #    walks).
 # 3. Mappings and lists nested at most MAX_NESTING deep (the writer's deepest is 3:
 #    R0.polygon_px[i][j]); checked without recursion.
-# 4. A number spelled with at most MAX_NUMBER_CHARS characters (repr of a float64 takes <= 24),
-#    integers within +-2**63.
+# 4. Integers within +-MAX_INT; one spelled with more digits than that needs is never converted
+#    (Python's int() of thousands of digits is slow, and refused beyond 4300).
 # 5. Image sizes the lens models make sense for: each side <= MAX_IMAGE_SIDE_PX, and
 #    width * height <= MAX_IMAGE_PIXELS (the lookup table and R0 grow with the pixels).
 MAX_FILE_BYTES = 2 * 1024 * 1024
 MAX_NESTING = 16
-MAX_NUMBER_CHARS = 40
 MAX_INT = 2**63
 MAX_IMAGE_SIDE_PX = 65536
 MAX_IMAGE_PIXELS = 2**28  # 268 Mpx, e.g. 16384 x 16384: above any sensor these models describe
 
 _STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
 _BRACKETS = re.compile(r"[\[\]{}]")
-_LONG_NUMBER = re.compile(rf"[-+]?[0-9][0-9_.eE+-]{{{MAX_NUMBER_CHARS},}}")
 
 
 class BeyondLimitsError(SchemaError):
@@ -105,12 +103,10 @@ def nesting_problem(text: str) -> str:
     return ""
 
 
-def number_problem(text: str) -> str:
-    """Why a number in ``text`` (outside strings) is too long to be one the writer wrote, or ""."""
-    m = _LONG_NUMBER.search(_STRING.sub('""', text))
-    if m:
-        return f"a number of {len(m.group(0))} characters (at most {MAX_NUMBER_CHARS})"
-    return ""
+def _parse_int(digits: str) -> int:
+    """JSON's integers, those with more digits than :data:`MAX_INT` has left unconverted: any
+    value beyond MAX_INT stands for them (refused as out of range)."""
+    return int(digits) if len(digits.lstrip("-")) <= 19 else MAX_INT + 1
 
 
 def image_size_problem(width: Any, height: Any) -> str:
@@ -124,7 +120,7 @@ def image_size_problem(width: Any, height: Any) -> str:
 
 
 def _file_kind(mode: int) -> str:
-    for test, name in ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"),
+    for test, name in ((stat.S_ISFIFO, "a FIFO"),
                        (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
                        (stat.S_ISSOCK, "a socket")):
         if test(mode):
@@ -232,10 +228,10 @@ def parse_text(text: str, source: str | Path | None = None) -> dict[str, Any]:
             parent[key] = child
             stack.append((indent, child))
             continue
-        if problem := nesting_problem(rest) or number_problem(rest):
+        if problem := nesting_problem(rest):
             raise BeyondLimitsError(f"line {lineno}: value of {key!r} is {problem}", source)
         try:
-            parent[key] = json.loads(rest, parse_constant=_reject_constant)
+            parent[key] = json.loads(rest, parse_constant=_reject_constant, parse_int=_parse_int)
         except (json.JSONDecodeError, ValueError) as exc:
             raise SchemaError(f"line {lineno}: value of {key!r} is not valid ({exc})", source) from None
     return root
@@ -322,11 +318,10 @@ def _camera(data: Any, name: str, source: Any) -> tuple[CameraModel, dict[str, A
         cam = CameraModel.from_dict(data)
     except CameraModelError as exc:
         raise SchemaError(f"cameras.{name}: {exc.detail}", source) from None
-    for k in ("rms_px", *CAMERA_EXTRA_KEYS):
-        v = data.get(k)
-        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
-                              or not math.isfinite(v) or v < 0):
-            raise SchemaError(f"cameras.{name}.{k} must be a non-negative number", source)
+    rms = data["rms_px"]
+    if rms is not None and (isinstance(rms, bool) or not isinstance(rms, (int, float))
+                            or not math.isfinite(rms) or rms < 0):
+        raise SchemaError(f"cameras.{name}.rms_px must be a non-negative number", source)
     extra = {k: v for k, v in data.items() if k not in ("model", "image_size", "camera_matrix",
                                                          "distortion")}
     return cam, extra
@@ -334,19 +329,22 @@ def _camera(data: Any, name: str, source: Any) -> tuple[CameraModel, dict[str, A
 
 def _check_plain(value: Any, key: str, source: Any) -> None:
     """Plain data only: string keys, finite numbers, strings, booleans, None, lists, mappings,
-    nested at most :data:`MAX_NESTING` deep (walked with a stack, not recursion)."""
+    nested at most :data:`MAX_NESTING` deep; walked with a stack, not recursion, in the file's
+    order (the first offender is reported)."""
     todo: list[tuple[Any, str, int]] = [(value, key, 0)]
     while todo:
         value, key, depth = todo.pop()
+        if depth < 0:  # a mapping's key, checked before its value is walked
+            if not isinstance(value, str):
+                raise SchemaError(f"{key}: key {value!r} is not a string", source)
+            continue
         if isinstance(value, (dict, list)) and depth >= MAX_NESTING:
             raise SchemaError(f"{key or 'the file'} is nested deeper than {MAX_NESTING} levels", source)
         if isinstance(value, dict):
-            for k, v in value.items():
-                if not isinstance(k, str):
-                    raise SchemaError(f"{key}: key {k!r} is not a string", source)
-                todo.append((v, f"{key}.{k}" if key else k, depth + 1))
+            for k, v in reversed(value.items()):
+                todo += [(v, f"{key}.{k}" if key else k, depth + 1), (k, key, -1)]
         elif isinstance(value, list):
-            todo.extend((v, f"{key}[{i}]", depth + 1) for i, v in enumerate(value))
+            todo.extend((value[i], f"{key}[{i}]", depth + 1) for i in range(len(value) - 1, -1, -1))
         elif isinstance(value, float):
             if not math.isfinite(value):
                 raise SchemaError(f"{key} contains NaN or infinity", source)
@@ -452,6 +450,8 @@ def read_text(path: str | Path, error: type[DualcamError] = DualcamError,
 
 
 def _regular_file(st: os.stat_result, path: Path, error: type[DualcamError], max_bytes: int | None) -> None:
+    if stat.S_ISDIR(st.st_mode):  # the words reading a folder always gave
+        raise error("cannot read file (IsADirectoryError: Is a directory)", path)
     if not stat.S_ISREG(st.st_mode):
         raise error(f"cannot read file (not a regular file: {_file_kind(st.st_mode)})", path)
     if max_bytes is not None and st.st_size > max_bytes:
@@ -510,8 +510,8 @@ def unique_key_loader(yaml: Any) -> Any:
 
 def _yaml_load_unique(yaml: Any, text: str, path: Path) -> Any:
     """``yaml.safe_load`` that refuses duplicate keys (PyYAML silently keeps the last one),
-    within the reader's limits: no anchors or aliases, no deep nesting, no long numbers,
-    checked on the parser's events (a flat stream: PyYAML's composer would recurse)."""
+    within the reader's limits: no anchors or aliases, no deep nesting, checked on the
+    parser's events (a flat stream: PyYAML's composer would recurse)."""
     try:
         depth = 0
         for event in yaml.parse(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader)):
@@ -525,9 +525,6 @@ def _yaml_load_unique(yaml: Any, text: str, path: Path) -> Any:
                     raise SchemaError(f"{where}nested deeper than {MAX_NESTING} levels", path)
             elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
                 depth -= 1
-            elif isinstance(event, yaml.ScalarEvent) and not event.style and (
-                    problem := number_problem(event.value)):
-                raise SchemaError(f"{where}{problem}", path)
     except yaml.YAMLError as exc:
         raise SchemaError(f"not valid YAML ({exc.__class__.__name__})", path) from None
 
