@@ -333,8 +333,10 @@ def test_fail_verdict_exits_1_with_files_written(small_capture: Path, tmp_path: 
     assert data["verdict"] == "fail"
     print({k: (checks[k]["value"], checks[k]["status"]) for k in (
         "the file's homography at these scenes", "the file's baseline", "scene transfer RMS (pooled)")})
-    assert checks["the file's homography at these scenes"]["status"] == "fail"
-    assert checks["the file's homography at these scenes"]["value"] > 100  # ~600 px off
+    written = checks["the file's homography at these scenes"]
+    assert written["status"] == "fail" and written["value"] > 100  # ~600 px off
+    # the parallax the file plans (500 px at a 42 m baseline) excuses at most 3 px of it
+    assert written["threshold"] == "<= 1 px + 3.00 px planned parallax"
     baseline = checks["the file's baseline"]
     assert baseline["status"] == "fail" and baseline["value"] > 10_000  # mm: 42 m
     assert checks["the calibration's own verdict"]["value"] == "FAIL"

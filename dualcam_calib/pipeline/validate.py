@@ -178,10 +178,15 @@ def _scene_checks(result_pairs: Sequence[PairResult], pooled: dict[str, Any] | N
 
 def _planned_parallax_px(cal: CalibrationFile) -> float:
     """The file's own worst mapping error of its homography over its depth range (0 when it
-    does not say): what a scene off the homography's plane may show without anything wrong."""
+    does not say): what a scene off the homography's plane may show without anything wrong;
+    at most what a calibration may plan and still not fail (ReportThresholds' parallax warn
+    limit), so that a broken file cannot excuse its own homography (a 42 m baseline plans
+    500 px)."""
     worst = cal.quality.get("worst_mapping_px_over_depth_range")
     value = worst.get("written") if isinstance(worst, dict) else None
-    return float(value) if isinstance(value, (int, float)) and math.isfinite(value) and value >= 0 else 0.0
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+        return 0.0
+    return min(float(value), ReportThresholds().parallax_worst_px[1])
 
 
 def _baseline_check(cal: CalibrationFile) -> Check | None:
