@@ -171,6 +171,44 @@ def test_a_live_runs_temporaries_are_kept(tmp_path: Path) -> None:
         holder.wait()
 
 
+_KILLED_RUN = """
+import sys, time
+from pathlib import Path
+from dualcam_calib.io.fileio import atomic_directory, lock_new_folder
+folder, locks = lock_new_folder(Path(sys.argv[1]), "20261218T010203Z")
+with locks, atomic_directory(folder, locks=locks) as tmp:
+    (tmp / "report.html").write_text("half a report" * 1000)
+    print("writing", flush=True)
+    time.sleep(600)
+"""
+
+
+def test_a_later_run_removes_what_a_killed_run_left_in_the_rigs_folder(tmp_path: Path) -> None:
+    # issue 27: the SIGKILL-ed run's .<stamp>.*.tmp/ and .lock stayed after four later runs
+    import signal
+
+    rig_dir = tmp_path / "outputs" / "junk-rig"
+    dead = subprocess.Popen([sys.executable, "-c", _KILLED_RUN, str(rig_dir)], stdout=subprocess.PIPE,
+                            text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert dead.stdout.readline().strip() == "writing"
+    dead.send_signal(signal.SIGKILL)
+    dead.wait()
+    assert len([p for p in rig_dir.iterdir() if p.name.startswith(".")]) == 2  # .tmp/ and .lock
+    cap = tmp_path / "cap"  # a capture calibrate refuses at once, after taking its output lock
+    for cam in ("narrow", "wide"):
+        (cap / "boards" / cam).mkdir(parents=True)
+        for k in range(3):
+            cv2.imwrite(str(cap / "boards" / cam / f"{k}.png"), np.full((48, 64), 40 * k, np.uint8))
+        (cap / "scene" / cam).mkdir(parents=True)
+        cv2.imwrite(str(cap / "scene" / cam / "s.png"), np.full((48, 64), 90, np.uint8))
+    (cap / "rig.yaml").write_text(yaml.safe_dump({"name": "junk-rig", "target": {
+        "type": "charuco", "squares_x": 5, "squares_y": 4, "square_size_m": 0.04,
+        "marker_size_m": 0.03, "dictionary": "DICT_4X4_50"}}))
+    proc = cli(["calibrate", str(cap), "--cache", str(tmp_path / "cache")], tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert list(rig_dir.iterdir()) == [], list(rig_dir.iterdir())
+
+
 # ------------------------------------------------------------------ unwritable places
 @contextlib.contextmanager
 def unwritable(folder: Path) -> Iterator[None]:
@@ -273,7 +311,36 @@ def test_fail_verdict_exits_1_with_files_written(small_capture: Path, tmp_path: 
     assert "verdict: FAIL" in proc.stdout and "the verdict is FAIL" in proc.stdout
     assert re.search(r"FAIL extrinsics: baseline: 4\d{4}\.\d+ mm \(2-2000 mm\) implausible", proc.stderr)
     assert re.search(r"FAIL target: board size: 700\.0 m \(0\.02-5 m\) implausible", proc.stderr)
-    assert read_calibration(tmp_path / "out" / "calib.yaml").narrow.fx > 0  # written, loadable
+    cal = read_calibration(tmp_path / "out" / "calib.yaml")
+    assert cal.narrow.fx > 0  # written, loadable, and saying it failed
+    assert cal.quality["verdict"] == "fail"
+    assert {"target: board size", "extrinsics: baseline"} <= set(cal.quality["failed_checks"])
+
+    # validate refuses it, before any work, with the reason (issue 27: it passed, exit 0)
+    args = ["validate", str(tmp_path / "out" / "calib.yaml"), str(small_capture), "--cache",
+            str(tmp_path / "cache")]
+    refused = cli([*args, "--out", str(tmp_path / "v1")], tmp_path)
+    err = lines(refused)
+    assert refused.returncode == 1 and len(err) == 1 and not (tmp_path / "v1").exists(), err
+    assert err[0].startswith(f"error: {tmp_path / 'out' / 'calib.yaml'}: the calibration's own "
+                             "verdict is FAIL (its quality.verdict: ") and "--allow-failed" in err[0]
+    assert "extrinsics: baseline" in err[0]
+    # insisted on: it fails on its own numbers, the written homography and the baseline
+    proc = cli([*args, "--out", str(tmp_path / "v2"), "--allow-failed"], tmp_path)
+    assert proc.returncode == 1, proc.stdout[-3000:] + proc.stderr[-2000:]
+    data = json.loads((tmp_path / "v2" / "validation.json").read_text())
+    checks = {c["name"]: c for c in data["checks"]}
+    assert data["verdict"] == "fail"
+    print({k: (checks[k]["value"], checks[k]["status"]) for k in (
+        "the file's homography at these scenes", "the file's baseline", "scene transfer RMS (pooled)")})
+    written = checks["the file's homography at these scenes"]
+    assert written["status"] == "fail" and written["value"] > 100  # ~600 px off
+    # the parallax the file plans (500 px at a 42 m baseline) excuses at most 3 px of it
+    assert written["threshold"] == "<= 1 px + 3.00 px planned parallax"
+    baseline = checks["the file's baseline"]
+    assert baseline["status"] == "fail" and baseline["value"] > 10_000  # mm: 42 m
+    assert checks["the calibration's own verdict"]["value"] == "FAIL"
+    assert "verdict: FAIL" in proc.stdout
 
 
 # ------------------------------------------------------------------ small ones (API)
