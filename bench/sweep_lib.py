@@ -206,6 +206,20 @@ def _project_board(lens: Lens, R: np.ndarray, t: np.ndarray, obj: np.ndarray) ->
     return px
 
 
+def _sagging(obj: np.ndarray, target: dict[str, Any], sag_mm: list[float]) -> np.ndarray:
+    """The board points ``obj`` (N, 3) on a ``simulate`` board that sags by ``sag_mm`` (x, y):
+    rigsim's ``board_sag`` surface (the same two parabolas; called, not copied)."""
+    if not any(sag_mm):
+        return obj
+    rigsim, _ = load_rigsim()
+    s = float(target["square_size_m"])
+    warp = rigsim.board_sag((target["squares_x"] * s, target["squares_y"] * s),
+                            sag_mm[0] * 1e-3, sag_mm[1] * 1e-3)
+    out = obj.copy()
+    out[:, 2] = warp(obj[:, 0], obj[:, 1])
+    return out
+
+
 def load_truth(capture: Path) -> Truth:
     """Ground truth of a capture rendered by rigsim, the chessboard renderer or ``simulate``."""
     target = read_target(capture)
@@ -226,10 +240,11 @@ def load_truth(capture: Path) -> Truth:
     narrow, wide = _lens_from_gt(gt["cameras"]["narrow"]), _lens_from_gt(gt["cameras"]["wide"])
     size = gt["cameras"]["narrow"]["image_size"]
     corners = {"narrow": {}, "wide": {}}
+    on_board = _sagging(obj, target, gt.get("board_sag_mm", [0.0, 0.0]))
     for stem, entry in gt["boards"].items():
         for cam, lens in (("narrow", narrow), ("wide", wide)):
             pose = entry[f"{cam}_from_board"]
-            corners[cam][stem] = _project_board(lens, pose["R"], pose["t_m"], obj)
+            corners[cam][stem] = _project_board(lens, pose["R"], pose["t_m"], on_board)
     plane = gt["scene_plane"]
     ext = gt["wide_from_narrow"]
     return Truth("simulate", narrow, wide, np.asarray(ext["R"], float), np.asarray(ext["t_m"], float),

@@ -16,7 +16,15 @@ from typer.testing import CliRunner
 
 from dualcam_calib.cli import app
 from dualcam_calib.errors import DualcamError
-from dualcam_calib.sim.render import DEFAULT_TARGET, SimOptions, load_ground_truth, make_rig, render_capture
+from dualcam_calib.sim.render import (
+    DEFAULT_TARGET,
+    SimOptions,
+    load_ground_truth,
+    make_rig,
+    render_capture,
+    true_board_points,
+    truth_board_sag_mm,
+)
 
 SEED = 13
 LENSES = {"narrow_distortion": (-0.12, 0.09, 5e-4, -3e-4, 0.0, 0.0, 0.0, 0.0,
@@ -52,7 +60,7 @@ def test_detected_corners_follow_the_true_lens(capture: dict, camera: str) -> No
     where the twin's lens would: the images really are drawn through the new model."""
     rig, truth = load_ground_truth(capture["ground_truth.yaml"])
     twin = make_rig(SEED)
-    board = DEFAULT_TARGET.corner_points_m()
+    board = true_board_points(DEFAULT_TARGET, truth_board_sag_mm(truth))
     errors, twin_errors = [], []
     for stem, entry in truth["boards"].items():
         corners, ids = _detect(capture[f"boards/{camera}/{stem}.jpg"])

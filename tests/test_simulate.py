@@ -16,6 +16,8 @@ from dualcam_calib.sim.render import (
     load_ground_truth,
     make_rig,
     render_capture,
+    true_board_points,
+    truth_board_sag_mm,
     write_capture,
 )
 
@@ -42,7 +44,7 @@ def _detect(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def test_detected_corners_match_true_projections(rendered: dict, camera: str) -> None:
     rig, truth = load_ground_truth(rendered["ground_truth.yaml"])
     cam = rig.camera(camera)
-    board_pts = DEFAULT_TARGET.corner_points_m()
+    board_pts = true_board_points(DEFAULT_TARGET, truth_board_sag_mm(truth))
     errors, views = [], 0
     for stem, entry in truth["boards"].items():
         corners, ids = _detect(rendered[f"boards/{camera}/{stem}.jpg"])

@@ -72,6 +72,9 @@ def simulate(
         help="P1,P2: decentre the wide fisheye (tangential terms after Kannala-Brandt).")] = "",
     wide_thin_prism: Annotated[str, typer.Option(
         help="S1,S2,S3,S4: thin-prism terms of the wide fisheye.")] = "",
+    board_sag_mm: Annotated[str, typer.Option(
+        help="X,Y: the board sags (mm; two parabolas, zero at the edges, X + Y at the centre, "
+             "positive away from the camera).")] = "",
     scene_facade: Annotated[bool, typer.Option(help="Repetitive window grid on the scene.")] = False,
     scene_pole: Annotated[bool, typer.Option(help="A pole off the scene plane, in front.")] = False,
     scene_lighting: Annotated[float, typer.Option(help="Lighting difference between the cameras "
@@ -85,10 +88,15 @@ def simulate(
     force: Annotated[bool, typer.Option("--force", help="Replace a non-empty OUT_DIR.")] = False,
 ) -> None:
     """Render a synthetic capture with ground truth (rig.yaml, boards/, scene/, ground_truth.yaml)."""
+    from ..errors import OptionError
     from ..io.fileio import atomic_directory, lock_outputs
-    from ..sim.render import SimOptions, write_capture
+    from ..sim.render import MAX_BOARD_SAG_MM, SimOptions, write_capture
 
     try:
+        sag = _floats(board_sag_mm, "--board-sag-mm", (2,)) or (0.0, 0.0)
+        if max(abs(v) for v in sag) > MAX_BOARD_SAG_MM:
+            raise OptionError(f"the sag must be at most {MAX_BOARD_SAG_MM:g} mm on each axis, "
+                              f"got {board_sag_mm!r}", "--board-sag-mm")
         opt = SimOptions(seed=seed, n_boards=n_boards, n_scenes=n_scenes,
                          scene_depth_m=scene_depth_m, supersample=supersample, noise_dn=noise_dn,
                          blur_px=blur_px, exposure_ratio=exposure_ratio, vignetting=vignetting,
@@ -99,7 +107,8 @@ def simulate(
                          narrow_distortion=_floats(narrow_distortion, "--narrow-distortion",
                                                    (4, 5, 8, 12, 14)),
                          wide_tangential=_floats(wide_tangential, "--wide-tangential", (2,)) or (0.0, 0.0),
-                         wide_thin_prism=_floats(wide_thin_prism, "--wide-thin-prism", (4,)) or (0.0,) * 4)
+                         wide_thin_prism=_floats(wide_thin_prism, "--wide-thin-prism", (4,)) or (0.0,) * 4,
+                         board_sag_mm=sag)
         total = 2 * (opt.n_boards + opt.n_scenes) + 2
         with lock_outputs([out_dir]) as locks, atomic_directory(out_dir, force=force, locks=locks) as tmp, \
                 _progress() as bar:

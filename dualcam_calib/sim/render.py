@@ -6,7 +6,9 @@ plane's texture is sampled there. Anti-aliasing comes from two things: ``supersa
 ``supersample`` samples per pixel, averaged; and a mip-map of each texture, from which every
 sample reads the level matching its own footprint on the plane (trilinear filtering, as in
 Williams, "Pyramidal parametrics", SIGGRAPH 1983). The board texture comes from OpenCV's own
-ChArUco generator, so detections can be compared with the true corner projections.
+ChArUco generator, so detections can be compared with the true corner projections. The board
+may sag (:class:`BoardSag`, mrcal's two parabolas): each ray then meets the curved surface, and
+the true corners are :func:`true_board_points`.
 
 After the geometry, a simple sensor: vignetting, exposure gain per camera, optical blur,
 signal-dependent noise, 8-bit quantisation and optional JPEG compression.
@@ -31,7 +33,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..errors import DualcamError
+from ..errors import DualcamError, SchemaError
 from ..geometry.camera import CameraModel, check_monotonic
 from ..geometry.poses import rotation_from_rotvec
 from ..io.targets import CharucoSpec, TargetSpec, target_to_dict
@@ -285,6 +287,106 @@ def board_texture(spec: TargetSpec, px_per_square: int = 160) -> MipTexture:
     # printed ink does not reach 0 or 1: black 0.06, white 0.92 of full reflectance
     img = 0.06 + (img.astype(np.float32) / 255.0) * 0.86
     return MipTexture.from_image(img, texel, (-margin * texel, -margin * texel))
+
+
+#: the largest board sag (each axis, mm) the renderer takes: a board bent by centimetres is not
+#: a calibration target
+MAX_BOARD_SAG_MM = 50.0
+
+
+@dataclass(frozen=True)
+class BoardSag:
+    """A board that is not flat: mrcal's two axis-aligned parabolas over the board.
+
+    ``z(x, y) = sag_x (1 - u^2) + sag_y (1 - v^2)``, ``u = 2 x / W - 1``, ``v = 2 y / H - 1``
+    (board coordinates as ``io/targets.py`` defines them; ``(W, H)`` = ``size_m``), ``u`` and
+    ``v`` clamped to [-1, 1]: each parabola zero on its two edges of the board and flat beyond
+    them (the margin), ``sag_x + sag_y`` at the centre. ``+z`` is the board normal away from a
+    camera that sees the printed face, so a positive sag bows the centre away from the camera
+    (mrcal's board deformation; ``shared/tools/rigsim``'s ``board_sag``, the same surface).
+    """
+
+    size_m: tuple[float, float]
+    sag_mm: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def flat(self) -> bool:
+        return not any(self.sag_mm)
+
+    def _uv(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        W, H = self.size_m
+        return 2 * x / W - 1, 2 * y / H - 1
+
+    def height_m(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """``z`` of the surface over board points ``(x, y)`` (metres, any shape and dtype)."""
+        u, v = self._uv(x, y)
+        u, v = np.clip(u, -1, 1), np.clip(v, -1, 1)
+        sx, sy = self.sag_mm[0] * 1e-3, self.sag_mm[1] * 1e-3
+        return sx * (1 - u * u) + sy * (1 - v * v)
+
+    def gradient(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(dz/dx, dz/dy)`` of :meth:`height_m` (zero beyond the board, where it is flat)."""
+        W, H = self.size_m
+        u, v = self._uv(x, y)
+        sx, sy = self.sag_mm[0] * 1e-3, self.sag_mm[1] * 1e-3
+        gx = np.where(np.abs(u) <= 1, -4 * sx / W * u, 0)
+        gy = np.where(np.abs(v) <= 1, -4 * sy / H * v, 0)
+        return gx.astype(np.result_type(u), copy=False), gy.astype(np.result_type(v), copy=False)
+
+    def points(self, xy: np.ndarray) -> np.ndarray:
+        """Board points ``xy`` (N, 2) or (N, 3) (z ignored) on the surface: (N, 3) float64."""
+        xy = np.asarray(xy, dtype=np.float64)
+        out = np.zeros((len(xy), 3))
+        out[:, :2] = xy[:, :2]
+        if not self.flat:
+            out[:, 2] = self.height_m(out[:, 0], out[:, 1])
+        return out
+
+    def ray_offset(self, x0: np.ndarray, y0: np.ndarray, dx: np.ndarray, dy: np.ndarray,
+                   dz: np.ndarray, max_steps: int = 16) -> np.ndarray:
+        """Distance ``mu`` along rays ``d`` (board frame) from their hit ``(x0, y0, 0)`` on the
+        plane z = 0 to the surface: ``mu dz = z(x0 + mu dx, y0 + mu dy)``.
+
+        Newton's method from ``mu = 0``, in the inputs' dtype, until the step is a few ulp (the
+        sag is millimetres, its slope ~1e-2: quadratic convergence in 3-4 steps inside the board;
+        across the clamp's kink at the edges still a contraction by about the slope). Solving
+        for the small offset, not the whole ray distance, keeps its precision in float32. Rays
+        parallel to the plane (``dz = 0``) get ``mu = 0``; mask them out.
+        """
+        mu = np.zeros(np.broadcast_shapes(np.shape(x0), np.shape(dz)), dtype=np.result_type(x0, dz))
+        if self.flat:
+            return mu
+        eps = np.finfo(mu.dtype).eps
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for _ in range(max_steps):
+                x, y = x0 + mu * dx, y0 + mu * dy
+                gx, gy = self.gradient(x, y)
+                g = mu * dz - self.height_m(x, y)
+                step = np.nan_to_num(g / (dz - gx * dx - gy * dy), nan=0.0, posinf=0.0, neginf=0.0)
+                mu = mu - step
+                if not np.any(np.abs(step) > 4 * eps * np.abs(mu)):
+                    break
+        return mu
+
+
+def true_board_points(target: TargetSpec, sag_mm: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """The true 3-D corners (N, 3) of ``target`` as rendered with ``sag_mm`` (board coordinates,
+    metres, index = corner id): ``target.corner_points_m()`` lifted onto :class:`BoardSag`.
+
+    Every consumer of true corners (projected truth, scores) takes them from here, with the
+    capture's :func:`truth_board_sag_mm`; a flat board gives ``corner_points_m()`` unchanged.
+    """
+    return BoardSag(target.size_m, sag_mm).points(target.corner_points_m())
+
+
+def truth_board_sag_mm(data: dict[str, Any]) -> tuple[float, float]:
+    """The board sag ``(x, y)`` mm of parsed ``ground_truth.yaml`` (files from before the
+    option have none: a flat board)."""
+    value = data.get("board_sag_mm", [0.0, 0.0])
+    if not (isinstance(value, list) and len(value) == 2 and all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in value)):
+        raise SchemaError(f"ground_truth.yaml: board_sag_mm must be 2 finite numbers, not {value!r}")
+    return float(value[0]), float(value[1])
 
 
 def _random_shapes(rng: np.random.Generator, shape: tuple[int, int], texel_m: float,
@@ -618,13 +720,14 @@ PlaneLayer = tuple[Pose, Sampler, "tuple[float, float, float, float] | None"]  #
 
 
 def _render_plane(grid: RayGrid, plane_from_cam: Pose, sampler: Sampler, background: np.ndarray,
-                  extent_m: tuple[float, float, float, float] | None = None) -> np.ndarray:
+                  extent_m: tuple[float, float, float, float] | None = None,
+                  sag: BoardSag | None = None) -> np.ndarray:
     """Average irradiance per pixel (H, W) float32 of the textured plane z = 0 of the plane frame.
 
     ``extent_m = (u0, v0, u1, v1)`` bounds the texture on the plane, when it has bounds; rays
-    outside it see ``background``.
+    outside it see ``background``. With ``sag`` the surface is the sagging board instead.
     """
-    tex, _ = _sample_plane(grid, plane_from_cam, sampler, extent_m)
+    tex, _ = _sample_plane(grid, plane_from_cam, sampler, extent_m, sag=sag)
     return _composite_background(grid, tex, background)
 
 
@@ -675,11 +778,17 @@ def _composite_background(grid: RayGrid, tex: np.ndarray, background: np.ndarray
 
 def _sample_plane(grid: RayGrid, plane_from_cam: Pose, sampler: Sampler,
                   extent_m: tuple[float, float, float, float] | None = None, coarse_step: int = 8,
-                  with_depth: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+                  with_depth: bool = False, sag: BoardSag | None = None
+                  ) -> tuple[np.ndarray, np.ndarray | None]:
     """Premultiplied texture (value, coverage) per sample (H*s, W*s, 2) of the plane z = 0 of
     the plane frame, and with ``with_depth`` the distance along each ray to the plane (inf where
     the ray misses it or its extent). ``coarse_step``: sampling of the extent pre-pass; a
-    bounded texture must be at least this many samples wide in the image to be found."""
+    bounded texture must be at least this many samples wide in the image to be found.
+
+    ``sag``: the surface is that sagging board, not the plane. Each ray's plane hit moves along
+    the ray onto it (:meth:`BoardSag.ray_offset`) and the texture is read at the surface point's
+    (x, y); the extent test and the mip footprint stay the plane's (millimetres off it).
+    """
     R, t = plane_from_cam
     o = t.astype(np.float32)  # camera centre in the plane frame
     # hit test on the ray z components first, then work only inside the hit bounding box
@@ -715,6 +824,10 @@ def _sample_plane(grid: RayGrid, plane_from_cam: Pose, sampler: Sampler,
         dv_y, dv_x = np.gradient(v)
         footprint = np.sqrt(np.abs(du_x * dv_y - du_y * dv_x))
         footprint = np.where(h, footprint, np.median(footprint[h]))
+        if sag is not None:
+            mu = np.where(h, sag.ray_offset(u, v, d[..., 0], d[..., 1], dz[r0:r1, c0:c1]), 0)
+            u, v = u + mu * d[..., 0], v + mu * d[..., 1]
+            lam[r0:r1, c0:c1] += mu
         u = np.where(h, u, np.float32(1e9))
         v = np.where(h, v, np.float32(1e9))
         tex[r0:r1, c0:c1] = sampler(u, v, footprint)
@@ -842,6 +955,8 @@ class SimOptions:
     narrow_distortion: tuple[float, ...] = ()
     wide_tangential: tuple[float, float] = (0.0, 0.0)
     wide_thin_prism: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    # a board that is not flat: BoardSag's two parabolas (x, y), mm; (0, 0) renders the plane
+    board_sag_mm: tuple[float, float] = (0.0, 0.0)
     max_tilt_deg: float = 45.0
     board_facing: str = "camera"  # or "axis": boards parallel to the image plane before the tilt
     # harder scene pairs (all off by default; off, the images are exactly the plain scene's)
@@ -872,6 +987,10 @@ class SimOptions:
              f"wide_tangential must be 2 finite numbers (p1, p2), not {self.wide_tangential!r}"),
             (_finite(self.wide_thin_prism) and len(self.wide_thin_prism) == 4,
              f"wide_thin_prism must be 4 finite numbers (s1..s4), not {self.wide_thin_prism!r}"),
+            (_finite(self.board_sag_mm) and len(self.board_sag_mm) == 2
+             and all(abs(v) <= MAX_BOARD_SAG_MM for v in self.board_sag_mm),
+             f"board_sag_mm must be 2 finite numbers (x, y) of at most {MAX_BOARD_SAG_MM:g} mm, "
+             f"not {self.board_sag_mm!r}"),
             (0 <= self.max_tilt_deg <= 70, "max_tilt_deg must be in [0, 70]"),
             (self.board_facing in ("camera", "axis"),
              f"board_facing must be 'camera' or 'axis', not {self.board_facing!r}"),
@@ -927,7 +1046,8 @@ def render_capture(
         rig = turn_wide(rig, opt.wide_rotation_deg)
     rng = np.random.default_rng([opt.seed, 0xB0A2D])
     ext = ".png" if opt.jpeg_quality == 0 else ".jpg"
-    grids = {cam: ray_grid(rig.camera(cam), opt.supersample) for cam in ("narrow", "wide")}
+    grids = {cam: ray_grid(rig.camera(cam), opt.supersample) for cam in ("narrow", "wide")
+             if opt.n_boards or opt.n_scenes}  # no images: no rays (seconds at 1080p)
     sensors = {
         "narrow": SensorOptions(opt.noise_dn, opt.blur_px, 1.0, opt.vignetting, opt.jpeg_quality),
         "wide": SensorOptions(opt.noise_dn, opt.blur_px, opt.exposure_ratio, opt.vignetting,
@@ -936,6 +1056,8 @@ def render_capture(
     truth_boards: dict[str, Any] = {}
     if opt.n_boards:
         tex = board_texture(target)
+        sag = BoardSag(target.size_m, opt.board_sag_mm)
+        surface = None if sag.flat else sag  # the flat board takes the plane's path, unchanged
         poses = board_poses(rig, target, opt.n_boards, rng, opt.max_tilt_deg, opt.board_facing)
         for k, (aim, pose_n) in enumerate(poses):
             stem = f"{k:04d}"
@@ -947,7 +1069,7 @@ def render_capture(
                 R, t = pose
                 plane_from_cam = (R.T, -R.T @ t)
                 irr = _render_plane(grids[cam], plane_from_cam, tex.sample,
-                                    _background(rng, bg_mean), tex.extent_m)
+                                    _background(rng, bg_mean), tex.extent_m, surface)
                 yield f"boards/{cam}/{stem}{ext}", _sensor(irr, rig.camera(cam), sensors[cam], rng)
             truth_boards[stem] = entry
     normal = np.array([0.0, 0.0, 1.0])
@@ -1007,6 +1129,8 @@ def render_capture(
         "wide_from_narrow": _pose_dict((rig.R_wide_from_narrow, rig.t_wide_from_narrow_m)),
         "scene_plane": {"normal_narrow": [0.0, 0.0, 1.0], "distance_m": opt.scene_depth_m},
         "H_wide_from_narrow": [[float(v) for v in row] for row in H],
+        # the boards' shape (BoardSag, board coordinates): true corners are true_board_points
+        "board_sag_mm": [float(v) for v in opt.board_sag_mm],
         "boards": truth_boards,
         # off-plane objects of the scene pairs (pixels seeing them break the plane homography)
         "scene_objects": scene_objects,
