@@ -313,25 +313,11 @@ class BoardSag:
     def flat(self) -> bool:
         return not any(self.sag_mm)
 
-    def _uv(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        W, H = self.size_m
-        return 2 * x / W - 1, 2 * y / H - 1
-
     def height_m(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """``z`` of the surface over board points ``(x, y)`` (metres, any shape and dtype)."""
-        u, v = self._uv(x, y)
-        u, v = np.clip(u, -1, 1), np.clip(v, -1, 1)
-        sx, sy = self.sag_mm[0] * 1e-3, self.sag_mm[1] * 1e-3
-        return sx * (1 - u * u) + sy * (1 - v * v)
-
-    def gradient(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(dz/dx, dz/dy)`` of :meth:`height_m` (zero beyond the board, where it is flat)."""
         W, H = self.size_m
-        u, v = self._uv(x, y)
-        sx, sy = self.sag_mm[0] * 1e-3, self.sag_mm[1] * 1e-3
-        gx = np.where(np.abs(u) <= 1, -4 * sx / W * u, 0)
-        gy = np.where(np.abs(v) <= 1, -4 * sy / H * v, 0)
-        return gx.astype(np.result_type(u), copy=False), gy.astype(np.result_type(v), copy=False)
+        uc, vc = np.clip(2 / W * x - 1, -1, 1), np.clip(2 / H * y - 1, -1, 1)
+        return self.sag_mm[0] * 1e-3 * (1 - uc * uc) + self.sag_mm[1] * 1e-3 * (1 - vc * vc)
 
     def points(self, xy: np.ndarray) -> np.ndarray:
         """Board points ``xy`` (N, 2) or (N, 3) (z ignored) on the surface: (N, 3) float64."""
@@ -344,28 +330,39 @@ class BoardSag:
 
     def ray_offset(self, x0: np.ndarray, y0: np.ndarray, dx: np.ndarray, dy: np.ndarray,
                    dz: np.ndarray, max_steps: int = 16) -> np.ndarray:
-        """Distance ``mu`` along rays ``d`` (board frame) from their hit ``(x0, y0, 0)`` on the
-        plane z = 0 to the surface: ``mu dz = z(x0 + mu dx, y0 + mu dy)``.
+        """Distance ``mu`` along rays ``d`` (board frame, ``dz > 0``: rays that hit the plane z = 0
+        from the camera's side) from their hit ``(x0, y0, 0)`` to the surface:
+        ``mu dz = z(x0 + mu dx, y0 + mu dy)``.
 
-        Newton's method from ``mu = 0``, in the inputs' dtype, until the step is a few ulp (the
-        sag is millimetres, its slope ~1e-2: quadratic convergence in 3-4 steps inside the board;
-        across the clamp's kink at the edges still a contraction by about the slope). Solving
-        for the small offset, not the whole ray distance, keeps its precision in float32. Rays
-        parallel to the plane (``dz = 0``) get ``mu = 0``; mask them out.
+        Newton's method from ``mu = 0``, in the inputs' dtype, in the board's normalised
+        coordinates ``u, v`` (linear in ``mu``). The sag is millimetres and its slope ~1e-2:
+        inside the board the steps shrink quadratically (3e-3, 1e-5, 1e-12 m, ...), across the
+        clamp's kink at the edges still by about the slope each. The iteration stops when the
+        largest step is below an ulp of the board's size (it no longer moves a board
+        coordinate) or no longer halves (the rounding floor, ~1e-9 m in float32). Solving for
+        the small offset, not the whole distance along the ray, keeps float32 that precise.
         """
         mu = np.zeros(np.broadcast_shapes(np.shape(x0), np.shape(dz)), dtype=np.result_type(x0, dz))
         if self.flat:
             return mu
-        eps = np.finfo(mu.dtype).eps
-        with np.errstate(divide="ignore", invalid="ignore"):
-            for _ in range(max_steps):
-                x, y = x0 + mu * dx, y0 + mu * dy
-                gx, gy = self.gradient(x, y)
-                g = mu * dz - self.height_m(x, y)
-                step = np.nan_to_num(g / (dz - gx * dx - gy * dy), nan=0.0, posinf=0.0, neginf=0.0)
-                mu = mu - step
-                if not np.any(np.abs(step) > 4 * eps * np.abs(mu)):
-                    break
+        W, H = self.size_m
+        sx, sy = self.sag_mm[0] * 1e-3, self.sag_mm[1] * 1e-3
+        u0, v0 = 2 / W * x0 - 1, 2 / H * y0 - 1
+        du, dv = 2 / W * dx, 2 / H * dy  # d(u, v) / d mu
+        tol = float(np.finfo(mu.dtype).eps) * max(W, H)
+        last = np.inf
+        for _ in range(max_steps):
+            u, v = u0 + mu * du, v0 + mu * dv
+            uc, vc = np.clip(u, -1, 1), np.clip(v, -1, 1)
+            g = mu * dz - (sx + sy) + sx * uc * uc + sy * vc * vc  # mu dz - z
+            # dg/dmu = dz - dz/dmu; the clamped parts are flat (no slope)
+            slope = dz + (2 * sx) * (uc * (uc == u)) * du + (2 * sy) * (vc * (vc == v)) * dv
+            step = g / slope
+            mu -= step
+            biggest = float(np.abs(step).max(initial=0.0))
+            if biggest <= tol or biggest > 0.5 * last:
+                break
+            last = biggest
         return mu
 
 
@@ -824,12 +821,14 @@ def _sample_plane(grid: RayGrid, plane_from_cam: Pose, sampler: Sampler,
         dv_y, dv_x = np.gradient(v)
         footprint = np.sqrt(np.abs(du_x * dv_y - du_y * dv_x))
         footprint = np.where(h, footprint, np.median(footprint[h]))
-        if sag is not None:
-            mu = np.where(h, sag.ray_offset(u, v, d[..., 0], d[..., 1], dz[r0:r1, c0:c1]), 0)
-            u, v = u + mu * d[..., 0], v + mu * d[..., 1]
-            lam[r0:r1, c0:c1] += mu
         u = np.where(h, u, np.float32(1e9))
         v = np.where(h, v, np.float32(1e9))
+        if sag is not None:  # on the hit samples only (contiguous copies: 2x faster)
+            dx, dy = d[..., 0][h], d[..., 1][h]
+            mu = sag.ray_offset(u[h], v[h], dx, dy, dz[r0:r1, c0:c1][h])
+            u[h] += mu * dx
+            v[h] += mu * dy
+            lam[r0:r1, c0:c1][h] += mu
         tex[r0:r1, c0:c1] = sampler(u, v, footprint)
     if not with_depth:
         return tex, None
