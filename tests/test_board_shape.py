@@ -115,7 +115,8 @@ def test_bundle_jacobian_of_the_sag_equals_central_differences(monkeypatch: pyte
     cams, _ = _truth()
     rng = np.random.default_rng(3)
     obj, rv, tv = _views(4, rng)
-    px = [cams["narrow"].project(sagged_points(obj, SPEC.size_m, [1e-3, -2e-3]) @ rotation_from_rotvec(r)[0].T + t)
+    bent = sagged_points(obj, SPEC.size_m, [1e-3, -2e-3])
+    px = [cams["narrow"].project(bent @ rotation_from_rotvec(r)[0].T + t)
           + rng.normal(0, 0.2, (len(obj), 2)) for r, t in zip(rv, tv, strict=True)]
     obs = Observations.from_views([obj] * 4, px, board_size_m=SPEC.size_m)
     captured = _capture(monkeypatch)

@@ -37,6 +37,34 @@ def intrinsic_names(model: str) -> tuple[str, ...]:
     return ("fx", "fy", "cx", "cy", *DISTORTION_NAMES[model])
 
 
+#: intrinsic parameters (indices into ``fx, fy, cx, cy, distortion``) a model's fit holds at
+#: the start's values: OpenCV's rational terms k4..k6 beside the thin prism, which a lens of
+#: moderate field cannot tell from k1..k3 (the normalised information's condition number is
+#: ~1e10 with them, ~1e2 without: the fit then wanders along them, measured) - OpenCV's own
+#: CALIB_THIN_PRISM_MODEL without CALIB_RATIONAL_MODEL. A file may carry them; it maps so.
+_HELD = {"opencv-thinprism": (9, 10, 11), "opencv-tilted": (9, 10, 11)}
+
+
+def free_intrinsics(model: str) -> np.ndarray:
+    """Indices of the intrinsic parameters a fit of ``model`` solves (the others are held)."""
+    n = 4 + len(DISTORTION_NAMES[model])
+    return np.array([i for i in range(n) if i not in _HELD.get(model, ())], dtype=np.intp)
+
+
+def embed_covariance(cov: np.ndarray, free: np.ndarray, n: int) -> np.ndarray:
+    """(n, n): a covariance over the ``free`` parameters, zero rows and columns for the held."""
+    out = np.zeros((n, n))
+    out[np.ix_(free, free)] = cov
+    return out
+
+
+def _filled(theta0: np.ndarray, free: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``theta0`` with its ``free`` entries set to ``values``."""
+    theta = theta0.copy()
+    theta[free] = values
+    return theta
+
+
 def camera_from_params(model: str, size: tuple[int, int], theta: np.ndarray) -> CameraModel:
     """CameraModel from the solver's intrinsic vector ``[fx, fy, cx, cy, D...]``."""
     K = np.array([[theta[0], 0.0, theta[2]], [0.0, theta[1], theta[3]], [0.0, 0.0, 1.0]])
@@ -340,7 +368,8 @@ def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
     """
     model, size = camera0.model, camera0.image_size
     theta0 = params_from_camera(camera0)
-    n_int = 0 if fix_intrinsics else theta0.size
+    free = np.arange(0) if fix_intrinsics else free_intrinsics(model)
+    n_int = free.size
     if fit_sag and obs.sag_basis is None:
         raise CalibrationError("the board's shape cannot be fitted without its size")
     n_sag = 2 if fit_sag else 0
@@ -349,12 +378,12 @@ def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
     V, M = obs.n_views, obs.view.size
     if M < 4 * V:
         raise CalibrationError(f"too few corners ({M}) for {V} views")
-    x0 = np.concatenate([theta0[:n_int], sag0[:n_sag], np.asarray(rvecs0).ravel(),
+    x0 = np.concatenate([theta0[free], sag0[:n_sag], np.asarray(rvecs0).ravel(),
                          np.asarray(tvecs0).ravel()])
     w = None if weights is None else np.repeat(np.asarray(weights, dtype=np.float64).reshape(M), 2)
 
     def unpack(x: np.ndarray) -> tuple[CameraModel, np.ndarray, np.ndarray, np.ndarray]:
-        cam = camera0 if fix_intrinsics else camera_from_params(model, size, x[:n_int])
+        cam = camera0 if fix_intrinsics else camera_from_params(model, size, _filled(theta0, free, x[:n_int]))
         sag = x[n_int:n_glob] if fit_sag else sag0
         rv = x[n_glob:n_glob + 3 * V].reshape(V, 3)
         tv = x[n_glob + 3 * V:].reshape(V, 3)
@@ -384,7 +413,7 @@ def bundle_adjust(camera0: CameraModel, rvecs0: np.ndarray, tvecs0: np.ndarray,
         # a corner depends on its own view's pose only: (rvec, tvec) -> 6 columns per row
         J_pose = np.concatenate(
             [J_point @ rotated_jacobian(rv, R, RX, obs.view), J_point], axis=2)
-        J_glob = J_intr[:, :, :n_int]
+        J_glob = J_intr[:, :, free]
         if fit_sag:  # d X / d sag_k = R_v e_z basis_k
             J_sag = (J_point @ R[obs.view][:, :, 2:3]) * obs.sag_basis[:, None, :]
             J_glob = np.concatenate([J_glob, J_sag], axis=2)
@@ -515,7 +544,9 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
     ``sag_m`` / ``fit_sag``: the board's shape, one for both cameras (one physical board), held
     or solved as :func:`bundle_adjust` does (``layout["sag"]``, empty when held).
     """
-    n0, n1 = (0, 0) if fix_intrinsics else (params_from_camera(c).size for c in cameras)
+    free = [np.arange(0) if fix_intrinsics else free_intrinsics(c.model) for c in cameras]
+    theta0 = [params_from_camera(c) for c in cameras]
+    n0, n1 = free[0].size, free[1].size
     if fit_sag and any(o.sag_basis is None for o in obs):
         raise CalibrationError("the board's shape cannot be fitted without its size")
     n_sag = 2 if fit_sag else 0
@@ -526,7 +557,7 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
               "rig": slice(n0 + n1, n0 + n1 + 6), "sag": slice(n0 + n1 + 6, n_global),
               "pose_r": slice(n_global, n_global + 3 * n_inst),
               "pose_t": slice(n_global + 3 * n_inst, n_global + 6 * n_inst)}
-    x0 = np.concatenate([params_from_camera(cameras[0])[:n0], params_from_camera(cameras[1])[:n1],
+    x0 = np.concatenate([theta0[0][free[0]], theta0[1][free[1]],
                          rig_rvec0, rig_t0, sag0[:n_sag], pose_rvecs0.ravel(), pose_tvecs0.ravel()])
 
     def sag_of(x: np.ndarray) -> np.ndarray:
@@ -535,8 +566,8 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
     def cams_of(x: np.ndarray) -> list[CameraModel]:
         if fix_intrinsics:
             return list(cameras)
-        return [camera_from_params(cameras[c].model, cameras[c].image_size, x[layout[f"cam{c}"]])
-                for c in (0, 1)]
+        return [camera_from_params(cameras[c].model, cameras[c].image_size,
+                                   _filled(theta0[c], free[c], x[layout[f"cam{c}"]])) for c in (0, 1)]
     inst = [np.asarray(instant_of_view[c])[obs[c].view] for c in (0, 1)]
     M = [o.view.size for o in obs]
     weights = [1.0 / np.asarray(s, dtype=np.float64).reshape(-1, 1) if np.ndim(s) else 1.0 / float(s)
@@ -592,7 +623,7 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
                 dX_dz = R_rig @ dX_dz
             _, J_point, J_intr = cams[c].project_with_jacobians(X_ref)
             if not fix_intrinsics:
-                G[:, :, layout[f"cam{c}"]] = J_intr
+                G[:, :, layout[f"cam{c}"]] = J_intr[:, :, free[c]]
             if c == 1:
                 G[:, :, layout["rig"]] = np.concatenate([J_point @ d_rig_r, J_point], axis=2)
             if fit_sag:

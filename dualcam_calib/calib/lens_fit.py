@@ -34,6 +34,8 @@ from .bundle import (
     Observations,
     bundle_adjust,
     cluster_covariance,
+    embed_covariance,
+    free_intrinsics,
     intrinsics_covariance,
     project_views,
 )
@@ -435,9 +437,11 @@ def sag_covariance(fit: Fit) -> np.ndarray | None:
 
 def _intrinsics_block(fit: Fit, cov: np.ndarray) -> np.ndarray:
     """The intrinsics' block of a covariance over the solve's globals (the sag, when solved,
-    marginalised: it is the block of the joint covariance)."""
+    marginalised: it is the block of the joint covariance), over every intrinsic parameter
+    (zeros for those the model's fit holds, :func:`.bundle.free_intrinsics`)."""
     k = fit.bundle.n_intrinsics
-    return cov[:k, :k]
+    free = free_intrinsics(fit.camera.model)
+    return embed_covariance(cov[:k, :k], free, 4 + fit.camera.distortion.size)
 
 
 def model_covariance(fit: Fit) -> np.ndarray:

@@ -26,15 +26,26 @@ from typing import Any
 import numpy as np
 
 from ..errors import CalibrationError
-from ..geometry.camera import MODEL_N_COEFFS, Monotonicity, check_monotonic
-from .bundle import BundleResult, Observations, bundle_adjust
+from ..geometry.camera import MODEL_N_COEFFS, CameraModel, Monotonicity, check_monotonic
+from .bundle import BundleResult, Observations, bundle_adjust, free_intrinsics
 from .lens_fit import Fit, IntrinsicsOptions, best_start, corner_weights, fit_model, pnp_poses, residual_rms
 from .workers import parallel_map
 
-#: Candidate models of ``auto``, in tie-break order (see ``parsimony``).
-AUTO_MODELS = ("opencv-radtan", "opencv-fisheye", "opencv-rational")
-#: the order the quick costs of ``auto`` are taken in (see _quick_costs)
-_QUICK_ORDER = {"opencv-fisheye": 0, "opencv-rational": 1, "opencv-radtan": 2}
+#: Candidate models of ``auto``, in tie-break order (see ``parsimony``): the textbook families
+#: first, then the lenses outside them (a windshield's thin prism, a tilted sensor, a
+#: decentred fisheye)
+AUTO_MODELS = ("opencv-radtan", "opencv-fisheye", "opencv-rational", "opencv-thinprism",
+               "opencv-tilted", "fisheye-radtan-thinprism")
+#: a model that extends another (its terms plus some, zero: the other) -> that other. It starts
+#: from the other's quick solve and is solved only when its extra terms fit more than noise
+#: there (:func:`_extension_idle`): a lens inside the smaller family costs no time
+EXTENDS = {"opencv-thinprism": "opencv-radtan", "opencv-tilted": "opencv-thinprism",
+           "fisheye-radtan-thinprism": "opencv-fisheye"}
+EXTENSION_F = 4.0
+#: the order the quick costs of ``auto`` are taken in (see _quick_costs); an extension after
+#: the model it extends
+_QUICK_ORDER = {"opencv-fisheye": 0, "opencv-rational": 1, "opencv-radtan": 2, "opencv-thinprism": 3,
+                "opencv-tilted": 4, "fisheye-radtan-thinprism": 5}
 #: held-out error per view: view index -> (sum of squared corner errors, px^2; corners)
 ByView = dict[int, tuple[float, int]]
 
@@ -98,6 +109,16 @@ class ModelChoice:
     #: ``tested`` (M,) every candidate was scored on
     heldout: ByView | None = None
     tested: np.ndarray | None = None
+
+
+def extended(camera: CameraModel, model: str) -> CameraModel:
+    """``camera`` as the ``model`` that extends it (:data:`EXTENDS`): the same camera matrix and
+    coefficients, the extra terms zero (each extension's coefficients begin with those of the
+    model it extends, in OpenCV's order: radtan's 5 lead the thin prism's 12, those the tilted
+    model's 14, KB4's 4 the decentred fisheye's 10)."""
+    D = np.zeros(MODEL_N_COEFFS[model])
+    D[:camera.distortion.size] = camera.distortion
+    return CameraModel(model, camera.width, camera.height, camera.camera_matrix, D)
 
 
 # ------------------------------------------------------------------ held-out error
@@ -225,10 +246,14 @@ def _quick_costs(models: Sequence[str], obs: Observations, size: tuple[int, int]
     failed: dict[str, Candidate] = {}
     for model in sorted(models, key=lambda m: _QUICK_ORDER.get(m, len(_QUICK_ORDER))):
         best_so_far = min((c for c, _ in quick.values()), default=float("inf"))
+        base = EXTENDS.get(model) if len(models) > 1 else None
+        if base is not None and base not in quick:
+            continue  # the model it extends could not even start: nor can it
         try:
-            quick[model] = best_start(model, obs, size,
-                                      others=tuple(r.camera for _, r in quick.values()),
-                                      give_up_above=opt.drop_factor * best_so_far)
+            quick[model] = best_start(
+                model, obs, size, others=tuple(r.camera for _, r in quick.values()),
+                give_up_above=opt.drop_factor * best_so_far,
+                start=None if base is None else extended(quick[base][1].camera, model))
         except CalibrationError as exc:
             if len(models) == 1:
                 raise
@@ -255,11 +280,15 @@ def _fit_contenders(models: Sequence[str], quick: Mapping[str, tuple[float, Bund
     entries: dict[str, Candidate] = {}
     for model in [lead] + [m for m in models if m in quick and m != lead]:
         cost, start = quick[model]
-        entry = Candidate(quick_p90_px=cost, n_params=4 + MODEL_N_COEFFS[model])
+        entry = Candidate(quick_p90_px=cost, n_params=int(free_intrinsics(model).size))
         if cost > opt.drop_factor * q_best:
             entries[model] = replace(entry, skipped=(
                 f"dropped before its solve: quick 90th-percentile error {cost:.3g} px, above "
                 f"{opt.drop_factor:g}x the best ({q_best:.3g} px)"))
+            continue
+        base = EXTENDS.get(model) if len(models) > 1 else None
+        if base is not None and model != lead and (why := _extension_idle(model, base, quick)):
+            entries[model] = replace(entry, skipped=f"dropped before its solve: {why}")
             continue
         try:
             fits[model] = fit_model(model, obs, size, opt, initial=start,
@@ -274,6 +303,36 @@ def _fit_contenders(models: Sequence[str], quick: Mapping[str, tuple[float, Bund
         if len(fits) == 1 and check_first_fit is not None:
             check_first_fit(fits[model])
     return lead, fits, entries
+
+
+def _extension_idle(model: str, base: str, quick: Mapping[str, tuple[float, BundleResult]]) -> str:
+    """Why the extra terms of ``model`` over ``base`` are not worth a solve, or "".
+
+    The nested models' F statistic over their quick solves, ``((S_base - S_model) / dp) /
+    (S_model / (n - p))`` (S the residual sums of squares, n the residuals, p and dp the
+    parameters and the extra ones; ~1 when the extra terms fit only noise), must exceed
+    :data:`EXTENSION_F`: a screen for the held-out test, which decides. A p90 error cannot
+    tell: a thin prism the radtan model misses moves the projection 0.05 px while the noise
+    leaves the error's tail as it was. And it must beat the best model of the families too
+    (a fisheye's extension against radtan on a perspective lens).
+    """
+    def rss(name: str) -> tuple[float, int]:
+        r = quick[name][1].residuals
+        r = r[np.all(np.isfinite(r), axis=1)]
+        return float(np.sum(r * r)), r.size
+
+    s_b, _ = rss(base)
+    s_m, n = rss(model)
+    rival = min((m for m in quick if m not in EXTENDS), key=lambda m: rss(m)[0])
+    dp = int(free_intrinsics(model).size - free_intrinsics(base).size)
+    p = int(quick[model][1].jac.shape[1])
+    f = (s_b - s_m) / dp / max(s_m / max(n - p, 1), 1e-300)
+    if f < EXTENSION_F:
+        return (f"its {dp} terms beyond {base} fit nothing but noise in the quick solve "
+                f"(F = {f:.2f} < {EXTENSION_F:g})")
+    if rival != base and s_m >= rss(rival)[0]:
+        return f"it fits no better than {rival} in the quick solve"
+    return ""
 
 
 class _Contest:

@@ -25,7 +25,15 @@ from ..geometry.camera import CameraModel, check_monotonic
 from ..geometry.poses import Pose, mean_rotation, rotation_from_rotvec, rotvec_from_rotation
 from .analysis import observed_pixels, projection_diff, uncertainty_summary
 from .board_shape import BoardShape
-from .bundle import Observations, RigBundleResult, bundle_adjust, project_views, rig_bundle_adjust
+from .bundle import (
+    Observations,
+    RigBundleResult,
+    bundle_adjust,
+    embed_covariance,
+    free_intrinsics,
+    project_views,
+    rig_bundle_adjust,
+)
 from .detect import Detection, view_problem
 from .intrinsics import IntrinsicsResult
 from .lens_fit import pnp_poses, residual_rms
@@ -345,6 +353,7 @@ def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared:
             rv[v] = rotvec_from_rotation(R)
             tv[v] = t
         cov = sol.covariance[sol.layout[f"cam{c}"], sol.layout[f"cam{c}"]]
+        cov = embed_covariance(cov, free_intrinsics(r.camera.model), r.covariance.shape[0])
         out.append(_with_camera(r, sol.cameras[c], rv, tv, cov, (), shape, sol.sag_m))
     checks = {n: joint_consistency(sep, jnt) for n, sep, jnt in zip(("narrow", "wide"), results, out,
                                                                       strict=True)}
@@ -361,9 +370,13 @@ def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared:
             f"{checks[n]['allowed_rms_px']:.3f} px)" for n in moved)
             + ": it would carry one camera's error into the other; separate calibrations")
     idx = np.concatenate([np.arange(sol.covariance.shape[0])[sol.layout[k]] for k in ("cam0", "cam1", "rig")])
+    # over every intrinsic parameter of both cameras and the rig's 6 (held ones: zeros)
+    kn, kw = (r.covariance.shape[0] for r in results)
+    into = np.concatenate([free_intrinsics(narrow.camera.model), kn + free_intrinsics(wide.camera.model),
+                           kn + kw + np.arange(6)])
     rig = Extrinsics(R_rig, sol.rig_t.copy(), sol.covariance[sol.layout["rig"], sol.layout["rig"]],
                      len(shared), joint_rms, joint=True, separate_rms_px=indiv_rms,
-                     joint_covariance=sol.covariance[np.ix_(idx, idx)])
+                     joint_covariance=embed_covariance(sol.covariance[np.ix_(idx, idx)], into, kn + kw + 6))
     return JointOutcome(out[0], out[1], rig, f"joint: {len(shared)} shared board instants; each "
                         "camera's projection within 2x its uncertainty of its own solution ("
                         + ", ".join(f"{n} {checks[n]['moved_rms_px']:.3f} <= "

@@ -91,6 +91,12 @@ def map_boxes(narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any, b
     return bbox_of_outlines(x, y, b.shape[0])
 
 
+#: about the most nodes :meth:`MappingLUT.build_within` tabulates: a 1920 x 1080 image at an 8 px
+#: step (the sample's table is 107 px apart); a finer table would cost a second or more to build
+#: (and a lens folding inside the image would ask for one at any step)
+MAX_LUT_NODES = 2**15
+
+
 #: Lagrange's cubic through the nodes -1, 0, 1, 2, in the power basis of t in [0, 1]: row k holds
 #: the coefficients of t^0 .. t^3 of node (k - 1)'s weight. On a cell whose 4 x 4 stencil holds
 #: the node values F (rows v, columns u) the interpolant is ``sum C[b, a] v^b u^a`` with
@@ -214,28 +220,35 @@ class MappingLUT:
 
     @classmethod
     def build_within(cls, narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any,
-                     max_error_px: float = 0.0005, coarse_step_px: float = 64.0) -> MappingLUT:
+                     max_error_px: float = 0.0005, coarse_step_px: float = 64.0,
+                     max_nodes: int = MAX_LUT_NODES) -> MappingLUT:
         """The coarsest table whose measured error is at most ``max_error_px``.
 
         Bicubic interpolation of a smooth map errs by ``h^4`` times its fourth derivative, so
         one table's measured error predicts the step that meets the bound: that step (less 10%;
         at most twice ``coarse_step_px``) is built, kept if it meets the bound, and halved
         again in the rare case that it still misses. Tens of milliseconds on a 1920 x 1080
-        narrow image.
+        narrow image. No table has more than about ``max_nodes`` nodes: one that would need
+        more to meet the bound (a huge image, a lens that folds) is not built, and the coarser
+        one comes back with the error it measured, above ``max_error_px`` (the caller keeps the
+        exact chain then).
         """
         if not (isinstance(max_error_px, (int, float, np.floating)) and max_error_px > 0):
             raise InputError(f"max_error_px must be a positive number, got {max_error_px!r}")
-        lut = cls.build(narrow, wide, H_wide_from_narrow, coarse_step_px)
-        step = coarse_step_px
+        finest = max(0.5, float(np.sqrt(narrow.width * narrow.height / max_nodes)))
+        step = max(float(coarse_step_px), finest)
+        lut = cls.build(narrow, wide, H_wide_from_narrow, step)
         if 0.0 < lut.max_error_px < max_error_px:
             grow = min(0.9 * (max_error_px / lut.max_error_px) ** 0.25, 2.0)
             if grow > 1.0:
                 coarser = cls.build(narrow, wide, H_wide_from_narrow, step * grow)
                 if coarser.max_error_px <= max_error_px:
                     lut, step = coarser, step * grow
-        while lut.max_error_px > max_error_px and step > 0.5:
+        while lut.max_error_px > max_error_px:
             ratio = (max_error_px / lut.max_error_px) ** 0.25 if np.isfinite(lut.max_error_px) else 0.5
             step = step * min(0.9 * ratio, 0.5)
+            if step < finest:
+                break
             lut = cls.build(narrow, wide, H_wide_from_narrow, step)
         return lut
 
