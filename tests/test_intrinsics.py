@@ -30,7 +30,7 @@ from dualcam_calib.calib.intrinsics import (
     observations_from_detections,
 )
 from dualcam_calib.calib.lens_fit import fit_model
-from dualcam_calib.calib.model_choice import Candidate
+from dualcam_calib.calib.model_choice import AUTO_MODELS, Candidate
 from dualcam_calib.errors import CalibrationError
 from dualcam_calib.geometry.camera import CameraModel, check_monotonic
 from dualcam_calib.pipeline.metrics import camera_block, camera_report
@@ -236,7 +236,7 @@ def test_auto_selects_a_fisheye_capable_model_for_the_wide_camera(full_detection
     sel = res.model_selection
     print(res.camera.model, sel)
     _check_selection_entries(sel)
-    assert set(sel) == {"opencv-radtan", "opencv-fisheye", "opencv-rational"}
+    assert set(sel) == set(AUTO_MODELS)
     assert res.camera.model in ("opencv-fisheye", "opencv-rational"), sel
     held = sel[res.camera.model].heldout_rms_px
     assert np.isfinite(held) and held < 1.5 * SIGMA * np.sqrt(2), sel

@@ -18,7 +18,13 @@ from test_camera import CAMERAS as OLD_CAMERAS
 from test_lens_models import NEW_CAMERAS
 
 from dualcam_calib.calib import bundle
-from dualcam_calib.calib.bundle import Observations, bundle_adjust, project_views, rig_bundle_adjust
+from dualcam_calib.calib.bundle import (
+    Observations,
+    bundle_adjust,
+    free_intrinsics,
+    project_views,
+    rig_bundle_adjust,
+)
 from dualcam_calib.geometry.camera import CameraModel
 from dualcam_calib.geometry.poses import rotated_jacobian, rotation_from_rotvec
 
@@ -110,7 +116,6 @@ def test_bundle_jacobian_equals_opencv(name: str) -> None:
     rv, tv, obs = _views(cam, rng)
     res = bundle_adjust(cam, rv, tv, obs, max_nfev=0)  # the Jacobian at the start
     J = res.jac
-    n_int = J.globals_.shape[1]
     for v in range(obs.n_views):
         sel = obs.view == v
         rows = np.repeat(sel, 2)
@@ -120,7 +125,8 @@ def test_bundle_jacobian_equals_opencv(name: str) -> None:
             intr, pose = Jcv[:, :8], Jcv[:, 8:14]
         else:  # columns rvec(3), tvec(3), f(2), c(2), distortion
             _, Jcv = cv2.projectPoints(X, rv[v], tv[v], cam.camera_matrix, cam.distortion)
-            intr, pose = Jcv[:, 6:6 + n_int], Jcv[:, :6]
+            intr, pose = Jcv[:, 6:6 + 4 + cam.distortion.size], Jcv[:, :6]
+        intr = intr[:, free_intrinsics(cam.model)]  # the columns a fit of the model solves
         np.testing.assert_allclose(J.globals_[rows], intr, rtol=1e-6, atol=1e-6 * np.abs(intr).max())
         np.testing.assert_allclose(J.blocks[rows], pose, rtol=1e-6, atol=1e-6 * np.abs(pose).max())
 

@@ -9,16 +9,12 @@ Measured when written (errors: RMS projection difference to the truth over the o
 after the best-fit rotation; predicted: the calibration's own projection uncertainty):
     * decentred 125 deg fisheye (p1 = 1.5e-4, p2 = -1e-4 as in issue 26, a thin prism):
       fisheye-radtan-thinprism 0.054 px (predicted 0.054), opencv-fisheye 0.26 px;
-    * 73 deg rational lens + thin prism: opencv-thinprism 0.027 px (0.065), rational 0.22 px;
-    * the same + a 1.8 deg sensor tilt: opencv-tilted 0.065 px (0.066), rational 0.50 px;
-    * the 48 deg narrow lens + thin prism + 1.4 deg tilt: opencv-tilted 0.057 px (predicted
-      0.124), radtan 0.117 px. On so narrow and mild a lens OpenCV's rational terms k4..k6 are
-      nearly degenerate with k1..k3 (condition number of the normalised intrinsic Jacobian ~1e10
-      with them, ~100 without): the fit's error is then only as small as its reported
-      uncertainty says, which is what is asserted here, and the fitted rational terms fold the
-      distortion in an image corner (the calibration warns: a model ``auto`` must not choose).
-      Holding k4..k6 at zero in the solve (OpenCV's CALIB_THIN_PRISM_MODEL without
-      CALIB_RATIONAL_MODEL) would make it well posed.
+    * the 48 deg narrow lens behind a windshield: a thin prism, opencv-thinprism against radtan;
+    * the same + a 1.4 deg sensor tilt, opencv-tilted against radtan.
+The thin-prism and tilted models are fitted with OpenCV's rational terms k4..k6 held at zero
+(CALIB_THIN_PRISM_MODEL without CALIB_RATIONAL_MODEL): free, they are nearly degenerate with
+k1..k3 on a lens of moderate field (condition number of the normalised intrinsic Jacobian
+~1e10 with them, ~100 without) and the fit wandered along them, folding an image corner.
 """
 
 from __future__ import annotations
@@ -28,7 +24,6 @@ import json
 import numpy as np
 import pytest
 from test_intrinsics import N_VIEWS, NOISE_SEED, RIG, SIGMA, camera_poses, synthesize, truth_error
-from test_lens_models import NEW_CAMERAS
 
 from dualcam_calib.calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
 from dualcam_calib.geometry.camera import CameraModel
@@ -37,14 +32,18 @@ from dualcam_calib.report.calibration_plots import plot_distortion, plot_uncerta
 from dualcam_calib.runtime.calibfile import plain_data
 
 N, WIDE = RIG.narrow, RIG.wide
+
+
 # (true camera, poses of which camera of the rig, the in-family model to compare with)
 CASES: dict[str, tuple[CameraModel, str, str]] = {
     "decentred-fisheye": (
         CameraModel("fisheye-radtan-thinprism", WIDE.width, WIDE.height, WIDE.camera_matrix,
                     [*WIDE.distortion, 1.5e-4, -1e-4, 4e-4, -2e-4, 6e-4, 2e-4]),
         "wide", "opencv-fisheye"),
-    "thinprism-73deg": (NEW_CAMERAS["thinprism-wide"], "wide", "opencv-rational"),
-    "tilted-73deg": (NEW_CAMERAS["tilted-wide"], "wide", "opencv-rational"),
+    "thinprism-narrow": (
+        CameraModel("opencv-thinprism", N.width, N.height, N.camera_matrix,
+                    [*N.distortion, 0.0, 0.0, 0.0, 4e-3, -2e-3, -3e-3, 1.5e-3]),
+        "narrow", "opencv-radtan"),
     "tilted-narrow": (
         CameraModel("opencv-tilted", N.width, N.height, N.camera_matrix,
                     [*N.distortion, 0.0, 0.0, 0.0, 4e-3, -2e-3, -3e-3, 1.5e-3, 0.02, -0.015]),
@@ -72,15 +71,16 @@ def test_the_true_lens_is_recovered(fits: dict, name: str) -> None:
     assert own.rms_px == pytest.approx(SIGMA * np.sqrt(2), rel=0.1)  # the residual is the noise
     # no warning (at most one view set aside: its planar pose flips, as with any model)
     assert own.outlier_share < 0.03 and own.fit.view_used.sum() >= N_VIEWS - 1
-    if name != "tilted-narrow":  # there the near-degenerate k4..k6 put a pole in a corner
-        assert own.monotonic.ok and own.warnings == ()
+    assert own.monotonic.ok and own.warnings == ()
     err, pred, fam_err = truth_error(own, truth), own.uncertainty.rms_px, truth_error(fam, truth)
     msg = f"{name}: error {err:.4f} px (predicted {pred:.4f}), {fam.camera.model} {fam_err:.4f} px"
     print(msg)
     assert err < 3 * pred, msg
     assert err < SIGMA, msg
-    if name != "tilted-narrow":  # there the in-family fit is within the noise of the truth too
+    if CASES[name][1] == "wide":  # on a narrow lens radtan's decentring absorbs much of a prism
         assert fam_err > 3 * err, msg
+    else:
+        assert fam_err > err, msg
 
 
 def test_camera_block_and_report_figures(fits: dict) -> None:

@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import pytest
 
-from dualcam_calib.calib.analysis import observed_pixels, projection_diff
+from dualcam_calib.calib.analysis import observed_pixels, projection_diff, uncertainty_summary
 from dualcam_calib.calib.bundle import (
     Observations,
     bundle_adjust,
@@ -35,7 +35,7 @@ from dualcam_calib.calib.bundle import (
 )
 from dualcam_calib.calib.detect import Detection, detect_images, detect_in_image
 from dualcam_calib.calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
-from dualcam_calib.calib.lens_fit import fit_model, pnp_poses
+from dualcam_calib.calib.lens_fit import fit_model, model_covariance, pnp_poses
 from dualcam_calib.geometry.camera import CameraModel
 from dualcam_calib.io.targets import CharucoSpec, ChessboardSpec
 
@@ -157,8 +157,11 @@ def test_stereo_left_our_detector_against_opencv_reference(left_default, left_pl
         assert _k_l1(res.camera, OPENCV_K) < OPENCV_K_L1_TOL
         np.testing.assert_allclose(_k_vector(res.camera), OPENCV_K[[0, 1, 0, 1], [0, 1, 2, 2]],
                                    atol=1.5)
+    # the views' spread (cluster-robust; 13 views for 9 parameters, shrunk towards the weights'
+    # prediction): sigma_c ~0.9 px, sigma_f ~0.5 px - OpenCV's and Bouguet's cx differ by 1.9
+    # px (test_stereo_left_against_bouguet), two of these sigmas; the weights alone said 0.5 px
     std = left_default.std()
-    assert max(std["fx"], std["fy"], std["cx"], std["cy"]) < 0.6
+    assert max(std["fx"], std["fy"]) < 0.6 and max(std["cx"], std["cy"]) < 1.0
     # RMS: it measures the detector's noise, not the solver (which the previous test checks to
     # 1e-5 px). Raw findChessboardCornersSB corners fit these images at ~0.256 px, the reference
     # procedure's (findChessboardCorners + cornerSubPix 5x5) at 0.196 px; the package's symmetry
@@ -283,21 +286,20 @@ def test_fisheye_default_options(fisheye_detections):
                                rtol=1.5e-3)
 
 
-def test_fisheye_cross_validation_is_the_headline_when_larger(fisheye_detections):
-    # two halves of 17 views differ by 1.28 px RMS where their covariances predict 0.49 px
-    # (ratio 2.6 pooled over 4 splits, measured): the data show more than twice the spread the
-    # model-trusting covariance does, so the headline is the propagated 0.26 px scaled by that
-    # ratio (0.66 px), and says which it is
+def test_fisheye_views_covariance_agrees_with_cross_validation(fisheye_detections):
+    # OpenCV's real fisheye corners, 34 views: the weights' covariance (one noise level, the
+    # residual's) is 2.6x too small - two halves of 17 views differ by 1.28 px RMS where it
+    # predicts 0.49 px (measured before issue 25). The views' own spread (cluster-robust,
+    # tests/mc.py checks it is a 1-sigma) predicts the halves' difference: ratio 0.86
     res = calibrate_intrinsics(fisheye_detections, FISHEYE_SIZE,
                                IntrinsicsOptions(model="opencv-fisheye"))
     cv = res.cross_validation
     assert cv is not None and cv.views == (17, 17)
+    assert 0.6 < cv.ratio < 1.4
+    weights_only = uncertainty_summary(res.camera, model_covariance(res.fit), res.coverage).rms_px
     prop = res.uncertainty.rms_px
-    assert 0.1 < prop < cv.uncertainty_rms_px < 1.0
-    assert 1.5 < cv.ratio < 4.0
-    assert cv.uncertainty_rms_px == pytest.approx(cv.ratio * prop)
-    assert res.headline_uncertainty_px == cv.uncertainty_rms_px
-    assert res.headline_source == "cross-validation"
+    assert 0.1 < weights_only < prop / 2 < 1.0
+    assert res.headline_uncertainty_px == max(prop, cv.uncertainty_rms_px)
 
 
 # =============================================================== zhang1998

@@ -461,7 +461,18 @@ def cluster_covariance(jac: BlockJacobian, r: np.ndarray) -> np.ndarray:
     a direction nearly alone, as the rational model's nearly collinear coefficients do (3x too
     large there, measured).
     """
-    A_b, g_b = jac.block_evidence(r)
+    return _cr2(*_informative(*jac.block_evidence(r)))
+
+
+def _informative(A_b: np.ndarray, g_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The blocks that say something of the global parameters (an instant that only the
+    camera without free globals saw is no sample of them)."""
+    said = np.any(A_b != 0.0, axis=(1, 2))
+    return A_b[said], g_b[said]
+
+
+def _cr2(A_b: np.ndarray, g_b: np.ndarray) -> np.ndarray:
+    """:func:`cluster_covariance` from the blocks' information and scores."""
     A = A_b.sum(axis=0)
     d = np.sqrt(np.clip(np.diag(A), 1e-300, None))  # Jacobi scaling, as scaled_inverse
     scale = np.outer(d, d)
@@ -476,6 +487,25 @@ def cluster_covariance(jac: BlockJacobian, r: np.ndarray) -> np.ndarray:
         meat += np.outer(adj, adj)
     bread = inv_root @ inv_root
     return (bread @ meat @ bread) / scale
+
+
+def solve_covariance(jac: BlockJacobian, r: np.ndarray, model: np.ndarray) -> np.ndarray:
+    """The covariance a solve reports: the cluster-robust one (:func:`cluster_covariance`)
+    shrunk towards ``model``, the one its weights predict, by the clusters' share of evidence.
+
+    The cluster estimate is unbiased whatever the weights, but it is estimated from B blocks
+    (views, instants) for G parameters: about ``B - G`` degrees of freedom, so with a dozen
+    views it can be far too small in some direction (a real capture of 13 views: the principal
+    point's 1-sigma halved, measured). The model's is exact when the weights are right and
+    has the residual's many degrees of freedom. The report is
+    ``w C_cluster + (1 - w) C_model``, ``w = (B - G) / B`` clipped to [0, 1]: with many views
+    the data's own spread, with as few views as parameters the weights' prediction.
+    """
+    A_b, g_b = _informative(*jac.block_evidence(r))
+    w = float(np.clip((A_b.shape[0] - model.shape[0]) / max(A_b.shape[0], 1), 0.0, 1.0))
+    if w == 0.0:
+        return model
+    return w * _cr2(A_b, g_b) + (1.0 - w) * model
 
 
 def intrinsics_covariance(result: BundleResult, sigma_px: float) -> np.ndarray:
@@ -504,10 +534,10 @@ class RigBundleResult:
     ``pose_rvecs``/``pose_tvecs`` (I, 3) are ``ref_from_board`` per instant; ``rig_rvec``,
     ``rig_t`` give ``cam1_from_ref``; ``residuals[c]`` (M_c, 2) px (unweighted);
     ``covariance`` is the covariance of the global parameters (``layout``'s ``cam0``, ``cam1``
-    and ``rig``) with the poses marginalised, from the spread of the instants' evidence
-    (:func:`cluster_covariance`: an instant is a board pose both cameras share, the unit whose
-    errors are independent); ``model_covariance`` the same from the weights alone
-    (``(J^T W J)^-1``: right when each camera's corners have the noise ``sigma_px`` says);
+    and ``rig``) with the poses marginalised (:func:`solve_covariance`: the spread of the
+    instants' evidence, an instant being a board pose both cameras share, the unit whose
+    errors are independent, shrunk towards ``model_covariance``, the weights' prediction
+    ``s^2 (J^T W J)^-1`` at the weighted residuals' scale s);
     ``n_params`` counts every parameter.
     """
 
@@ -637,9 +667,12 @@ def rig_bundle_adjust(cameras: tuple[CameraModel, CameraModel],
 
     res = levenberg_marquardt(fun, jac, x0, max_iter=max_nfev)
     x = res.x
-    # the poses' blocks are marginalised in both
-    model = np.linalg.pinv(res.jac.marginal_information())
-    cov = cluster_covariance(res.jac, _solved_rows(res.fun))
+    # the poses' blocks are marginalised in both; the weights' prediction at the weighted
+    # residuals' own scale (1 when the corner sigmas are right)
+    rows = _solved_rows(res.fun)
+    scale2 = float(rows @ rows) / max(rows.size - x.size, 1)
+    model = scale2 * np.linalg.pinv(res.jac.marginal_information())
+    cov = solve_covariance(res.jac, rows, model)
     cams = tuple(cams_of(x))
     r = residuals(x)
     return RigBundleResult(cams, x[layout["rig"]][:3].copy(), x[layout["rig"]][3:].copy(),

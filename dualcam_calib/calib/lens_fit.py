@@ -33,11 +33,12 @@ from .bundle import (
     BundleResult,
     Observations,
     bundle_adjust,
-    cluster_covariance,
     embed_covariance,
     free_intrinsics,
     intrinsics_covariance,
     project_views,
+    scaled_inverse,
+    solve_covariance,
 )
 
 _FOV_SEEDS_DEG = (90.0, 125.0, 60.0, 160.0, 40.0, 190.0)
@@ -205,11 +206,31 @@ def _fov_seed(size: tuple[int, int], hfov_deg: float, model: str) -> CameraModel
     return CameraModel(model, w, h, K, np.zeros(MODEL_N_COEFFS[model]))
 
 
+#: a model that extends another (its terms plus some; the extra ones zero: the other) -> that
+#: other (:func:`extended`)
+EXTENDS = {"opencv-thinprism": "opencv-radtan", "opencv-tilted": "opencv-thinprism",
+           "fisheye-radtan-thinprism": "opencv-fisheye"}
+
+
+def extended(camera: CameraModel, model: str) -> CameraModel:
+    """``camera`` as the ``model`` that extends it (:data:`EXTENDS`): the same camera matrix and
+    coefficients, the extra terms zero (each extension's coefficients begin with those of the
+    model it extends, in OpenCV's order: radtan's 5 lead the thin prism's 12, those the tilted
+    model's 14, KB4's 4 the decentred fisheye's 10)."""
+    D = np.zeros(MODEL_N_COEFFS[model])
+    D[:camera.distortion.size] = camera.distortion
+    return CameraModel(model, camera.width, camera.height, camera.camera_matrix, D)
+
+
 def _starts(model: str, obs: Observations, size: tuple[int, int],
             others: Sequence[CameraModel]) -> Iterator[CameraModel]:
     """Candidate starting cameras for ``model``, best guesses first (lazily: the caller stops
     at the first that converges, and each OpenCV start costs a solve)."""
-    if model in FISHEYE_MODELS:
+    if (base := EXTENDS.get(model)) is not None:
+        # the model it extends starts where it does (OpenCV's solver for it is the robust one)
+        # and the extra terms start at zero
+        yield from (extended(cam, model) for cam in _starts(base, obs, size, ()))
+    elif model in FISHEYE_MODELS:
         for hfov in _FOV_SEEDS_DEG:
             cam = _opencv_start(model, obs, size, _fov_seed(size, hfov, model))
             if cam is not None:
@@ -412,18 +433,26 @@ def _reweight(model: str, z: np.ndarray, keep: np.ndarray, view_used: np.ndarray
 
 def fit_covariance(fit: Fit) -> np.ndarray:
     """Covariance (K, K) of a fit's intrinsics, in :func:`.bundle.intrinsic_names` order: every
-    covariance of a fitted camera is formed here.
+    covariance of a fitted camera is formed here (the board poses, and the board's shape when
+    it was solved, marginalised).
 
-    From the spread of the views' own evidence (:func:`.bundle.cluster_covariance`, the views
-    the units, each board pose marginalised), not from the weights: the weighted solve's
-    ``scale^2 (J^T W J)^-1`` (:func:`model_covariance`) is right only when every corner's noise
-    is its detector sigma times one common factor. Real corners are not so: their scatter is
-    flatter than the detector's sigmas (the weights favour corners that are not that much
-    better), and with wrong weights the estimator's covariance is the sandwich, not the
-    inverse information [White, Econometrica 1980]; measured on exact corners with such noise,
-    the model's covariance is 1.23x too small in RMS projection error, the views' 1.10x.
+    The weights' prediction ``scale^2 (J^T W J)^-1`` (:func:`model_covariance`) is right only
+    when every corner's noise is its detector sigma times one common factor. Real corners are
+    not so: their scatter is flatter than the detector's sigmas (the weights favour corners
+    that are not that much better), and with wrong weights an estimator's covariance is the
+    sandwich, not the inverse information [White, Econometrica 1980]. So the views' own spread
+    (:func:`.bundle.cluster_covariance`, each view a unit) is taken, shrunk towards the weights'
+    prediction as views are few (:func:`.bundle.solve_covariance`). Measured on exact corners
+    whose true scatter is flat while the detector's sigmas spread by 2x (tests/mc.py, 60
+    draws): the weights' prediction is 1.30x too small in RMS projection error.
     """
-    return _intrinsics_block(fit, cluster_covariance(fit.bundle.jac, fit.bundle.weighted))
+    return _intrinsics_block(fit, _globals_covariance(fit))
+
+
+def _globals_covariance(fit: Fit) -> np.ndarray:
+    """Covariance over the fit's solved globals (free intrinsics, then the sag when solved)."""
+    return solve_covariance(fit.bundle.jac, fit.bundle.weighted,
+                            fit.scale**2 * scaled_inverse(fit.bundle.jac.marginal_information()))
 
 
 def sag_covariance(fit: Fit) -> np.ndarray | None:
@@ -432,7 +461,7 @@ def sag_covariance(fit: Fit) -> np.ndarray | None:
     if fit.sag_m is None or fit.bundle.jac.globals_.shape[1] <= fit.bundle.n_intrinsics:
         return None
     k = fit.bundle.n_intrinsics
-    return cluster_covariance(fit.bundle.jac, fit.bundle.weighted)[k:k + 2, k:k + 2]
+    return _globals_covariance(fit)[k:k + 2, k:k + 2]
 
 
 def _intrinsics_block(fit: Fit, cov: np.ndarray) -> np.ndarray:

@@ -26,9 +26,19 @@ from typing import Any
 import numpy as np
 
 from ..errors import CalibrationError
-from ..geometry.camera import MODEL_N_COEFFS, CameraModel, Monotonicity, check_monotonic
+from ..geometry.camera import Monotonicity, check_monotonic
 from .bundle import BundleResult, Observations, bundle_adjust, free_intrinsics
-from .lens_fit import Fit, IntrinsicsOptions, best_start, corner_weights, fit_model, pnp_poses, residual_rms
+from .lens_fit import (
+    EXTENDS,
+    Fit,
+    IntrinsicsOptions,
+    best_start,
+    corner_weights,
+    extended,
+    fit_model,
+    pnp_poses,
+    residual_rms,
+)
 from .workers import parallel_map
 
 #: Candidate models of ``auto``, in tie-break order (see ``parsimony``): the textbook families
@@ -36,11 +46,9 @@ from .workers import parallel_map
 #: decentred fisheye)
 AUTO_MODELS = ("opencv-radtan", "opencv-fisheye", "opencv-rational", "opencv-thinprism",
                "opencv-tilted", "fisheye-radtan-thinprism")
-#: a model that extends another (its terms plus some, zero: the other) -> that other. It starts
-#: from the other's quick solve and is solved only when its extra terms fit more than noise
-#: there (:func:`_extension_idle`): a lens inside the smaller family costs no time
-EXTENDS = {"opencv-thinprism": "opencv-radtan", "opencv-tilted": "opencv-thinprism",
-           "fisheye-radtan-thinprism": "opencv-fisheye"}
+#: an extension of another model (:data:`.lens_fit.EXTENDS`) starts from the other's quick
+#: solve and is solved only when its extra terms fit more than noise there
+#: (:func:`_extension_idle`): a lens inside the smaller family costs no time
 EXTENSION_F = 4.0
 #: the order the quick costs of ``auto`` are taken in (see _quick_costs); an extension after
 #: the model it extends
@@ -109,16 +117,6 @@ class ModelChoice:
     #: ``tested`` (M,) every candidate was scored on
     heldout: ByView | None = None
     tested: np.ndarray | None = None
-
-
-def extended(camera: CameraModel, model: str) -> CameraModel:
-    """``camera`` as the ``model`` that extends it (:data:`EXTENDS`): the same camera matrix and
-    coefficients, the extra terms zero (each extension's coefficients begin with those of the
-    model it extends, in OpenCV's order: radtan's 5 lead the thin prism's 12, those the tilted
-    model's 14, KB4's 4 the decentred fisheye's 10)."""
-    D = np.zeros(MODEL_N_COEFFS[model])
-    D[:camera.distortion.size] = camera.distortion
-    return CameraModel(model, camera.width, camera.height, camera.camera_matrix, D)
 
 
 # ------------------------------------------------------------------ held-out error
