@@ -3,6 +3,12 @@
 ``small_capture`` (seed 21) is the main test capture. ``same_rig_capture`` is another capture of
 the same rig (rig seed 21, other poses, textures and noise); ``knocked_capture`` is one more of
 that rig with the wide camera turned by 0.3 deg about its vertical axis after calibration.
+
+The fast tier: every test that renders or calibrates a whole capture is marked ``slow``
+(``python -m pytest -m "not slow"`` leaves them out). A test is marked when it uses, directly or
+through other fixtures, one of :data:`SLOW_FIXTURES` or of its module's own ``SLOW_FIXTURES``
+(:func:`pytest_collection_modifyitems`); a test that renders or calibrates inline carries
+``@pytest.mark.slow`` itself.
 """
 
 from __future__ import annotations
@@ -17,6 +23,19 @@ from typing import Any
 import pytest
 
 from dualcam_calib.sim.render import SimOptions, write_capture
+
+#: the session fixtures here that render or calibrate a whole capture (a minute or more each)
+SLOW_FIXTURES = frozenset({"small_capture", "same_rig_capture", "knocked_capture", "small_calibrated",
+                           "same_rig_calibrated", "sample_cli"})
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark ``slow`` every test whose fixture closure holds a fixture that renders or calibrates:
+    one of :data:`SLOW_FIXTURES`, or one its module names in its own ``SLOW_FIXTURES``."""
+    for item in items:
+        slow = SLOW_FIXTURES | getattr(getattr(item, "module", None), "SLOW_FIXTURES", frozenset())
+        if slow.intersection(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
 
 
 def made_once(tmp_path_factory: pytest.TempPathFactory, name: str, make: Callable[[Path], Any]) -> Any:

@@ -27,6 +27,8 @@ from dualcam_calib.sim.render import DEFAULT_TARGET, SimOptions, board_poses, wr
 MODELS = {"narrow": "opencv-radtan", "wide": "opencv-fisheye"}
 DEFAULTS = IntrinsicsOptions()
 runner = CliRunner()
+#: this module's fixtures that render or calibrate a whole capture (marked slow by conftest.py)
+SLOW_FIXTURES = frozenset({"head_on_capture"})
 
 
 def head_on_poses(name: str, n: int, max_tilt_deg: float) -> list[tuple[np.ndarray, np.ndarray]]:

@@ -41,6 +41,8 @@ from dualcam_calib.sim.render import RigTruth, load_ground_truth, make_rig
 ROOT = Path(__file__).resolve().parents[1]
 CORPUS = ROOT / "tests" / "corpus"
 RIGSIM = ROOT.parent / "shared" / "tools" / "rigsim"
+#: this module's fixtures that render or calibrate a whole capture (marked slow by conftest.py)
+SLOW_FIXTURES = frozenset({"rigsim_calibrated"})
 RANGE = (20.0, 200.0)
 
 

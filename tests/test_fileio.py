@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import signal
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -77,12 +78,26 @@ def test_a_symlinked_folder_is_replaced_behind_its_link(tmp_path: Path) -> None:
     assert sorted(p.name for p in tmp_path.iterdir()) == ["latest", "out"]
 
 
-def test_signals_are_held_until_the_block_ends(tmp_path: Path) -> None:
+@pytest.fixture
+def python_sigint() -> Iterator[None]:
+    """Python's own SIGINT handler for the test, the inherited one back after it: a shell
+    without job control starts background jobs with SIGINT ignored, and an ignored signal
+    stays ignored once :func:`fileio.signals_held` hands it back."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        # None: a handler set outside Python, which Python cannot reinstate; the default then
+        signal.signal(signal.SIGINT, signal.SIG_DFL if previous is None else previous)
+
+
+def test_signals_are_held_until_the_block_ends(tmp_path: Path, python_sigint: None) -> None:
     done = []
     with pytest.raises(KeyboardInterrupt), fileio.signals_held():
         os.kill(os.getpid(), signal.SIGINT)
         done.append("renamed")  # still runs: the signal waits for the block to end
     assert done == ["renamed"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handed back
 
 
 def test_atomic_write_files_writes_all_or_nothing(tmp_path: Path) -> None:

@@ -53,6 +53,8 @@ from dualcam_calib.sim.render import (
 NORMAL = np.array([0.0, 0.0, 1.0])
 DEPTH_M = 25.0
 runner = CliRunner()
+#: this module's fixtures that render or calibrate a whole capture (marked slow by conftest.py)
+SLOW_FIXTURES = frozenset({"facade_capture"})
 
 
 # ------------------------------------------------------------------ helpers
@@ -317,6 +319,7 @@ def test_rendered_facade_pole_lighting_scene(facade_capture: dict, facade_fits: 
     assert np.median(np.linalg.norm(res.transfer_px[pole], axis=1)) > 1.5
 
 
+@pytest.mark.slow  # its fixtures, taken by name, render and fit the small capture
 @pytest.mark.parametrize("scene", ["plain", "facade"])
 def test_prior_guided_fit_agrees_with_unguided(scene: str, request: pytest.FixtureRequest) -> None:
     fits = request.getfixturevalue("small_fits" if scene == "plain" else "facade_fits")

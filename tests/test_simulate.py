@@ -21,6 +21,8 @@ from dualcam_calib.sim.render import (
 
 # seeds used by tests; the sample capture and acceptance runs use others
 SEED = 11
+#: this module's fixtures that render or calibrate a whole capture (marked slow by conftest.py)
+SLOW_FIXTURES = frozenset({"rendered"})
 
 
 @pytest.fixture(scope="module")
@@ -123,6 +125,7 @@ def test_render_is_deterministic_for_a_seed() -> None:
     assert not np.array_equal(a["boards/wide/0000.jpg"], c["boards/wide/0000.jpg"])
 
 
+@pytest.mark.slow  # renders and writes a capture
 def test_written_capture_loads_and_ground_truth_parses(tmp_path) -> None:
     out = tmp_path / "cap"
     opt = SimOptions(seed=5, n_boards=2, n_scenes=1, supersample=1, jpeg_quality=0)

@@ -14,6 +14,8 @@ from dualcam_calib.errors import DualcamError
 from dualcam_calib.sim.render import SimOptions, load_ground_truth, render_capture
 
 BASE = {"seed": 5, "n_boards": 0, "n_scenes": 1, "supersample": 1}
+#: this module's fixtures that render or calibrate a whole capture (marked slow by conftest.py)
+SLOW_FIXTURES = frozenset({"plain", "facade", "pole", "lit"})
 # Mean grey of each of 6 x 8 blocks of the images of SimOptions(**BASE), as the renderer made
 # them before the scene options were added (opencv 5.1.0, numpy 2.4.6). Not a hash of the bytes:
 # the float rounding of numpy's and OpenCV's SIMD kernels differs between CPUs (one machine's

@@ -38,6 +38,8 @@ from dualcam_calib.io.video import Pairing, paired_frames, probe_video
 from dualcam_calib.sim.render import DEFAULT_TARGET, SimOptions, write_capture
 
 runner = CliRunner()
+#: this module's fixtures that render or calibrate a whole capture (marked slow by conftest.py)
+SLOW_FIXTURES = frozenset({"source"})
 BLURRED = (3, 12, 21, 30, 39, 48, 57)
 MODELS = {"narrow": "opencv-radtan", "wide": "opencv-fisheye"}
 
