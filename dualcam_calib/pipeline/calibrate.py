@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -104,21 +105,28 @@ def solve_intrinsics(capture: Capture, camera: str, dets: list[Detection],
 def run_rig_intrinsics(capture: Capture, cache_dir: Path | None,
                        progress: Callable[[str, Path, bool], None] | None = None,
                        models: dict[str, str] | None = None, joint: bool = True,
-                       detections: dict[str, list[Detection]] | None = None) -> JointOutcome:
+                       detections: dict[str, list[Detection]] | None = None,
+                       timings: dict[str, float] | None = None) -> JointOutcome:
     """Both cameras' intrinsics; refined jointly through the rig when boards are shared.
 
     ``progress(camera, path, cached)`` reports detection. ``models`` overrides rig.yaml's hints.
     The outcome says whether the joint solution was kept, and why (or why not). The wide
     camera's solve runs in a second process (it starts during the detection) beside the
     narrow one's here. ``detections``: a dict that receives each camera's detections (for
-    :func:`run_homography`, which then need not detect again).
+    :func:`run_homography`, which then need not detect again); ``timings``: one that receives
+    the wall seconds of ``detection`` (both cameras), ``intrinsic_solves`` (both, at once) and
+    ``joint_refinement``.
     """
+    times = timings if timings is not None else {}
     worker = SubprocessWorker.start() if worker_count() > 1 else None
     try:
+        t0 = time.perf_counter()
         dets = detections if detections is not None else {}
         for cam in CAMERAS:
             cb = (lambda p, c, cam=cam: progress(cam, p, c)) if progress is not None else None
             dets[cam] = _detections(capture, cam, cache_dir, cb)
+        t1 = time.perf_counter()
+        times["detection"] = t1 - t0
 
         def one(cam: str) -> IntrinsicsResult:
             model = (models or {}).get(cam) or capture.rig.cameras[cam].model
@@ -126,13 +134,17 @@ def run_rig_intrinsics(capture: Capture, cache_dir: Path | None,
                                     worker if cam == "wide" else None)
 
         results = dict(zip(CAMERAS, parallel_map(one, CAMERAS), strict=True))
+        times["intrinsic_solves"] = time.perf_counter() - t1
     finally:
         if worker is not None:
             worker.close()
     if not joint:
         return JointOutcome(results["narrow"], results["wide"], None,
                             "joint refinement not asked for: separate calibrations")
-    return refine_jointly(results["narrow"], results["wide"])
+    t2 = time.perf_counter()
+    outcome = refine_jointly(results["narrow"], results["wide"])
+    times["joint_refinement"] = time.perf_counter() - t2
+    return outcome
 
 
 def scene_pair_problem(narrow: np.ndarray, wide: np.ndarray) -> str:
@@ -299,6 +311,8 @@ def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
     """
     from .. import __version__
 
+    start = time.perf_counter()
+    timings: dict[str, float] = {}
     say = progress or (lambda _s, _m, _f: None)
     n_boards = {cam: len(capture.boards[cam]) for cam in ("narrow", "wide")}
     done = {"narrow": 0, "wide": 0}
@@ -313,18 +327,21 @@ def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
     # interpreter lock) runs beside the solves (which hold it much of the time)
     stop = threading.Event()
     pre = ThreadPoolExecutor(max_workers=1)
-    scene = pre.submit(scene_features, capture, cache_dir, homography_options, stop.is_set)
+    scene = pre.submit(_timed, timings, "scene_features", scene_features, capture, cache_dir,
+                       homography_options, stop.is_set)
     try:
         dets: dict[str, list[Detection]] = {}
-        joint = run_rig_intrinsics(capture, cache_dir, detected, detections=dets)
+        joint = run_rig_intrinsics(capture, cache_dir, detected, detections=dets, timings=timings)
         intr = {"narrow": joint.narrow, "wide": joint.wide}
         say("homography", "SIFT matching and robust fit", 0.0)
+        t_homography = time.perf_counter()
         stage = run_homography(capture, intr["narrow"].camera, intr["wide"].camera, cache_dir,
                                homography_options, depth_range_m, extrinsics=joint.rig,
                                progress=lambda msg: say("homography", msg, 0.5),
                                covariances=(headline_covariance(intr["narrow"]),
                                             headline_covariance(intr["wide"])),
                                scene=_scene_or_none(scene), detections=dets)
+        timings["homography"] = time.perf_counter() - t_homography
     finally:
         stop.set()
         pre.shutdown(wait=False, cancel_futures=True)
@@ -338,7 +355,17 @@ def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
         ext_final.t_wide_from_narrow_m if ext_final is not None else None,
         extra, quality, stage.choice.depth_range_m)
     say("done", "calibration complete", 1.0)
-    return RigCalibrationRun(capture, joint, stage, cal)
+    timings["total"] = time.perf_counter() - start
+    return RigCalibrationRun(capture, joint, stage, cal, timings)
+
+
+def _timed(timings: dict[str, float], name: str, fn: Callable[..., Any], *args: Any) -> Any:
+    """``fn(*args)``, its wall seconds put in ``timings[name]``."""
+    t0 = time.perf_counter()
+    try:
+        return fn(*args)
+    finally:
+        timings[name] = time.perf_counter() - t0
 
 
 def _scene_or_none(future: Any) -> ScenePairs | None:

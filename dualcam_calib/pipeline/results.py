@@ -3,7 +3,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 from ..calib.homography import HomographyChoice, HomographyResult
@@ -27,12 +28,18 @@ class HomographyStage:
 
 @dataclass(frozen=True, eq=False)
 class RigCalibrationRun:
-    """The whole-rig calibration: every stage's result and the calibration file."""
+    """The whole-rig calibration: every stage's result and the calibration file.
+
+    ``timings``: wall seconds per stage as :func:`.calibrate.run_calibration` measured them
+    (``scene_features`` runs beside the intrinsics, so the stages overlap; ``total`` is the
+    whole call). Not part of any output file.
+    """
 
     capture: Capture
     joint: JointOutcome
     homography: HomographyStage
     calibration: CalibrationFile
+    timings: Mapping[str, float] = field(default_factory=dict)
 
     @property
     def intrinsics(self) -> dict[str, IntrinsicsResult]:
