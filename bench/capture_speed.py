@@ -3,8 +3,8 @@
     python bench/capture_speed.py [DWELL]
 
 Two MPEG-4 videos (1920 x 1080, 30 fps) are made from a rendered capture (rig seed 0, 30 board
-instants) by the test suite's writer (tests/videos.py: each pose held DWELL frames, default 12,
-then 6 frames of fast motion). On both cores, with nothing else running:
+instants) by ``dualcam_calib.sim.videos``, the test suite's writer: each pose held DWELL frames
+(default 12), then 6 frames of fast motion. On both cores, with nothing else running:
 
 * baseline: ``select_board_frames`` (what ``extract`` runs: read both videos, detect in every
   3rd pair, keep by the rules);
@@ -32,14 +32,12 @@ from pathlib import Path
 
 from common import rendered_capture
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from videos import write_board_videos
-
 from dualcam_calib.calib.selection import BoardSelection, select_board_frames
 from dualcam_calib.io.capture import load_rig
 from dualcam_calib.io.video import open_source, probe_video
 from dualcam_calib.pipeline.live import CaptureOptions, LiveStatus, run_capture
 from dualcam_calib.report.live_page import PageBackend, PageServer
+from dualcam_calib.sim.videos import write_board_videos
 
 
 def baseline(narrow: Path, wide: Path, rig_yaml: Path) -> dict[str, float]:

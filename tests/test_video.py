@@ -1,6 +1,6 @@
 """``dualcam-calib extract``: synchronised, selected frames from a rig's two videos.
 
-The board videos are made from rendered captures of one rig (tests/videos.py): 64 poses (the
+The board videos are made from rendered captures of one rig (``sim/videos.py``): 64 poses (the
 16 + 16 of the shared ``small_capture`` and ``same_rig_capture`` and 32 rendered here), each held
 for 11 frames and then left in 5 frames of fast motion: 1,019 frames per camera, MPEG-4
 compressed. Seven poses are held motion-blurred.
@@ -18,7 +18,6 @@ import numpy as np
 import pytest
 import yaml
 from typer.testing import CliRunner
-from videos import motion_blur, write_board_videos, write_code_video
 
 from dualcam_calib.calib.analysis import projection_diff
 from dualcam_calib.calib.detect import detect_images
@@ -36,6 +35,7 @@ from dualcam_calib.geometry.camera import CameraModel
 from dualcam_calib.io.capture import load_capture
 from dualcam_calib.io.video import Pairing, paired_frames, probe_video
 from dualcam_calib.sim.render import DEFAULT_TARGET, SimOptions, write_capture
+from dualcam_calib.sim.videos import motion_blur, write_board_videos, write_code_video
 
 runner = CliRunner()
 #: this module's fixtures that render or calibrate a whole capture (marked slow by conftest.py)

@@ -1,4 +1,5 @@
-"""Test videos made from rendered captures: a board that dwells at each pose, then moves on.
+"""Videos made from rendered captures, for tests and benchmarks: a board that dwells at each
+pose, then moves on.
 
 Each pose of a rendered capture is held for ``dwell`` frames (fresh sensor noise on every frame,
 as a real camera gives), then the board "moves" to the next pose over ``transition`` frames
