@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from typer.testing import CliRunner
 
 from dualcam_calib import __version__
@@ -30,6 +31,7 @@ def test_python_dash_m_runs_the_same_cli() -> None:
     assert out.stdout.strip() == f"dualcam-calib {__version__}"
 
 
+@pytest.mark.slow  # renders and writes a capture
 def test_simulate_then_inspect(tmp_path: Path) -> None:
     out = tmp_path / "cap"
     args = ["simulate", str(out), "--seed", "9", "--n-boards", "1", "--n-scenes", "1",
