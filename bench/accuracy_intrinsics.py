@@ -6,8 +6,9 @@ For every seed a capture is rendered (once, under $DUALCAM_BENCH_WORK or /tmp/du
 seed 303 with strong distortion, more noise and blur), both cameras are calibrated by
 dualcam-calib (refined corners, robust bundle adjustment, the true lens model forced so the
 comparison is like for like; then the joint refinement of both cameras through the rig; the
-model ``auto`` would pick is reported too) and by plain OpenCV on OpenCV's own ChArUco
-detections (only views with a 2-D spread of corners, so that calibrateCamera runs).
+model ``auto`` would pick is reported too) and by the plain OpenCV baseline of ``baselines.py``
+(OpenCV's own ChArUco corners, the views whose corners span the board, ``calibrateCamera`` /
+``fisheye.calibrate`` started from the nominal field of view).
 The error is mrcal's projection diff against the true model, after the best-fit rotation,
 over the observed region.
 """
@@ -15,19 +16,19 @@ over the observed region.
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
+import baselines as bl
 import numpy as np
-from common import plain_opencv, rendered_capture, truth
+import results
+from common import camera_model, plain_opencv, rendered_capture, truth
 
 from dualcam_calib.calib.analysis import observed_pixels, projection_diff
 from dualcam_calib.calib.detect import detect_images
-from dualcam_calib.calib.intrinsics import (
-    IntrinsicsOptions,
-    calibrate_intrinsics,
-    observations_from_detections,
-)
+from dualcam_calib.calib.intrinsics import IntrinsicsOptions, calibrate_intrinsics
 from dualcam_calib.calib.rig import refine_jointly
+from dualcam_calib.io.capture import load_rig
 
 VARIANTS = {
     301: {},
@@ -36,28 +37,23 @@ VARIANTS = {
 }
 
 
-def rms(d: np.ndarray) -> float:
-    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
-
-
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="*", default=list(VARIANTS))
     args = ap.parse_args()
-    print(f"{'seed':>5} {'camera':7} {'views':>5} {'opencv px':>10} {'separate':>9} {'joint':>8} "
-          f"{'opencv/joint':>12} {'predicted':>9} {'auto model':>16} {'solve s':>7}")
+    load = os.getloadavg()[0]
+    rows, notes = [], []
     for seed in args.seeds:
         cap = rendered_capture(seed, **VARIANTS.get(seed, {}))
         rig, _ = truth(cap)
-        spec = cap_target(cap)
-        base, ours, autos, secs = {}, {}, {}, {}
+        spec = load_rig(cap / "rig.yaml").target
+        base, n_base, ours, autos, secs = {}, {}, {}, {}, {}
         for cam in ("narrow", "wide"):
             true = rig.camera(cam)
             paths = sorted((cap / "boards" / cam).glob("*"))
-            plain = detect_images(paths, spec, None, refine=False)
-            _, names, _ = observations_from_detections(plain)
-            base[cam] = plain_opencv([d for d in plain if d.path.name in names], true.model,
-                                     true.image_size)
+            plain, n_base[cam] = plain_opencv(paths, spec, true.model, true.image_size,
+                                              bl.NOMINAL_HFOV_DEG[cam])
+            base[cam] = camera_model(plain, true.image_size)
             t0 = time.perf_counter()
             dets = detect_images(paths, spec, None)
             ours[cam] = calibrate_intrinsics(dets, true.image_size, IntrinsicsOptions(model=true.model))
@@ -71,25 +67,25 @@ def main() -> None:
             sep = ours[cam]
             jr = getattr(joint, cam)
             pix = observed_pixels(sep.camera, sep.coverage)
-            e_base = rms(projection_diff(base[cam], true, pix)[0])
-            e_sep = rms(projection_diff(sep.camera, true, pix)[0])
-            e_joint = rms(projection_diff(jr.camera, true, pix)[0])
-            print(f"{seed:>5} {cam:7} {len(sep.view_names):>5} {e_base:>10.4f} {e_sep:>9.4f} "
-                  f"{e_joint:>8.4f} {e_base / e_joint:>12.2f} {jr.uncertainty['rms_px']:>9.4f} "
-                  f"{autos[cam]:>16} {secs[cam] + t_joint / 2:>7.1f}")
+            e_base = bl.rms(projection_diff(base[cam], true, pix)[0])
+            e_sep = bl.rms(projection_diff(sep.camera, true, pix)[0])
+            e_joint = bl.rms(projection_diff(jr.camera, true, pix)[0])
+            rows.append([seed, cam, len(sep.view_names), n_base[cam], e_base, e_sep, e_joint,
+                         e_base / e_joint, jr.uncertainty["rms_px"], autos[cam], secs[cam] + t_joint / 2])
         if joint.joint:
             info = joint.rig
             dR = info.R_wide_from_narrow @ rig.R_wide_from_narrow.T
             ang = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
             dt = 1000 * np.linalg.norm(info.t_wide_from_narrow_m - rig.t_wide_from_narrow_m)
-            print(f"{seed:>5} rig     shared {info.shared_instants:>3}: rotation error {ang:.4f} deg, "
-                  f"translation error {dt:.2f} mm")
-
-
-def cap_target(cap):
-    from dualcam_calib.io.capture import load_rig
-
-    return load_rig(cap / "rig.yaml").target
+            notes.append(f"seed {seed} rig, {info.shared_instants} shared instants: rotation error "
+                         f"{ang:.4f} deg, translation error {dt:.2f} mm")
+    columns = [("seed", ""), ("camera", ""), ("views", ""), ("opencv views", ""), ("opencv px", ".4f"),
+               ("separate px", ".4f"), ("joint px", ".4f"), ("opencv/joint", ".2f"), ("predicted px", ".4f"),
+               ("auto model", ""), ("solve s", ".1f")]
+    tables = [results.table("", columns, rows)]
+    results.show(tables, notes)
+    results.write("accuracy_intrinsics", "Intrinsics accuracy", results.about(__doc__), tables, notes,
+                  load_before=load)
 
 
 if __name__ == "__main__":

@@ -3,9 +3,10 @@
     cd bench && python accuracy_rigs.py [--seeds 401 403 303] [--no-mrcal] [--no-splined]
 
 Each rig is a full capture (30 board instants, 3 scene pairs; rendered once under
-$DUALCAM_BENCH_WORK by ``accuracy_homography.capture_for``): 401 plain, 403 with a facade's
-window grid, a pole in front of the plane, strong lighting differences and noise 2.5 DN, 303
-with strong lens distortion, noise 3 DN and blur 1 px. Per rig one table:
+$DUALCAM_BENCH_WORK by ``common.full_capture``, as ``accuracy_homography.py`` renders them):
+401 plain, 403 with a facade's window grid, a pole in front of the plane, strong lighting
+differences and noise 2.5 DN, 303 with strong lens distortion, noise 3 DN and blur 1 px. Per rig
+one table:
 
 * intrinsics: projection error against the true lens model after the best-fit rotation
   (mrcal's projection diff, in the forward form of :func:`intrinsics_error`), RMS over the
@@ -18,10 +19,10 @@ Methods, all on the same images in the same run:
 
 * *dualcam-calib*: ``pipeline.run_calibration`` (what ``dualcam-calib calibrate`` runs: joint
   intrinsics with the model hints of rig.yaml (``auto``), extrinsics, homography, R0).
-* *opencv-careful*: what a careful user writes with plain OpenCV. Corners: OpenCV's
-  ``CharucoDetector`` (views with a 2-D spread of corners). Intrinsics: ``calibrateCamera``
-  (5 coefficients) for the narrow camera, ``fisheye.calibrate`` seeded with the nominal field of
-  view for the wide one (``common.plain_opencv``; the lens families are the true ones, which the
+* *opencv-careful*: what a careful user writes with plain OpenCV (``baselines.py``). Corners:
+  OpenCV's ``CharucoDetector`` (views whose corners span the board). Intrinsics:
+  ``calibrateCamera`` (5 coefficients) for the narrow camera, ``fisheye.calibrate`` seeded with
+  the nominal field of view for the wide one (the lens families are the true ones, which the
   user knows from the data sheet). Mapping: keypoints by ``cv2.SIFT_create()`` on every scene
   pair, ``BFMatcher`` 2-NN with Lowe's ratio 0.75, the matched coordinates undistorted with
   ``undistortPoints`` / ``fisheye.undistortPoints`` with strict termination (100
@@ -30,9 +31,9 @@ Methods, all on the same images in the same run:
   Levenberg-Marquardt); the runtime chain is the same undistortion -> H -> ``projectPoints`` /
   ``fisheye.distortPoints``. R0: the narrow image border (every 4 px) through that chain,
   ``convexHull``, ``intersectConvexConvex`` with the wide image rectangle.
-* *research*: the original approach: SIFT + FLANN, ratio 0.7, RANSAC 5 px on the raw distorted
-  pixels of one pair (``accuracy_homography.research_baseline``), no intrinsics; R0 = the
-  narrow image's four corners through H, clipped to the wide image.
+* *research*: the original approach (``baselines.research_homography``): SIFT + FLANN, ratio
+  0.7, RANSAC 5 px on the raw distorted pixels of one pair, no intrinsics; R0 = the narrow
+  image's four corners through H, clipped to the wide image.
 * *mrcal*: ``mrcal-calibrate-cameras`` (Debian's 2.2, a subprocess; never a dependency) on the
   same refined corners our pipeline solved with, ``LENSMODEL_OPENCV8`` for both cameras and
   ``LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=30_Ny=18_fov_x_deg=135`` for the wide one (mrcal's
@@ -45,7 +46,15 @@ Methods, all on the same images in the same run:
   outliers too; the note gives the corners it rejected / observed. Skipped cleanly when mrcal
   is absent.
 
-After the tables, the statistical floor of the homography per rig (see :func:`floor_row`).
+After the tables, the statistical floor of the homography per rig (:func:`floor_row`): with n
+matches and Gaussian noise sigma per axis in one image, the estimated points are off the true
+ones by sigma * sqrt(d / 2n) per axis, d = 8 (Hartley & Zisserman, 2nd ed., sec. 5.1.3). n =
+final inliers; sigma = per-axis forward transfer residual of the inliers in ideal wide px (RMS
+corrected by sqrt(1 - d / 2n), and 1.4826 x MAD); achieved = per-axis RMS at the inliers'
+narrow positions of the mapped wide point against the true one (ideal px of the true wide
+camera), for the whole chain (estimated intrinsics) and for H refitted to the same inliers with
+the true intrinsics; MC: the same inlier positions, true wide points plus Gaussian noise of the
+RMS sigma, fitted by our refinement (3 trials, seeds [seed, 9, k]).
 """
 
 from __future__ import annotations
@@ -56,16 +65,15 @@ import tempfile
 import time
 from pathlib import Path
 
+import baselines as bl
 import cv2
 import mrcal_peer
 import numpy as np
-from accuracy_homography import capture_for, research_baseline
-from common import plain_opencv, truth
+import results
+from common import camera_model, full_capture, plain_opencv, truth
 
 from dualcam_calib.calib.analysis import observed_pixels, projection_diff
-from dualcam_calib.calib.detect import detect_images
 from dualcam_calib.calib.homography import refine_homography
-from dualcam_calib.calib.intrinsics import observations_from_detections
 from dualcam_calib.calib.region import region_r0
 from dualcam_calib.geometry.polygon import Region, polygon_iou
 from dualcam_calib.io.capture import load_capture
@@ -78,13 +86,7 @@ VARIANTS = {
     403: {"scene_facade": True, "scene_pole": True, "scene_lighting": 1.0, "noise_dn": 2.5},
     303: {"strong_distortion": True, "noise_dn": 3.0, "blur_px": 1.0},
 }
-NOMINAL_HFOV_DEG = {"narrow": 48.0, "wide": 125.0}
 SPLINED = "LENSMODEL_SPLINED_STEREOGRAPHIC_order=3_Nx=30_Ny=18_fov_x_deg=135"
-STRICT = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-
-
-def rms(d: np.ndarray) -> float:
-    return float(np.sqrt(np.nanmean(np.sum(d * d, axis=1))))
 
 
 def intrinsics_error(model, true, pixels: np.ndarray) -> float:
@@ -96,60 +98,12 @@ def intrinsics_error(model, true, pixels: np.ndarray) -> float:
     125 deg fisheye folds over beyond the data). To first order the same number as mrcal's
     direction (``accuracy_intrinsics.py``).
     """
-    return rms(projection_diff(true, model, pixels)[0])
-
-
-# ------------------------------------------------------------------ opencv-careful
-def cv_undistort(cam, px: np.ndarray) -> np.ndarray:
-    """Distorted -> ideal pixels (P = K) with OpenCV and strict termination."""
-    p = np.ascontiguousarray(px, dtype=np.float64).reshape(-1, 1, 2)
-    K, D = cam.camera_matrix, cam.distortion
-    if cam.is_fisheye:
-        out = cv2.fisheye.undistortPoints(p, K, D, R=np.eye(3), P=K, criteria=STRICT)
-    else:
-        out = cv2.undistortPoints(p, K, D, R=np.eye(3), P=K, criteria=STRICT)
-    return out.reshape(-1, 2)
-
-
-def cv_distort(cam, ideal: np.ndarray) -> np.ndarray:
-    """Ideal -> distorted pixels with OpenCV."""
-    K, D = cam.camera_matrix, cam.distortion
-    xy = (np.asarray(ideal, np.float64) - K[:2, 2]) / np.diag(K)[:2]
-    if cam.is_fisheye:
-        return cv2.fisheye.distortPoints(xy.reshape(-1, 1, 2), K, D).reshape(-1, 2)
-    pts = np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
-    out, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), K, D)
-    return out.reshape(-1, 2)
-
-
-def cv_map(narrow, wide, H: np.ndarray, px: np.ndarray) -> np.ndarray:
-    return cv_distort(wide, apply_homography(H, cv_undistort(narrow, px)))
-
-
-def cv_homography(narrow, wide, pairs, precise: bool = False) -> tuple[np.ndarray, int]:
-    sift = cv2.SIFT_create(enable_precise_upscale=precise)
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    src, dst = [], []
-    for pair in pairs:
-        ka, da = sift.detectAndCompute(read_grey(str(pair.narrow)), None)
-        kb, db = sift.detectAndCompute(read_grey(str(pair.wide)), None)
-        good = [m for m, n in matcher.knnMatch(da, db, k=2) if m.distance < 0.75 * n.distance]
-        src.append(np.array([ka[m.queryIdx].pt for m in good], np.float64))
-        dst.append(np.array([kb[m.trainIdx].pt for m in good], np.float64))
-    s = cv_undistort(narrow, np.concatenate(src))
-    d = cv_undistort(wide, np.concatenate(dst))
-    cv2.setRNGSeed(0)
-    H, mask = cv2.findHomography(s, d, cv2.RANSAC, 1.0, maxIters=10000, confidence=0.9999)
-    return H / H[2, 2], int(mask.sum())
+    return bl.rms(projection_diff(true, model, pixels)[0])
 
 
 def convex_region(points: np.ndarray, wide) -> Region:
-    """The convex hull of ``points`` clipped to the wide image, by OpenCV."""
-    hull = cv2.convexHull(points.astype(np.float32))
-    w, h = wide.width - 0.5, wide.height - 0.5
-    rect = np.array([[-0.5, -0.5], [w, -0.5], [w, h], [-0.5, h]], np.float32)
-    _, inter = cv2.intersectConvexConvex(hull, rect)
-    return Region.from_polygon(inter.reshape(-1, 2).astype(np.float64))
+    """A baseline's R0: the convex hull of ``points`` clipped to the wide image, by OpenCV."""
+    return Region.from_polygon(bl.convex_region(points, wide.image_size))
 
 
 # ------------------------------------------------------------------ mrcal
@@ -163,12 +117,11 @@ def mrcal_errors(result, cam: str, paths: dict[str, Path], true, pixels: np.ndar
     views = [(paths[name], obs.corner_id[obs.view == v], obs.image_points[obs.view == v])
              for v, name in enumerate(result.view_names)]
     w, h = true.image_size
-    half = np.radians(NOMINAL_HFOV_DEG[cam] / 2)
     models = ["LENSMODEL_OPENCV8"] + ([SPLINED] if splined and cam == "wide" else [])
     out = {}
     for lens in models:
         # mrcal seeds a stereographic model: r = 2 f tan(theta / 2)
-        focal = (w / 2) / (2 * np.tan(half / 2))
+        focal = bl.focal_from_hfov(w, bl.NOMINAL_HFOV_DEG[cam], "stereographic")
         try:
             res = mrcal_peer.calibrate(views, spec.inner_corners, spec.square_size_m, (w, h),
                                        lens, focal, workdir / f"{cam}-{lens[10:18]}")
@@ -177,7 +130,7 @@ def mrcal_errors(result, cam: str, paths: dict[str, Path], true, pixels: np.ndar
             continue
         diff = np.linalg.norm(mrcal_peer.projection_diff(res["path"], true.unproject(pixels), pixels,
                                                          workdir), axis=1)
-        err = float(np.sqrt(np.mean(diff**2)))
+        err = bl.rms(diff)
         ours = mrcal_peer.as_camera_model(res["model"])
         if ours is not None:  # the same model in our code: a check of the conversion
             e2 = intrinsics_error(ours, true, pixels)
@@ -199,7 +152,7 @@ def mrcal_errors(result, cam: str, paths: dict[str, Path], true, pixels: np.ndar
                 d_in = np.linalg.norm(mrcal_peer.projection_diff(
                     res["path"], true.unproject(pixels[inside]), pixels[inside], workdir), axis=1)
                 valid = (f"; in its valid region ({100 * inside.mean():.0f}% of ours) "
-                         f"{np.sqrt(np.mean(d_in**2)):.4f} px")
+                         f"{bl.rms(d_in):.4f} px")
         out[lens] = (err, res["seconds"], float(np.median(diff)), outl + valid)
     return out
 
@@ -224,7 +177,7 @@ def floor_row(run, rig, H_true: np.ndarray, seed: int, trials: int = 3) -> dict[
     n = int(inl.sum())
     d = 8
     fwd = res.refinement.residuals[:, :2]
-    sigma = float(np.sqrt(np.mean(fwd**2)) / np.sqrt(1 - d / (2 * n)))
+    sigma = bl.rms(fwd) / np.sqrt(2) / np.sqrt(1 - d / (2 * n))
     sigma_mad = float(1.4826 * np.median(np.abs(fwd - np.median(fwd, axis=0))))
     bound = sigma * np.sqrt(d / (2 * n))
     narrow_px = res.narrow_px[inl]
@@ -238,8 +191,8 @@ def floor_row(run, rig, H_true: np.ndarray, seed: int, trials: int = 3) -> dict[
     H_tk = refine_homography(res.H_wide_from_narrow, src, dst, loss_scale_px=scale).H
     e_h = apply_homography(H_tk, src) - true_ideal
 
-    def per_axis(e: np.ndarray) -> float:
-        return float(np.sqrt(np.nanmean(e**2)))
+    def per_axis(e: np.ndarray) -> float:  # the 2-D RMS spread over the two axes
+        return bl.rms(e) / np.sqrt(2)
 
     mc = []
     for k in range(trials):
@@ -253,8 +206,15 @@ def floor_row(run, rig, H_true: np.ndarray, seed: int, trials: int = 3) -> dict[
 
 
 # ------------------------------------------------------------------ one rig
+def _mapping(rows: dict, name: str, mapped: np.ndarray, true_map: np.ndarray, r0: Region,
+             true_r0: np.ndarray, seconds: float, note: str, narrow=None, wide=None) -> None:
+    e = np.linalg.norm(mapped - true_map, axis=1)
+    rows[name] = {"narrow": narrow, "wide": wide, "map_rms": bl.rms(e), "map_max": float(np.nanmax(e)),
+                  "iou": polygon_iou(r0.polygon_px, true_r0), "s": seconds, "note": note}
+
+
 def run_rig(seed: int, opts: dict, use_mrcal: bool, splined: bool, workdir: Path) -> dict:
-    path = capture_for(seed, opts)
+    path = full_capture(seed, **opts)
     rig, gt = truth(path)
     H_true = np.array(gt["H_wide_from_narrow"])
     cap = load_capture(path)
@@ -264,9 +224,7 @@ def run_rig(seed: int, opts: dict, use_mrcal: bool, splined: bool, workdir: Path
     true_r0 = region_r0(rig.narrow, rig.wide, H_true).polygon_px
     rows: dict[str, dict] = {}
 
-    t0 = time.perf_counter()
     run = run_calibration(cap, None, "bench")
-    t_ours = time.perf_counter() - t0
     cal = run.calibration
     pixels = {cam: observed_pixels(run.intrinsics[cam].camera, run.intrinsics[cam].coverage)
               for cam in ("narrow", "wide")}
@@ -274,53 +232,39 @@ def run_rig(seed: int, opts: dict, use_mrcal: bool, splined: bool, workdir: Path
     def intr_err(cam: str, model) -> float:
         return intrinsics_error(model, rig.camera(cam), pixels[cam])
 
-    e = np.linalg.norm(map_narrow_to_wide(cal.narrow, cal.wide, cal.H_wide_from_narrow, grid)
-                       - true_map, axis=1)
-    rows["dualcam-calib"] = {
-        "narrow": intr_err("narrow", cal.narrow), "wide": intr_err("wide", cal.wide),
-        "map_rms": float(np.sqrt(np.mean(e**2))), "map_max": float(e.max()),
-        "iou": polygon_iou(run.homography.region.polygon_px, true_r0), "s": t_ours,
-        "note": f"{cal.narrow.model}, {cal.wide.model}; "
-                f"{run.homography.summary['matching']['inliers']} inliers"}
+    # the SIFT homography of the scene plane (calib.yaml carries the one chosen for the depth
+    # range, which is not the scene plane's: depth_mapping.py measures that one)
+    H_fit = run.homography.result.H_wide_from_narrow
+    _mapping(rows, "dualcam-calib", map_narrow_to_wide(cal.narrow, cal.wide, H_fit, grid), true_map,
+             region_r0(cal.narrow, cal.wide, H_fit), true_r0, run.timings["total"],
+             f"{cal.narrow.model}, {cal.wide.model}; {run.homography.summary['matching']['inliers']} inliers",
+             intr_err("narrow", cal.narrow), intr_err("wide", cal.wide))
 
     t0 = time.perf_counter()
-    cv_cams = {}
-    for cam in ("narrow", "wide"):
-        raw = detect_images(cap.boards[cam], spec, None, refine=False)
-        _, names, _ = observations_from_detections(raw)
-        true = rig.camera(cam)
-        cv_cams[cam] = plain_opencv([d for d in raw if d.path.name in names], true.model,
-                                    true.image_size)
-    H_cv, n_cv = cv_homography(cv_cams["narrow"], cv_cams["wide"], cap.scene)
-    e = np.linalg.norm(cv_map(cv_cams["narrow"], cv_cams["wide"], H_cv, grid) - true_map, axis=1)
+    plain = {cam: plain_opencv(cap.boards[cam], spec, rig.camera(cam).model, cap.image_size(cam),
+                               bl.NOMINAL_HFOV_DEG[cam])[0] for cam in ("narrow", "wide")}
+    models = {cam: camera_model(plain[cam], cap.image_size(cam)) for cam in plain}
+    t_intr = time.perf_counter() - t0
+    pairs = [(read_grey(p.narrow), read_grey(p.wide)) for p in cap.scene]
     border = image_border(rig.narrow, 4.0)
-    r0_cv = convex_region(cv_map(cv_cams["narrow"], cv_cams["wide"], H_cv, border), rig.wide)
-    rows["opencv-careful"] = {
-        "narrow": intr_err("narrow", cv_cams["narrow"]), "wide": intr_err("wide", cv_cams["wide"]),
-        "map_rms": float(np.sqrt(np.nanmean(e**2))), "map_max": float(np.nanmax(e)),
-        "iou": polygon_iou(r0_cv.polygon_px, true_r0), "s": time.perf_counter() - t0,
-        "note": f"{n_cv} RANSAC inliers"}
-    # the same with SIFT's precise upscaling (what moves its keypoints by a quarter pixel)
-    t0 = time.perf_counter()
-    H_cvp, n_cvp = cv_homography(cv_cams["narrow"], cv_cams["wide"], cap.scene, precise=True)
-    e = np.linalg.norm(cv_map(cv_cams["narrow"], cv_cams["wide"], H_cvp, grid) - true_map, axis=1)
-    r0_cvp = convex_region(cv_map(cv_cams["narrow"], cv_cams["wide"], H_cvp, border), rig.wide)
-    rows["  + precise SIFT"] = {
-        "narrow": None, "wide": None,
-        "map_rms": float(np.sqrt(np.nanmean(e**2))), "map_max": float(np.nanmax(e)),
-        "iou": polygon_iou(r0_cvp.polygon_px, true_r0), "s": time.perf_counter() - t0,
-        "note": f"SIFT_create(enable_precise_upscale=True); {n_cvp} inliers"}
+    # and with SIFT's precise upscaling (what moves its keypoints by a quarter pixel)
+    for name, precise, note in (("opencv-careful", False, "RANSAC inliers"),
+                                ("  + precise SIFT", True, "inliers, enable_precise_upscale=True")):
+        t0 = time.perf_counter()
+        H, n = bl.plain_homography(plain["narrow"], plain["wide"], pairs, precise=precise)
+        r0 = convex_region(bl.plain_map(plain["narrow"], plain["wide"], H, border), rig.wide)
+        seconds = time.perf_counter() - t0 + (t_intr if not precise else 0.0)
+        intr = (intr_err("narrow", models["narrow"]), intr_err("wide", models["wide"])) if not precise else ()
+        _mapping(rows, name, bl.plain_map(plain["narrow"], plain["wide"], H, grid), true_map, r0, true_r0,
+                 seconds, f"{n} {note}", *intr)
 
     t0 = time.perf_counter()
-    pair = cap.scene[0]
-    H_raw = research_baseline(read_grey(str(pair.narrow)), read_grey(str(pair.wide)))
-    e = np.linalg.norm(apply_homography(H_raw, grid) - true_map, axis=1)
+    H_raw = bl.research_homography(*pairs[0])
     w, h = rig.narrow.width - 0.5, rig.narrow.height - 0.5
     corners = np.array([[-0.5, -0.5], [w, -0.5], [w, h], [-0.5, h]])
-    r0_raw = convex_region(apply_homography(H_raw, corners), rig.wide)
-    rows["research"] = {"narrow": None, "wide": None, "map_rms": float(np.sqrt(np.mean(e**2))),
-                        "map_max": float(e.max()), "iou": polygon_iou(r0_raw.polygon_px, true_r0),
-                        "s": time.perf_counter() - t0, "note": "one pair, raw pixels"}
+    _mapping(rows, "research", apply_homography(H_raw, grid), true_map,
+             convex_region(apply_homography(H_raw, corners), rig.wide), true_r0, time.perf_counter() - t0,
+             "one pair, raw pixels")
 
     if use_mrcal:
         paths = {cam: {p.name: p for p in cap.boards[cam]} for cam in ("narrow", "wide")}
@@ -339,52 +283,44 @@ def run_rig(seed: int, opts: dict, use_mrcal: bool, splined: bool, workdir: Path
     return {"rows": rows, "floor": floor_row(run, rig, H_true, seed), "path": path}
 
 
-def _f(v: float | None, fmt: str, width: int) -> str:
-    return f"{'-':>{width}}" if v is None else f"{v:>{width}{fmt}}"
-
-
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="*", default=list(VARIANTS))
     ap.add_argument("--no-mrcal", action="store_true")
     ap.add_argument("--no-splined", action="store_true", help="mrcal: OPENCV8 only")
     args = ap.parse_args()
+    load = os.getloadavg()[0]
     version = None if args.no_mrcal else mrcal_peer.available()
-    print(f"cv2 {cv2.__version__}, {os.cpu_count()} cores, load average "
-          f"{os.getloadavg()[0]:.2f} before; mrcal: "
-          f"{version if version else 'not installed, skipped' if not args.no_mrcal else 'off'}")
-    floors = {}
+    mrcal = version if version else "not installed, skipped" if not args.no_mrcal else "off"
+    tables, floors = [], {}
     with tempfile.TemporaryDirectory(prefix="dualcam-accuracy-rigs-") as tmp:
         for seed in args.seeds:
             opts = VARIANTS.get(seed, {})
             out = run_rig(seed, opts, version is not None, not args.no_splined, Path(tmp))
             floors[seed] = out["floor"]
             tag = ",".join(f"{k}={v}" for k, v in opts.items()) or "default"
-            print(f"\nrig {seed} ({tag}); intrinsics px after the best-fit rotation, mapping px, "
-                  f"R0 IoU against the truth")
-            print(f"{'method':16} {'narrow px':>9} {'wide px':>8} {'map rms':>8} {'map max':>8} "
-                  f"{'R0 IoU':>8} {'rms/ours':>8} {'s':>6}  note")
             ours = out["rows"]["dualcam-calib"]["map_rms"]
-            for name, r in out["rows"].items():
-                ratio = None if r["map_rms"] is None else r["map_rms"] / ours
-                print(f"{name:16} {_f(r['narrow'], '.4f', 9)} {_f(r['wide'], '.4f', 8)} "
-                      f"{_f(r['map_rms'], '.4f', 8)} {_f(r['map_max'], '.4f', 8)} "
-                      f"{_f(r['iou'], '.5f', 8)} {_f(ratio, '.1f', 8)} {r['s']:>6.1f}  {r['note']}",
-                      flush=True)
-    print("\nhomography floor: n inliers; sigma = per-axis forward transfer noise of the inliers "
-          "(ideal wide px; RMS, and 1.4826 MAD);\nbound = sigma_rms sqrt(8 / 2n); achieved "
-          "per-axis RMS at the inliers against the truth: the whole chain, H refitted with the "
-          "true\nintrinsics, and H fitted to the true points plus Gaussian noise of sigma_rms "
-          "(Monte-Carlo check of the bound)")
-    print(f"{'seed':>5} {'n':>6} {'sigma rms':>9} {'sigma MAD':>9} {'bound px':>9} {'bound MAD':>9} "
-          f"{'chain px':>9} {'chain/bound':>11} {'chain/bMAD':>10} {'H-only px':>9} {'H/bound':>8} "
-          f"{'MC px':>8} {'MC/bound':>8}")
+            rows = [[name, r["narrow"], r["wide"], r["map_rms"], r["map_max"], r["iou"],
+                     None if r["map_rms"] is None else r["map_rms"] / ours, r["s"], r["note"]]
+                    for name, r in out["rows"].items()]
+            columns = [("method", ""), ("narrow px", ".4f"), ("wide px", ".4f"), ("map rms", ".4f"),
+                       ("map max", ".4f"), ("R0 IoU", ".5f"), ("rms/ours", ".1f"), ("s", ".1f"), ("note", "")]
+            tables.append(results.table(f"Rig {seed} ({tag}): intrinsics px after the best-fit rotation, "
+                                        "mapping px, R0 IoU against the truth", columns, rows))
+            results.show(tables[-1:])
+    rows = []
     for seed, f in floors.items():
         b, bm = f["bound_px"], f["bound_mad_px"]
-        print(f"{seed:>5} {f['n']:>6} {f['sigma_px']:>9.4f} {f['sigma_mad_px']:>9.4f} {b:>9.5f} "
-              f"{bm:>9.5f} {f['chain_px']:>9.5f} {f['chain_px'] / b:>11.2f} {f['chain_px'] / bm:>10.2f} "
-              f"{f['h_only_px']:>9.5f} {f['h_only_px'] / b:>8.2f} {f['mc_px']:>8.5f} {f['mc_px'] / b:>8.2f}")
-    print(f"load average {os.getloadavg()[0]:.2f} after")
+        rows.append([seed, f["n"], f["sigma_px"], f["sigma_mad_px"], b, bm, f["chain_px"], f["chain_px"] / b,
+                     f["chain_px"] / bm, f["h_only_px"], f["h_only_px"] / b, f["mc_px"], f["mc_px"] / b])
+    columns = [("seed", ""), ("n", ""), ("sigma rms", ".4f"), ("sigma MAD", ".4f"), ("bound px", ".5f"),
+               ("bound MAD", ".5f"), ("chain px", ".5f"), ("chain/bound", ".2f"), ("chain/bMAD", ".2f"),
+               ("H-only px", ".5f"), ("H/bound", ".2f"), ("MC px", ".5f"), ("MC/bound", ".2f")]
+    tables.append(results.table("The homography's statistical floor (below)", columns, rows))
+    notes = [f"mrcal: {mrcal}"]
+    results.show(tables[-1:], notes)
+    results.write("accuracy_rigs", "Accuracy per rig against the tools a user would pick",
+                  results.about(__doc__), tables, notes, data={"floor": floors}, load_before=load)
 
 
 if __name__ == "__main__":

@@ -22,6 +22,7 @@ latency (a pair read -> its JPEG ready; and read -> the client holding it).
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -30,6 +31,8 @@ import time
 import urllib.request
 from pathlib import Path
 
+import cv2
+import results
 from common import rendered_capture
 
 from dualcam_calib.calib.selection import BoardSelection, select_board_frames
@@ -107,26 +110,27 @@ def ours(narrow: Path, wide: Path, rig_yaml: Path, work: Path, speed: float) -> 
 
 def main() -> None:
     dwell = int(sys.argv[1]) if len(sys.argv) > 1 else 12
-    import cv2
-
+    load = os.getloadavg()[0]
     cap = rendered_capture(0)
     with tempfile.TemporaryDirectory(prefix="dualcam-capture-bench-") as tmp:
         work = Path(tmp)
         vid = write_board_videos(cap, work / "videos", dwell=dwell, transition=6, seed=0)
         n_frames = len(vid.pose_of_frame)
         h, w = cv2.imread(str(next((cap / "boards" / "narrow").iterdir()))).shape[:2]
-        print(f"two {w}x{h} videos, {n_frames} frames each, 30 fps; {cv2.getNumberOfCPUs()} cores")
+        header = f"two {w}x{h} videos, {n_frames} frames each, 30 fps; {cv2.getNumberOfCPUs()} cores"
+        print(header)
         base = baseline(vid.narrow, vid.wide, cap / "rig.yaml")
         fast = ours(vid.narrow, vid.wide, cap / "rig.yaml", work, 0.0)
         paced = ours(vid.narrow, vid.wide, cap / "rig.yaml", work, 1.0)
-    print(f"{'run':34s} {'pairs read/s':>12s} {'looked at/s':>12s} {'ratio':>6s} {'views':>6s} "
-          f"{'page upd/s':>10s} {'status ms':>9s} {'latency ms':>10s}")
-    for name, r in (("extract (select_board_frames)", base), ("capture, as fast as it goes", fast),
-                    ("capture, at the videos' 30 fps", paced)):
-        extra = (f"{r['page_updates_per_s']:10.1f} {r['status_ms']:9.1f} {r['latency_ms']:10.1f}"
-                 if "status_ms" in r else f"{'-':>10s} {'-':>9s} {'-':>10s}")
-        print(f"{name:34s} {r['read_per_s']:12.1f} {r['looked_per_s']:12.1f} "
-              f"{r['looked_per_s'] / base['looked_per_s']:6.2f} {r['views']:6d} {extra}")
+    rows = [[name, r["read_per_s"], r["looked_per_s"], r["looked_per_s"] / base["looked_per_s"], r["views"],
+             r.get("page_updates_per_s"), r.get("status_ms"), r.get("latency_ms")]
+            for name, r in (("extract (select_board_frames)", base), ("capture, as fast as it goes", fast),
+                            ("capture, at the videos' 30 fps", paced))]
+    columns = [("run", ""), ("pairs read/s", ".1f"), ("looked at/s", ".1f"), ("ratio", ".2f"), ("views", ""),
+               ("page upd/s", ".1f"), ("status ms", ".1f"), ("latency ms", ".1f")]
+    tables = [results.table("", columns, rows)]
+    results.show(tables)
+    results.write("capture_speed", "Live capture", results.about(__doc__), tables, [header], load_before=load)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Corner accuracy against ground truth: OpenCV, cornerSubPix windows, the symmetry refiner.
 
-    python bench/corners.py [--quick] [--json FILE] [--cells NAME ...] [--images N]
+    python bench/corners.py [--quick] [--cells NAME ...] [--images N] [--ablation]
 
 Boards rendered with known true corners by two independent renderers: the project's own
 (``dualcam_calib.simulate``: exact ray tracing, mip-mapped texture, 3x3 supersamples) and
@@ -36,7 +36,6 @@ Full run about 7 min on 2 shared cores (``--quick``: 10 cells, 2 images, under 2
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -44,8 +43,10 @@ import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
+import baselines as bl
 import cv2
 import numpy as np
+import results
 
 from dualcam_calib.calib import detect
 from dualcam_calib.calib.corners import (
@@ -70,8 +71,8 @@ CHARUCO = CharucoSpec(14, 10, 0.05, 0.037, "DICT_5X5_250")
 CHESS = ChessboardSpec(9, 7, 0.05)
 WIDTH, HEIGHT = 1920, 1080
 # the rig of rigsim's render.py defaults: 48 deg radtan narrow, 125 deg KB4 wide
-F_NARROW = 960 / np.tan(np.radians(24.0))
-F_WIDE = 960 / np.radians(62.5)
+F_NARROW = bl.focal_from_hfov(WIDTH, 48.0, "pinhole")
+F_WIDE = bl.focal_from_hfov(WIDTH, 125.0, "equidistant")
 NARROW = CameraModel("opencv-radtan", WIDTH, HEIGHT,
                      np.array([[F_NARROW, 0, 963.0], [0, F_NARROW, 537.0], [0, 0, 1]]),
                      np.array([-0.12, 0.09, 0.0005, -0.0003, 0.0]))
@@ -379,7 +380,7 @@ METHODS = ["opencv", "csp.08", "csp.12", "csp.16", "csp.20", "classic", "model"]
 
 def _stats(errors: list[np.ndarray]) -> tuple[float, float]:
     e = np.concatenate(errors)
-    return float(np.sqrt(np.mean(np.sum(e * e, axis=1)))), float(np.linalg.norm(e.mean(axis=0)))
+    return bl.rms(e), float(np.linalg.norm(e.mean(axis=0)))
 
 
 def evaluate(cell: Cell, views: list[Detected], options: ModelRefineOptions = DEFAULT_OPTIONS,
@@ -475,10 +476,11 @@ def _fmt(v: object) -> str:
     return "-" if v is None or (isinstance(v, float) and not np.isfinite(v)) else f"{v:.4f}"
 
 
-def table(rows: list[dict[str, object]]) -> tuple[str, dict[str, tuple[int, int, int]]]:
-    """Markdown table and per method (cells best, cells within 5% / 0.002 px of the best, cells)."""
+def table(rows: list[dict[str, object]]) -> tuple[dict[str, object], dict[str, tuple[int, int, int]]]:
+    """The results table (``results.table``; cells "rms / bias", bold: the best in the row) and
+    per method (cells best, cells within 5% / 0.002 px of the best, cells)."""
     head = ["cell", "renderer", "n", "sq px", *(f"{m} rms / bias" for m in METHODS), "model sigma ratio"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines = []
     score = {m: [0, 0, 0] for m in METHODS}
     for r in rows:
         rms = {m: float(r[f"{m}_rms"]) for m in METHODS if r.get(f"{m}_rms") is not None}
@@ -496,14 +498,15 @@ def table(rows: list[dict[str, object]]) -> tuple[str, dict[str, tuple[int, int,
             text = f"{_fmt(v)} / {_fmt(r.get(f'{m}_bias'))}"
             cells.append(f"**{text}**" if v <= best + 1e-12 else text)
         cells.append(_fmt(r.get("model_sigma_ratio")))
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines), {m: (v[0], v[1], v[2]) for m, v in score.items()}
+        lines.append(cells)
+    counts = {m: (v[0], v[1], v[2]) for m, v in score.items()}
+    return results.table("", [(h, "") for h in head], lines), counts
 
 
-def ablation_table(rows: list[dict[str, object]]) -> str:
+def ablation_table(rows: list[dict[str, object]]) -> dict[str, object]:
     names = list(ABLATIONS)
     head = ["cell", "renderer", "default", *names]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines = []
     for r in rows:
         if "ablations" not in r:
             continue
@@ -511,8 +514,8 @@ def ablation_table(rows: list[dict[str, object]]) -> str:
         cells = [str(r["cell"]), str(r["renderer"]),
                  f"{_fmt(r.get('model_rms'))} ({_fmt(r.get('model_sigma_ratio'))})"]
         cells += [f"{_fmt(ab[k].get('model_rms'))} ({_fmt(ab[k].get('model_sigma_ratio'))})" for k in names]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        lines.append(cells)
+    return results.table("Refiner variants, RMS px (sigma ratio), same views", [(h, "") for h in head], lines)
 
 
 def main() -> None:
@@ -524,9 +527,9 @@ def main() -> None:
     ap.add_argument("--ablation", action="store_true",
                     help="also the refiner's design variants on a few cells (same views)")
     ap.add_argument("--seed", type=int, default=5100)
-    ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--no-timing", action="store_true")
     a = ap.parse_args()
+    load = os.getloadavg()[0]
     names = a.cells if a.cells else (QUICK if a.quick else [c.name for c in CELLS])
     cells = [c for c in CELLS if c.name in names]
     n_images = a.images or (2 if a.quick else 5)
@@ -537,30 +540,25 @@ def main() -> None:
             ab = ABLATIONS if a.ablation and cell.name in ABLATION_CELLS else None
             rows.append(run_cell(cell, renderer, n_images, a.seed + 17 * CELLS.index(cell), ab))
             print(f"[{time.perf_counter() - t0:6.0f} s] {cell.name} / {renderer}", file=sys.stderr)
-    text, score = table(rows)
-    print(f"{n_images} images per cell and renderer; RMS / bias in px; bold: the best in the row\n")
-    print(text)
-    print()
+    main_table, score = table(rows)
+    tables = [main_table] + ([ablation_table(rows)] if a.ablation else [])
+    notes = [f"{n_images} images per cell and renderer; RMS / bias in px; bold: the best in the row"]
     for m in METHODS:
         best, near, total = score[m]
-        print(f"- {m}: best in {best} of {total} cells, within 5% (or 0.002 px) of the best in {near}")
-    out: dict[str, object] = {"rows": rows, "cells": [asdict(c) for c in cells], "images_per_cell": n_images,
-                              "score": {m: list(v) for m, v in score.items()}}
-    if a.ablation:
-        print("\nrefiner variants, RMS px (sigma ratio), same views:\n")
-        print(ablation_table(rows))
+        notes.append(f"- {m}: best in {best} of {total} cells, within 5% (or 0.002 px) of the best in {near}")
+    data: dict[str, object] = {"rows": rows, "cells": [asdict(c) for c in cells], "images_per_cell": n_images,
+                               "score": {m: list(v) for m, v in score.items()}}
     if not a.no_timing:
         tm = timing()
-        out["timing"] = tm
-        print(f"\ntiming (1920 x 1080, {tm['corners']} corners, one thread, load average "
-              f"{tm['load_average']:.1f} on 2 cores): refine_corners_model {tm['model_ms']:.1f} ms wall, "
-              f"{tm['model_cpu_ms']:.1f} ms CPU (fastest {tm['model_cpu_min_ms']:.1f}); "
-              "subpix_baseline (one "
-              "cornerSubPix factor) "
-              f"{tm['cornersubpix_ms']:.1f} ms")
-    print(f"\n{time.perf_counter() - t0:.0f} s", file=sys.stderr)
-    if a.json:
-        a.json.write_text(json.dumps(out, indent=1))
+        data["timing"] = tm
+        notes.append(f"timing (1920 x 1080, {tm['corners']} corners, one thread, load average "
+                     f"{tm['load_average']:.1f} on 2 cores): refine_corners_model {tm['model_ms']:.1f} ms "
+                     f"wall, {tm['model_cpu_ms']:.1f} ms CPU (fastest {tm['model_cpu_min_ms']:.1f}); "
+                     f"subpix_baseline (one cornerSubPix factor) {tm['cornersubpix_ms']:.1f} ms")
+    notes.append(f"{time.perf_counter() - t0:.0f} s")
+    results.show(tables, notes)
+    results.write("corners", "Corner localisation against the truth", results.about(__doc__), tables, notes,
+                  data=data, load_before=load)
 
 
 if __name__ == "__main__":

@@ -28,13 +28,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import datetime as dt
-import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+import results
 import sweep_lib as sl
 
 from dualcam_calib.calib.region import region_r0
@@ -153,7 +153,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/dualcam-bench/depth"))
     args = ap.parse_args()
-    results = {"date": dt.date.today().isoformat(), "rigs": {}}
+    load = os.getloadavg()[0]
+    rigs, tables = {}, []
+    bands = [f"{a:g}-{b:g} m" for a, b in BANDS]
     for kind, seed, extra in RIGS:
         if kind == "rigsim" and not (sl.RIGSIM_DIR / "render.py").exists():
             print(f"{kind} {seed}: rigsim not present, skipped")
@@ -175,25 +177,23 @@ def main() -> None:
         maps = mapping_errors(cals, truth, rng)
         fus = fusion_outcomes(cals, truth, rng)
         key = f"{kind} {seed}"
-        results["rigs"][key] = {"homography_source": cal_file.quality.get("homography_source"),
-                                "mapping": maps, "fusion": fus}
-        print(f"\n{key}: calib.yaml writes {cal_file.quality.get('homography_source')} "
-              f"(plane {cal_file.quality.get('homography_plane_depth_m', float('nan')):.1f} m)")
-        print("box mapping error, max corner px: p95 / max per depth band (ratio of max to scene-plane H)")
-        print(f"{'method':15}" + "".join(f"{f'{a:g}-{b:g} m':>24}" for a, b in BANDS))
-        for m in METHODS:
-            cells = []
-            for k, r in enumerate(maps[m]):
-                base = maps["scene-plane H"][k]["max_px"]
-                cells.append(f"{r['p95_px']:.3f} / {r['max_px']:.3f} ({r['max_px'] / base:.2f})")
-            print(f"{m:15}" + "".join(f"{c:>24}" for c in cells))
-        print("fusion per light (right / wrongly kept / wrongly dropped) per depth band")
-        for m in METHODS:
-            cells = [f"{r['right']}/{r['wrongly_kept']}/{r['wrongly_dropped']}" for r in fus[m]]
-            print(f"{m:15}" + "".join(f"{c:>24}" for c in cells))
-    path = args.work / "depth_mapping.json"
-    path.write_text(json.dumps(results, indent=1))
-    print(f"\nwrote {path}")
+        source = cal_file.quality.get("homography_source")
+        rigs[key] = {"homography_source": source, "mapping": maps, "fusion": fus}
+        title = (f"{key}: calib.yaml writes {source} (plane "
+                 f"{cal_file.quality.get('homography_plane_depth_m', float('nan')):.1f} m)")
+        columns = [("method", "")] + [(b, "") for b in bands]
+        base = [r["max_px"] for r in maps["scene-plane H"]]
+        rows = [[m, *(f"{r['p95_px']:.3f} / {r['max_px']:.3f} ({r['max_px'] / b:.2f})"
+                      for r, b in zip(maps[m], base, strict=True))] for m in METHODS]
+        tables.append(results.table(f"{title}; box mapping error, max corner px: p95 / max per depth band "
+                                    "(ratio of max to scene-plane H)", columns, rows))
+        rows = [[m, *(f"{r['right']}/{r['wrongly_kept']}/{r['wrongly_dropped']}" for r in fus[m])]
+                for m in METHODS]
+        tables.append(results.table(f"{key}: fusion per light (right / wrongly kept / wrongly dropped) per "
+                                    "depth band", columns, rows))
+        results.show(tables[-2:])
+    results.write("depth_mapping", "Depth: the homography written and box mapping at every depth",
+                  results.about(__doc__), tables, data={"rigs": rigs}, load_before=load)
 
 
 if __name__ == "__main__":

@@ -19,12 +19,14 @@ own with ``map_narrow_to_wide``, containment by point-in-polygon and segment-box
 
 from __future__ import annotations
 
+import os
 import sys
 import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
+import results
 from common import median_s
 from threadpoolctl import threadpool_limits
 
@@ -178,6 +180,7 @@ def baseline_fuse(mapped, wide, poly):
 # ------------------------------------------------------------------ timing
 def main() -> None:
     repeats = int(sys.argv[1]) if len(sys.argv) > 1 else 200
+    load = os.getloadavg()[0]
     cv2.setNumThreads(1)
     with threadpool_limits(1), tempfile.TemporaryDirectory(prefix="dualcam-fusion-") as tmp:
         rig, H, narrow, wide = make_frame()
@@ -201,19 +204,20 @@ def main() -> None:
             (r.index[r.source == 0].tolist(), r.index[r.source == 1].tolist()) == (base_n, base_w)
             for r in (cal.fuse(narrow, wide), cal_exact.fuse(narrow, wide))
         )
-        print(f"R0 {region.polygon_px.shape[0]} vertices; narrow 30 boxes, wide 30 boxes; one core; "
-              f"median of {repeats}")
-        print(f"default load: lookup table {lut.shape[0]}x{lut.shape[1]} nodes, step "
-              f"{lut.step_px:.1f} px, max_error_px {lut.max_error_px:.2e}")
-        print(f"mapped boxes: |exact - baseline| max {np.abs(mapped - base_mapped).max():.1e} px, "
-              f"|default - exact| max {np.abs(mapped_lut - mapped).max():.1e} px")
-        print(f"kept: narrow {len(base_n)}/30, wide {len(base_w)}/30; "
-              f"ours (default and exact) == baseline: {agree}")
+        notes = [f"R0 {region.polygon_px.shape[0]} vertices; narrow 30 boxes, wide 30 boxes; one core; "
+                 f"median of {repeats}",
+                 f"default load: lookup table {lut.shape[0]}x{lut.shape[1]} nodes, step "
+                 f"{lut.step_px:.1f} px, max_error_px {lut.max_error_px:.2e}",
+                 f"mapped boxes: |exact - baseline| max {np.abs(mapped - base_mapped).max():.1e} px, "
+                 f"|default - exact| max {np.abs(mapped_lut - mapped).max():.1e} px",
+                 f"kept: narrow {len(base_n)}/30, wide {len(base_w)}/30; "
+                 f"ours (default and exact) == baseline: {agree}"]
+        print("\n".join(notes))
 
         t_base_map = median_s(lambda: baseline_map(rig, H, narrow), max(5, repeats // 10))
         t_base_fuse = median_s(lambda: baseline_fuse(mapped, wide, region.polygon_px),
                                max(5, repeats // 10))
-        rows = [
+        steps = [
             ("map (default load)", lambda: cal.map_boxes(narrow), t_base_map),
             ("map (exact chain)", lambda: cal_exact.map_boxes(narrow), t_base_map),
             ("fuse", lambda: fuse(mapped, wide, region, ZETA), t_base_fuse),
@@ -224,16 +228,20 @@ def main() -> None:
              t_base_map + t_base_fuse),
         ]
         cal.depth_lut()  # built on first use: not part of a frame's time
-        print(f"{'step':22} {'ours us':>10} {'baseline us':>12} {'base/ours':>10}")
-        times = {}
-        for name, fn, tb in rows:
+        rows, times = [], {}
+        for name, fn, tb in steps:
             times[name] = t = median_s(fn, repeats)
-            print(f"{name:22} {t * 1e6:10.1f} {tb * 1e6:12.1f} {tb / t:10.1f}")
-        print(f"{'load (default)':22} {t_load * 1e6:10.0f}")
-        print(f"{'load (exact chain)':22} {t_load_exact * 1e6:10.0f}")
-        mf = times["map + fuse (default)"]
-        print(f"targets: map + fuse <= 100 us ({'met' if mf <= 100e-6 else 'MISSED'}: {mf * 1e6:.0f} us), "
-              f"load <= 0.2 s ({'met' if t_load <= 0.2 else 'MISSED'}: {t_load:.3f} s)")
+            rows.append([name, t * 1e6, tb * 1e6, tb / t])
+        rows += [["load (default)", t_load * 1e6, None, None],
+                 ["load (exact chain)", t_load_exact * 1e6, None, None]]
+    mf = times["map + fuse (default)"]
+    notes.append(f"targets: map + fuse <= 100 us ({'met' if mf <= 100e-6 else 'MISSED'}: {mf * 1e6:.0f} us), "
+                 f"load <= 0.2 s ({'met' if t_load <= 0.2 else 'MISSED'}: {t_load:.3f} s)")
+    columns = [("step", ""), ("ours us", ".1f"), ("baseline us", ".1f"), ("base/ours", ".1f")]
+    tables = [results.table("", columns, rows)]
+    results.show(tables, notes[-1:])
+    results.write("fusion_speed", "Runtime mapping and fusion", results.about(__doc__), tables, notes,
+                  load_before=load)
 
 
 if __name__ == "__main__":

@@ -2,28 +2,28 @@
 
     python bench/intrinsics_speed.py [CAPTURE]
 
-Baseline: a loop of ``cv2.aruco.CharucoDetector.detectBoard`` over the images (one thread) and
-one ``cv2.calibrateCamera`` / ``cv2.fisheye.calibrate``. Ours: ``detect_images`` (refined
-corners, threads, cache off, then cache on) and ``calibrate_intrinsics`` with the model forced
-and with ``auto`` (which fits three models and cross-validates them).
+Baseline (``baselines.py``): a loop of ``cv2.aruco.CharucoDetector.detectBoard`` over the images
+(one thread) and one ``cv2.calibrateCamera`` / ``cv2.fisheye.calibrate`` on the views it found.
+Ours: ``detect_images`` (refined corners, threads, cache off, then cache on) and
+``calibrate_intrinsics`` with the model forced and with ``auto`` (which fits three models and
+cross-validates them). Ratio = ours / baseline.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import baselines as bl
 import cv2
-from common import plain_opencv
+import results
 
 from dualcam_calib.calib.detect import detect_images
-from dualcam_calib.calib.intrinsics import (
-    IntrinsicsOptions,
-    calibrate_intrinsics,
-    observations_from_detections,
-)
+from dualcam_calib.calib.intrinsics import IntrinsicsOptions, calibrate_intrinsics
 from dualcam_calib.io.capture import load_capture
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,35 +37,38 @@ def timed(fn, *args, **kwargs):
 
 
 def main() -> None:
-    cap = load_capture(sys.argv[1] if len(sys.argv) > 1 else ROOT / "sample_captures" / "dualcam-sim")
-    spec = cap.rig.target
-    print(f"capture {cap.root}  (cv2 {cv2.__version__}, threads {cv2.getNumThreads()})")
-    print(f"{'camera':7} {'step':28} {'baseline s':>10} {'ours s':>8} {'ratio':>6} {'ms/image':>9}")
+    load = os.getloadavg()[0]
+    capture = sys.argv[1] if len(sys.argv) > 1 else ROOT / "sample_captures" / "dualcam-sim"
+    cap = load_capture(capture)
+    target = dataclasses.asdict(cap.rig.target)
+    header = f"capture {results.relative(capture)} (cv2 threads {cv2.getNumThreads()})"
+    print(header)
+    rows = []
     for cam, model in MODELS.items():
         paths = cap.boards[cam]
         size = cap.image_size(cam)
-        detector = cv2.aruco.CharucoDetector(spec.board())
 
-        def bare_detect(paths=paths, detector=detector):
-            return [detector.detectBoard(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)) for p in paths]
+        def bare_detect(paths=paths):
+            return [bl.plain_corners(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE), target) for p in paths]
 
-        _, t_base = timed(bare_detect)
+        corners, t_base = timed(bare_detect)
         with tempfile.TemporaryDirectory() as cache:
-            dets, t_ours = timed(detect_images, paths, spec, Path(cache))
-            _, t_cached = timed(detect_images, paths, spec, Path(cache))
+            dets, t_ours = timed(detect_images, paths, cap.rig.target, Path(cache))
+            _, t_cached = timed(detect_images, paths, cap.rig.target, Path(cache))
         n = len(paths)
-        print(f"{cam:7} {'detect':28} {t_base:>10.2f} {t_ours:>8.2f} {t_ours / t_base:>6.2f} "
-              f"{1000 * t_ours / n:>9.1f}")
-        print(f"{cam:7} {'detect (cached rerun)':28} {t_base:>10.2f} {t_cached:>8.2f} "
-              f"{t_cached / t_base:>6.2f} {1000 * t_cached / n:>9.1f}")
-        _, names, _ = observations_from_detections(dets)
-        used = [d for d in dets if d.path.name in names]
-        _, t_cv = timed(plain_opencv, used, model, size)
+        views = bl.plain_views(corners, target)
+        _, t_cv = timed(bl.plain_calibration, views, model, size, bl.NOMINAL_HFOV_DEG[cam])
         _, t_solve = timed(calibrate_intrinsics, dets, size, IntrinsicsOptions(model=model))
         _, t_auto = timed(calibrate_intrinsics, dets, size, IntrinsicsOptions(model="auto"))
-        print(f"{cam:7} {'solve ' + model:28} {t_cv:>10.2f} {t_solve:>8.2f} {t_solve / t_cv:>6.1f}")
-        print(f"{cam:7} {'solve auto (3 models, 5-fold)':28} {t_cv:>10.2f} {t_auto:>8.2f} "
-              f"{t_auto / t_cv:>6.1f}")
+        rows += [[cam, "detect", t_base, t_ours, t_ours / t_base, 1000 * t_ours / n],
+                 [cam, "detect (cached rerun)", t_base, t_cached, t_cached / t_base, 1000 * t_cached / n],
+                 [cam, f"solve {model}", t_cv, t_solve, t_solve / t_cv, None],
+                 [cam, "solve auto (3 models, 5-fold)", t_cv, t_auto, t_auto / t_cv, None]]
+    tables = [results.table("", [("camera", ""), ("step", ""), ("baseline s", ".2f"), ("ours s", ".2f"),
+                                 ("ratio", ".2f"), ("ms/image", ".1f")], rows)]
+    results.show(tables)
+    results.write("intrinsics_speed", "Speed of detection + intrinsic solve", results.about(__doc__),
+                  tables, [header], load_before=load)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Robustness sweep: the tool's intrinsics and mapping against ground truth on many rendered
 captures, beside plain OpenCV and the statistical floor; is the reported uncertainty honest?
 
-    nice -n 10 python bench/robustness.py [--only NAME[,NAME]] [--render-only] [--list] [--json FILE]
+    nice -n 10 python bench/robustness.py [--only NAME[,NAME]] [--render-only] [--list] [--record FILE]
 
 Captures come from two renderers that share no code: the project's ``simulate`` (CLI) and the
 independent rigsim (``../shared/tools/rigsim/render.py``, plus ``sweep_lib.py chessboard``, a
@@ -56,6 +56,8 @@ import numpy as np
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import baselines as bl
+import results as rt
 import sweep_lib as sl
 
 REPO = Path(__file__).resolve().parents[1]
@@ -370,7 +372,7 @@ def opencv_corners(spec: CaptureSpec, capture: Path, target: dict[str, Any]) -> 
             return data["corners"]
 
     def one(path: Path) -> tuple[str, dict[str, Any]]:
-        ids, px = sl.detect_plain(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE), target)
+        ids, px = bl.plain_corners(cv2.imread(str(path), cv2.IMREAD_GRAYSCALE), target)
         return path.name, {"ids": ids.tolist(), "px": px.tolist()}
 
     corners = {}
@@ -385,14 +387,10 @@ def opencv_corners(spec: CaptureSpec, capture: Path, target: dict[str, Any]) -> 
 def plain_opencv(spec: CaptureSpec, capture: Path, truth: sl.Truth) -> dict[str, dict[str, Any]]:
     """Per camera: (lens, views used, note) of plain OpenCV on the same images."""
     corners = opencv_corners(spec, capture, truth.target)
-    pitch = float(truth.target["square_size_m"])
     out = {}
     for cam in CAMERAS:
-        views = []
-        for entry in corners[cam].values():
-            ids = np.asarray(entry["ids"], np.int64)
-            if len(ids) and sl.spans_plane(truth.object_points_m[ids], pitch):
-                views.append((truth.object_points_m[ids], np.asarray(entry["px"], float)))
+        views = bl.plain_views(((np.asarray(c["ids"], np.int64), np.asarray(c["px"], float).reshape(-1, 2))
+                                for c in corners[cam].values()), truth.target)
         hfov = spec.narrow_hfov_deg if cam == "narrow" else spec.wide_hfov_deg
         lens, note = sl.calibrate_plain(views, TRUE_MODEL[cam], truth.image_size, hfov)
         out[cam] = {"lens": lens, "views": len(views), "note": note}
@@ -632,11 +630,11 @@ def _r(x: Any) -> str:
 SHORT = {"opencv-radtan": "radtan", "opencv-fisheye": "fisheye", "opencv-rational": "rational"}
 
 
-def table(results: list[dict[str, Any]]) -> str:
-    """One markdown row per camera and one per rig (columns legend in the docstring of main)."""
-    head = ("| capture | row | model / verdict | views | ours RMS | ours max | whole RMS | reported "
-            "| meas/rep | x-val | OpenCV | ours/OpenCV | floor | ours/floor |")
-    lines = [head, "|" + "---|" * 14]
+def table(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """One row per camera and one per rig (columns legend in the docstring of main)."""
+    head = ["capture", "row", "model / verdict", "views", "ours RMS", "ours max", "whole RMS", "reported",
+            "meas/rep", "x-val", "OpenCV", "ours/OpenCV", "floor", "ours/floor"]
+    lines = []
     for r in results:
         for cam in CAMERAS:
             c = r["cameras"][cam]
@@ -649,7 +647,7 @@ def table(results: list[dict[str, Any]]) -> str:
                      _r(c.get("ours_over_opencv")),
                      _f(fl.get("rms")) if "rms" in fl else ("failed" if "error" in fl else "-"),
                      _r(c.get("ours_over_floor"))]
-            lines.append("| " + " | ".join(cells) + " |")
+            lines.append(cells)
         g, cal = r["rig"], r["calibrate"]
         verdict = f"{cal['verdict'] or 'no verdict'} (exit {cal['exit']})"
         used = g.get("shared_instants")
@@ -658,15 +656,16 @@ def table(results: list[dict[str, Any]]) -> str:
         if g:
             cells += [_f(g["map_rms"]), _f(g["map_max"]), f"IoU {_f(g['r0_iou'], 5)}", _f(g["reported_max"]),
                       _r(g["measured_over_reported"])]
-        lines.append("| " + " | ".join(cells + ["-"] * (14 - len(cells))) + " |")
-    return "\n".join(lines)
+        lines.append(cells + ["-"] * (14 - len(cells)))
+    return rt.table("Per camera and per rig", [(h, "") for h in head], lines)
 
 
-def capture_table(results: list[dict[str, Any]]) -> str:
+def capture_table(results: list[dict[str, Any]]) -> dict[str, Any]:
     """The captures: parameters, images, frames without a target, times (wall s, CPU s; rest =
     scoring, plain OpenCV, floor)."""
-    lines = ["| capture | renderer | seed | key parameters | images n/w | narrow frames w/o target "
-             "| render s (CPU) | calibrate s (CPU) | rest s (CPU) |", "|" + "---|" * 9]
+    head = ["capture", "renderer", "seed", "key parameters", "images n/w", "narrow frames w/o target",
+            "render s (CPU)", "calibrate s (CPU)", "rest s (CPU)"]
+    lines = []
 
     def cpu(x: float | None) -> str:
         return "-" if x is None else f"{x:.0f}"
@@ -679,21 +678,22 @@ def capture_table(results: list[dict[str, Any]]) -> str:
                  f"{cal['seconds']:.0f} ({cpu(cal.get('cpu_s'))})",
                  f"{sec['score'] + sec['opencv'] + sec['floor']:.0f} "
                  f"({cpu(r.get('cpu_s', {}).get('bench'))})"]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        lines.append(cells)
+    return rt.table("The captures", [(h, "") for h in head], lines)
 
 
-def corner_table(results: list[dict[str, Any]]) -> str:
+def corner_table(results: list[dict[str, Any]]) -> dict[str, Any]:
     """Corner error against the true projections on the corners both detectors found, px RMS."""
-    lines = ["| capture | camera | corners | ours px | OpenCV px | ours/OpenCV |", "|" + "---|" * 6]
+    lines = []
     for r in results:
         for cam in CAMERAS:
             k = r["cameras"][cam].get("corners_vs_truth")
             if k:
-                ratio = _r(_ratio(k["ours_rms"], k["opencv_rms"]))
-                lines.append(f"| {r['name']} | {cam} | {k['corners']} | {k['ours_rms']:.4f} "
-                             f"| {k['opencv_rms']:.4f} | {ratio} |")
-    return "\n".join(lines)
+                lines.append([r["name"], cam, k["corners"], k["ours_rms"], k["opencv_rms"],
+                              _ratio(k["ours_rms"], k["opencv_rms"])])
+    columns = [("capture", ""), ("camera", ""), ("corners", ""), ("ours px", ".4f"), ("OpenCV px", ".4f"),
+               ("ours/OpenCV", ".2f")]
+    return rt.table("Corners against the truth, on the corners both detectors found (RMS)", columns, lines)
 
 
 def summary(results: list[dict[str, Any]]) -> list[str]:
@@ -738,25 +738,18 @@ def summary(results: list[dict[str, Any]]) -> list[str]:
     return lines
 
 
-def environment() -> str:
-    return (f"{datetime.now(timezone.utc).strftime('%Y-%m-%d %H:%M UTC')}; cv2 {cv2.__version__}, numpy "
-            f"{np.__version__}, Python {sys.version.split()[0]}; {os.cpu_count()} cores; load average "
-            f"{os.getloadavg()[0]:.2f}; sweep dir {SWEEP_DIR}")
+def report(results: list[dict[str, Any]]) -> tuple[list[dict[str, Any]], list[str]]:
+    """The tables and the summary lines."""
+    return [capture_table(results), table(results), corner_table(results)], summary(results)
 
 
-def report(results: list[dict[str, Any]]) -> None:
-    """The tables and the summary lines, markdown, on stdout."""
-    print(capture_table(results) + "\n")
-    print(table(results) + "\n")
-    print(corner_table(results) + "\n")
-    print("\n".join(summary(results)))
-
-
-def write_json(path: Path, results: list[dict[str, Any]], measure_s: float) -> None:
-    """Every number of the sweep as JSON (written after each capture)."""
-    data = {"environment": environment(), "measure_s": measure_s, "summary": summary(results),
-            "captures": results}
-    path.write_text(json.dumps(data, indent=1, default=float))
+def write_record(path: Path | None, results: list[dict[str, Any]], measure_s: float, load: float) -> None:
+    """Every number of the sweep, and its tables, as its record (``bench/results/robustness.json``
+    unless ``path``; written after each capture: an interrupted sweep keeps what it measured)."""
+    tables, notes = report(results)
+    notes = [f"measuring took {measure_s / 60:.1f} min", *notes]
+    rt.write("robustness", "Robustness sweep", rt.about(__doc__), tables, notes,
+             data={"measure_s": measure_s, "captures": results}, load_before=load, path=path)
 
 
 def main() -> None:
@@ -773,14 +766,17 @@ def main() -> None:
     ap.add_argument("--only", help="comma-separated capture names")
     ap.add_argument("--render-only", action="store_true", help="render the missing captures, measure nothing")
     ap.add_argument("--list", action="store_true", help="list the captures and whether they are rendered")
-    ap.add_argument("--json", type=Path, help="write every number to this file")
+    ap.add_argument("--record", type=Path, help="write the record here (default: "
+                    "bench/results/robustness.json; with --only: none unless given)")
     ap.add_argument("--jobs", type=int, default=2, help="renders run at once (default 2)")
     ap.add_argument("--floor-trials", type=int, default=2, help="noise draws of the floor (default 2)")
-    ap.add_argument("--from-json", type=Path, help="print the report of a saved --json file, measure nothing "
-                    "(corner checks missing from it are computed from the run's files)")
+    ap.add_argument("--from-json", type=Path, help="print the report of a saved record (or an older "
+                    "--json file), measure nothing (corner checks missing from it are computed from the "
+                    "run's files)")
     a = ap.parse_args()
     if a.from_json:
         saved = json.loads(a.from_json.read_text())
+        saved = saved.get("data", saved)
         specs = {s.name: s for s in CAPTURES}
         for r in saved["captures"]:
             for cam in CAMERAS:
@@ -788,8 +784,8 @@ def main() -> None:
                     spec = specs[r["name"]]
                     r["cameras"][cam]["corners_vs_truth"] = corner_accuracy(
                         spec, sl.load_truth(spec.capture_dir), cam)
-        print(f"robustness sweep: {saved['environment']}; measuring took {saved['measure_s'] / 60:.1f} min\n")
-        report(saved["captures"])
+        print(f"robustness sweep: measuring took {saved['measure_s'] / 60:.1f} min\n")
+        rt.show(*report(saved["captures"]))
         return
     specs = list(CAPTURES)
     if a.only:
@@ -805,6 +801,8 @@ def main() -> None:
                      else "not rendered")
             print(f"{s.name:20s} {s.renderer:10s} seed {s.seed:3d}  {state:20s} {s.summary}")
         return
+    record = a.record if a.record or a.only else rt.RESULTS_DIR / "robustness.json"
+    load = os.getloadavg()[0]
     renice()
     t0 = time.perf_counter()
     results, failed = [], []
@@ -831,18 +829,18 @@ def main() -> None:
                 log(traceback.format_exc())
                 continue
             measure_s += time.perf_counter() - t1
-            if a.json:  # after every capture: an interrupted sweep keeps what it measured
-                write_json(a.json, results, measure_s)
+            if record:  # after every capture: an interrupted sweep keeps what it measured
+                write_record(record, results, measure_s, load)
             r = results[-1]
             errs = ", ".join(f"{c} {_f(r['cameras'][c].get('rms'))} px" for c in CAMERAS)
             log(f"{s.name}: exit {r['calibrate']['exit']}, {errs} ({sum(r['seconds'].values()):.0f} s)")
     log(f"done in {(time.perf_counter() - t0) / 60:.1f} min" + (f"; failed: {failed}" if failed else ""))
     if a.render_only:
         return
-    print(f"robustness sweep: {environment()}; measuring took {measure_s / 60:.1f} min\n")
-    report(results)
-    if a.json:
-        write_json(a.json, results, measure_s)
+    print(f"robustness sweep: measuring took {measure_s / 60:.1f} min\n")
+    rt.show(*report(results))
+    if record:
+        write_record(record, results, measure_s, load)
 
 
 if __name__ == "__main__":

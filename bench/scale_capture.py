@@ -1,6 +1,6 @@
 """Scale: detection and the intrinsics solve on 500 board images per camera, against 50.
 
-    cd bench && python scale_capture.py [--images 500] [--baseline 50]
+    python bench/scale_capture.py [--images 500] [--baseline 50]
 
 The capture is generated (under ``$DUALCAM_BENCH_WORK``, made once): ten board instants
 rendered by ``simulate`` (seed 601, supersample 1), then copies under distinct stems, each the
@@ -29,6 +29,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import results
 import yaml
 from common import WORK, rendered_capture, truth
 
@@ -144,26 +145,30 @@ def main() -> None:
     load = os.getloadavg()[0]
     t0 = time.perf_counter()
     capture = scale_capture(a.images)
-    print(f"capture {capture} ({a.images} images per camera; {time.perf_counter() - t0:.0f} s to "
-          f"make or find); cv2 {cv2.__version__}, cv2 threads {cv2.getNumThreads()}, "
-          f"{os.cpu_count()} cores, load average {load:.2f} before")
-    print(f"{'camera':7} {'images':>6} {'found':>6} {'ms/image':>9} {'cpu/wall':>9} "
-          f"{'peak MB detect':>15} {'solve s':>8} {'peak MB':>8} {'rms px':>7} {'views':>6}")
-    rows = {}
+    header = (f"capture {capture.name} ({a.images} images per camera; {time.perf_counter() - t0:.0f} s to "
+              f"make or find); cv2 threads {cv2.getNumThreads()}")
+    print(header)
+    rows, found = [], {}
     for cam in MODELS:
         one = _run_child(capture, cam, a.baseline, workers=1, solve=False)
-        print(f"{cam:7} {one['images']:>6} {one['found']:>6} {one['ms_per_image']:>9.1f} "
-              f"{one['cpu_over_wall']:>9.2f} {one['hwm_detect_mb']:>15.0f}   (detection, 1 worker)")
+        rows.append([cam, one["images"], one["found"], one["ms_per_image"], one["cpu_over_wall"],
+                     one["hwm_detect_mb"], None, None, None, None, "detection, 1 worker"])
         for n in (a.baseline, a.images):
-            r = rows[cam, n] = _run_child(capture, cam, n)
-            print(f"{cam:7} {r['images']:>6} {r['found']:>6} {r['ms_per_image']:>9.1f} "
-                  f"{r['cpu_over_wall']:>9.2f} {r['hwm_detect_mb']:>15.0f} {r['solve_s']:>8.1f} "
-                  f"{r['hwm_mb']:>8.0f} {r['rms_px']:>7.3f} {r['views_used']:>6}", flush=True)
-        b, s = rows[cam, a.baseline], rows[cam, a.images]
-        print(f"{cam:7} {'ratio':>6} {'':>6} {s['ms_per_image'] / b['ms_per_image']:>9.2f} "
-              f"{'':>9} {s['hwm_detect_mb'] / b['hwm_detect_mb']:>15.2f} "
-              f"{s['solve_s'] / b['solve_s']:>8.1f} {s['hwm_mb'] / b['hwm_mb']:>8.2f}   "
-              f"(threads vs 1 worker: {one['ms_per_image'] / b['ms_per_image']:.2f}x)")
+            r = found[cam, n] = _run_child(capture, cam, n)
+            rows.append([cam, r["images"], r["found"], r["ms_per_image"], r["cpu_over_wall"],
+                         r["hwm_detect_mb"], r["solve_s"], r["hwm_mb"], r["rms_px"], r["views_used"], ""])
+        b, s = found[cam, a.baseline], found[cam, a.images]
+        rows.append([cam, "ratio", None, s["ms_per_image"] / b["ms_per_image"], None,
+                     s["hwm_detect_mb"] / b["hwm_detect_mb"], s["solve_s"] / b["solve_s"],
+                     s["hwm_mb"] / b["hwm_mb"], None, None,
+                     f"threads vs 1 worker: {one['ms_per_image'] / b['ms_per_image']:.2f}x"])
+    columns = [("camera", ""), ("images", ""), ("found", ""), ("ms/image", ".1f"), ("cpu/wall", ".2f"),
+               ("peak MB detect", ".0f"), ("solve s", ".1f"), ("peak MB", ".0f"), ("rms px", ".3f"),
+               ("views", ""), ("note", "")]
+    tables = [results.table("", columns, rows)]
+    results.show(tables)
+    results.write("scale_capture", "Scale: 500 board images per camera", results.about(__doc__), tables,
+                  [header], load_before=load)
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """Scaling: ``calibrate`` against the number of board images, the runtime against the number of boxes.
 
-    cd bench && python scaling.py [--images 25 50 100 200] [--boxes 10 100 1000 10000]
-                                  [--skip-calibrate] [--skip-runtime]
+    python bench/scaling.py [--images 25 50 100 200] [--boxes 10 100 1000 10000]
+                            [--skip-calibrate] [--skip-runtime]
 
 Calibrate: one capture of 200 board instants and 3 scene pairs is rendered once under
 $DUALCAM_BENCH_WORK (seed 602, supersample 1; real synchronised instants, so the joint
@@ -36,6 +36,7 @@ import tracemalloc
 from pathlib import Path
 
 import numpy as np
+import results
 from common import WORK
 
 HERE = Path(__file__).resolve().parent
@@ -84,15 +85,14 @@ def hwm_mb() -> float:
 def child_calibrate(capture: Path) -> None:
     """One calibration in this fresh process; prints a JSON line."""
     base_mb = hwm_mb()
-    from calibrate_speed import calibrate_timed
-
     from dualcam_calib.io.capture import load_capture
+    from dualcam_calib.pipeline.calibrate import run_calibration
 
     import_mb = hwm_mb()
     cap = load_capture(capture)
-    run, stages, _calls, total = calibrate_timed(cap, None)
+    run = run_calibration(cap, None, "bench")
     print(json.dumps({
-        "images": len(cap.boards["narrow"]), "total_s": total, "stages": stages,
+        "images": len(cap.boards["narrow"]), "total_s": run.timings["total"], "stages": dict(run.timings),
         "peak_mb": hwm_mb(), "start_mb": base_mb, "imports_mb": import_mb,
         "ru_maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         "views_used": {c: int(r.fit.view_used.sum()) for c, r in run.intrinsics.items()},
@@ -106,9 +106,8 @@ def slope(x, y) -> float:
 
 
 def run_calibrate(sizes: list[int]) -> list[dict]:
+    """One child calibration per size; its JSON rows (``load``: the load average before it)."""
     rows = []
-    print(f"{'images':>6} {'total s':>8} {'detect':>7} {'intr':>7} {'joint':>7} {'homog':>7} "
-          f"{'other':>6} {'peak MB':>8} {'imports MB':>10} {'views n/w':>9} {'shared':>6}  models")
     for n in sizes:
         cap = scaling_capture(n)
         load = os.getloadavg()[0]
@@ -119,27 +118,38 @@ def run_calibrate(sizes: list[int]) -> list[dict]:
             continue
         r = json.loads(out.stdout.strip().splitlines()[-1])
         r["load"] = load
-        st = r["stages"]
-        homog = st.get("run_homography", 0)
-        other = r["total_s"] - st.get("run_rig_intrinsics", 0) - homog
-        intr = st.get("run_rig_intrinsics", 0) - st.get("detect_boards", 0) - st.get("refine_jointly", 0)
-        print(f"{r['images']:>6} {r['total_s']:>8.1f} {st.get('detect_boards', 0):>7.1f} "
-              f"{intr:>7.1f} {st.get('refine_jointly', 0):>7.1f} "
-              f"{homog:>7.1f} {other:>6.1f} {r['peak_mb']:>8.0f} {r['imports_mb']:>10.0f} "
-              f"{r['views_used']['narrow']:>4}/{r['views_used']['wide']:<4} {r['shared']!s:>6}  "
-              f"{r['models']['narrow']}, {r['models']['wide']}  (load {load:.1f})", flush=True)
+        print(f"{n} images: {r['total_s']:.1f} s", flush=True)
         rows.append(r)
+    return rows
+
+
+def calibrate_table(rows: list[dict]) -> tuple[dict, list[str]]:
+    """The calibrate rows as a table, and their log-log slopes."""
+    out = []
+    for r in rows:
+        st = r["stages"]
+        other = (r["total_s"] - st["detection"] - st["intrinsic_solves"] - st["joint_refinement"]
+                 - st["homography"])
+        out.append([r["images"], r["total_s"], st["detection"], st["intrinsic_solves"],
+                    st["joint_refinement"], st["homography"], other, r["peak_mb"], r["imports_mb"],
+                    f"{r['views_used']['narrow']}/{r['views_used']['wide']}", r["shared"],
+                    f"{r['models']['narrow']}, {r['models']['wide']}", r["load"]])
+    columns = [("images", ""), ("total s", ".1f"), ("detect", ".1f"), ("intr", ".1f"), ("joint", ".1f"),
+               ("homog", ".1f"), ("other", ".1f"), ("peak MB", ".0f"), ("imports MB", ".0f"),
+               ("views n/w", ""), ("shared", ""), ("models", ""), ("load", ".1f")]
+    notes = []
     if len(rows) >= 2:
         x = [r["images"] for r in rows]
         parts = {"total": [r["total_s"] for r in rows]}
-        for key in ("detect_boards", "run_rig_intrinsics", "refine_jointly", "run_homography"):
+        for key in ("detection", "intrinsic_solves", "joint_refinement", "homography"):
             parts[key] = [r["stages"].get(key, 0) for r in rows]
         parts["peak RSS above imports"] = [r["peak_mb"] - r["imports_mb"] for r in rows]
-        print("log-log slope (1 = linear): " + ", ".join(f"{k} {slope(x, v):.2f}" for k, v in parts.items()))
+        notes.append("calibrate, log-log slope (1 = linear): "
+                     + ", ".join(f"{k} {slope(x, v):.2f}" for k, v in parts.items()))
         steps = [f"{x[i]}->{x[i + 1]}: {slope(x[i:i + 2], parts['total'][i:i + 2]):.2f}"
                  for i in range(len(x) - 1)]
-        print("total, per step: " + ", ".join(steps))
-    return rows
+        notes.append("calibrate total, per step: " + ", ".join(steps))
+    return results.table("calibrate (seconds per stage, peak RSS)", columns, out), notes
 
 
 # ------------------------------------------------------------------ runtime
@@ -195,8 +205,6 @@ def run_runtime(sizes: list[int]) -> list[dict]:
         H = rig.plane_homography(np.array([0.0, 0.0, 1.0]), 25.0)
         region = region_r0(rig.narrow, rig.wide, H)
         lut = MappingLUT.build(rig.narrow, rig.wide, H, step_px=4.0)
-        print(f"{'boxes':>6} {'map us':>10} {'map LUT us':>10} {'fuse us':>11} {'fuse MB':>8} "
-              f"{'us/box map':>10} {'us/box fuse':>11} {'kept n/w':>12}")
         for n in sizes:
             narrow, wide = make_boxes(rig, H, n, SEED)
             mapped = map_boxes(rig.narrow, rig.wide, H, narrow, 8)
@@ -207,19 +215,27 @@ def run_runtime(sizes: list[int]) -> list[dict]:
             t_fuse, m_fuse = measure(lambda m=mapped, w=wide: fuse(m, w, region, 0.5), reps)
             res = fuse(mapped, wide, region, 0.5)
             kept = f"{int((res.source == 0).sum())}/{int((res.source == 1).sum())}"
-            print(f"{n:>6} {1e6 * t_map:>10.1f} {1e6 * t_lut:>10.1f} {1e6 * t_fuse:>11.1f} "
-                  f"{m_fuse:>8.1f} {1e6 * t_map / n:>10.2f} {1e6 * t_fuse / n:>11.2f} {kept:>12}",
-                  flush=True)
+            print(f"{n} boxes: map {1e6 * t_map:.1f} us, fuse {1e6 * t_fuse:.1f} us", flush=True)
             rows.append({"boxes": n, "map_s": t_map, "lut_s": t_lut, "fuse_s": t_fuse,
-                         "map_mb": m_map, "lut_mb": m_lut, "fuse_mb": m_fuse})
+                         "map_mb": m_map, "lut_mb": m_lut, "fuse_mb": m_fuse, "kept": kept})
+    return rows
+
+
+def runtime_table(rows: list[dict]) -> tuple[dict, list[str]]:
+    """The runtime rows as a table, and their log-log slopes."""
+    out = [[r["boxes"], 1e6 * r["map_s"], 1e6 * r["lut_s"], 1e6 * r["fuse_s"], r["fuse_mb"],
+            1e6 * r["map_s"] / r["boxes"], 1e6 * r["fuse_s"] / r["boxes"], r.get("kept")] for r in rows]
+    columns = [("boxes", ""), ("map us", ".1f"), ("map LUT us", ".1f"), ("fuse us", ".1f"),
+               ("fuse MB", ".1f"), ("us/box map", ".2f"), ("us/box fuse", ".2f"), ("kept n/w", "")]
+    notes = []
     if len(rows) >= 2:
         x = [r["boxes"] for r in rows]
         for key in ("map_s", "lut_s", "fuse_s", "fuse_mb"):
             ys = [r[key] for r in rows]
             steps = ", ".join(f"{x[i]}->{x[i + 1]} {slope(x[i:i + 2], ys[i:i + 2]):.2f}"
                               for i in range(len(x) - 1))
-            print(f"log-log slope {key}: overall {slope(x, ys):.2f}; per step {steps}")
-    return rows
+            notes.append(f"runtime, log-log slope {key}: overall {slope(x, ys):.2f}; per step {steps}")
+    return results.table("runtime, one frame pair, one core (us; fuse peak MB)", columns, out), notes
 
 
 # ------------------------------------------------------------------ plot
@@ -235,8 +251,8 @@ def plot(cal: list[dict], rt: list[dict], path: Path) -> None:
         x = np.array([r["images"] for r in cal], float)
         t = np.array([r["total_s"] for r in cal])
         ax.loglog(x, t, "o-", label=f"calibrate wall s (slope {slope(x, t):.2f})")
-        for key, lab in (("detect_boards", "detection"), ("calibrate_intrinsics", "intrinsic solves"),
-                         ("refine_jointly", "joint refinement")):
+        for key, lab in (("detection", "detection"), ("intrinsic_solves", "intrinsic solves"),
+                         ("joint_refinement", "joint refinement")):
             y = np.array([r["stages"].get(key, np.nan) for r in cal])
             ax.loglog(x, y, ".--", label=f"{lab} (slope {slope(x, y):.2f})")
         mem = np.array([r["peak_mb"] for r in cal])
@@ -277,25 +293,31 @@ def main() -> None:
     if a.child:
         child_calibrate(Path(a.child))
         return
-    import cv2
-
-    print(f"cv2 {cv2.__version__}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f} before")
-    cal, rt = [], []
+    load = os.getloadavg()[0]
+    # a part skipped keeps its rows (and their date) from the last record, for the plot and the section
+    saved = results.RESULTS_DIR / "scaling.json"
+    old = json.loads(saved.read_text()).get("data", {}) if saved.exists() else {}
+    today = results.environment()["date"]
+    parts = dict(old)
     if not a.skip_calibrate:
         t0 = time.perf_counter()
         scaling_capture(max(a.images))
-        print(f"capture {WORK}/scaling-seed{SEED}-{N_INSTANTS} ({time.perf_counter() - t0:.0f} s to "
-              f"make or find)")
-        cal = run_calibrate(a.images)
+        print(f"capture {WORK}/scaling-seed{SEED}-{N_INSTANTS} ({time.perf_counter() - t0:.0f} s to make "
+              "or find)")
+        parts["calibrate"] = {"date": today, "rows": run_calibrate(a.images)}
     if not a.skip_runtime:
-        rt = run_runtime(a.boxes)
-    # a part skipped keeps its rows of the last run (WORK/scaling-results.json) for the plot
-    saved = WORK / "scaling-results.json"
-    old = json.loads(saved.read_text()) if saved.exists() else {}
-    cal, rt = cal or old.get("calibrate", []), rt or old.get("runtime", [])
-    saved.write_text(json.dumps({"calibrate": cal, "runtime": rt}))
-    plot(cal, rt, Path(a.plot))
-    print(f"plot: {a.plot}; load average {os.getloadavg()[0]:.2f} after")
+        parts["runtime"] = {"date": today, "rows": run_runtime(a.boxes)}
+    tables, notes = [], []
+    for key, make in (("calibrate", calibrate_table), ("runtime", runtime_table)):
+        if key in parts:
+            t, n = make(parts[key]["rows"])
+            t["title"] += f", measured {parts[key]['date']}"
+            tables.append(t)
+            notes += n
+    plot(parts.get("calibrate", {}).get("rows", []), parts.get("runtime", {}).get("rows", []), Path(a.plot))
+    notes.append(f"plot: {results.relative(a.plot)}")
+    results.show(tables, notes)
+    results.write("scaling", "Scaling", results.about(__doc__), tables, notes, data=parts, load_before=load)
 
 
 if __name__ == "__main__":

@@ -9,8 +9,7 @@
 - An independent scorer that mirrors rigsim's ``score_lib.py``: projection error after the
   best-fit rotation (mrcal's projection diff) over the hull of the true corners or the whole
   frame, the narrow->wide mapping error on the scene plane, R0's IoU.
-- Plain OpenCV: ``CharucoDetector.detectBoard`` / ``findChessboardCornersSB`` corners and
-  ``calibrateCamera`` / ``fisheye.calibrate`` (seeded with the nominal field of view).
+- Plain OpenCV (``baselines.py``, shared with every bench), as :class:`Lens`.
 - A plain-chessboard renderer built from rigsim's functions (``rigsim.render_plane``,
   ``rigsim.degrade``, its ``Cam``), writing rigsim's layout so that rigsim's ``score.py`` scores
   it: ``python bench/sweep_lib.py chessboard OUT --seed N [options]``.
@@ -24,7 +23,6 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
-import math
 import os
 import sys
 from dataclasses import dataclass
@@ -32,6 +30,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+import baselines as bl
 import cv2
 import numpy as np
 import yaml
@@ -40,8 +39,6 @@ import yaml
 #: ``../shared/tools/rigsim`` beside the repository.
 RIGSIM_DIR = Path(os.environ.get("RIGSIM_DIR", Path(__file__).resolve().parents[2] / "shared/tools/rigsim"))
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
-#: findChessboardCornersSB flags of the tool's detector (dualcam_calib/detect.py)
-CHESSBOARD_FLAGS = cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE
 
 
 # ----------------------------------------------------------------------------- lens models
@@ -166,22 +163,6 @@ class Truth:
         return sum(all(self.inside(c, s).sum() >= min_corners for c in ("narrow", "wide")) for s in stems)
 
 
-def object_points_for(target: dict[str, Any]) -> np.ndarray:
-    """Board coordinates (N, 3) of a rig.yaml target's corners (the tool's numbering), metres."""
-    if target["type"] == "charuco":
-        return np.asarray(charuco_board(target).getChessboardCorners(), np.float64).reshape(-1, 3)
-    nx, ny, s = target["squares_x"] - 1, target["squares_y"] - 1, float(target["square_size_m"])
-    jj, ii = np.mgrid[0:ny, 0:nx]
-    xy = np.stack([(ii + 1) * s, (jj + 1) * s], -1).reshape(-1, 2)
-    return np.concatenate([xy, np.zeros((nx * ny, 1))], axis=1)
-
-
-def charuco_board(target: dict[str, Any]) -> cv2.aruco.CharucoBoard:
-    d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, target.get("dictionary", "DICT_5X5_250")))
-    return cv2.aruco.CharucoBoard((target["squares_x"], target["squares_y"]), float(target["square_size_m"]),
-                                  float(target["marker_size_m"]), d)
-
-
 def read_target(capture: Path) -> dict[str, Any]:
     """The inline ``target`` of the capture's rig.yaml (both renderers write it inline)."""
     rig = yaml.safe_load((capture / "rig.yaml").read_text())
@@ -209,7 +190,7 @@ def _project_board(lens: Lens, R: np.ndarray, t: np.ndarray, obj: np.ndarray) ->
 def load_truth(capture: Path) -> Truth:
     """Ground truth of a capture rendered by rigsim, the chessboard renderer or ``simulate``."""
     target = read_target(capture)
-    obj = object_points_for(target)
+    obj = bl.object_points(target)
     if (capture / "ground_truth.json").exists():
         gt = json.loads((capture / "ground_truth.json").read_text())
         raw = json.loads((capture / "corners_gt.json").read_text())
@@ -331,65 +312,15 @@ def board_images(capture: Path, camera: str) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
 
 
-def detect_plain(image: np.ndarray, target: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """(ids (N,), pixels (N, 2)) by bare OpenCV: ``CharucoDetector.detectBoard`` with default
-    parameters, or ``findChessboardCornersSB`` with the tool's flags (whole board only)."""
-    if target["type"] == "charuco":
-        corners, ids, _, _ = cv2.aruco.CharucoDetector(charuco_board(target)).detectBoard(image)
-        if ids is None or len(ids) == 0:
-            return np.zeros(0, np.int64), np.zeros((0, 2))
-        return ids.reshape(-1).astype(np.int64), corners.reshape(-1, 2).astype(np.float64)
-    pattern = (target["squares_x"] - 1, target["squares_y"] - 1)
-    ok, corners = cv2.findChessboardCornersSB(image, pattern, flags=CHESSBOARD_FLAGS)
-    if not ok:
-        return np.zeros(0, np.int64), np.zeros((0, 2))
-    pts = corners.reshape(-1, 2).astype(np.float64)
-    return np.arange(len(pts), dtype=np.int64), pts
-
-
-def spans_plane(obj: np.ndarray, pitch_m: float, min_corners: int = 8) -> bool:
-    """At least ``min_corners`` corners, not on one line (spread across the best-fit line)."""
-    if len(obj) < min_corners:
-        return False
-    xy = obj[:, :2] - obj[:, :2].mean(axis=0)
-    return bool(np.linalg.svd(xy, compute_uv=False)[-1] / np.sqrt(len(xy)) > 0.35 * pitch_m)
-
-
 def calibrate_plain(views: list[tuple[np.ndarray, np.ndarray]], model: str, size: tuple[int, int],
                     hfov_deg: float) -> tuple[Lens | None, str]:
-    """What a careful user writes with bare OpenCV; (lens or None, note).
-
-    ``views``: (object points (N, 3) m, image points (N, 2) px) per image. Radtan:
-    ``calibrateCamera`` (k1 k2 p1 p2 k3). Fisheye: ``fisheye.calibrate`` started from the
-    nominal field of view ``hfov_deg`` (it diverges from OpenCV's own default start on a wide
-    lens), as ``bench/common.py::plain_opencv`` does; if OpenCV rejects a view, once more
-    without the views of fewer than 20 corners.
-    """
-    W, H = size
-    if len(views) < 4:
-        return None, f"{len(views)} views"
-    if model == "opencv-fisheye":
-        f = (W / 2) / math.radians(hfov_deg / 2)
-        K0 = np.array([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1.0]])
-        flags = (cv2.fisheye.CALIB_RECOMPUTE_EXTRINSIC | cv2.fisheye.CALIB_FIX_SKEW
-                 | cv2.fisheye.CALIB_USE_INTRINSIC_GUESS)
-        note = ""
-        for attempt in (views, [v for v in views if len(v[0]) >= 20]):
-            try:
-                _, K, D, _, _ = cv2.fisheye.calibrate(
-                    [o.reshape(-1, 1, 3).astype(np.float64) for o, _ in attempt],
-                    [i.reshape(-1, 1, 2).astype(np.float64) for _, i in attempt], size, K0.copy(),
-                    np.zeros(4), flags=flags)
-                return Lens(model, K, D.ravel()), note
-            except cv2.error as exc:
-                note = f"fisheye.calibrate failed ({str(exc).strip().splitlines()[-1][:60]}); retried"
-        return None, note.replace("; retried", "")
+    """The plain-OpenCV baseline (``baselines.plain_calibration``) as a :class:`Lens`; (lens or
+    None, what OpenCV refused)."""
     try:
-        _, K, D, _, _ = cv2.calibrateCamera([o.astype(np.float32) for o, _ in views],
-                                            [i.astype(np.float32) for _, i in views], size, None, None)
-    except cv2.error as exc:
-        return None, f"calibrateCamera failed ({str(exc).strip().splitlines()[-1][:60]})"
-    return Lens("opencv-radtan", K, D.ravel()[:5]), ""
+        cam = bl.plain_calibration(views, model, size, hfov_deg)
+    except bl.BaselineError as exc:
+        return None, str(exc)
+    return Lens(cam.model, cam.K, cam.D), cam.note
 
 
 # ----------------------------------------------------------------------------- chessboard renderer
@@ -447,8 +378,8 @@ def render_chessboard_capture(out: Path, a: argparse.Namespace) -> None:
     """rigsim's capture layout with a plain chessboard target (see ``chessboard_main``)."""
     rigsim, render = load_rigsim()
     rng = np.random.default_rng(a.seed)
-    fn = 960 / math.tan(math.radians(a.narrow_hfov / 2))
-    fw = 960 / math.radians(a.wide_hfov / 2)
+    fn = bl.focal_from_hfov(1920, a.narrow_hfov, "pinhole")
+    fw = bl.focal_from_hfov(1920, a.wide_hfov, "equidistant")
     c = rng.uniform(-15, 15, 4)
     narrow = rigsim.Cam("radtan", np.array([[fn * (1 + 1e-3 * c[0] / 15), 0, 960 + c[1]], [0, fn, 540 + c[2]],
                                             [0, 0, 1]]), np.asarray(a.narrow_dist, float))
