@@ -41,12 +41,12 @@ import statistics
 import sys
 import time
 from dataclasses import asdict, dataclass, replace
-from pathlib import Path
 
 import baselines as bl
 import cv2
 import numpy as np
 import results
+import sweep_lib as sl
 
 from dualcam_calib.calib import detect
 from dualcam_calib.calib.corners import (
@@ -61,11 +61,7 @@ from dualcam_calib.geometry.camera import CameraModel
 from dualcam_calib.io.targets import CharucoSpec, ChessboardSpec
 from dualcam_calib.sim.render import MipTexture, RayGrid, SensorOptions, _render_plane, _sensor, board_texture
 
-RIGSIM = Path(__file__).resolve().parents[2] / "shared" / "tools" / "rigsim"
-if not RIGSIM.exists():
-    RIGSIM = Path("/work/shared/tools/rigsim")
-sys.path.insert(0, str(RIGSIM))
-import rigsim  # noqa: E402
+rigsim, _ = sl.load_rigsim()  # the independent renderer (shared/tools/rigsim), called, never copied
 
 CHARUCO = CharucoSpec(14, 10, 0.05, 0.037, "DICT_5X5_250")
 CHESS = ChessboardSpec(9, 7, 0.05)

@@ -108,11 +108,16 @@ def write(name: str, title: str, about: str, tables: Sequence[dict[str, Any]], n
 
 
 def about(doc: str | None) -> str:
-    """A bench's docstring as its section's text: without the indented usage lines (the
-    command is in the section's heading)."""
+    """A bench's docstring as its section's text (markdown): without the indented usage lines
+    (the command is in the section's heading)."""
     paras = [p for p in (doc or "").strip().split("\n\n")
              if not all(ln.startswith("    ") for ln in p.splitlines())]
-    return "\n\n".join(paras)
+    return _markdown("\n\n".join(paras))
+
+
+def _markdown(text: str) -> str:
+    """reST roles and literals of a docstring as markdown code spans."""
+    return re.sub(r":\w+:`([^`]+)`", r"`\1`", text).replace("``", "`")
 
 
 def relative(path: str | Path) -> str:
@@ -146,7 +151,7 @@ def section(record: dict[str, Any]) -> str:
     modified = " (package modified)" if env.get("package_modified") else ""
     load = f"load average {env.get('load_average_before', '?')} before, {env.get('load_average', '?')} after"
     parts = [f"<!-- bench:{record['bench']} begin -->",
-             f"## {record['title']} (`{record['command']}`)", "", record["about"], "",
+             f"## {record['title']} (`{record['command']}`)", "", _markdown(record["about"]), "",
              f"*Generated from `bench/results/{record['bench']}.json` by `python bench/results.py`;* "
              f"measured {env['date']} at commit {env.get('commit')}{modified}, Python {env.get('python')}, "
              f"numpy {env.get('numpy')}, OpenCV {env.get('cv2')}, {env.get('cores')} cores, {load}.", ""]

@@ -51,14 +51,12 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+import baselines as bl
 import cv2
 import numpy as np
-import yaml
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-import baselines as bl
 import results as rt
 import sweep_lib as sl
+import yaml
 
 REPO = Path(__file__).resolve().parents[1]
 SWEEP_DIR = Path(os.environ.get("DUALCAM_SWEEP_DIR", Path.home() / ".cache" / "dualcam-calib" / "sweep"))

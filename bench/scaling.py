@@ -243,11 +243,14 @@ def plot(cal: list[dict], rt: list[dict], path: Path) -> None:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(11, 4.2), layout="constrained")
+    n = bool(cal) + bool(rt)
+    if not n:
+        return
+    fig = Figure(figsize=(5.5 * n, 4.2), layout="constrained")
     FigureCanvasAgg(fig)
-    axes = fig.subplots(1, 2)
+    axes = list(np.atleast_1d(fig.subplots(1, n)))
     if cal:
-        ax = axes[0]
+        ax = axes.pop(0)
         x = np.array([r["images"] for r in cal], float)
         t = np.array([r["total_s"] for r in cal])
         ax.loglog(x, t, "o-", label=f"calibrate wall s (slope {slope(x, t):.2f})")
@@ -263,7 +266,7 @@ def plot(cal: list[dict], rt: list[dict], path: Path) -> None:
         ax.legend(fontsize=7, loc="lower right")
         ax.grid(True, which="both", alpha=0.3)
     if rt:
-        ax = axes[1]
+        ax = axes.pop(0)
         x = np.array([r["boxes"] for r in rt], float)
         for key, lab in (("map_s", "map_boxes exact"), ("lut_s", "map_boxes LUT"), ("fuse_s", "fuse")):
             y = np.array([r[key] for r in rt]) * 1e6
