@@ -34,7 +34,7 @@ import yaml
 from common import WORK, rendered_capture, truth
 
 from dualcam_calib.geometry.camera import CameraModel
-from dualcam_calib.sim.render import rotation_from_rotvec
+from dualcam_calib.geometry.poses import rotation_from_rotvec
 
 SEED = 601
 MODELS = {"narrow": "opencv-radtan", "wide": "opencv-fisheye"}
@@ -84,7 +84,7 @@ def scale_capture(n_images: int) -> Path:
             rng = np.random.default_rng([SEED, cam_index, k])
             axis = rng.normal(size=3)
             angle = np.radians(rng.uniform(0.0, 3.0))
-            R = rotation_from_rotvec(angle * axis / np.linalg.norm(axis))
+            R = rotation_from_rotvec(angle * axis / np.linalg.norm(axis))[0]
             mx, my = _rotation_map(camera, R)
             img = sources[k % len(sources)]
             bg = float(np.median(img))
