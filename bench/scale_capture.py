@@ -158,9 +158,9 @@ def main() -> None:
             rows.append([cam, r["images"], r["found"], r["ms_per_image"], r["cpu_over_wall"],
                          r["hwm_detect_mb"], r["solve_s"], r["hwm_mb"], r["rms_px"], r["views_used"], ""])
         b, s = found[cam, a.baseline], found[cam, a.images]
-        rows.append([cam, "ratio", None, s["ms_per_image"] / b["ms_per_image"], None,
-                     s["hwm_detect_mb"] / b["hwm_detect_mb"], s["solve_s"] / b["solve_s"],
-                     s["hwm_mb"] / b["hwm_mb"], None, None,
+        ratios = [s[k] / b[k] for k in ("ms_per_image", "hwm_detect_mb", "solve_s", "hwm_mb")]
+        rows.append([cam, "ratio", None, *(f"{x:.2f}" for x in ratios[:1]), None,
+                     *(f"{x:.2f}" for x in ratios[1:]), None, None,
                      f"threads vs 1 worker: {one['ms_per_image'] / b['ms_per_image']:.2f}x"])
     columns = [("camera", ""), ("images", ""), ("found", ""), ("ms/image", ".1f"), ("cpu/wall", ".2f"),
                ("peak MB detect", ".0f"), ("solve s", ".1f"), ("peak MB", ".0f"), ("rms px", ".3f"),
