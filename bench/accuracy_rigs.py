@@ -316,7 +316,7 @@ def main() -> None:
     columns = [("seed", ""), ("n", ""), ("sigma rms", ".4f"), ("sigma MAD", ".4f"), ("bound px", ".5f"),
                ("bound MAD", ".5f"), ("chain px", ".5f"), ("chain/bound", ".2f"), ("chain/bMAD", ".2f"),
                ("H-only px", ".5f"), ("H/bound", ".2f"), ("MC px", ".5f"), ("MC/bound", ".2f")]
-    tables.append(results.table("The homography's statistical floor (below)", columns, rows))
+    tables.append(results.table("The homography's statistical floor (see above)", columns, rows))
     notes = [f"mrcal: {mrcal}"]
     results.show(tables[-1:], notes)
     results.write("accuracy_rigs", "Accuracy per rig against the tools a user would pick",
