@@ -154,6 +154,12 @@ ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "sample_captures" / "dualcam-sim"
 
 
+def checkout_env(**extra: str) -> dict[str, str]:
+    """The environment for a child Python that must import this checkout's package, whatever its
+    working folder and whichever package is installed: PYTHONPATH is the repository root."""
+    return {**os.environ, "PYTHONPATH": str(ROOT), **extra}
+
+
 def run_cli(args: list[str], cwd: Path, umask: int | None = None, wait: bool = True,
             **env: str) -> Any:
     """``python -m dualcam_calib ARGS`` in a real process (the user's path); a CompletedProcess,
@@ -161,7 +167,7 @@ def run_cli(args: list[str], cwd: Path, umask: int | None = None, wait: bool = T
     import subprocess
     import sys
 
-    full = {**os.environ, "PYTHONPATH": str(ROOT), **env}
+    full = checkout_env(**env)
     pre = (lambda: os.umask(umask)) if umask is not None else None
     cmd = [sys.executable, "-m", "dualcam_calib", *args]
     if not wait:

@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from conftest import checkout_env
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -610,7 +611,7 @@ def test_runtime_needs_only_numpy_and_opencv(tmp_path: Path, calib_path: Path) -
             f"import dualcam_calib.runtime as r; cal = r.RigCalibration.load({str(calib_path)!r}); "
             "print(cal.map_points([[960.0, 540.0]]))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path,
-                         timeout=120)
+                         env=checkout_env(), timeout=120)
     assert out.returncode == 0, out.stderr
     expected = RigCalibration.load(calib_path).map_points([[960.0, 540.0]])
     got = np.array([float(v) for v in re.findall(r"-?\d+\.\d*(?:e[-+]?\d+)?", out.stdout)])
@@ -618,7 +619,7 @@ def test_runtime_needs_only_numpy_and_opencv(tmp_path: Path, calib_path: Path) -
 
     # exact output, and which third-party modules importing the runtime loads besides numpy and cv2
     out = subprocess.run([sys.executable, "-c", _RUNTIME_ONLY, str(calib_path)],
-                         capture_output=True, text=True, cwd=tmp_path, timeout=120)
+                         capture_output=True, text=True, cwd=tmp_path, env=checkout_env(), timeout=120)
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
     assert np.array(eval(lines[0])).tolist() == expected.tolist()

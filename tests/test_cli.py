@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import checkout_env
 from typer.testing import CliRunner
 
 from dualcam_calib import __version__
@@ -27,7 +28,7 @@ def test_version_and_help() -> None:
 
 def test_python_dash_m_runs_the_same_cli() -> None:
     out = subprocess.run([sys.executable, "-m", "dualcam_calib", "--version"],
-                         capture_output=True, text=True, check=True)
+                         capture_output=True, text=True, check=True, env=checkout_env())
     assert out.stdout.strip() == f"dualcam-calib {__version__}"
 
 

@@ -20,6 +20,7 @@ import cv2
 import numpy as np
 import pytest
 from browser import fetch, free_port
+from conftest import checkout_env
 
 from dualcam_calib.calib.analysis import COVERAGE_GRID, count_cells
 from dualcam_calib.calib.detect import detect_in_image
@@ -266,7 +267,7 @@ def test_resume_and_calibrate_from_the_page(small_capture: Path, same_rig_captur
     proc = subprocess.Popen([sys.executable, "-m", "dualcam_calib", "capture", "--narrow", str(n), "--wide",
                              str(w), "--out", str(out), "--port", str(port), "--fps", "8", "--stride", "1",
                              "--outputs", str(tmp_path / "outputs"), "--no-cache", "--stay"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=checkout_env())
     try:
         first = None
         for _ in range(300):

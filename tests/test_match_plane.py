@@ -24,6 +24,7 @@ import matplotlib
 import numpy as np
 import pytest
 import yaml
+from conftest import checkout_env
 from typer.testing import CliRunner
 
 from dualcam_calib.calib.homography import fit_plane_pair
@@ -287,7 +288,8 @@ def test_cli_corrupt_png_is_one_line_in_a_real_process(photo: np.ndarray, tmp_pa
     assert cv2.imwrite(str(good), photo)
     bad.write_bytes(b"\x89PNG\r\n\x1a\n but not really" + bytes(range(256)))
     proc = subprocess.run([sys.executable, "-m", "dualcam_calib", "match-plane", str(good), str(bad),
-                           "--out", str(tmp_path / "H_ab.yaml")], capture_output=True, text=True)
+                           "--out", str(tmp_path / "H_ab.yaml")], capture_output=True, text=True,
+                          env=checkout_env())
     assert proc.returncode == 2
     lines = [line for line in (proc.stdout + proc.stderr).splitlines() if line.strip()]
     assert len(lines) == 1 and str(bad) in lines[0], lines

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
+from conftest import checkout_env
 from typer.testing import CliRunner
 
 from dualcam_calib.calib.analysis import projection_diff
@@ -307,7 +308,7 @@ def test_capture_page_updates_in_a_browser_and_keeps_what_extract_keeps(
     proc = subprocess.Popen([sys.executable, "-m", "dualcam_calib", "capture", "--narrow", str(videos.narrow),
                              "--wide", str(videos.wide), "--out", str(out), "--rig", str(source / "rig.yaml"),
                              "--port", str(port), "--speed", "0", "--no-cache"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=checkout_env())
     try:
         status = None
         for _ in range(600):
