@@ -71,7 +71,7 @@ def main() -> None:
             e_sep = bl.rms(projection_diff(sep.camera, true, pix)[0])
             e_joint = bl.rms(projection_diff(jr.camera, true, pix)[0])
             rows.append([seed, cam, len(sep.view_names), n_base[cam], e_base, e_sep, e_joint,
-                         e_base / e_joint, jr.uncertainty["rms_px"], autos[cam], secs[cam] + t_joint / 2])
+                         e_base / e_joint, jr.uncertainty.rms_px, autos[cam], secs[cam] + t_joint / 2])
         if joint.joint:
             info = joint.rig
             dR = info.R_wide_from_narrow @ rig.R_wide_from_narrow.T

@@ -33,6 +33,9 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS_DIR = HERE / "results"
 RESULTS_MD = HERE / "RESULTS.md"
+#: the keys of :func:`environment` (and the load before); any other key names a tool the bench ran
+_ENVIRONMENT = {"date", "commit", "package_modified", "python", "numpy", "cv2", "cores", "load_average",
+                "load_average_before"}
 _BLOCK = re.compile(r"<!-- bench:(?P<name>[\w-]+) begin -->\n.*?<!-- bench:(?P=name) end -->\n", re.S)
 
 
@@ -83,15 +86,17 @@ def environment() -> dict[str, Any]:
 
 def write(name: str, title: str, about: str, tables: Sequence[dict[str, Any]], notes: Sequence[str] = (),
           data: Any = None, load_before: float | None = None, argv: Sequence[str] | None = None,
-          path: Path | None = None) -> Path:
+          path: Path | None = None, tools: dict[str, str] | None = None) -> Path:
     """Write ``bench/results/NAME.json`` (or ``path``) atomically and return its path.
 
     ``about``: what the section measures and how (markdown, from the bench's docstring);
-    ``load_before``: the load average when the bench started.
+    ``load_before``: the load average when the bench started; ``tools``: other programs the
+    bench ran, by what they are (e.g. ``{"compiler": "g++ 12.2.0"}``), named in the section.
     """
     env = environment()
     if load_before is not None:
         env["load_average_before"] = round(load_before, 2)
+    env.update(tools or {})
     args = list(sys.argv[1:] if argv is None else argv)
     record = {"bench": name, "title": title, "command": " ".join(["python", f"bench/{name}.py", *args]),
               "about": about.strip(), "environment": env, "tables": list(tables), "notes": list(notes)}
@@ -154,7 +159,9 @@ def section(record: dict[str, Any]) -> str:
              f"## {record['title']} (`{record['command']}`)", "", _markdown(record["about"]), "",
              f"*Generated from `bench/results/{record['bench']}.json` by `python bench/results.py`;* "
              f"measured {env['date']} at commit {env.get('commit')}{modified}, Python {env.get('python')}, "
-             f"numpy {env.get('numpy')}, OpenCV {env.get('cv2')}, {env.get('cores')} cores, {load}.", ""]
+             f"numpy {env.get('numpy')}, OpenCV {env.get('cv2')}, "
+             + "".join(f"{v}, " for k, v in env.items() if k not in _ENVIRONMENT)
+             + f"{env.get('cores')} cores, {load}.", ""]
     for t in record["tables"]:
         if t["title"]:
             parts += [t["title"], ""]

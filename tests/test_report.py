@@ -21,8 +21,8 @@ from typer.testing import CliRunner
 from dualcam_calib.cli import app
 from dualcam_calib.pipeline.metrics import METRICS_SCHEMA, ReportThresholds, distortion_displacement, evaluate
 from dualcam_calib.report.calibration import render_report
-from dualcam_calib.report.html import Check, grade, worst
 from dualcam_calib.runtime.calibfile import read_calibration
+from dualcam_calib.verdict import Check, grade, worst
 
 runner = CliRunner()
 
@@ -123,7 +123,7 @@ def test_verdict_reflects_the_thresholds(metrics: dict[str, Any]) -> None:
     strict = ReportThresholds(reprojection_rms_px=(1e-4, 1e9), parallax_worst_px=(1e-4, 2e-4))
     redone = {c.name: c for c in evaluate(metrics, strict)}
     assert redone["narrow: reprojection RMS"].status == "warn"
-    assert redone["parallax 20-200 m with the best plane"].status == "fail"
+    assert redone["parallax 20-200 m with the written homography"].status == "fail"
     assert worst(c.status for c in redone.values()) == "fail"
 
 
