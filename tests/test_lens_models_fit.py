@@ -37,6 +37,8 @@ from dualcam_calib.report.calibration_plots import plot_distortion, plot_uncerta
 from dualcam_calib.runtime.calibfile import plain_data
 
 N, WIDE = RIG.narrow, RIG.wide
+#: this module's fixtures too slow for the fast tier (marked slow by conftest.py): eight solves
+SLOW_FIXTURES = frozenset({"fits"})
 # (true camera, poses of which camera of the rig, the in-family model to compare with)
 CASES: dict[str, tuple[CameraModel, str, str]] = {
     "decentred-fisheye": (
