@@ -26,10 +26,8 @@ and >= 50x the DualCam authors' ~1 ms fusion; per point <= 0.2 us; load <= 50 ms
 
 from __future__ import annotations
 
-import datetime as dt
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -42,6 +40,7 @@ import numpy as np
 
 # this checkout's package and header (the ones its commit names), not an installed copy's
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import results
 from common import median_s
 from fusion_speed import ZETA, make_frame
 from threadpoolctl import threadpool_limits
@@ -55,9 +54,6 @@ from dualcam_calib.sim.render import RigTruth, make_rig
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-RECORD = HERE / "results" / "cpp_runtime.json"
-RESULTS_MD = HERE / "RESULTS.md"
-BEGIN, END = "<!-- bench:cpp_runtime begin -->", "<!-- bench:cpp_runtime end -->"
 PAPER_US = 1000.0  # the DualCam authors' fusion per frame pair
 RATIONAL = (-0.12, 0.09, 0.0005, -0.0003, 0.0, 0.02, -0.01, 0.003)
 THINPRISM = (*RATIONAL, 4e-3, -1e-3, -2.5e-3, 6e-3)
@@ -160,61 +156,9 @@ def targets(cpp: dict[str, Any], py: dict[str, float]) -> dict[str, dict[str, An
     }
 
 
-def markdown_table(t: dict[str, Any]) -> list[str]:
-    def cell(v: Any, fmt: str) -> str:
-        return "-" if v is None else (format(v, fmt) if fmt and not isinstance(v, str) else str(v))
-
-    lines = ["| " + " | ".join(c[0] for c in t["columns"]) + " |", "|" + "---|" * len(t["columns"])]
-    for row in t["rows"]:
-        lines.append("| " + " | ".join(cell(v, c[1]) for v, c in zip(row, t["columns"], strict=True)) + " |")
-    return lines
-
-
-def section(record: dict[str, Any]) -> str:
-    """This record's section of RESULTS.md (between its markers; the benches' record layout)."""
-    env = record["environment"]
-    modified = " (package modified)" if env["package_modified"] else ""
-    lines = [BEGIN, f"## {record['title']} (`{record['command']}`)", "", record["about"], "",
-             f"*Generated from `bench/results/cpp_runtime.json` by `python bench/cpp_runtime.py`;* measured "
-             f"{env['date']} at commit {env['commit']}{modified}, Python {env['python']}, "
-             f"numpy {env['numpy']}, OpenCV {env['cv2']}, {env['compiler']}, {env['cores']} cores, "
-             f"load average {env['load_average_before']} before, {env['load_average']} after.", ""]
-    for t in record["tables"]:
-        title = [f"{t['title'][0].upper()}{t['title'][1:]}:", ""] if t["title"] else []
-        lines += [*title, *markdown_table(t), ""]
-    lines += ["```", *record["notes"], "```", END]
-    return "\n".join(lines) + "\n"
-
-
-def write_results(record: dict[str, Any]) -> None:
-    """bench/results/cpp_runtime.json, and its section of RESULTS.md replaced (or appended)."""
-    RECORD.parent.mkdir(parents=True, exist_ok=True)
-    tmp = RECORD.with_name(RECORD.name + ".tmp")
-    tmp.write_text(json.dumps(record, indent=1) + "\n")
-    tmp.replace(RECORD)
-    text = RESULTS_MD.read_text(encoding="utf-8")
-    if BEGIN in text:
-        a, b = text.index(BEGIN), text.index(END) + len(END) + 1
-        text = text[:a] + section(record) + text[b:]
-    else:
-        text = text.rstrip("\n") + "\n\n" + section(record)
-    tmp = RESULTS_MD.with_name(RESULTS_MD.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    tmp.replace(RESULTS_MD)
-    print(f"wrote {RECORD.relative_to(ROOT)} and its section of {RESULTS_MD.relative_to(ROOT)}")
-
-
-def environment(load_before: float) -> dict[str, Any]:
-    def git(*args: str) -> str:
-        return subprocess.run(["git", "-C", str(ROOT), *args], capture_output=True, text=True, timeout=30,
-                              check=False).stdout.strip()
-
+def compiler_version() -> str:
     version = subprocess.run([compiler(), "--version"], capture_output=True, text=True).stdout.splitlines()
-    return {"date": dt.date.today().isoformat(), "commit": git("rev-parse", "--short", "HEAD") or None,
-            "package_modified": bool(git("status", "--porcelain", "dualcam_calib")),
-            "python": platform.python_version(), "numpy": np.__version__, "cv2": cv2.__version__,
-            "compiler": version[0] if version else compiler(), "cores": os.cpu_count(),
-            "load_average": round(os.getloadavg()[0], 2), "load_average_before": round(load_before, 2)}
+    return version[0] if version else compiler()
 
 
 def main() -> None:
@@ -245,7 +189,7 @@ def main() -> None:
                                       ["Python / C++", ".1f"]],
              "rows": [[name, cpp[c], py[p], py[p] / cpp[c]] for name, c, p in steps]}
     base = lenses[0]["cpp_exact_us"]
-    lens_table = {"title": "per point by lens pairing (exact chain unless named)",
+    lens_table = {"title": "Per point by lens pairing (exact chain unless named):",
                   "columns": [["narrow x wide", ""], ["C++ us", ".3f"], ["C++ / radtan x fisheye", ".2f"],
                               ["C++ table us", ".3f"], ["Python us", ".2f"], ["Python / C++", ".1f"]],
                   "rows": [[r["pairing"], r["cpp_exact_us"], r["cpp_exact_us"] / base, r["cpp_lut_us"],
@@ -260,15 +204,12 @@ def main() -> None:
         "targets: " + "; ".join(f"{name} ({'met' if g['met'] else 'MISSED'}: {g['measured']:.3g} {g['unit']})"
                                 for name, g in goals.items()),
     ]
-    about = "\n\n".join(p for p in (__doc__ or "").strip().split("\n\n") if not p.startswith("    "))
-    record = {"bench": "cpp_runtime", "title": "C++ runtime against the Python runtime (issue 29)",
-              "command": " ".join(["python", "bench/cpp_runtime.py", *sys.argv[1:]]),
-              "about": about.replace("``", "`"), "environment": environment(load_before),
-              "tables": [table, lens_table],
-              "notes": notes, "data": {"cpp": cpp, "python_us": py, "targets": goals, "same_kept": same,
-                                       "lens_pairings": lenses}}
-    print(section(record))
-    write_results(record)
+    tables = [table, lens_table]
+    results.show(tables, notes)
+    results.write("cpp_runtime", "C++ runtime against the Python runtime (issue 29)", results.about(__doc__),
+                  tables, notes, data={"cpp": cpp, "python_us": py, "targets": goals, "same_kept": same,
+                                       "lens_pairings": lenses},
+                  load_before=load_before, tools={"compiler": compiler_version()})
 
 
 if __name__ == "__main__":
