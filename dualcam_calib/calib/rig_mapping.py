@@ -116,15 +116,24 @@ def _uncertainty(narrow: CameraModel, wide: CameraModel, fit: HomographyResult,
     plane_known = ext is not None and np.all(np.isfinite(ext.covariance))
     if covariances is not None and choice.source == PLANE_AT_BEST_DEPTH and plane_known:
         # the written homography is the extrinsics' plane: its uncertainty is theirs
-        return PLANE_AT_BEST_DEPTH, plane_mapping_uncertainty(
-            narrow, covariances[0], wide, covariances[1], ext.R_wide_from_narrow,
-            ext.t_wide_from_narrow_m, ext.covariance, choice.plane_depth_m, grid,
-            _scaled_joint(ext, covariances))
+        return PLANE_AT_BEST_DEPTH, plane_uncertainty(narrow, wide, ext, covariances,
+                                                      choice.plane_depth_m, grid)
     if covariances is not None:
         return SIFT, chain_mapping_uncertainty(narrow, covariances[0], wide, covariances[1], fit, grid)
     # cameras without their covariance (a camera block file): the SIFT homography's match noise
     matches = mapping_uncertainty(narrow, wide, fit.refinement, grid)
     return SIFT, {"matches": matches, "total": matches}
+
+
+def plane_uncertainty(narrow: CameraModel, wide: CameraModel, ext: Extrinsics,
+                      covariances: tuple[np.ndarray, np.ndarray], depth_m: float, grid: np.ndarray
+                      ) -> dict[str, np.ndarray]:
+    """1-sigma (wide px) on ``grid`` of the mapping through the extrinsics' plane at ``depth_m``
+    (the homography written when it is the plane at the best depth), ``total`` and its parts,
+    from both cameras' (headline) covariances and the rig's, the joint one when there is."""
+    return plane_mapping_uncertainty(narrow, covariances[0], wide, covariances[1], ext.R_wide_from_narrow,
+                                     ext.t_wide_from_narrow_m, ext.covariance, depth_m, grid,
+                                     _scaled_joint(ext, covariances))
 
 
 def _scaled_joint(ext: Extrinsics, covariances: tuple[np.ndarray, np.ndarray]) -> np.ndarray | None:

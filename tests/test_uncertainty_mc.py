@@ -1,0 +1,73 @@
+"""The reported projection uncertainty is a 1-sigma: Monte Carlo of the calibrator itself.
+
+A known lens, exact corners plus Gaussian noise (``tests/mc.py``), solved by
+``calibrate_intrinsics`` (the weights, the robust loss, the outlier rounds, the model's fit and
+the cross-validation ``calibrate`` runs) many times: over the draws the RMS of the measured
+projection error (against the true lens, over the image the corners covered, after the
+best-fit rotation) divided by the reported one must be within 0.85-1.15. The noise is
+homoscedastic or not, and the detector's per-corner sigmas right, 2x too large, or wrong in
+pattern (the true scatter flat while the sigmas spread: the weights are wrong, which the
+weights' own covariance cannot see: it was 1.25-1.30x too small there before issue 25).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from mc import (
+    CHESSBOARD,
+    DEFAULT_TARGET,
+    exact_views,
+    far_near_poses,
+    noisy_detections,
+    projection_error,
+    rms_ratio,
+    sample_poses,
+)
+
+from dualcam_calib.calib.intrinsics import IntrinsicsOptions, calibrate_intrinsics
+from dualcam_calib.sim.render import make_rig
+
+SIGMA = 0.02  # px per axis: the corners' noise level of a good real capture, x2
+#: name -> (rig options, camera, poses, target, noise, draws, explicit model or None (the true))
+CASES = {
+    "narrow-radtan-far-flat-2x": ({}, "narrow", "far-near", DEFAULT_TARGET, "flat-2x", 60),
+    "wide-fisheye-near-hetero": ({}, "wide", "far-near", DEFAULT_TARGET, "hetero", 50),
+    "narrow-radtan-chessboard-hetero-2x": ({}, "narrow", "sample", CHESSBOARD, "hetero-2x", 50),
+    "wide-rational-sample-homo": ({"wide_model": "opencv-rational"}, "wide", "sample", DEFAULT_TARGET,
+                                  "homo", 50),
+    "narrow-thinprism-sample-hetero": (
+        {"narrow_distortion": (-0.1, 0.05, 2e-4, -3e-4, 0.0, 0.0, 0.0, 0.0, 4e-3, -2e-3, -3e-3, 1.5e-3)},
+        "narrow", "sample", DEFAULT_TARGET, "hetero", 50),
+    "wide-decentred-fisheye-near-flat-2x": ({"wide_tangential": (1.5e-4, -1e-4)}, "wide", "far-near",
+                                            DEFAULT_TARGET, "flat-2x", 50),
+}
+
+
+def draws(case: str, seed: int = 31) -> tuple[list[float], list[float], str]:
+    """(measured, reported, model) over the case's draws."""
+    rig_opts, camera, plan, spec, noise, n = CASES[case]
+    rig = make_rig(seed, **rig_opts)
+    rng = np.random.default_rng(seed)
+    poses = (far_near_poses(rig, spec, 20, 16, rng) if plan == "far-near"
+             else sample_poses(rig, spec, 40, rng))
+    views = exact_views(rig, camera, spec, poses)
+    truth = views.camera
+    measured, reported = [], []
+    for k in range(n):
+        dets = noisy_detections(views, noise, SIGMA, np.random.default_rng([seed, k]))
+        res = calibrate_intrinsics(dets, truth.image_size, IntrinsicsOptions(model=truth.model))
+        measured.append(projection_error(res, truth))
+        reported.append(res.headline_uncertainty_px)
+    return measured, reported, truth.model
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_reported_uncertainty_is_a_one_sigma(case: str) -> None:
+    measured, reported, model = draws(case)
+    ratio, above_2 = rms_ratio(measured, reported)
+    msg = (f"{case} ({model}): RMS measured / reported {ratio:.3f} over {len(measured)} draws, "
+           f"{above_2:.0%} above 2; measured RMS {np.sqrt(np.mean(np.square(measured))):.4f} px, "
+           f"reported mean {np.mean(reported):.4f} px")
+    print(msg)
+    assert 0.85 <= ratio <= 1.15, msg
