@@ -22,6 +22,7 @@ from dualcam_calib.calib.depth import depth_samples, frame_grid, worst_error_ove
 from dualcam_calib.calib.rig_mapping import GRID_STEP_PX
 from dualcam_calib.runtime import RigCalibration
 from dualcam_calib.runtime.calibfile import read_calibration
+from dualcam_calib.verdict import worst
 
 CORPUS = Path(__file__).resolve().parent / "corpus"
 #: calib.yaml's quality keys before the rig mapping was computed once (issue 24): the
@@ -79,7 +80,11 @@ def test_every_figure_of_calib_yaml_is_the_one_metrics_json_reports(files: dict[
     pairs = [(a, b.format(source=source)) for a, b in SAME]
     assert [(a, b) for a, b in pairs if _at(calib, a) != _at(metrics, b)] == []
     # every quality figure is one of those (a new key needs its counterpart here)
-    assert set(calib["quality"]) == {a.split(".")[1] for a, _ in pairs if a.startswith("quality.")}
+    derived = {"verdict", "failed_checks"}  # the checks' verdict, asserted below
+    assert set(calib["quality"]) == {a.split(".")[1] for a, _ in pairs if a.startswith("quality.")} | derived
+    assert calib["quality"]["verdict"] == worst(c["status"] for c in metrics["checks"])
+    failed = [c["name"] for c in metrics["checks"] if c["status"] == "fail"]
+    assert calib["quality"]["failed_checks"] == failed
     assert not set(REMOVED) & set(calib["quality"])
     # the metrics' copy of calib.yaml is calib.yaml, and homography.json is the metrics' block
     assert metrics["calibration"] == calib
