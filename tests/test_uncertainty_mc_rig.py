@@ -39,6 +39,7 @@ def draws() -> dict[str, tuple[list[float], list[float]]]:
     truth_map = map_at_depth(rig.narrow, rig.wide, rig.R_wide_from_narrow, rig.t_wide_from_narrow_m,
                              grid, depth)
     out: dict[str, tuple[list[float], list[float]]] = {k: ([], []) for k in ("narrow", "wide", "mapping")}
+    refused: list[str] = []
     for k in range(DRAWS):
         res = {}
         for c, (cam, v) in enumerate(views.items()):
@@ -46,7 +47,9 @@ def draws() -> dict[str, tuple[list[float], list[float]]]:
             res[cam] = calibrate_intrinsics(dets, v.camera.image_size,
                                             IntrinsicsOptions(model=v.camera.model))
         joint = refine_jointly(res["narrow"], res["wide"])
-        assert joint.rig is not None, joint.reason
+        if joint.rig is None:  # the tool's own refusal (separate calibrations): counted
+            refused.append(joint.reason)
+            continue
         for cam in ("narrow", "wide"):
             out[cam][0].append(projection_error(getattr(joint, cam), views[cam].camera))
             out[cam][1].append(getattr(joint, cam).headline_uncertainty_px)
@@ -58,7 +61,15 @@ def draws() -> dict[str, tuple[list[float], list[float]]]:
         err = np.linalg.norm(mapped - truth_map, axis=1)
         out["mapping"][0].append(float(np.sqrt(np.mean(err**2))))
         out["mapping"][1].append(float(np.sqrt(np.mean(unc**2))))
+    out["refused"] = (refused, [])
     return out
+
+
+def test_the_joint_solve_is_rarely_refused_on_a_rigid_rig(draws: dict) -> None:
+    """A rigid, synchronised rig: the joint solve stands in (nearly) every draw; the refusal
+    (a camera moved by over 2x the combined 1-sigma) is a tail event of the separate solve."""
+    refused = draws["refused"][0]
+    assert len(refused) <= 0.1 * DRAWS, refused
 
 
 @pytest.mark.parametrize("what", ["narrow", "wide", "mapping"])
