@@ -1,0 +1,591 @@
+"""Misfit you can see: a calibration's residuals binned over the image and over the board.
+
+A lens model that cannot follow the lens, or a board that is not the plane (or not the size)
+the fit assumes, leaves a pattern in the residuals that is fixed in the image or fixed on the
+board; noise averages away in both. :func:`compute_misfit` bins the residuals of one camera's
+fit both ways (cheap: one projection of the corners and sums per cell, no refit):
+
+* over the image, cells of ~80 px: each cell's mean residual vector (px) and its covariance;
+* over the board, cells of 2 x 2 squares: the 3-D displacement of the board points (mm) that
+  best explains the cell's corners in every view, least squares through each corner's
+  ``d pixel / d board point = J_point R_view`` (a bent board shows a z field, a board not of
+  the printed size an in-plane one), its covariance and the pixels it moves.
+
+Views are the independent units (a view's corners share its pose and its frame). Each cell's
+covariance is the cluster-robust one over its views [Liang & Zeger, Biometrika 1986] shrunk
+towards the corners' noise model as the views are few, as :func:`.bundle.solve_covariance`
+does: ``w C_views + (1 - w) C_noise``, ``w = (G - p) / G`` for G views (their effective number,
+``(sum n_v)^2 / sum n_v^2`` for n_v corners each) and p parameters. A cell's significance is
+the normal deviate with the two-sided tail probability of ``m^T C^-1 m`` (``m`` its mean, p
+components), referred to F(p, nu) with Satterthwaite's degrees of freedom of the shrunk
+estimate, ``nu = (G - 1) (tr C / (w tr C_noise))^2`` [Satterthwaite, Biometrics Bulletin
+1946]: so "3 sigma" is the false-alarm rate of a 1-D 3-sigma deviation (0.27%) for a 2-vector
+and a 3-vector alike, and few views do not make a pattern of chance (a chi-square reference
+made 3-sigma cells 5-10x too common with 3-10 views per cell on exact corners, measured).
+
+The check (:func:`compute_misfit`) looks at every cell of both fields, so it refers each cell's
+tail probability to the number of cells it looked at (Sidak's correction, ``1 - (1 - p)^K``):
+"3 sigma" is then the check's false-alarm rate per camera and field, 0.27%, not per cell (at
+0.27% per cell, one of ~300 image cells passes 3 sigma by chance on a third of captures). A
+cell fails when it is beyond 3 such sigma *and* its mean moves more than 0.05 px: a pattern
+below that costs nothing a user can measure.
+
+Which pattern it is: each field is estimated on 4/5 of the views and predicts the residuals
+of the other fifth (5 folds by view); the share of the held-out residual power each field
+removes says whether the misfit is fixed on the board (the board not flat, or not the printed
+size) or fixed in the image (the lens model). A pattern neither predicts changes from view to
+view: with each view's motion known, a residual power that grows with it (Spearman's rank
+correlation, one-sided p < 0.01) names motion; without it, that cannot be judged.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.stats import f as f_dist
+from scipy.stats import norm, spearmanr
+
+from ..geometry.poses import rotation_from_rotvec
+from .analysis import observed_pixels
+from .intrinsics import IntrinsicsResult
+
+#: image cells, px (about 24 x 14 cells on a 1920 x 1080 image)
+CELL_PX = 80.0
+#: board cells, squares a side
+BOARD_CELL_SQUARES = 2
+#: a cell fails beyond this many (look-elsewhere corrected) sigma and this mean, px
+FAIL_SIGMA = 3.0
+FAIL_PX = 0.05
+#: folds of the views for the held-out comparison of the two fields
+FOLDS = 5
+#: one-sided p of the rank correlation of a view's residual power with its motion
+MOTION_P = 0.01
+
+
+# ------------------------------------------------------------------ the corners
+@dataclass(frozen=True, eq=False)
+class Corners:
+    """The corners one fit used (inliers of the views it kept), flattened: ``pixel`` (M, 2)
+    detected, ``residual`` (M, 2) projected - detected px, ``view`` (M,), ``board`` (M, 3) the
+    board point as fitted (m; on the fitted sag when the board was bent), ``sigma2`` (M,) each
+    corner's noise variance per axis (px^2: the fit's scale over its weight), ``A`` (M, 2, 3)
+    ``d pixel / d board point`` (px / m)."""
+
+    pixel: np.ndarray
+    residual: np.ndarray
+    view: np.ndarray
+    board: np.ndarray
+    sigma2: np.ndarray
+    A: np.ndarray
+    #: (M, 2, 6) ``d pixel / d (view rotation, view translation)``, the rotation a small one
+    #: about the camera's axes (px / rad, px / m)
+    P: np.ndarray
+
+    @classmethod
+    def of(cls, result: IntrinsicsResult) -> Corners:
+        fit, obs = result.fit, result.observations
+        used = (fit.inlier & fit.view_used[obs.view] & np.all(np.isfinite(fit.residuals), axis=1)
+                & (fit.weights > 0))
+        view = obs.view[used]
+        board = obs.board_points(fit.sag_m)[used]
+        R = rotation_from_rotvec(np.nan_to_num(fit.rvecs))
+        X = np.einsum("mij,mj->mi", R[view], board) + fit.tvecs[view]
+        _, J_point, _ = result.camera.project_with_jacobians(X)
+        cross = np.zeros((X.shape[0], 3, 3))  # d (w x X) / d w = -[X]x
+        cross[:, 0, 1], cross[:, 0, 2], cross[:, 1, 2] = X[:, 2], -X[:, 1], X[:, 0]
+        cross[:, 1, 0], cross[:, 2, 0], cross[:, 2, 1] = -X[:, 2], X[:, 1], -X[:, 0]
+        return cls(obs.image_points[used], fit.residuals[used], view, board,
+                   (fit.scale / fit.weights[used]) ** 2, J_point @ R[view],
+                   np.concatenate([J_point @ cross, J_point], axis=2))
+
+
+# ------------------------------------------------------------------ statistics per cell
+@dataclass(frozen=True, eq=False)
+class CellStats:
+    """One estimate per cell (C cells) with its covariance and significance: ``mean`` (C, p),
+    ``cov`` (C, p, p) the shrunk covariance (see the module docstring), ``sigma`` (C,) the
+    equivalent normal deviate, ``corners`` and ``views`` (C,) counts; NaN where empty."""
+
+    mean: np.ndarray
+    cov: np.ndarray
+    sigma: np.ndarray
+    corners: np.ndarray
+    views: np.ndarray
+    tail: np.ndarray  # (C,) two-sided tail probability of each cell (NaN where empty)
+
+
+def _cluster_sums(cell: np.ndarray, view: np.ndarray, scores: np.ndarray, n_cells: int
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per cell: ``sum_v s_v s_v^T`` of the scores summed over each view's corners in the cell
+    (times ``G / (G - 1)``, the small-sample factor), the views G and their effective number
+    ``(sum n_v)^2 / sum n_v^2``."""
+    n_views = int(view.max()) + 1
+    pair, inv = np.unique(cell * n_views + view, return_inverse=True)
+    s = np.zeros((pair.size, scores.shape[1]))
+    np.add.at(s, inv, scores)
+    pair_cell = pair // n_views
+    meat = np.zeros((n_cells, scores.shape[1], scores.shape[1]))
+    np.add.at(meat, pair_cell, s[:, :, None] * s[:, None, :])
+    groups = np.bincount(pair_cell, minlength=n_cells)
+    size = np.bincount(inv, minlength=pair.size).astype(np.float64)
+    tot, sq = np.bincount(pair_cell, size, n_cells), np.bincount(pair_cell, size * size, n_cells)
+    effective = np.where(sq > 0, tot * tot / np.maximum(sq, 1e-300), 0.0)
+    g = groups.astype(np.float64)
+    return meat * (g / np.maximum(g - 1, 1))[:, None, None], groups, effective
+
+
+def _quadratic(mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """``mean^T cov^-1 mean`` per cell (pseudo-inverse: a direction the cell does not measure
+    says nothing); NaN for an empty cell."""
+    out = np.full(mean.shape[0], np.nan)
+    ok = np.all(np.isfinite(mean), axis=1) & np.all(np.isfinite(cov), axis=(1, 2))
+    if ok.any():
+        out[ok] = np.einsum("ni,nij,nj->n", mean[ok], np.linalg.pinv(cov[ok], hermitian=True),
+                            mean[ok])
+    return out
+
+
+def _stats(mean: np.ndarray, views_cov: np.ndarray, noise_cov: np.ndarray, corners: np.ndarray,
+           groups: np.ndarray, effective: np.ndarray) -> CellStats:
+    """The shrunk covariance and the significance of each cell (the module docstring)."""
+    p = mean.shape[1]
+    w = np.clip((effective - p) / np.maximum(effective, 1e-300), 0.0, 1.0)
+    cov = w[:, None, None] * views_cov + (1.0 - w[:, None, None]) * noise_cov
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        ratio = np.trace(cov, axis1=1, axis2=2) / np.maximum(
+            w * np.trace(noise_cov, axis1=1, axis2=2), 1e-300)
+        nu = np.where(w > 0, np.minimum((effective - 1) * ratio**2, 1e9), 1e9)
+        tail = f_dist.sf(_quadratic(mean, cov) / p, p, nu)
+    sigma = _deviate(tail)
+    empty = corners == 0
+    mean, cov, tail = mean.copy(), cov.copy(), np.asarray(tail, dtype=np.float64).copy()
+    mean[empty], cov[empty], sigma[empty], tail[empty] = np.nan, np.nan, np.nan, np.nan
+    return CellStats(mean, cov, sigma, corners, groups, tail)
+
+
+def _deviate(tail: np.ndarray) -> np.ndarray:
+    """The normal deviate of a two-sided tail probability (NaN stays NaN)."""
+    tail = np.asarray(tail, dtype=np.float64)
+    return np.where(np.isfinite(tail), norm.isf(np.clip(tail, 1e-300, 1.0) / 2.0), np.nan)
+
+
+def image_cells(c: Corners, residual: np.ndarray, cell: np.ndarray, n_cells: int) -> CellStats:
+    """The mean residual (px) of each image cell (``cell`` (M,) each corner's)."""
+    n = np.bincount(cell, minlength=n_cells)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.stack([np.bincount(cell, residual[:, k], n_cells) for k in (0, 1)], axis=1) / n[:, None]
+        meat, groups, eff = _cluster_sums(cell, c.view, residual - np.nan_to_num(mean[cell]), n_cells)
+        n2 = (n * n)[:, None, None].astype(np.float64)
+        views_cov = meat / n2
+        noise_cov = (np.bincount(cell, c.sigma2, n_cells)[:, None, None] / n2) * np.eye(2)
+    return _stats(mean, views_cov, noise_cov, n, groups, eff)
+
+
+def _pinv3(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(pseudo-inverse, unmeasured part) of each symmetric (3, 3) information: a direction it
+    does not measure (below 1e-9 of its largest eigenvalue) gets no estimate and a variance of
+    1 m^2 (unknown)."""
+    w, V = np.linalg.eigh(H)
+    measured = w > 1e-9 * np.maximum(w[:, -1:], 1e-300)
+    inv_w = np.where(measured, 1.0 / np.maximum(w, 1e-300), 0.0)
+    return (np.einsum("nik,nk,njk->nij", V, inv_w, V),
+            np.einsum("nik,nk,njk->nij", V, (~measured).astype(np.float64), V))
+
+
+def board_cells(c: Corners, residual: np.ndarray, cell: np.ndarray, n_cells: int
+                ) -> tuple[CellStats, np.ndarray]:
+    """The board displacement (m) that best explains each board cell, and the pixels it moves
+    each corner (M, 2): least squares ``min sum |r + A delta|^2`` (a residual is projected -
+    detected, so the true board point is at ``X + delta``)."""
+    H = np.zeros((n_cells, 3, 3))
+    np.add.at(H, cell, np.einsum("mki,mkj->mij", c.A, c.A))
+    b = np.zeros((n_cells, 3))
+    np.add.at(b, cell, np.einsum("mki,mk->mi", c.A, residual))
+    Hi, unknown = _pinv3(H)
+    delta = -np.einsum("nij,nj->ni", Hi, b)
+    moved = np.einsum("mij,mj->mi", c.A, delta[cell])
+    meat, groups, eff = _cluster_sums(cell, c.view, np.einsum("mki,mk->mi", c.A, residual + moved),
+                                      n_cells)
+    noise = np.zeros((n_cells, 3, 3))
+    np.add.at(noise, cell, c.sigma2[:, None, None] * np.einsum("mki,mkj->mij", c.A, c.A))
+    n = np.bincount(cell, minlength=n_cells)
+    return _stats(delta, Hi @ meat @ Hi + unknown, Hi @ noise @ Hi + unknown, n, groups, eff), moved
+
+
+# ------------------------------------------------------------------ the fields
+@dataclass(frozen=True, eq=False)
+class ImageField:
+    """The residuals binned over the image: cell centres ``x_px`` (C,), ``y_px`` (R,) and the
+    cells' :class:`CellStats` as (R, C, ...) arrays: ``mean_px`` (R, C, 2) mean residual
+    (projected - detected), ``cov_px2`` its covariance, ``sigma``, ``corners``, ``views``."""
+
+    cell_px: tuple[float, float]
+    x_px: np.ndarray
+    y_px: np.ndarray
+    mean_px: np.ndarray
+    cov_px2: np.ndarray
+    sigma: np.ndarray
+    sigma_check: np.ndarray  # (R, C) the significance referred to the number of cells
+    corners: np.ndarray
+    views: np.ndarray
+
+    @property
+    def norm_px(self) -> np.ndarray:
+        """(R, C) length of each cell's mean residual, px."""
+        return np.linalg.norm(self.mean_px, axis=2)
+
+    @property
+    def se_px(self) -> np.ndarray:
+        """(R, C) the mean's standard error per axis (RMS of the two), px."""
+        return np.sqrt(np.trace(self.cov_px2, axis1=2, axis2=3) / 2.0)
+
+
+@dataclass(frozen=True, eq=False)
+class BoardField:
+    """The residuals expressed on the board: the displacement of the board's points (true
+    minus fitted, board axes: +z away from a camera that sees the print, as the sag of
+    :mod:`..geometry.board`) that explains each cell of ``cell_m`` a side.
+
+    Cell centres ``x_m`` (C,), ``y_m`` (R,) on the board (m); per cell (R, C): ``delta_mm``
+    (R, C, 3), ``cov_mm2`` (R, C, 3, 3), ``sigma`` the significance of the whole displacement,
+    ``px`` the pixels it moves (RMS over the cell's corners), ``px_z`` those of its z part,
+    ``corners``, ``views``.
+    """
+
+    cell_m: float
+    x_m: np.ndarray
+    y_m: np.ndarray
+    delta_mm: np.ndarray
+    cov_mm2: np.ndarray
+    sigma: np.ndarray
+    sigma_check: np.ndarray  # (R, C) the significance referred to the number of cells
+    px: np.ndarray
+    px_z: np.ndarray
+    corners: np.ndarray
+    views: np.ndarray
+
+    @property
+    def std_mm(self) -> np.ndarray:
+        """(R, C, 3) 1-sigma of each component, mm."""
+        return np.sqrt(np.maximum(np.diagonal(self.cov_mm2, axis1=2, axis2=3), 0.0))
+
+
+def _image_grid(c: Corners, size: tuple[int, int], cell_px: float
+                ) -> tuple[np.ndarray, tuple[int, int], tuple[float, float]]:
+    """(each corner's cell, (rows, cols), (cell width, height) px) of cells of ~``cell_px``."""
+    w, h = size
+    cols, rows = max(1, round(w / cell_px)), max(1, round(h / cell_px))
+    cw, ch = w / cols, h / rows
+    ci = np.clip(((c.pixel[:, 0] + 0.5) / cw).astype(int), 0, cols - 1)
+    ri = np.clip(((c.pixel[:, 1] + 0.5) / ch).astype(int), 0, rows - 1)
+    return ri * cols + ci, (rows, cols), (cw, ch)
+
+
+def square_size_m(points: np.ndarray) -> float:
+    """A board's square size (m): the smallest spacing of its corners along x or y."""
+    gaps = [np.diff(np.unique(np.round(points[:, k], 9))) for k in (0, 1)]
+    gaps = np.concatenate([g[g > 1e-6] for g in gaps])
+    return float(gaps.min()) if gaps.size else float("nan")
+
+
+def _board_grid(c: Corners, extent_m: np.ndarray, step_m: float
+                ) -> tuple[np.ndarray, tuple[int, int]]:
+    """(each corner's cell, (rows, cols)) of cells of ``step_m`` over the printed board."""
+    cols, rows = (int(np.floor(extent_m[k] / step_m + 1e-6)) + 1 for k in (0, 1))
+    ci = np.clip(np.floor(c.board[:, 0] / step_m + 1e-6).astype(int), 0, cols - 1)
+    ri = np.clip(np.floor(c.board[:, 1] / step_m + 1e-6).astype(int), 0, rows - 1)
+    return ri * cols + ci, (rows, cols)
+
+
+def _family_sigma(tail: np.ndarray) -> np.ndarray:
+    """Each cell's significance referred to the K non-empty cells looked at (Sidak:
+    ``1 - (1 - p)^K``, computed as ``-expm1(K log1p(-p))`` for small p)."""
+    k = max(int(np.isfinite(tail).sum()), 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        family = -np.expm1(k * np.log1p(-np.clip(tail, 0.0, 1.0 - 1e-16)))
+    return _deviate(np.where(np.isfinite(tail), family, np.nan))
+
+
+def _moved_rms(moved: np.ndarray, cell: np.ndarray, n_cells: int) -> np.ndarray:
+    """(n_cells,) RMS length of the corners' (M, 2) pixel moves per cell (NaN where empty)."""
+    n = np.bincount(cell, minlength=n_cells)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.sqrt(np.bincount(cell, np.sum(moved * moved, axis=1), n_cells) / n)
+
+
+# ------------------------------------------------------------------ which field explains it
+def _shrunk(mean: np.ndarray, info: np.ndarray) -> np.ndarray:
+    """Each cell's estimate (n, p) shrunk towards zero by the positive-part James-Stein factor
+    ``max(0, 1 - p / (m^T I m))`` (``info`` (n, p, p) its noise information) [James & Stein
+    1961]: a held-out prediction from a cell of few corners would otherwise add their noise."""
+    q = np.einsum("ni,nij,nj->n", mean, info, mean)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        factor = np.where(q > 0, np.maximum(0.0, 1.0 - mean.shape[1] / q), 0.0)
+    return mean * factor[:, None]
+
+
+def _image_means(residual: np.ndarray, sigma2: np.ndarray, cell: np.ndarray, n_cells: int
+                 ) -> np.ndarray:
+    """(n_cells, 2) mean residual per cell, shrunk by its noise (:func:`_shrunk`); zero where
+    a cell has no corner."""
+    n = np.bincount(cell, minlength=n_cells)
+    mean = np.stack([np.bincount(cell, residual[:, k], n_cells) for k in (0, 1)], axis=1)
+    mean /= np.maximum(n, 1)[:, None]
+    var = np.bincount(cell, sigma2, n_cells) / np.maximum(n, 1) ** 2  # of the mean, per axis
+    info = np.where(var > 0, 1.0 / np.maximum(var, 1e-300), 0.0)[:, None, None] * np.eye(2)
+    return _shrunk(mean, info)
+
+
+def _board_deltas(A: np.ndarray, residual: np.ndarray, sigma2: np.ndarray, cell: np.ndarray,
+                  n_cells: int) -> np.ndarray:
+    """(n_cells, 3) least-squares board displacement per cell (:func:`board_cells`), shrunk
+    by its noise (:func:`_shrunk`)."""
+    AtA = np.einsum("mki,mkj->mij", A, A)
+    H = np.zeros((n_cells, 3, 3))
+    np.add.at(H, cell, AtA)
+    b = np.zeros((n_cells, 3))
+    np.add.at(b, cell, np.einsum("mki,mk->mi", A, residual))
+    noise = np.zeros((n_cells, 3, 3))
+    np.add.at(noise, cell, sigma2[:, None, None] * AtA)
+    Hi = _pinv3(H)[0]
+    return _shrunk(-np.einsum("nij,nj->ni", Hi, b), np.linalg.pinv(Hi @ noise @ Hi, hermitian=True))
+
+
+def _without_pose(pred: np.ndarray, P: np.ndarray, w: np.ndarray, view: np.ndarray) -> np.ndarray:
+    """The predicted residuals (M, 2) less what each view's pose would absorb of them (their
+    weighted least-squares projection on the pose's six columns ``P`` (M, 2, 6)): a fit's
+    residuals are what its poses left, so a field's prediction is judged by what no pose can
+    take up."""
+    out = pred.copy()
+    for v in np.unique(view):
+        sel = view == v
+        J = (P[sel] * np.sqrt(w[sel])[:, None, None]).reshape(-1, 6)
+        y = (pred[sel] * np.sqrt(w[sel])[:, None]).ravel()
+        out[sel] -= (J @ np.linalg.lstsq(J, y, rcond=None)[0]).reshape(-1, 2) / np.sqrt(w[sel])[:, None]
+    return out
+
+
+def heldout_shares(c: Corners, image_cell: np.ndarray, n_image: int, board_cell: np.ndarray | None,
+                   n_board: int, folds: int = FOLDS) -> dict[str, float]:
+    """The share of the residual power (noise-weighted) that each field, estimated on the
+    other views, removes from a fold's views: ``{"image": s, "board": s}`` (``board`` NaN
+    without a board grid). The estimates are shrunk by their noise (:func:`_shrunk`) and the
+    predictions freed of what the views' poses absorb (:func:`_without_pose`). Noise alone
+    removes nothing (a field fitted to noise adds a little of its own: a share just below
+    0); a pattern fixed on the board is predicted by the board field from other views, one
+    fixed in the image by the image field."""
+    views = np.unique(c.view)
+    fold_of = np.zeros(int(c.view.max()) + 1, dtype=np.int64)
+    fold_of[views] = np.arange(views.size) % folds
+    fold = fold_of[c.view]
+    w = 1.0 / c.sigma2
+    power = float(np.sum(w * np.sum(c.residual**2, axis=1)))
+    gain = {"image": 0.0, "board": 0.0}
+    for k in range(min(folds, views.size)):
+        test, train = fold == k, fold != k
+        pred = {"image": _image_means(c.residual[train], c.sigma2[train], image_cell[train],
+                                      n_image)[image_cell[test]]}
+        if board_cell is not None:
+            delta = _board_deltas(c.A[train], c.residual[train], c.sigma2[train], board_cell[train],
+                                  n_board)
+            pred["board"] = -np.einsum("mij,mj->mi", c.A[test], delta[board_cell[test]])
+        r = c.residual[test]
+        for name, p in pred.items():
+            p = _without_pose(p, c.P[test], w[test], c.view[test])
+            gain[name] += float(np.sum(w[test] * (np.sum(r * r, axis=1) - np.sum((r - p) ** 2, axis=1))))
+    share = {k: v / power if power > 0 else float("nan") for k, v in gain.items()}
+    if board_cell is None:
+        share["board"] = float("nan")
+    return share
+
+
+def motion_correlation(c: Corners, view_names: tuple[str, ...], motion_px: Mapping[str, float]
+                       ) -> tuple[float, float] | None:
+    """(Spearman's rho, one-sided p) of each view's mean noise-weighted residual power against
+    its motion (px per frame); None with fewer than 5 views of known motion."""
+    views = np.unique(c.view)
+    power = np.array([np.mean(np.sum(c.residual[c.view == v] ** 2, axis=1) / c.sigma2[c.view == v])
+                      for v in views])
+    motion = np.array([motion_px.get(view_names[v], np.nan) for v in views], dtype=np.float64)
+    ok = np.isfinite(motion) & np.isfinite(power)
+    if ok.sum() < 5 or np.ptp(motion[ok]) == 0:
+        return None
+    res = spearmanr(motion[ok], power[ok], alternative="greater")
+    return float(res.statistic), float(res.pvalue)
+
+
+# ------------------------------------------------------------------ the check
+@dataclass(frozen=True, eq=False)
+class Misfit:
+    """One camera's misfit (:func:`compute_misfit`): the two fields, the check and its reading.
+
+    ``status`` "pass" or "fail" (:data:`FAIL_SIGMA` and :data:`FAIL_PX`, module docstring);
+    the worst cell (the one furthest past both limits, of either field): ``worst_field``
+    ("image" or "board"), ``worst_sigma`` (referred to the number of cells), ``worst_px`` (its
+    mean, px; a board cell's: the pixels its displacement moves), ``worst_at`` (its centre: px,
+    or m on the board). ``diagnosis``: "fits" (passed), "board" (fixed on the board), "lens
+    model" (fixed in the image), "motion" (grows with the views' motion) or "per view"
+    (neither, motion not measured); ``note`` says it in words. ``shares``: the held-out share
+    of the residual power each field removes (:func:`heldout_shares`); ``motion``: (rho, p) of
+    :func:`motion_correlation` or None. ``systematic_px``: what the fit cannot absorb, RMS px
+    over the observed region, 0 when passing (:func:`systematic_px`).
+    """
+
+    image: ImageField
+    board: BoardField | None
+    status: str
+    worst_field: str
+    worst_sigma: float
+    worst_px: float
+    worst_at: tuple[float, float]
+    diagnosis: str
+    note: str
+    shares: dict[str, float]
+    motion: tuple[float, float] | None
+    systematic_px: float
+
+    def total_uncertainty_px(self, statistical_px: float) -> float:
+        """The projection uncertainty with the systematic part in quadrature (unchanged when
+        the check passed)."""
+        if self.status == "pass":
+            return statistical_px
+        return float(np.hypot(statistical_px, self.systematic_px))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The check and its reading (the fields: :func:`misfit_fields`)."""
+        return {"status": self.status, "worst_field": self.worst_field,
+                "worst_sigma": self.worst_sigma, "worst_px": self.worst_px,
+                "worst_at": list(self.worst_at), "diagnosis": self.diagnosis, "note": self.note,
+                "heldout_share": dict(self.shares),
+                "motion_rank_correlation": None if self.motion is None else list(self.motion),
+                "systematic_px": self.systematic_px,
+                "limits": {"sigma": FAIL_SIGMA, "px": FAIL_PX}}
+
+
+def _worst(fields: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]
+           ) -> tuple[str, float, float, int]:
+    """(field, sigma, px, flat index) of the cell furthest past both limits: the largest
+    ``min(sigma / FAIL_SIGMA, px / FAIL_PX)`` (above 1: it fails)."""
+    best = ("image", float("nan"), float("nan"), -1, -np.inf)
+    for name, sigma, px, _ in fields:
+        score = np.fmin(sigma / FAIL_SIGMA, px / FAIL_PX)
+        if np.isfinite(score).any():
+            i = int(np.nanargmax(score))
+            if score[i] > best[4]:
+                best = (name, float(sigma[i]), float(px[i]), i, float(score[i]))
+    return best[:4]
+
+
+def systematic_px(result: IntrinsicsResult, image: ImageField, board: BoardField | None,
+                  c: Corners, board_cell: np.ndarray | None, board_delta_m: np.ndarray | None,
+                  board_cov_m2: np.ndarray | None) -> float:
+    """What the model cannot absorb, RMS px: the larger of the image cells' and the board
+    cells' systematic parts. Image: over the observed region (the grid of
+    :func:`.analysis.observed_pixels`), each pixel its cell's squared mean less the mean's
+    variance (``|m|^2 - tr C``, unbiased) where the cell is beyond 3 of its own sigma, else 0.
+    Board: over the corners, the pixels moved by the significant cells' displacement, less
+    its variance. A lower bound where the fit absorbed part of the cause (a sagging board
+    bends the focal length and the distortion, which the residuals no longer show)."""
+    pix = observed_pixels(result.camera, result.coverage)
+    rows, cols = image.sigma.shape
+    cw, ch = image.cell_px
+    ci = np.clip(((pix[:, 0] + 0.5) / cw).astype(int), 0, cols - 1)
+    ri = np.clip(((pix[:, 1] + 0.5) / ch).astype(int), 0, rows - 1)
+    excess = np.sum(image.mean_px**2, axis=2) - np.trace(image.cov_px2, axis1=2, axis2=3)
+    excess = np.where(image.sigma > FAIL_SIGMA, np.maximum(excess, 0.0), 0.0)
+    image_px = float(np.sqrt(np.mean(np.nan_to_num(excess[ri, ci])))) if pix.size else 0.0
+    board_px = 0.0
+    if not (board is None or board_cell is None or board_delta_m is None or board_cov_m2 is None):
+        sig = np.nan_to_num(board.sigma.ravel()) > FAIL_SIGMA
+        moved = np.einsum("mij,mj->mi", c.A, np.nan_to_num(board_delta_m[board_cell]))
+        var = np.einsum("mki,mij,mkj->m", c.A, np.nan_to_num(board_cov_m2[board_cell]), c.A)
+        part = np.where(sig[board_cell], np.maximum(np.sum(moved * moved, axis=1) - var, 0.0), 0.0)
+        board_px = float(np.sqrt(np.mean(part)))
+    return max(image_px, board_px)
+
+
+def _diagnose(shares: dict[str, float], motion: tuple[float, float] | None,
+              motion_known: bool, board: BoardField | None) -> tuple[str, str]:
+    """(diagnosis, note) of a failed check (see :class:`Misfit`)."""
+    img, brd = shares["image"], shares["board"]
+    said = f"held-out residual power removed: board field {brd:.0%}, image field {img:.0%}"
+    if motion is not None and motion[1] < MOTION_P:
+        return "motion", (f"the residuals grow with the views' motion (rank correlation "
+                          f"{motion[0]:.2f}, p = {motion[1]:.2g}): a board moving during the "
+                          f"exposure (or rolling shutter); hold it still or keep slower frames ({said})")
+    if np.isfinite(brd) and brd > max(img, 0.0):
+        z = board is not None and np.nansum(board.px_z**2) >= 0.5 * np.nansum(board.px**2)
+        what = ("the board is not flat (a bend out of its plane)" if z else
+                "the board is not the printed size or shape (a displacement in its plane)")
+        return "board", (f"a pattern fixed on the board: {what}; let the fit estimate its "
+                         f"shape, or mount it on a stiffer backing and check the printed size ({said})")
+    if img > 0.0:
+        return "lens model", (f"a pattern fixed in the image: the lens model does not follow the "
+                              f"lens; try a richer model ({said})")
+    judged = ("no motion measured for these views: whether it grows with motion cannot be judged"
+              if not motion_known else "and it does not grow with the views' motion")
+    return "per view", (f"a pattern neither fixed on the board nor in the image: it changes from "
+                        f"view to view (a moving board, rolling shutter?); {judged} ({said})")
+
+
+def compute_misfit(result: IntrinsicsResult, motion_px: Mapping[str, float] | None = None,
+                   cell_px: float = CELL_PX, board_cell_squares: int = BOARD_CELL_SQUARES) -> Misfit:
+    """One camera's residuals binned over the image and over the board, the check "model
+    fits the data" and, when it fails, the likely cause (module docstring).
+
+    ``motion_px``: each view's motion (px per frame, by view name), when known; ``cell_px``
+    the image cells' size, ``board_cell_squares`` the board cells' (squares a side).
+    """
+    c = Corners.of(result)
+    if c.view.size == 0:
+        raise ValueError("no corners to bin: the fit used none")
+    size = result.camera.image_size
+    icell, (rows, cols), (cw, ch) = _image_grid(c, size, cell_px)
+    ist = image_cells(c, c.residual, icell, rows * cols)
+    image = ImageField((cw, ch), (np.arange(cols) + 0.5) * cw - 0.5, (np.arange(rows) + 0.5) * ch - 0.5,
+                       ist.mean.reshape(rows, cols, 2), ist.cov.reshape(rows, cols, 2, 2),
+                       ist.sigma.reshape(rows, cols), _family_sigma(ist.tail).reshape(rows, cols),
+                       ist.corners.reshape(rows, cols), ist.views.reshape(rows, cols))
+    fields = [("image", image.sigma_check.ravel(), image.norm_px.ravel(), icell)]
+    board = bcell = bdelta = bcov = None
+    n_board = 0
+    step = square_size_m(result.observations.object_points) * board_cell_squares
+    if np.isfinite(step) and step > 0:
+        extent = result.observations.object_points[:, :2].max(axis=0)
+        bcell, (brows, bcols) = _board_grid(c, extent, step)
+        n_board = brows * bcols
+        bst, moved = board_cells(c, c.residual, bcell, n_board)
+        moved_z = c.A[:, :, 2] * np.nan_to_num(bst.mean[bcell, 2])[:, None]
+        bdelta, bcov = bst.mean, bst.cov
+        board = BoardField(step, (np.arange(bcols) + 0.5) * step, (np.arange(brows) + 0.5) * step,
+                           bst.mean.reshape(brows, bcols, 3) * 1e3, bst.cov.reshape(brows, bcols, 3, 3) * 1e6,
+                           bst.sigma.reshape(brows, bcols), _family_sigma(bst.tail).reshape(brows, bcols),
+                           _moved_rms(moved, bcell, n_board).reshape(brows, bcols),
+                           _moved_rms(moved_z, bcell, n_board).reshape(brows, bcols),
+                           bst.corners.reshape(brows, bcols), bst.views.reshape(brows, bcols))
+        fields.append(("board", board.sigma_check.ravel(), board.px.ravel(), bcell))
+    name, sigma, px, i = _worst(fields)
+    if name == "image":
+        at = (float(image.x_px[i % cols]), float(image.y_px[i // cols])) if i >= 0 else (np.nan, np.nan)
+    else:
+        at = (float(board.x_m[i % board.x_m.size]), float(board.y_m[i // board.x_m.size]))
+    failed = sigma > FAIL_SIGMA and px > FAIL_PX
+    # the two fields compared at about the same number of cells (a finer image grid of few
+    # views per cell would predict less only for its noise)
+    coarse = cell_px if bcell is None else max(cell_px, float(np.sqrt(
+        size[0] * size[1] / max(np.unique(bcell).size, 1))))
+    ccell, (crows, ccols), _ = _image_grid(c, size, coarse)
+    shares = heldout_shares(c, ccell, crows * ccols, bcell, n_board)
+    motion = None if motion_px is None else motion_correlation(c, result.view_names, motion_px)
+    if failed:
+        diagnosis, note = _diagnose(shares, motion, motion_px is not None, board)
+        sys_px = systematic_px(result, image, board, c, bcell, bdelta, bcov)
+    else:
+        diagnosis, note, sys_px = "fits", "no cell beyond both limits", 0.0
+    where = f"{at[0]:.0f}, {at[1]:.0f} px" if name == "image" else f"{at[0]:.2f}, {at[1]:.2f} m on the board"
+    note = f"worst {name} cell ({where}): {px:.3f} px at {sigma:.1f} sigma; {note}"
+    return Misfit(image, board, "fail" if failed else "pass", name, sigma, px, at, diagnosis, note,
+                  shares, motion, sys_px)
