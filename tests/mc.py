@@ -12,12 +12,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from dualcam_calib.calib.analysis import observed_pixels, projection_diff
 from dualcam_calib.calib.detect import Detection
+from dualcam_calib.geometry.board import sagged_points
 from dualcam_calib.geometry.camera import CameraModel
 from dualcam_calib.geometry.poses import rotation_from_rotvec
-from dualcam_calib.io.targets import ChessboardSpec, TargetSpec
+from dualcam_calib.io.targets import ChessboardSpec, TargetSpec, target_from_dict
 from dualcam_calib.sim.render import DEFAULT_TARGET, RigTruth, board_poses
 
 Pose = tuple[np.ndarray, np.ndarray]
@@ -27,6 +29,43 @@ Pose = tuple[np.ndarray, np.ndarray]
 #: scatter flat, the detector's sigmas off by up to 2x either way: the weights are wrong)
 NOISE = ("homo", "hetero", "hetero-2x", "flat-2x")
 CHESSBOARD = ChessboardSpec(squares_x=10, squares_y=7, square_size_m=0.06)
+SAMPLE = Path(__file__).resolve().parents[1] / "sample_captures" / "dualcam-sim"
+#: the sample capture's target
+SAMPLE_SPEC = target_from_dict({"type": "charuco", "squares_x": 14, "squares_y": 10,
+                                "square_size_m": 0.05, "marker_size_m": 0.037})
+
+
+def sample_truth() -> tuple[dict[str, CameraModel], dict]:
+    """The sample capture's true cameras and its ground_truth.yaml."""
+    gt = yaml.safe_load((SAMPLE / "ground_truth.yaml").read_text())
+    cams = {c: CameraModel(gt["cameras"][c]["model"], 1920, 1080, np.array(gt["cameras"][c]["camera_matrix"]),
+                           np.array(gt["cameras"][c]["distortion"])) for c in ("narrow", "wide")}
+    return cams, gt
+
+
+def sample_detections(camera: str, sag_mm: tuple[float, float], sigma_px: float, seed: int,
+                      lens: CameraModel | None = None) -> tuple[CameraModel, list[Detection]]:
+    """The sample capture's board poses for ``camera``: the board bent by ``sag_mm``, seen
+    through the true camera (or ``lens``), corners + N(0, sigma_px^2) per axis reported with
+    that sigma, cut to the image; the camera returned is the sample's (its model the fit's)."""
+    cams, gt = sample_truth()
+    truth = lens or cams[camera]
+    flat = SAMPLE_SPEC.corner_points_m()
+    bent = sagged_points(flat, SAMPLE_SPEC.size_m, np.array(sag_mm) * 1e-3)
+    rng = np.random.default_rng(seed)
+    dets = []
+    for stem, b in gt["boards"].items():
+        R, t = np.array(b[f"{camera}_from_board"]["R"]), np.array(b[f"{camera}_from_board"]["t_m"])
+        X = bent @ R.T + t
+        px = truth.project(X)
+        with np.errstate(invalid="ignore"):
+            keep = (X[:, 2] > 0) & np.all(np.isfinite(px), 1) & np.all((px >= 0) & (px <= [1919, 1079]), 1)
+        if keep.sum() >= 8:
+            ids = np.nonzero(keep)[0]
+            dets.append(Detection(Path(f"{stem}.png"), (1920, 1080), ids,
+                                  px[keep] + rng.normal(0, sigma_px, (ids.size, 2)), flat[ids],
+                                  np.full(ids.size, sigma_px)))
+    return cams[camera], dets
 
 
 def _look(forward: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -130,5 +169,6 @@ def rms_ratio(measured: list[float], reported: list[float]) -> tuple[float, floa
     return float(np.sqrt(np.mean(r**2))), float(np.mean(r > 2))
 
 
-__all__ = ["CHESSBOARD", "DEFAULT_TARGET", "NOISE", "Views", "exact_views", "far_near_poses",
-           "noisy_detections", "projection_error", "rms_ratio", "sample_poses"]
+__all__ = ["CHESSBOARD", "DEFAULT_TARGET", "NOISE", "SAMPLE_SPEC", "Views", "exact_views",
+           "far_near_poses", "noisy_detections", "projection_error", "rms_ratio", "sample_detections",
+           "sample_poses", "sample_truth"]

@@ -8,11 +8,9 @@ poses (no rendering), with Gaussian noise: the shape must be found to a fraction
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
-import yaml
+from mc import SAMPLE_SPEC, sample_detections, sample_truth
 
 from dualcam_calib.calib import bundle
 from dualcam_calib.calib.analysis import observed_pixels, projection_diff
@@ -26,40 +24,18 @@ from dualcam_calib.geometry.camera import CameraModel
 from dualcam_calib.geometry.poses import rotation_from_rotvec
 from dualcam_calib.io.targets import target_from_dict, target_to_dict
 
-SAMPLE = Path(__file__).resolve().parents[1] / "sample_captures" / "dualcam-sim"
-SPEC = target_from_dict({"type": "charuco", "squares_x": 14, "squares_y": 10, "square_size_m": 0.05,
-                         "marker_size_m": 0.037})
+SPEC = SAMPLE_SPEC
 SIGMA = 0.01  # px per axis
 
 
 def _truth() -> tuple[dict[str, CameraModel], dict]:
-    gt = yaml.safe_load((SAMPLE / "ground_truth.yaml").read_text())
-    cams = {c: CameraModel(gt["cameras"][c]["model"], 1920, 1080, np.array(gt["cameras"][c]["camera_matrix"]),
-                           np.array(gt["cameras"][c]["distortion"])) for c in ("narrow", "wide")}
-    return cams, gt
+    return sample_truth()
 
 
 def _detections(camera: str, sag_mm: tuple[float, float], seed: int) -> tuple[CameraModel, list[Detection]]:
     """The sample's board poses for ``camera``, the board bent by ``sag_mm``, true corners +
     N(0, SIGMA^2) per axis, cut to the image."""
-    cams, gt = _truth()
-    truth = cams[camera]
-    flat = SPEC.corner_points_m()
-    bent = sagged_points(flat, SPEC.size_m, np.array(sag_mm) * 1e-3)
-    rng = np.random.default_rng(seed)
-    dets = []
-    for stem, b in gt["boards"].items():
-        R, t = np.array(b[f"{camera}_from_board"]["R"]), np.array(b[f"{camera}_from_board"]["t_m"])
-        X = bent @ R.T + t
-        px = truth.project(X)
-        with np.errstate(invalid="ignore"):
-            keep = (X[:, 2] > 0) & np.all(np.isfinite(px), 1) & np.all((px >= 0) & (px <= [1919, 1079]), 1)
-        if keep.sum() >= 8:
-            ids = np.nonzero(keep)[0]
-            dets.append(Detection(Path(f"{stem}.png"), (1920, 1080), ids,
-                                  px[keep] + rng.normal(0, SIGMA, (ids.size, 2)), flat[ids],
-                                  np.full(ids.size, SIGMA)))
-    return truth, dets
+    return sample_detections(camera, sag_mm, SIGMA, seed)
 
 
 def _error(result, truth: CameraModel) -> float:

@@ -29,7 +29,8 @@ runner = CliRunner()
 # every plot the report must hold (the list), by its alt text
 PLOTS = [f"{cam} {what}" for cam in ("narrow", "wide") for what in (
     "per-view RMS", "residual vectors", "residual against radius", "coverage",
-    "projection uncertainty", "distortion")] + [
+    "projection uncertainty", "distortion", "residuals binned over the image",
+    "residuals on the board")] + ["the board's fitted shape",
     "SIFT inliers on a scene pair", "transfer residuals", "mapping uncertainty over the narrow frame",
     "SIFT vs extrinsics-plane homography",
     "R0 on the wide image", "depth budget"]

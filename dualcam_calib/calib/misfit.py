@@ -18,10 +18,14 @@ does: ``w C_views + (1 - w) C_noise``, ``w = (G - p) / G`` for G views (their ef
 ``(sum n_v)^2 / sum n_v^2`` for n_v corners each) and p parameters. A cell's significance is
 the normal deviate with the two-sided tail probability of ``m^T C^-1 m`` (``m`` its mean, p
 components), referred to F(p, nu) with Satterthwaite's degrees of freedom of the shrunk
-estimate, ``nu = (G - 1) (tr C / (w tr C_noise))^2`` [Satterthwaite, Biometrics Bulletin
-1946]: so "3 sigma" is the false-alarm rate of a 1-D 3-sigma deviation (0.27%) for a 2-vector
-and a 3-vector alike, and few views do not make a pattern of chance (a chi-square reference
-made 3-sigma cells 5-10x too common with 3-10 views per cell on exact corners, measured).
+estimate under the null, where both parts estimate the same variance and only the views'
+has sampling error: ``nu = (G - 1) / w^2`` [Satterthwaite, Biometrics Bulletin 1946] (its
+sample form, with the estimated variances, lets a cell whose views agree by chance claim many
+degrees of freedom, or a consistent pattern claim few: a 0.48 px pattern at 13 standard
+errors read 2 sigma): so "3 sigma" is the false-alarm rate of a 1-D 3-sigma deviation (0.27%)
+for a 2-vector and a 3-vector alike, and few views do not make a pattern of chance (a
+chi-square reference made 3-sigma cells 5-10x too common with 3-10 views per cell on exact
+corners, measured).
 
 The check (:func:`compute_misfit`) looks at every cell of both fields, so it refers each cell's
 tail probability to the number of cells it looked at (Sidak's correction, ``1 - (1 - p)^K``):
@@ -49,6 +53,7 @@ from scipy.stats import f as f_dist
 from scipy.stats import norm, spearmanr
 
 from ..geometry.poses import rotation_from_rotvec
+from ..runtime.calibfile import plain_data
 from .analysis import observed_pixels
 from .intrinsics import IntrinsicsResult
 
@@ -120,7 +125,9 @@ class CellStats:
 def _cluster_sums(cell: np.ndarray, view: np.ndarray, scores: np.ndarray, n_cells: int
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per cell: ``sum_v s_v s_v^T`` of the scores summed over each view's corners in the cell
-    (times ``G / (G - 1)``, the small-sample factor), the views G and their effective number
+    (times ``G / (G - p)`` for the p components each cell estimates, the small-sample factor
+    of a cluster-robust covariance: ``G / (G - 1)`` made 4-sigma board cells of noise), the
+    views G and their effective number
     ``(sum n_v)^2 / sum n_v^2``."""
     n_views = int(view.max()) + 1
     pair, inv = np.unique(cell * n_views + view, return_inverse=True)
@@ -134,7 +141,8 @@ def _cluster_sums(cell: np.ndarray, view: np.ndarray, scores: np.ndarray, n_cell
     tot, sq = np.bincount(pair_cell, size, n_cells), np.bincount(pair_cell, size * size, n_cells)
     effective = np.where(sq > 0, tot * tot / np.maximum(sq, 1e-300), 0.0)
     g = groups.astype(np.float64)
-    return meat * (g / np.maximum(g - 1, 1))[:, None, None], groups, effective
+    p = scores.shape[1]
+    return meat * (g / np.maximum(g - p, 1))[:, None, None], groups, effective
 
 
 def _quadratic(mean: np.ndarray, cov: np.ndarray) -> np.ndarray:
@@ -155,9 +163,9 @@ def _stats(mean: np.ndarray, views_cov: np.ndarray, noise_cov: np.ndarray, corne
     w = np.clip((effective - p) / np.maximum(effective, 1e-300), 0.0, 1.0)
     cov = w[:, None, None] * views_cov + (1.0 - w[:, None, None]) * noise_cov
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        ratio = np.trace(cov, axis1=1, axis2=2) / np.maximum(
-            w * np.trace(noise_cov, axis1=1, axis2=2), 1e-300)
-        nu = np.where(w > 0, np.minimum((effective - 1) * ratio**2, 1e9), 1e9)
+        # the views' part carries all the sampling error: 2 E[C]^2 / Var(C) under the null
+        # (both parts then estimate the same variance)
+        nu = np.where(w > 0, np.minimum((effective - 1) / np.maximum(w * w, 1e-300), 1e9), 1e9)
         tail = f_dist.sf(_quadratic(mean, cov) / p, p, nu)
     sigma = _deviate(tail)
     empty = corners == 0
@@ -455,14 +463,15 @@ class Misfit:
         return float(np.hypot(statistical_px, self.systematic_px))
 
     def to_dict(self) -> dict[str, Any]:
-        """The check and its reading (the fields: :func:`misfit_fields`)."""
-        return {"status": self.status, "worst_field": self.worst_field,
+        """The check and its reading (the fields: :func:`misfit_fields`); JSON-ready (None
+        for a number that is not finite)."""
+        return plain_data({"status": self.status, "worst_field": self.worst_field,
                 "worst_sigma": self.worst_sigma, "worst_px": self.worst_px,
                 "worst_at": list(self.worst_at), "diagnosis": self.diagnosis, "note": self.note,
                 "heldout_share": dict(self.shares),
                 "motion_rank_correlation": None if self.motion is None else list(self.motion),
                 "systematic_px": self.systematic_px,
-                "limits": {"sigma": FAIL_SIGMA, "px": FAIL_PX}}
+                "limits": {"sigma": FAIL_SIGMA, "px": FAIL_PX}}, non_finite="null")
 
 
 def _worst(fields: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]
@@ -589,3 +598,23 @@ def compute_misfit(result: IntrinsicsResult, motion_px: Mapping[str, float] | No
     note = f"worst {name} cell ({where}): {px:.3f} px at {sigma:.1f} sigma; {note}"
     return Misfit(image, board, "fail" if failed else "pass", name, sigma, px, at, diagnosis, note,
                   shares, motion, sys_px)
+
+
+def misfit_fields(m: Misfit) -> dict[str, Any]:
+    """The two fields as compact JSON-ready data (empty cells None): image cell centres (px),
+    each cell's mean residual (px, 1e-4), its standard error (px), significance (own and
+    referred to the number of cells, 0.01) and corners; board cell centres (m), displacement
+    and its 1-sigma (mm, 1e-4), significance, the pixels it moves and those of its z part."""
+    im = m.image
+    data: dict[str, Any] = {"image": {
+        "cell_px": list(im.cell_px), "x_px": np.round(im.x_px, 2), "y_px": np.round(im.y_px, 2),
+        "mean_px": np.round(im.mean_px, 4), "se_px": np.round(im.se_px, 4),
+        "sigma": np.round(im.sigma, 2), "sigma_check": np.round(im.sigma_check, 2),
+        "corners": im.corners}, "board": None}
+    if (b := m.board) is not None:
+        data["board"] = {
+            "cell_m": b.cell_m, "x_m": np.round(b.x_m, 4), "y_m": np.round(b.y_m, 4),
+            "delta_mm": np.round(b.delta_mm, 4), "std_mm": np.round(b.std_mm, 4),
+            "sigma": np.round(b.sigma, 2), "sigma_check": np.round(b.sigma_check, 2),
+            "px": np.round(b.px, 4), "px_z": np.round(b.px_z, 4), "corners": b.corners}
+    return plain_data(data, non_finite="null")

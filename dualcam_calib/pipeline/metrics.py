@@ -25,6 +25,7 @@ import numpy as np
 from ..calib.analysis import projection_uncertainty
 from ..calib.depth import PLANE_AT_BEST_DEPTH, SIFT
 from ..calib.intrinsics import IntrinsicsResult
+from ..calib.misfit import FAIL_PX, FAIL_SIGMA, Misfit, compute_misfit, misfit_fields
 from ..calib.model_choice import selection_to_dict
 from ..calib.rig_mapping import RigMapping
 from ..errors import SchemaError
@@ -37,8 +38,17 @@ from .results import HomographyStage, RigCalibrationRun
 
 
 # ------------------------------------------------------------------ cameras
-def camera_block(result: IntrinsicsResult) -> dict[str, Any]:
-    """A camera's block: the intrinsics CLI's YAML and the head of intrinsics_<camera>.json."""
+def camera_block(result: IntrinsicsResult, misfit: Misfit | None = None) -> dict[str, Any]:
+    """A camera's block: the intrinsics CLI's YAML and the head of intrinsics_<camera>.json.
+
+    The projection uncertainty is the headline one (:attr:`.IntrinsicsResult.headline_uncertainty_px`)
+    with, where the misfit check fails, the systematic part the model cannot absorb added in
+    quadrature (``projection_uncertainty_parts_px`` states the three); ``misfit``: the
+    camera's :func:`.misfit.compute_misfit`, computed here when not given.
+    """
+    misfit = misfit or compute_misfit(result)
+    statistical = result.headline_uncertainty_px
+    total = misfit.total_uncertainty_px(statistical)
     block = result.camera.to_dict()
     block.update({
         "rms_px": result.rms_px,
@@ -49,8 +59,10 @@ def camera_block(result: IntrinsicsResult) -> dict[str, Any]:
         "outlier_share": result.outlier_share,
         "std": result.std(),
         "heldout_rms_px": float(result.model_selection[result.camera.model].heldout_rms_px),
-        "projection_uncertainty_rms_px": result.headline_uncertainty_px,
+        "projection_uncertainty_rms_px": total,
         "projection_uncertainty_source": result.headline_source,
+        "projection_uncertainty_parts_px": {"statistical": statistical,
+                                            "systematic": misfit.systematic_px, "total": total},
         "propagated_uncertainty_rms_px": float(result.uncertainty.rms_px),
         "cross_validation": None if result.cross_validation is None else result.cross_validation.to_dict(),
         "noise_scale": float(result.fit.scale),
@@ -59,6 +71,7 @@ def camera_block(result: IntrinsicsResult) -> dict[str, Any]:
         "distortion_monotonic": bool(result.monotonic.ok),
         "joint_refinement": result.joint,
         "board_shape": result.board_shape.to_dict(),
+        "misfit": misfit.to_dict(),
         "warnings": list(result.warnings),
     })
     return block
@@ -85,8 +98,11 @@ def _median_sigma(result: IntrinsicsResult) -> float | None:
     return None if sigma is None else float(np.median(sigma[result.fit.inlier]))
 
 
-def camera_report(result: IntrinsicsResult) -> dict[str, Any]:
-    """``intrinsics_<camera>.json``: the block, every view and corner, coverage, uncertainty."""
+def camera_report(result: IntrinsicsResult, misfit: Misfit | None = None) -> dict[str, Any]:
+    """``intrinsics_<camera>.json``: the block, every view and corner, coverage, uncertainty,
+    the misfit fields (``misfit``: the camera's :func:`.misfit.compute_misfit`, computed here
+    when not given)."""
+    misfit = misfit or compute_misfit(result)
     obs, fit = result.observations, result.fit
     views = []
     for v, name in enumerate(result.view_names):
@@ -109,7 +125,7 @@ def camera_report(result: IntrinsicsResult) -> dict[str, Any]:
         "inlier": [bool(b) for b in fit.inlier],
     }
     return {
-        "camera": camera_block(result),
+        "camera": camera_block(result, misfit),
         "model_selection": selection_to_dict(result.model_selection),
         "views": views,
         "undetected": list(result.undetected),
@@ -119,6 +135,7 @@ def camera_report(result: IntrinsicsResult) -> dict[str, Any]:
         "monotonic": result.monotonic.to_dict(),
         "uncertainty": result.uncertainty.to_dict(),
         "covariance": {"names": list(result.param_names), "matrix": result.covariance.tolist()},
+        "misfit_fields": misfit_fields(misfit),
     }
 
 
@@ -387,6 +404,17 @@ def _sag_check(sag: dict[str, Any], limit_mm: float) -> Check:
                  "pass" if abs(centre) <= limit_mm else "warn", note)
 
 
+def _misfit_check(cam: str, mf: dict[str, Any]) -> Check:
+    """The residuals binned over the image and the board (:mod:`..calib.misfit`): no cell past
+    both limits; a failure names the likely cause and the systematic part it adds."""
+    note = mf["note"]
+    if mf["status"] == "fail":
+        note += (f"; its systematic part, {mf['systematic_px']:.3f} px RMS, is in the projection "
+                 "uncertainty (a lower bound where the fit absorbed the cause)")
+    return Check(f"{cam}: model fits the data", mf["worst_px"], "px",
+                 f"no cell mean above {FAIL_SIGMA:g} sigma and {FAIL_PX:g} px", mf["status"], note)
+
+
 def evaluate(metrics: dict[str, Any], th: ReportThresholds) -> list[Check]:
     """The verdict table: each check, its number, its threshold and pass / warn / fail."""
     checks: list[Check] = []
@@ -420,6 +448,8 @@ def evaluate(metrics: dict[str, Any], th: ReportThresholds) -> list[Check]:
                             grade(unc, *th.projection_uncertainty_rms_px),
                             "1-sigma where the target was seen, rotation compensated: the larger of "
                             "the propagated one and half the two halves' difference"))
+        if (mf := s.get("misfit")) is not None:
+            checks.append(_misfit_check(cam, mf))
         share = s["outlier_share"]
         checks.append(Check(f"{cam}: outlier corners", share, "",
                             _rule(th.outlier_share, ""), grade(share, *th.outlier_share),

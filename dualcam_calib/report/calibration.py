@@ -32,6 +32,7 @@ def _camera_rows(s: dict[str, Any]) -> list[list[Any]]:
             ["views used / total", f"{s['views_used']} / {s['views_total']}"],
             ["corners used", s["corners_used"]], ["outlier share", s["outlier_share"]],
             ["projection uncertainty RMS (px), headline", _headline_text(s)],
+            *_systematic_rows(s),
             ["  propagated from the covariance (px)", s.get("propagated_uncertainty_rms_px")],
             ["  two halves of the views: difference / predicted, cross-validated (px)",
              _cv_text(s.get("cross_validation") or {})],
@@ -39,6 +40,15 @@ def _camera_rows(s: dict[str, Any]) -> list[list[Any]]:
             ["normalised residual scale (1: sigmas right)", s.get("noise_scale")],
             ["joint refinement", _joint_text(s.get("joint_refinement"))],
             ["warnings", "; ".join(s["warnings"]) or "none"]]
+
+
+def _systematic_rows(s: dict[str, Any]) -> list[list[Any]]:
+    """The headline's statistical and systematic parts, when the misfit check added one."""
+    parts = s.get("projection_uncertainty_parts_px")
+    if not parts or not parts["systematic"]:
+        return []
+    return [["  statistical part (px)", parts["statistical"]],
+            ["  systematic part: what the model cannot absorb (px)", parts["systematic"]]]
 
 
 def _cv_text(cv: dict[str, Any]) -> str:
@@ -91,6 +101,10 @@ def render_report(metrics: dict[str, Any], progress: Callable[[str], None] | Non
     body = [hp.section("Verdict", hp.verdict_table([Check.from_dict(c) for c in metrics["checks"]]),
                        hp.paragraph(f"Joint refinement: {metrics.get('joint_reason', 'not recorded')}."))]
     body += [_camera_section(fig, cam, metrics["cameras"][cam]) for cam in ("narrow", "wide")]
+    if metrics.get("board_sag_mm") is not None and metrics.get("target"):
+        body.append(hp.section("Board shape", fig(plots.plot_board_shape,
+                                                  (metrics["board_sag_mm"], metrics["target"]),
+                                                  "the board's fitted shape")))
     stem, img_n, img_w = plots.pair_images(h)
     body.append(_homography_section(fig, metrics, stem, img_n, img_w))
     body.append(hp.section(
@@ -127,7 +141,19 @@ def _camera_section(fig: Figure, cam: str, data: dict[str, Any]) -> str:
         fig(plots.plot_coverage, (cam, data), f"{cam} coverage"),
         fig(plots.plot_uncertainty, (cam, data), f"{cam} projection uncertainty"),
         fig(plots.plot_distortion, (cam, data), f"{cam} distortion"),
+        *_misfit_figures(fig, cam, data),
     )
+
+
+def _misfit_figures(fig: Figure, cam: str, data: dict[str, Any]) -> list[str]:
+    """The misfit fields' figures (none in metrics from before them)."""
+    fields = data.get("misfit_fields")
+    if fields is None:
+        return []
+    out = [fig(plots.plot_misfit_image, (cam, data), f"{cam} residuals binned over the image")]
+    if fields.get("board") is not None:
+        out.append(fig(plots.plot_misfit_board, (cam, data), f"{cam} residuals on the board"))
+    return out
 
 
 def _written_text(w: dict[str, Any]) -> str:

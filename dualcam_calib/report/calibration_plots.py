@@ -386,3 +386,108 @@ def plot_depth_budget(h: dict[str, Any]) -> Any:
     ax.legend(fontsize=7)
     ax.grid(True, which="both", alpha=0.3)
     return fig
+
+
+def _arrows(ax: Any, xs: np.ndarray, ys: np.ndarray, u: np.ndarray, v: np.ndarray, length: float,
+            unit: str) -> str:
+    """Arrows of (u, v) at cell centres, the longest ``length`` axis units; their key."""
+    mag = np.hypot(u, v)
+    top = float(np.nanmax(mag)) if np.isfinite(mag).any() else 0.0
+    if top <= 0:
+        return "no arrows: all zero"
+    gain = length / top
+    gx, gy = np.meshgrid(xs, ys)
+    ok = np.isfinite(mag)
+    ax.quiver(gx[ok], gy[ok], u[ok] * gain, v[ok] * gain, angles="xy", scale_units="xy",
+              scale=1.0, width=0.003, color="tab:cyan")
+    return f"longest arrow {top:.3g} {unit}"
+
+
+def plot_misfit_image(cam: str, data: dict[str, Any]) -> Any:
+    """The residuals binned over the image: each cell's significance (colour, referred to the
+    cell alone) and its mean residual (arrows); cells failing the check circled."""
+    size = data["model"]["image_size"]
+    f = data["misfit_fields"]["image"]
+    mf = data["camera"]["misfit"]
+    fig = _figure(7.0, 4.4, top_in=0.6)
+    ax = fig.add_subplot()
+    xs, ys = np.array(f["x_px"]), np.array(f["y_px"])
+    sigma = nan_array(f["sigma"])
+    heat_map(fig, ax, xs, ys, np.minimum(sigma, 10.0), "cell significance (sigma, cut at 10)",
+             contours=False, cmap="magma", vmin=0.0)
+    mean = nan_array(f["mean_px"])
+    key = _arrows(ax, xs, ys, mean[..., 0], mean[..., 1], 0.9 * float(f["cell_px"][0]), "px")
+    _circle_failing(ax, xs, ys, nan_array(f["sigma_check"]), np.hypot(mean[..., 0], mean[..., 1]), mf)
+    image_axes(ax, size["width"], size["height"])
+    ax.set_title(f"{cam}: mean residual per {f['cell_px'][0]:.0f} px cell ({key});\n"
+                 f"check {mf['status'].upper()}: {mf['diagnosis']}", fontsize=9)
+    return fig
+
+
+def _circle_failing(ax: Any, xs: np.ndarray, ys: np.ndarray, sigma_check: np.ndarray, px: np.ndarray,
+                    mf: dict[str, Any]) -> None:
+    """Rings on the cells past both limits of the check."""
+    lim = mf["limits"]
+    with np.errstate(invalid="ignore"):
+        bad = (sigma_check > lim["sigma"]) & (px > lim["px"])
+    gx, gy = np.meshgrid(xs, ys)
+    if bad.any():
+        ax.plot(gx[bad], gy[bad], "o", mfc="none", mec="lime", ms=9, mew=1.2,
+                label=f"past {lim['sigma']:g} sigma and {lim['px']:g} px ({int(bad.sum())})")
+        ax.legend(fontsize=7, loc="lower right")
+
+
+def plot_misfit_board(cam: str, data: dict[str, Any]) -> Any:
+    """The residuals expressed on the board: each cell's displacement out of the board's
+    plane (colour, mm) and in it (arrows), as seen by this camera; failing cells ringed."""
+    f = data["misfit_fields"]["board"]
+    mf = data["camera"]["misfit"]
+    fig = _figure(6.6, 4.4, top_in=0.6)
+    ax = fig.add_subplot()
+    xs, ys = np.array(f["x_m"]), np.array(f["y_m"])
+    delta = nan_array(f["delta_mm"])
+    z = delta[..., 2]
+    lim = float(np.nanmax(np.abs(z))) if np.isfinite(z).any() else 1.0
+    im = ax.imshow(np.ma.masked_invalid(z), extent=(xs[0] - f["cell_m"] / 2, xs[-1] + f["cell_m"] / 2,
+                                                    ys[-1] + f["cell_m"] / 2, ys[0] - f["cell_m"] / 2),
+                   cmap="coolwarm", vmin=-lim, vmax=lim, interpolation="nearest")
+    fig.colorbar(im, ax=ax, label="displacement along the normal (mm)", shrink=0.9)
+    key = _arrows(ax, xs, ys, delta[..., 0], delta[..., 1], 0.9 * f["cell_m"], "mm")
+    _circle_failing(ax, xs, ys, nan_array(f["sigma_check"]), nan_array(f["px"]), mf)
+    ax.set_aspect("equal")
+    ax.set_xlabel("board x (m)")
+    ax.set_ylabel("board y (m)")
+    ax.set_title(f"{cam}: the board displacement that explains the residuals\n(arrows: in its "
+                 f"plane, {key}; per {f['cell_m'] * 100:.0f} cm cell)", fontsize=9)
+    return fig
+
+
+def plot_board_shape(sag: dict[str, Any], target: dict[str, Any]) -> Any:
+    """The board's fitted shape (mrcal's two parabolas, :mod:`..geometry.board`): its bend
+    (mm) over the board and the bend's 1-sigma (the two coefficients' 1-sigma combined as if
+    independent: metrics.json keeps no correlation)."""
+    w = target["squares_x"] * target["square_size_m"]
+    h = target["squares_y"] * target["square_size_m"]
+    x, y = np.linspace(0, w, 57), np.linspace(0, h, 41)
+    gx, gy = np.meshgrid(x, y)
+    bx, by = 1 - (2 * gx / w - 1) ** 2, 1 - (2 * gy / h - 1) ** 2
+    sx, sy = sag["sag_mm"]
+    std = np.nan_to_num(np.array(sag["std_mm"], dtype=np.float64))
+    z = sx * bx + sy * by
+    fig = _figure(10.0, 3.6, top_in=0.6)
+    for k, (field, label) in enumerate(((z, "bend (mm)"), (np.hypot(std[0] * bx, std[1] * by),
+                                                           "1-sigma (mm)"))):
+        ax = fig.add_subplot(1, 2, k + 1)
+        im = ax.imshow(field, extent=(0, w, h, 0), cmap="coolwarm" if k == 0 else "viridis",
+                       interpolation="bilinear")
+        if np.ptp(field) > 0:
+            cs = ax.contour(x, y, field, levels=5, colors="k", linewidths=0.5)
+            ax.clabel(cs, fontsize=6, fmt="%.2f")
+        fig.colorbar(im, ax=ax, label=label, shrink=0.9)
+        ax.set_aspect("equal")
+        ax.set_xlabel("board x (m)")
+        ax.set_ylabel("board y (m)")
+    state = (f"bends {sag['centre_mm']:.2f} +- {sag['centre_std_mm']:.2f} mm at its centre"
+             if sag["kept"] else "modelled as a plane")
+    fig.suptitle(f"board shape: {state} (parabolas {sx:+.2f}, {sy:+.2f} mm)", fontsize=9)
+    return fig
