@@ -77,7 +77,8 @@ def test_calibrate_prints_the_verdict_of_its_metrics(sample_cli: Any) -> None:
 
 
 def test_verdict_reflects_the_thresholds(metrics: dict[str, Any]) -> None:
-    th = ReportThresholds(**{k: tuple(v) for k, v in metrics["thresholds"].items()})
+    th = ReportThresholds(**{k: tuple(v) if isinstance(v, list) else v
+                             for k, v in metrics["thresholds"].items()})
     assert th == ReportThresholds()  # calibrate uses the documented defaults
     checks = [Check.from_dict(c) for c in metrics["checks"]]
     by_name = {c.name: c for c in checks}
@@ -115,6 +116,12 @@ def test_verdict_reflects_the_thresholds(metrics: dict[str, Any]) -> None:
         if c.status not in ("pass", "info"):
             assert c.name == "wide: image corners covered" and c.status == "warn", c
     for cam in ("narrow", "wide"):
+        # rendered corners fit their model: the misfit check passes, nothing is added
+        fits = by_name[f"{cam}: model fits the data"]
+        block = metrics["cameras"][cam]["camera"]
+        assert fits.status == "pass" and fits.value < 0.05, fits
+        parts = block["projection_uncertainty_parts_px"]
+        assert parts["systematic"] == 0.0 and block["projection_uncertainty_rms_px"] == parts["statistical"]
         covered = metrics["cameras"][cam]["camera"]["corners_covered"]
         assert by_name[f"{cam}: image corners covered"].status == ("pass" if covered else "warn")
     assert 0 < by_name["narrow: reprojection RMS"].value < 0.2

@@ -390,9 +390,10 @@ def plot_depth_budget(h: dict[str, Any]) -> Any:
 
 def _arrows(ax: Any, xs: np.ndarray, ys: np.ndarray, u: np.ndarray, v: np.ndarray, length: float,
             unit: str) -> str:
-    """Arrows of (u, v) at cell centres, the longest ``length`` axis units; their key."""
+    """Arrows of (u, v) at cell centres, the 95th-percentile one ``length`` axis units long
+    (one outlying cell would shrink the rest to dots); their key."""
     mag = np.hypot(u, v)
-    top = float(np.nanmax(mag)) if np.isfinite(mag).any() else 0.0
+    top = float(np.nanpercentile(mag, 95)) if np.isfinite(mag).any() else 0.0
     if top <= 0:
         return "no arrows: all zero"
     gain = length / top
@@ -400,17 +401,20 @@ def _arrows(ax: Any, xs: np.ndarray, ys: np.ndarray, u: np.ndarray, v: np.ndarra
     ok = np.isfinite(mag)
     ax.quiver(gx[ok], gy[ok], u[ok] * gain, v[ok] * gain, angles="xy", scale_units="xy",
               scale=1.0, width=0.003, color="tab:cyan")
-    return f"longest arrow {top:.3g} {unit}"
+    return f"a cell's length = {top:.3g} {unit}"
+
+
+def _field_figure(data: dict[str, Any], which: str, width: float) -> tuple[Any, Any, Any, Any]:
+    """(the field's data, the check's, figure, axes) of a misfit figure."""
+    fig = _figure(width, 4.4, top_in=0.6)
+    return data["misfit_fields"][which], data["camera"]["misfit"], fig, fig.add_subplot()
 
 
 def plot_misfit_image(cam: str, data: dict[str, Any]) -> Any:
     """The residuals binned over the image: each cell's significance (colour, referred to the
     cell alone) and its mean residual (arrows); cells failing the check circled."""
     size = data["model"]["image_size"]
-    f = data["misfit_fields"]["image"]
-    mf = data["camera"]["misfit"]
-    fig = _figure(7.0, 4.4, top_in=0.6)
-    ax = fig.add_subplot()
+    f, mf, fig, ax = _field_figure(data, "image", 7.0)
     xs, ys = np.array(f["x_px"]), np.array(f["y_px"])
     sigma = nan_array(f["sigma"])
     heat_map(fig, ax, xs, ys, np.minimum(sigma, 10.0), "cell significance (sigma, cut at 10)",
@@ -440,10 +444,7 @@ def _circle_failing(ax: Any, xs: np.ndarray, ys: np.ndarray, sigma_check: np.nda
 def plot_misfit_board(cam: str, data: dict[str, Any]) -> Any:
     """The residuals expressed on the board: each cell's displacement out of the board's
     plane (colour, mm) and in it (arrows), as seen by this camera; failing cells ringed."""
-    f = data["misfit_fields"]["board"]
-    mf = data["camera"]["misfit"]
-    fig = _figure(6.6, 4.4, top_in=0.6)
-    ax = fig.add_subplot()
+    f, mf, fig, ax = _field_figure(data, "board", 6.6)
     xs, ys = np.array(f["x_m"]), np.array(f["y_m"])
     delta = nan_array(f["delta_mm"])
     z = delta[..., 2]
