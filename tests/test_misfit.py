@@ -10,6 +10,7 @@ gains a systematic part only when the check fails.
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from mc import sample_detections, sample_truth
 from dualcam_calib.calib.detect import Detection
 from dualcam_calib.calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
 from dualcam_calib.calib.misfit import FAIL_PX, FAIL_SIGMA, compute_misfit, misfit_fields
+from dualcam_calib.errors import CalibrationError
 from dualcam_calib.geometry.camera import CameraModel
 from dualcam_calib.pipeline.metrics import _misfit_check, camera_block
 
@@ -169,9 +171,8 @@ def test_the_fields_are_compact_json_data() -> None:
 
 def test_no_corners_is_refused() -> None:
     res = _calibrated("narrow")
-    from dataclasses import replace
     empty = replace(res, fit=replace(res.fit, inlier=np.zeros_like(res.fit.inlier)))
-    with pytest.raises(ValueError, match="no corners"):
+    with pytest.raises(CalibrationError, match="no corners"):
         compute_misfit(empty)
 
 

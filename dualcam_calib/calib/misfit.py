@@ -22,17 +22,20 @@ estimate under the null, where both parts estimate the same variance and only th
 has sampling error: ``nu = (G - 1) / w^2`` [Satterthwaite, Biometrics Bulletin 1946] (its
 sample form, with the estimated variances, lets a cell whose views agree by chance claim many
 degrees of freedom, or a consistent pattern claim few: a 0.48 px pattern at 13 standard
-errors read 2 sigma): so "3 sigma" is the false-alarm rate of a 1-D 3-sigma deviation (0.27%)
-for a 2-vector and a 3-vector alike, and few views do not make a pattern of chance (a
+errors read 2 sigma): so "3 sigma" aims at the false-alarm rate of a 1-D 3-sigma deviation
+(0.27%) for a 2-vector and a 3-vector alike, and few views do not make a pattern of chance (a
 chi-square reference made 3-sigma cells 5-10x too common with 3-10 views per cell on exact
-corners, measured).
+corners). Measured on the sample capture's poses with 0.3 px white noise and the right model
+(50 draws a camera): 0.04-0.07% of image cells past 3 sigma (a fit's residuals are a little
+smaller than its noise), 0.46-0.63% of board cells (their tail is heavier: 0.1-0.2% past 3.5).
 
 The check (:func:`compute_misfit`) looks at every cell of both fields, so it refers each cell's
 tail probability to the number of cells it looked at (Sidak's correction, ``1 - (1 - p)^K``):
-"3 sigma" is then the check's false-alarm rate per camera and field, 0.27%, not per cell (at
-0.27% per cell, one of ~300 image cells passes 3 sigma by chance on a third of captures). A
-cell fails when it is beyond 3 such sigma *and* its mean moves more than 0.05 px: a pattern
-below that costs nothing a user can measure.
+"3 sigma" is then a false-alarm rate per camera and field, not per cell (at 0.27% per cell,
+one of ~300 image cells passes 3 sigma by chance on a third of captures; measured as above:
+no check of 100 failed, 1 of 108 in all draws made). A cell fails when it is beyond 3 such
+sigma *and* its mean moves more than 0.05 px: a pattern below that costs nothing a user can
+measure.
 
 Which pattern it is: each field is estimated on 4/5 of the views and predicts the residuals
 of the other fifth (5 folds by view); the share of the held-out residual power each field
@@ -40,6 +43,14 @@ removes says whether the misfit is fixed on the board (the board not flat, or no
 size) or fixed in the image (the lens model). A pattern neither predicts changes from view to
 view: with each view's motion known, a residual power that grows with it (Spearman's rank
 correlation, one-sided p < 0.01) names motion; without it, that cannot be judged.
+
+Limits, measured on the sample capture's poses: a sagging board fitted flat is caught on the
+wide camera at 7 sigma, on the narrow one near the limit (2.3 mm at its centre: 16 of 18
+draws at 0.01-0.1 px noise; 0.75 mm: 9 of 18); a thin-prism narrow lens fitted with radtan
+reads "lens model", but a decentred fisheye fitted with KB4 reads "board" (the poses take up
+part of a tangential term, and what is left the board field predicts better: 17% of the
+held-out power against 7%). A pattern whose size changes from view to view is seen weakly
+(its spread over the views is the cells' noise).
 """
 
 from __future__ import annotations
@@ -52,6 +63,7 @@ import numpy as np
 from scipy.stats import f as f_dist
 from scipy.stats import norm, spearmanr
 
+from ..errors import CalibrationError
 from ..geometry.poses import rotation_from_rotvec
 from ..runtime.calibfile import plain_data
 from .analysis import observed_pixels
@@ -550,7 +562,7 @@ def compute_misfit(result: IntrinsicsResult, motion_px: Mapping[str, float] | No
     """
     c = Corners.of(result)
     if c.view.size == 0:
-        raise ValueError("no corners to bin: the fit used none")
+        raise CalibrationError("no corners to bin for the misfit: the fit used none")
     size = result.camera.image_size
     icell, (rows, cols), (cw, ch) = _image_grid(c, size, cell_px)
     ist = image_cells(c, c.residual, icell, rows * cols)
