@@ -30,7 +30,7 @@ PLANE_AT_BEST_DEPTH, SIFT = "plane_at_best_depth", "sift"
 
 
 def frame_grid(camera: CameraModel, step_px: float = 40.0) -> np.ndarray:
-    """Pixels over the whole image, its outer edges included (convention: :mod:`.camera`)."""
+    """Pixels over the whole image, its outer edges included (convention: :mod:`..geometry.camera`)."""
     nx = max(int(np.ceil(camera.width / step_px)), 1) + 1
     ny = max(int(np.ceil(camera.height / step_px)), 1) + 1
     gx, gy = np.meshgrid(np.linspace(-0.5, camera.width - 0.5, nx),
@@ -120,7 +120,7 @@ def best_depth_homography(narrow: CameraModel, wide: CameraModel, R: np.ndarray,
     """``(d, H)``: the plane ``Z = d`` (normal the narrow optical axis) whose induced
     homography has the smallest worst-case mapping error over the depth range and ``grid``,
     found over ``1/d`` (bounded scalar search; the error is ~ ``|1/Z - 1/d|``, so the optimum
-    is near the harmonic midpoint of the range, :func:`~.geometry.homography.best_plane_depth`,
+    is near the harmonic midpoint of the range, :func:`~..geometry.homography.best_plane_depth`,
     but lens distortion moves it)."""
     z0, z1 = depth_range_m
     coarse = grid[:: max(1, grid.shape[0] // 400)]

@@ -206,7 +206,7 @@ def link_problem(path: str | Path) -> str:
 
 
 def check_link(path: str | Path) -> None:
-    """:func:`link_problem` as an :class:`~.errors.OutputExistsError` naming ``path``."""
+    """:func:`link_problem` as an :class:`~..errors.OutputExistsError` naming ``path``."""
     if problem := link_problem(path):
         raise OutputExistsError(problem, path)
 
@@ -487,8 +487,8 @@ def _make_parents(path: Path) -> list[Path]:
 def lock_outputs(paths: Iterable[str | Path]) -> OutputLocks:
     """The exclusive locks of every output path, taken now, before the work.
 
-    Refused with a one-line :class:`~.errors.OutputError` when a path cannot be written (its
-    parent is a file, or not writable) and :class:`~.errors.OutputBusyError` when another
+    Refused with a one-line :class:`~..errors.OutputError` when a path cannot be written (its
+    parent is a file, or not writable) and :class:`~..errors.OutputBusyError` when another
     process holds a lock; nothing stays locked or created then. Temporaries of dead runs beside
     each path are removed.
     """

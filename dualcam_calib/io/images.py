@@ -8,7 +8,7 @@
   come out nearly black.
 * Colour images are converted to grey with OpenCV's weights.
 
-Unreadable files raise :class:`~.errors.CaptureError` naming the file; the caller decides
+Unreadable files raise :class:`~..errors.CaptureError` naming the file; the caller decides
 whether that frame is skipped (board views, scene pairs) or the command fails.
 """
 

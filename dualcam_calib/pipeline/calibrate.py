@@ -150,7 +150,7 @@ def read_scene_pairs(capture: Capture) -> tuple[list[PairImages], dict[str, str]
     """The capture's usable scene pairs, decoded, and the skipped ones (stem -> reason).
 
     An unreadable or blank image skips its pair (reported); the stage is refused by
-    :func:`.detect.refuse_unusable`'s rule: no usable pair, or most of them blank.
+    :func:`..calib.detect.refuse_unusable`'s rule: no usable pair, or most of them blank.
     """
     pairs, skipped = [], {}
     for p in capture.scene:
@@ -358,7 +358,7 @@ def run_files(run: RigCalibrationRun, progress: Callable[[str], None] | None = N
     """Every output file of ``run`` as text: (files, metrics, export warnings).
 
     calib.yaml comes last: its presence means "complete". ``cache_dir`` keeps the report's
-    figures (:func:`.report.calibration.render_report`).
+    figures (:func:`..report.calibration.render_report`).
     """
     files = {
         "intrinsics_narrow.json": json.dumps(camera_report(run.intrinsics["narrow"]), allow_nan=False),

@@ -20,8 +20,8 @@ A camera's uncertainty in ``calib.yaml`` is an RMS over the pixels where the boa
 here also covers the unobserved corners, where a lens model extrapolates, so its ratio to the
 prediction runs above 1 even for two good calibrations.
 
-Metrics are data (:class:`CalibrationDiff`, :meth:`CalibrationDiff.data`); :func:`diff_figure`
-and :func:`render_diff_html` render that plain data (matplotlib imported inside them).
+Metrics are data (:class:`CalibrationDiff`, :meth:`CalibrationDiff.data`); :func:`..report.diff.diff_figure`
+and :func:`..report.diff.render_diff_html` render that plain data (matplotlib imported inside them).
 """
 
 from __future__ import annotations

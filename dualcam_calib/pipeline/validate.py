@@ -287,7 +287,7 @@ def validate_calibration(cal: CalibrationFile, capture: Capture, cache_dir: Path
     ``max_error_px``, the file's own homography transfers within that plus the parallax it
     plans over its depth range, and the file's baseline is plausible. A calibration whose own
     verdict (``own``, default :func:`own_verdict` of ``cal``) was FAIL is refused
-    (:class:`~.errors.FailedCalibrationError`) unless ``allow_failed``.
+    (:class:`~..errors.FailedCalibrationError`) unless ``allow_failed``.
     ``progress(stage, message, fraction)`` reports what is running.
     """
     max_error_px = check_max_error_px(max_error_px)

@@ -7,7 +7,7 @@ from typing import Any
 
 
 def summary_rows(data: dict[str, Any]) -> list[dict[str, Any]]:
-    """One row per compared quantity of :meth:`CalibrationDiff.data`, for tables.
+    """One row per compared quantity of :meth:`..pipeline.compare.CalibrationDiff.data`, for tables.
 
     Keys: ``quantity``, ``models``, ``rms_px``, ``p95_px``, ``max_px``, ``predicted_rms_px``,
     ``ratio``, ``rotation_deg``, ``n_points``, ``excluded`` (None where it does not apply).
@@ -51,7 +51,7 @@ def _heat_map(fig: Any, ax: Any, grid: dict[str, Any], title: str, xlabel: str,
 
 
 def diff_figure(data: dict[str, Any]) -> Any:
-    """Heat maps of :meth:`CalibrationDiff.data`: the mapping over the narrow image, each
+    """Heat maps of :meth:`..pipeline.compare.CalibrationDiff.data`: the mapping over the narrow image, each
     camera's projection difference, and the wide one within R0's bounding box.
 
     A ``matplotlib.figure.Figure`` (no pyplot, so no global backend state).

@@ -119,7 +119,8 @@ def _fmt_vec(v: Any) -> str:
 
 
 def render_validation_html(data: dict[str, Any]) -> str:
-    """``validation.html`` from :meth:`ValidationResult.data` (self-contained, figures inline)."""
+    """``validation.html`` from :meth:`..pipeline.validate.ValidationResult.data`
+    (self-contained, figures inline)."""
     from ..report import html as hp
 
     checks = [Check.from_dict(c) for c in data["checks"]]

@@ -112,7 +112,7 @@ def _inside(wb: np.ndarray, wj: np.ndarray, g: np.ndarray, e: PreparedPolygon, c
 
     ``wj``: the boxes meeting R0's bbox with positive area, ``g`` their areas inside the
     polygon; ``cand``: the boxes within R0's bbox (only those can lie inside R0); ``touch``:
-    the float filter of :func:`_rect_areas_t` for the ``wj`` boxes, or None.
+    the float filter of :func:`..geometry.predicates.rect_areas_t` for the ``wj`` boxes, or None.
     """
     inside = np.zeros(wb.shape[1], dtype=bool)
     if not cand.any():
@@ -187,7 +187,7 @@ def _geometry(nb: np.ndarray, wb: np.ndarray, region: Region, live_only: bool = 
     ``nb[i]`` and ``G_j = wb[j] & polygon``, for every j (``live_only``: only the j with
     ``inside[j]`` False, all :func:`fuse` needs), in blocks ordered by i; all other pairs have
     IoU 0. A frame's worth of boxes is one block, its areas one batch; more come in blocks of
-    bounded size (:func:`.boxes.pair_rect_blocks`), so memory stays bounded however many pairs
+    bounded size (:func:`..geometry.boxes.pair_rect_blocks`), so memory stays bounded however many pairs
     overlap, and a pair whose narrow box lies inside R0 (all but those at its border) has
     ``b & G = b & B``, a rectangle: no polygon integral for it.
     """
@@ -272,7 +272,7 @@ class FusionResult:
         scores: (K,) float64, or None when no scores were given.
         classes: (K,) array (the inputs' dtype), or None when no classes were given.
         dropped_unmappable: (U,) intp, rows of ``narrow_boxes_mapped`` that are NaN (the box
-            could not be mapped into the wide frame, see :func:`map_boxes`); never in the output.
+            could not be mapped into the wide frame, see :func:`.mapping.map_boxes`); never in the output.
     """
 
     boxes: np.ndarray
@@ -340,14 +340,14 @@ def fuse(narrow_boxes_mapped: Any, wide_boxes: Any, region: Region, zeta: float 
         3. return the kept narrow boxes, then the kept wide boxes.
     Classes play no part in the rule; scores and classes are only carried along.
 
-    A NaN row of ``narrow_boxes_mapped`` (a box :func:`map_boxes` could not map) has no place
+    A NaN row of ``narrow_boxes_mapped`` (a box :func:`.mapping.map_boxes` could not map) has no place
     in the wide frame: it is not in the output and is listed in ``dropped_unmappable``. Boxes
     partly outside R0 or the wide image are used as they are (not clipped).
 
     Args:
-        narrow_boxes_mapped: (N, 4), e.g. from :func:`map_boxes`; all-NaN rows allowed.
+        narrow_boxes_mapped: (N, 4), e.g. from :func:`.mapping.map_boxes`; all-NaN rows allowed.
         wide_boxes: (M, 4), finite.
-        region: R0, from :func:`~dualcam_calib.geometry.polygon.region_r0`; any simple polygon works.
+        region: R0, from :func:`~dualcam_calib.calib.region.region_r0`; any simple polygon works.
         zeta: IoU threshold in (0, 1].
         narrow_scores, wide_scores: (N,), (M,) confidences in 0..1, both or neither.
         narrow_classes, wide_classes: (N,), (M,) labels of any dtype (numbers whole), both or

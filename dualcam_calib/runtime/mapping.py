@@ -64,11 +64,11 @@ def map_boxes(narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any, b
               samples_per_edge: int = 8, *, lut: MappingLUT | None = None) -> np.ndarray:
     """Narrow boxes (N, 4), distorted narrow pixels -> boxes (N, 4) in distorted wide pixels.
 
-    Each box's outline (:func:`box_outline`, ``4 * samples_per_edge`` points) is mapped in one
-    vectorised call and the result is the bounding box of the mapped points. An edge bends
+    Each box's outline (:func:`..geometry.boxes.box_outline`, ``4 * samples_per_edge`` points) is
+    mapped in one vectorised call and the result is the bounding box of the mapped points. An edge bends
     between samples by far less than a pixel at 8 samples per edge. A box any of whose outline
     points maps to NaN (no wide pixel: e.g. a ray beyond 90 deg of the fisheye, or a point H
-    sends to infinity) comes back as a row of NaN; :func:`fuse` reports such rows in
+    sends to infinity) comes back as a row of NaN; :func:`.fusion.fuse` reports such rows in
     ``dropped_unmappable``. ``lut``: a :class:`MappingLUT` built for these cameras and H, used
     instead of the exact chain (error at most its ``max_error_px``).
     """

@@ -2,8 +2,8 @@
 
 Needs only numpy and OpenCV (and the standard library): the calibration file is read by
 :func:`.calibfile.read_calibration`'s own parser, and the geometry lives in
-:mod:`.camera`, :mod:`.mapping`, :mod:`.region` and :mod:`.fusion`. Pixel convention and box
-layout: see :mod:`.camera` (``(N, 4)`` float64 ``x0, y0, x1, y1``).
+:mod:`..geometry.camera`, :mod:`.mapping`, :mod:`..geometry.polygon` and :mod:`.fusion`. Pixel
+convention and box layout: see :mod:`..geometry.camera` (``(N, 4)`` float64 ``x0, y0, x1, y1``).
 
     cal = RigCalibration.load("calib.yaml")             # lookup_table=False: the exact chain
     wide_px = cal.map_points(narrow_px)                 # (N, 2) distorted wide pixels
