@@ -3,7 +3,8 @@
 Layers, lowest first: ``geometry`` -> ``runtime`` -> ``io`` -> ``calib`` -> ``report`` | ``export``
 | ``sim`` (one layer) -> ``pipeline`` -> ``cli``. A module may import its own layer and those
 below it, never one above, and the imports between modules form no cycle. ``errors``,
-``verdict`` (the checks the pipeline judges and the report draws) and the package root sit
+``verdict`` (the checks the pipeline judges and the report draws), ``workers`` (the thread map
+of calib, the second interpreter of the pipeline and the report) and the package root sit
 below everything. The runtime a detector loads needs numpy alone.
 """
 
@@ -18,8 +19,8 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "dualcam_calib"
-LAYERS = {"errors": -1, "verdict": -1, "__init__": -1, "__main__": 7, "geometry": 0, "runtime": 1, "io": 2,
-          "calib": 3, "report": 4, "export": 4, "sim": 4, "pipeline": 5, "cli": 6}
+LAYERS = {"errors": -1, "verdict": -1, "workers": -1, "__init__": -1, "__main__": 7, "geometry": 0,
+          "runtime": 1, "io": 2, "calib": 3, "report": 4, "export": 4, "sim": 4, "pipeline": 5, "cli": 6}
 
 
 def module_name(path: Path, root: Path = PACKAGE) -> str:
@@ -97,6 +98,12 @@ def test_the_verdict_model_imports_nothing_of_the_package() -> None:
     """Both the pipeline (which judges) and the report (which draws) build on it."""
     assert imports_of(PACKAGE / "verdict.py") == set()
     assert layer_of("dualcam_calib.verdict") < min(LAYERS["pipeline"], LAYERS["report"])
+
+
+def test_the_worker_pool_imports_nothing_of_the_package() -> None:
+    """calib (its threads), the pipeline and the report (the second interpreter) build on it."""
+    assert imports_of(PACKAGE / "workers.py") == set()
+    assert layer_of("dualcam_calib.workers") < LAYERS["calib"]
 
 
 def _fake_package(tmp_path: Path, files: dict[str, str]) -> Path:

@@ -1,22 +1,28 @@
 """The second interpreter that solves and draws beside this one, and the content caches.
 
 A call in :class:`SubprocessWorker` returns what the same call returns here (bit for bit: the
-wide camera's solve runs there in ``calibrate``), its errors come back as ``WorkerError`` with
-the exception's type and message; SIFT keypoints and report figures come back from their
-caches identical to a fresh computation, and a changed input misses the cache.
+wide camera's solve runs there in ``calibrate``) and raises the exception it raises here, with
+its type, message and attributes; a call the worker cannot take or answer is a ``WorkerError``.
+SIFT keypoints and report figures come back from their caches identical to a fresh
+computation, and a changed input misses the cache.
 """
 
 from __future__ import annotations
 
+import importlib
+import math
+import pickle
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import pytest
 
 from dualcam_calib.calib.features import SiftOptions, detect_features, features_cached
-from dualcam_calib.calib.workers import SubprocessWorker, WorkerError, parallel_map
+from dualcam_calib.errors import CameraModelError
 from dualcam_calib.geometry.camera import CameraModel, check_monotonic
+from dualcam_calib.workers import SubprocessWorker, WorkerError, _reply, parallel_map
 
 
 def _camera() -> CameraModel:
@@ -30,21 +36,39 @@ def test_worker_call_equals_the_local_call_and_reports_errors() -> None:
     try:
         cam = _camera()
         pts = np.random.default_rng(3).uniform([-0.5, -0.5], [1919.5, 1079.5], (500, 2))
-        there = worker.call("dualcam_calib.geometry.camera", "check_monotonic", cam)
+        there = worker.call(check_monotonic, cam)
         assert there == check_monotonic(cam) and there.ok
-        # a method through a module function: undistortion of 500 pixels, bit for bit
-        rays = worker.call("numpy", "asarray", cam.unproject(pts))
-        np.testing.assert_array_equal(rays, cam.unproject(pts))
-        with pytest.raises(WorkerError) as err:
-            worker.call("dualcam_calib.geometry.camera", "CameraModel", "no-such-model", 1, 1,
-                        np.eye(3), np.zeros(4))
-        kind, message = err.value.args[0]
-        assert kind == "CameraModelError" and "unknown lens model" in message
+        # a method, by reference: undistortion of 500 pixels, bit for bit
+        np.testing.assert_array_equal(worker.call(cam.unproject, pts), cam.unproject(pts))
+        with pytest.raises(CameraModelError, match="unknown lens model") as err:
+            worker.call(CameraModel, "no-such-model", 1, 1, np.eye(3), np.zeros(4))
+        assert "unknown lens model" in err.value.detail and err.value.path is None
+        with pytest.raises(WorkerError, match="cannot read the call: ModuleNotFoundError"):
+            worker.call(math.hypot, _Unimportable(), 1.0)
         # still serving after an error
-        assert worker.call("math", "hypot", 3.0, 4.0) == 5.0
+        assert worker.call(math.hypot, 3.0, 4.0) == 5.0
     finally:
         worker.close()
     assert worker.proc.returncode == 0
+
+
+class _Unimportable:
+    """Unpickled by importing a module that does not exist."""
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return importlib.import_module, ("dualcam_calib.no_such_module",)
+
+
+class _UnpicklableError(Exception):
+    def __init__(self, n: int, unit: str) -> None:  # args holds the message alone: no unpickling
+        super().__init__(f"{n} {unit}")
+
+
+def test_an_outcome_that_cannot_travel_back_is_a_message() -> None:
+    assert pickle.loads(_reply("raised", _UnpicklableError(7, "things"))) == (
+        "failed", "the worker cannot send back _UnpicklableError: 7 things")
+    assert pickle.loads(_reply("ok", lambda: 0)) == ("failed", "the worker cannot send back a function")
+    assert pickle.loads(_reply("raised", ValueError("bad")))[0] == "raised"
 
 
 def test_parallel_map_keeps_order_and_raises_the_first_error() -> None:

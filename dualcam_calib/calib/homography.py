@@ -28,8 +28,8 @@ from scipy.optimize import least_squares
 from ..errors import EstimationError
 from ..geometry.camera import CameraModel
 from ..runtime.mapping import apply_homography, map_narrow_to_wide
+from ..workers import parallel_map
 from .features import Features, SiftOptions, detect_features, features_cached, match_features
-from .workers import parallel_map
 
 ESTIMATORS = ("magsac", "pycolmap")
 

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..errors import CalibrationError, CaptureError
 from ..geometry.camera import CameraModel, Monotonicity
+from ..workers import parallel_map
 from .analysis import (
     ProjectionUncertainty,
     corners_covered,
@@ -36,7 +37,6 @@ from .bundle import Observations, intrinsic_names, rotation_from_rotvec
 from .detect import MIN_VIEW_CORNERS, Detection, refuse_unusable, view_problem
 from .lens_fit import Fit, IntrinsicsOptions, fit_covariance, refit_subset
 from .model_choice import Candidate, choose_model
-from .workers import parallel_map
 
 
 @dataclass(frozen=True)

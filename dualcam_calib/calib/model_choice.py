@@ -27,9 +27,9 @@ import numpy as np
 
 from ..errors import CalibrationError
 from ..geometry.camera import MODEL_N_COEFFS, Monotonicity, check_monotonic
+from ..workers import parallel_map
 from .bundle import BundleResult, Observations, bundle_adjust
 from .lens_fit import Fit, IntrinsicsOptions, best_start, corner_weights, fit_model, pnp_poses, residual_rms
-from .workers import parallel_map
 
 #: Candidate models of ``auto``, in tie-break order (see ``parsimony``).
 AUTO_MODELS = ("opencv-radtan", "opencv-fisheye", "opencv-rational")

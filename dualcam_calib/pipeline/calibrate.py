@@ -26,7 +26,6 @@ from ..calib.homography import HomographyOptions, PairImages
 from ..calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
 from ..calib.rig import Extrinsics, JointOutcome, refine_jointly
 from ..calib.rig_mapping import solve_rig_mapping
-from ..calib.workers import SubprocessWorker, WorkerError, parallel_map, worker_count
 from ..errors import CalibrationError, CaptureError, DualcamError, EstimationError
 from ..export.formats import export_files
 from ..geometry.camera import CameraModel
@@ -36,6 +35,7 @@ from ..io.images import read_grey
 from ..report.calibration import render_report
 from ..runtime.calibfile import CalibrationFile
 from ..runtime.fusion import DEFAULT_ZETA
+from ..workers import SubprocessWorker, WorkerError, parallel_map, worker_count
 from .metrics import (
     build_metrics,
     calibration_quality,
@@ -80,13 +80,8 @@ def solve_intrinsics(capture: Capture, camera: str, dets: list[Detection],
     try:
         if worker is not None:
             try:
-                return worker.call("dualcam_calib.calib.intrinsics", "calibrate_intrinsics",
-                                   dets, size, opt)
-            except WorkerError as exc:
-                kind, detail = exc.args[0]
-                if kind == "CalibrationError":
-                    raise CalibrationError(detail) from None
-            except (OSError, EOFError, ValueError):
+                return worker.call(calibrate_intrinsics, dets, size, opt)
+            except WorkerError:
                 pass  # no worker after all: solved here
         return calibrate_intrinsics(dets, size, opt)
     except CalibrationError as exc:  # named by its folder, boards/<camera>

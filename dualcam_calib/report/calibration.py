@@ -18,9 +18,9 @@ from typing import Any
 
 import numpy as np
 
-from ..calib.workers import SubprocessWorker, worker_count
 from ..io.cache import write_cache
 from ..verdict import Check
+from ..workers import SubprocessWorker, worker_count
 from . import calibration_plots as plots
 from . import html as hp
 
@@ -225,7 +225,7 @@ def render_figures(jobs: Sequence[tuple[str, tuple[Any, ...]]],
     """PNGs of the figure jobs ``(builder name, args)``, in order, on both cores.
 
     matplotlib holds the interpreter lock while it draws, so a second core needs a second
-    process (:class:`..calib.workers.SubprocessWorker`), fed by a helper thread. This process
+    process (:class:`..workers.SubprocessWorker`), fed by a helper thread. This process
     draws from the front of the list while the worker starts, the worker from the back.
     Without a worker (one core, or it fails) everything is drawn here.
     """
@@ -253,7 +253,7 @@ def render_figures(jobs: Sequence[tuple[str, tuple[Any, ...]]],
                     return
                 k = todo.pop()
             try:
-                out[k] = worker.call(__name__, "_render_job", *jobs[k])
+                out[k] = worker.call(_render_job, *jobs[k])
             except Exception:  # a broken worker: this process draws the rest
                 with lock:
                     todo.append(k)

@@ -1,17 +1,23 @@
-"""Independent solves on both cores.
+"""Independent work on both cores: threads, or a second interpreter.
 
-Threads, not processes: the solves are numpy and OpenCV calls, which release the interpreter
-lock, and threads share the inputs without pickling them. BLAS is held at one thread for the
-whole parallel section (one thread is ~100x faster than several fighting over two cores on
-these small systems, and a fixed thread count keeps the floating-point sums, hence the
-results, the same from run to run).
+:func:`parallel_map` runs on threads, for work made of numpy and OpenCV calls that release the
+interpreter lock (threads share the inputs without pickling them). :class:`SubprocessWorker` is
+a second process, for work that holds the lock (the intrinsic solves, matplotlib). BLAS is held
+at one thread in both (one thread is ~100x faster than several fighting over two cores on these
+small systems, and a fixed thread count keeps the floating-point sums, hence the results, the
+same from run to run).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import pickle
+import subprocess
+import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 from typing import Any, TypeVar
 
 from threadpoolctl import threadpool_limits
@@ -37,13 +43,14 @@ def parallel_map(fn: Callable[[T], R], items: Sequence[T]) -> list[R]:
 
 
 class SubprocessWorker:
-    """A second interpreter that runs ``module.function(*args)`` calls sent to it.
+    """A second interpreter that runs the ``function(*args)`` calls sent to it.
 
     For work that holds the interpreter lock (solves, matplotlib): threads cannot put it on a
     second core, a process can. The worker is a clean ``python -c`` process importing only
     what it is asked for (not a fork of this process and its threads, and not a re-run of the
     caller's main script), with this package first on its path and BLAS at one thread. Calls
-    are length-prefixed pickles over its stdin / stdout; one call at a time.
+    are length-prefixed pickles over its stdin / stdout (a function travels as a reference,
+    its module and name, so it must be importable there); one call at a time.
     """
 
     def __init__(self, proc: Any) -> None:
@@ -52,11 +59,7 @@ class SubprocessWorker:
     @classmethod
     def start(cls) -> SubprocessWorker | None:
         """A running worker, or None where none can be started."""
-        import subprocess
-        import sys
-        from pathlib import Path
-
-        root = str(Path(__file__).resolve().parents[2])
+        root = str(Path(__file__).resolve().parents[1])
         env = dict(os.environ, PYTHONPATH=os.pathsep.join(
             [root, *filter(None, [os.environ.get("PYTHONPATH")])]),
             OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
@@ -68,21 +71,24 @@ class SubprocessWorker:
             return None
         return cls(proc)
 
-    def call(self, module: str, function: str, *args: Any) -> Any:
-        """``module.function(*args)`` in the worker; its exception is raised here as
-        :class:`WorkerError` (the caller decides: run it locally, or report it)."""
-        import pickle
-
-        _send(self.proc.stdin, pickle.dumps((module, function, args), protocol=pickle.HIGHEST_PROTOCOL))
-        status, value = pickle.loads(_receive(self.proc.stdout))
+    def call(self, function: Callable[..., R], *args: Any) -> R:
+        """``function(*args)`` in the worker. The exception it raises there is raised here;
+        a worker that cannot take the call or answer it (stopped, closed, an exception that
+        does not survive pickling) raises :class:`WorkerError`: the caller decides whether to
+        run the call locally or report it."""
+        data = pickle.dumps((function, args), protocol=pickle.HIGHEST_PROTOCOL)
+        try:
+            _send(self.proc.stdin, data)
+            status, value = pickle.loads(_receive(self.proc.stdout))
+        except (OSError, EOFError, ValueError) as exc:  # a broken pipe, a closed file
+            raise WorkerError(f"the worker did not answer: {exc}") from exc
+        if status == "raised":
+            raise value
         if status != "ok":
             raise WorkerError(value)
         return value
 
     def close(self) -> None:
-        import contextlib
-        import subprocess
-
         with contextlib.suppress(OSError, ValueError):
             self.proc.stdin.close()
         try:
@@ -93,7 +99,7 @@ class SubprocessWorker:
 
 
 class WorkerError(Exception):
-    """A call failed in the worker: ``args[0]`` is ``(exception type name, message)``."""
+    """The worker could not run a call or send its outcome back (the message says why)."""
 
 
 def _send(stream: Any, data: bytes) -> None:
@@ -114,19 +120,35 @@ def _receive(stream: Any) -> bytes:
 
 def _serve() -> None:
     """The worker's loop (see :class:`SubprocessWorker`): until its input closes."""
-    import importlib
-    import pickle
-    import sys
-
     inp, out = sys.stdin.buffer, sys.stdout.buffer
     while True:
         try:
-            module, function, args = pickle.loads(_receive(inp))
+            call = _receive(inp)
         except EOFError:
             return
         try:
+            function, args = pickle.loads(call)
+        except Exception as exc:  # e.g. a function this interpreter cannot import
+            _send(out, _reply("failed", f"the worker cannot read the call: {type(exc).__name__}: {exc}"))
+            continue
+        try:
             with threadpool_limits(limits=1, user_api="blas"):
-                reply: tuple[str, Any] = ("ok", getattr(importlib.import_module(module), function)(*args))
-        except Exception as exc:  # returned, not raised: the parent decides
-            reply = ("error", (type(exc).__name__, getattr(exc, "detail", None) or str(exc)))
-        _send(out, pickle.dumps(reply, protocol=pickle.HIGHEST_PROTOCOL))
+                reply = _reply("ok", function(*args))
+        except Exception as exc:  # returned, not raised: the parent raises it
+            reply = _reply("raised", exc)
+        _send(out, reply)
+
+
+def _reply(status: str, value: Any) -> bytes:
+    """``(status, value)`` pickled; a value that cannot be pickled, or an exception that does
+    not unpickle (an ``__init__`` that needs other arguments than ``args``), becomes a
+    ``"failed"`` message naming it."""
+    try:
+        data = pickle.dumps((status, value), protocol=pickle.HIGHEST_PROTOCOL)
+        if status == "raised":
+            pickle.loads(data)
+        return data
+    except Exception:
+        what = f"{type(value).__name__}: {value}" if status == "raised" else f"a {type(value).__name__}"
+        return pickle.dumps(("failed", f"the worker cannot send back {what}"),
+                            protocol=pickle.HIGHEST_PROTOCOL)
