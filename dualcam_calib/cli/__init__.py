@@ -1,13 +1,19 @@
 """The ``dualcam-calib`` command line: each command parses, makes one pipeline call, prints.
 
 The commands live in the modules of this package by topic; importing them registers them with
-:data:`app`.
+:data:`app`. Each command imports the pipeline, calib, report, export and sim modules it calls
+inside its function, for start-up time: they load scipy and matplotlib, ~1.7 s on top of the
+CLI's own ~0.45 s, and ``--help`` or one command needs none of the others' (measured
+2026-12, 2 shared cores).
 """
 
 from __future__ import annotations
 
+import signal
 import sys
 from typing import Any
+
+import cv2
 
 from . import calibrate, captures, checks, datasets, stages  # noqa: F401  (registers the commands)
 from .common import _state, app, print_error
@@ -23,10 +29,6 @@ def _terminated(signum: int, _frame: Any) -> None:
 
 def main() -> None:
     """Console-script entry point."""
-    import signal
-
-    import cv2
-
     # a bad image is reported once, by us, as one line naming the file; OpenCV's own decoder
     # warnings would add lines of their own
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)

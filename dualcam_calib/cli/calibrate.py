@@ -1,15 +1,20 @@
-"""The whole rig: calibrate, and report (re-render a calibration's report)."""
+"""The whole rig: calibrate, and report (re-render a calibration's report).
+
+Imports inside the commands: start-up time (see :mod:`dualcam_calib.cli`).
+"""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.table import Table
 
-from ..errors import DualcamError, OutputExistsError
-from ..runtime.fusion import DEFAULT_ZETA
+from ..errors import DualcamError, OptionError, OutputExistsError, SchemaError
+from ..io.fileio import atomic_write_files, check_link, lock_outputs, read_text
+from ..runtime.fusion import DEFAULT_ZETA, zeta_problem
 from .common import (
     _cache_dir,
     _default_capture,
@@ -44,11 +49,8 @@ def calibrate(
     Exits 0 when the verdict is PASS or WARN, 1 when it is FAIL (the files are written all the
     same, to be looked at), 2 on bad input.
     """
-    from ..errors import OptionError
     from ..io.capture import load_capture
-    from ..io.fileio import check_link, lock_outputs
     from ..pipeline.calibrate import run_calibration, write_run
-    from ..runtime.fusion import zeta_problem
 
     try:
         if problem := zeta_problem(zeta):  # the rule calib.yaml's reader applies
@@ -145,10 +147,6 @@ def report(
     force: Annotated[bool, typer.Option("--force", help="Replace an existing HTML file.")] = False,
 ) -> None:
     """Re-render the HTML report of a calibration from its metrics.json."""
-    import json
-
-    from ..errors import SchemaError
-    from ..io.fileio import atomic_write_files, lock_outputs, read_text
     from ..pipeline.metrics import check_metrics, overall_status
     from ..report.calibration import render_report
 

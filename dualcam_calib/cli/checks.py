@@ -1,14 +1,20 @@
-"""Checks of a calibration: validate (a held-out capture) and diff (two calibrations)."""
+"""Checks of a calibration: validate (a held-out capture) and diff (two calibrations).
+
+Imports inside the commands: start-up time (see :mod:`dualcam_calib.cli`).
+"""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.table import Table
 
-from ..errors import DualcamError
+from ..errors import DualcamError, FailedCalibrationError
+from ..io.fileio import atomic_write_files, lock_new_folder, lock_outputs
+from ..runtime.calibfile import read_calibration
 from .common import (
     _cache_dir,
     _default_output,
@@ -44,9 +50,7 @@ def validate(
     Writes validation.json and validation.html; exits 0 on pass, 1 on fail (also, before any
     work, when the calibration's own verdict was FAIL, unless --allow-failed), 2 on errors.
     """
-    from ..errors import FailedCalibrationError
     from ..io.capture import load_capture
-    from ..io.fileio import lock_outputs
     from ..pipeline.validate import (
         check_capture,
         check_max_error_px,
@@ -55,7 +59,6 @@ def validate(
         validate_calibration,
         write_validation,
     )
-    from ..runtime.calibfile import read_calibration
 
     try:
         max_error_px = check_max_error_px(max_error_px)
@@ -117,9 +120,6 @@ def diff_cmd(
     force: Annotated[bool, typer.Option("--force", help="Replace existing outputs in --out.")] = False,
 ) -> None:
     """Compare two calibrations: mapping and projection differences against their uncertainty."""
-    import json
-
-    from ..io.fileio import atomic_write_files, lock_new_folder, lock_outputs
     from ..pipeline.compare import compare_calibrations
     from ..report.diff import diff_figure, render_diff_html, summary_rows
     from ..report.html import figure_png

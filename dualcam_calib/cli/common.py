@@ -1,4 +1,7 @@
-"""What every command shares: the typer app, one-line errors, progress bars, output checks."""
+"""What every command shares: the typer app, one-line errors, progress bars, output checks.
+
+Imports inside the commands: start-up time (see :mod:`dualcam_calib.cli`).
+"""
 
 from __future__ import annotations
 
@@ -11,7 +14,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.text import Text
 
 from .. import __version__
-from ..errors import DualcamError, OutputExistsError
+from ..errors import CameraModelError, DualcamError, OutputError, OutputExistsError, SchemaError
+from ..geometry.camera import CameraModel
+from ..io.fileio import load_yaml, lock_new_folder, path_component_problem
 from ..io.fileio import utc_stamp as _utc_stamp  # noqa: F401  (the commands import it from here)
 
 app = typer.Typer(
@@ -117,10 +122,6 @@ def _refuse_existing(paths: list[Path], force: bool) -> None:
 
 
 def _load_camera(path: Path):
-    from ..errors import CameraModelError, SchemaError
-    from ..geometry.camera import CameraModel
-    from ..io.fileio import load_yaml
-
     data = load_yaml(path, SchemaError)
     try:
         return CameraModel.from_dict(data)
@@ -139,9 +140,6 @@ def _default_capture() -> Path:
 
 def _default_output(parent: Path, rig: str, stamp: str, source: Path) -> tuple[Path, Any]:
     """``parent/<rig>/<stamp>`` (``-2``, ``-3`` ... when taken), locked for this run."""
-    from ..errors import OutputError
-    from ..io.fileio import lock_new_folder, path_component_problem
-
     if problem := path_component_problem(rig):
         raise OutputError(f"rig name {problem}: give --out", source)
     return lock_new_folder(parent / rig, stamp)

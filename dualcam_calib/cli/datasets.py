@@ -1,4 +1,7 @@
-"""The runtime on datasets and targets: map-labels, fuse, make-target."""
+"""The runtime on datasets and targets: map-labels, fuse, make-target.
+
+Imports inside the commands: start-up time (see :mod:`dualcam_calib.cli`).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +10,9 @@ from typing import Annotated, Any
 
 import typer
 
-from ..errors import DualcamError
+from ..errors import DualcamError, OptionError, SchemaError
+from ..io.fileio import lock_outputs
+from ..runtime import RigCalibration
 from .common import (
     _fail,
     _out,
@@ -18,7 +23,6 @@ from .common import (
 
 def _heights(object_height_m: float | None, class_heights: Path | None) -> float | dict[int, float] | None:
     """The size prior of ``--object-height-m`` / ``--class-heights`` (one of them at most)."""
-    from ..errors import OptionError
     from ..export.datasets import load_class_heights
 
     if object_height_m is not None and class_heights is not None:
@@ -32,9 +36,6 @@ def _heights(object_height_m: float | None, class_heights: Path | None) -> float
 
 def _load_runtime(calib: Path, heights: float | dict[int, float] | None) -> Any:
     """The runtime of ``calib``; with a size prior, refused up front without extrinsics."""
-    from ..errors import SchemaError
-    from ..runtime import RigCalibration
-
     rig = RigCalibration.load(calib, lookup_table=True)
     if heights is not None and rig.calibration.R_wide_from_narrow is None:
         raise SchemaError("has no wide_from_narrow extrinsics (no board view both cameras saw): "
@@ -57,7 +58,6 @@ def map_labels_cmd(
 ) -> None:
     """Map YOLO labels (class cx cy w h) from the narrow frame into the wide frame."""
     from ..export.datasets import map_labels
-    from ..io.fileio import lock_outputs
 
     try:
         heights = _heights(object_height_m, class_heights)
@@ -88,7 +88,6 @@ def fuse_cmd(
 ) -> None:
     """Fuse narrow and wide YOLO detections per synchronised pair (same file stem)."""
     from ..export.datasets import fuse_detections
-    from ..io.fileio import lock_outputs
 
     try:
         heights = _heights(object_height_m, class_heights)
@@ -113,7 +112,6 @@ def make_target(
 ) -> None:
     """Write a printable target at exact 1:1 scale, with its dimensions and a scale bar."""
     from ..export.printable import write_target_pdf
-    from ..io.fileio import lock_outputs
     from ..io.targets import load_target
 
     try:

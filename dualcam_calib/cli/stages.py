@@ -1,14 +1,20 @@
-"""One stage at a time: intrinsics, homography, match-plane."""
+"""One stage at a time: intrinsics, homography, match-plane.
+
+Imports inside the commands: start-up time (see :mod:`dualcam_calib.cli`).
+"""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.table import Table
 
-from ..errors import DualcamError
+from ..errors import CalibrationError, CaptureError, DualcamError
+from ..geometry.homography import best_plane_depth
+from ..io.fileio import atomic_write_files, dump_yaml, lock_outputs
 from .common import (
     _cache_dir,
     _err,
@@ -46,12 +52,8 @@ def intrinsics(
     With --joint (default) the other camera is calibrated too and both are refined together,
     since a board seen by both cameras at one instant has one pose through the rig.
     """
-    import json
-
     from ..calib.intrinsics import IntrinsicsOptions
-    from ..errors import CalibrationError, CaptureError
     from ..io.capture import LENS_MODELS, load_capture
-    from ..io.fileio import atomic_write_files, dump_yaml, lock_outputs
     from ..pipeline.calibrate import run_intrinsics, run_rig_intrinsics
     from ..pipeline.metrics import camera_block, camera_report
 
@@ -126,9 +128,7 @@ def homography(
     """Fit H_wide_from_narrow to SIFT matches of the scene pairs; R0, extrinsics, depth budget."""
 
     from ..calib.homography import HomographyOptions
-    from ..geometry.homography import best_plane_depth
     from ..io.capture import load_capture
-    from ..io.fileio import atomic_write_files, dump_yaml, lock_outputs
     from ..pipeline.calibrate import run_homography
     from ..pipeline.metrics import homography_json
 
@@ -176,7 +176,6 @@ def match_plane(
 ) -> None:
     """Homography between two images of a plane (pixels of A to pixels of B), no intrinsics."""
     from ..calib.homography import HomographyOptions, fit_plane_pair
-    from ..io.fileio import atomic_write_files, dump_yaml, lock_outputs
     from ..io.images import read_grey
 
     try:

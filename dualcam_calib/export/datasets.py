@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import CameraModelError, LabelError, OptionError
+from ..errors import CameraModelError, LabelError, OptionError, OutputExistsError
 from ..io.fileio import OutputLocks, atomic_write_files, load_yaml
 from ..runtime import RigCalibration
 from ..runtime.fusion import MAX_BOXES
@@ -156,8 +156,6 @@ class DatasetRun:
 
 
 def _fresh_output(out: Path, names: list[str], force: bool) -> None:
-    from ..errors import OutputExistsError
-
     if not force:
         for n in names:
             if (out / n).exists():

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from .boxes import validate_boxes
 
 _EPS = 2.0**-53
 _CCW_ERRBOUND = (3.0 + 16.0 * _EPS) * _EPS  # Shewchuk's ccwerrboundA for orient2d
@@ -238,8 +239,6 @@ def rect_polygon_areas(rects: Any, polygon: Any) -> np.ndarray:
     integrated exactly piece by piece. Either polygon orientation. Vectorised over rectangles x
     edges.
     """
-    from .boxes import validate_boxes
-
     r = validate_boxes(rects, "rects")
     if isinstance(polygon, PreparedPolygon):
         return rect_areas(r, polygon)

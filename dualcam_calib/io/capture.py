@@ -30,7 +30,7 @@ from ..errors import CaptureError, TargetError
 from ..geometry.camera import MODELS
 from ..geometry.homography import depth_range_problem
 from ..runtime.mapping import DEFAULT_DEPTH_RANGE_M
-from .fileio import load_yaml, path_component_problem
+from .fileio import dump_yaml, load_yaml, path_component_problem
 from .images import missing_image
 from .targets import TargetSpec, load_target, target_from_dict, target_to_dict
 
@@ -282,8 +282,6 @@ def load_rig(path: str | Path) -> RigConfig:
 
 def rig_to_text(rig: RigConfig) -> str:
     """rig.yaml's text for ``rig`` (the target inline, so the capture stands alone)."""
-    from .fileio import dump_yaml
-
     data: dict[str, Any] = {"name": rig.name, "target": target_to_dict(rig.target),
                             "cameras": {c: {"model": h.model} for c, h in rig.cameras.items()}}
     if tuple(rig.depth_range_m) != tuple(DEFAULT_DEPTH_RANGE_M):

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import datetime as dt
 import errno
 import fcntl
 import functools
@@ -32,6 +33,8 @@ import time
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
+
+import yaml
 
 from ..errors import DualcamError, OutputBusyError, OutputError, OutputExistsError
 from ..runtime.calibfile import DuplicateKeyError, read_text, unique_key_loader
@@ -81,8 +84,6 @@ def load_yaml(path: str | Path, error: type[DualcamError] = DualcamError) -> Any
     """Read a YAML file as ``yaml.safe_load`` does, but a key that appears twice in a mapping
     is refused (PyYAML keeps the last one silently); any failure is raised as ``error``
     naming ``path``."""
-    import yaml  # here, not at import: the runtime reads calib.yaml without PyYAML
-
     text = read_text(path, error)
     try:
         return yaml.load(text, Loader=unique_key_loader(yaml))
@@ -97,8 +98,6 @@ def load_yaml(path: str | Path, error: type[DualcamError] = DualcamError) -> Any
 
 def dump_yaml(data: Any) -> str:
     """YAML text for plain Python data (dicts keep their order)."""
-    import yaml
-
     return yaml.safe_dump(data, sort_keys=False, default_flow_style=None, width=100)
 
 
@@ -527,7 +526,5 @@ def lock_new_folder(parent: Path, name: str) -> tuple[Path, OutputLocks]:
 
 def utc_stamp() -> tuple[str, str]:
     """(ISO time, folder stamp) of now, UTC, to the second."""
-    import datetime as dt
-
     now = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
     return now.isoformat(), now.strftime("%Y%m%dT%H%M%SZ")

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import __version__
 from ..calib.detect import BLANK_CONTRAST_DN, Detection, detect_images, local_contrast, refuse_unusable
 from ..calib.features import Features, features_cached
 from ..calib.homography import HomographyOptions, PairImages
@@ -248,8 +249,6 @@ def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
     ``progress(stage, message, fraction)`` reports what is running; ``depth_range_m``
     defaults to the capture's rig.yaml.
     """
-    from .. import __version__
-
     start = time.perf_counter()
     timings: dict[str, float] = {}
     say = progress or (lambda _s, _m, _f: None)

@@ -9,6 +9,8 @@ plotting functions.
 
 from __future__ import annotations
 
+import hashlib
+import pickle
 import re
 import threading
 from collections import deque
@@ -18,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from .. import __version__
 from ..io.cache import write_cache
 from ..verdict import Check
 from ..workers import SubprocessWorker, worker_count
@@ -207,12 +210,7 @@ FIGURES_VERSION = "1"
 
 
 def _figure_key(name: str, args: tuple[Any, ...]) -> str:
-    import hashlib
-    import pickle
-
-    import matplotlib
-
-    from .. import __version__
+    import matplotlib  # here: only the figure cache needs it, and it is slow to import
 
     h = hashlib.sha256(pickle.dumps((name, args), protocol=4))
     h.update(f"{FIGURES_VERSION} {__version__} matplotlib {matplotlib.__version__}".encode())

@@ -10,10 +10,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from ..geometry.camera import CameraModel
 from ..io.images import read_colour
+from ..runtime.mapping import apply_homography
 from .plotting import heat_map, image_axes, nan_array
 
 
@@ -193,8 +195,6 @@ def _thumb(img: np.ndarray, max_width: int = 800) -> np.ndarray:
     caller keeps the full-size extent)."""
     if img.shape[1] <= max_width:
         return img
-    import cv2
-
     f = max_width / img.shape[1]
     return cv2.resize(img, (max_width, max(round(img.shape[0] * f), 1)),
                       interpolation=cv2.INTER_AREA)
@@ -298,10 +298,6 @@ def plot_h_difference(h: dict[str, Any], size: dict[str, int]) -> Any:
 def _warp_narrow_into_wide(cal: dict[str, Any], img_n: np.ndarray,
                            box: tuple[int, int, int, int]) -> np.ndarray:
     """The narrow image resampled at the wide pixels of ``box`` (x0, y0, x1, y1), inverse mapping."""
-    import cv2
-
-    from ..runtime.mapping import apply_homography
-
     narrow = CameraModel.from_dict(cal["cameras"]["narrow"])
     wide = CameraModel.from_dict(cal["cameras"]["wide"])
     H = np.array(cal["H_wide_from_narrow"], dtype=np.float64)

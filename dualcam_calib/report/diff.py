@@ -5,6 +5,10 @@ from __future__ import annotations
 
 from typing import Any
 
+from ..verdict import Check, grade
+from .html import figure_png, image, page, paragraph, section, table, verdict_table
+from .plotting import heat_map, nan_array
+
 
 def summary_rows(data: dict[str, Any]) -> list[dict[str, Any]]:
     """One row per compared quantity of :meth:`..pipeline.compare.CalibrationDiff.data`, for tables.
@@ -35,8 +39,6 @@ def _grid_stats(grid: dict[str, Any]) -> dict[str, Any]:
 
 def _heat_map(fig: Any, ax: Any, grid: dict[str, Any], title: str, xlabel: str,
               bbox: list[float] | None = None) -> None:
-    from ..report.plotting import heat_map, nan_array
-
     heat_map(fig, ax, grid["xs"], grid["ys"], nan_array(grid["magnitude_px"]), "difference (px)",
              contours=False, vmin=0.0)
     ax.set_aspect("equal")
@@ -56,7 +58,7 @@ def diff_figure(data: dict[str, Any]) -> Any:
 
     A ``matplotlib.figure.Figure`` (no pyplot, so no global backend state).
     """
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # here: slow to import, needed only to draw
 
     cams = data["cameras"]
     panels: list[tuple[dict[str, Any], str, str, list[float] | None]] = [
@@ -90,9 +92,6 @@ def render_diff_html(data: dict[str, Any], png: bytes | None = None,
     ``png`` is the figure already rendered (default: :func:`diff_figure` rendered here);
     ``max_diff_px``, when given, adds the check of the mapping difference's maximum.
     """
-    from ..report.html import figure_png, image, page, paragraph, section, table, verdict_table
-    from ..verdict import Check, grade
-
     if png is None:
         png = figure_png(diff_figure(data))
     m = data["mapping"]

@@ -31,7 +31,7 @@ def heat_map(fig: Any, ax: Any, xs: Any, ys: Any, z: np.ndarray, label: str, log
 
     ``log``: logarithmic colours over four decades below the maximum (zeros shown at the floor).
     """
-    from matplotlib.colors import LogNorm
+    from matplotlib.colors import LogNorm  # here: slow to import, needed only to draw
 
     xs, ys = np.asarray(xs, dtype=np.float64), np.asarray(ys, dtype=np.float64)
     dx = float(xs[1] - xs[0]) if xs.size > 1 else 1.0

@@ -12,6 +12,7 @@ import numpy as np
 from ..errors import CaptureError
 from ..io.images import read_grey
 from ..verdict import Check
+from . import html as hp
 
 #: at most this many arrows in a transfer plot (every k-th match beyond it)
 _MAX_ARROWS = 1200
@@ -42,7 +43,7 @@ def _nice(x: float, nearest: bool = False) -> float:
 
 def _quiver_figure(pair: dict[str, Any], narrow_px: np.ndarray, transfer: np.ndarray,
                    size: tuple[int, int], max_error_px: float) -> tuple[Any, float]:
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # here: slow to import, needed only to draw
 
     w, h = size
     fig = Figure(figsize=(9.6, 9.6 * h / w + 0.6))
@@ -76,7 +77,7 @@ def _quiver_figure(pair: dict[str, Any], narrow_px: np.ndarray, transfer: np.nda
 
 
 def _histogram_figure(transfer: np.ndarray, own: np.ndarray, max_error_px: float) -> Any:
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # here: slow to import, needed only to draw
 
     fig = Figure(figsize=(7.0, 3.6))
     ax = fig.add_subplot()
@@ -94,7 +95,7 @@ def _histogram_figure(transfer: np.ndarray, own: np.ndarray, max_error_px: float
 
 
 def _board_figure(board: dict[str, Any], max_error_px: float) -> Any:
-    from matplotlib.figure import Figure
+    from matplotlib.figure import Figure  # here: slow to import, needed only to draw
 
     views = board["per_view"]
     fig = Figure(figsize=(max(5.0, 0.32 * len(views) + 2.0), 3.4))
@@ -121,8 +122,6 @@ def _fmt_vec(v: Any) -> str:
 def render_validation_html(data: dict[str, Any]) -> str:
     """``validation.html`` from :meth:`..pipeline.validate.ValidationResult.data`
     (self-contained, figures inline)."""
-    from ..report import html as hp
-
     checks = [Check.from_dict(c) for c in data["checks"]]
     max_px = float(data["max_error_px"])
     cal = data["calibration"]

@@ -33,6 +33,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from ..geometry.boxes import validated_boxes
+from ..geometry.camera import as_points
 from .calibfile import CalibrationFile, read_calibration
 from .fusion import FusionResult, check_box_count, check_classes, fuse
 from .mapping import (
@@ -118,8 +120,6 @@ class RigCalibration:
         does a box within a pixel of the image's top or bottom edge: the frame cuts its
         object, so its height tells nothing of the depth.
         """
-        from ..geometry.boxes import validated_boxes
-
         b = validated_boxes(boxes_narrow, "boxes", False)[0]
         if isinstance(object_height_m, Mapping):
             if classes is None:
@@ -151,8 +151,6 @@ class RigCalibration:
         if depth_m is not None:
             R, t = self._extrinsics()
             lut = self.depth_lut()
-            from ..geometry.camera import as_points
-
             p = as_points(points_narrow, 2)
             d = _given(depth_m, p.shape[0], "depth_m")
             if lut is None:
@@ -178,8 +176,6 @@ class RigCalibration:
             c = self.calibration if self.lut is None else self.lut
             return map_boxes(c.narrow, c.wide, c.H_wide_from_narrow, boxes_narrow, samples_per_edge,
                              lut=self.lut)
-        from ..geometry.boxes import validated_boxes
-
         b = validated_boxes(boxes_narrow, "boxes", False)[0]
         d = (_given(depth_m, b.shape[0], "depth_m") if depth_m is not None
              else self.box_depths(b, object_height_m, classes))

@@ -36,6 +36,7 @@ import numpy as np
 from ..errors import DualcamError, SchemaError
 from ..geometry.camera import CameraModel, check_monotonic
 from ..geometry.poses import rotation_from_rotvec
+from ..io.fileio import atomic_write_bytes, dump_yaml
 from ..io.targets import CharucoSpec, TargetSpec, target_to_dict
 
 Pose = tuple[np.ndarray, np.ndarray]  # (R (3, 3), t (3,)): X_dst = R @ X_src + t
@@ -1171,8 +1172,6 @@ def load_ground_truth(data: dict[str, Any]) -> tuple[RigTruth, dict[str, Any]]:
 def write_capture(out_dir: Path, opt: SimOptions, progress: Callable[[str], None] | None = None,
                   target: TargetSpec = DEFAULT_TARGET, name: str = "dualcam-sim") -> None:
     """Render and write a capture into ``out_dir`` (an empty or new folder)."""
-    from ..io.fileio import atomic_write_bytes, dump_yaml
-
     for rel, content in render_capture(opt, target, name=name):
         path = out_dir / rel
         path.parent.mkdir(parents=True, exist_ok=True)
