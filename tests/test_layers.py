@@ -170,12 +170,19 @@ def test_runtime_needs_numpy_alone(tmp_path: Path) -> None:
     calib.write_text(_calibration().dumps())
     proc = _probe(f"""
         import numpy as np
-        from dualcam_calib.runtime import RigCalibration
+        from dualcam_calib.runtime import NARROW, WIDE, FusionResult, InputError, RigCalibration
         rig = RigCalibration.load({str(calib)!r})
         boxes = np.array([[900.0, 500.0, 960.0, 560.0]])
-        mapped = rig.map_boxes(boxes)
+        mapped = rig.map_boxes(narrow_boxes=boxes)
         fused = rig.fuse(boxes, mapped)
         assert mapped.shape == (1, 4) and fused.boxes.shape[1] == 4
+        assert isinstance(fused, FusionResult) and set(fused.source.tolist()) <= {{NARROW, WIDE}}
+        try:
+            rig.map_boxes([[0.0, 0.0, 1.0]])
+        except InputError:
+            pass
+        else:
+            raise AssertionError("no InputError")
     """)
     assert proc.returncode == 0, proc.stderr
     loaded = set(json.loads(proc.stdout))

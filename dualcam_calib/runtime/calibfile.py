@@ -3,8 +3,8 @@
 The file is YAML, written in a deliberately regular form: block mappings, one key per line,
 and every value a JSON value (numbers, quoted strings, ``[...]`` lists, ``{...}`` maps). Any
 YAML parser reads it, and so does :func:`parse_text` here with the standard library only, which
-is what lets the runtime load it with nothing but numpy and OpenCV installed. Reading is
-strict: an unknown schema, a missing or unknown key, a wrong shape, a NaN or a singular
+is what lets the runtime load it with numpy alone installed (no PyYAML, no OpenCV). Reading
+is strict: an unknown schema, a missing or unknown key, a wrong shape, a NaN or a singular
 homography is a :class:`SchemaError` naming the file and the key, never a silent default.
 
 Keys (a public contract)::

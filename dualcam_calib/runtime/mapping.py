@@ -60,7 +60,7 @@ def image_border(camera: CameraModel, step_px: float = 1.0) -> np.ndarray:
     return np.concatenate([top, right, bottom, left])
 
 
-def map_boxes(narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any, boxes: Any,
+def map_boxes(narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any, narrow_boxes: Any,
               samples_per_edge: int = 8, *, lut: MappingLUT | None = None) -> np.ndarray:
     """Narrow boxes (N, 4), distorted narrow pixels -> boxes (N, 4) in distorted wide pixels.
 
@@ -72,7 +72,7 @@ def map_boxes(narrow: CameraModel, wide: CameraModel, H_wide_from_narrow: Any, b
     ``dropped_unmappable``. ``lut``: a :class:`MappingLUT` built for these cameras and H, used
     instead of the exact chain (error at most its ``max_error_px``).
     """
-    b = validated_boxes(boxes, "boxes", False)[0]
+    b = validated_boxes(narrow_boxes, "boxes", False)[0]
     s = check_samples(samples_per_edge)
     if b.shape[0] == 0:
         return np.empty((0, 4))

@@ -1,9 +1,10 @@
 """The detector runtime: load ``calib.yaml``, map narrow boxes into the wide frame, fuse.
 
-Needs only numpy and OpenCV (and the standard library): the calibration file is read by
-:func:`.calibfile.read_calibration`'s own parser, and the geometry lives in
-:mod:`..geometry.camera`, :mod:`.mapping`, :mod:`..geometry.polygon` and :mod:`.fusion`. Pixel
-convention and box layout: see :mod:`..geometry.camera` (``(N, 4)`` float64 ``x0, y0, x1, y1``).
+Needs only numpy and the standard library (tests/test_layers.py imports it with nothing else
+available): the calibration file is read by :func:`.calibfile.read_calibration`'s own parser,
+and the geometry lives in :mod:`..geometry.camera`, :mod:`.mapping`, :mod:`..geometry.polygon`
+and :mod:`.fusion`. Pixel convention and box layout: see :mod:`..geometry.camera` (``(N, 4)``
+float64 ``x0, y0, x1, y1``).
 
     cal = RigCalibration.load("calib.yaml")             # lookup_table=False: the exact chain
     wide_px = cal.map_points(narrow_px)                 # (N, 2) distorted wide pixels
@@ -31,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from ..errors import InputError
 from ..geometry.boxes import validated_boxes
@@ -71,7 +73,8 @@ class RigCalibration:
         tens of milliseconds to build; ``lut_step_px`` forces a step); ``lookup_table=False``
         keeps the exact chain, and so does a file whose table would need more than
         :data:`.mapping.MAX_LUT_NODES` nodes to meet the bound (a huge image, a lens folding
-        inside it): ``lut`` is None then.
+        inside it): ``lut`` is None then. A file that cannot be read, or does not follow the
+        schema, raises :class:`~..errors.SchemaError` naming the file and the key.
         """
         cal = read_calibration(path)
         lut = None
@@ -112,15 +115,18 @@ class RigCalibration:
             object.__setattr__(self, "_depth_lut", got)
         return got
 
-    def box_depths(self, boxes_narrow: Any, object_height_m: Any, classes: Any = None) -> np.ndarray:
+    def box_depths(self, narrow_boxes: ArrayLike, object_height_m: float | ArrayLike | Mapping[Any, float],
+                   classes: ArrayLike | None = None) -> NDArray[np.float64]:
         """(N,) depth of each narrow box's object from its size, clamped to :attr:`depth_range_m`.
 
         ``object_height_m``: metres, a number or one per box, or a mapping class -> metres
         (with ``classes``, one per box); a class the mapping lacks gets NaN (no depth), and so
         does a box within a pixel of the image's top or bottom edge: the frame cuts its
-        object, so its height tells nothing of the depth.
+        object, so its height tells nothing of the depth. Raises :class:`~..errors.InputError`
+        for boxes that are not (N, 4) finite, heights not positive and finite, or classes
+        missing or of the wrong shape.
         """
-        b = validated_boxes(boxes_narrow, "boxes", False)[0]
+        b = validated_boxes(narrow_boxes, "boxes", False)[0]
         if isinstance(object_height_m, Mapping):
             if classes is None:
                 raise InputError("object_height_m per class needs the boxes' classes")
@@ -144,39 +150,51 @@ class RigCalibration:
         z0, z1 = self.depth_range_m
         return np.where(np.isnan(z), np.nan, np.clip(z, z0, z1))
 
-    def map_points(self, points_narrow: Any, depth_m: Any = None) -> np.ndarray:
+    def map_points(self, narrow_points: ArrayLike,
+                   depth_m: float | ArrayLike | None = None) -> NDArray[np.float64]:
         """Distorted narrow pixels (N, 2) -> distorted wide pixels (N, 2); ``depth_m`` (a
-        number or one per point): the exact geometry at that depth instead of the homography."""
+        number or one per point): the exact geometry at that depth instead of the homography.
+
+        A point with no wide pixel (beyond the fisheye's 90 deg, sent to infinity by H) or a
+        non-finite point maps to a row of NaN. Raises :class:`~..errors.InputError` for points
+        not of shape (N, 2), a depth not positive and finite, or ``depth_m`` on a file without
+        extrinsics.
+        """
         c = self.calibration
         if depth_m is not None:
             R, t = self._extrinsics()
             lut = self.depth_lut()
-            p = as_points(points_narrow, 2)
+            p = as_points(narrow_points, 2)
             d = _given(depth_m, p.shape[0], "depth_m")
             if lut is None:
                 return map_at_depth(c.narrow, c.wide, R, t, p, d)
             x, y = lut._map_xy(p[:, 0], p[:, 1], d)
             return np.stack([x, y], axis=1)
         if self.lut is not None:
-            return self.lut.map_points(points_narrow)
-        return map_narrow_to_wide(c.narrow, c.wide, c.H_wide_from_narrow, points_narrow)
+            return self.lut.map_points(narrow_points)
+        return map_narrow_to_wide(c.narrow, c.wide, c.H_wide_from_narrow, narrow_points)
 
-    def map_boxes(self, boxes_narrow: Any, samples_per_edge: int = 8, depth_m: Any = None,
-                  object_height_m: Any = None, classes: Any = None) -> np.ndarray:
+    def map_boxes(self, narrow_boxes: ArrayLike, samples_per_edge: int = 8,
+                  depth_m: float | ArrayLike | None = None,
+                  object_height_m: float | ArrayLike | Mapping[Any, float] | None = None,
+                  classes: ArrayLike | None = None) -> NDArray[np.float64]:
         """Narrow boxes (N, 4) -> bounding boxes (N, 4) of their mapped outlines (wide px).
 
         ``depth_m`` (a number or one per box) or ``object_height_m`` (see :meth:`box_depths`):
         each box maps at its depth; boxes without one, and all boxes without either option,
-        map with the file's homography.
+        map with the file's homography. A box whose outline has no wide pixel (see
+        :meth:`map_points`) comes back as a row of NaN. Raises :class:`~..errors.InputError` for
+        boxes that are not (N, 4) finite ``x0 <= x1, y0 <= y1``, both options at once, or a
+        depth on a file without extrinsics.
         """
         if depth_m is not None and object_height_m is not None:
             raise InputError("give depth_m or object_height_m, not both")
         if depth_m is None and object_height_m is None:
             # the table's own cameras and H (equal to the file's, checked when it was built)
             c = self.calibration if self.lut is None else self.lut
-            return map_boxes(c.narrow, c.wide, c.H_wide_from_narrow, boxes_narrow, samples_per_edge,
+            return map_boxes(c.narrow, c.wide, c.H_wide_from_narrow, narrow_boxes, samples_per_edge,
                              lut=self.lut)
-        b = validated_boxes(boxes_narrow, "boxes", False)[0]
+        b = validated_boxes(narrow_boxes, "boxes", False)[0]
         d = (_given(depth_m, b.shape[0], "depth_m") if depth_m is not None
              else self.box_depths(b, object_height_m, classes))
         c = self.calibration
@@ -191,11 +209,20 @@ class RigCalibration:
                                           lut=self.depth_lut())
         return out
 
-    def fuse(self, narrow_boxes: Any, wide_boxes: Any, narrow_scores: Any = None,
-             wide_scores: Any = None, narrow_classes: Any = None, wide_classes: Any = None,
-             zeta: float | None = None, depth_m: Any = None, object_height_m: Any = None) -> FusionResult:
+    def fuse(self, narrow_boxes: ArrayLike, wide_boxes: ArrayLike, narrow_scores: ArrayLike | None = None,
+             wide_scores: ArrayLike | None = None, narrow_classes: ArrayLike | None = None,
+             wide_classes: ArrayLike | None = None, zeta: float | None = None,
+             depth_m: float | ArrayLike | None = None,
+             object_height_m: float | ArrayLike | Mapping[Any, float] | None = None) -> FusionResult:
         """Map the narrow boxes (at ``depth_m`` or from ``object_height_m``, see
-        :meth:`map_boxes`) and fuse them with the wide ones (rule: :func:`.fusion.fuse`)."""
+        :meth:`map_boxes`) and fuse them with the wide ones (rule: :func:`.fusion.fuse`).
+
+        A narrow box that maps to NaN is left out and listed in the result's
+        ``dropped_unmappable``. Raises :class:`~..errors.InputError` for the errors of
+        :meth:`map_boxes`, wide boxes that are not (M, 4) finite, more than
+        :data:`.fusion.MAX_BOXES` boxes a camera, scores or classes given for one camera only
+        or of the wrong shape, or ``zeta`` outside (0, 1].
+        """
         for name, boxes in (("narrow_boxes", narrow_boxes), ("wide_boxes", wide_boxes)):
             with contextlib.suppress(TypeError):  # not a sequence: the box check says so
                 check_box_count(len(boxes), name)  # before any work
