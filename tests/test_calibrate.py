@@ -153,16 +153,54 @@ def test_out_dir_is_not_overwritten_without_force(calibrated: Calibrated, small_
     assert _outputs(out) == names
 
 
-def test_capture_without_scene_is_one_line_error(small_capture: Path, tmp_path: Path,
-                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_capture_of_boards_only_calibrates_through_the_extrinsics(
+        calibrated: Calibrated, small_capture: Path, truth: tuple[Any, np.ndarray], tmp_path: Path,
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without scene/ the homography is the plane at the best depth from the extrinsics (as it is
+    with the scene pairs here): the verdict warns that SIFT had nothing to cross-check, and the
+    mapping is as good as the one calibrated with scene pairs, against the rendered truth."""
+    capture = tmp_path / "boards_only"
+    shutil.copytree(small_capture, capture, ignore=shutil.ignore_patterns("scene"))
+    monkeypatch.chdir(tmp_path)
+    result = runner.invoke(app, ["calibrate", str(capture), "--cache", str(tmp_path / "cache")])
+    assert result.exit_code == 0, (result.output, result.exception)
+    assert "verdict: WARN" in result.output and "no scene pairs (boards only)" in result.output
+    folder = _stamp_dir(tmp_path)
+    metrics = json.loads((folder / "metrics.json").read_text())
+    checks = {c["name"]: c for c in metrics["checks"]}
+    assert checks["homography: scene pairs"]["status"] == "warn"
+    assert "nothing checks their rotation" in checks["homography: scene pairs"]["note"]
+    assert "SIFT H vs extrinsics-plane H (max)" not in checks
+    assert metrics["homography"]["matching"] is None and metrics["homography"]["matches"] is None
+    assert b"Boards only" in (folder / "report.html").read_bytes()
+    rig, _ = truth
+    errors = {}
+    for name, path in (("scene pairs", calibrated.folder / "calib.yaml"),
+                       ("boards only", folder / "calib.yaml")):
+        cal = RigCalibration.load(path)
+        q = cal.calibration.quality
+        assert q["homography_source"] == "plane_at_best_depth", (name, q)
+        H_true = rig.plane_homography(np.array([0.0, 0.0, 1.0]), q["homography_plane_depth_m"])
+        grid = rig.narrow.pixel_grid(16.0)
+        err = np.hypot(*(cal.map_points(grid) - map_narrow_to_wide(rig.narrow, rig.wide, H_true, grid)).T)
+        errors[name] = float(np.sqrt(np.mean(err**2)))
+    print("mapping error against the truth at the written plane's depth (RMS px):", errors)
+    assert "homography_inliers" not in RigCalibration.load(folder / "calib.yaml").calibration.quality
+    assert abs(errors["boards only"] - errors["scene pairs"]) <= 0.1 * errors["scene pairs"], errors
+
+
+def test_a_capture_without_scene_or_shared_boards_is_one_line_error(small_capture: Path, tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     capture = tmp_path / "noscene"
     shutil.copytree(small_capture, capture, ignore=shutil.ignore_patterns("scene"))
-    assert not (capture / "scene").exists() and (capture / "boards" / "wide").is_dir()
+    for p in (capture / "boards" / "wide").iterdir():  # no stem in both cameras
+        p.rename(p.with_name("w" + p.name))
     monkeypatch.chdir(tmp_path)
     result = runner.invoke(app, ["calibrate", str(capture), "--cache", str(tmp_path / "cache")])
     assert result.exit_code == 2, (result.output, result.exception)
     lines = [x for x in result.output.splitlines() if x.strip()]
     assert len(lines) == 1, lines
     assert str(capture / "scene") in lines[0] and "Traceback" not in result.output
+    assert "no board view both cameras saw" in lines[0]
     assert not (tmp_path / "outputs").exists()
     assert not (tmp_path / "cache").exists()  # refused before the work

@@ -298,6 +298,15 @@ def scene_stem_in_one_camera(root: Path) -> Case:
                 re.escape("scene stem 's1' has no partner in scene/wide"))
 
 
+def no_scene_and_no_shared_board(root: Path) -> Case:
+    # boards only is a calibration (the extrinsics' plane) when both cameras saw some boards
+    cap = _capture(root / "cap", boards=(), scene=())
+    for k, (cam, stem) in enumerate((("narrow", "n0"), ("narrow", "n1"), ("wide", "w0"))):
+        _texture(cap / "boards" / cam / f"{stem}.jpg", 10 * k)
+    return Case(_calibrate(root, cap), cap / "scene",
+                re.escape("no scene pairs (scene/narrow, scene/wide) and no board view both cameras saw"))
+
+
 def target_typo_in_rig(root: Path) -> Case:
     cap = _capture(root / "cap", target="target.yaml")
     shutil.copyfile(CORPUS / "target_typo.yaml", cap / "target.yaml")
@@ -434,6 +443,7 @@ CASES: list[Callable[[Path], Case]] = [
     target_millimetres, target_negative_inline, rig_not_yaml, calib_missing_key, calib_wrong_schema,
     calib_nan, calib_singular_h, calib_nan_validate, box_x1_before_x0, box_nan, box_overflowing,
     box_huge_class, labels_nan_map, labels_empty_folder, detections_empty_folder,
+    no_scene_and_no_shared_board,
 ]
 
 

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import minimize_scalar
 
+from ..errors import CalibrationError
 from ..geometry.camera import CameraModel
 from ..geometry.homography import plane_from_homography, plane_homography
 from ..runtime.mapping import map_at_depth, map_narrow_to_wide
@@ -193,15 +194,25 @@ class HomographyChoice:
                 "rotation_check_px": self.rotation_check_px}
 
 
-def choose_homography(narrow: CameraModel, wide: CameraModel, H_sift: np.ndarray,
+def choose_homography(narrow: CameraModel, wide: CameraModel, H_sift: np.ndarray | None,
                       R: np.ndarray | None, t: np.ndarray | None, depth_range_m: tuple[float, float],
                       grid: np.ndarray | None = None) -> HomographyChoice:
     """The homography to write (see :class:`HomographyChoice`), over ``grid`` (default: the
-    whole narrow frame every 40 px, :func:`frame_grid`)."""
+    whole narrow frame every 40 px, :func:`frame_grid`).
+
+    ``H_sift`` None (a capture without scene pairs): the plane at the best depth from the
+    extrinsics, with nothing to cross-check it (no rotation check, no SIFT candidate); without
+    extrinsics either there is nothing to write (CalibrationError).
+    """
     if R is None or t is None:
+        if H_sift is None:
+            raise CalibrationError("no scene pairs and no extrinsics (no board view both cameras "
+                                   "saw): nothing maps the narrow camera to the wide one")
         return HomographyChoice(H_sift, SIFT, "no extrinsics (no board view both cameras saw): "
                                 "the SIFT homography of the scene pairs", tuple(depth_range_m))
     grid = frame_grid(narrow) if grid is None else grid
+    if H_sift is None:
+        return _boards_only_choice(narrow, wide, R, t, depth_range_m, grid)
     plane = plane_from_homography(H_sift, narrow, wide, R, t)
     n = None if plane["normal"] is None else np.array(plane["normal"])
     H_seen = plane_homography(narrow, wide, R, t, n, plane["distance_m"])
@@ -227,3 +238,16 @@ def choose_homography(narrow: CameraModel, wide: CameraModel, H_sift: np.ndarray
                             f"SIFT homography: worst {worst_sift:.3f} px over {z0:g}-{z1:g} m; the plane "
                             f"at {d:.1f} m from the extrinsics would be {worst_plane:.3f} px, but the "
                             f"extrinsics disagree with SIFT by {rot_px:.3f} px", **common)
+
+
+def _boards_only_choice(narrow: CameraModel, wide: CameraModel, R: np.ndarray, t: np.ndarray,
+                        depth_range_m: tuple[float, float], grid: np.ndarray) -> HomographyChoice:
+    """The plane at the best depth from the extrinsics alone (no scene pairs to fit SIFT to)."""
+    z0, z1 = (float(z) for z in depth_range_m)
+    d, H_best = best_depth_homography(narrow, wide, R, t, (z0, z1), grid)
+    budget = depth_budget(narrow, wide, R, t, H_best, d, depth_samples((z0, z1), also=[d]), grid)
+    return HomographyChoice(H_best, PLANE_AT_BEST_DEPTH,
+                            f"plane at {d:.1f} m from the extrinsics: worst {budget.worst_px:.3f} px over "
+                            f"{z0:g}-{z1:g} m; no scene pairs, so no SIFT homography to check the "
+                            "extrinsics' rotation against", (z0, z1), plane_depth_m=d,
+                            H_best_depth=H_best, budgets={PLANE_AT_BEST_DEPTH: budget})

@@ -9,6 +9,10 @@ depth budgets), R0 of the written homography (:func:`.region.region_r0`) and the
 mapping's uncertainty (:mod:`.mapping_uncertainty`). Every figure over the narrow frame is on
 one grid (:func:`.depth.frame_grid`). :class:`RigMapping` holds it all; the metrics only
 serialise it (:mod:`dualcam_calib.pipeline.metrics`).
+
+Without scene pairs (a capture of boards only) the written homography is the plane at the best
+depth from the extrinsics, as it usually is with them; what is lost is the cross-check: no SIFT
+fit, so no rotation check (``fit`` is None).
 """
 
 from __future__ import annotations
@@ -39,7 +43,8 @@ GRID_STEP_PX = 40.0
 class RigMapping:
     """The narrow -> wide mapping and all that is known about it.
 
-    ``fit``: the SIFT homography of the scene pairs and its matches; ``extrinsics``: the rig
+    ``fit``: the SIFT homography of the scene pairs and its matches (None without scene pairs:
+    the written homography is then the extrinsics' plane, unchecked); ``extrinsics``: the rig
     (None without board views both cameras saw); ``H_at_infinity``: its rotation-only
     homography (the matching's prior); ``choice``: the homography written and why, the plane
     SIFT saw, both candidates' depth budgets; ``region``: R0 of the written homography;
@@ -49,7 +54,7 @@ class RigMapping:
     the extrinsics have no covariance); ``skipped``: the scene pairs left out, and why.
     """
 
-    fit: HomographyResult
+    fit: HomographyResult | None
     extrinsics: Extrinsics | None
     H_at_infinity: np.ndarray | None
     choice: HomographyChoice
@@ -85,6 +90,8 @@ def solve_rig_mapping(narrow: CameraModel, wide: CameraModel, pairs: Sequence[Pa
     homography and reports no plane or depth budget). ``covariances``: both cameras' intrinsics
     covariances (headline-scaled), for the uncertainty; without them the matches' part alone.
     ``features``: the pairs' keypoints when already found; ``skipped``: pairs left out, reported.
+    No ``pairs``: boards only (see the module docstring); CalibrationError without extrinsics
+    then, or without the cameras' ``covariances`` (the mapping's uncertainty is theirs).
     """
     say = progress or (lambda _msg: None)
     if extrinsics is None and boards is not None:
@@ -95,23 +102,32 @@ def solve_rig_mapping(narrow: CameraModel, wide: CameraModel, pairs: Sequence[Pa
     R = None if extrinsics is None else extrinsics.R_wide_from_narrow
     t = None if extrinsics is None else extrinsics.t_wide_from_narrow_m
     H_inf = None if extrinsics is None else plane_homography(narrow, wide, R, t, None, np.inf)
-    say(f"SIFT on {len(pairs)} scene pairs")
-    fit = fit_rig_homography(narrow, wide, pairs, opt, prior_H=H_inf, cache_dir=cache_dir,
-                             features=features)
+    fit = None
+    if pairs:
+        say(f"SIFT on {len(pairs)} scene pairs")
+        fit = fit_rig_homography(narrow, wide, pairs, opt, prior_H=H_inf, cache_dir=cache_dir,
+                                 features=features)
+    elif covariances is None:
+        raise CalibrationError("no scene pairs: the extrinsics' plane needs both cameras' "
+                               "covariances for its uncertainty (calibrate the rig as a whole)")
     grid = frame_grid(narrow, GRID_STEP_PX)  # the whole narrow frame: the detector's domain
-    choice = choose_homography(narrow, wide, fit.H_wide_from_narrow, R, t, depth_range_m, grid)
+    choice = choose_homography(narrow, wide, None if fit is None else fit.H_wide_from_narrow,
+                               R, t, depth_range_m, grid)
     say(f"homography written: {choice.reason}")
     region = region_r0(narrow, wide, choice.H_wide_from_narrow)
     of, unc = _uncertainty(narrow, wide, fit, choice, extrinsics, covariances, grid)
     return RigMapping(fit, extrinsics, H_inf, choice, region, grid, unc, of, dict(skipped or {}))
 
 
-def _uncertainty(narrow: CameraModel, wide: CameraModel, fit: HomographyResult,
+def _uncertainty(narrow: CameraModel, wide: CameraModel, fit: HomographyResult | None,
                  choice: HomographyChoice, ext: Extrinsics | None,
                  covariances: tuple[np.ndarray, np.ndarray] | None, grid: np.ndarray
                  ) -> tuple[str, dict[str, np.ndarray]]:
     """(which homography, its mapping's 1-sigma on ``grid``: ``total`` and its parts)."""
     plane_known = ext is not None and np.all(np.isfinite(ext.covariance))
+    if fit is None and not plane_known:
+        raise CalibrationError("no scene pairs and the extrinsics have no covariance: the "
+                               "mapping's uncertainty is unknown")
     if covariances is not None and choice.source == PLANE_AT_BEST_DEPTH and plane_known:
         # the written homography is the extrinsics' plane: its uncertainty is theirs
         return PLANE_AT_BEST_DEPTH, plane_mapping_uncertainty(

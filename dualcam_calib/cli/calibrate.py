@@ -40,20 +40,27 @@ def calibrate(
 ) -> None:
     """Calibrate the whole rig: intrinsics, extrinsics, homography, R0 -> calib.yaml.
 
+    scene/ is optional: without it the homography is the plane at the best depth from the
+    extrinsics (the board views both cameras saw), unchecked by SIFT (a WARN in the verdict).
+
     Exits 0 when the verdict is PASS or WARN, 1 when it is FAIL (the files are written all the
     same, to be looked at), 2 on bad input.
     """
-    from ..errors import OptionError
+    from ..errors import EstimationError, OptionError
     from ..io.capture import load_capture
     from ..io.fileio import lock_outputs
-    from ..pipeline.calibrate import run_calibration, write_run
+    from ..pipeline.calibrate import mapping_problem, run_calibration, write_run
     from ..runtime.fusion import zeta_problem
 
     try:
         if problem := zeta_problem(zeta):  # the rule calib.yaml's reader applies
             raise OptionError(problem, "--zeta")
         cap_path = capture if capture is not None else _default_capture()
-        cap = load_capture(cap_path, require_scene=True)
+        # scene/ is optional (boards only map through the extrinsics), but one that is there
+        # must hold pairs: an empty one is a mistake, not a choice
+        cap = load_capture(cap_path, require_scene=(cap_path / "scene").exists())
+        if problem := mapping_problem(cap):
+            raise EstimationError(problem, cap.root / "scene")
         for cam in ("narrow", "wide"):
             cap.image_size(cam)  # a bad image header: one line now, not after a progress bar
         created, stamp = _utc_stamp()
@@ -104,9 +111,9 @@ def calibrate(
         e = run.homography.extrinsics.to_dict()
         table.add_row("extrinsics", f"baseline {1000 * e['baseline_m']:.2f} mm from "
                       f"{e['shared_instants']} shared board views")
-    table.add_row("homography", f"{q['homography_inliers']} inliers, rms "
-                  f"{q['homography_inlier_rms_px']:.3f} px, mapping uncertainty "
-                  f"{q['mapping_uncertainty_rms_px']:.4f} px")
+    sift = (f"{q['homography_inliers']} inliers, rms {q['homography_inlier_rms_px']:.3f} px"
+            if "homography_inliers" in q else "no scene pairs (boards only): no SIFT fit")
+    table.add_row("homography", f"{sift}, mapping uncertainty {q['mapping_uncertainty_rms_px']:.4f} px")
     if "plane_distance_m" in q:
         table.add_row("scene plane", f"{q['plane_distance_m']:.1f} m (the SIFT homography's, "
                       "through the extrinsics)")
@@ -114,8 +121,9 @@ def calibrate(
     worst = ""
     if w.worst_px_plane is not None:
         z0, z1 = w.depth_range_m
-        worst = (f"; worst over {z0:g}-{z1:g} m: written {w.worst_px_written:.3f} px, SIFT "
-                 f"{w.worst_px_sift:.3f} px, plane at best depth {w.worst_px_plane:.3f} px")
+        sift = f", SIFT {w.worst_px_sift:.3f} px" if w.worst_px_sift is not None else ""
+        worst = (f"; worst over {z0:g}-{z1:g} m: written {w.worst_px_written:.3f} px{sift}, "
+                 f"plane at best depth {w.worst_px_plane:.3f} px")
     table.add_row("H written", f"{w.source}{worst}")
     bbox = run.calibration.region.bbox_px
     table.add_row("R0", "bbox " + " ".join(f"{v:.1f}" for v in bbox))

@@ -191,13 +191,15 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
 
     Extrinsics are solved from the board views both cameras saw (intrinsics fixed) unless
     given; without shared boards the stage still fits H but reports no plane or depth budget.
-    ``scene``: the pairs and their features when already read (:func:`scene_features`);
-    ``detections``: the board detections when already made. ``depth_range_m`` defaults to the
-    capture's rig.yaml.
+    Without scene pairs (boards only) the written homography is the extrinsics' plane at the
+    best depth, with nothing to cross-check it; without either it is refused
+    (:func:`mapping_problem`). ``scene``: the pairs and their features when already read
+    (:func:`scene_features`); ``detections``: the board detections when already made.
+    ``depth_range_m`` defaults to the capture's rig.yaml.
     """
     say = progress or (lambda _msg: None)
-    if not capture.scene:
-        raise EstimationError("no scene pairs (scene/narrow, scene/wide)", capture.root / "scene")
+    if problem := mapping_problem(capture, extrinsics is not None):
+        raise EstimationError(problem, capture.root / "scene")
     for cam, model in (("narrow", narrow), ("wide", wide)):
         if capture.image_size(cam) != model.image_size:
             raise EstimationError(
@@ -212,15 +214,36 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
                       dets.get("wide") or detect_boards(capture, "wide", cache_dir))
         except CalibrationError as exc:
             say(f"no extrinsics: {exc.detail}")
-    if scene is None:
+    if scene is not None:
+        pairs, skipped, features = scene.pairs, scene.skipped, scene.features
+    elif capture.scene:
         pairs, skipped = read_scene_pairs(capture)
         features = None
     else:
-        pairs, skipped, features = scene.pairs, scene.skipped, scene.features
-    mapping = solve_rig_mapping(narrow, wide, pairs,
-                                capture.rig.depth_range_m if depth_range_m is None else depth_range_m,
-                                opt, extrinsics, boards, covariances, features, cache_dir, skipped, say)
+        pairs, skipped, features = [], {}, None
+    try:
+        mapping = solve_rig_mapping(narrow, wide, pairs,
+                                    capture.rig.depth_range_m if depth_range_m is None else depth_range_m,
+                                    opt, extrinsics, boards, covariances, features, cache_dir, skipped,
+                                    say)
+    except CalibrationError as exc:
+        if pairs:
+            raise
+        # boards only, and the board views both cameras saw gave no extrinsics: named by the
+        # missing folder, with what would help
+        raise EstimationError(f"{exc.detail}; add scene/ pairs (extract --kind scene) or more board "
+                              "views both cameras see", capture.root / "scene") from None
     return HomographyStage(mapping, homography_summary(mapping))
+
+
+def mapping_problem(capture: Capture, have_extrinsics: bool = False) -> str:
+    """Why the capture cannot give the narrow -> wide mapping, or "": it needs scene pairs (the
+    SIFT homography) or board views both cameras saw (the extrinsics' plane), or both."""
+    if capture.scene or have_extrinsics or capture.board_pairs():
+        return ""
+    return ("no scene pairs (scene/narrow, scene/wide) and no board view both cameras saw: "
+            "nothing maps the narrow camera to the wide one (add scene/ pairs, or board views "
+            "with the same stem in boards/narrow and boards/wide)")
 
 
 def headline_covariance(result: IntrinsicsResult) -> np.ndarray:
@@ -243,6 +266,8 @@ def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
     from .. import __version__
 
     say = progress or (lambda _s, _m, _f: None)
+    if problem := mapping_problem(capture):  # before minutes of solving, not after
+        raise EstimationError(problem, capture.root / "scene")
     n_boards = {cam: len(capture.boards[cam]) for cam in ("narrow", "wide")}
     done = {"narrow": 0, "wide": 0}
 
@@ -256,7 +281,8 @@ def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
     # interpreter lock) runs beside the solves (which hold it much of the time)
     stop = threading.Event()
     pre = ThreadPoolExecutor(max_workers=1)
-    scene = pre.submit(scene_features, capture, cache_dir, homography_options, stop.is_set)
+    scene = (pre.submit(scene_features, capture, cache_dir, homography_options, stop.is_set)
+             if capture.scene else None)
     try:
         dets: dict[str, list[Detection]] = {}
         joint = run_rig_intrinsics(capture, cache_dir, detected, detections=dets)
@@ -286,7 +312,10 @@ def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
 
 def _scene_or_none(future: Any) -> ScenePairs | None:
     """The prefetched scene pairs; an error there (a missing or unreadable scene) is raised
-    again by :func:`run_homography` itself, with its own message and order of checks."""
+    again by :func:`run_homography` itself, with its own message and order of checks. None
+    (a capture of boards only): None."""
+    if future is None:
+        return None
     try:
         return future.result()
     except DualcamError:

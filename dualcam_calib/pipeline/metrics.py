@@ -137,25 +137,28 @@ def homography_summary(mapping: RigMapping) -> dict[str, Any]:
     rotation check's distances (``sift_vs_extrinsics_plane``) and both candidates' depth budgets
     on the same grid (``depth_budget``; ``source`` names the written one). The mapping
     uncertainty names the homography it is of (the written one unless the extrinsics have no
-    covariance, or the cameras none).
+    covariance, or the cameras none). Without scene pairs (boards only) ``H_wide_from_narrow_sift``
+    and ``matching`` are None, and there is no scene plane nor rotation check.
     """
     fit, choice = mapping.fit, mapping.choice
     summary: dict[str, Any] = {
         "H_wide_from_narrow": _matrix(choice.H_wide_from_narrow),
         "R0": mapping.region.to_dict(),
         "written": choice.to_dict(),
-        "H_wide_from_narrow_sift": _matrix(fit.H_wide_from_narrow),
-        "matching": fit.stats(),
+        "H_wide_from_narrow_sift": None if fit is None else _matrix(fit.H_wide_from_narrow),
+        "matching": None if fit is None else fit.stats(),
         "skipped_pairs": [{"name": k, "reason": v} for k, v in mapping.skipped.items()],
         "mapping_uncertainty": _uncertainty_data(mapping),
     }
     if mapping.extrinsics is not None:
         diff = choice.sift_vs_plane_px
+        summary["wide_from_narrow"] = mapping.extrinsics.to_dict()
+        if fit is not None:
+            summary.update({
+                "plane": dict(choice.scene_plane),
+                "sift_vs_extrinsics_plane": {"rms_px": float(np.sqrt(np.nanmean(diff**2))),
+                                             "max_px": choice.rotation_check_px}})
         summary.update({
-            "wide_from_narrow": mapping.extrinsics.to_dict(),
-            "plane": dict(choice.scene_plane),
-            "sift_vs_extrinsics_plane": {"rms_px": float(np.sqrt(np.nanmean(diff**2))),
-                                         "max_px": choice.rotation_check_px},
             "H_wide_from_narrow_at_infinity": _matrix(mapping.H_at_infinity),
             "H_wide_from_narrow_best_depth": _matrix(choice.H_best_depth),
             "depth_budget": {"depth_range_m": [float(v) for v in choice.depth_range_m],
@@ -166,8 +169,12 @@ def homography_summary(mapping: RigMapping) -> dict[str, Any]:
 
 
 def homography_json(stage: HomographyStage) -> str:
-    """``homography.json``: the summary and every SIFT match."""
-    return json.dumps({**stage.summary, "matches": stage.result.matches_data()}, allow_nan=False)
+    """``homography.json``: the summary and every SIFT match (None without scene pairs)."""
+    return json.dumps({**stage.summary, "matches": _matches(stage)}, allow_nan=False)
+
+
+def _matches(stage: HomographyStage) -> dict[str, Any] | None:
+    return None if stage.result is None else stage.result.matches_data()
 
 
 def calibration_quality(intr: dict[str, IntrinsicsResult], summary: dict[str, Any]
@@ -179,22 +186,23 @@ def calibration_quality(intr: dict[str, IntrinsicsResult], summary: dict[str, An
         extra[cam] = {"rms_px": s["rms_px"], "heldout_rms_px": s["heldout_rms_px"],
                       "projection_uncertainty_rms_px": s["projection_uncertainty_rms_px"],
                       "views_used": s["views_used"], "outlier_share": s["outlier_share"]}
-    quality: dict[str, Any] = {
-        "narrow_rms_px": extra["narrow"]["rms_px"], "wide_rms_px": extra["wide"]["rms_px"],
-        "homography_inliers": summary["matching"]["inliers"],
-        "homography_inlier_rms_px": summary["matching"]["inlier_rms_px"],
-        "mapping_uncertainty_rms_px": summary["mapping_uncertainty"]["rms_px"],
-        "mapping_uncertainty_max_px": summary["mapping_uncertainty"]["max_px"],
-    }
+    quality: dict[str, Any] = {"narrow_rms_px": extra["narrow"]["rms_px"],
+                               "wide_rms_px": extra["wide"]["rms_px"]}
+    if summary["matching"] is not None:  # None: boards only, no SIFT fit
+        quality["homography_inliers"] = summary["matching"]["inliers"]
+        quality["homography_inlier_rms_px"] = summary["matching"]["inlier_rms_px"]
+    quality["mapping_uncertainty_rms_px"] = summary["mapping_uncertainty"]["rms_px"]
+    quality["mapping_uncertainty_max_px"] = summary["mapping_uncertainty"]["max_px"]
     written = summary["written"]
     quality["homography_source"] = written["source"]
     quality["depth_range_m"] = written["depth_range_m"]
     if written["plane_depth_m"] is not None:
         quality["homography_plane_depth_m"] = written["plane_depth_m"]
-        quality["worst_mapping_px_over_depth_range"] = {
-            "written": written["worst_px_written"], "sift": written["worst_px_sift"],
-            "plane_at_best_depth": written["worst_px_plane_at_best_depth"]}
-        quality["rotation_check_px"] = written["rotation_check_px"]
+        worst = {"written": written["worst_px_written"], "sift": written["worst_px_sift"],
+                 "plane_at_best_depth": written["worst_px_plane_at_best_depth"]}
+        quality["worst_mapping_px_over_depth_range"] = {k: v for k, v in worst.items() if v is not None}
+        if written["rotation_check_px"] is not None:
+            quality["rotation_check_px"] = written["rotation_check_px"]
     if "plane" in summary:
         quality["plane_distance_m"] = summary["plane"]["distance_m"]
     return extra, quality
@@ -279,7 +287,7 @@ def _camera_metrics(result: IntrinsicsResult, step_px: float) -> dict[str, Any]:
 def _homography_metrics(run: RigCalibrationRun, capture: Capture) -> dict[str, Any]:
     stage = run.homography
     data = dict(stage.summary)
-    data["matches"] = stage.result.matches_data()
+    data["matches"] = _matches(stage)
     data["scene_pairs"] = [{"stem": p.stem, "narrow": str(Path(p.narrow).resolve()),
                             "wide": str(Path(p.wide).resolve())} for p in capture.scene]
     diff = stage.choice.sift_vs_plane_px
@@ -400,15 +408,21 @@ def _homography_checks(h: dict[str, Any], th: ReportThresholds, unseen: list[str
     ``unseen``: the parts of the narrow image where no corner was observed."""
     m = h["matching"]
     lo_pass, lo_warn = th.homography_min_inliers
-    n = m["inliers"]
-    checks = [
-        Check("homography: SIFT inliers", n, "", _rule((lo_pass, lo_warn), "", True),
-              "pass" if n >= lo_pass else "warn" if n >= lo_warn else "fail",
-              f"of {m['matches']} matches over {len(m['pairs'])} scene pairs"),
-        Check("homography: inlier transfer RMS", m["inlier_rms_px"], "px",
-              _rule(th.homography_inlier_rms_px, "px"),
-              grade(m["inlier_rms_px"], *th.homography_inlier_rms_px),
-              f"match noise sigma {m['noise_sigma_px']:.3g} px")]
+    if m is None:  # boards only: the written homography is the extrinsics' plane, unchecked
+        checks = [Check("homography: scene pairs", 0, "", ">= 1 (the SIFT cross-check)", "warn",
+                        "none in the capture: the homography is the plane at the best depth from "
+                        "the extrinsics, and nothing checks their rotation (add scene/ pairs, e.g. "
+                        "extract --kind scene, for the SIFT cross-check)")]
+    else:
+        n = m["inliers"]
+        checks = [
+            Check("homography: SIFT inliers", n, "", _rule((lo_pass, lo_warn), "", True),
+                  "pass" if n >= lo_pass else "warn" if n >= lo_warn else "fail",
+                  f"of {m['matches']} matches over {len(m['pairs'])} scene pairs"),
+            Check("homography: inlier transfer RMS", m["inlier_rms_px"], "px",
+                  _rule(th.homography_inlier_rms_px, "px"),
+                  grade(m["inlier_rms_px"], *th.homography_inlier_rms_px),
+                  f"match noise sigma {m['noise_sigma_px']:.3g} px")]
     unc = h["mapping_uncertainty"]
     mu = unc["max_px"]
     parts = unc.get("parts", {})
@@ -430,16 +444,26 @@ def _homography_checks(h: dict[str, Any], th: ReportThresholds, unseen: list[str
 
 def _rig_checks(h: dict[str, Any], th: ReportThresholds) -> list[Check]:
     """The rows that need the extrinsics: the rotation check, the written homography's
-    parallax over the depth range (the other candidate's reported), the baseline."""
-    d = h["sift_vs_extrinsics_plane"]["max_px"]
-    checks = [Check("SIFT H vs extrinsics-plane H (max)", d, "px",
-                    _rule(th.sift_vs_extrinsics_plane_max_px, "px"),
-                    grade(d, *th.sift_vs_extrinsics_plane_max_px),
-                    "boards (extrinsics) and scene (SIFT) agree on the plane: the rotation check")]
+    parallax over the depth range (the other candidate's reported), the baseline. Boards only
+    (no SIFT fit): no rotation check and no other candidate."""
+    checks = []
+    if "sift_vs_extrinsics_plane" in h:
+        d = h["sift_vs_extrinsics_plane"]["max_px"]
+        checks.append(Check("SIFT H vs extrinsics-plane H (max)", d, "px",
+                            _rule(th.sift_vs_extrinsics_plane_max_px, "px"),
+                            grade(d, *th.sift_vs_extrinsics_plane_max_px),
+                            "boards (extrinsics) and scene (SIFT) agree on the plane: the rotation check"))
     budget, written = h["depth_budget"], h["written"]
     zmin, zmax = budget["depth_range_m"]
-    scene = f"scene plane at {h['plane']['distance_m']:.1f} m"
     best = f"plane at the best depth, {written['plane_depth_m']:.1f} m from the extrinsics"
+    if "plane" not in h:
+        worst_w = budget[budget["source"]]["worst_px"]
+        checks.append(Check(f"parallax {zmin:g}-{zmax:g} m with the written homography", worst_w, "px",
+                            _rule(th.parallax_worst_px, "px"), grade(worst_w, *th.parallax_worst_px),
+                            f"calib.yaml's: the {best} (no scene pairs); worst over the whole "
+                            "narrow frame"))
+        return [*checks, _baseline_check(h, th)]
+    scene = f"scene plane at {h['plane']['distance_m']:.1f} m"
     if budget["source"] == PLANE_AT_BEST_DEPTH:
         what, other, other_key = best, "the SIFT homography", SIFT
         why = f"{scene}; not written: the plane at the best depth is no worse, the rotation check included"
@@ -454,13 +478,16 @@ def _rig_checks(h: dict[str, Any], th: ReportThresholds) -> list[Check]:
                         f"calib.yaml's: the {what}; worst over the whole narrow frame"))
     checks.append(Check(f"parallax {zmin:g}-{zmax:g} m with {other}", budget[other_key]["worst_px"], "px",
                         "reported", "info", why))
+    return [*checks, _baseline_check(h, th)]
+
+
+def _baseline_check(h: dict[str, Any], th: ReportThresholds) -> Check:
     e = h["wide_from_narrow"]
     base = _plausible("extrinsics: baseline", e["baseline_m"], th.baseline_m, "mm", 1000.0,
                       "implausible for a two-camera rig: check the target's size units")
     spread = (f"+- {e['std_translation_mm']:.2f} mm, rotation +- {e['std_rotation_deg']:.3f} "
               f"deg, {e['shared_instants']} shared views")
-    checks.append(replace(base, note="; ".join(n for n in (base.note, spread) if n)))
-    return checks
+    return replace(base, note="; ".join(n for n in (base.note, spread) if n))
 
 
 def overall_status(metrics: dict[str, Any]) -> str:

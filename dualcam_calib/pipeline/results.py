@@ -26,8 +26,8 @@ class HomographyStage:
     summary: dict[str, Any]
 
     @property
-    def result(self) -> HomographyResult:
-        """The SIFT homography of the scene pairs and its matches."""
+    def result(self) -> HomographyResult | None:
+        """The SIFT homography of the scene pairs and its matches (None: boards only)."""
         return self.mapping.fit
 
     @property

@@ -133,7 +133,12 @@ def _camera_section(fig: Figure, cam: str, data: dict[str, Any]) -> str:
 def _written_text(w: dict[str, Any]) -> str:
     """Which homography calib.yaml carries, why, and the worst cases the choice compared."""
     text = f"calib.yaml carries the {w['source'].replace('_', ' ')} homography: {w['reason']}."
-    if w["plane_depth_m"] is not None:
+    if w["plane_depth_m"] is not None and w["worst_px_sift"] is None:  # boards only
+        z0, z1 = w["depth_range_m"]
+        text += (f" Worst mapping error over {z0:g}-{z1:g} m and the whole narrow frame: "
+                 f"{w['worst_px_written']:.3f} px. The capture has no scene pairs, so no SIFT "
+                 "homography checks the extrinsics' rotation.")
+    elif w["plane_depth_m"] is not None:
         z0, z1 = w["depth_range_m"]
         text += (f" Worst mapping error over {z0:g}-{z1:g} m and the whole narrow frame: written "
                  f"{w['worst_px_written']:.3f} px, SIFT {w['worst_px_sift']:.3f} px, plane at the best "
@@ -149,21 +154,28 @@ def _homography_section(fig: Figure, metrics: dict[str, Any], stem: str, img_n: 
     h = metrics["homography"]
     cal = metrics["calibration"]
     sizes = {c: cal["cameras"][c]["image_size"] for c in ("narrow", "wide")}
-    missing = ("" if img_n is not None and img_w is not None else
-               hp.paragraph(f"The scene images of the capture ({metrics['capture']}) were not found: "
-                            "plots are drawn without them."))
     m = h["matching"]
-    rows = [["estimator", m["estimator"]], ["threshold (px)", m["threshold_px"]],
-            ["matches / inliers", f"{m['matches']} / {m['inliers']}"],
-            ["inlier transfer RMS (px)", m["inlier_rms_px"]],
-            [f"mapping uncertainty RMS / max (px), {h['mapping_uncertainty']['homography']} homography",
-             f"{h['mapping_uncertainty']['rms_px']:.4f} / {h['mapping_uncertainty']['max_px']:.4f}"]]
-    rows += [[f"pair {k}", f"{v['inliers']} of {v['matches']}"] for k, v in m["pairs"].items()]
+    if m is None:
+        missing = hp.paragraph("Boards only: the capture has no scene pairs, so there are no SIFT "
+                               "matches (and no figures of them).")
+    else:
+        missing = ("" if img_n is not None and img_w is not None else
+                   hp.paragraph(f"The scene images of the capture ({metrics['capture']}) were not "
+                                "found: plots are drawn without them."))
+    rows = [] if m is None else [
+        ["estimator", m["estimator"]], ["threshold (px)", m["threshold_px"]],
+        ["matches / inliers", f"{m['matches']} / {m['inliers']}"],
+        ["inlier transfer RMS (px)", m["inlier_rms_px"]]]
+    rows.append([f"mapping uncertainty RMS / max (px), {h['mapping_uncertainty']['homography']} homography",
+                 f"{h['mapping_uncertainty']['rms_px']:.4f} / {h['mapping_uncertainty']['max_px']:.4f}"])
+    if m is not None:
+        rows += [[f"pair {k}", f"{v['inliers']} of {v['matches']}"] for k, v in m["pairs"].items()]
     rows += [[f"pair {v['name']}", f"skipped: {v['reason']}"] for v in h.get("skipped_pairs", [])]
     parts = [hp.paragraph(_written_text(h["written"])), missing, hp.table(["quantity", "value"], rows)]
     if stem:
         parts.append(fig(plots.plot_matches, (h, stem, img_n, img_w, sizes), "SIFT inliers on a scene pair"))
-    parts.append(fig(plots.plot_transfer, (h, sizes["narrow"]), "transfer residuals"))
+    if m is not None:
+        parts.append(fig(plots.plot_transfer, (h, sizes["narrow"]), "transfer residuals"))
     if h["mapping_uncertainty"].get("map"):
         parts.append(fig(plots.plot_mapping_uncertainty, (h, sizes["narrow"], metrics["cameras"]["narrow"]),
                          "mapping uncertainty over the narrow frame"))

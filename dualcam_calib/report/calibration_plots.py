@@ -362,8 +362,9 @@ def plot_depth_budget(h: dict[str, Any]) -> Any:
     fig = _figure(7.0, 3.8)
     ax = fig.add_subplot()
     labels = {"plane_at_best_depth": "plane at the best depth", "sift": "SIFT homography"}
-    order = [budget["source"], *(k for k in labels if k != budget["source"])]
-    for key, colour in zip(order, ("tab:green", "tab:blue"), strict=True):
+    # boards only: the written candidate alone (no SIFT homography to compare)
+    order = [budget["source"], *(k for k in labels if k != budget["source"] and k in budget)]
+    for key, colour in zip(order, ("tab:green", "tab:blue"), strict=False):
         b = budget[key]
         d = f"{b['plane_depth_m']:.1f} m" if b["plane_depth_m"] is not None else "infinity"
         label = f"{labels[key]} (plane {d}){', written' if key == budget['source'] else ''}"
