@@ -12,7 +12,10 @@ then 6 frames of fast motion). On both cores, with nothing else running:
   client thread doing what the page does (``/status.json`` every 100 ms, each camera's preview
   JPEG when the status names a newer one);
 * ours at the recordings' own pace (``--speed 1``): a camera's real rate, where the question is
-  whether detection keeps up.
+  whether detection keeps up;
+* ours as fast as it goes with the page's Calibrate pressed after 60 looks (a boards-only
+  calibration of the capture so far, in its child process at ``nice`` 10, as the page runs it,
+  and once at ``nice`` 0 for comparison): the capture's rate while the calibration runs.
 
 Printed: pairs read and looked at per second, their ratio to the baseline, the page's updates
 per second (new previews the client received), the status request time, and the preview
@@ -38,6 +41,7 @@ from videos import write_board_videos
 from dualcam_calib.calib.selection import BoardSelection, select_board_frames
 from dualcam_calib.io.capture import load_rig
 from dualcam_calib.io.video import open_source, probe_video
+from dualcam_calib.pipeline.capture_session import CALIBRATION_NICE, CalibrationRunner
 from dualcam_calib.pipeline.live import CaptureOptions, LiveStatus, run_capture
 from dualcam_calib.report.live_page import PageBackend, PageServer
 
@@ -63,7 +67,10 @@ class PageClient(threading.Thread):
         self.seen = -1
 
     def _get(self, path: str) -> bytes:
-        with urllib.request.urlopen(self.url + path, timeout=10) as r:
+        token = self.url.split("token=", 1)[1]
+        sep = "&" if "?" in path else "?"
+        url = self.url.split("?", 1)[0] + path + f"{sep}token={token}"
+        with urllib.request.urlopen(url, timeout=10) as r:
             return r.read()
 
     def run(self) -> None:
@@ -82,29 +89,50 @@ class PageClient(threading.Thread):
             self.stop.wait(0.1)
 
 
-def ours(narrow: Path, wide: Path, rig_yaml: Path, work: Path, speed: float) -> dict[str, float]:
-    out = work / f"capture-{speed:g}"
+def ours(narrow: Path, wide: Path, rig_yaml: Path, work: Path, speed: float, nice: int | None = None
+         ) -> dict[str, float]:
+    """``nice``: press Calibrate after 60 looks, its child at this niceness."""
+    out = work / f"capture-{speed:g}-{nice}"
     out.mkdir()
     (out / "rig.yaml").write_text(rig_yaml.read_text())
     rig = load_rig(out / "rig.yaml")
     opt = CaptureOptions(replay_speed=speed)
     status = LiveStatus(out, rig.target, opt.goals)
     backend = PageBackend(status.data, status.preview, {}, lambda _n: None)
-    with PageServer(backend, 0) as server:
+    runner = CalibrationRunner(status, work / f"outputs-{speed:g}-{nice}", None, lambda _m: None,
+                               nice if nice is not None else CALIBRATION_NICE)
+    looks: list[tuple[float, bool]] = []  # (time, a calibration runs) of every look
+
+    def update(st: LiveStatus) -> None:
+        if nice is not None and st.frames_looked_at == 60:
+            runner.start()
+        looks.append((time.perf_counter(), runner.running))
+
+    with PageServer(backend, 0, token="bench-" + "t" * 20) as server:
         client = PageClient(server.url)
         client.start()
         t = time.perf_counter()
-        run_capture(open_source(narrow), open_source(wide), out, rig, opt, status)
+        run_capture(open_source(narrow), open_source(wide), out, rig, opt, status, on_update=update)
         dt = time.perf_counter() - t
         client.stop.set()
         client.join()
+    runner.wait(terminate=True)
     d = status.data()
     rec = client.received
     span = rec[-1][0] - rec[0][0] if len(rec) >= 2 else float("nan")
-    return {"read_per_s": d["frames_read"] / dt, "looked_per_s": d["frames_looked_at"] / dt, "s": dt,
-            "views": sum(d["views"].values()), "page_updates_per_s": (len(rec) - 1) / span,
-            "status_ms": statistics.median(client.status_ms),
-            "latency_ms": float(d["latency_ms"] or float("nan"))}
+    res = {"read_per_s": d["frames_read"] / dt, "looked_per_s": d["frames_looked_at"] / dt, "s": dt,
+           "views": sum(d["views"].values()), "page_updates_per_s": (len(rec) - 1) / span,
+           "status_ms": statistics.median(client.status_ms),
+           "latency_ms": float(d["latency_ms"] or float("nan"))}
+    during = [t for t, busy in looks if busy]
+    if nice is not None and len(during) >= 2:
+        # the loop's own rate while the child calibrated, and the page's previews meanwhile
+        res["looked_per_s_calibrating"] = (len(during) - 1) / (during[-1] - during[0])
+        got = [t for t, _ in rec if during[0] <= t <= during[-1]]
+        res["page_updates_per_s_calibrating"] = ((len(got) - 1) / (during[-1] - during[0])
+                                                 if len(got) > 1 else 0.0)
+        res["calibration"] = d["calibration"].get("state")
+    return res
 
 
 def main() -> None:
@@ -121,6 +149,8 @@ def main() -> None:
         base = baseline(vid.narrow, vid.wide, cap / "rig.yaml")
         fast = ours(vid.narrow, vid.wide, cap / "rig.yaml", work, 0.0)
         paced = ours(vid.narrow, vid.wide, cap / "rig.yaml", work, 1.0)
+        calib = {n: ours(vid.narrow, vid.wide, cap / "rig.yaml", work, 0.0, nice=n)
+                 for n in (CALIBRATION_NICE, 0)}
     print(f"{'run':34s} {'pairs read/s':>12s} {'looked at/s':>12s} {'ratio':>6s} {'views':>6s} "
           f"{'page upd/s':>10s} {'status ms':>9s} {'latency ms':>10s}")
     for name, r in (("extract (select_board_frames)", base), ("capture, as fast as it goes", fast),
@@ -129,6 +159,16 @@ def main() -> None:
                  if "status_ms" in r else f"{'-':>10s} {'-':>9s} {'-':>10s}")
         print(f"{name:34s} {r['read_per_s']:12.1f} {r['looked_per_s']:12.1f} "
               f"{r['looked_per_s'] / base['looked_per_s']:6.2f} {r['views']:6d} {extra}")
+    print(f"\nthe page's Calibrate pressed after 60 looks (as fast as it goes): looks/s and page updates/s "
+          f"while it runs, against the run without it ({fast['looked_per_s']:.1f} looks/s, "
+          f"{fast['page_updates_per_s']:.1f} updates/s)")
+    for n, r in calib.items():
+        if "looked_per_s_calibrating" not in r:
+            print(f"  child at nice {n}: the calibration did not start ({r})")
+            continue
+        print(f"  child at nice {n:2d}: {r['looked_per_s_calibrating']:5.1f} looks/s "
+              f"({r['looked_per_s_calibrating'] / fast['looked_per_s']:.2f}x), "
+              f"{r['page_updates_per_s_calibrating']:4.1f} page updates/s; calibration {r['calibration']}")
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ import re
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 import pytest
@@ -104,3 +105,146 @@ def fetch(url: str, data: bytes | None = None, timeout_s: float = 10.0) -> bytes
 
     with urllib.request.urlopen(urllib.request.Request(url, data=data), timeout=timeout_s) as r:
         return r.read()
+
+
+class Running:
+    """A command running in a real process, its output (stdout and stderr) read as it comes."""
+
+    def __init__(self, args: list[str], **kwargs: object) -> None:
+        import subprocess
+        import sys
+        import threading
+
+        self.proc = subprocess.Popen([sys.executable, "-m", "dualcam_calib", *args], stdout=subprocess.PIPE,
+                                     stderr=subprocess.STDOUT, text=True, **kwargs)
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append(line)
+
+    @property
+    def output(self) -> str:
+        return "".join(self.lines)
+
+    def wait_for(self, pattern: str, timeout_s: float = 300.0) -> re.Match[str]:
+        """The first match of ``pattern`` in the output (AssertionError after ``timeout_s`` or
+        when the process ends without it)."""
+        import time
+
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < timeout_s:
+            m = re.search(pattern, self.output)
+            if m:
+                return m
+            if self.proc.poll() is not None and not self._reader.is_alive():
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"no {pattern!r} in the output (exit {self.proc.poll()}):\n"
+                             f"{self.output[-3000:]}")
+
+    def page(self, timeout_s: float = 300.0) -> str:
+        """The capture page's address, with its token, as the terminal printed it."""
+        return self.wait_for(r"capture page: (http://\S+)", timeout_s).group(1)
+
+    def finish(self, timeout_s: float = 900.0) -> tuple[int, str]:
+        self.proc.wait(timeout=timeout_s)
+        self._reader.join(timeout=10)
+        return self.proc.returncode, self.output
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+        self.finish(60)
+
+
+def with_token(url: str, path: str) -> str:
+    """``path`` on the server of ``url`` (the page's address), with its token."""
+    from urllib.parse import parse_qs, urlsplit
+
+    u = urlsplit(url)
+    token = parse_qs(u.query)["token"][0]
+    sep = "&" if "?" in path else "?"
+    return f"{u.scheme}://{u.netloc}/{path.lstrip('/')}{sep}token={token}"
+
+
+def post(url: str, action: str, token: bool = True, headers: dict[str, str] | None = None,
+         timeout_s: float = 10.0) -> tuple[int, bytes]:
+    """POST ``/action`` to the page's server (with its token in the header unless ``token`` is
+    false); (status, body), HTTP errors included."""
+    import urllib.error
+    import urllib.request
+    from urllib.parse import parse_qs, urlsplit
+
+    u = urlsplit(url)
+    h = dict(headers or {})
+    if token:
+        h["X-Dualcam-Token"] = parse_qs(u.query)["token"][0]
+    req = urllib.request.Request(f"{u.scheme}://{u.netloc}/{action}", data=b"", headers=h, method="POST")
+    try:
+        with urllib.request.urlopen(req, timeout=timeout_s) as r:
+            return r.status, r.read()
+    except urllib.error.HTTPError as exc:
+        return exc.code, exc.read()
+
+
+def _flash_seen(png: Path) -> bool:
+    """Whether a screenshot of the capture page shows a preview's "kept" frame (its green)."""
+    import cv2
+
+    img = cv2.imread(str(png)).astype(int)
+    b, g, r = img[..., 0], img[..., 1], img[..., 2]
+    green = (abs(b - 60) < 30) & (abs(g - 210) < 30) & (abs(r - 60) < 30)
+    return int(green.sum()) > 2000
+
+
+def capture_tour(narrow: Path, wide: Path, rig: Path, work: Path, speed: float = 1.0,
+                 size: tuple[int, int] = (1920, 1080), extra: Sequence[str] = ()) -> dict:
+    """``capture`` on two recordings with the page in headless Chromium, through its states:
+    screenshots (PNG paths) of the capture running, just after a view was kept (the preview's
+    green frame caught), once the recordings ended (the page stays up) and after the page's
+    Calibrate finished; the statuses at those moments, the terminal output and exit code."""
+    import json as _json
+    import time
+
+    out, shots = work / "capture", {}
+    run = Running(["capture", "--narrow", str(narrow), "--wide", str(wide), "--out", str(out), "--rig",
+                   str(rig), "--port", str(free_port()), "--speed", f"{speed:g}", "--no-cache",
+                   "--outputs", str(work / "outputs"), *extra])
+    states: dict = {}
+
+    def status() -> dict:
+        return _json.loads(fetch(with_token(url, "status.json")))
+
+    try:
+        url = run.page()
+        while status()["frames_looked_at"] < 30:
+            time.sleep(0.2)
+        shots["running"] = screenshot(url, work / "running.png", size)
+        states["running"] = status()
+        for k in range(12):  # the flash lasts 1.5 s: try until a screenshot catches one
+            while status()["running"] and min(c["kept_s_ago"] for c in status()["cameras"].values()) > 0.3:
+                time.sleep(0.05)
+            png = screenshot(url, work / f"kept{k}.png", size, budget_ms=300)
+            if _flash_seen(png):
+                shots["kept"], states["kept"] = png, status()
+                break
+        while status()["running"]:
+            time.sleep(0.5)
+        time.sleep(1.0)
+        shots["ended"] = screenshot(url, work / "ended.png", size)
+        states["ended"] = status()
+        states["calibrate_answer"] = post(url, "calibrate")
+        while status()["calibration"]["state"] in ("idle", "running"):
+            time.sleep(1.0)
+        time.sleep(0.5)
+        shots["calibrated"] = screenshot(url, work / "calibrated.png", size)
+        states["calibrated"] = status()
+        states["dom"] = dom_of(url)
+        post(url, "stop")
+        code, output = run.finish()
+    finally:
+        run.kill()
+    return {"shots": shots, "states": states, "code": code, "output": output, "capture": out, "url": url}

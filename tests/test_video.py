@@ -286,59 +286,49 @@ def _board_files(capture: Path, cam: str) -> int:
     return len([p for p in folder.iterdir() if p.suffix == ".png"]) if folder.is_dir() else 0
 
 
-def test_capture_page_updates_in_a_browser_and_keeps_what_extract_keeps(
+def test_capture_page_in_a_browser_keeps_what_extract_keeps_and_calibrates_boards_only(
         extracted: Any, videos: Any, source: Path, tmp_path: Path) -> None:
-    """The page in headless Chromium while ``capture`` replays the two videos: its previews
-    change, the status it reads matches the capture folder, and the capture ends with exactly
-    the frames ``extract`` keeps from the same videos (one selection for both commands; the
-    calibration from them is test_extracted_capture_calibrates_as_well_as_the_rendered_one's)."""
-    import subprocess
-    import sys
-    import time
-
-    from browser import dom_of, fetch, free_port, screenshot
-
-    ext_out, _, ext_rep = extracted
-    out = tmp_path / "live"
-    port = free_port()
-    url = f"http://127.0.0.1:{port}/"
-    proc = subprocess.Popen([sys.executable, "-m", "dualcam_calib", "capture", "--narrow", str(videos.narrow),
-                             "--wide", str(videos.wide), "--out", str(out), "--rig", str(source / "rig.yaml"),
-                             "--port", str(port), "--speed", "0", "--no-cache"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        status = None
-        for _ in range(600):
-            try:
-                status = json.loads(fetch(url + "status.json"))
-                if status["frames_looked_at"] >= 20:
-                    break
-            except OSError:
-                pass
-            time.sleep(0.1)
-        assert status is not None and status["running"], status
-        shots = [screenshot(url, tmp_path / f"page{k}.png") for k in range(2)]
-        # the status the page reads is the capture folder: counts taken around a listing
-        before = json.loads(fetch(url + "status.json"))
-        files = {cam: _board_files(out, cam) for cam in ("narrow", "wide")}
-        after = json.loads(fetch(url + "status.json"))
-        for cam in ("narrow", "wide"):
-            assert before["views"][cam] <= files[cam] <= after["views"][cam], (cam, before, files, after)
-        dom = dom_of(url)
-    finally:
-        output, _ = proc.communicate(timeout=600)
-    assert proc.returncode == 0, output
-    a, b = (cv2.imread(str(s)) for s in shots)
-    assert a.shape == b.shape and a.shape[0] >= 900
-    assert float(np.abs(a.astype(int) - b.astype(int)).mean()) > 0.5, "the page did not change"
+    """The page in headless Chromium while ``capture`` replays the two videos: screenshots of
+    it running, of a view just kept, of the end of the recordings (the page stays up, the
+    previews greyed, what is still needed) and of the page's Calibrate finished on this capture
+    of boards only; the capture ends with exactly the frames ``extract`` keeps from the same
+    videos (one selection for both commands; the calibration from them is
+    test_extracted_capture_calibrates_as_well_as_the_rendered_one's)."""
     import html
     import re
 
+    from browser import capture_tour
+
+    ext_out, _, ext_rep = extracted
+    tour = capture_tour(videos.narrow, videos.wide, source / "rig.yaml", tmp_path, speed=0.0)
+    out, states, shots = tour["capture"], tour["states"], tour["shots"]
+    assert tour["code"] == 0, tour["output"]
+    assert set(shots) == {"running", "kept", "ended", "calibrated"}, sorted(shots)
+    imgs = {k: cv2.imread(str(v)) for k, v in shots.items()}
+    assert imgs["running"].shape[:2] == (1080, 1920)
+    names = sorted(imgs)
+    for a in names:
+        for b in names:
+            if a < b:
+                diff = float(np.abs(imgs[a].astype(int) - imgs[b].astype(int)).mean())
+                assert diff > 0.5, (a, b, diff)
+    assert states["running"]["running"] and states["running"]["preview_seq"] >= 1
+    end = states["ended"]
+    assert not end["running"] and end["end"]["reason"] == "a source ended" and end["end"]["camera"] == "both"
+    assert end["hint"]["kind"] in ("progress", "done")
+    for cam in ("narrow", "wide"):  # the status the page reads is the capture folder
+        assert end["views"][cam] == _board_files(out, cam)
+    cal = states["calibrated"]["calibration"]
+    assert states["calibrate_answer"][0] == 200 and cal["state"] == "done", cal
+    assert states["calibrated"]["calibrate_needs"]["mode"] == "boards only"
+    assert cal["verdict"] in ("warn", "fail"), cal  # boards only: SIFT had nothing to cross-check
+    metrics = json.loads((Path(cal["folder"]) / "metrics.json").read_text())
+    assert any(c["name"] == "homography: scene pairs" and c["status"] == "warn" for c in metrics["checks"])
+    dom = tour["dom"]
     state = json.loads(html.unescape(re.search(r'data-status="([^"]*)"', dom).group(1)))
-    assert state["seq"] >= 1 and state["hint"], state
-    assert int(re.search(r'data-updates="(\d+)"', dom).group(1)) >= 2
-    assert re.search(r'id="preview-narrow"[^>]*src="[^"]*/preview/narrow.jpg\?seq=\d+"', dom), dom[:3000]
-    assert "capture page: http://127.0.0.1" in output and "a source ended" in output
+    assert state["calibration"] == "done" and state["phase"] == "ended", state
+    assert re.search(r'id="badge" class="(warn|fail)"', dom), dom[:3000]
+    assert "capture page: http://127.0.0.1" in tour["output"] and "the page stays up" in tour["output"]
 
     rep = json.loads((out / "capture.json").read_text())
     assert rep["kept"] == ext_rep["kept"] and rep["frames"] == ext_rep["frames"]

@@ -3,7 +3,8 @@
 Each pose of a rendered capture is held for ``dwell`` frames (fresh sensor noise on every frame,
 as a real camera gives), then the board "moves" to the next pose over ``transition`` frames
 (a cross-fade smeared by a strong motion blur, which no selector may keep). Poses listed in
-``blurred`` are held motion-blurred throughout: still, but not sharp.
+``blurred`` are held motion-blurred throughout: still, but not sharp; poses listed in ``absent``
+show no board at all (put away: a plain background at the image's mean level).
 """
 
 from __future__ import annotations
@@ -36,14 +37,18 @@ class BoardVideo:
     pose_of_frame: tuple[int | None, ...]  # narrow frame index -> pose index (None: moving)
     blurred_frames: frozenset[int]
     stems: tuple[str, ...]  # pose index -> stem of the rendered capture
+    absent_frames: frozenset[int] = frozenset()
+    fps: float = 30.0
 
 
 def write_board_videos(capture: Path, out_dir: Path, dwell: int = 15, transition: int = 6,
                        blurred: Sequence[int] = (), seed: int = 0, fps: float = 30.0,
-                       wide_lead_frames: int = 0) -> BoardVideo:
+                       wide_lead_frames: int = 0, absent: Sequence[int] = (),
+                       dwell_of: dict[int, int] | None = None) -> BoardVideo:
     """narrow.mp4 and wide.mp4 from ``capture``'s board images (every stem in both cameras).
 
-    ``wide_lead_frames`` black frames start the wide video (a recording started early).
+    ``wide_lead_frames`` black frames start the wide video (a recording started early);
+    ``dwell_of``: pose -> frames held, where not ``dwell``.
     """
     stems = tuple(sorted(p.stem for p in (capture / "boards" / "narrow").iterdir()))
     rng = np.random.default_rng(seed)
@@ -52,6 +57,7 @@ def write_board_videos(capture: Path, out_dir: Path, dwell: int = 15, transition
     writers = {}
     pose_of: list[int | None] = []
     blurred_frames: set[int] = set()
+    absent_frames: set[int] = set()
     angles = rng.uniform(0, 180, len(stems))
     for cam in ("narrow", "wide"):
         first = cv2.imread(str(next((capture / "boards" / cam).iterdir())), cv2.IMREAD_GRAYSCALE)
@@ -79,15 +85,19 @@ def write_board_videos(capture: Path, out_dir: Path, dwell: int = 15, transition
                                 cv2.IMREAD_GRAYSCALE).astype(np.float32) for cam in ("narrow", "wide")}
         if k in blurred:
             imgs = {cam: motion_blur(img, 13, angles[k]) for cam, img in imgs.items()}
+        if k in absent:
+            imgs = {cam: np.full_like(img, float(img.mean())) for cam, img in imgs.items()}
         return imgs
 
     cur = load(0)
     for k in range(len(stems)):
-        for _ in range(dwell):
+        for _ in range((dwell_of or {}).get(k, dwell)):
             frame = len(pose_of)
             pose_of.append(k)
             if k in blurred:
                 blurred_frames.add(frame)
+            if k in absent:
+                absent_frames.add(frame)
             for cam in ("narrow", "wide"):
                 writers[cam].write(noisy(cam, cur[cam]))
         nxt = load(k + 1) if k + 1 < len(stems) else None
@@ -102,7 +112,8 @@ def write_board_videos(capture: Path, out_dir: Path, dwell: int = 15, transition
             cur = nxt
     for wr in writers.values():
         wr.release()
-    return BoardVideo(paths["narrow"], paths["wide"], tuple(pose_of), frozenset(blurred_frames), stems)
+    return BoardVideo(paths["narrow"], paths["wide"], tuple(pose_of), frozenset(blurred_frames), stems,
+                      frozenset(absent_frames), fps)
 
 
 def write_code_video(path: Path, codes: Sequence[int], fps: float = 30.0, size: tuple[int, int] = (64, 48)

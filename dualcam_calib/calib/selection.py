@@ -143,6 +143,84 @@ def view_params(points: np.ndarray, image_size: tuple[int, int], ids: np.ndarray
     return np.array([x, y, size, skew, (1 + tilt[0]) / 2, (1 + tilt[1]) / 2])
 
 
+@dataclass(frozen=True)
+class BoardExtent:
+    """Where the whole board lies in an image, from the corners one detection found.
+
+    ``outline_px`` (4, 2): the board's outer edge (one square beyond the outer inner corners),
+    through the least-squares homography from the board's grid to the detected pixels (None
+    with fewer than 6 corners); ``cut``: the image sides the board reaches past, in reading
+    order; ``partial``: part of the board is outside the image (the outline crosses the border,
+    or the corners found lie against it while some are missing); ``larger_than_image``: the
+    outline is wider or taller than the image (too close: step back, not aside).
+    """
+
+    corners_seen: int
+    corners_total: int
+    outline_px: np.ndarray | None
+    cut: tuple[str, ...]
+    partial: bool
+    larger_than_image: bool
+
+
+_SIDES = ("top", "bottom", "left", "right")
+
+
+def board_extent(ids: np.ndarray, points: np.ndarray, spec: TargetSpec, image_size: tuple[int, int]
+                 ) -> BoardExtent:
+    """The board's extent in the image (see :class:`BoardExtent`) from one detection.
+
+    A ChArUco corner is found only with both markers beside it whole, so the corners of a board
+    cut by the frame stop about a square short of the border: their own distance to it says
+    little. The board's layout says more: the homography from the grid ids seen to their pixels
+    places every corner and the outer edge, seen or not [Hartley & Zisserman, 2nd ed., 4.1].
+    """
+    cols, rows = _grid_shape(spec)
+    total = cols * rows
+    w, h = image_size
+    n = int(ids.size)
+    if n == 0:
+        return BoardExtent(0, total, None, (), False, False)
+    # the local size of a square (px): the detected corners' median nearest-neighbour distance
+    if n >= 2:
+        d = np.linalg.norm(points[:, None, :] - points[None, :, :], axis=2)
+        np.fill_diagonal(d, np.inf)
+        square_px = float(np.median(d.min(axis=1)))
+    else:
+        square_px = 0.0
+    cut: set[str] = set()
+    outline = None
+    grid = np.stack([ids % cols, ids // cols], axis=1).astype(np.float64)
+    if n >= 6 and np.ptp(grid[:, 0]) > 0 and np.ptp(grid[:, 1]) > 0:  # not all on one line
+        H, _ = cv2.findHomography(grid, points, 0)
+        if H is not None and np.all(np.isfinite(H)):
+            # corner (0, 0) is one square in from the board's edge on every side
+            edge = np.array([[-1.0, -1.0], [cols, -1.0], [cols, rows], [-1.0, rows]])
+            q = np.c_[edge, np.ones(4)] @ H.T
+            if np.all(q[:, 2] > 0):
+                outline = q[:, :2] / q[:, 2:]
+    tol = 0.3 * square_px  # the outline's own uncertainty, extrapolated from the corners seen
+    if outline is not None:
+        x, y = outline[:, 0], outline[:, 1]
+        for side, out in zip(_SIDES, (y < -0.5 - tol, y > h - 0.5 + tol, x < -0.5 - tol,
+                                      x > w - 0.5 + tol), strict=True):
+            if out.any():
+                cut.add(side)
+    elif n < total:
+        # too few corners to place the board by: the corners found against the border, within
+        # the square or two a ChArUco board loses there
+        near = 1.5 * square_px
+        x, y = points[:, 0], points[:, 1]
+        for side, close in zip(_SIDES, (y.min() < near, y.max() > h - 1 - near, x.min() < near,
+                                        x.max() > w - 1 - near), strict=True):
+            if close:
+                cut.add(side)
+    big = bool(outline is not None and (np.ptp(outline[:, 0]) > w or np.ptp(outline[:, 1]) > h))
+    # a few corners of many, and nothing to place them by: part of a board
+    partial = bool(cut) or (outline is None and n < total)
+    return BoardExtent(n, total, outline, tuple(s for s in _SIDES if s in cut), partial, big)
+
+
 def _homography_jacobian(H: np.ndarray, p: np.ndarray) -> np.ndarray:
     """d(H p) / dp at p (2, 2)."""
     q = H @ np.array([p[0], p[1], 1.0])
@@ -161,8 +239,8 @@ class _CameraState:
         self.ids.append(ids.copy())
 
 
-def _motion_px(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], frames: int,
-               min_common: int) -> float | None:
+def corner_motion_px(a: tuple[np.ndarray, np.ndarray], b: tuple[np.ndarray, np.ndarray], frames: int,
+                     min_common: int) -> float | None:
     """Median motion (px per frame) of the corners two detections share; None if too few."""
     common, ia, ib = np.intersect1d(a[0], b[0], return_indices=True)
     if common.size < min_common:
@@ -178,7 +256,7 @@ def _board_verdict(state: _CameraState, frame: int, grey: np.ndarray,
     if ids.size < sel.min_corners:
         return "no target", None
     # stillness from this frame to the next processed one: the first frame of a pause counts
-    motion = _motion_px(det, after, gap, sel.min_corners // 2) if after is not None else None
+    motion = corner_motion_px(det, after, gap, sel.min_corners // 2) if after is not None else None
     if motion is None:
         return "motion unknown", None
     if motion > sel.max_motion_px:
@@ -311,6 +389,23 @@ class BoardSelector:
             labels[cam] = label
         self.log.append((i, labels["narrow"], labels["wide"]))
         return i, labels
+
+    def undo_last(self) -> tuple[int, tuple[str, ...]] | None:
+        """Forget the newest instant kept (not a seeded view): (its frame, the cameras that kept
+        it), or None when nothing was kept. Novelty, coverage and the bars no longer count it;
+        the log and the reasons keep it (it was kept, then dropped)."""
+        last = [k[-1] for k in self.kept.values() if k]
+        if not last:
+            return None
+        frame = max(last)
+        cams = tuple(c for c in CAMERAS if self.kept[c] and self.kept[c][-1] == frame)
+        for c in cams:
+            self.kept[c].pop()
+            st = self.states[c]  # the newest entry of each camera is that frame's: undone in order
+            st.kept.pop()
+            st.corners.pop()
+            st.ids.pop()
+        return frame, cams
 
     def coverage(self, cam: str, image_size: tuple[int, int], grid: tuple[int, int] = (6, 8)
                  ) -> dict[str, Any]:

@@ -15,6 +15,7 @@ from .common import (
     _fail,
     _out,
     _progress,
+    _warn,
     app,
 )
 
@@ -210,7 +211,11 @@ def capture(
     out: Annotated[Path, typer.Option(help="Capture folder to keep views in (resumed when it "
                                            "holds some).")],
     rig: RigOption = None,
-    port: Annotated[int, typer.Option(help="Port of the page on 127.0.0.1 (0: any free one).")] = 8765,
+    port: Annotated[int, typer.Option(help="Port of the page (0: any free one).")] = 8765,
+    host: Annotated[str, typer.Option(help="Address to serve the page on (default the loopback; a "
+                                           "tablet's network: this machine's address on it). The "
+                                           "page's address carries a token either way.")
+                    ] = "127.0.0.1",
     pair_by: PairByOption = "index",
     offset_frames: OffsetFramesOption = 0,
     offset_ms: OffsetMsOption = 0.0,
@@ -225,101 +230,72 @@ def capture(
     max_seconds: Annotated[float | None, typer.Option(help="Stop after this many seconds.")] = None,
     max_views: Annotated[int | None, typer.Option(
         help="Stop once both cameras hold this many views (and keep no more).")] = None,
+    mirror: Annotated[bool, typer.Option("--mirror", help="Mirror the previews, and say left and "
+                                                          "right as the person holding the board, "
+                                                          "facing the cameras, sees them.")] = False,
     outputs: Annotated[Path, typer.Option(help="Where the page's Calibrate writes "
                                                "(<outputs>/<rig>/<UTC time>/).")] = Path("outputs"),
     cache: Annotated[Path | None, typer.Option(help="Detection cache folder.")] = None,
     no_cache: Annotated[bool, typer.Option("--no-cache", help="Do not read or write the cache.")] = False,
-    stay: Annotated[bool, typer.Option("--stay", help="Keep the page up after the capture ends "
-                                                      "(until Ctrl-C or the page's Stop).")] = False,
+    stay: Annotated[bool | None, typer.Option(
+        "--stay/--no-stay", help="Keep the page up after the capture ends (default: only when a "
+                                 "recording ends or a camera fails), until the page's Close, "
+                                 "Ctrl-C or SIGTERM.")] = None,
 ) -> None:
-    """Capture board views live, with a page on localhost saying what the rig still needs.
+    """Capture board views live, with a page saying what the rig still needs.
 
     Frames are kept by extract's rules and written into OUT/boards/ as they are kept; Ctrl-C,
-    --max-seconds, --max-views, the page's Stop or the end of a recording stop the run and
-    leave a valid capture. The page's Calibrate runs calibrate on the capture so far.
+    SIGTERM, --max-seconds, --max-views, the page's Stop or the end of a recording stop the run
+    and leave a valid capture. The page's Calibrate runs calibrate on the capture so far.
     """
-    import threading
-
     from ..calib.selection import BoardSelection
     from ..io.video import Pairing, open_source
-    from ..pipeline.live import (
-        CaptureOptions,
-        LiveStatus,
-        calibrate_capture,
-        empty_corners,
-        prepare_capture,
-        run_capture,
-    )
-    from ..report.live_page import PageBackend, PageServer
+    from ..pipeline.capture_session import CaptureSession, SessionOptions
+    from ..pipeline.hints import empty_corners
+    from ..pipeline.live import CaptureOptions, LiveStatus
+
+    def say(line: str) -> None:
+        _err.print(line, highlight=False, soft_wrap=True)
 
     try:
         sel = BoardSelection(stride=stride, max_blur_px=max_blur_px, max_motion_px=max_motion_px,
                              novelty=novelty, **({"max_views": max_views} if max_views else {}))
         opt = CaptureOptions(pairing=Pairing(pair_by, offset_frames, offset_ms), selection=sel,
-                             max_seconds=max_seconds, max_views=max_views, replay_speed=speed)
+                             max_seconds=max_seconds, max_views=max_views, replay_speed=speed,
+                             mirror=mirror)
+        sopt = SessionOptions(port=port, host=host, outputs=outputs,
+                              cache_dir=_cache_dir(cache, no_cache), stay=stay)
         src_n, src_w = open_source(narrow, fps), open_source(wide, fps)
-        rig_cfg = prepare_capture(out, rig)
-        cache_dir = _cache_dir(cache, no_cache)
-        status = LiveStatus(out, rig_cfg.target, opt.goals)
-        stop, leave = threading.Event(), threading.Event()
-        worker: list[threading.Thread] = []
+        with CaptureSession(src_n, src_w, out, rig, opt, sopt, say) as session, _progress() as bar:
+            task = bar.add_task("capture", total=None, item="")
+            last_hint, warned = [""], []
 
-        def start_calibration() -> dict:
-            if any(t.is_alive() for t in worker):
-                return {"started": False, "why": "a calibration is running"}
-            t = threading.Thread(target=calibrate_capture, name="dualcam-calibrate", daemon=True,
-                                 args=(status, outputs, cache_dir, lambda m: _err.print(m, highlight=False)))
-            worker[:] = [t]
-            t.start()
-            return {"started": True}
+            def served(url: str) -> None:
+                bar.console.print(f"capture page: {url}  (Ctrl-C stops and keeps what was kept)",
+                                  highlight=False, soft_wrap=True)
 
-        def stop_capture() -> dict:
-            if stop.is_set() or status.phase == "ended":
-                leave.set()  # --stay: the second Stop (or one after the end) closes the page
-            stop.set()
-            return {"stopping": True}
+            def update(st: LiveStatus) -> None:
+                d = st.data()
+                cams = ", ".join(f"{c} {d['views'][c]} ({4 - len(empty_corners(cd['coverage']['grid']))}"
+                                 "/4 corners)" for c, cd in d["cameras"].items())
+                bar.update(task, completed=d["frames_read"], item=f"{cams}, {d['shared_instants']} shared")
+                if d["hint"]["text"] != last_hint[0] and d["running"]:
+                    last_hint[0] = d["hint"]["text"]
+                    bar.console.print(f"hint: {last_hint[0]}", highlight=False)
+                slow = d["realtime_x"]
+                if speed > 0 and slow is not None and slow < 0.9 * speed and d["elapsed_s"] > 5 \
+                        and not warned:
+                    warned.append(1)  # once: a machine too slow for the recording's own rate
+                    _warn(f"the replay runs at {slow:.2f}x the recording's time (asked: {speed:g}x): this "
+                          "machine looks at fewer pairs than a live camera would give")
 
-        def calibration_file(name: str) -> Path | None:
-            from ..pipeline.calibrate import OUTPUT_FILES
-
-            folder = status.calibration.get("folder")
-            return Path(folder) / name if folder and name in OUTPUT_FILES else None
-
-        backend = PageBackend(status.data, status.preview,
-                              {"calibrate": start_calibration, "stop": stop_capture}, calibration_file)
-        with PageServer(backend, port) as server:
-            _out.print(f"capture page: {server.url}  (Ctrl-C stops and keeps what was kept)")
-            with _progress() as bar:
-                task = bar.add_task("capture", total=None, item="")
-                last_hint = [""]
-
-                def update(st: LiveStatus) -> None:
-                    d = st.data()
-                    cams = ", ".join(f"{c} {d['views'][c]} ({4 - len(empty_corners(cd['coverage']['grid']))}"
-                                     "/4 corners)" for c, cd in d["cameras"].items())
-                    bar.update(task, completed=d["frames_read"],
-                               item=f"{cams}, {d['shared_instants']} shared")
-                    if d["hint"]["text"] != last_hint[0] and d["running"]:
-                        last_hint[0] = d["hint"]["text"]
-                        bar.console.print(f"hint: {last_hint[0]}", highlight=False)
-
-                result = run_capture(src_n, src_w, out, rig_cfg, opt, status, stop, cache_dir, update)
-            for t in worker:  # a calibration started from the page finishes (and shows) first
-                if t.is_alive():
-                    _out.print("waiting for the calibration started from the page ...")
-                t.join()
-            if stay:
-                _out.print(f"capture ended ({result.stop_reason}); the page stays up at {server.url} "
-                           "(Ctrl-C or the page's Stop to leave)", highlight=False)
-                while not leave.wait(0.2):
-                    pass
-                for t in worker:
-                    t.join()
+            done = session.run(update, served)
     except DualcamError as exc:
         _fail(exc)
     except KeyboardInterrupt:  # before the capture began, or while waiting for a calibration
         _err.print("interrupted: the views kept so far stay in the capture", highlight=False)
         raise typer.Exit(130) from None
+    result = done.capture
     rep = result.report
     table = Table("camera", "views", "of which resumed", "corners covered")
     for cam in ("narrow", "wide"):
@@ -328,8 +304,12 @@ def capture(
     _out.print(table)
     _out.print(f"{result.stop_reason}; {rep['shared_instants']} shared instants; wrote {out}",
                highlight=False)
+    if rep["still_needed"]:
+        _out.print("still needed: " + "; ".join(rep["still_needed"]), highlight=False, soft_wrap=True)
     if result.error:
         _err.print(f"[bold red]error:[/] {result.error}", highlight=False, soft_wrap=True)
         raise typer.Exit(2)
     if result.stop_reason.startswith("interrupted"):
         raise typer.Exit(130)
+    if result.stop_reason.startswith("terminated"):
+        raise typer.Exit(143)

@@ -295,6 +295,20 @@ def remove_stale_temporaries(path: Path) -> list[Path]:
     return removed
 
 
+def remove_stale_temporaries_in(folder: Path) -> list[Path]:
+    """:func:`remove_stale_temporaries` for every file of ``folder`` (whose writer's lock the
+    caller holds): the temporaries of any name this module made there."""
+    pattern = re.compile(r"^\..+\.(?:[A-Za-z0-9_]{8}\.tmp|old-[0-9a-f]{8})$")
+    removed = []
+    with contextlib.suppress(OSError):
+        for entry in folder.iterdir():
+            if pattern.match(entry.name) and entry.is_file() and not entry.is_symlink():
+                with contextlib.suppress(OSError):
+                    entry.unlink()
+                    removed.append(entry)
+    return removed
+
+
 def _holder(lock: Path) -> str:
     with contextlib.suppress(OSError, ValueError):
         pid = int(lock.read_text().split()[0])

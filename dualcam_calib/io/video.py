@@ -88,18 +88,25 @@ def _check_rates(narrow: tuple[str, float], wide: tuple[str, float], pairing: Pa
                            "(re-encode one, or record both at one rate)", where)
 
 
+def _check_lengths(narrow: tuple[str, int], wide: tuple[str, int], pairing: Pairing,
+                   where: str | Path) -> int:
+    """By index, the two streams' (name, frame count) agree once offset; returns the pair count."""
+    (n_name, n_frames), (w_name, w_frames) = narrow, wide
+    if pairing.by == "index":
+        if w_frames - pairing.offset_frames != n_frames:
+            raise CaptureError(
+                f"lengths differ: {n_name} has {n_frames} frames, {w_name} {w_frames} (offset "
+                f"{pairing.offset_frames}); trim the recordings or give --offset-frames / "
+                "--pair-by timestamp", where)
+        return n_frames
+    return min(n_frames, w_frames)
+
+
 def check_streams(narrow: VideoInfo, wide: VideoInfo, pairing: Pairing) -> int:
     """Same frame rate, and (by index) the same length once offset; returns the pair count."""
     _check_rates((narrow.path.name, narrow.fps), (wide.path.name, wide.fps), pairing, wide.path)
-    if pairing.by == "index":
-        n_w = wide.frames - pairing.offset_frames
-        if n_w != narrow.frames:
-            raise CaptureError(
-                f"lengths differ: {narrow.path.name} has {narrow.frames} frames, {wide.path.name} "
-                f"{wide.frames} (offset {pairing.offset_frames}); trim the recordings or give "
-                "--offset-frames / --pair-by timestamp", wide.path)
-        return narrow.frames
-    return min(narrow.frames, wide.frames)
+    return _check_lengths((narrow.path.name, narrow.frames), (wide.path.name, wide.frames), pairing,
+                          wide.path)
 
 
 def _frames(path: Path) -> Iterator[tuple[int, float, np.ndarray]]:
@@ -166,6 +173,7 @@ class FrameSource:
     device: int | str | None = None  # index or /dev/videoN
     fps: float = 30.0  # the video's own rate; for a folder, the replay rate
     files: tuple[Path, ...] = ()  # a folder's images, in name order
+    frames: int = 0  # a recording's frame count (a folder's image count); 0 for a device
 
     @property
     def live(self) -> bool:
@@ -194,11 +202,11 @@ def open_source(spec: str | Path, fps: float = 30.0) -> FrameSource:
                              and p.suffix.lower() in IMAGE_SUFFIXES))
         if not files:
             raise CaptureError("no images (.png, .jpg) to replay", path)
-        return FrameSource(text, "folder", path=path, fps=fps, files=files)
+        return FrameSource(text, "folder", path=path, fps=fps, files=files, frames=len(files))
     if not path.exists():
         raise CaptureError("not a camera device, a video file or a folder of images", path)
     info = probe_video(path)
-    return FrameSource(text, "video", path=path, fps=info.fps)
+    return FrameSource(text, "video", path=path, fps=info.fps, frames=info.frames)
 
 
 def source_frames(src: FrameSource) -> Frames:
@@ -284,18 +292,28 @@ class LivePairs:
             cap.release()
 
 
-def source_pairs(narrow: FrameSource, wide: FrameSource, pairing: Pairing
-                 ) -> tuple[Iterator[tuple[int, Any, Any]], Any]:
-    """(pairs, close) of two sources: files and folders paired as ``extract`` pairs videos
-    (every pair, in order), devices in lockstep (the newest pair, by index and offset only)."""
-    live = narrow.live or wide.live
-    if live:
+def check_sources(narrow: FrameSource, wide: FrameSource, pairing: Pairing) -> None:
+    """Whether two sources can be paired, before anything is read: two devices (by index), or
+    two recordings or folders with one frame rate and, by index, one length once offset (the
+    check ``extract`` makes of its videos)."""
+    if narrow.live or wide.live:
         if not (narrow.live and wide.live):
             raise CaptureError("give two camera devices, or two recordings: a live camera cannot be "
                                "paired with a recording", wide.spec if narrow.live else narrow.spec)
         if pairing.by != "index":
             raise CaptureError("camera devices are paired as grabbed (--pair-by index)", narrow.spec)
+        return
+    _check_rates((narrow.name, narrow.fps), (wide.name, wide.fps), pairing, wide.spec)
+    _check_lengths((narrow.name, narrow.frames), (wide.name, wide.frames), pairing, wide.spec)
+
+
+def source_pairs(narrow: FrameSource, wide: FrameSource, pairing: Pairing
+                 ) -> tuple[Iterator[tuple[int, Any, Any]], Any]:
+    """(pairs, close) of two sources (:func:`check_sources` first): files and folders paired
+    as ``extract`` pairs videos (every pair, in order), devices in lockstep (the newest pair, by
+    index and offset only)."""
+    check_sources(narrow, wide, pairing)
+    if narrow.live:
         lp = LivePairs(narrow, wide, pairing.offset_frames)
         return lp.pairs(), lp.close
-    _check_rates((narrow.name, narrow.fps), (wide.name, wide.fps), pairing, wide.spec)
     return pair_streams(source_frames(narrow), source_frames(wide), pairing, narrow.fps), lambda: None

@@ -5,14 +5,15 @@ in both (side by side), and hands every ``stride``-th pair to the one board sele
 ``extract`` uses (:class:`~..calib.selection.BoardSelector`): kept images are written into
 ``CAPTURE/boards/<camera>/`` as they are kept, each file atomically, so the capture is valid at
 any moment (Ctrl-C included). A capture already holding board views is resumed: its views are
-detected once and seeded into the selector, so novelty and coverage count them.
+detected once and seeded into the selector, so novelty and coverage count them; what a killed
+write left there is removed first. :func:`undo_last_view` moves the newest kept view aside into
+``CAPTURE/undone/`` (never deletes it).
 
 What the person holding the board sees is :class:`LiveStatus` (plain data, served as JSON to
-the page of :mod:`..report.live_page`) and one hint at a time from :func:`next_hint`, derived
-from what the calibration still lacks, in a fixed order: a board at all, stillness, instants
-both cameras share, the narrow camera seeing the whole board, the image corners of each camera
-(the calibration's own coverage grid), the spread of the views (ROS's x / y / size / skew bars
-and our two tilt directions), and the number of views.
+the page of :mod:`..report.live_page`), with one hint at a time from the newest look of each
+camera (:mod:`.hints`) and a preview per camera with the guidance drawn on it
+(:mod:`..report.live_preview`). Times are the sources' own: a recording's frame times (so a
+replay at any speed gets the hints it would get live), a camera's clock.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import re
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,15 +34,20 @@ import numpy as np
 
 from ..calib.analysis import COVERAGE_GRID
 from ..calib.detect import detect_file
+from ..calib.intrinsics import IntrinsicsOptions
 from ..calib.selection import PARAM_NAMES, BoardSelection, BoardSelector, detect_pair
-from ..errors import CaptureError, DualcamError, OutputExistsError
-from ..io.capture import CAMERAS, RIG_FILE, RigConfig, load_capture, load_rig, rig_to_text, scan_images
-from ..io.fileio import atomic_write_bytes, atomic_write_text, lock_new_folder, lock_outputs, utc_stamp
+from ..errors import CaptureError, OutputError, OutputExistsError
+from ..io.capture import CAMERAS, RIG_FILE, RigConfig, load_rig, rig_to_text, scan_images
+from ..io.fileio import atomic_write_bytes, atomic_write_text, lock_outputs, remove_stale_temporaries_in
 from ..io.targets import TargetSpec
 from ..io.video import FrameSource, Pairing, source_pairs
+from ..report.live_preview import PreviewGuide, PreviewPainter
+from .hints import HintEngine, HintTiming, Look, empty_corners, look_at, next_hint, progress_needs
 
 REPORT_FILE = "capture.json"
+UNDONE = "undone"  # CAPTURE/undone/boards/<camera>/: views dropped from the page, kept aside
 _RUN = re.compile(r"^r(\d+)-")
+KEPT_FLASH_S = 1.5  # how long a preview shows "kept" (wall clock: what the eye needs)
 
 
 @dataclass(frozen=True)
@@ -55,16 +61,19 @@ class CaptureGoals:
 
 @dataclass(frozen=True)
 class CaptureOptions:
-    """How a live capture runs; ``max_views``: stop once both cameras hold that many views."""
+    """How a live capture runs; ``max_views``: stop once both cameras hold that many views;
+    ``mirror``: previews and directions as the holder, facing the cameras, sees them."""
 
     pairing: Pairing = field(default_factory=Pairing)
     selection: BoardSelection = field(default_factory=BoardSelection)
     goals: CaptureGoals = field(default_factory=CaptureGoals)
+    timing: HintTiming = field(default_factory=HintTiming)
     max_seconds: float | None = None
     max_views: int | None = None
     replay_speed: float = 0.0  # recordings: 1 = their own frame rate, 0 = as fast as they go
     preview_width: int = 640
     jpeg_quality: int = 70
+    mirror: bool = False
 
     def __post_init__(self) -> None:
         if self.max_seconds is not None and not self.max_seconds > 0:
@@ -77,97 +86,26 @@ class CaptureOptions:
             raise CaptureError("preview width must be 64-4096 px and JPEG quality 10-100")
 
 
-# ------------------------------------------------------------------ hints
-_CORNER_NAMES = {(0, 0): "top-left", (0, 1): "top-right", (1, 0): "bottom-left", (1, 1): "bottom-right"}
+class Stop:
+    """A stop request and its reason (the first one given wins)."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self.reason = ""
+
+    def set(self, reason: str = "stopped from the page") -> None:
+        if not self._event.is_set():
+            self.reason = reason
+            self._event.set()
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+    def wait(self, timeout: float) -> bool:
+        return self._event.wait(timeout)
 
 
-def empty_corners(grid: list[list[int]]) -> list[str]:
-    """The image corners (each its 2 x 2 block of cells, as the calibration's coverage check
-    reads them) without observations, in reading order."""
-    g = np.asarray(grid)
-    blocks = {(0, 0): g[:2, :2], (0, 1): g[:2, -2:], (1, 0): g[-2:, :2], (1, 1): g[-2:, -2:]}
-    return [name for key, name in _CORNER_NAMES.items() if blocks[key].sum() == 0]
-
-
-def emptiest_corner(grid: list[list[int]]) -> str | None:
-    """The first image corner without observations (:func:`empty_corners`), or None."""
-    empty = empty_corners(grid)
-    return empty[0] if empty else None
-
-
-def _range_m(cam: dict[str, Any]) -> str:
-    d = cam.get("distance_m")
-    if not d:
-        return ""
-    lo, hi = d
-    digits = 0 if lo >= 3 else 1
-    return f" to {lo:.{digits}f}-{hi:.{digits}f} m"
-
-
-_BAR_HINTS = {
-    "x": "move the board across the view, from the left edge to the right",
-    "y": "move the board up and down, from the top edge to the bottom",
-    "size": "vary the distance: some views close, some farther away",
-    "skew": "turn the board about its centre, like a diamond",
-    "tilt_x": "turn the board to face left, then right",
-    "tilt_y": "tilt the board forward, then back",
-}
-
-
-def next_hint(status: dict[str, Any]) -> dict[str, str]:
-    """One plain-language hint ``{"key", "camera", "text"}`` from a status (see the module
-    docstring for the order); ``status`` is :meth:`LiveStatus.data`'s shape."""
-    cams, goals = status["cameras"], status["goals"]
-    recent = {c: cams[c]["recent"] for c in CAMERAS}
-    seen = {c: [r for r in recent[c] if r not in ("no target", "unreadable")] for c in CAMERAS}
-    views = {c: cams[c]["views"] for c in CAMERAS}
-    enough = all(views[c] >= goals["views"] for c in CAMERAS)
-    # the last three looks of both cameras found no board (a finished capture may rest)
-    if not enough and all(len(recent[c]) >= 3 and not any(r in seen[c] for r in recent[c][-3:])
-                          for c in CAMERAS):
-        return {"key": "no_board", "camera": "both",
-                "text": "hold the board up in front of the rig, facing both cameras"}
-    for c in CAMERAS:
-        # a board on its way to the next pose moves: only a board that stays unusable for
-        # most of the last looks asks for stillness
-        shaky = [r for r in recent[c][-4:] if r in ("moving", "blurred", "motion unknown")]
-        if len(shaky) >= 3:
-            extra = " (the board is blurred: more light helps)" if shaky[-1] == "blurred" else ""
-            return {"key": "hold_still", "camera": c, "text": f"{c} camera: hold still{extra}"}
-    shared = status["shared_instants"]
-    if shared < goals["shared"] and max(views.values()) >= 5 and shared < 0.5 * max(views.values()):
-        return {"key": "shared", "camera": "both",
-                "text": f"both cameras: hold the board where both see it, in the middle of the "
-                        f"narrow view{_range_m(cams['narrow'])} ({shared} of {goals['shared']} "
-                        "shared instants)"}
-    n = cams["narrow"]
-    if n["cut_by_frame"] or ("no target" in recent["narrow"][-2:] and seen["wide"][-2:]
-                             and views["narrow"] < goals["views"]):
-        return {"key": "narrow_step_back", "camera": "narrow",
-                "text": f"narrow camera: step back{_range_m(n) or ' (about 1.5x farther)'} so the "
-                        "whole board is in view"}
-    for c, how in (("wide", "bring the board closer, into the {} corner"),
-                   ("narrow", "move the board into the {} corner of the narrow view")):
-        corner = emptiest_corner(cams[c]["coverage"]["grid"])
-        if corner is not None and views[c] >= 3:
-            return {"key": f"{c}_corner", "camera": c, "text": f"{c} camera: {how.format(corner)}"}
-    for c in CAMERAS:
-        bars = cams[c]["bars"]
-        low = min(PARAM_NAMES, key=lambda k: bars[k])
-        if bars[low] < goals["bars"] and views[c] >= 3:
-            text = _BAR_HINTS[low]
-            if c == "narrow" and low == "size" and _range_m(n):
-                text = f"vary the distance{_range_m(n)}"
-            return {"key": f"{c}_{low}", "camera": c, "text": f"{c} camera: {text}"}
-    for c in CAMERAS:
-        if views[c] < goals["views"]:
-            return {"key": f"{c}_views", "camera": c,
-                    "text": f"{c} camera: keep moving the board to new places ({views[c]} of "
-                            f"{goals['views']} views)"}
-    return {"key": "done", "camera": "both",
-            "text": "enough views in both cameras: press Calibrate (or keep adding views)"}
-
-
+# ------------------------------------------------------------------ distances for the hints
 def focal_estimate_px(views: list[tuple[np.ndarray, np.ndarray]], spec: TargetSpec,
                       image_size: tuple[int, int]) -> float | None:
     """A pinhole focal length from the views kept so far (principal point at the centre, no
@@ -204,11 +142,11 @@ def whole_board_distance_m(focal_px: float, spec: TargetSpec, image_size: tuple[
 class _CameraLive:
     size: tuple[int, int] | None = None
     views: int = 0
-    recent: deque = field(default_factory=lambda: deque(maxlen=8))
-    corners_seen: int = 0
-    cut: deque = field(default_factory=lambda: deque(maxlen=3))  # board cut by the frame, per look
+    look: Look | None = None
     focal_px: float | None = None
     views_since_focal: int = 0
+    kept_at: float = -1e9  # wall clock of the newest keep (the preview's flash)
+    last_verdict: str = ""
 
 
 _NO_COVERAGE = {"grid": np.zeros(COVERAGE_GRID, int).tolist(), "corners_covered": False,
@@ -218,14 +156,18 @@ _NO_COVERAGE = {"grid": np.zeros(COVERAGE_GRID, int).tolist(), "corners_covered"
 class LiveStatus:
     """What the page and the terminal show, updated by the capture loop (thread-safe)."""
 
-    def __init__(self, capture: Path, spec: TargetSpec, goals: CaptureGoals) -> None:
-        self.capture, self.spec, self.goals = capture, spec, goals
+    def __init__(self, capture: Path, spec: TargetSpec, goals: CaptureGoals,
+                 timing: HintTiming | None = None, mirror: bool = False, scene_pairs: int = 0) -> None:
+        self.capture, self.spec, self.goals, self.mirror = capture, spec, goals, mirror
+        self.scene_pairs = scene_pairs
         self.lock = threading.Lock()
         self.cams = {c: _CameraLive() for c in CAMERAS}
         self.stems: dict[str, set[str]] = {c: set() for c in CAMERAS}
         self.frames_read = self.frames_looked_at = 0
         self.resumed_views = {c: 0 for c in CAMERAS}
         self.started = time.monotonic()
+        self.source_time_s = 0.0
+        self.realtime_x: float | None = None  # a recording's time over the wall clock's, so far
         self.rate_window: deque = deque(maxlen=20)
         self.latency_ms: deque = deque(maxlen=20)
         self.previews: dict[str, tuple[int, bytes]] = {}
@@ -233,9 +175,15 @@ class LiveStatus:
         self.running = True
         self.phase = "starting"  # "resuming" (detecting the views already there), "capturing", "ended"
         self.ended = ""
+        self.end: dict[str, Any] = {}  # how it ended: reason, the camera concerned, the error
         self.calibration: dict[str, Any] = {"state": "idle"}
         self.selector: BoardSelector | None = None
+        self.run_prefix = ""
         self.skipped: dict[str, int] = {c: 0 for c in CAMERAS}
+        self.undone: list[dict[str, Any]] = []
+        self.engine = HintEngine(timing, mirror)
+        self.hint: dict[str, Any] | None = None
+        self.painters = {c: PreviewPainter() for c in CAMERAS}
 
     def data(self) -> dict[str, Any]:
         with self.lock:
@@ -250,25 +198,32 @@ class LiveStatus:
                     if st.focal_px and st.size else None)
             bars = sel.progress(c) if sel else dict.fromkeys(PARAM_NAMES, 0.0)
             cams[c] = {"views": st.views, "image_size": list(st.size) if st.size else None,
-                       "coverage": cov, "bars": bars,
-                       "recent": list(st.recent), "last": st.recent[-1] if st.recent else "",
-                       "corners_seen": st.corners_seen, "cut_by_frame": sum(st.cut) >= 2,
-                       "focal_px": st.focal_px, "distance_m": list(dist) if dist else None,
+                       "coverage": cov, "bars": bars, "look": st.look.data() if st.look else None,
+                       "last_verdict": st.last_verdict, "focal_px": st.focal_px,
+                       "distance_m": list(dist) if dist else None,
                        "reasons": dict(sel.reasons[c]) if sel else {},
-                       "resumed_views": self.resumed_views[c], "unreadable_frames": self.skipped[c]}
+                       "resumed_views": self.resumed_views[c], "unreadable_frames": self.skipped[c],
+                       "kept_s_ago": round(time.monotonic() - st.kept_at, 2)}
         t = self.rate_window
         rate = (len(t) - 1) / (t[-1] - t[0]) if len(t) >= 2 and t[-1] > t[0] else 0.0
         out = {"capture": str(self.capture), "running": self.running, "phase": self.phase,
-               "ended": self.ended,
-               "elapsed_s": round(time.monotonic() - self.started, 3), "frames_read": self.frames_read,
+               "ended": self.ended, "end": dict(self.end), "mirror": self.mirror,
+               "elapsed_s": round(time.monotonic() - self.started, 3), "source_time_s": self.source_time_s,
+               "realtime_x": self.realtime_x,
+               "frames_read": self.frames_read,
                "frames_looked_at": self.frames_looked_at, "pairs_per_s": round(rate, 2),
                "latency_ms": round(float(np.median(self.latency_ms)), 1) if self.latency_ms else None,
                "views": {c: self.cams[c].views for c in CAMERAS},
                "shared_instants": len(self.stems["narrow"] & self.stems["wide"]),
                "cameras": cams, "preview_seq": self.preview_seq,
                "goals": {"views": self.goals.views, "shared": self.goals.shared, "bars": self.goals.bars},
-               "calibration": dict(self.calibration)}
-        out["hint"] = next_hint(out)
+               "calibration": dict(self.calibration), "undone": len(self.undone),
+               "situation": self.engine.situation()}
+        out["still_needed"] = progress_needs(out, self.mirror)
+        out["calibrate_needs"] = calibrate_needs(out, self.scene_pairs)
+        # while running, the steady hint of the newest look; once ended, what is still needed
+        out["hint"] = (self.hint if self.running and self.hint is not None
+                       else next_hint({**out, "situation": {"kind": "progress"}}, self.mirror))
         return out
 
     def preview(self, cam: str) -> bytes | None:
@@ -277,23 +232,66 @@ class LiveStatus:
         return p[1] if p else None
 
 
-def draw_preview(grey: np.ndarray | None, ids: np.ndarray, points: np.ndarray, width: int, quality: int,
-                 kept: bool) -> bytes:
-    """A small JPEG of the frame with the detected corners drawn (orange), framed in green when
-    the camera's last verdict kept a view (the verdict on a pair comes with the next look)."""
-    if grey is None:
-        grey = np.zeros((360, 640), np.uint8)
-    scale = width / grey.shape[1]
-    small = cv2.resize(grey, (width, max(1, round(grey.shape[0] * scale))), interpolation=cv2.INTER_AREA)
-    img = cv2.cvtColor(small, cv2.COLOR_GRAY2BGR)
-    for x, y in points * scale:
-        cv2.circle(img, (round(float(x)), round(float(y))), 3, (0, 160, 255), -1, cv2.LINE_AA)
-    if kept:
-        cv2.rectangle(img, (2, 2), (img.shape[1] - 3, img.shape[0] - 3), (60, 200, 60), 5)
-    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise CaptureError("could not encode a preview image")
-    return buf.tobytes()
+def calibrate_needs(status: dict[str, Any], scene_pairs: int) -> dict[str, Any]:
+    """What ``calibrate`` needs of the capture so far, said before the click: the views per
+    camera (4, the solver's minimum), and the scene pairs or, without them (boards only: the
+    homography from the extrinsics), 3 instants both cameras share."""
+    least = IntrinsicsOptions().min_views
+    views, shared = status["views"], status["shared_instants"]
+    missing = [f"{least - views[c]} more {c} view{'s' if least - views[c] > 1 else ''}"
+               for c in CAMERAS if views[c] < least]
+    mode = f"{scene_pairs} scene pair{'s' if scene_pairs != 1 else ''}" if scene_pairs else "boards only"
+    if not scene_pairs and shared < 3:
+        missing.append(f"{3 - shared} more shared instant{'s' if 3 - shared > 1 else ''} (boards only: "
+                       "the homography comes from the extrinsics)")
+    have = f"{views['narrow']} narrow + {views['wide']} wide views, {shared} shared instants, {mode}"
+    return {"ready": not missing, "mode": mode, "missing": missing,
+            "text": f"ready: {have}" if not missing else "needs " + "; ".join(missing) + f" (now {have})"}
+
+
+# ------------------------------------------------------------------ the capture folder
+def check_rig(out: Path, rig: Path | None) -> RigConfig:
+    """The rig of CAPTURE ``out``: ``rig`` (a different rig.yaml already there is refused: its
+    views were taken with another target), or ``out/rig.yaml`` as it is. Writes nothing
+    (:func:`write_rig` does, once the sources and the page are up)."""
+    existing = out / RIG_FILE
+    if rig is None:
+        if not existing.is_file():
+            raise CaptureError("no rig.yaml: give --rig (the rig's name and target)", existing)
+        return load_rig(existing)
+    cfg = load_rig(rig)
+    if existing.is_file() and load_rig(existing) != cfg:
+        raise OutputExistsError("a different rig.yaml is already there (its views were taken "
+                                "for another rig or target): give a new CAPTURE", existing)
+    return cfg
+
+
+def write_rig(out: Path, cfg: RigConfig) -> None:
+    """``out/rig.yaml`` from ``cfg`` unless it is there already (:func:`check_rig` compared it)."""
+    if not (out / RIG_FILE).is_file():
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(out / RIG_FILE, rig_to_text(cfg))
+
+
+def _existing_boards(out: Path) -> dict[str, dict[str, Path]]:
+    """The board images already in the capture, by camera and stem (the layout's own scan);
+    what a killed write left beside them is removed (the capture's lock is held)."""
+    found = {}
+    for c in CAMERAS:
+        folder = out / "boards" / c
+        if folder.is_dir():
+            remove_stale_temporaries_in(folder)
+        found[c] = scan_images(folder) if folder.is_dir() else {}
+    return found
+
+
+def _camera_of(exc: CaptureError, narrow: FrameSource, wide: FrameSource) -> str:
+    """Which camera a source's error is about ("" when it names neither)."""
+    where = str(exc.path) if exc.path is not None else ""
+    for c, src in (("narrow", narrow), ("wide", wide)):
+        if where and where in (src.spec, str(src.path), str(src.device)):
+            return c
+    return ""
 
 
 # ------------------------------------------------------------------ the capture
@@ -307,46 +305,29 @@ class CaptureResult:
     error: str = ""
 
 
-def prepare_capture(out: Path, rig: Path | None) -> RigConfig:
-    """The rig of CAPTURE ``out``: ``rig`` written there (a different rig.yaml already there is
-    refused: its views were taken with another target), or ``out/rig.yaml`` as it is."""
-    existing = out / RIG_FILE
-    if rig is None:
-        if not existing.is_file():
-            raise CaptureError("no rig.yaml: give --rig (the rig's name and target)", existing)
-        return load_rig(existing)
-    cfg = load_rig(rig)
-    if existing.is_file():
-        if load_rig(existing) != cfg:
-            raise OutputExistsError("a different rig.yaml is already there (its views were taken "
-                                    "for another rig or target): give a new CAPTURE", existing)
-        return cfg
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(existing, rig_to_text(cfg))
-    return cfg
-
-
-def _existing_boards(out: Path) -> dict[str, dict[str, Path]]:
-    """The board images already in the capture, by camera and stem (the layout's own scan)."""
-    return {c: scan_images(out / "boards" / c) if (out / "boards" / c).is_dir() else {} for c in CAMERAS}
+Pairs = tuple[Iterator[tuple[int, Any, Any]], Callable[[], None]]
 
 
 def run_capture(narrow: FrameSource, wide: FrameSource, out: Path, rig: RigConfig,
                 opt: CaptureOptions | None = None, status: LiveStatus | None = None,
-                stop: threading.Event | None = None, cache_dir: Path | None = None,
-                on_update: Callable[[LiveStatus], None] | None = None) -> CaptureResult:
+                stop: Stop | None = None, cache_dir: Path | None = None,
+                on_update: Callable[[LiveStatus], None] | None = None,
+                pairs: Pairs | None = None) -> CaptureResult:
     """Capture board views into ``out`` until a source ends, a bound is reached or ``stop`` is
     set; a KeyboardInterrupt ends it the same way (the views kept stay, the report is written).
 
+    ``pairs``: the sources already opened (:func:`~..io.video.source_pairs`), else opened here.
     A source that fails mid-run stops the capture with its one-line message in ``error``.
     """
     opt = opt or CaptureOptions()
-    stop = stop or threading.Event()
-    status = status or LiveStatus(out, rig.target, opt.goals)
+    stop = stop or Stop()
+    status = status or LiveStatus(out, rig.target, opt.goals, opt.timing, opt.mirror)
     spec = rig.target
-    with lock_outputs([out / "boards", out / REPORT_FILE]):
+    with lock_outputs([out / "boards", out / REPORT_FILE, out / UNDONE]):
         existing = _existing_boards(out)
         runs = [int(m.group(1)) for c in CAMERAS for s in existing[c] if (m := _RUN.match(s))]
+        runs += [int(m.group(1)) for c in CAMERAS if (out / UNDONE / "boards" / c).is_dir()
+                 for s in scan_images(out / UNDONE / "boards" / c) if (m := _RUN.match(s))]
         prefix = f"r{max(runs, default=0) + 1:02d}-"
 
         def write(cam: str, frame: int, image: np.ndarray) -> None:
@@ -357,7 +338,9 @@ def run_capture(narrow: FrameSource, wide: FrameSource, out: Path, rig: RigConfi
             folder.mkdir(parents=True, exist_ok=True)
             stem = f"{prefix}{frame:06d}"
             atomic_write_bytes(folder / f"{stem}.png", buf.tobytes())
-            status.cams[cam].views += 1
+            st = status.cams[cam]
+            st.views += 1
+            st.kept_at = time.monotonic()
             status.stems[cam].add(stem)
 
         selector = BoardSelector(spec, write, opt.selection)
@@ -372,49 +355,56 @@ def run_capture(narrow: FrameSource, wide: FrameSource, out: Path, rig: RigConfi
                 status.cams[c].views += 1
                 status.stems[c].add(stem)
             status.resumed_views[c] = len(existing[c])
+            status.painters[c].set_views([pts for _, pts in selector.views(c)])
         with status.lock:
-            status.selector = selector
+            status.selector, status.run_prefix = selector, prefix
             status.phase = "capturing"
-        pairs, close = source_pairs(narrow, wide, opt.pairing)
+        source_iter, close = pairs if pairs is not None else source_pairs(narrow, wide, opt.pairing)
         pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="dualcam-detect")
-        total = len(spec.corner_points_m())
-        reason, error = "", ""
-        pace = 0.0 if narrow.live or opt.replay_speed == 0 else 1.0 / (narrow.fps * opt.replay_speed)
+        reason, error, failed = "", "", ""
+        live = narrow.live or wide.live
+        pace = 0.0 if live or opt.replay_speed == 0 else 1.0 / (narrow.fps * opt.replay_speed)
         t_first = time.monotonic()
+        previous: tuple[int, dict[str, tuple[np.ndarray, np.ndarray]]] | None = None
         try:
-            for k, (i, a, b) in enumerate(pairs):
+            for k, (i, a, b) in enumerate(source_iter):
                 if pace and (wait := t_first + k * pace - time.monotonic()) > 0:
                     stop.wait(wait)  # a recording replayed at its own pace; never faster
                 t_read = time.monotonic()
                 status.frames_read += 1
                 if stop.is_set():
-                    reason = "stopped from the page"
+                    reason = stop.reason
                     break
                 if opt.max_seconds is not None and t_read - status.started >= opt.max_seconds:
                     reason = f"--max-seconds {opt.max_seconds:g} reached"
                     break
-                if i % opt.selection.stride and not (narrow.live or wide.live):
+                if i % opt.selection.stride and not live:
                     continue
+                t_src = (t_read - t_first) if live else i / narrow.fps
                 imgs = {"narrow": a, "wide": b}
                 dets = detect_pair(imgs, spec, pool)
+                looks = {c: look_at(t_src, dets[c], imgs[c],
+                                    None if previous is None else (previous[1][c], i - previous[0]),
+                                    spec, opt.selection) for c in CAMERAS}
+                previous = (i, dets)
                 with status.lock:
                     status.frames_looked_at += 1
+                    status.source_time_s = round(t_src, 3)
+                    if not live and t_read - t_first > 1.0:
+                        status.realtime_x = round(t_src / (t_read - t_first), 3)
                     decided = selector.feed(i, imgs, dets)
-                    _after_decision(status, selector, decided, opt, rig)
+                    _after_decision(status, selector, decided, rig)
                     for c, img in imgs.items():
                         st = status.cams[c]
                         if img is not None:
                             st.size = (img.shape[1], img.shape[0])
                         else:
                             status.skipped[c] += 1
-                        ids, pts = dets[c]
-                        st.corners_seen = int(ids.size)
-                        # two of the last three looks: one odd frame does not turn the hint
-                        st.cut.append(bool(0 < ids.size < 0.8 * total and _at_border(pts, st.size)))
-                # the preview shows the newest pair (its verdict follows with the next look)
-                kept = {c: bool(decided) and decided[1][c].startswith("kept") for c in CAMERAS}
-                previews = {c: draw_preview(imgs[c], *dets[c], opt.preview_width, opt.jpeg_quality, kept[c])
-                            for c in CAMERAS}
+                        st.look = looks[c]
+                    status.engine.look(looks)
+                    status.hint = status.engine.hint(status._data())
+                    guides = _guides(status, opt)
+                previews = {c: status.painters[c].draw(imgs[c], dets[c][1], guides[c]) for c in CAMERAS}
                 now = time.monotonic()
                 with status.lock:
                     status.preview_seq += 1
@@ -429,19 +419,23 @@ def run_capture(narrow: FrameSource, wide: FrameSource, out: Path, rig: RigConfi
                     break
             else:
                 reason = "a source ended"
+                failed = "both"
         except KeyboardInterrupt:
             reason = "interrupted (Ctrl-C)"
         except CaptureError as exc:
             reason, error = "a source failed", str(exc)
+            failed = _camera_of(exc, narrow, wide) or "both"
         finally:
             close()
             with status.lock:
                 # the last pair looked at cannot be judged still without a next one; a stop
                 # decides it as the end of a recording does (motion unknown)
-                _after_decision(status, selector, selector.finish(), opt, rig)
+                _after_decision(status, selector, selector.finish(), rig)
                 status.running = False
                 status.phase = "ended"
                 status.ended = reason + (f": {error}" if error else "")
+                status.end = {"reason": reason, "camera": failed, "error": error,
+                              "sources": {c: s.spec for c, s in (("narrow", narrow), ("wide", wide))}}
             pool.shutdown(wait=True)
         report = _report(status, selector, reason, error)
         _write_report(out, report)
@@ -450,28 +444,66 @@ def run_capture(narrow: FrameSource, wide: FrameSource, out: Path, rig: RigConfi
     return CaptureResult(out, reason, report, error)
 
 
-def _at_border(pts: np.ndarray, size: tuple[int, int] | None, margin: float = 0.03) -> bool:
-    if size is None or pts.size == 0:
-        return False
-    w, h = size
-    m = margin * min(w, h)
-    return bool(np.any((pts[:, 0] < m) | (pts[:, 1] < m) | (pts[:, 0] > w - 1 - m) | (pts[:, 1] > h - 1 - m)))
+def _guides(status: LiveStatus, opt: CaptureOptions) -> dict[str, PreviewGuide]:
+    """What each preview draws beside the frame (the status's lock is held)."""
+    out = {}
+    bw, bh = status.spec.size_m
+    now = time.monotonic()
+    for c, st in status.cams.items():
+        grid = (status.selector.coverage(c, st.size or (1, 1), COVERAGE_GRID)["grid"]
+                if status.selector is not None and st.views >= 3 else None)
+        band = (whole_board_distance_m(st.focal_px, status.spec, st.size)
+                if c == "narrow" and st.focal_px and st.size else None)
+        out[c] = PreviewGuide(tuple(empty_corners(grid)) if grid is not None else (), COVERAGE_GRID,
+                              band, bw / bh, now - st.kept_at < KEPT_FLASH_S,
+                              bool(st.look and st.look.usable), opt.mirror)
+    return out
 
 
 def _after_decision(status: LiveStatus, selector: BoardSelector,
-                    decided: tuple[int, dict[str, str]] | None, opt: CaptureOptions, rig: RigConfig) -> None:
+                    decided: tuple[int, dict[str, str]] | None, rig: RigConfig) -> None:
     if decided is None:
         return
     _, labels = decided
     for c, label in labels.items():
         st = status.cams[c]
-        st.recent.append(label)
+        st.last_verdict = label
+        if label.startswith("kept"):
+            status.painters[c].add_view(selector.views(c)[-1][1])
         # the narrow focal estimate (for the distances in the hints) follows the kept views; a
         # pinhole says nothing useful of the wide lens, whose hints stay relative
         if c == "narrow" and label.startswith("kept") and st.size is not None \
                 and st.views - st.views_since_focal >= 3:
             st.focal_px = focal_estimate_px(selector.views(c), rig.target, st.size) or st.focal_px
             st.views_since_focal = st.views
+
+
+def undo_last_view(status: LiveStatus) -> dict[str, Any]:
+    """Move the newest view kept by this run (both cameras' images of that instant, if both
+    kept it) aside into ``CAPTURE/undone/boards/<camera>/`` and forget it: novelty, coverage,
+    the bars and the counts no longer include it. Refused (OutputError) once the capture ended."""
+    with status.lock:
+        sel = status.selector
+        if sel is None or not status.running:
+            raise OutputError("the capture is not running: nothing to undo", status.capture)
+        done = sel.undo_last()
+        if done is None:
+            raise OutputError("no view kept in this run to undo", status.capture / "boards")
+        frame, cams = done
+        stem = f"{status.run_prefix}{frame:06d}"
+        for c in cams:
+            src = status.capture / "boards" / c / f"{stem}.png"
+            dst = status.capture / UNDONE / "boards" / c / src.name
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            src.replace(dst)  # one rename: the view is in one of the two folders, never in none
+            st = status.cams[c]
+            st.views -= 1
+            st.kept_at = -1e9
+            status.stems[c].discard(stem)
+            status.painters[c].set_views([pts for _, pts in sel.views(c)])
+        entry = {"frame": frame, "stem": stem, "cameras": list(cams)}
+        status.undone.append(entry)
+    return {"undone": entry}
 
 
 def _report(status: LiveStatus, selector: BoardSelector, reason: str, error: str) -> dict[str, Any]:
@@ -481,10 +513,11 @@ def _report(status: LiveStatus, selector: BoardSelector, reason: str, error: str
             "views": data["views"], "shared_instants": data["shared_instants"],
             "resumed_views": {c: status.resumed_views[c] for c in CAMERAS},
             "kept": {c: list(selector.kept[c]) for c in CAMERAS},
+            "undone": list(status.undone),
             "reasons": selector.reasons,
             "coverage": {c: data["cameras"][c]["coverage"] for c in CAMERAS},
             "bars": {c: data["cameras"][c]["bars"] for c in CAMERAS},
-            "hint": data["hint"],
+            "hint": data["hint"], "still_needed": data["still_needed"],
             "frames": [{"frame": f, "narrow": n, "wide": w} for f, n, w in selector.log]}
 
 
@@ -500,36 +533,3 @@ def _write_report(out: Path, report: dict[str, Any]) -> None:
     runs.append({k: report[k] for k in ("stop_reason", "error", "frames_read", "frames_processed",
                                         "views", "shared_instants")})
     atomic_write_text(path, json.dumps({**report, "runs": runs}, indent=1))
-
-
-# ------------------------------------------------------------------ the page's calibrate action
-def calibrate_capture(status: LiveStatus, outputs: Path, cache_dir: Path | None,
-                      say: Callable[[str], None] | None = None) -> None:
-    """Run ``calibrate`` on the capture so far into ``outputs/<rig>/<UTC time>`` (with
-    ``latest``), recording its state, verdict and report in ``status.calibration``."""
-    from .calibrate import run_calibration, write_run
-
-    say = say or (lambda _m: None)
-
-    def state(**kw: Any) -> None:
-        with status.lock:
-            status.calibration = {**status.calibration, **kw}
-
-    state(state="running", message="loading the capture", verdict=None, report=None, folder=None)
-    try:
-        cap = load_capture(status.capture, require_scene=True)
-        created, stamp = utc_stamp()
-        folder, locks = lock_new_folder(outputs / cap.rig.name, stamp)
-        with locks:
-            def progress(stage: str, msg: str, _frac: float) -> None:
-                state(message=f"{stage}: {msg}")
-
-            run = run_calibration(cap, cache_dir, created, progress)
-            state(message="writing the report")
-            written = write_run(run, folder, locks, latest=True, cache_dir=cache_dir)
-        state(state="done", verdict=written.verdict, folder=str(folder), report="/calibration/report.html",
-              message=f"verdict {written.verdict.upper()}: {folder / 'report.html'}")
-        say(f"calibrate: verdict {written.verdict.upper()} (report: {folder / 'report.html'})")
-    except DualcamError as exc:
-        state(state="failed", message=str(exc))
-        say(f"calibrate failed: {exc}")
