@@ -3,7 +3,7 @@
     python bench/capture_screenshots.py [OUT_DIR]   (default docs/)
 
 ``capture`` replays two 1080p recordings of a rendered rig (rig seed 0, 30 poses held 1.5 s,
-one held blurred, the board put away once; tests/videos.py) at their own pace with the page
+one held blurred, the board put away once; tests/videos.py) as fast as they go with the page
 open in headless Chromium (1920 x 1080, the screen the page is laid out for), and the tour of
 tests/browser.py takes the four pictures: the capture running, a view just kept (the preview's
 green frame), the recordings ended (the page stays up, previews greyed, what is still needed),
@@ -31,7 +31,8 @@ def main() -> None:
         work = Path(tmp)
         vid = write_board_videos(cap, work / "videos", dwell=45, transition=9, blurred=(6,), absent=(12,),
                                  seed=11)
-        tour = capture_tour(vid.narrow, vid.wide, cap / "rig.yaml", work, speed=1.0)
+        # as fast as it goes: views are kept often enough for a screenshot to catch the 1.5 s flash
+        tour = capture_tour(vid.narrow, vid.wide, cap / "rig.yaml", work, speed=0.0)
         if tour["code"] != 0:
             raise SystemExit(f"capture exited {tour['code']}:\n{tour['output'][-3000:]}")
         dest.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,6 @@
 """Live capture throughput and preview latency on two 1080p streams, against extract in the same run.
 
-    python bench/capture_speed.py [DWELL]
+    python bench/capture_speed.py [DWELL] [--json FILE]
 
 Two MPEG-4 videos (1920 x 1080, 30 fps) are made from a rendered capture (rig seed 0, 30 board
 instants) by the test suite's writer (tests/videos.py: each pose held DWELL frames, default 12,
@@ -116,7 +116,7 @@ def ours(narrow: Path, wide: Path, rig_yaml: Path, work: Path, speed: float, nic
         dt = time.perf_counter() - t
         client.stop.set()
         client.join()
-    runner.wait(terminate=True)
+    runner.wait()  # the calibration finishes (its verdict is reported), the capture is over
     d = status.data()
     rec = client.received
     span = rec[-1][0] - rec[0][0] if len(rec) >= 2 else float("nan")
@@ -136,8 +136,16 @@ def ours(narrow: Path, wide: Path, rig_yaml: Path, work: Path, speed: float, nic
 
 
 def main() -> None:
-    dwell = int(sys.argv[1]) if len(sys.argv) > 1 else 12
+    import argparse
+    import json
+
     import cv2
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("dwell", type=int, nargs="?", default=12)
+    ap.add_argument("--json", type=Path, help="write the numbers here too")
+    args = ap.parse_args()
+    dwell = args.dwell
 
     cap = rendered_capture(0)
     with tempfile.TemporaryDirectory(prefix="dualcam-capture-bench-") as tmp:
@@ -149,8 +157,8 @@ def main() -> None:
         base = baseline(vid.narrow, vid.wide, cap / "rig.yaml")
         fast = ours(vid.narrow, vid.wide, cap / "rig.yaml", work, 0.0)
         paced = ours(vid.narrow, vid.wide, cap / "rig.yaml", work, 1.0)
-        calib = {n: ours(vid.narrow, vid.wide, cap / "rig.yaml", work, 0.0, nice=n)
-                 for n in (CALIBRATION_NICE, 0)}
+        calib = {(sp, n): ours(vid.narrow, vid.wide, cap / "rig.yaml", work, sp, nice=n)
+                 for sp, n in ((0.0, CALIBRATION_NICE), (0.0, 0), (1.0, CALIBRATION_NICE))}
     print(f"{'run':34s} {'pairs read/s':>12s} {'looked at/s':>12s} {'ratio':>6s} {'views':>6s} "
           f"{'page upd/s':>10s} {'status ms':>9s} {'latency ms':>10s}")
     for name, r in (("extract (select_board_frames)", base), ("capture, as fast as it goes", fast),
@@ -159,16 +167,26 @@ def main() -> None:
                  if "status_ms" in r else f"{'-':>10s} {'-':>9s} {'-':>10s}")
         print(f"{name:34s} {r['read_per_s']:12.1f} {r['looked_per_s']:12.1f} "
               f"{r['looked_per_s'] / base['looked_per_s']:6.2f} {r['views']:6d} {extra}")
-    print(f"\nthe page's Calibrate pressed after 60 looks (as fast as it goes): looks/s and page updates/s "
-          f"while it runs, against the run without it ({fast['looked_per_s']:.1f} looks/s, "
-          f"{fast['page_updates_per_s']:.1f} updates/s)")
-    for n, r in calib.items():
+    print("\nthe page's Calibrate pressed after 60 looks: looks/s and page updates/s while it runs, "
+          "against the same run without it")
+    for (sp, n), r in calib.items():
+        alone = fast if sp == 0 else paced
+        pace = "as fast as it goes" if sp == 0 else "at the videos' 30 fps"
         if "looked_per_s_calibrating" not in r:
-            print(f"  child at nice {n}: the calibration did not start ({r})")
+            print(f"  {pace}, child at nice {n}: the calibration did not start ({r})")
             continue
-        print(f"  child at nice {n:2d}: {r['looked_per_s_calibrating']:5.1f} looks/s "
-              f"({r['looked_per_s_calibrating'] / fast['looked_per_s']:.2f}x), "
-              f"{r['page_updates_per_s_calibrating']:4.1f} page updates/s; calibration {r['calibration']}")
+        print(f"  {pace:22s} child at nice {n:2d}: {r['looked_per_s_calibrating']:5.1f} looks/s "
+              f"({r['looked_per_s_calibrating'] / alone['looked_per_s']:.2f}x of "
+              f"{alone['looked_per_s']:.1f}), "
+              f"{r['page_updates_per_s_calibrating']:4.1f} page updates/s (alone "
+              f"{alone['page_updates_per_s']:.1f}); calibration {r['calibration']}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({
+            "bench": "capture_speed", "command": "python bench/capture_speed.py", "frames": n_frames,
+            "extract": base, "capture_fast": fast, "capture_paced": paced,
+            "calibrating": {f"speed_{sp:g}_nice_{n}": r for (sp, n), r in calib.items()}},
+            indent=1) + "\n")
 
 
 if __name__ == "__main__":

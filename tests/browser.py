@@ -190,14 +190,25 @@ def post(url: str, action: str, token: bool = True, headers: dict[str, str] | No
         return exc.code, exc.read()
 
 
-def _flash_seen(png: Path) -> bool:
-    """Whether a screenshot of the capture page shows a preview's "kept" frame (its green)."""
+def _flash_in_preview(jpeg: bytes) -> bool:
+    """Whether a preview JPEG shows the "kept" frame (a green border along its top)."""
     import cv2
+    import numpy as np
 
-    img = cv2.imread(str(png)).astype(int)
-    b, g, r = img[..., 0], img[..., 1], img[..., 2]
-    green = (abs(b - 60) < 30) & (abs(g - 210) < 30) & (abs(r - 60) < 30)
-    return int(green.sum()) > 2000
+    img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR).astype(int)
+    top = img[1:6, 150:-10]  # inside the frame's 8 px line, clear of the "KEPT" label
+    green = (abs(top[..., 0] - 60) < 40) & (abs(top[..., 1] - 210) < 40) & (abs(top[..., 2] - 60) < 40)
+    return bool(green.mean() > 0.8)
+
+
+def frozen_page(status: dict, previews: dict[str, bytes], png: Path, size: tuple[int, int]) -> Path:
+    """A screenshot of the capture page serving ``status`` and ``previews`` as they were (the
+    page's own code on the data of one moment)."""
+    from dualcam_calib.report.live_page import PageBackend, PageServer
+
+    backend = PageBackend(lambda: status, lambda cam: previews.get(cam), {}, lambda _n: None)
+    with PageServer(backend, 0, token="frozen-" + "x" * 20) as server:
+        return screenshot(server.url, png, size)
 
 
 def capture_tour(narrow: Path, wide: Path, rig: Path, work: Path, speed: float = 1.0,
@@ -224,13 +235,17 @@ def capture_tour(narrow: Path, wide: Path, rig: Path, work: Path, speed: float =
             time.sleep(0.2)
         shots["running"] = screenshot(url, work / "running.png", size)
         states["running"] = status()
-        for k in range(12):  # the flash lasts 1.5 s: try until a screenshot catches one
-            while status()["running"] and min(c["kept_s_ago"] for c in status()["cameras"].values()) > 0.3:
-                time.sleep(0.05)
-            png = screenshot(url, work / f"kept{k}.png", size, budget_ms=300)
-            if _flash_seen(png):
-                shots["kept"], states["kept"] = png, status()
+        # the flash lasts 1.5 s, less than Chromium takes to start on a busy machine: the page is
+        # photographed with the status and previews of the moment one showed it, served as they were
+        for _ in range(600):
+            snap = status()
+            previews = {c: fetch(with_token(url, f"preview/{c}.jpg")) for c in ("narrow", "wide")}
+            if any(_flash_in_preview(j) for j in previews.values()):
+                shots["kept"], states["kept"] = frozen_page(snap, previews, work / "kept.png", size), snap
                 break
+            if not snap["running"]:
+                break
+            time.sleep(0.1)
         while status()["running"]:
             time.sleep(0.5)
         time.sleep(1.0)

@@ -229,9 +229,10 @@ def score(timeline: Sequence[tuple[float, Mapping[str, Any]]], truth: Truth, end
     short = [(r, nxt) for r, nxt in pairwise(runs) if r["to_s"] - r["from_s"] < hold_s]
     same_kind_short = [(r["key"], nxt["key"], round(r["to_s"] - r["from_s"], 2)) for r, nxt in short
                        if r["kind"] == nxt["kind"]]
-    # the partial-view rule on the poses where the narrow camera sees part of the board
-    partial_poses = [k for k, p in enumerate(truth.poses) if not p.absent and not p.whole["narrow"]
-                     and (p.visible("narrow") or p.visible("wide"))]
+    # the partial-view rule on the poses where the narrow camera sees part of a sharp board (a
+    # blurred one is to be held still first)
+    partial_poses = [k for k, p in enumerate(truth.poses) if not p.absent and not p.blurred
+                     and not p.whole["narrow"] and (p.visible("narrow") or p.visible("wide"))]
     fired, shown_share = [], []
     for k in partial_poses:
         frames = [f for f, pk in enumerate(truth.video.pose_of_frame) if pk == k]

@@ -162,6 +162,43 @@ def test_whole_board_distance_is_the_pinhole_size() -> None:
     assert near == pytest.approx(10.0) and far == pytest.approx(20.0)
 
 
+# ------------------------------------------------------------------ the previews
+def _colour_share(img: np.ndarray, box: tuple[int, int, int, int], bgr: tuple[int, int, int]) -> float:
+    x0, y0, x1, y1 = box
+    patch = img[y0:y1, x0:x1].astype(int)
+    return float((np.abs(patch - np.array(bgr)).max(axis=2) < 40).mean())
+
+
+def test_the_previews_draw_the_guidance_on_the_image() -> None:
+    from dualcam_calib.report.live_preview import BAND, KEPT, MISSING, PreviewGuide, PreviewPainter
+
+    grey = np.full((1080, 1920), 90, np.uint8)
+    painter = PreviewPainter(640)
+
+    def draw(**kw: object) -> np.ndarray:
+        jpeg = painter.draw(grey, np.zeros((0, 2)), PreviewGuide(**kw))
+        return cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+
+    # 640 x 360; a corner block is 2 x 2 cells of 9 x 16: 80 x 80 px
+    img = draw(missing=("top-left",))
+    left, right = (0, 0, 80, 6), (560, 0, 640, 6)
+    assert _colour_share(img, left, MISSING) > 0.1 and _colour_share(img, right, MISSING) == 0
+    img = draw(missing=("top-left",), mirror=True)  # the holder's view: that corner is on the right
+    assert _colour_share(img, right, MISSING) > 0.1 and _colour_share(img, left, MISSING) == 0
+    img = draw(kept=True)
+    assert _colour_share(img, (0, 100, 8, 260), KEPT) > 0.8
+    assert _colour_share(draw(), (0, 100, 8, 260), KEPT) == 0
+    img = draw(band=(1.3, 2.6), board_aspect=1.4)  # outlines at 80 % and 40 % of the height
+    assert _colour_share(img, (200, 180 - 144 - 2, 440, 180 - 144 + 2), BAND) > 0.1
+    assert _colour_share(img, (250, 180 - 72 - 2, 390, 180 - 72 + 2), BAND) > 0.1
+    painter.add_view(np.array([[960.0, 540.0], [963.0, 540.0]]))  # faint, where a view was kept
+    img = draw()
+    centre = img[178:183, 318:324].astype(int)
+    assert (centre[..., 1] - centre[..., 0]).mean() > 15 and centre.mean() > 110  # light green on grey
+    painter.set_views([])
+    assert np.abs(draw()[178:183, 318:324].astype(int) - 90).max() < 12
+
+
 # ------------------------------------------------------------------ the steady hint
 def _looks(t: float, narrow: int, wide: int, usable: bool = True, partial: bool = False) -> dict[str, Look]:
     return {"narrow": Look(t, narrow, 117, partial=partial, motion_px=0.1 if narrow else None,

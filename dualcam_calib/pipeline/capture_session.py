@@ -199,7 +199,7 @@ def calibration_child(argv: list[str]) -> int:
             emit(message="writing the report")
             written = write_run(run, folder, locks, latest=True, cache_dir=cache)
         emit(state="done", verdict=written.verdict, folder=str(folder), report="/calibration/report.html",
-             message=f"verdict {written.verdict.upper()}: {folder / 'report.html'}")
+             message=f"verdict {written.verdict.upper()}, written to {folder}")
         return 0
     except DualcamError as exc:
         emit(state="failed", message=str(exc))

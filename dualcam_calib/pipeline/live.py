@@ -241,12 +241,11 @@ def calibrate_needs(status: dict[str, Any], scene_pairs: int) -> dict[str, Any]:
     missing = [f"{least - views[c]} more {c} view{'s' if least - views[c] > 1 else ''}"
                for c in CAMERAS if views[c] < least]
     mode = f"{scene_pairs} scene pair{'s' if scene_pairs != 1 else ''}" if scene_pairs else "boards only"
-    if not scene_pairs and shared < 3:
-        missing.append(f"{3 - shared} more shared instant{'s' if 3 - shared > 1 else ''} (boards only: "
-                       "the homography comes from the extrinsics)")
+    if not scene_pairs and shared < 3:  # boards only: the homography comes from the extrinsics
+        missing.append(f"{3 - shared} more shared instant{'s' if 3 - shared > 1 else ''} (boards only)")
     have = f"{views['narrow']} narrow + {views['wide']} wide views, {shared} shared instants, {mode}"
-    return {"ready": not missing, "mode": mode, "missing": missing,
-            "text": f"ready: {have}" if not missing else "needs " + "; ".join(missing) + f" (now {have})"}
+    return {"ready": not missing, "mode": mode, "missing": missing, "have": have,
+            "text": f"ready: {have}" if not missing else "needs " + ", ".join(missing)}
 
 
 # ------------------------------------------------------------------ the capture folder
@@ -322,40 +321,11 @@ def run_capture(narrow: FrameSource, wide: FrameSource, out: Path, rig: RigConfi
     opt = opt or CaptureOptions()
     stop = stop or Stop()
     status = status or LiveStatus(out, rig.target, opt.goals, opt.timing, opt.mirror)
-    spec = rig.target
     with lock_outputs([out / "boards", out / REPORT_FILE, out / UNDONE]):
         existing = _existing_boards(out)
-        runs = [int(m.group(1)) for c in CAMERAS for s in existing[c] if (m := _RUN.match(s))]
-        runs += [int(m.group(1)) for c in CAMERAS if (out / UNDONE / "boards" / c).is_dir()
-                 for s in scan_images(out / UNDONE / "boards" / c) if (m := _RUN.match(s))]
-        prefix = f"r{max(runs, default=0) + 1:02d}-"
-
-        def write(cam: str, frame: int, image: np.ndarray) -> None:
-            ok, buf = cv2.imencode(".png", image)
-            if not ok:
-                raise CaptureError(f"could not encode frame {frame}", out / "boards" / cam)
-            folder = out / "boards" / cam
-            folder.mkdir(parents=True, exist_ok=True)
-            stem = f"{prefix}{frame:06d}"
-            atomic_write_bytes(folder / f"{stem}.png", buf.tobytes())
-            st = status.cams[cam]
-            st.views += 1
-            st.kept_at = time.monotonic()
-            status.stems[cam].add(stem)
-
-        selector = BoardSelector(spec, write, opt.selection)
-        # a resumed capture: its views count for novelty, coverage, the bars and the shared count
-        status.phase = "resuming"
-        for c in CAMERAS:
-            for stem, path in existing[c].items():
-                det, _ = detect_file(path, spec, cache_dir, refine=False)
-                status.cams[c].size = status.cams[c].size or (det.image_size if det.image_size[0] else None)
-                if det.image_size[0]:
-                    selector.seed(c, det.ids, det.image_points, det.image_size)
-                status.cams[c].views += 1
-                status.stems[c].add(stem)
-            status.resumed_views[c] = len(existing[c])
-            status.painters[c].set_views([pts for _, pts in selector.views(c)])
+        prefix = _run_prefix(out, existing)
+        selector = BoardSelector(rig.target, _writer(out, prefix, status), opt.selection)
+        _resume(status, selector, existing, rig.target, cache_dir)
         with status.lock:
             status.selector, status.run_prefix = selector, prefix
             status.phase = "capturing"
@@ -365,7 +335,7 @@ def run_capture(narrow: FrameSource, wide: FrameSource, out: Path, rig: RigConfi
         live = narrow.live or wide.live
         pace = 0.0 if live or opt.replay_speed == 0 else 1.0 / (narrow.fps * opt.replay_speed)
         t_first = time.monotonic()
-        previous: tuple[int, dict[str, tuple[np.ndarray, np.ndarray]]] | None = None
+        previous: tuple[int, Detections] | None = None
         try:
             for k, (i, a, b) in enumerate(source_iter):
                 if pace and (wait := t_first + k * pace - time.monotonic()) > 0:
@@ -381,45 +351,15 @@ def run_capture(narrow: FrameSource, wide: FrameSource, out: Path, rig: RigConfi
                 if i % opt.selection.stride and not live:
                     continue
                 t_src = (t_read - t_first) if live else i / narrow.fps
-                imgs = {"narrow": a, "wide": b}
-                dets = detect_pair(imgs, spec, pool)
-                looks = {c: look_at(t_src, dets[c], imgs[c],
-                                    None if previous is None else (previous[1][c], i - previous[0]),
-                                    spec, opt.selection) for c in CAMERAS}
-                previous = (i, dets)
-                with status.lock:
-                    status.frames_looked_at += 1
-                    status.source_time_s = round(t_src, 3)
-                    if not live and t_read - t_first > 1.0:
-                        status.realtime_x = round(t_src / (t_read - t_first), 3)
-                    decided = selector.feed(i, imgs, dets)
-                    _after_decision(status, selector, decided, rig)
-                    for c, img in imgs.items():
-                        st = status.cams[c]
-                        if img is not None:
-                            st.size = (img.shape[1], img.shape[0])
-                        else:
-                            status.skipped[c] += 1
-                        st.look = looks[c]
-                    status.engine.look(looks)
-                    status.hint = status.engine.hint(status._data())
-                    guides = _guides(status, opt)
-                previews = {c: status.painters[c].draw(imgs[c], dets[c][1], guides[c]) for c in CAMERAS}
-                now = time.monotonic()
-                with status.lock:
-                    status.preview_seq += 1
-                    for c in CAMERAS:
-                        status.previews[c] = (status.preview_seq, previews[c])
-                    status.rate_window.append(now)
-                    status.latency_ms.append(1000.0 * (now - t_read))
+                previous = _look(status, selector, rig, opt, pool, i, {"narrow": a, "wide": b}, previous,
+                                 t_src, t_read, None if live else t_read - t_first)
                 if on_update is not None:
                     on_update(status)
                 if opt.max_views is not None and all(status.cams[c].views >= opt.max_views for c in CAMERAS):
                     reason = f"--max-views {opt.max_views} reached in both cameras"
                     break
             else:
-                reason = "a source ended"
-                failed = "both"
+                reason, failed = "a source ended", "both"
         except KeyboardInterrupt:
             reason = "interrupted (Ctrl-C)"
         except CaptureError as exc:
@@ -435,13 +375,96 @@ def run_capture(narrow: FrameSource, wide: FrameSource, out: Path, rig: RigConfi
                 status.phase = "ended"
                 status.ended = reason + (f": {error}" if error else "")
                 status.end = {"reason": reason, "camera": failed, "error": error,
-                              "sources": {c: s.spec for c, s in (("narrow", narrow), ("wide", wide))}}
+                              "sources": {c: s.name for c, s in (("narrow", narrow), ("wide", wide))}}
             pool.shutdown(wait=True)
         report = _report(status, selector, reason, error)
         _write_report(out, report)
     if on_update is not None:
         on_update(status)
     return CaptureResult(out, reason, report, error)
+
+
+Detections = dict[str, tuple[np.ndarray, np.ndarray]]
+
+
+def _run_prefix(out: Path, existing: dict[str, dict[str, Path]]) -> str:
+    """``r<run>-``: one more than any run whose views are in the capture or were undone."""
+    folders = [out / UNDONE / "boards" / c for c in CAMERAS]
+    undone = [scan_images(f) for f in folders if f.is_dir()]
+    runs = [int(m.group(1)) for stems in (*existing.values(), *undone) for s in stems
+            if (m := _RUN.match(s))]
+    return f"r{max(runs, default=0) + 1:02d}-"
+
+
+def _writer(out: Path, prefix: str, status: LiveStatus) -> Callable[[str, int, np.ndarray], None]:
+    """The selector's writer: each kept image into ``boards/<camera>/``, atomically, counted."""
+    def write(cam: str, frame: int, image: np.ndarray) -> None:
+        ok, buf = cv2.imencode(".png", image)
+        if not ok:
+            raise CaptureError(f"could not encode frame {frame}", out / "boards" / cam)
+        folder = out / "boards" / cam
+        folder.mkdir(parents=True, exist_ok=True)
+        stem = f"{prefix}{frame:06d}"
+        atomic_write_bytes(folder / f"{stem}.png", buf.tobytes())
+        st = status.cams[cam]
+        st.views += 1
+        st.kept_at = time.monotonic()
+        status.stems[cam].add(stem)
+
+    return write
+
+
+def _resume(status: LiveStatus, selector: BoardSelector, existing: dict[str, dict[str, Path]],
+            spec: TargetSpec, cache_dir: Path | None) -> None:
+    """The capture's views already there: they count for novelty, coverage, the bars and the
+    shared instants."""
+    status.phase = "resuming"
+    for c in CAMERAS:
+        for stem, path in existing[c].items():
+            det, _ = detect_file(path, spec, cache_dir, refine=False)
+            status.cams[c].size = status.cams[c].size or (det.image_size if det.image_size[0] else None)
+            if det.image_size[0]:
+                selector.seed(c, det.ids, det.image_points, det.image_size)
+            status.cams[c].views += 1
+            status.stems[c].add(stem)
+        status.resumed_views[c] = len(existing[c])
+        status.painters[c].set_views([pts for _, pts in selector.views(c)])
+
+
+def _look(status: LiveStatus, selector: BoardSelector, rig: RigConfig, opt: CaptureOptions, pool: Any,
+          i: int, imgs: dict[str, np.ndarray | None], previous: tuple[int, Detections] | None,
+          t_src: float, t_read: float, replayed_s: float | None) -> tuple[int, Detections]:
+    """One look at pair ``i``: detect, judge it (:func:`.hints.look_at`), feed the selector,
+    the hint, the previews. ``replayed_s``: wall time since a recording began (None: live)."""
+    spec = rig.target
+    dets = detect_pair(imgs, spec, pool)
+    before = {c: None if previous is None else (previous[1][c], i - previous[0]) for c in CAMERAS}
+    looks = {c: look_at(t_src, dets[c], imgs[c], before[c], spec, opt.selection) for c in CAMERAS}
+    with status.lock:
+        status.frames_looked_at += 1
+        status.source_time_s = round(t_src, 3)
+        if replayed_s is not None and replayed_s > 1.0:
+            status.realtime_x = round(t_src / replayed_s, 3)
+        _after_decision(status, selector, selector.feed(i, imgs, dets), rig)
+        for c, img in imgs.items():
+            st = status.cams[c]
+            if img is not None:
+                st.size = (img.shape[1], img.shape[0])
+            else:
+                status.skipped[c] += 1
+            st.look = looks[c]
+        status.engine.look(looks)
+        status.hint = status.engine.hint(status._data())
+        guides = _guides(status, opt)
+    previews = {c: status.painters[c].draw(imgs[c], dets[c][1], guides[c]) for c in CAMERAS}
+    now = time.monotonic()
+    with status.lock:
+        status.preview_seq += 1
+        for c in CAMERAS:
+            status.previews[c] = (status.preview_seq, previews[c])
+        status.rate_window.append(now)
+        status.latency_ms.append(1000.0 * (now - t_read))
+    return i, dets
 
 
 def _guides(status: LiveStatus, opt: CaptureOptions) -> dict[str, PreviewGuide]:

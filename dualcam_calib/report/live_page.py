@@ -211,39 +211,39 @@ PAGE = """<!doctype html>
 <style>
 *{box-sizing:border-box}
 body{font-family:system-ui,sans-serif;margin:0;background:#0f1215;color:#f0f0f0;font-size:24px}
-header{padding:12px 20px 8px;background:#0f1215;display:flex;gap:20px;align-items:flex-start}
-#hint{font-size:52px;line-height:1.12;font-weight:700;color:#ffd166;flex:1 1 auto;min-height:2.24em}
+header{padding:10px 20px 6px;background:#0f1215;display:flex;gap:20px;align-items:flex-start}
+#hint{font-size:52px;line-height:1.12;font-weight:700;color:#ffd166;min-height:2.24em}
 #hint.ended{color:#ffffff}
-#sub{font-size:28px;color:#e8e8e8;margin-top:6px}
-#endline{display:none;font-size:30px;font-weight:700;background:#b3261e;color:#ffffff;padding:6px 12px;
-  border-radius:6px;margin-top:8px}
-.controls{display:flex;flex-direction:column;gap:10px;align-items:stretch;flex:0 0 360px}
-button{font-size:28px;font-weight:600;padding:10px 16px;border-radius:8px;border:0;background:#0b57d0;
+#sub{font-size:26px;color:#e8e8e8;margin-top:4px}
+#endline{display:none;font-size:26px;font-weight:700;background:#b3261e;color:#ffffff;padding:4px 12px;
+  border-radius:6px;margin-top:6px}
+.controls{display:flex;flex-direction:column;gap:8px;align-items:stretch;flex:0 0 340px}
+button{font-size:26px;font-weight:600;padding:8px 14px;border-radius:8px;border:0;background:#0b57d0;
   color:#ffffff;cursor:pointer}
 button#undo{background:#4a4f55}
 button#stop{background:#b3261e}
 button:disabled,button#undo:disabled,button#stop:disabled{background:#2b3036;color:#c8c8c8;cursor:default}
-#needs{font-size:22px;color:#e0e0e0}
-main{display:flex;gap:16px;padding:4px 20px 8px}
+#needs{font-size:20px;color:#e0e0e0}
+main{display:flex;gap:16px;padding:2px 20px 4px}
 section{flex:1 1 0;min-width:0;background:#1b2026;border-radius:8px;padding:10px 12px}
 h2{margin:0 0 6px;font-size:32px;display:flex;gap:16px;align-items:baseline;flex-wrap:wrap}
 h2 .state{font-size:26px;font-weight:500;color:#e8e8e8}
 .pv{position:relative}
-img.preview{width:100%;max-height:50vh;aspect-ratio:16/9;object-fit:contain;background:#000000;display:block}
+img.preview{width:100%;max-height:46vh;aspect-ratio:16/9;object-fit:contain;background:#000000;display:block}
 .pv.dead img.preview{filter:grayscale(1) brightness(.45)}
-.pv .gone{display:none;position:absolute;left:12px;top:12px;right:12px;background:#000000;color:#ffffff;
-  font-size:30px;font-weight:700;padding:8px 12px;border-radius:6px}
+.pv .gone{display:none;position:absolute;left:12px;top:12px;background:#000000;color:#ffffff;
+  font-size:28px;font-weight:700;padding:6px 12px;border-radius:6px}
 .pv.dead .gone{display:block}
-.row{display:flex;gap:16px;margin-top:8px;align-items:flex-start}
-.grid{display:grid;gap:1px;flex:0 0 260px}
+.row{display:flex;gap:16px;margin-top:6px;align-items:flex-start}
+.grid{display:grid;gap:1px;flex:0 0 200px}
 .cell{aspect-ratio:1;background:#3a3f45}
 .bars{flex:1}
-.bar{display:flex;align-items:center;gap:8px;margin:2px 0;font-size:20px;color:#e8e8e8}
+.bar{display:flex;align-items:center;gap:8px;margin:0;font-size:18px;color:#e8e8e8}
 .bar span{width:64px}
 .bar div{flex:1;height:14px;background:#3a3f45;border-radius:3px;overflow:hidden}
 .bar i{display:block;height:100%;background:#06d6a0}
-#calibration{padding:0 20px 6px;display:flex;gap:20px;align-items:center;flex-wrap:wrap;font-size:26px}
-#badge{display:none;font-size:52px;font-weight:800;padding:4px 28px;border-radius:10px}
+#calibration{margin-top:6px;display:flex;gap:16px;align-items:center;flex-wrap:wrap;font-size:24px}
+#badge{display:none;font-size:48px;line-height:1.1;font-weight:800;padding:2px 24px;border-radius:10px}
 #badge.pass{display:inline-block;background:#1e7d32;color:#ffffff}
 #badge.warn{display:inline-block;background:#f5c518;color:#000000}
 #badge.fail{display:inline-block;background:#b3261e;color:#ffffff}
@@ -257,6 +257,9 @@ footer{padding:2px 20px 10px;font-size:22px;color:#d8d8d8}
 <div id="hint">connecting...</div>
 <div id="sub"></div>
 <div id="endline"></div>
+<div id="calibration"><span id="badge"></span>
+<a id="report" href="#" target="_blank" style="display:none">open the report</a>
+<span id="calib-text">calibration: not run</span></div>
 </div>
 <div class="controls">
 <button id="calibrate" onclick="act('calibrate')">Calibrate</button>
@@ -265,8 +268,6 @@ footer{padding:2px 20px 10px;font-size:22px;color:#d8d8d8}
 <button id="stop" onclick="act('stop')">Stop</button>
 </div>
 </header>
-<div id="calibration"><span id="badge"></span><span id="calib-text">calibration: not run</span>
-<a id="report" href="#" target="_blank" style="display:none">open the report</a></div>
 <main>
 <section id="cam-narrow"><h2>narrow <span class="state" id="state-narrow"></span></h2>
 <div class="pv" id="pv-narrow"><img class="preview" id="preview-narrow" alt="narrow preview">
@@ -331,7 +332,7 @@ function lookText(c) {
 function endText(e) {
   var names = e.camera === 'both' ? 'narrow and wide' : e.camera;
   if (e.reason === 'a source ended') {
-    return 'recordings ended (' + e.sources.narrow + ', ' + e.sources.wide + ')';
+    return 'the recordings ended (' + e.sources.narrow + ', ' + e.sources.wide + ')';
   }
   if (e.reason === 'a source failed') {
     return (names ? names + ' camera failed: ' : 'a camera failed: ') + e.error;
@@ -368,9 +369,9 @@ function show(s) {
     (s.latency_ms !== null ? ', preview ' + s.latency_ms + ' ms behind' : '') +
     (s.realtime_x !== null ? ', replay at ' + s.realtime_x.toFixed(2) + 'x its own time' : '');
   var k = s.calibration, need = s.calibrate_needs;
-  el('needs').textContent = k.state === 'running' ? 'calibrating...' : 'Calibrate ' + need.text;
+  el('needs').textContent = k.state === 'running' ? 'calibrating...' : need.text;
   var t = k.state === 'idle' ? 'calibration: not run' : k.state === 'running' ? 'calibrating: ' + k.message
-    : k.state === 'done' ? 'calibrated: ' + k.message : 'calibration failed: ' + k.message;
+    : k.state === 'done' ? 'calibrated, ' + k.message : 'calibration failed: ' + k.message;
   el('calib-text').textContent = t;
   var badge = el('badge');
   badge.className = k.state === 'done' ? k.verdict : '';

@@ -11,6 +11,7 @@ the image left to right (the holder's view, as a mirror shows it); the words are
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -43,10 +44,11 @@ class PreviewGuide:
 
 class PreviewPainter:
     """One camera's previews, with the faint marks of its kept views kept as a layer (drawn
-    once per view, not once per frame)."""
+    once per view, not once per frame). Thread-safe: an undo may reset the views mid-frame."""
 
     def __init__(self, width: int = 640, quality: int = 70) -> None:
         self.width, self.quality = width, quality
+        self._lock = threading.Lock()
         self._marks: np.ndarray | None = None
         self._scale = 1.0
         self._views: list[np.ndarray] = []
@@ -64,13 +66,15 @@ class PreviewPainter:
 
     def set_views(self, views: Sequence[np.ndarray]) -> None:
         """The pixels of every view kept so far (after an undo: the ones left)."""
-        self._views = [np.asarray(v, dtype=np.float64) for v in views]
-        self._marks = None
+        with self._lock:
+            self._views = [np.asarray(v, dtype=np.float64) for v in views]
+            self._marks = None
 
     def add_view(self, points: np.ndarray) -> None:
-        self._views.append(np.asarray(points, dtype=np.float64))
-        if self._marks is not None:
-            self._draw_marks(self._views[-1])
+        with self._lock:
+            self._views.append(np.asarray(points, dtype=np.float64))
+            if self._marks is not None:
+                self._draw_marks(self._views[-1])
 
     def draw(self, grey: np.ndarray | None, points: np.ndarray, guide: PreviewGuide) -> bytes:
         """The preview JPEG of ``grey`` (None: a black frame) with ``points`` (N, 2), the
@@ -81,7 +85,8 @@ class PreviewPainter:
         h = max(1, round(grey.shape[0] * scale))
         small = cv2.resize(grey, (self.width, h), interpolation=cv2.INTER_AREA)
         img = cv2.cvtColor(small, cv2.COLOR_GRAY2BGR)
-        img = cv2.addWeighted(img, 1.0, self._layer((h, self.width)), 0.45, 0)
+        with self._lock:
+            img = cv2.addWeighted(img, 1.0, self._layer((h, self.width)), 0.45, 0)
         rows, cols = guide.grid
         bw, bh = 2 * self.width / cols, 2 * h / rows
         for name in guide.missing:
