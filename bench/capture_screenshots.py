@@ -12,12 +12,12 @@ and the page's Calibrate finished on that capture of boards only (its verdict ba
 
 from __future__ import annotations
 
-import shutil
 import sys
 import tempfile
 from pathlib import Path
 
 from common import rendered_capture
+from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from browser import capture_tour
@@ -37,7 +37,11 @@ def main() -> None:
             raise SystemExit(f"capture exited {tour['code']}:\n{tour['output'][-3000:]}")
         dest.mkdir(parents=True, exist_ok=True)
         for name, png in tour["shots"].items():
-            shutil.copy(png, dest / f"capture_{name}.png")
+            # 256 colours: the page's flat colours and grey previews lose nothing visible, and the
+            # files a third of their size
+            Image.open(png).convert("RGB").quantize(256, method=Image.Quantize.MEDIANCUT,
+                                                    dither=Image.Dither.NONE).save(
+                dest / f"capture_{name}.png", optimize=True)
             print(f"wrote {dest / f'capture_{name}.png'}")
         cal = tour["states"]["calibrated"]["calibration"]
         print(f"calibration: {cal['state']}, verdict {cal.get('verdict')}")
