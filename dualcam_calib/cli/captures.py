@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated
 
@@ -17,6 +18,8 @@ from .common import (
     _progress,
     _warn,
     app,
+    print_error,
+    styled,
 )
 
 # the options extract and capture share (one text, one default)
@@ -31,6 +34,22 @@ NoveltyOption = Annotated[float, typer.Option(help="Boards: how different a kept
 MaxBlurOption = Annotated[float, typer.Option(help="Boards: widest edge accepted (px).")]
 MaxMotionOption = Annotated[float, typer.Option(help="Boards: fastest corner motion accepted "
                                                      "(px per frame).")]
+
+
+def _floats(text: str, option: str, counts: tuple[int, ...]) -> tuple[float, ...]:
+    """``counts`` comma-separated finite numbers (empty: none)."""
+    from ..errors import OptionError
+
+    if not text.strip():
+        return ()
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) not in counts or not all(math.isfinite(v) for v in values):
+        want = " or ".join(str(n) for n in counts)
+        raise OptionError(f"expected {want} comma-separated finite numbers, got {text!r}", option)
+    return values
 
 
 @app.command()
@@ -48,6 +67,17 @@ def simulate(
     jpeg_quality: Annotated[int, typer.Option(help="JPEG quality; 0 writes PNG.")] = 92,
     wide_model: Annotated[str, typer.Option(help="opencv-fisheye or opencv-rational.")] = "opencv-fisheye",
     strong_distortion: Annotated[bool, typer.Option(help="Stronger lens distortion.")] = False,
+    narrow_distortion: Annotated[str, typer.Option(
+        help="The narrow lens's coefficients, comma-separated in OpenCV's order: 4-5 radtan, "
+             "8 rational, 12 + thin prism s1..s4, 14 + sensor tilt tauX,tauY (default: drawn).")
+    ] = "",
+    wide_tangential: Annotated[str, typer.Option(
+        help="P1,P2: decentre the wide fisheye (tangential terms after Kannala-Brandt).")] = "",
+    wide_thin_prism: Annotated[str, typer.Option(
+        help="S1,S2,S3,S4: thin-prism terms of the wide fisheye.")] = "",
+    board_sag_mm: Annotated[str, typer.Option(
+        help="X,Y: the board sags (mm; two parabolas, zero at the edges, X + Y at the centre, "
+             "positive away from the camera).")] = "",
     scene_facade: Annotated[bool, typer.Option(help="Repetitive window grid on the scene.")] = False,
     scene_pole: Annotated[bool, typer.Option(help="A pole off the scene plane, in front.")] = False,
     scene_lighting: Annotated[float, typer.Option(help="Lighting difference between the cameras "
@@ -61,17 +91,27 @@ def simulate(
     force: Annotated[bool, typer.Option("--force", help="Replace a non-empty OUT_DIR.")] = False,
 ) -> None:
     """Render a synthetic capture with ground truth (rig.yaml, boards/, scene/, ground_truth.yaml)."""
+    from ..errors import OptionError
     from ..io.fileio import atomic_directory, lock_outputs
-    from ..sim.render import SimOptions, write_capture
+    from ..sim.render import MAX_BOARD_SAG_MM, SimOptions, write_capture
 
     try:
+        sag = _floats(board_sag_mm, "--board-sag-mm", (2,)) or (0.0, 0.0)
+        if max(abs(v) for v in sag) > MAX_BOARD_SAG_MM:
+            raise OptionError(f"the sag must be at most {MAX_BOARD_SAG_MM:g} mm on each axis, "
+                              f"got {board_sag_mm!r}", "--board-sag-mm")
         opt = SimOptions(seed=seed, n_boards=n_boards, n_scenes=n_scenes,
                          scene_depth_m=scene_depth_m, supersample=supersample, noise_dn=noise_dn,
                          blur_px=blur_px, exposure_ratio=exposure_ratio, vignetting=vignetting,
                          jpeg_quality=jpeg_quality, wide_model=wide_model,
                          strong_distortion=strong_distortion, scene_facade=scene_facade,
                          scene_pole=scene_pole, scene_lighting=scene_lighting, rig_seed=rig_seed,
-                         wide_rotation_deg=tuple(wide_rotation_deg))
+                         wide_rotation_deg=tuple(wide_rotation_deg),
+                         narrow_distortion=_floats(narrow_distortion, "--narrow-distortion",
+                                                   (4, 5, 8, 12, 14)),
+                         wide_tangential=_floats(wide_tangential, "--wide-tangential", (2,)) or (0.0, 0.0),
+                         wide_thin_prism=_floats(wide_thin_prism, "--wide-thin-prism", (4,)) or (0.0,) * 4,
+                         board_sag_mm=sag)
         total = 2 * (opt.n_boards + opt.n_scenes) + 2
         with lock_outputs([out_dir]) as locks, atomic_directory(out_dir, force=force, locks=locks) as tmp, \
                 _progress() as bar:
@@ -94,8 +134,8 @@ def inspect(
     except DualcamError as exc:
         _fail(exc)
     target = info["target"]
-    _out.print(f"[bold]{info['name']}[/]  ({capture})")
-    _out.print("target: " + ", ".join(f"{k}={v}" for k, v in target.items()), highlight=False)
+    _out.print(styled((info["name"], "bold"), f"  ({capture})"))
+    _out.print("target: " + ", ".join(f"{k}={v}" for k, v in target.items()))
     table = Table("camera", "model", "image size", "board images")
     for cam, block in info["cameras"].items():
         size = block["image_size"]
@@ -133,7 +173,7 @@ def extract(
 
     from ..calib.selection import BoardSelection, SceneSelection, select_board_frames, select_scene_frames
     from ..errors import CaptureError
-    from ..io.capture import RIG_FILE, load_rig, rig_to_text
+    from ..io.capture import CAMERAS, RIG_FILE, folder_image_size, load_rig, rig_to_text
     from ..io.fileio import atomic_directory, atomic_write_bytes, atomic_write_files, lock_outputs
     from ..io.video import Pairing, check_streams, probe_video
 
@@ -148,6 +188,14 @@ def extract(
         with lock_outputs([out / kind, out / f"extract_{kind}.json", out / RIG_FILE]) as locks:
             infos = probe_video(narrow_video), probe_video(wide_video)
             check_streams(*infos, pairing)  # before anything is written
+            other = "scene" if kind == "boards" else "boards"
+            for cam, info in zip(CAMERAS, infos, strict=True):  # one size per camera (the layout)
+                held = folder_image_size(out / other / cam)
+                if held is not None and held[0] != (info.width, info.height):
+                    (w, h), example = held
+                    raise CaptureError(f"frames are {info.width}x{info.height}, but {other}/{cam} of "
+                                       f"{out} holds {w}x{h} images (e.g. {example.name}): all images "
+                                       "of one camera must have one size", info.path)
             rig_path = rig if rig is not None else out / RIG_FILE
             if not rig_path.is_file():
                 raise CaptureError("no rig.yaml: give --rig (the rig's name and target)", rig_path)
@@ -255,7 +303,7 @@ def capture(
     from ..pipeline.live import CaptureOptions, LiveStatus
 
     def say(line: str) -> None:
-        _err.print(line, highlight=False, soft_wrap=True)
+        _err.print(line, soft_wrap=True)
 
     try:
         sel = BoardSelection(stride=stride, max_blur_px=max_blur_px, max_motion_px=max_motion_px,
@@ -272,7 +320,7 @@ def capture(
 
             def served(url: str) -> None:
                 bar.console.print(f"capture page: {url}  (Ctrl-C stops and keeps what was kept)",
-                                  highlight=False, soft_wrap=True)
+                                  soft_wrap=True)
 
             def update(st: LiveStatus) -> None:
                 d = st.data()
@@ -281,7 +329,7 @@ def capture(
                 bar.update(task, completed=d["frames_read"], item=f"{cams}, {d['shared_instants']} shared")
                 if d["hint"]["text"] != last_hint[0] and d["running"]:
                     last_hint[0] = d["hint"]["text"]
-                    bar.console.print(f"hint: {last_hint[0]}", highlight=False)
+                    bar.console.print(f"hint: {last_hint[0]}")
                 slow = d["realtime_x"]
                 if speed > 0 and slow is not None and slow < 0.9 * speed and d["elapsed_s"] > 5 \
                         and not warned:
@@ -293,7 +341,7 @@ def capture(
     except DualcamError as exc:
         _fail(exc)
     except KeyboardInterrupt:  # before the capture began, or while waiting for a calibration
-        _err.print("interrupted: the views kept so far stay in the capture", highlight=False)
+        _err.print("interrupted: the views kept so far stay in the capture")
         raise typer.Exit(130) from None
     result = done.capture
     rep = result.report
@@ -302,12 +350,11 @@ def capture(
         table.add_row(cam, str(rep["views"][cam]), str(rep["resumed_views"][cam]),
                       "yes" if rep["coverage"][cam]["corners_covered"] else "NO")
     _out.print(table)
-    _out.print(f"{result.stop_reason}; {rep['shared_instants']} shared instants; wrote {out}",
-               highlight=False)
+    _out.print(f"{result.stop_reason}; {rep['shared_instants']} shared instants; wrote {out}")
     if rep["still_needed"]:
-        _out.print("still needed: " + "; ".join(rep["still_needed"]), highlight=False, soft_wrap=True)
+        _out.print("still needed: " + "; ".join(rep["still_needed"]), soft_wrap=True)
     if result.error:
-        _err.print(f"[bold red]error:[/] {result.error}", highlight=False, soft_wrap=True)
+        print_error(result.error)
         raise typer.Exit(2)
     if result.stop_reason.startswith("interrupted"):
         raise typer.Exit(130)

@@ -21,6 +21,7 @@ from .common import (
     _refuse_existing,
     _warn,
     app,
+    styled,
 )
 
 
@@ -31,7 +32,8 @@ def intrinsics(
     out: Annotated[Path, typer.Option(help="Camera block YAML to write (JSON data beside it).")] = Path(
         "camera.yaml"),
     model: Annotated[str, typer.Option(help="Override rig.yaml: auto, opencv-radtan, "
-                                            "opencv-rational, opencv-fisheye.")] = "",
+                                            "opencv-rational, opencv-fisheye, opencv-thinprism, "
+                                            "opencv-tilted, fisheye-radtan-thinprism.")] = "",
     cache: Annotated[Path | None, typer.Option(help="Detection cache folder "
                                                     "(default $DUALCAM_CACHE or ~/.cache).")] = None,
     no_cache: Annotated[bool, typer.Option("--no-cache", help="Do not read or write the cache.")] = False,
@@ -142,7 +144,7 @@ def homography(
             with _err.status("homography") as status:
                 stage = run_homography(cap, cams[0], cams[1], cache_dir, opt,
                                        (depth_min_m, depth_max_m),
-                                       progress=lambda msg: status.update(f"homography: {msg}"))
+                                       progress=lambda msg: status.update(styled(f"homography: {msg}")))
             atomic_write_files({data_path: homography_json(stage), out: dump_yaml(stage.summary)},
                                locks=locks)
     except DualcamError as exc:

@@ -42,6 +42,7 @@ from .metrics import (
     homography_json,
     homography_summary,
     overall_status,
+    with_verdict,
 )
 from .results import HomographyStage, RigCalibrationRun
 
@@ -249,7 +250,7 @@ def mapping_problem(capture: Capture, have_extrinsics: bool = False) -> str:
 def headline_covariance(result: IntrinsicsResult) -> np.ndarray:
     """The intrinsics' covariance scaled to the camera's headline uncertainty: when two halves of
     the views disagree by more than the covariance predicts, the data win."""
-    propagated = float(result.uncertainty["rms_px"])
+    propagated = float(result.uncertainty.rms_px)
     factor = result.headline_uncertainty_px / propagated if propagated > 0 else 1.0
     return result.covariance * factor**2
 
@@ -346,6 +347,7 @@ class WrittenRun:
     folder: Path
     metrics: dict[str, Any]
     warnings: tuple[str, ...]
+    calibration: CalibrationFile | None = None  # what calib.yaml holds: the run's, with its verdict
 
     @property
     def verdict(self) -> str:
@@ -369,9 +371,11 @@ def run_files(run: RigCalibrationRun, progress: Callable[[str], None] | None = N
     files.update(exported.files)
     notes = {n: OUTPUT_FILES.get(n, "") for n in [*files, "calib.yaml", "metrics.json", "report.html"]}
     metrics = build_metrics(run, files=notes)
+    calibration = with_verdict(run.calibration, metrics)  # calib.yaml says its own verdict
+    metrics["calibration"] = calibration.to_data()
     files["metrics.json"] = json.dumps(metrics, allow_nan=False)
     files["report.html"] = render_report(metrics, progress, cache_dir)
-    files["calib.yaml"] = run.calibration.dumps()
+    files["calib.yaml"] = calibration.dumps()
     return files, metrics, tuple(exported.warnings)
 
 
@@ -390,4 +394,4 @@ def write_run(run: RigCalibrationRun, folder: Path, locks: OutputLocks | None = 
             atomic_write_text(tmp / name, text)
     if latest:
         atomic_symlink(folder.parent / "latest", folder.name)
-    return WrittenRun(folder, metrics, warnings)
+    return WrittenRun(folder, metrics, warnings, with_verdict(run.calibration, metrics))

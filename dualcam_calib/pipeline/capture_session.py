@@ -35,7 +35,7 @@ from typing import Any
 
 from ..errors import DualcamError, EstimationError
 from ..io.capture import CAMERAS, load_capture, scan_images
-from ..io.fileio import lock_new_folder, utc_stamp
+from ..io.fileio import check_link, lock_new_folder, utc_stamp
 from ..io.video import FrameSource, check_sources, source_pairs
 from ..report.live_page import Answer, PageBackend, PageServer
 from .live import (
@@ -194,6 +194,7 @@ def calibration_child(argv: list[str]) -> int:
         created, stamp = utc_stamp()
         folder, locks = lock_new_folder(outputs / cap.rig.name, stamp)
         with locks:
+            check_link(folder.parent / "latest")  # before the work: latest must be ours to replace
             emit(message="loading the capture", folder=str(folder))
             run = run_calibration(cap, cache, created, lambda stage, msg, _f: emit(message=f"{stage}: {msg}"))
             emit(message="writing the report")

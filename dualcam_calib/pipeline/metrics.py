@@ -25,12 +25,13 @@ import numpy as np
 from ..calib.analysis import projection_uncertainty
 from ..calib.depth import PLANE_AT_BEST_DEPTH, SIFT
 from ..calib.intrinsics import IntrinsicsResult
+from ..calib.model_choice import selection_to_dict
 from ..calib.rig_mapping import RigMapping
 from ..errors import SchemaError
 from ..geometry.camera import CameraModel
 from ..io.capture import Capture
 from ..io.targets import target_to_dict
-from ..runtime.calibfile import plain_data
+from ..runtime.calibfile import CalibrationFile, plain_data
 from ..verdict import Check, grade, worst
 from .results import HomographyStage, RigCalibrationRun
 
@@ -47,15 +48,15 @@ def camera_block(result: IntrinsicsResult) -> dict[str, Any]:
         "corners_used": int(result.fit.inlier.sum()),
         "outlier_share": result.outlier_share,
         "std": result.std(),
-        "heldout_rms_px": float(result.model_selection[result.camera.model]["heldout_rms_px"]),
+        "heldout_rms_px": float(result.model_selection[result.camera.model].heldout_rms_px),
         "projection_uncertainty_rms_px": result.headline_uncertainty_px,
         "projection_uncertainty_source": result.headline_source,
-        "propagated_uncertainty_rms_px": float(result.uncertainty["rms_px"]),
-        "cross_validation": result.cross_validation,
+        "propagated_uncertainty_rms_px": float(result.uncertainty.rms_px),
+        "cross_validation": None if result.cross_validation is None else result.cross_validation.to_dict(),
         "noise_scale": float(result.fit.scale),
         "corner_sigma_median_px": _median_sigma(result),
         "corners_covered": bool(result.corners_covered),
-        "distortion_monotonic": bool(result.monotonic["ok"]),
+        "distortion_monotonic": bool(result.monotonic.ok),
         "joint_refinement": result.joint,
         "warnings": list(result.warnings),
     })
@@ -93,14 +94,14 @@ def camera_report(result: IntrinsicsResult) -> dict[str, Any]:
     }
     return {
         "camera": camera_block(result),
-        "model_selection": result.model_selection,
+        "model_selection": selection_to_dict(result.model_selection),
         "views": views,
         "undetected": list(result.undetected),
         "skipped": [{"name": n, "reason": r} for n, r in result.skipped.items()],
         "corners": corners,
         "coverage": {"grid": result.coverage.tolist(), "corners_covered": result.corners_covered},
-        "monotonic": result.monotonic,
-        "uncertainty": result.uncertainty,
+        "monotonic": result.monotonic.to_dict(),
+        "uncertainty": result.uncertainty.to_dict(),
         "covariance": {"names": list(result.param_names), "matrix": result.covariance.tolist()},
     }
 
@@ -494,12 +495,21 @@ def overall_status(metrics: dict[str, Any]) -> str:
     return worst(c["status"] for c in metrics["checks"])
 
 
+def with_verdict(cal: CalibrationFile, metrics: dict[str, Any]) -> CalibrationFile:
+    """``cal`` with the run's verdict in its ``quality``: ``verdict`` (pass / warn / fail) and
+    ``failed_checks`` (names), so that the file itself says whether it may be used."""
+    failed = [c["name"] for c in metrics["checks"] if c["status"] == "fail"]
+    return replace(cal, quality={**cal.quality, "verdict": overall_status(metrics),
+                                 "failed_checks": failed})
+
+
 def check_metrics(data: Any, source: str | Path) -> dict[str, Any]:
     """``metrics.json`` content validated enough to render (SchemaError naming the file)."""
     if not isinstance(data, dict) or data.get("schema") != METRICS_SCHEMA:
         found = data.get("schema") if isinstance(data, dict) else type(data).__name__
         raise SchemaError(f"not a {METRICS_SCHEMA} file (schema: {found!r})", source)
-    missing = [k for k in ("rig", "cameras", "homography", "checks", "calibration") if k not in data]
+    missing = [k for k in ("rig", "created_utc", "generator", "capture", "cameras", "homography",
+                           "checks", "calibration") if k not in data]
     if missing:
         raise SchemaError(f"missing keys {missing}", source)
     return data

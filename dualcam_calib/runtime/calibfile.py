@@ -28,13 +28,17 @@ homography of the scene pairs (``sift``). ``depth_range_m`` (absent in files bef
 default 20-200 m applies) bounds the depths the runtime derives from object sizes.
 
 A camera block is ``{model, image_size: {width, height}, camera_matrix, distortion, rms_px,
-...}``; keys beyond those are carried as the camera's extra data.
+...}`` (``model`` one of :data:`..geometry.camera.MODELS`, ``distortion`` its coefficients in
+OpenCV's order); keys beyond those are carried as the camera's extra data.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
+import re
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,6 +56,76 @@ REQUIRED_KEYS = ("schema", "rig", "created_utc", "generator", "cameras", "H_wide
                  "fusion")
 OPTIONAL_KEYS = ("wide_from_narrow", "depth_range_m", "quality")
 _CAMERA_KEYS = ("model", "image_size", "camera_matrix", "distortion", "rms_px")
+#: what a camera block may hold beyond those: the headline numbers calibrate writes there
+CAMERA_EXTRA_KEYS = ("heldout_rms_px", "projection_uncertainty_rms_px", "views_used", "outlier_share")
+#: ``quality.verdict``: the calibration's own verdict (files before it have none)
+VERDICTS = ("pass", "warn", "fail")
+
+
+# ------------------------------------------------------------------ the reader's limits
+# Every bound the reader puts on a file, in one place (a reader in another language mirrors
+# these): a file beyond one is refused with one line before any work that grows with it, so no
+# calib.yaml can exhaust the machine. What the writer produces is far inside each.
+#
+# 1. Only a regular file (not a folder, FIFO or device), checked with os.stat before opening,
+#    and opened non-blocking; at most MAX_FILE_BYTES (a calib.yaml is ~5 KB, R0's polygon
+#    most of it).
+# 2. No YAML anchors or aliases (the writer uses none; each alias can double what a reader
+#    walks).
+# 3. Mappings and lists nested at most MAX_NESTING deep (the writer's deepest is 3:
+#    R0.polygon_px[i][j]); checked without recursion.
+# 4. Integers within +-MAX_INT; one spelled with more digits than that needs is never converted
+#    (Python's int() of thousands of digits is slow, and refused beyond 4300).
+# 5. Image sizes the lens models make sense for: each side <= MAX_IMAGE_SIDE_PX, and
+#    width * height <= MAX_IMAGE_PIXELS (the lookup table and R0 grow with the pixels).
+MAX_FILE_BYTES = 2 * 1024 * 1024
+MAX_NESTING = 16
+MAX_INT = 2**63
+MAX_IMAGE_SIDE_PX = 65536
+MAX_IMAGE_PIXELS = 2**28  # 268 Mpx, e.g. 16384 x 16384: above any sensor these models describe
+
+_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
+_BRACKETS = re.compile(r"[\[\]{}]")
+
+
+class BeyondLimitsError(SchemaError):
+    """A file beyond the reader's limits: refused as it is, never handed to another parser."""
+
+
+def nesting_problem(text: str) -> str:
+    """Why JSON ``text`` nests too deep, or "" (a linear scan: json.loads recurses)."""
+    depth = deepest = 0
+    for b in _BRACKETS.findall(_STRING.sub('""', text)):
+        depth += 1 if b in "[{" else -1
+        deepest = max(deepest, depth)
+        if deepest > MAX_NESTING:
+            return f"nested deeper than {MAX_NESTING} levels"
+    return ""
+
+
+def _parse_int(digits: str) -> int:
+    """JSON's integers, those with more digits than :data:`MAX_INT` has left unconverted: any
+    value beyond MAX_INT stands for them (refused as out of range)."""
+    return int(digits) if len(digits.lstrip("-")) <= 19 else MAX_INT + 1
+
+
+def image_size_problem(width: Any, height: Any) -> str:
+    """Why an image size is beyond what the reader accepts, or "" (types are the camera's check)."""
+    if isinstance(width, int) and isinstance(height, int) and width > 0 and height > 0:
+        if max(width, height) > MAX_IMAGE_SIDE_PX:
+            return (f"image_size {width}x{height} is larger than {MAX_IMAGE_SIDE_PX} px a side")
+        if width * height > MAX_IMAGE_PIXELS:
+            return (f"image_size {width}x{height} has more than {MAX_IMAGE_PIXELS} pixels")
+    return ""
+
+
+def _file_kind(mode: int) -> str:
+    for test, name in ((stat.S_ISFIFO, "a FIFO"),
+                       (stat.S_ISCHR, "a character device"), (stat.S_ISBLK, "a block device"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return name
+    return "not a file"
 
 
 # ------------------------------------------------------------------ text form
@@ -154,8 +228,10 @@ def parse_text(text: str, source: str | Path | None = None) -> dict[str, Any]:
             parent[key] = child
             stack.append((indent, child))
             continue
+        if problem := nesting_problem(rest):
+            raise BeyondLimitsError(f"line {lineno}: value of {key!r} is {problem}", source)
         try:
-            parent[key] = json.loads(rest, parse_constant=_reject_constant)
+            parent[key] = json.loads(rest, parse_constant=_reject_constant, parse_int=_parse_int)
         except (json.JSONDecodeError, ValueError) as exc:
             raise SchemaError(f"line {lineno}: value of {key!r} is not valid ({exc})", source) from None
     return root
@@ -228,6 +304,12 @@ def _camera(data: Any, name: str, source: Any) -> tuple[CameraModel, dict[str, A
     missing = [k for k in _CAMERA_KEYS if k not in data]
     if missing:
         raise SchemaError(f"cameras.{name} is missing {missing}", source)
+    unknown = sorted(set(data) - set(_CAMERA_KEYS) - set(CAMERA_EXTRA_KEYS))
+    if unknown:
+        raise SchemaError(f"cameras.{name} has unknown key(s) {unknown}", source)
+    size = data["image_size"]
+    if isinstance(size, dict) and (problem := image_size_problem(size.get("width"), size.get("height"))):
+        raise SchemaError(f"cameras.{name}.{problem}", source)
     for k in ("camera_matrix", "distortion"):
         arr = np.array(data[k], dtype=object)
         if arr.size and any(isinstance(v, float) and not math.isfinite(v) for v in arr.ravel()):
@@ -246,23 +328,31 @@ def _camera(data: Any, name: str, source: Any) -> tuple[CameraModel, dict[str, A
 
 
 def _check_plain(value: Any, key: str, source: Any) -> None:
-    """Plain data only: string keys, finite numbers, strings, booleans, None, lists, mappings."""
-    if isinstance(value, dict):
-        for k, v in value.items():
-            if not isinstance(k, str):
-                raise SchemaError(f"{key}: key {k!r} is not a string", source)
-            _check_plain(v, f"{key}.{k}" if key else k, source)
-    elif isinstance(value, list):
-        for i, v in enumerate(value):
-            _check_plain(v, f"{key}[{i}]", source)
-    elif isinstance(value, float):
-        if not math.isfinite(value):
-            raise SchemaError(f"{key} contains NaN or infinity", source)
-    elif isinstance(value, int) and not isinstance(value, bool):
-        if abs(value) > 2**63:
-            raise SchemaError(f"{key} is out of range", source)
-    elif not (value is None or isinstance(value, (str, bool))):
-        raise SchemaError(f"{key} has a value of type {type(value).__name__}", source)
+    """Plain data only: string keys, finite numbers, strings, booleans, None, lists, mappings,
+    nested at most :data:`MAX_NESTING` deep; walked with a stack, not recursion, in the file's
+    order (the first offender is reported)."""
+    todo: list[tuple[Any, str, int]] = [(value, key, 0)]
+    while todo:
+        value, key, depth = todo.pop()
+        if depth < 0:  # a mapping's key, checked before its value is walked
+            if not isinstance(value, str):
+                raise SchemaError(f"{key}: key {value!r} is not a string", source)
+            continue
+        if isinstance(value, (dict, list)) and depth >= MAX_NESTING:
+            raise SchemaError(f"{key or 'the file'} is nested deeper than {MAX_NESTING} levels", source)
+        if isinstance(value, dict):
+            for k, v in reversed(value.items()):
+                todo += [(v, f"{key}.{k}" if key else k, depth + 1), (k, key, -1)]
+        elif isinstance(value, list):
+            todo.extend((value[i], f"{key}[{i}]", depth + 1) for i in range(len(value) - 1, -1, -1))
+        elif isinstance(value, float):
+            if not math.isfinite(value):
+                raise SchemaError(f"{key} contains NaN or infinity", source)
+        elif isinstance(value, int) and not isinstance(value, bool):
+            if abs(value) > MAX_INT:
+                raise SchemaError(f"{key} is out of range", source)
+        elif not (value is None or isinstance(value, (str, bool))):
+            raise SchemaError(f"{key} has a value of type {type(value).__name__}", source)
 
 
 def from_data(data: Any, source: str | Path | None = None) -> CalibrationFile:
@@ -320,20 +410,37 @@ def from_data(data: Any, source: str | Path | None = None) -> CalibrationFile:
     quality = data.get("quality", {})
     if not isinstance(quality, dict):
         raise SchemaError("quality must be a mapping", source)
+    if "verdict" in quality and quality["verdict"] not in VERDICTS:
+        raise SchemaError(f"quality.verdict must be one of {list(VERDICTS)}, got {quality['verdict']!r}",
+                          source)
+    failed = quality.get("failed_checks", [])
+    if not (isinstance(failed, list) and all(isinstance(c, str) for c in failed)):
+        raise SchemaError("quality.failed_checks must be a list of check names", source)
     return CalibrationFile(data["rig"], data["created_utc"], data["generator"], narrow, wide, H,
                            region, float(zeta), R, t, {"narrow": n_extra, "wide": w_extra}, quality,
                            depth_range)
 
 
-def read_text(path: str | Path, error: type[DualcamError] = DualcamError) -> str:
+def read_text(path: str | Path, error: type[DualcamError] = DualcamError,
+              max_bytes: int | None = None) -> str:
     """A UTF-8 text file; a missing or unreadable file is raised as ``error`` naming ``path``.
 
-    Here, in the runtime, because calib.yaml is read with the standard library alone; the
-    rest of the package reads its text files with it too (:mod:`dualcam_calib.io.fileio`).
+    Only a regular file is read (a FIFO would block, ``/dev/zero`` never end): checked with
+    ``os.stat`` before opening, the file opened non-blocking and checked again. ``max_bytes``:
+    a larger file is refused unread. Here, in the runtime, because calib.yaml is read with the
+    standard library alone; the rest of the package reads its text files with it too
+    (:mod:`dualcam_calib.io.fileio`).
     """
     path = Path(path)
     try:
-        return path.read_text(encoding="utf-8")
+        _regular_file(os.stat(path), path, error, max_bytes)
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+        with os.fdopen(fd, "rb") as fh:
+            _regular_file(os.fstat(fh.fileno()), path, error, max_bytes)  # the file we opened
+            data = fh.read() if max_bytes is None else fh.read(max_bytes + 1)
+        if max_bytes is not None and len(data) > max_bytes:
+            raise error(f"is larger than {max_bytes} bytes", path)
+        return data.decode("utf-8")
     except FileNotFoundError:
         raise error("file not found", path) from None
     except UnicodeDecodeError:
@@ -342,12 +449,24 @@ def read_text(path: str | Path, error: type[DualcamError] = DualcamError) -> str
         raise error(f"cannot read file ({exc.__class__.__name__}: {exc.strerror})", path) from None
 
 
+def _regular_file(st: os.stat_result, path: Path, error: type[DualcamError], max_bytes: int | None) -> None:
+    if stat.S_ISDIR(st.st_mode):  # the words reading a folder always gave
+        raise error("cannot read file (IsADirectoryError: Is a directory)", path)
+    if not stat.S_ISREG(st.st_mode):
+        raise error(f"cannot read file (not a regular file: {_file_kind(st.st_mode)})", path)
+    if max_bytes is not None and st.st_size > max_bytes:
+        raise error(f"is {st.st_size} bytes, larger than this file can be ({max_bytes} bytes at most)",
+                    path)
+
+
 def read_calibration(path: str | Path) -> CalibrationFile:
     """Read and validate ``calib.yaml`` (standard library + numpy only)."""
     path = Path(path)
-    text = read_text(path, SchemaError)
+    text = read_text(path, SchemaError, MAX_FILE_BYTES)
     try:
         data = parse_text(text, path)
+    except BeyondLimitsError:
+        raise
     except SchemaError as strict_error:
         # not the regular form this tool writes (edited by hand?): any YAML parser will do
         # when one is installed; the runtime alone has none and keeps the strict error
@@ -359,21 +478,61 @@ def read_calibration(path: str | Path) -> CalibrationFile:
     return from_data(data, path)
 
 
-def _yaml_load_unique(yaml: Any, text: str, path: Path) -> Any:
-    """``yaml.safe_load`` that refuses duplicate keys (PyYAML silently keeps the last one)."""
+class DuplicateKeyError(ValueError):
+    """A key that appears twice in one YAML mapping (PyYAML would keep the last silently)."""
+
+    def __init__(self, key: Any, line: int) -> None:
+        super().__init__(f"key {key!r} appears twice")
+        self.key, self.line = key, line
+
+
+def unique_key_loader(yaml: Any) -> Any:
+    """A ``yaml.SafeLoader`` that raises :class:`DuplicateKeyError` on a repeated key: the
+    package's one YAML loader (calib.yaml's fallback here, every other YAML file in
+    :func:`dualcam_calib.io.fileio.load_yaml`)."""
 
     class UniqueKeyLoader(yaml.SafeLoader):
         pass
 
     def construct_mapping(loader: Any, node: Any, deep: bool = False) -> dict[Any, Any]:
-        keys = [loader.construct_object(k, deep=deep) for k, _ in node.value]
-        for i, k in enumerate(keys):
-            if isinstance(k, (str, int, float, bool)) and k in keys[:i]:
-                raise SchemaError(f"line {node.start_mark.line + 1}: key {k!r} appears twice", path)
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            k = loader.construct_object(key_node, deep=deep)
+            if isinstance(k, (str, int, float, bool)) and k in seen:
+                raise DuplicateKeyError(k, key_node.start_mark.line + 1)
+            if isinstance(k, (str, int, float, bool)):
+                seen.add(k)
         return loader.construct_mapping(node, deep=deep)
 
     UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, construct_mapping)
+    return UniqueKeyLoader
+
+
+def _yaml_load_unique(yaml: Any, text: str, path: Path) -> Any:
+    """``yaml.safe_load`` that refuses duplicate keys (PyYAML silently keeps the last one),
+    within the reader's limits: no anchors or aliases, no deep nesting, checked on the
+    parser's events (a flat stream: PyYAML's composer would recurse)."""
     try:
-        return yaml.load(text, Loader=UniqueKeyLoader)
+        depth = 0
+        for event in yaml.parse(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader)):
+            where = f"line {event.start_mark.line + 1}: "
+            if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+                raise SchemaError(f"{where}YAML anchors and aliases are not allowed in a calibration "
+                                  "file", path)
+            if isinstance(event, (yaml.MappingStartEvent, yaml.SequenceStartEvent)):
+                depth += 1
+                if depth > MAX_NESTING:
+                    raise SchemaError(f"{where}nested deeper than {MAX_NESTING} levels", path)
+            elif isinstance(event, (yaml.MappingEndEvent, yaml.SequenceEndEvent)):
+                depth -= 1
     except yaml.YAMLError as exc:
         raise SchemaError(f"not valid YAML ({exc.__class__.__name__})", path) from None
+
+    try:
+        return yaml.load(text, Loader=unique_key_loader(yaml))
+    except DuplicateKeyError as exc:
+        raise SchemaError(f"line {exc.line}: key {exc.key!r} appears twice", path) from None
+    except yaml.YAMLError as exc:
+        raise SchemaError(f"not valid YAML ({exc.__class__.__name__})", path) from None
+    except (ValueError, OverflowError) as exc:  # a value PyYAML cannot construct (a huge int)
+        raise SchemaError(f"not valid YAML ({exc.__class__.__name__}: {str(exc)[:80]})", path) from None
