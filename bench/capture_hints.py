@@ -1,10 +1,11 @@
 """The capture's hints scored against a replay whose every pose is known.
 
-    python bench/capture_hints.py [--json bench/results/capture_hints.json]
+    python bench/capture_hints.py
 
 Two 1080p MPEG-4 videos (30 fps) are made from a rendered capture (rig seed 0, 30 board poses,
-no test uses it) by the test suite's writer (tests/videos.py): each pose held 2 s, 0.4 s of
-fast motion between poses, three poses held motion-blurred, two with the board put away for 3 s.
+no test uses it) by the test suite's writer (``dualcam_calib.sim.videos``): each pose held 2 s,
+0.4 s of fast motion between poses, three poses held motion-blurred, two with the board put
+away for 3 s.
 ``capture`` replays them as fast as they go (its hints follow the recording's own time) and
 every hint it showed is scored against the ground truth of the poses (tests/hint_scoring.py):
 each hint's share of its display time during which what it said was true (within 0.5 s: what
@@ -15,29 +16,27 @@ on the poses where the narrow camera sees part of the board.
 
 from __future__ import annotations
 
-import argparse
-import json
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
+import results
 from common import rendered_capture
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from hint_scoring import Truth, replay, score
-from videos import write_board_videos
 
 from dualcam_calib.io.capture import load_rig
 from dualcam_calib.pipeline.live import CaptureGoals
+from dualcam_calib.sim.videos import write_board_videos
 
 BLURRED, ABSENT = (4, 13, 22), (9, 25)
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--json", type=Path, help="write the numbers here too")
-    args = ap.parse_args()
+    load = os.getloadavg()[0]
     cap = rendered_capture(0)
     spec = load_rig(cap / "rig.yaml").target
     with tempfile.TemporaryDirectory(prefix="dualcam-hints-bench-") as tmp:
@@ -54,22 +53,27 @@ def main() -> None:
     s = score(timeline, truth, end_s)
     s.update({"poses": len(video.stems), "frames": len(video.pose_of_frame), "looks": len(timeline),
               "views": result.report["views"], "replay_s": round(t2 - t1, 1), "video_s": round(t1 - t0, 1)})
-    print(f"{s['poses']} poses, {s['frames']} frames ({s['duration_s']} s of recording), {s['looks']} "
-          f"looks; views kept {s['views']}")
-    print(f"{'hint':22s} {'shown s':>8s} {'correct':>8s}")
-    for key, h in s["hints"].items():
-        print(f"{key:22s} {h['shown_s']:8.1f} {100 * h['correct_share']:7.1f}%")
-    print(f"hint changes: {s['changes']} in {s['duration_s']} s; display median "
-          f"{s['display_s']['median']} s, "
-          f"shortest {s['display_s']['shortest']} s; shorter than 2 s: {s['shorter_than_hold']} "
-          f"(of the same kind as the next: {len(s['shorter_than_hold_same_kind'])})")
-    print(f"partial narrow poses: {s['partial_poses']} ({s['partial_poses_scored']} while the narrow "
-          f"camera needed views); the rule fired on {s['partial_rule_fired_on']}, shown "
-          f"{100 * (s['partial_rule_time_share'] or 0):.0f}% of their time")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"bench": "capture_hints", "command": "python bench/capture_hints.py",
-                                         **s}, indent=1) + "\n")
+    tables, notes = record_of(s)
+    results.show(tables, notes)
+    results.write("capture_hints", "Live capture guidance: the hints scored against the truth",
+                  results.about(__doc__), tables, notes, data=s, load_before=load)
+
+
+def record_of(s: dict) -> tuple[list[dict], list[str]]:
+    """The record's table (each hint's display time and correct share) and notes from a score."""
+    rows = [[key, h["shown_s"], 100 * h["correct_share"]] for key, h in s["hints"].items()]
+    tables = [results.table("", [("hint", ""), ("shown s", ".1f"), ("correct %", ".1f")], rows)]
+    notes = [f"{s['poses']} poses, {s['frames']} frames ({s['duration_s']} s of recording), {s['looks']} "
+             "looks; views kept "
+             + ", ".join(f"{cam} {n}" for cam, n in s["views"].items()),
+             f"hint changes: {s['changes']} in {s['duration_s']} s; display median "
+             f"{s['display_s']['median']} s, shortest {s['display_s']['shortest']} s; shorter than 2 s: "
+             f"{s['shorter_than_hold']} (of the same kind as the next: "
+             f"{len(s['shorter_than_hold_same_kind'])})",
+             f"partial narrow poses: {s['partial_poses']} ({s['partial_poses_scored']} while the narrow "
+             f"camera needed views); the rule fired on {s['partial_rule_fired_on']}, shown "
+             f"{100 * (s['partial_rule_time_share'] or 0):.0f}% of their time"]
+    return tables, notes
 
 
 if __name__ == "__main__":

@@ -3,11 +3,12 @@
     python bench/capture_screenshots.py [OUT_DIR]   (default docs/)
 
 ``capture`` replays two 1080p recordings of a rendered rig (rig seed 0, 30 poses held 1.5 s,
-one held blurred, the board put away once; tests/videos.py) as fast as they go with the page
-open in headless Chromium (1920 x 1080, the screen the page is laid out for), and the tour of
-tests/browser.py takes the four pictures: the capture running, a view just kept (the preview's
-green frame), the recordings ended (the page stays up, previews greyed, what is still needed),
-and the page's Calibrate finished on that capture of boards only (its verdict badge).
+one held blurred, the board put away once; ``dualcam_calib.sim.videos``) as fast as they go
+with the page open in headless Chromium (1920 x 1080, the screen the page is laid out for), and
+the tour of tests/browser.py takes the four pictures: the capture running, a view just kept
+(the preview's green frame), the recordings ended (the page stays up, previews greyed, what is
+still needed), and the page's Calibrate finished on that capture of boards only (its verdict
+badge).
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ from PIL import Image
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from browser import capture_tour
-from videos import write_board_videos
+
+from dualcam_calib.sim.videos import write_board_videos
 
 
 def main() -> None:

@@ -1,10 +1,10 @@
 """Live capture throughput and preview latency on two 1080p streams, against extract in the same run.
 
-    python bench/capture_speed.py [DWELL] [--json FILE]
+    python bench/capture_speed.py [DWELL]
 
 Two MPEG-4 videos (1920 x 1080, 30 fps) are made from a rendered capture (rig seed 0, 30 board
-instants) by the test suite's writer (tests/videos.py: each pose held DWELL frames, default 12,
-then 6 frames of fast motion). On both cores, with nothing else running:
+instants) by ``dualcam_calib.sim.videos``, the test suite's writer: each pose held DWELL frames
+(default 12), then 6 frames of fast motion. On both cores, with nothing else running:
 
 * baseline: ``select_board_frames`` (what ``extract`` runs: read both videos, detect in every
   3rd pair, keep by the rules);
@@ -25,6 +25,7 @@ latency (a pair read -> its JPEG ready; and read -> the client holding it).
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import sys
 import tempfile
@@ -33,10 +34,9 @@ import time
 import urllib.request
 from pathlib import Path
 
+import cv2
+import results
 from common import rendered_capture
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from videos import write_board_videos
 
 from dualcam_calib.calib.selection import BoardSelection, select_board_frames
 from dualcam_calib.io.capture import load_rig
@@ -44,6 +44,7 @@ from dualcam_calib.io.video import open_source, probe_video
 from dualcam_calib.pipeline.capture_session import CALIBRATION_NICE, CalibrationRunner
 from dualcam_calib.pipeline.live import CaptureOptions, LiveStatus, run_capture
 from dualcam_calib.report.live_page import PageBackend, PageServer
+from dualcam_calib.sim.videos import write_board_videos
 
 
 def baseline(narrow: Path, wide: Path, rig_yaml: Path) -> dict[str, float]:
@@ -135,58 +136,55 @@ def ours(narrow: Path, wide: Path, rig_yaml: Path, work: Path, speed: float, nic
     return res
 
 
+def tables_of(base: dict, fast: dict, paced: dict, calib: dict[tuple[float, int], dict]) -> list[dict]:
+    """The record's tables: the three runs against the baseline, and the capture while the
+    page's Calibrate runs (``calib``: (speed, child's nice) -> the run) against it alone."""
+    rows = [[name, r["read_per_s"], r["looked_per_s"], r["looked_per_s"] / base["looked_per_s"], r["views"],
+             r.get("page_updates_per_s"), r.get("status_ms"), r.get("latency_ms")]
+            for name, r in (("extract (select_board_frames)", base), ("capture, as fast as it goes", fast),
+                            ("capture, at the videos' 30 fps", paced))]
+    columns = [("run", ""), ("pairs read/s", ".1f"), ("looked at/s", ".1f"), ("ratio", ".2f"), ("views", ""),
+               ("page upd/s", ".1f"), ("status ms", ".1f"), ("latency ms", ".1f")]
+    calib_rows = []
+    for (sp, n), r in calib.items():
+        alone = fast if sp == 0 else paced
+        started = "looked_per_s_calibrating" in r
+        calib_rows.append([
+            "as fast as it goes" if sp == 0 else "at the videos' 30 fps", n,
+            r["looked_per_s_calibrating"] if started else None, alone["looked_per_s"],
+            r["looked_per_s_calibrating"] / alone["looked_per_s"] if started else None,
+            r["page_updates_per_s_calibrating"] if started else None, alone["page_updates_per_s"],
+            r.get("calibration", "did not start")])
+    calib_columns = [("capture", ""), ("child nice", ""), ("looks/s calibrating", ".1f"),
+                     ("looks/s alone", ".1f"), ("ratio", ".2f"), ("page upd/s calibrating", ".1f"),
+                     ("page upd/s alone", ".1f"), ("calibration", "")]
+    return [results.table("", columns, rows),
+            results.table("The page's Calibrate pressed after 60 looks: the capture while it runs, against "
+                          "the same run without it", calib_columns, calib_rows)]
+
+
 def main() -> None:
-    import argparse
-    import json
-
-    import cv2
-
-    ap = argparse.ArgumentParser()
-    ap.add_argument("dwell", type=int, nargs="?", default=12)
-    ap.add_argument("--json", type=Path, help="write the numbers here too")
-    args = ap.parse_args()
-    dwell = args.dwell
-
+    dwell = int(sys.argv[1]) if len(sys.argv) > 1 else 12
+    load = os.getloadavg()[0]
     cap = rendered_capture(0)
     with tempfile.TemporaryDirectory(prefix="dualcam-capture-bench-") as tmp:
         work = Path(tmp)
         vid = write_board_videos(cap, work / "videos", dwell=dwell, transition=6, seed=0)
         n_frames = len(vid.pose_of_frame)
         h, w = cv2.imread(str(next((cap / "boards" / "narrow").iterdir()))).shape[:2]
-        print(f"two {w}x{h} videos, {n_frames} frames each, 30 fps; {cv2.getNumberOfCPUs()} cores")
+        header = f"two {w}x{h} videos, {n_frames} frames each, 30 fps; {cv2.getNumberOfCPUs()} cores"
+        print(header)
         base = baseline(vid.narrow, vid.wide, cap / "rig.yaml")
         fast = ours(vid.narrow, vid.wide, cap / "rig.yaml", work, 0.0)
         paced = ours(vid.narrow, vid.wide, cap / "rig.yaml", work, 1.0)
         calib = {(sp, n): ours(vid.narrow, vid.wide, cap / "rig.yaml", work, sp, nice=n)
                  for sp, n in ((0.0, CALIBRATION_NICE), (0.0, 0), (1.0, CALIBRATION_NICE))}
-    print(f"{'run':34s} {'pairs read/s':>12s} {'looked at/s':>12s} {'ratio':>6s} {'views':>6s} "
-          f"{'page upd/s':>10s} {'status ms':>9s} {'latency ms':>10s}")
-    for name, r in (("extract (select_board_frames)", base), ("capture, as fast as it goes", fast),
-                    ("capture, at the videos' 30 fps", paced)):
-        extra = (f"{r['page_updates_per_s']:10.1f} {r['status_ms']:9.1f} {r['latency_ms']:10.1f}"
-                 if "status_ms" in r else f"{'-':>10s} {'-':>9s} {'-':>10s}")
-        print(f"{name:34s} {r['read_per_s']:12.1f} {r['looked_per_s']:12.1f} "
-              f"{r['looked_per_s'] / base['looked_per_s']:6.2f} {r['views']:6d} {extra}")
-    print("\nthe page's Calibrate pressed after 60 looks: looks/s and page updates/s while it runs, "
-          "against the same run without it")
-    for (sp, n), r in calib.items():
-        alone = fast if sp == 0 else paced
-        pace = "as fast as it goes" if sp == 0 else "at the videos' 30 fps"
-        if "looked_per_s_calibrating" not in r:
-            print(f"  {pace}, child at nice {n}: the calibration did not start ({r})")
-            continue
-        print(f"  {pace:22s} child at nice {n:2d}: {r['looked_per_s_calibrating']:5.1f} looks/s "
-              f"({r['looked_per_s_calibrating'] / alone['looked_per_s']:.2f}x of "
-              f"{alone['looked_per_s']:.1f}), "
-              f"{r['page_updates_per_s_calibrating']:4.1f} page updates/s (alone "
-              f"{alone['page_updates_per_s']:.1f}); calibration {r['calibration']}")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({
-            "bench": "capture_speed", "command": "python bench/capture_speed.py", "frames": n_frames,
-            "extract": base, "capture_fast": fast, "capture_paced": paced,
-            "calibrating": {f"speed_{sp:g}_nice_{n}": r for (sp, n), r in calib.items()}},
-            indent=1) + "\n")
+    tables = tables_of(base, fast, paced, calib)
+    results.show(tables)
+    results.write("capture_speed", "Live capture", results.about(__doc__), tables, [header],
+                  data={"extract": base, "capture_fast": fast, "capture_paced": paced,
+                        "calibrating": {f"speed_{sp:g}_nice_{n}": r for (sp, n), r in calib.items()}},
+                  load_before=load)
 
 
 if __name__ == "__main__":

@@ -108,13 +108,17 @@ def fetch(url: str, data: bytes | None = None, timeout_s: float = 10.0) -> bytes
 
 
 class Running:
-    """A command running in a real process, its output (stdout and stderr) read as it comes."""
+    """A command running in a real process, its output (stdout and stderr) read as it comes; the
+    process imports this checkout's package (``conftest.checkout_env`` unless ``env`` is given)."""
 
     def __init__(self, args: list[str], **kwargs: object) -> None:
         import subprocess
         import sys
         import threading
 
+        from conftest import checkout_env
+
+        kwargs.setdefault("env", checkout_env())
         self.proc = subprocess.Popen([sys.executable, "-m", "dualcam_calib", *args], stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, text=True, **kwargs)
         self.lines: list[str] = []
@@ -216,7 +220,8 @@ def capture_tour(narrow: Path, wide: Path, rig: Path, work: Path, speed: float =
     """``capture`` on two recordings with the page in headless Chromium, through its states:
     screenshots (PNG paths) of the capture running, just after a view was kept (the preview's
     green frame caught), once the recordings ended (the page stays up) and after the page's
-    Calibrate finished; the statuses at those moments, the terminal output and exit code."""
+    Calibrate finished; the statuses at those moments, the page's DOM at the end, the terminal
+    output and exit code."""
     import json as _json
     import time
 
@@ -257,9 +262,10 @@ def capture_tour(narrow: Path, wide: Path, rig: Path, work: Path, speed: float =
         time.sleep(0.5)
         shots["calibrated"] = screenshot(url, work / "calibrated.png", size)
         states["calibrated"] = status()
-        states["dom"] = dom_of(url)
+        dom = dom_of(url)
         post(url, "stop")
         code, output = run.finish()
     finally:
         run.kill()
-    return {"shots": shots, "states": states, "code": code, "output": output, "capture": out, "url": url}
+    return {"shots": shots, "states": states, "dom": dom, "code": code, "output": output, "capture": out,
+            "url": url}

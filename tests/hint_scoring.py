@@ -1,7 +1,7 @@
 """Scoring the capture's hints against recordings whose every pose is known (test and bench helper).
 
-A board video (tests/videos.py) holds each pose of a rendered capture for a while, moves to the
-next in a blur, holds some poses blurred and some without the board. The truth of each pose
+A board video (``dualcam_calib.sim.videos``) holds each pose of a rendered capture for a while,
+moves to the next in a blur, holds some poses blurred and some without the board. The truth of each pose
 comes from the renderer's ground truth alone: the board's corners projected through the true
 cameras (how many fall inside each image, whether the board's outer edge does, which image-corner
 blocks they touch, the view's x / y / size / skew / tilt). Each hint the capture showed makes a
@@ -21,13 +21,13 @@ from typing import Any
 
 import numpy as np
 import yaml
-from videos import BoardVideo
 
 from dualcam_calib.calib.analysis import COVERAGE_GRID, count_cells
 from dualcam_calib.calib.selection import PARAM_NAMES, PARAM_RANGES, view_params
 from dualcam_calib.io.capture import CAMERAS
 from dualcam_calib.io.targets import TargetSpec
 from dualcam_calib.sim.render import load_ground_truth
+from dualcam_calib.sim.videos import BoardVideo
 
 GRACE_S = 0.5
 UNUSABLE_S = 1.0  # HintTiming.unusable_s: how long the engine waits before asking to hold still

@@ -2,7 +2,7 @@
 
 Two 1080p videos of the rig of ``small_capture``: its 16 poses and ``same_rig_capture``'s 16,
 each held 1.5 s, 0.3 s of fast motion between poses, two held motion-blurred, two with the board
-put away for 3 s (tests/videos.py). ``capture`` replays them as fast as they go (its hints
+put away for 3 s (``sim/videos.py``). ``capture`` replays them as fast as they go (its hints
 follow the recording's own time), and every hint shown is scored against the renderer's ground
 truth (tests/hint_scoring.py): what it said must have been true for >= 95 % of the time it was
 shown (within 0.5 s, what the looks need to see a change); none is replaced within 2 s by one of
@@ -19,10 +19,10 @@ from typing import Any
 
 import pytest
 from hint_scoring import Truth, merged_capture, replay, score
-from videos import write_board_videos
 
 from dualcam_calib.pipeline.live import CaptureGoals
 from dualcam_calib.sim.render import DEFAULT_TARGET
+from dualcam_calib.sim.videos import write_board_videos
 
 BLURRED, ABSENT = (5, 20), (11, 26)
 

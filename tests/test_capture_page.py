@@ -223,6 +223,7 @@ def _status_in(state: str) -> dict[str, Any]:
     return data
 
 
+@pytest.mark.slow  # drives headless Chromium, once per state
 @pytest.mark.parametrize("state", ["running", "ended", "calibrated"])
 def test_the_page_is_readable_from_three_metres(state: str, monkeypatch: pytest.MonkeyPatch,
                                                 tmp_path: Path) -> None:

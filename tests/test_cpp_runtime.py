@@ -59,6 +59,11 @@ def _compile(source: Path, out: Path, flags: list[str]) -> Path:
     return out
 
 
+#: this module's fixtures too slow for the fast tier (marked slow by conftest.py): the driver
+#: built with -fsanitize=address,undefined, which then runs every operation again
+SLOW_FIXTURES = frozenset({"driver_asan"})
+
+
 @pytest.fixture(scope="session")
 def build(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return tmp_path_factory.mktemp("cpp")

@@ -27,6 +27,8 @@ from dualcam_calib.sim.render import (
 )
 
 SEED = 13
+#: this module's fixtures that render or calibrate a whole capture (marked slow by conftest.py)
+SLOW_FIXTURES = frozenset({"capture"})
 LENSES = {"narrow_distortion": (-0.12, 0.09, 5e-4, -3e-4, 0.0, 0.0, 0.0, 0.0,
                                 4e-3, -2e-3, -3e-3, 1.5e-3, 0.02, -0.015),
           "wide_tangential": (1.5e-4, -1e-4), "wide_thin_prism": (4e-4, -2e-4, 6e-4, 2e-4)}

@@ -584,9 +584,9 @@ def test_sources_that_are_not_sources(tmp_path: Path) -> None:
 
 def test_capture_cli_refuses_bad_input_in_one_line(small_capture: Path, tmp_path: Path) -> None:
     from typer.testing import CliRunner
-    from videos import write_code_video
 
     from dualcam_calib.cli import app
+    from dualcam_calib.sim.videos import write_code_video
 
     runner = CliRunner()
     n, w = _folders(tmp_path, _instants(small_capture)[:1])
