@@ -100,13 +100,24 @@ def rigs() -> dict[str, RigTruth]:
     }
 
 
-def calibration(rig: RigTruth, extrinsics: bool = True, zeta: float = 0.5) -> CalibrationFile:
+#: the calibration's own verdict (``quality.verdict``, ``quality.failed_checks``, as calibrate
+#: writes them) in some pairings' files; the others have none, as files from before it
+VERDICTS = {
+    "project-radtan-rational": {"verdict": "warn", "failed_checks": []},
+    "project-tilted-fisheye-radtan-thinprism": {
+        "verdict": "fail", "failed_checks": ["extrinsics: baseline", "homography: inlier transfer RMS"]},
+}
+
+
+def calibration(rig: RigTruth, extrinsics: bool = True, zeta: float = 0.5,
+                quality: dict | None = None) -> CalibrationFile:
     """calib.yaml's content for a rig: H of the plane at the best single depth over RANGE."""
     H = rig.plane_homography(np.array([0.0, 0.0, 1.0]), best_plane_depth(*RANGE))
     return CalibrationFile("pairing", "2026-01-01T00:00:00+00:00", "test", rig.narrow, rig.wide, H,
                            region_r0(rig.narrow, rig.wide, H), zeta,
                            rig.R_wide_from_narrow if extrinsics else None,
-                           rig.t_wide_from_narrow_m if extrinsics else None, depth_range_m=RANGE)
+                           rig.t_wide_from_narrow_m if extrinsics else None, quality=dict(quality or {}),
+                           depth_range_m=RANGE)
 
 
 def write_calibrations(folder: Path) -> dict[str, Path]:
@@ -114,6 +125,6 @@ def write_calibrations(folder: Path) -> dict[str, Path]:
     out = {"sample": SAMPLE}
     for name, rig in rigs().items():
         path = folder / f"{name}.yaml"
-        path.write_text(calibration(rig).dumps(), encoding="utf-8")
+        path.write_text(calibration(rig, quality=VERDICTS.get(name)).dumps(), encoding="utf-8")
         out[name] = path
     return out

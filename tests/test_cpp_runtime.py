@@ -15,8 +15,10 @@ identical.
 from __future__ import annotations
 
 import copy
+import functools
 import os
 import re
+import resource
 import shutil
 import subprocess
 import sys
@@ -25,8 +27,10 @@ from typing import Any
 
 import numpy as np
 import pytest
+import test_corpus
+import yaml
 from pairings import RANGE, SAMPLE, calibration, rigs, write_calibrations
-from test_calibfile import _leaves
+from test_calibfile import _alias_bomb, _calibration, _leaves
 
 from dualcam_calib.errors import DualcamError, InputError
 from dualcam_calib.geometry.camera import MODEL_N_COEFFS, MODELS
@@ -90,7 +94,7 @@ class Driver:
     def __init__(self, exe: Path, folder: Path) -> None:
         self.exe, self.folder = exe, folder
 
-    def run(self, cmd: str, target: Path, data: np.ndarray | None = None, *args: Any
+    def run(self, cmd: str, target: Path, data: np.ndarray | None = None, *args: Any, limits: bool = False
             ) -> tuple[tuple[str, str] | None, np.ndarray]:
         src, dst = self.folder / "in.f64", self.folder / "out.f64"
         dst.unlink(missing_ok=True)
@@ -99,20 +103,29 @@ class Driver:
             np.ascontiguousarray(data, dtype=np.float64).tofile(src)
             extra = [str(src), str(dst)]
         res = subprocess.run([str(self.exe), cmd, str(target), *extra, *map(str, args)], capture_output=True,
-                             text=True, timeout=600)
+                             text=True, timeout=600, preexec_fn=_bounded if limits else None)
         assert res.returncode == 0 and not res.stderr, (cmd, res.returncode, res.stderr)
         status = res.stdout.splitlines()[0]
         err = None if status == "ok" else tuple(status.split("\t")[1:3])
         return err, (np.fromfile(dst) if dst.exists() else np.empty(0))
 
-    def load(self, target: Path) -> tuple[tuple[str, str] | None, dict[str, list[str]]]:
+    def load(self, target: Path, limits: bool = False) -> tuple[tuple[str, str] | None, dict[str, list[str]]]:
+        """The driver's ``load``; ``limits``: in a child of at most 256 MB of address space
+        and 10 s of CPU (a reader that grows with its input dies of it)."""
         res = subprocess.run([str(self.exe), "load", str(target)], capture_output=True, text=True,
-                             timeout=600)
-        assert res.returncode == 0 and not res.stderr, res.stderr
+                             timeout=600, preexec_fn=_bounded if limits else None)
+        assert res.returncode == 0 and not res.stderr, (res.returncode, res.stderr)
         lines = res.stdout.splitlines()
         if lines[0] != "ok":
             return tuple(lines[0].split("\t")[1:3]), {}  # type: ignore[return-value]
-        return None, {ln.split()[0]: ln.split()[1:] for ln in lines[1:]}
+        info = {ln.split()[0]: ln.split()[1:] for ln in lines[1:] if not ln.startswith("failed_checks")}
+        info["failed_checks"] = next(ln for ln in lines if ln.startswith("failed_checks")).split("\t")[1:]
+        return None, info
+
+
+def _bounded() -> None:
+    resource.setrlimit(resource.RLIMIT_AS, (256 << 20, 256 << 20))
+    resource.setrlimit(resource.RLIMIT_CPU, (10, 10))
 
 
 @pytest.fixture(scope="module")
@@ -184,6 +197,9 @@ def test_every_pairing_loads_as_in_python(cpp: Driver, calibs: dict[str, Path]) 
         assert int(info["region"][0]) == c.region.polygon_px.shape[0]
         _, _, step, max_err = info["lut"]
         assert 0 < float(max_err) <= 0.0005 and float(step) > 0
+        assert info["verdict"] == [c.quality.get("verdict", "-")]
+        assert info["failed_checks"] == c.quality.get("failed_checks", [])
+    assert {cpp.load(p)[1]["verdict"][0] for p in calibs.values()} == {"-", "warn", "fail"}
     models = {tuple(cpp.load(p)[1]["models"]) for p in calibs.values()}
     assert models >= {(n, w) for n in ("opencv-radtan", "opencv-rational")
                       for w in ("opencv-fisheye", "opencv-rational")}
@@ -234,6 +250,31 @@ def test_lens_model_verdicts_as_in_python(cpp: Driver, calibs: dict[str, Path], 
            "'opencv-tilted', 'fisheye-radtan-thinprism'))" in want
 
 
+@pytest.mark.parametrize(("key", "value"), [
+    *[("verdict", v) for v in ("pass", "warn", "fail", "FAILED", "Pass", "", None, 1, True, ["fail"],
+                               {"v": 1})],
+    *[("failed_checks", v) for v in ([], ["extrinsics: baseline", "wide: outlier corners"], "baseline", [1],
+                                     ["a", None], None, {}, [["a"]])],
+])
+def test_quality_verdict_as_in_python(cpp: Driver, calibs: dict[str, Path], work: Path, key: str, value: Any,
+                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """calib.yaml's own verdict (quality.verdict, quality.failed_checks): read as Python reads
+    it, refused where Python refuses it, in its words."""
+    data = parse_text(calibs["sample"].read_text(encoding="utf-8"))
+    data["quality"][key] = value
+    path = work / "verdict.yaml"
+    path.write_text(dump_text(data), encoding="utf-8")
+    err, info = cpp.load(path)
+    want = _python_error(path, monkeypatch)
+    assert (err is None) == (want is None), (err, want)
+    if want is not None:
+        assert err == (f"quality.{key}", want)
+    else:
+        quality = read_calibration(path).quality
+        assert info["verdict"] == [quality.get("verdict", "-")]
+        assert info["failed_checks"] == quality.get("failed_checks", [])
+
+
 @pytest.mark.parametrize("path", sorted(CORPUS.glob("calib_*.yaml")), ids=lambda p: p.stem)
 def test_corpus_verdicts_as_in_python(cpp: Driver, path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     err, _ = cpp.load(path)
@@ -254,6 +295,11 @@ _ADVERSARIAL: list[Any] = [
     [1, [2]],
     {}, {"width": 0, "height": 1080}, {"width": 1920.0, "height": 1080}, {"width": 70000, "height": 1080},
     {"zeta": 0.5, "x": 1}, [200.0, 20.0], [20, 200], [[1e9, 0, 960], [0, 1e9, 540], [0, 0, 1]],
+    # the reader's limits and the calibration's own verdict (issue 27)
+    {"width": 65536, "height": 65536}, {"width": 16384, "height": 16384}, {"width": True, "height": 70000},
+    "pass", "fail", "FAILED", ["extrinsics: baseline"], [1, "x"], 10**30, -(10**19),
+    functools.reduce(lambda v, _: [v], range(17), 0), functools.reduce(lambda v, _: [v], range(14), 0.5),
+    functools.reduce(lambda v, _: {"k": v}, range(13), None),
 ]
 _TEXTS = ["abc", "NaN", "nan", "inf", "-Infinity", "null", "true", "'x'", '"x"', "[", "]", "{", "}", ":",
           "- 1", "#", "", " ", "x: 1", "\t", "0x1F", "1_000", "\u00e9", "\\", "'", '"', "1e400", "-0", "01",
@@ -317,8 +363,6 @@ def test_edited_files_get_the_python_verdict(cpp: Driver, calibs: dict[str, Path
         path.write_text(variant, encoding="utf-8")
         err, _ = cpp.load(path)
         want = _python_error(path, monkeypatch)
-        if err is not None and "beyond this runtime's limit" in err[1]:
-            continue  # an image side over 65,536 px: refused by the C++ reader alone (its bound)
         assert (err is None) == (want is None), (k, err, want)
         if want is not None:
             refused += 1
@@ -326,23 +370,38 @@ def test_edited_files_get_the_python_verdict(cpp: Driver, calibs: dict[str, Path
     assert 100 < refused < 300, refused
 
 
-@pytest.mark.parametrize("content", [b"", b"\n# a comment\n", b"\xff\xfe not UTF-8",
-                                     b"\xef\xbb\xbfschema: 1\n",
-                                     b"schema: \"dualcam-calib/1\"\r\nrig: \"x\"\r\n",
-                                     "\u00e9t\u00e9: 1\n".encode(),
-                                     b"a:\n  b:\n    c: " + b"[" * 70 + b"]" * 70 + b"\n"],
-                         ids=["empty", "comment", "binary", "bom", "crlf", "unicode-key", "deep"])
-def test_odd_files_get_the_python_verdict(cpp: Driver, work: Path, content: bytes,
+_ODD = {
+    "empty": b"", "comment": b"\n# a comment\n", "binary": b"\xff\xfe not UTF-8",
+    "bom": b"\xef\xbb\xbfschema: 1\n",
+    "crlf": b"schema: \"dualcam-calib/1\"\r\nrig: \"x\"\r\n", "unicode-key": "\u00e9t\u00e9: 1\n".encode(),
+    "deep": b"a:\n  b:\n    c: " + b"[" * 70 + b"]" * 70 + b"\n",
+    # the nesting scan's strings (calibfile.nesting_problem): brackets inside a string do not
+    # count, after a quote that closes no string they do, escaped quotes close none
+    "deep-17": b"a: " + b"[" * 17 + b"]" * 17 + b"\n", "deep-16": b"a: " + b"[" * 16 + b"]" * 16 + b"\n",
+    "deep-mixed": b"a: " + b"[{\"k\": " * 9 + b"1" + b"}]" * 9 + b"\n",
+    "brackets-in-string": b"a: \"" + b"[" * 40 + b"\"\n",
+    "escaped-quotes": b"a: \"" + b"\\\"" * 5 + b"[" * 40 + b"\"\n",
+    "unterminated": b"a: \"" + b"[" * 40 + b"\n",
+    "escaped-end": b"a: \"\\\"" + b"[" * 40 + b"\n",
+    "after-string": b"a: \"x\\\\\"" + b"[" * 20 + b"\n",
+    "quote-after-failure": b"a: \"x\\\" [[\"" + b"[" * 16 + b"\n",
+    "deep-indent": b"".join(b" " * k + b"a%d:\n" % k for k in range(40)) + b" " * 40 + b"z: 1\n",
+    "alias": b"a: &x [1, 2]\nb: *x\n",
+    "long-integer": b"schema: \"dualcam-calib/1\"\nrig: " + b"9" * 5000 + b"\n",
+    "many-keys": b"".join(b"k%d: 1\n" % k for k in range(100_000)) + b"k7: 2\n",
+    "many-json-keys": b"a: {" + b", ".join(b'"k%d": 1' % k for k in range(100_000)) + b"}\n",
+}
+
+
+@pytest.mark.parametrize("name", sorted(_ODD))
+def test_odd_files_get_the_python_verdict(cpp: Driver, work: Path, name: str,
                                           monkeypatch: pytest.MonkeyPatch) -> None:
     path = work / "odd.yaml"
-    path.write_bytes(content)
-    err, _ = cpp.load(path)
+    path.write_bytes(_ODD[name])
+    err, _ = cpp.load(path, limits=True)
     want = _python_error(path, monkeypatch)
     assert err is not None and want is not None
-    if b"[" * 70 in content:  # nesting beyond the C++ reader's 64 levels: its own words
-        assert "nesting deeper than 64 levels" in err[1]
-    else:
-        assert err[1] == want, (err, want)
+    assert err[1] == want, (err, want)
 
 
 def test_missing_and_unreadable_files(cpp: Driver, work: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -351,17 +410,76 @@ def test_missing_and_unreadable_files(cpp: Driver, work: Path, monkeypatch: pyte
         assert err is not None and err[1] == _python_error(path, monkeypatch)
 
 
-def test_bounds_of_the_cpp_reader(cpp: Driver, calibs: dict[str, Path], work: Path) -> None:
-    """What the C++ reader refuses beyond the Python rules: files over 16 MiB, image sides over
-    65,536 px (a lookup table over them would not fit in memory)."""
-    text = calibs["sample"].read_text(encoding="utf-8")
-    path = work / "big.yaml"
-    path.write_text(text.replace('"width": 1920', '"width": 70000', 1), encoding="utf-8")
-    err, _ = cpp.load(path)
-    assert err is not None and err[0] == "cameras.narrow.image_size" and "65536 px" in err[1]
-    path.write_text(text + "#" * (17 << 20) + "\n", encoding="utf-8")
-    err, _ = cpp.load(path)
-    assert err is not None and "larger than 16777216 bytes" in err[1]
+def _hostile_files(folder: Path) -> dict[str, Path]:
+    """The files that used to exhaust the Python reader (tests/test_calibfile.py's hostile files,
+    issue 27) and the calib.yaml cases of the bad-input corpus (tests/test_corpus.py), by name."""
+    text = _calibration().dumps()
+    data = parse_text(text)
+    deep = 100_000
+    size = '{"width": 1920, "height": 1080}'
+    big = copy.deepcopy(data)
+    cam = big["cameras"]["narrow"]
+    cam["image_size"] = {"width": 16384, "height": 16384}
+    cam["camera_matrix"] = (np.array(cam["camera_matrix"]) * [[8.0], [8.0], [1.0]]).tolist()
+    folding = copy.deepcopy(data)
+    folding["cameras"]["narrow"]["distortion"] = [-5.0, 0.0, 0.0, 0.0, 0.0]
+    texts = {
+        "huge_width": text.replace(size, '{"width": 100000000, "height": 1080}', 1),
+        "too_many_pixels": text.replace(size, '{"width": 65536, "height": 65536}', 1),
+        "largest_image": text.replace(size, '{"width": 16384, "height": 16384}', 1),
+        "alias_bomb": _alias_bomb(9),
+        "long_integer": text.replace("H_wide_from_narrow: [[", f"H_wide_from_narrow: [[{'7' * 5000}, ", 1),
+        "deep_list": text.replace("quality:\n", "quality:\n  deep: " + "[" * deep + "]" * deep + "\n", 1),
+        "deep_indent": text + "".join(f"{' ' * k}a{k}:\n" for k in range(1, 1500)) + " " * 1500 + "z: 1\n",
+        "deep_yaml": yaml.safe_dump(data, sort_keys=False) + "deep: " + "[" * deep + "]" * deep + "\n",
+        "big_file": text + "#" * (3 * 2**20) + "\n",
+        "at_the_size_limit": text + "#" * (2**21 - len(text.encode()) - 1) + "\n",
+        "over_the_size_limit": text + "#" * (2**21 - len(text.encode())) + "\n",
+        "huge_image": dump_text(big), "folding_lens": dump_text(folding),
+    }
+    folder.mkdir()
+    out = {}
+    for name, t in texts.items():
+        out[name] = folder / f"{name}.yaml"
+        out[name].write_text(t, encoding="utf-8")
+    out["dev_zero"], out["folder"], out["fifo"] = Path("/dev/zero"), folder, folder / "fifo.yaml"
+    os.mkfifo(out["fifo"])
+    for case in ("calib_missing_key", "calib_wrong_schema", "calib_nan", "calib_singular_h",
+                 "calib_rig_escapes", "model_named_as_markup", "camera_block_extra_key", "calib_huge_image",
+                 "calib_alias_bomb", "calib_long_integer", "calib_deep_list", "calib_is_a_fifo",
+                 "calib_is_dev_zero"):
+        root = folder / case
+        root.mkdir()
+        out[f"corpus:{case}"] = getattr(test_corpus, case)(root).names
+    return out
+
+
+def test_hostile_files_get_the_python_verdict(cpp: Driver, work: Path,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each hostile file is refused with the Python reader's words, or loaded as Python loads it,
+    by a driver limited to 256 MB and 10 s of CPU, in under 1 s of CPU each (a FIFO is refused,
+    never opened, so nothing blocks)."""
+    files = _hostile_files(work / "hostile")
+    loaded = set()
+    for name, path in files.items():
+        before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime
+        err, info = cpp.load(path, limits=True)
+        cpu_s = resource.getrusage(resource.RUSAGE_CHILDREN).ru_utime - before
+        want = _python_error(path, monkeypatch)
+        print(f"{name}: {cpu_s * 1000:.1f} ms CPU: {(want or 'loaded')[:120]}")
+        assert (err is None) == (want is None), (name, err, want)
+        if want is not None:
+            assert err[1] == want, (name, err[1], want)
+        else:  # the table as Python's, or the exact chain where Python keeps it (a folding lens)
+            loaded.add(name)
+            lut = RigCalibration.load(path).lut
+            assert (float(info["lut"][3]) <= 0.0005) == (lut is not None), (name, info["lut"])
+            if lut is not None:  # the same step, but for the measured errors' last digits
+                assert float(info["lut"][2]) == pytest.approx(lut.step_px, rel=1e-6), name
+        assert cpu_s < 1.0, (name, cpu_s)
+    # within the limits (the rig name is validate's to refuse, not the reader's)
+    assert loaded == {"largest_image", "at_the_size_limit", "huge_image", "folding_lens",
+                      "corpus:calib_rig_escapes"}, loaded
 
 
 # ------------------------------------------------------------------ mapping
@@ -486,62 +604,107 @@ def test_bad_boxes_are_refused_in_python_words(cpp: Driver, boxes: list[list[flo
         assert err is not None and err[1] == str(info.value)
 
 
+def _class_heights(classes: Any, heights: Any, boxes: np.ndarray, box_classes: Any) -> np.ndarray:
+    """The driver's input of ``map_boxes_class_height``: each class's height, then the boxes
+    with their classes."""
+    table = np.column_stack([classes, heights]).ravel()
+    return np.concatenate([[len(classes)], table, np.column_stack([boxes, box_classes]).ravel()])
+
+
 def test_depth_and_object_height_match(cpp: Driver, calibs: dict[str, Path]) -> None:
+    """Points and boxes at depths (inside the depth range and beyond it), boxes at the depths
+    their objects' heights give (one per box, or per class with classes that have none), within
+    1e-6 px of Python; a NaN depth or height refused in Python's words (issue 27)."""
     for k, path in enumerate(calibs.values()):
         cal = _exact(path)
         rng = np.random.default_rng(100 + k)
         pts = _points(k)[::5]
         d = 1.0 / rng.uniform(1 / 900.0, 1 / 2.0, pts.shape[0])  # inside the depth range and beyond it
-        d[::17] = np.nan  # no depth: a NaN row in C++; Python refuses a NaN depth (issue 27)
         err, got = cpp.run("map_points_depth", path, np.concatenate([pts, d[:, None]], axis=1))
         assert err is None
-        has = ~np.isnan(d)
-        got = got.reshape(-1, 2)
-        _close(got[has], cal.map_points(pts[has], depth_m=d[has]))
-        assert np.isnan(got[~has]).all()
-        with pytest.raises(InputError, match="got NaN"):
+        _close(got.reshape(-1, 2), cal.map_points(pts, depth_m=d))
+        d[7::17] = np.nan
+        with pytest.raises(InputError, match=r"got NaN at \[7\]") as info:
             cal.map_points(pts, depth_m=d)
+        err, _ = cpp.run("map_points_depth", path, np.concatenate([pts, d[:, None]], axis=1))
+        assert err == ("depth_m", str(info.value))
 
         boxes = _boxes(k, 2000)
         boxes = boxes[(boxes[:, 2] < 1e4) & (boxes[:, 0] > -1e4)]
         bd = 1.0 / rng.uniform(1 / 900.0, 1 / 2.0, boxes.shape[0])
-        bd[::7] = np.nan  # no depth: the homography
         err, got = cpp.run("map_boxes_depth", path, np.concatenate([boxes, bd[:, None]], axis=1), 8)
         assert err is None
-        has = ~np.isnan(bd)
-        got = got.reshape(-1, 4)
-        _close(got[has], cal.map_boxes(boxes[has], depth_m=bd[has]))
-        _close(got[~has], cal.map_boxes(boxes[~has]))
+        _close(got.reshape(-1, 4), cal.map_boxes(boxes, depth_m=bd))
+        bd[::7] = np.nan
+        with pytest.raises(InputError, match=r"got NaN at \[0\]") as info:
+            cal.map_boxes(boxes, depth_m=bd)
+        err, _ = cpp.run("map_boxes_depth", path, np.concatenate([boxes, bd[:, None]], axis=1), 8)
+        assert err == ("depth_m", str(info.value))
 
         h = rng.uniform(0.2, 1.5, boxes.shape[0])
-        h[::11] = np.nan  # a class without a height: in Python, a class missing from the mapping
         err, got = cpp.run("map_boxes_height", path, np.concatenate([boxes, h[:, None]], axis=1), 8)
         assert err is None
         got = got.reshape(-1, 5)
-        cls = np.arange(boxes.shape[0])
-        per_class = {int(c): float(v) for c, v in zip(cls, h, strict=True) if np.isfinite(v)}
-        z = cal.box_depths(boxes, per_class, cls)
-        assert np.isnan(z).sum() > boxes.shape[0] // 11  # cut by the frame, no height, no span
+        z = cal.box_depths(boxes, h)
+        assert np.isnan(z).sum() > 10  # cut by the frame, no span
         np.testing.assert_array_equal(np.isnan(got[:, 4]), np.isnan(z))
         np.testing.assert_allclose(got[~np.isnan(z), 4], z[~np.isnan(z)], rtol=1e-9, atol=0)
         assert (z[~np.isnan(z)] == RANGE[0]).any() and (z[~np.isnan(z)] == RANGE[1]).any()  # clamped
-        _close(got[:, :4], cal.map_boxes(boxes, object_height_m=per_class, classes=cls))
+        _close(got[:, :4], cal.map_boxes(boxes, object_height_m=h))
+
+        # per class, each box its own class, every 11th without a height: the homography
+        classes = np.arange(boxes.shape[0])
+        has = classes % 11 != 0
+        per_class = dict(zip(classes[has].tolist(), h[has].tolist(), strict=True))
+        table = _class_heights(classes[has], h[has], boxes, classes)
+        err, got = cpp.run("map_boxes_class_height", path, table, 8)
+        assert err is None
+        got = got.reshape(-1, 5)
+        z = cal.box_depths(boxes, per_class, classes)
+        assert np.isnan(z[~has]).all() and np.isnan(z).sum() > boxes.shape[0] // 11
+        np.testing.assert_array_equal(np.isnan(got[:, 4]), np.isnan(z))
+        np.testing.assert_allclose(got[~np.isnan(z), 4], z[~np.isnan(z)], rtol=1e-9, atol=0)
+        _close(got[:, :4], cal.map_boxes(boxes, object_height_m=per_class, classes=classes))
+
+        h[::11] = np.nan  # one per box: a NaN is refused, never "no height"
+        with pytest.raises(InputError, match=r"got NaN at \[0\]") as info:
+            cal.map_boxes(boxes, object_height_m=h)
+        err, _ = cpp.run("map_boxes_height", path, np.concatenate([boxes, h[:, None]], axis=1), 8)
+        assert err == ("object_height_m", str(info.value))
 
 
 def test_depth_errors_in_python_words(cpp: Driver, calibs: dict[str, Path], work: Path) -> None:
     cal = _exact(calibs["sample"])
     pts = np.array([[10.0, 20.0], [30.0, 40.0]])
-    for depth in (-3.0, 0.0, np.inf):
+    for depth in (-3.0, 0.0, np.inf, np.nan):
         with pytest.raises(InputError) as info:
             cal.map_points(pts, depth_m=[depth, 5.0])
         err, _ = cpp.run("map_points_depth", calibs["sample"],
                          np.array([[10.0, 20.0, depth], [30.0, 40.0, 5.0]]))
         assert err is not None and err[1] == str(info.value)
+    boxes = np.array([[100.0, 100.0, 120.0, 160.0]] * 4)
+    for heights in ([-1.0, 0.0, -2.0, -3.0], [0.3, np.nan, 0.4, np.nan], [0.3, np.inf, 0.4, 0.5]):
+        with pytest.raises(InputError) as info:
+            cal.map_boxes(boxes, object_height_m=np.array(heights))
+        err, _ = cpp.run("map_boxes_height", calibs["sample"], np.column_stack([boxes, heights]), 8)
+        assert err is not None and err[1] == str(info.value)
+    # per class: each height checked under its class's name, each class once
+    for per_class in ({0: 0.3, 1: -1.0}, {0: 0.3, 1: np.nan}, {0: 0.3, 1: np.inf}, {3: 1.0, "3": 2.0}):
+        with pytest.raises(InputError) as info:
+            cal.map_boxes(boxes, object_height_m=per_class, classes=[0, 1, 3, 3])
+        data = _class_heights([int(c) for c in per_class], list(per_class.values()), boxes, [0, 1, 3, 3])
+        err, _ = cpp.run("map_boxes_class_height", calibs["sample"], data, 8)
+        assert err is not None and err[1] == str(info.value), (err, str(info.value))
     flat = work / "no_extrinsics.yaml"
     flat.write_text(calibration(rigs()["project-radtan-fisheye"], extrinsics=False).dumps(), encoding="utf-8")
     with pytest.raises(InputError) as info:
         _exact(flat).map_boxes(np.array([[10.0, 10.0, 20.0, 40.0]]), object_height_m=1.0)
     err, _ = cpp.run("map_boxes_height", flat, np.array([[10.0, 10.0, 20.0, 40.0, 1.0]]), 8)
+    assert err is not None and err[1] == str(info.value)
+    # no extrinsics is said before a bad depth, as in Python
+    with pytest.raises(InputError) as info:
+        _exact(flat).map_points(pts, depth_m=[-1.0, 5.0])
+    err, _ = cpp.run("map_points_depth", flat, np.array([[10.0, 20.0, -1.0], [30.0, 40.0, 5.0]]))
     assert err is not None and err[1] == str(info.value)
 
 
@@ -596,10 +759,11 @@ def _region_boxes(rng: np.random.Generator, region: Region, n: int) -> np.ndarra
     return np.array(out, dtype=np.float64).reshape(-1, 4)
 
 
-def _frame(rng: np.random.Generator, region: Region) -> tuple[np.ndarray, np.ndarray, float]:
-    wb = _region_boxes(rng, region, int(rng.integers(0, 12)))
+def _frame(rng: np.random.Generator, region: Region, sizes: tuple[int, int] = (0, 12)
+           ) -> tuple[np.ndarray, np.ndarray, float]:
+    wb = _region_boxes(rng, region, int(rng.integers(*sizes)))
     nb = []
-    for _ in range(int(rng.integers(0, 12))):
+    for _ in range(int(rng.integers(*sizes))):
         how = rng.choice(["free", "from_wide", "from_wide", "half", "nan"])
         if how == "nan":  # unmappable
             nb.append([np.nan] * 4)
@@ -657,6 +821,80 @@ def test_fusion_keeps_exactly_the_python_boxes(cpp: Driver, calibs: dict[str, Pa
     assert 0.1 < inside.mean() < 0.6
 
 
+def _fused_frames(cpp: Driver, target: Path, frames: list[tuple[np.ndarray, np.ndarray, float]],
+                  limits: bool = False) -> list[tuple[list[int], list[int], list[int]]]:
+    """The driver's fuse_mapped of each frame: (sources, indices, unmappable)."""
+    buf = np.concatenate([np.concatenate([[nb.shape[0], wb.shape[0], z], nb.ravel(), wb.ravel()])
+                          for nb, wb, z in frames])
+    err, out = cpp.run("fuse_mapped", target, buf, limits=limits)
+    assert err is None
+    got, pos = [], 0
+    for _ in frames:
+        k = int(out[pos])
+        pairs = out[pos + 1:pos + 1 + 2 * k].reshape(-1, 2).astype(int)
+        pos += 1 + 2 * k
+        u = int(out[pos])
+        unmappable = out[pos + 1:pos + 1 + u].astype(int).tolist()
+        got.append((pairs[:, 0].tolist(), pairs[:, 1].tolist(), unmappable))
+        pos += 1 + u
+    assert pos == out.size
+    return got
+
+
+def _region_target(which: str, calibs: dict[str, Path], work: Path) -> tuple[Path, Region]:
+    if which in calibs:
+        return calibs[which], read_calibration(calibs[which]).region
+    region = {"NOTCH": NOTCH, "SQUARE": SQUARE, "STEEP": STEEP}[which]
+    return _region_file(region, work / f"{which}.region"), region
+
+
+@pytest.mark.parametrize("which", ["sample", "project-tilted-fisheye-radtan-thinprism", "NOTCH", "STEEP"])
+def test_fusion_in_blocks_keeps_exactly_the_python_boxes(cpp: Driver, calibs: dict[str, Path], work: Path,
+                                                         which: str) -> None:
+    """Frames of hundreds of boxes a side, beyond the 65,536 pairs Python tests at once: Python
+    fuses them in blocks (boxes.pair_rect_blocks), a narrow box inside R0 meeting G in the
+    rectangle b & B; the C++ runtime keeps exactly the same boxes."""
+    target, region = _region_target(which, calibs, work)
+    rng = np.random.default_rng(2700 + len(which))
+    frames = [_frame(rng, region, (250, 600)) for _ in range(30)]
+    x0, y0, x1, y1 = region.bbox_px
+    blocks = kept = dropped = 0
+    for (nb, wb, zeta), (source, index, unmappable) in zip(frames, _fused_frames(cpp, target, frames),
+                                                           strict=True):
+        meets = (wb[:, 0] < x1) & (wb[:, 1] < y1) & (wb[:, 2] > x0) & (wb[:, 3] > y0)
+        blocks += (~np.isnan(nb[:, 0])).sum() * meets.sum() > 65536
+        res = fuse(nb, wb, region, zeta)
+        assert source == res.source.tolist() and index == res.index.tolist(), zeta
+        assert unmappable == res.dropped_unmappable.tolist()
+        kept += len(index)
+        dropped += nb.shape[0] - len(unmappable) - (res.source == 0).sum()
+    assert blocks >= 15 and kept > 3000 and dropped > 1000, (blocks, kept, dropped)
+
+
+def test_fusion_of_the_largest_frames_in_linear_memory(cpp: Driver, calibs: dict[str, Path]) -> None:
+    """10,000 boxes a side (fusion.MAX_BOXES), all near R0: fused in a driver limited to 256 MB,
+    as Python fuses them; one more box is refused in Python's words."""
+    region = read_calibration(calibs["sample"]).region
+    rng = np.random.default_rng(27)
+    x0, y0, x1, y1 = region.bbox_px
+
+    def boxes(n: int) -> np.ndarray:
+        p0 = rng.uniform([x0 - 50, y0 - 50], [x1 + 50, y1 + 50], (n, 2))
+        return np.concatenate([p0, p0 + rng.uniform(2.0, 80.0, (n, 2))], axis=1)
+
+    nb, wb = boxes(10_000), boxes(10_000)
+    ((source, index, _),) = _fused_frames(cpp, calibs["sample"], [(nb, wb, 0.5)], limits=True)
+    res = fuse(nb, wb, region, 0.5)
+    assert source == res.source.tolist() and index == res.index.tolist()
+    assert 0 < (res.source == 0).sum() < 10_000 and 0 < (res.source == 1).sum() < 10_000
+    for over in ((nb[:1].repeat(10_001, 0), wb[:1]), (nb[:1], wb[:1].repeat(10_001, 0))):
+        with pytest.raises(InputError) as info:
+            fuse(*over, region, 0.5)
+        buf = np.concatenate([[over[0].shape[0], over[1].shape[0], 0.5], over[0].ravel(), over[1].ravel()])
+        err, _ = cpp.run("fuse_mapped", calibs["sample"], buf)
+        assert err is not None and err[1] == str(info.value)
+
+
 def _detections(rng: np.random.Generator, cal: RigCalibration, n: int) -> tuple[np.ndarray, np.ndarray]:
     """A frame pair: narrow boxes anywhere (some cut by the frame), the wide detections of some
     (their mapped boxes jittered) and others elsewhere."""
@@ -683,11 +921,7 @@ def test_map_and_fuse_as_the_python_runtime(cpp: Driver, calibs: dict[str, Path]
             nb, wb = _detections(rng, cal, int(rng.integers(1, 31)))
             frames.append((nb, rng.random(nb.shape[0]), rng.integers(0, 5, nb.shape[0]),
                            wb, rng.random(wb.shape[0]), rng.integers(0, 5, wb.shape[0])))
-        buf = np.concatenate([np.concatenate([[nb.shape[0], wb.shape[0]],
-                                              np.column_stack([nb, ns, nc]).ravel(),
-                                              np.column_stack([wb, ws, wc]).ravel()])
-                              for nb, ns, nc, wb, ws, wc in frames])
-        err, out = cpp.run("fuse", path, buf, mode)
+        err, out = cpp.run("fuse", path, _fuse_input(frames), mode)
         assert err is None
         pos = 0
         for nb, ns, nc, wb, ws, wc in frames:
@@ -708,13 +942,86 @@ def test_map_and_fuse_as_the_python_runtime(cpp: Driver, calibs: dict[str, Path]
         assert pos == out.size
 
 
+def _fuse_input(frames: list[tuple[np.ndarray, ...]]) -> np.ndarray:
+    """The driver's ``fuse`` input: per frame n, m, then (box, score, class) rows of each side."""
+    return np.concatenate([np.concatenate([[nb.shape[0], wb.shape[0]], np.column_stack([nb, ns, nc]).ravel(),
+                                           np.column_stack([wb, ws, wc]).ravel()])
+                           for nb, ns, nc, wb, ws, wc in frames])
+
+
+def test_fuse_with_class_heights_as_the_python_runtime(cpp: Driver, calibs: dict[str, Path],
+                                                       work: Path) -> None:
+    """``FuseOptions::class_height_m``: each narrow box at the depth its class's height gives,
+    the classes without one through the homography, as ``RigCalibration.fuse`` with a mapping."""
+    heights = {0: 0.3, 1: 1.0, 2: 1.7}  # classes 3 and 4 have none
+    table = work / "heights.f64"
+    np.array([[c, h] for c, h in heights.items()], dtype=np.float64).tofile(table)
+    names = ("sample", "project-rational-fisheye", "rigsim-tilted-fisheye-radtan-thinprism")
+    for k, name in enumerate(names):
+        cal = _exact(calibs[name])
+        rng = np.random.default_rng(40 + k)
+        frames = []
+        for _ in range(20):
+            nb, wb = _detections(rng, cal, int(rng.integers(1, 31)))
+            frames.append((nb, rng.random(nb.shape[0]), rng.integers(0, 5, nb.shape[0]),
+                           wb, rng.random(wb.shape[0]), rng.integers(0, 5, wb.shape[0])))
+        err, out = cpp.run("fuse", calibs[name], _fuse_input(frames), "exact", table)
+        assert err is None
+        pos = 0
+        for nb, ns, nc, wb, ws, wc in frames:
+            res = cal.fuse(nb, wb, narrow_scores=ns, wide_scores=ws, narrow_classes=nc, wide_classes=wc,
+                           object_height_m=heights)
+            kept = int(out[pos])
+            rows = out[pos + 1:pos + 1 + 8 * kept].reshape(-1, 8)
+            pos += 2 + 8 * kept + int(out[pos + 1 + 8 * kept])
+            assert rows[:, 0].tolist() == res.source.tolist() and rows[:, 1].tolist() == res.index.tolist()
+            np.testing.assert_array_equal(rows[:, 3], res.classes)
+            _close(rows[:, 4:], res.boxes)
+        assert pos == out.size
+
+
+def test_fuse_errors_in_python_words(cpp: Driver, calibs: dict[str, Path]) -> None:
+    """Scores outside 0..1, class ids that are no whole numbers (dualcam::class_ids) and more than
+    10,000 boxes a side are refused in Python's words, returned as an Error and thrown by
+    throw_if_error (the driver catches the Failure)."""
+    cal = RigCalibration.load(calibs["sample"])
+    rng = np.random.default_rng(9)
+    nb, wb = _detections(rng, cal, 12)
+    good = (nb, rng.random(nb.shape[0]), rng.integers(0, 5, nb.shape[0]).astype(np.float64),
+            wb, rng.random(wb.shape[0]), rng.integers(0, 5, wb.shape[0]).astype(np.float64))
+    cases = [(1, 2, 1.5), (1, 1, np.nan), (4, 0, -0.25), (4, 3, 1.0 + 2**-52), (2, 3, 2.5),
+             (2, 0, np.nan), (5, 1, np.inf), (5, 2, -1e-300)]
+    checked = 0
+    for column, row, value in [*cases, (0, None, 10_001), (3, None, 10_001)]:
+        frame = [a.copy() for a in good]
+        if row is None:  # too many boxes on one side
+            for c in range(column, column + 3):
+                frame[c] = np.repeat(frame[c][:1], value, axis=0)
+        else:
+            frame[column][row] = value
+        nb_, ns, nc, wb_, ws, wc = frame
+        with pytest.raises(InputError) as info:
+            cal.fuse(nb_, wb_, narrow_scores=ns, wide_scores=ws, narrow_classes=nc, wide_classes=wc)
+        err, _ = cpp.run("fuse", calibs["sample"], _fuse_input([frame]), "lut")
+        assert err is not None and err[1] == str(info.value), (err, str(info.value))
+        checked += 1
+    assert checked == 10
+    err, _ = cpp.run("fuse", calibs["sample"], _fuse_input([good]), "lut")
+    assert err is None
+
+
 # ------------------------------------------------------------------ sanitizers
 def test_sanitizers_find_nothing(driver_asan: Path, cpp: Driver, calibs: dict[str, Path],
                                  tmp_path: Path) -> None:
     """Every operation under -fsanitize=address,undefined: no report, the same numbers."""
     asan = Driver(driver_asan, tmp_path)
-    for path in [*calibs.values(), *sorted(CORPUS.glob("calib_*.yaml"))]:
-        assert asan.load(path) == cpp.load(path)
+    odd = []
+    for name, content in _ODD.items():
+        odd.append(tmp_path / f"odd-{name}.yaml")
+        odd[-1].write_bytes(content)
+    hostile = _hostile_files(tmp_path / "hostile").values()
+    for path in [*calibs.values(), *sorted(CORPUS.glob("calib_*.yaml")), *odd, *hostile]:
+        assert asan.load(path) == cpp.load(path), path
     pts = _points(3)[::20]
     boxes = _boxes(4, 200)
     d = np.concatenate([boxes, np.linspace(2.0, 900.0, boxes.shape[0])[:, None]], axis=1)
@@ -733,8 +1040,26 @@ def test_sanitizers_find_nothing(driver_asan: Path, cpp: Driver, calibs: dict[st
     frames = [_frame(rng, region) for _ in range(150)]
     fused = np.concatenate([np.concatenate([[nb.shape[0], wb.shape[0], z], nb.ravel(), wb.ravel()])
                             for nb, wb, z in frames])
+    big = [_frame(rng, region, (250, 400)) for _ in range(3)]
+    big_fused = np.concatenate([np.concatenate([[nb.shape[0], wb.shape[0], z], nb.ravel(), wb.ravel()])
+                                for nb, wb, z in big])
+    cal = _exact(path)
+    dets = []
+    for _ in range(10):
+        nb, wb = _detections(rng, cal, 20)
+        dets.append((nb, rng.random(nb.shape[0]), rng.integers(0, 5, nb.shape[0]),
+                     wb, rng.random(wb.shape[0]), rng.integers(0, 5, wb.shape[0])))
+    bad = [a.copy() for a in dets[0]]
+    bad[2] = bad[2] + 0.5  # no whole class ids: a thrown Failure, caught
+    heights = tmp_path / "heights.f64"
+    np.array([[0, 0.3], [2, 1.0]], dtype=np.float64).tofile(heights)
+    classes = np.arange(boxes.shape[0]) % 7
     cases += [("map_boxes", path, np.array([[5.0, 0, 4, 1]]), 8, "lut"), ("fuse_mapped", path, fused),
-              ("fuse_mapped", _region_file(NOTCH, tmp_path / "notch.region"), fused)]
+              ("fuse_mapped", _region_file(NOTCH, tmp_path / "notch.region"), fused),
+              ("fuse_mapped", path, big_fused), ("fuse", path, _fuse_input(dets), "lut", heights),
+              ("fuse", path, _fuse_input(dets), "exact"), ("fuse", path, _fuse_input([bad]), "lut"),
+              ("map_boxes_class_height", path, _class_heights([0, 2, 5], [0.3, 1.0, 2.0], boxes, classes), 8),
+              ("map_boxes_height", path, np.column_stack([boxes, np.full(boxes.shape[0], np.nan)]), 8)]
     for cmd, target, data, *args in cases:
         err, got = asan.run(cmd, target, data, *args)
         err_o2, want = cpp.run(cmd, target, data, *args)

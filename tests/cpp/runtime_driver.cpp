@@ -8,8 +8,12 @@
 //   runtime_driver map_points_depth CALIB IN OUT             IN: N x 3 (x, y, d)  OUT: N x 2
 //   runtime_driver map_boxes_depth CALIB IN OUT SAMPLES      IN: N x 5 (box, d)   OUT: N x 4
 //   runtime_driver map_boxes_height CALIB IN OUT SAMPLES     IN: N x 5 (box, h)   OUT: N x 5 (box, depth)
+//   runtime_driver map_boxes_class_height CALIB IN OUT SAMPLES
+//       IN: [K, K x (class, h), N x 5 (box, class)]   OUT: N x 5 (box, depth)
 //   runtime_driver fuse_mapped REGION IN OUT                 frames [n, m, zeta, n x 4, m x 4]
-//   runtime_driver fuse CALIB IN OUT exact|lut               frames [n, m, n x (4 + 2), m x (4 + 2)]
+//   runtime_driver fuse CALIB IN OUT exact|lut [HEIGHTS]     frames [n, m, n x (4 + 2), m x (4 + 2)]
+//       (box, score, class: classes through dualcam::class_ids, calls through throw_if_error);
+//       HEIGHTS: a raw file of (class, h) pairs, FuseOptions::class_height_m
 //   runtime_driver inside REGION IN OUT                      IN: N x 4            OUT: N (0 or 1)
 //   runtime_driver camera CALIB IN OUT narrow|wide OP        one camera's lens model alone, OP:
 //       undistort (IN: N x 2 pixels), distort (IN: N x 2 ideal pixels), project (IN: N x 3)  OUT: N x 2
@@ -121,7 +125,8 @@ int main(int argc, char** argv) {
 
   dualcam::LoadOptions opt;
   bool lut = (cmd == "load" && !(argc > 3 && std::string(argv[3]) == "nolut")) ||
-             ((cmd == "map_boxes" || cmd == "fuse" || cmd == "map_points") && std::string(argv[argc - 1]) == "lut");
+             ((cmd == "map_boxes" || cmd == "map_points") && std::string(argv[argc - 1]) == "lut") ||
+             (cmd == "fuse" && argc > 5 && std::string(argv[5]) == "lut");
   bool exact = std::string(argv[argc - 1]) == "exact";
   opt.lookup_table = lut;
   dualcam::Rig rig = dualcam::Rig::load(argv[2], err, opt);
@@ -136,6 +141,10 @@ int main(int argc, char** argv) {
     const auto& t = rig.lut();
     std::printf("lut %d %d %s %s\n", t.ny, t.nx, num(t.step_px).c_str(), num(t.max_error_px).c_str());
     std::printf("region %zu\n", rig.region.polygon().size());
+    std::printf("verdict %s\n", rig.verdict.empty() ? "-" : rig.verdict.c_str());
+    std::printf("failed_checks");
+    for (const std::string& c : rig.failed_checks) std::printf("\t%s", c.c_str());
+    std::printf("\n");
     return 0;
   }
   if (err) return report(err);
@@ -176,26 +185,55 @@ int main(int argc, char** argv) {
       for (std::size_t i = 0; i < mapped.size(); ++i)
         out.insert(out.end(), {mapped[i].x0, mapped[i].y0, mapped[i].x1, mapped[i].y1, z[i]});
     }
+  } else if (cmd == "map_boxes_class_height") {
+    int s = std::atoi(argv[5]);
+    std::size_t k = static_cast<std::size_t>(in.at(0)), n = (in.size() - 1 - 2 * k) / 5;
+    std::vector<dualcam::ClassHeight> heights(k);
+    for (std::size_t i = 0; i < k; ++i)
+      heights[i] = {static_cast<std::int64_t>(in[1 + 2 * i]), in[2 + 2 * i]};
+    const double* bd = &in[1 + 2 * k];
+    std::vector<dualcam::Box> b = boxes_of(bd, n, 5), mapped;
+    std::vector<std::int64_t> classes(n);
+    for (std::size_t i = 0; i < n; ++i) classes[i] = static_cast<std::int64_t>(bd[5 * i + 4]);
+    std::vector<double> z;
+    err = rig.map_boxes_from_height(b, heights, classes, mapped, s);
+    if (!err) err = rig.box_depths(b, heights, classes, z);
+    for (std::size_t i = 0; i < mapped.size(); ++i)
+      out.insert(out.end(), {mapped[i].x0, mapped[i].y0, mapped[i].x1, mapped[i].y1, z[i]});
   } else if (cmd == "fuse") {
     dualcam::FusionResult res;
+    std::vector<dualcam::ClassHeight> heights;
+    if (argc > 6) {
+      std::vector<double> h = read_f64(argv[6]);
+      for (std::size_t i = 0; i + 1 < h.size(); i += 2) heights.push_back({static_cast<std::int64_t>(h[i]), h[i + 1]});
+    }
+    dualcam::FuseOptions options;
+    options.class_height_m = heights;
     for (std::size_t p = 0; p < in.size();) {
       std::size_t n = static_cast<std::size_t>(in[p]), m = static_cast<std::size_t>(in[p + 1]);
       const double* nd = &in[p + 2];
       const double* wd = nd + 6 * n;
       p += 2 + 6 * (n + m);
       std::vector<dualcam::Box> nb = boxes_of(nd, n, 6), wb = boxes_of(wd, m, 6);
-      std::vector<double> ns(n), ws(m);
-      std::vector<std::int64_t> nc(n), wc(m);
+      std::vector<double> ns(n), ws(m), nlabel(n), wlabel(m);
       for (std::size_t i = 0; i < n; ++i) {
         ns[i] = nd[6 * i + 4];
-        nc[i] = static_cast<std::int64_t>(nd[6 * i + 5]);
+        nlabel[i] = nd[6 * i + 5];
       }
       for (std::size_t j = 0; j < m; ++j) {
         ws[j] = wd[6 * j + 4];
-        wc[j] = static_cast<std::int64_t>(wd[6 * j + 5]);
+        wlabel[j] = wd[6 * j + 5];
       }
-      err = rig.fuse({nb, ns, nc}, {wb, ws, wc}, res);
-      if (err) break;
+      std::vector<std::int64_t> nc, wc;
+      try {  // the throwing convenience: a Failure exactly where the calls return an Error
+        dualcam::throw_if_error(dualcam::class_ids(nlabel, nc, "narrow_classes"));
+        dualcam::throw_if_error(dualcam::class_ids(wlabel, wc, "wide_classes"));
+        dualcam::throw_if_error(rig.fuse({nb, ns, nc}, {wb, ws, wc}, res, options));
+      } catch (const dualcam::Failure& f) {
+        err = f.error;
+        if (f.what() != err.message()) return 4;
+        break;
+      }
       out.push_back(static_cast<double>(res.index.size()));
       for (std::size_t k = 0; k < res.index.size(); ++k)
         out.insert(out.end(), {static_cast<double>(res.source[k]), static_cast<double>(res.index[k]), res.scores[k],

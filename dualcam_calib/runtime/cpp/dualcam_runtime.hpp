@@ -15,8 +15,9 @@
 // Conventions (those of the Python package): a pixel is (x, y) = (column, row), the centre of the
 // top-left pixel at (0, 0); boxes are x0, y0, x1, y1 with x1 >= x0, y1 >= y0; transforms are
 // named dst_from_src. Every function that can fail returns an Error (empty when it did not):
-// `load` names the file, the key and the reason, in the Python reader's words; `load_or_throw`
-// is the throwing convenience (when exceptions are enabled).
+// `load` names the file, the key and the reason, in the Python reader's words; the other calls
+// refuse what the Python runtime refuses with its InputError's words. With exceptions enabled,
+// `load_or_throw` and `throw_if_error(call(...))` throw a dualcam::Failure in the same cases.
 //
 // Build with IEEE arithmetic: -ffast-math is refused (the fusion rule's predicates are exact).
 // For results bit-identical to the Python runtime's keep floating-point contraction off (GCC's
@@ -59,6 +60,22 @@ inline constexpr const char* kSchema = "dualcam-calib/1";
 inline constexpr double kTieRtol = 1e-12;
 // the objects' depth range when a calibration gives none (mapping.DEFAULT_DEPTH_RANGE_M)
 inline constexpr double kDefaultDepthRangeM[2] = {20.0, 200.0};
+// the most boxes one frame may hold, per camera (fusion.MAX_BOXES): more are refused
+inline constexpr std::size_t kMaxBoxes = 10000;
+
+// The reader's limits, those of calibfile.py ("the reader's limits"): a file beyond one is
+// refused with one line before any work that grows with it.
+//   1. only a regular file (not a folder, FIFO or device), checked before it is opened, of at
+//      most kMaxFileBytes;
+//   2. no YAML anchors or aliases (the reader reads the regular form only: they are not valid
+//      values there);
+//   3. mappings and lists nested at most kMaxNesting deep, checked without recursion;
+//   4. integers within +-2**63: one beyond is out of range, never converted;
+//   5. image sides of at most kMaxImageSidePx and at most kMaxImagePixels pixels.
+inline constexpr std::size_t kMaxFileBytes = std::size_t(2) << 20;
+inline constexpr int kMaxNesting = 16;
+inline constexpr std::int64_t kMaxImageSidePx = 65536;
+inline constexpr std::int64_t kMaxImagePixels = std::int64_t(1) << 28;
 
 struct Point {
   double x, y;
@@ -78,6 +95,19 @@ struct Error {
   explicit operator bool() const noexcept { return !reason.empty(); }
   std::string message() const { return file.empty() ? reason : file + ": " + reason; }
 };
+
+#if defined(__cpp_exceptions)
+// An Error as an exception (what(): its message), thrown by the throwing conveniences.
+struct Failure : std::runtime_error {
+  Error error;
+  explicit Failure(const Error& e) : std::runtime_error(e.message()), error(e) {}
+};
+// The throwing convenience of every call that returns an Error: throw_if_error(rig.fuse(...))
+// throws a Failure exactly where the call returns an Error.
+inline void throw_if_error(const Error& e) {
+  if (e) throw Failure(e);
+}
+#endif
 
 // A read-only view of contiguous values (a std::vector, an array, or a pointer and a size).
 template <class T>
@@ -296,6 +326,30 @@ struct Json {
   std::vector<Json> items;   // List
   std::vector<std::pair<std::string, Json>> fields;  // Dict, in insertion order
 
+  Json() = default;
+  Json(const Json&) = default;
+  Json(Json&&) noexcept = default;
+  Json& operator=(const Json&) = default;
+  Json& operator=(Json&&) noexcept = default;
+  // freed without recursion: the block form nests a mapping per indented line, as deep as the
+  // file's size allows until the reader refuses it
+  ~Json() {
+    if (items.empty() && fields.empty()) return;
+    std::vector<Json> pending;
+    release(pending);
+    while (!pending.empty()) {
+      Json x = std::move(pending.back());
+      pending.pop_back();
+      x.release(pending);  // x goes without children
+    }
+  }
+  void release(std::vector<Json>& to) {
+    for (Json& v : items) to.push_back(std::move(v));
+    for (auto& f : fields) to.push_back(std::move(f.second));
+    items.clear();
+    fields.clear();
+  }
+
   const Json* get(const std::string& k) const {
     for (const auto& f : fields)
       if (f.first == k) return &f.second;
@@ -326,8 +380,9 @@ inline std::string repr(const Json& v) {
   return "";
 }
 
-// nesting deeper than this is refused (the project writes 4 levels; Python's json recurses)
-inline constexpr int kMaxDepth = 64;
+// the reader's nesting scan (nesting_problem) has refused deeper values before they are parsed:
+// this bound only keeps the parser's recursion finite whatever it is handed
+inline constexpr int kMaxParseDepth = kMaxNesting;
 
 // json.loads(text, parse_constant=<refuse>) of one value, as Python's C scanner reads it; on
 // failure `err` is the exception text Python gives
@@ -362,8 +417,8 @@ class JsonParser {
   }
 
   bool value(std::size_t& i, Json& out, std::string& err, int depth) {
-    if (depth > kMaxDepth) {
-      err = "nesting deeper than " + std::to_string(kMaxDepth) + " levels";
+    if (depth > kMaxParseDepth) {
+      err = "nested deeper than " + std::to_string(kMaxParseDepth) + " levels";
       return false;
     }
     if (i >= s_.size()) return fail(err, "Expecting value", i);
@@ -410,17 +465,18 @@ class JsonParser {
     for (std::size_t p = start; p < k; ++p) lit += static_cast<char>(s_[p]);
     i = k;
     if (!is_float) {
-      std::string digits = lit[0] == '-' ? lit.substr(1) : lit;
-      if (digits.size() > 4300) {
-        err = "Exceeds the limit (4300 digits) for integer string conversion: value has " +
-              std::to_string(digits.size()) + " digits; use sys.set_int_max_str_digits() to increase the limit";
-        return false;
-      }
-      (void)int_end;
-      out.type = Json::Int;
+      // calibfile._parse_int: beyond 2**63 the value is out of range, never converted
+      std::size_t ndigits = int_end - start - (lit[0] == '-' ? 1 : 0);
       static const std::string two63 = "9223372036854775808";
-      out.int_huge = digits.size() > two63.size() || (digits.size() == two63.size() && digits > two63);
-      out.text = digits == "0" ? "0" : lit;
+      out.type = Json::Int;
+      out.int_huge = ndigits > two63.size() ||
+                     (ndigits == two63.size() && lit.compare(lit.size() - ndigits, ndigits, two63) > 0);
+      if (out.int_huge) {
+        out.text = lit.substr(0, 1) + "...";  // never printed: the reader refuses it first
+        out.num = lit[0] == '-' ? -std::numeric_limits<double>::infinity() : std::numeric_limits<double>::infinity();
+        return true;
+      }
+      out.text = lit == "-0" ? "0" : lit;
       out.num = to_double(out.text);
       return true;
     }
@@ -518,6 +574,7 @@ class JsonParser {
   }
   bool object(std::size_t& i, Json& out, std::string& err, int depth) {
     out.type = Json::Dict;
+    std::unordered_map<std::string, std::size_t> index;
     i = skip(i + 1);
     if (i < s_.size() && s_[i] == '}') { ++i; return true; }
     while (true) {
@@ -529,10 +586,11 @@ class JsonParser {
       i = skip(i + 1);
       Json v;
       if (!value(i, v, err, depth + 1)) return false;
-      bool replaced = false;  // a repeated key keeps its place and takes the last value
-      for (auto& f : out.fields)
-        if (f.first == key) { f.second = std::move(v); replaced = true; break; }
-      if (!replaced) out.fields.emplace_back(std::move(key), std::move(v));
+      // a repeated key keeps its place and takes the last value (found by hashing: a file may
+      // hold a mapping of a million keys)
+      auto at = index.emplace(key, out.fields.size());
+      if (!at.second) out.fields[at.first->second].second = std::move(v);
+      else out.fields.emplace_back(std::move(key), std::move(v));
       i = skip(i);
       if (i < s_.size() && s_[i] == '}') { ++i; return true; }
       if (i >= s_.size() || s_[i] != ',') return fail(err, "Expecting ',' delimiter", i);
@@ -556,12 +614,41 @@ class JsonParser {
 };
 
 // ================================================================ the regular YAML form
+// calibfile.nesting_problem: the deepest bracket nesting of a JSON text outside its strings
+// (calibfile._STRING, '"(?:[^"\\]|\\.)*"', replaced by ""), refused beyond kMaxNesting before the
+// text is parsed. A quote that opens no complete string is an ordinary character; once one fails
+// every later quote fails too (each was the escaped second character of a pair of the failed
+// scan, whose pairs it shares), so the scan is linear.
+inline bool nested_too_deep(const char32_t* s, std::size_t n) {
+  long depth = 0, deepest = 0;
+  bool strings = true;  // a string can still open here
+  for (std::size_t i = 0; i < n; ++i) {
+    char32_t c = s[i];
+    if (c == '"' && strings) {
+      std::size_t k = i + 1;
+      while (k < n && s[k] != '"') k += (s[k] == '\\' && k + 1 < n) ? 2 : 1;
+      if (k < n) {  // a string, brackets and all: skipped
+        i = k;
+        continue;
+      }
+      strings = false;
+      continue;
+    }
+    if (c == '[' || c == '{') deepest = std::max(deepest, ++depth);
+    else if (c == ']' || c == '}') --depth;
+    if (deepest > kMaxNesting) return true;
+  }
+  return false;
+}
+
 // calibfile.parse_text: block mappings by indentation, one `key: value` per line, JSON values
 inline bool parse_regular(const std::vector<char32_t>& text, Json& root, std::string& reason, std::string& key_out) {
   root = Json();
   root.type = Json::Dict;
-  struct Open { long indent; Json* map; };
-  std::vector<Open> stack{{-1, &root}};
+  // each open mapping's keys, hashed: "appears twice" must not cost the square of a mapping's keys
+  struct Open { long indent; Json* map; std::unordered_map<std::string, char> keys; };
+  std::vector<Open> stack;
+  stack.push_back({-1, &root, {}});
   std::size_t n = text.size(), i = 0;
   long lineno = 0;
   while (i < n) {
@@ -601,7 +688,7 @@ inline bool parse_regular(const std::vector<char32_t>& text, Json& root, std::st
     }
     while (indent <= stack.back().indent) stack.pop_back();
     Json* parent = stack.back().map;
-    if (parent->get(key)) {
+    if (!stack.back().keys.emplace(key, 0).second) {
       reason = "line " + std::to_string(lineno) + ": key " + repr_str(key) + " appears twice";
       key_out = key;
       return false;
@@ -613,8 +700,14 @@ inline bool parse_regular(const std::vector<char32_t>& text, Json& root, std::st
       Json child;
       child.type = Json::Dict;
       parent->fields.emplace_back(key, std::move(child));
-      stack.push_back({indent, &parent->fields.back().second});
+      stack.push_back({indent, &parent->fields.back().second, {}});
       continue;
+    }
+    if (nested_too_deep(line + r0, r1 - r0)) {
+      reason = "line " + std::to_string(lineno) + ": value of " + repr_str(key) + " is nested deeper than " +
+               std::to_string(kMaxNesting) + " levels";
+      key_out = key;
+      return false;
     }
     std::vector<char32_t> rest(line + r0, line + r1);
     Json v;
@@ -1676,21 +1769,65 @@ inline std::string zeta_problem(double zeta) {
   return "";
 }
 
-template <class T>
-Error check_carried(Span<T> narrow, Span<T> wide, std::size_t n, std::size_t m, const char* what) {
-  Error e;
-  if (narrow.empty() && wide.empty()) return e;
-  if (narrow.size != n) {
-    e.key = std::string("narrow_") + what;
-    e.reason = e.key + " must have shape (" + std::to_string(n) + ",), one per box, got (" + std::to_string(narrow.size) + ",)";
-  } else if (wide.size != m) {
-    e.key = std::string("wide_") + what;
-    e.reason = e.key + " must have shape (" + std::to_string(m) + ",), one per box, got (" + std::to_string(wide.size) + ",)";
-  }
-  return e;
+// fusion.check_box_count
+inline Error check_box_count(std::size_t n, const char* name) {
+  if (n <= kMaxBoxes) return Error();
+  return Error{"", name, std::string(name) + " has " + std::to_string(n) + " boxes; one frame holds at most " +
+                             std::to_string(kMaxBoxes)};
 }
 
+// fusion._carried's rule for scores: confidences in 0..1 (NaN is none)
+inline Error check_scores(Span<double> s, const std::string& name) {
+  for (std::size_t i = 0; i < s.size; ++i)
+    if (!(s[i] >= 0.0 && s[i] <= 1.0)) {
+      std::string key = name + "[" + std::to_string(i) + "]";
+      return Error{"", key, key + " is " + repr_float(s[i]) + ": scores are confidences in 0..1"};
+    }
+  return Error();
+}
+// int64 classes are whole numbers already (class_ids makes them from numbers)
+inline Error check_class_ids(Span<std::int64_t>, const std::string&) { return Error(); }
+
+// fusion._carried: one per box on each side, narrow then wide, each checked by `check`
+template <class T, class Check>
+Error check_carried(Span<T> narrow, Span<T> wide, std::size_t n, std::size_t m, const char* what, const Check& check) {
+  if (narrow.empty() && wide.empty()) return Error();
+  for (int side = 0; side < 2; ++side) {
+    Span<T> v = side ? wide : narrow;
+    std::size_t want = side ? m : n;
+    std::string name = std::string(side ? "wide_" : "narrow_") + what;
+    if (v.size != want)
+      return Error{"", name, name + " must have shape (" + std::to_string(want) + ",), one per box, got (" +
+                                 std::to_string(v.size) + ",)"};
+    if (Error e = check(v, name)) return e;
+  }
+  return Error();
+}
+
+// pairs (mapped narrow box, wide box meeting R0's bbox) up to which Python's fuse takes every
+// area of step 2 from the polygon (boxes._DENSE_PAIRS); beyond, in blocks, a narrow box inside
+// R0 meets G = B & R0 in the rectangle b & B (fusion._geometry)
+inline constexpr std::size_t kDensePairs = 65536;
+
 }  // namespace detail
+
+// Class ids given as numbers (e.g. a detector's float output) as the ids Detections carries:
+// whole numbers only, as the Python runtime's fusion.check_classes has them (3.0 is class 3; 0.5
+// or NaN is no class), within 64 bits; `name` names them in the error.
+inline Error class_ids(Span<double> labels, std::vector<std::int64_t>& out, const std::string& name = "classes") {
+  out.clear();
+  out.reserve(labels.size);
+  for (std::size_t i = 0; i < labels.size; ++i) {
+    double v = labels[i];
+    std::string key = name + "[" + std::to_string(i) + "]";
+    if (!std::isfinite(v) || std::floor(v) != v)
+      return Error{"", key, key + " is " + detail::repr_float(v) + ": class ids are whole numbers"};
+    if (!(v >= -0x1p63 && v < 0x1p63))
+      return Error{"", key, key + " is " + detail::repr_float(v) + ": beyond the 64-bit class ids of this runtime"};
+    out.push_back(static_cast<std::int64_t>(v));
+  }
+  return Error();
+}
 
 // Algorithm 1 on narrow boxes already mapped into the wide frame (fusion.fuse), exactly as the
 // Python runtime decides it:
@@ -1708,8 +1845,11 @@ inline Error fuse_mapped(const Detections& narrow_mapped, const Detections& wide
   std::string zp = detail::zeta_problem(zeta);
   if (!zp.empty()) return Error{"", "zeta", "zeta " + zp};
   std::size_t n = nb.size, m = wb.size;
-  if (Error e = detail::check_carried(narrow_mapped.scores, wide.scores, n, m, "scores")) return e;
-  if (Error e = detail::check_carried(narrow_mapped.classes, wide.classes, n, m, "classes")) return e;
+  if (Error e = detail::check_box_count(n, "narrow_boxes_mapped")) return e;
+  if (Error e = detail::check_box_count(m, "wide_boxes")) return e;
+  if (Error e = detail::check_carried(narrow_mapped.scores, wide.scores, n, m, "scores", detail::check_scores)) return e;
+  if (Error e = detail::check_carried(narrow_mapped.classes, wide.classes, n, m, "classes", detail::check_class_ids))
+    return e;
 
   const Box& bb = region.bbox();
   double tol = region.area_tol();
@@ -1755,6 +1895,11 @@ inline Error fuse_mapped(const Detections& narrow_mapped, const Detections& wide
     }
   std::vector<char>& keep = S.keep;
   keep.assign(n, 1);
+  // the same areas as Python's, bit for bit: in a frame beyond kDensePairs pairs, b & G of a
+  // narrow box inside R0 is the rectangle b & B, else the polygon's integral
+  std::size_t mappable = 0;
+  for (std::size_t i = 0; i < n; ++i) mappable += !std::isnan(nb[i].x0);
+  const bool blocks = mappable * wj.size() > detail::kDensePairs;
   const double threshold = zeta * (1.0 - kTieRtol);
   for (std::size_t i = 0; i < n; ++i) {
     const Box& b = nb[i];
@@ -1763,12 +1908,13 @@ inline Error fuse_mapped(const Detections& narrow_mapped, const Detections& wide
       out.dropped_unmappable.push_back(i);
       continue;
     }
+    const bool rect = blocks && !live.empty() && region.contains_box(b);
     double a = (b.x1 - b.x0) * (b.y1 - b.y0);
     for (std::size_t k = 0; k < live.size() && keep[i]; ++k) {
       const Box& r = live[k];
       Box pr{std::max(b.x0, r.x0), std::max(b.y0, r.y0), std::min(b.x1, r.x1), std::min(b.y1, r.y1)};
       if (!(pr.x1 > pr.x0 && pr.y1 > pr.y0)) continue;
-      double inter = region.rect_area(pr, 0.0, nullptr);
+      double inter = rect ? (pr.x1 - pr.x0) * (pr.y1 - pr.y0) : region.rect_area(pr, 0.0, nullptr);
       double gp = live_g[k];
       inter = std::min(inter, std::min(a, gp));  // rounding must not push the IoU past 1
       double uni = a + gp - inter;
@@ -1863,12 +2009,14 @@ class MappingTable {
   }
 
   // The coarsest table whose measured error is at most max_error_px (MappingLUT.build_within):
-  // the h^4 law predicts the step from one table; empty when no table with fewer than max_cells
-  // cells meets the bound.
+  // the h^4 law predicts the step from one table; no table of more than about max_nodes nodes
+  // (mapping.MAX_LUT_NODES) is built, so a huge image or a lens folding inside it costs
+  // milliseconds: empty (the exact chain) when no table within that meets the bound.
   template <class Exact>
   static MappingTable build_within(const Exact& exact, int width, int height, double max_error_px,
-                                   double coarse_step_px = 64.0, std::size_t max_cells = std::size_t(1) << 20) {
-    double step = coarse_step_px;
+                                   double coarse_step_px = 64.0, std::size_t max_nodes = std::size_t(1) << 15) {
+    double finest = std::max(0.5, std::sqrt(static_cast<double>(width) * height / static_cast<double>(max_nodes)));
+    double step = std::max(coarse_step_px, finest);
     MappingTable t = build(exact, width, height, step, step);
     if (t.max_error_px > 0.0 && t.max_error_px < max_error_px) {
       double grow = std::min(0.9 * std::pow(max_error_px / t.max_error_px, 0.25), 2.0);
@@ -1880,11 +2028,10 @@ class MappingTable {
         }
       }
     }
-    while (t.max_error_px > max_error_px && step > 0.5) {
+    while (t.max_error_px > max_error_px) {
       double ratio = std::isfinite(t.max_error_px) ? std::pow(max_error_px / t.max_error_px, 0.25) : 0.5;
       step *= std::min(0.9 * ratio, 0.5);
-      double cells = (width / step + 4) * (height / step + 4);
-      if (!(cells <= static_cast<double>(max_cells))) return MappingTable();
+      if (step < finest) break;
       t = build(exact, width, height, step, step);
     }
     if (!(t.max_error_px <= max_error_px)) return MappingTable();
@@ -2056,11 +2203,21 @@ class MappingTable {
   }
 };
 
+// The height of one class's objects, in metres (the size prior of a depth).
+struct ClassHeight {
+  std::int64_t class_id;
+  double height_m;
+};
+
 // How Rig::fuse maps the narrow boxes and which threshold it applies.
 struct FuseOptions {
   double zeta = std::numeric_limits<double>::quiet_NaN();  // NaN: the file's fusion.zeta
-  Span<double> depth_m;          // each narrow box at its depth (one, or one per box), or
-  Span<double> object_height_m;  // at the depth its object's height gives (one, or one per box), or neither
+  // at most one of these (metres, positive and finite): each narrow box at its depth (one, or one
+  // per box), or at the depth its object's height gives (one, or one per box), or by its class's
+  // height (the narrow classes; a class without one maps with the homography)
+  Span<double> depth_m;
+  Span<double> object_height_m;
+  Span<ClassHeight> class_height_m;
   int samples_per_edge = 8;
 };
 
@@ -2068,8 +2225,6 @@ struct FuseOptions {
 struct LoadOptions {
   bool lookup_table = true;           // tabulate the box mapping (map_boxes); map_points is exact
   double lut_max_error_px = 0.0005;   // the table's bound, measured at its mid-points
-  std::size_t max_file_bytes = std::size_t(16) << 20;
-  int max_image_side_px = 1 << 16;
 };
 
 // A loaded calibration, ready to map and fuse (rig.RigCalibration). Every method is const and may
@@ -2087,16 +2242,18 @@ class Rig {
   double t_wide_from_narrow_m[3] = {0, 0, 0};
   bool file_has_depth_range = false;
   double depth_range_m[2] = {kDefaultDepthRangeM[0], kDefaultDepthRangeM[1]};  // the file's, else 20-200 m
+  std::string verdict;                     // quality.verdict: pass, warn or fail ("": a file from before it)
+  std::vector<std::string> failed_checks;  // quality.failed_checks (empty when none or not given)
 
   // Read and validate calib.yaml (as calibfile.read_calibration without PyYAML); `err` names the
   // file, the key and the reason when it fails (then the Rig is empty).
   static Rig load(const std::string& path, Error& err, const LoadOptions& options = LoadOptions());
 #if defined(__cpp_exceptions)
-  // load(), throwing std::runtime_error(err.message()) on failure.
+  // load(), throwing a Failure (a std::runtime_error, what(): err.message()) on failure.
   static Rig load_or_throw(const std::string& path, const LoadOptions& options = LoadOptions()) {
     Error err;
     Rig rig = load(path, err, options);
-    if (err) throw std::runtime_error(err.message());
+    throw_if_error(err);
     return rig;
   }
 #endif
@@ -2125,13 +2282,13 @@ class Rig {
     out.resize(in.size);
     for (std::size_t i = 0; i < in.size; ++i) out[i] = map_point(in[i]);
   }
-  // At depth_m metres along the narrow optical axis (one number, or one per point; NaN: a NaN row):
-  // the point Z (x, y, 1) on the pixel's ray projected by the wide camera through wide_from_narrow
-  // (mapping.map_at_depth).
+  // At depth_m metres along the narrow optical axis (one number, or one per point; positive and
+  // finite): the point Z (x, y, 1) on the pixel's ray projected by the wide camera through
+  // wide_from_narrow (mapping.map_at_depth); a non-finite point is a NaN row.
   Error map_points_at_depth(Span<Point> in, Span<double> depth_m, std::vector<Point>& out) const {
     out.clear();
-    if (Error e = check_depths(depth_m, in.size, "depth_m")) return e;
     if (Error e = check_extrinsics()) return e;
+    if (Error e = check_depths(depth_m, in.size, "depth_m")) return e;
     out.resize(in.size);
     for (std::size_t i = 0; i < in.size; ++i) out[i] = map_at_depth(in[i], depth_m.size == 1 ? depth_m[0] : depth_m[i]);
     return Error();
@@ -2150,42 +2307,49 @@ class Rig {
       return map_outline(b, w, [this](Point p) { return map_point_exact(p); });
     });
   }
-  // Each box at its depth (one number or one per box; a NaN depth: the homography instead), exact.
+  // Each box at its depth (one number or one per box; positive and finite), by the exact chain.
   Error map_boxes_at_depth(Span<Box> boxes, Span<double> depth_m, std::vector<Box>& out, int samples_per_edge = 8) const {
     out.clear();
     if (Error e = detail::check_boxes(boxes, "boxes", false)) return e;
-    if (Error e = check_samples(samples_per_edge)) return e;
     if (Error e = check_depths(depth_m, boxes.size, "depth_m")) return e;
-    if (Error e = check_extrinsics()) return e;
-    out.resize(boxes.size);
-    const OutlineWeights& w = weights(samples_per_edge);
-    for (std::size_t i = 0; i < boxes.size; ++i) {
-      double d = depth_m.size == 1 ? depth_m[0] : depth_m[i];
-      if (std::isnan(d)) out[i] = map_box(boxes[i], w);
-      else out[i] = map_outline(boxes[i], w, [this, d](Point p) { return map_at_depth(p, d); });
-    }
-    return Error();
+    return map_at_depths(boxes, depth_m, out, samples_per_edge);
   }
-  // Each box's depth from its object's height (metres; one number or one per box, NaN: none):
-  // Z = f_y * height / h, h the box's height in ideal pixels along its centre column, clamped to
-  // depth_range_m; NaN for a box within a pixel of the image's top or bottom edge (rig.box_depths).
+  // Each box's depth from its object's height (metres; one number or one per box, positive and
+  // finite): Z = f_y * height / h, h the box's height in ideal pixels along its centre column,
+  // clamped to depth_range_m; NaN (no depth) for a box within a pixel of the image's top or
+  // bottom edge (rig.box_depths).
   Error box_depths(Span<Box> boxes, Span<double> object_height_m, std::vector<double>& out) const {
     out.clear();
     if (Error e = detail::check_boxes(boxes, "boxes", false)) return e;
     if (Error e = check_depths(object_height_m, boxes.size, "object_height_m")) return e;
-    out.resize(boxes.size);
-    for (std::size_t i = 0; i < boxes.size; ++i) {
-      const Box& b = boxes[i];
-      double h = object_height_m.size == 1 ? object_height_m[0] : object_height_m[i];
-      double xc = 0.5 * (b.x0 + b.x1);
-      Point top = narrow.undistort({xc, b.y0}), bottom = narrow.undistort({xc, b.y1});
-      double span = bottom.y - top.y;
-      double z = narrow.fy() * h / span;
-      if (!(span > 0) || !std::isfinite(z)) z = detail::nan();
-      if (b.y0 <= 0.5 || b.y1 >= narrow.height - 1.5) z = detail::nan();  // cut by the frame
-      if (!std::isnan(z)) z = std::min(std::max(z, depth_range_m[0]), depth_range_m[1]);
-      out[i] = z;
+    depths_from_heights(boxes, out,
+                        [&](std::size_t i) { return object_height_m[object_height_m.size == 1 ? 0 : i]; });
+    return Error();
+  }
+  // The same with one height per class (each positive and finite, each class once) and the boxes'
+  // classes: a box whose class has no height gets NaN, no depth (rig.box_depths with a mapping).
+  Error box_depths(Span<Box> boxes, Span<ClassHeight> object_height_m, Span<std::int64_t> classes,
+                   std::vector<double>& out) const {
+    out.clear();
+    if (Error e = detail::check_boxes(boxes, "boxes", false)) return e;
+    if (classes.size != boxes.size) {
+      if (classes.empty()) return Error{"", "classes", "object_height_m per class needs the boxes' classes"};
+      return Error{"", "classes", "classes must have shape (" + std::to_string(boxes.size) + ",), one per box, got (" +
+                                      std::to_string(classes.size) + ",)"};
     }
+    std::unordered_map<std::int64_t, double> height;
+    for (std::size_t k = 0; k < object_height_m.size; ++k) {
+      const ClassHeight& c = object_height_m[k];
+      const std::string name = "object_height_m[" + std::to_string(c.class_id) + "]";
+      if (height.count(c.class_id))
+        return Error{"", name, "object_height_m gives class " + std::to_string(c.class_id) + " twice"};
+      if (Error e = check_depths(Span<double>(&c.height_m, 1), 1, name.c_str())) return e;
+      height[c.class_id] = c.height_m;
+    }
+    depths_from_heights(boxes, out, [&](std::size_t i) {
+      auto it = height.find(classes[i]);
+      return it == height.end() ? detail::nan() : it->second;
+    });
     return Error();
   }
   // Boxes at the depths their objects' heights give (box_depths); boxes without one map with the
@@ -2195,37 +2359,39 @@ class Rig {
     out.clear();
     std::vector<double> d;
     if (Error e = box_depths(boxes, object_height_m, d)) return e;
-    return map_boxes_at_depth(boxes, d, out, samples_per_edge);
+    return map_at_depths(boxes, d, out, samples_per_edge);
+  }
+  Error map_boxes_from_height(Span<Box> boxes, Span<ClassHeight> object_height_m, Span<std::int64_t> classes,
+                              std::vector<Box>& out, int samples_per_edge = 8) const {
+    out.clear();
+    std::vector<double> d;
+    if (Error e = box_depths(boxes, object_height_m, classes, d)) return e;
+    return map_at_depths(boxes, d, out, samples_per_edge);
   }
 
   // ---------------------------------------------------------------- fusion
   // Map the narrow boxes (map_boxes, or at their depths) and fuse them with the wide ones
-  // (fuse_mapped; rig.RigCalibration.fuse). Scores and classes are carried, not used.
+  // (fuse_mapped; rig.RigCalibration.fuse). Scores and classes are carried, not used; a frame of
+  // more than kMaxBoxes boxes a side is refused before any work.
   Error fuse(const Detections& narrow_det, const Detections& wide_det, FusionResult& out,
              const FuseOptions& options = FuseOptions()) const {
     out.clear();
+    if (Error e = detail::check_box_count(narrow_det.boxes.size, "narrow_boxes")) return e;
+    if (Error e = detail::check_box_count(wide_det.boxes.size, "wide_boxes")) return e;
     std::vector<Box>& mapped = detail::fuse_scratch().mapped;
     Error e;
-    if (!options.depth_m.empty() && !options.object_height_m.empty())
-      return Error{"", "depth_m", "give depth_m or object_height_m, not both"};
+    int given = !options.depth_m.empty() + !options.object_height_m.empty() + !options.class_height_m.empty();
+    if (given > 1) return Error{"", "depth_m", "give depth_m or object_height_m, not both"};
     if (!options.depth_m.empty()) e = map_boxes_at_depth(narrow_det.boxes, options.depth_m, mapped, options.samples_per_edge);
     else if (!options.object_height_m.empty())
       e = map_boxes_from_height(narrow_det.boxes, options.object_height_m, mapped, options.samples_per_edge);
+    else if (!options.class_height_m.empty())
+      e = map_boxes_from_height(narrow_det.boxes, options.class_height_m, narrow_det.classes, mapped,
+                                options.samples_per_edge);
     else e = map_boxes(narrow_det.boxes, mapped, options.samples_per_edge);
     if (e) return e;
     Detections m{mapped, narrow_det.scores, narrow_det.classes};
     return fuse_mapped(m, wide_det, region, std::isnan(options.zeta) ? zeta : options.zeta, out);
-  }
-
-  // Per-class heights to per-box heights: NaN for a class without one.
-  static std::vector<double> heights_for_classes(Span<std::int64_t> classes,
-                                                 const std::unordered_map<std::int64_t, double>& height_m) {
-    std::vector<double> h(classes.size, detail::nan());
-    for (std::size_t i = 0; i < classes.size; ++i) {
-      auto it = height_m.find(classes[i]);
-      if (it != height_m.end()) h[i] = it->second;
-    }
-    return h;
   }
 
  private:
@@ -2254,6 +2420,37 @@ class Rig {
   Box map_box(const Box& b, const OutlineWeights& w) const {
     auto exact = [this](Point p) { return map_point_exact(p); };
     return lut_.empty() ? map_outline(b, w, exact) : lut_.map_outline(b, w, exact);
+  }
+
+  // boxes at depths already checked, a NaN depth mapping with the homography (rig.map_boxes)
+  Error map_at_depths(Span<Box> boxes, Span<double> depth_m, std::vector<Box>& out, int samples_per_edge) const {
+    if (Error e = check_extrinsics()) return e;
+    if (Error e = check_samples(samples_per_edge)) return e;
+    out.resize(boxes.size);
+    const OutlineWeights& w = weights(samples_per_edge);
+    for (std::size_t i = 0; i < boxes.size; ++i) {
+      double d = depth_m.size == 1 ? depth_m[0] : depth_m[i];
+      if (std::isnan(d)) out[i] = map_box(boxes[i], w);
+      else out[i] = map_outline(boxes[i], w, [this, d](Point p) { return map_at_depth(p, d); });
+    }
+    return Error();
+  }
+  // rig.box_depths for boxes already checked, height(i) the height of box i's object (NaN: none)
+  template <class Height>
+  void depths_from_heights(Span<Box> boxes, std::vector<double>& out, const Height& height) const {
+    out.resize(boxes.size);
+    for (std::size_t i = 0; i < boxes.size; ++i) {
+      const Box& b = boxes[i];
+      double h = height(i);
+      double xc = 0.5 * (b.x0 + b.x1);
+      Point top = narrow.undistort({xc, b.y0}), bottom = narrow.undistort({xc, b.y1});
+      double span = bottom.y - top.y;
+      double z = narrow.fy() * h / span;
+      if (!(span > 0) || !std::isfinite(z)) z = detail::nan();
+      if (b.y0 <= 0.5 || b.y1 >= narrow.height - 1.5) z = detail::nan();  // cut by the frame
+      if (!std::isnan(z)) z = std::min(std::max(z, depth_range_m[0]), depth_range_m[1]);
+      out[i] = z;
+    }
   }
 
   Point map_at_depth(Point p, double depth) const {
@@ -2303,13 +2500,23 @@ class Rig {
                  std::to_string(d.size) + ",)";
       return e;
     }
+    // one number stands for n of them, as np.full(n, d) (none when n is 0)
+    auto at = [&](std::size_t i) { return d.size == 1 ? d[0] : d[i]; };
     std::vector<double> bad;
-    for (std::size_t i = 0; i < d.size; ++i)
-      if ((d[i] <= 0 || std::isinf(d[i])) && bad.size() < 3) bad.push_back(d[i]);
+    for (std::size_t i = 0; i < n && bad.size() < 3; ++i)
+      if (at(i) <= 0 || std::isinf(at(i))) bad.push_back(at(i));
     if (!bad.empty()) {
       e.key = name;
       e.reason = std::string(name) + " must be positive and finite (metres), got " + detail::repr_list(bad);
+      return e;
     }
+    // rig._given: no NaN either (a box without a depth is a class without a height, never a NaN)
+    for (std::size_t i = 0; i < n; ++i)
+      if (std::isnan(at(i))) {
+        e.key = name;
+        e.reason = std::string(name) + " must be positive and finite (metres), got NaN at [" + std::to_string(i) + "]";
+        return e;
+      }
     return e;
   }
   Error check_extrinsics() const {
@@ -2335,25 +2542,47 @@ struct Loader {
     return false;
   }
 
-  // calibfile._check_plain: finite floats, integers within 2**63
-  bool check_plain(const Json& v, const std::string& key) {
-    switch (v.type) {
-      case Json::Dict:
-        for (const auto& f : v.fields)
-          if (!check_plain(f.second, key.empty() ? f.first : key + "." + f.first)) return false;
-        return true;
-      case Json::List:
-        for (std::size_t i = 0; i < v.items.size(); ++i)
-          if (!check_plain(v.items[i], key + "[" + std::to_string(i) + "]")) return false;
-        return true;
-      case Json::Float:
-        if (!std::isfinite(v.num)) return fail(key, key + " contains NaN or infinity");
-        return true;
-      case Json::Int:
-        if (v.int_huge) return fail(key, key + " is out of range");
-        return true;
-      default: return true;
+  // calibfile._check_plain: finite floats, integers within 2**63, mappings and lists nested at
+  // most kMaxNesting deep; walked in the file's order with a stack of at most kMaxNesting open
+  // containers (no recursion), the first offender reported under its key
+  bool check_plain(const Json& root) {
+    struct Open {
+      const Json* v;
+      std::size_t next;
+      std::string key;
+    };
+    std::vector<Open> stack;
+    auto bad_leaf = [](const Json& v) {
+      return (v.type == Json::Float && !std::isfinite(v.num)) || (v.type == Json::Int && v.int_huge);
+    };
+    auto visit = [&](const Json& v, std::string key, std::size_t depth) {
+      bool container = v.type == Json::Dict || v.type == Json::List;
+      if (container && depth >= static_cast<std::size_t>(kMaxNesting))
+        return fail(key, (key.empty() ? std::string("the file") : key) + " is nested deeper than " +
+                             std::to_string(kMaxNesting) + " levels");
+      if (container) stack.push_back({&v, 0, std::move(key)});
+      else if (v.type == Json::Float) return fail(key, key + " contains NaN or infinity");
+      else return fail(key, key + " is out of range");
+      return true;
+    };
+    if (!visit(root, "", 0)) return false;
+    while (!stack.empty()) {
+      Open& top = stack.back();
+      const Json& v = *top.v;
+      std::size_t n = v.type == Json::Dict ? v.fields.size() : v.items.size();
+      if (top.next == n) {
+        stack.pop_back();
+        continue;
+      }
+      std::size_t i = top.next++;
+      const Json& child = v.type == Json::Dict ? v.fields[i].second : v.items[i];
+      bool container = child.type == Json::Dict || child.type == Json::List;
+      if (!container && !bad_leaf(child)) continue;  // the common case: no key built
+      std::string key = v.type == Json::Dict ? (top.key.empty() ? v.fields[i].first : top.key + "." + v.fields[i].first)
+                                             : top.key + "[" + std::to_string(i) + "]";
+      if (!visit(child, std::move(key), stack.size())) return false;
     }
+    return true;
   }
 
   // calibfile._matrix: numbers of the given shape, finite
@@ -2370,19 +2599,52 @@ struct Loader {
   static bool positive_int(const Json* v) { return v && v->type == Json::Int && !v->int_huge && v->num > 0; }
 
   // calibfile._camera and CameraModel.from_dict / __post_init__
-  bool camera(const Json* data, const std::string& name, Camera& cam, const LoadOptions& opt) {
+  // calibfile.image_size_problem: an image size beyond the reader's limits, or "" (the types
+  // are the camera's check); Python's isinstance(v, int) holds for booleans too
+  static std::string image_size_problem(const Json* width, const Json* height) {
+    auto as_int = [](const Json* v, double& x, std::string& text) {
+      if (!v || !(v->type == Json::Int || v->type == Json::Bool)) return false;
+      x = v->type == Json::Bool ? (v->b ? 1.0 : 0.0) : v->num;
+      text = v->type == Json::Bool ? (v->b ? "True" : "False") : v->text;
+      return true;
+    };
+    double w = 0, h = 0;
+    std::string tw, th;
+    if (!as_int(width, w, tw) || !as_int(height, h, th) || !(w > 0 && h > 0)) return "";
+    // exact: an integer beyond 2**53 still compares right with 65536 as a float64, and within
+    // 65536 a side the product is exact
+    if (std::max(w, h) > static_cast<double>(kMaxImageSidePx))
+      return "image_size " + tw + "x" + th + " is larger than " + std::to_string(kMaxImageSidePx) + " px a side";
+    if (w * h > static_cast<double>(kMaxImagePixels))
+      return "image_size " + tw + "x" + th + " has more than " + std::to_string(kMaxImagePixels) + " pixels";
+    return "";
+  }
+
+  bool camera(const Json* data, const std::string& name, Camera& cam) {
     const std::string where = "cameras." + name;
     if (!data || data->type != Json::Dict) return fail(where, where + " must be a mapping");
-    std::vector<std::string> missing;
-    for (const char* k : {"model", "image_size", "camera_matrix", "distortion", "rms_px"})
+    static const char* const keys[] = {"model", "image_size", "camera_matrix", "distortion", "rms_px"};
+    // calibfile.CAMERA_EXTRA_KEYS: the headline numbers calibrate writes there (values unchecked)
+    static const char* const extra[] = {"heldout_rms_px", "projection_uncertainty_rms_px", "views_used",
+                                        "outlier_share"};
+    std::vector<std::string> missing, unknown;
+    for (const char* k : keys)
       if (!data->get(k)) missing.push_back(k);
-    if (!missing.empty()) {
-      std::string list = "[";
-      for (std::size_t i = 0; i < missing.size(); ++i) list += (i ? ", " : "") + detail::repr_str(missing[i]);
-      return fail(where, where + " is missing " + list + "]");
+    if (!missing.empty()) return fail(where, where + " is missing " + list_repr(missing));
+    for (const auto& f : data->fields) {
+      bool known = false;
+      for (const char* k : keys) known = known || f.first == k;
+      for (const char* k : extra) known = known || f.first == k;
+      if (!known) unknown.push_back(f.first);
     }
+    std::sort(unknown.begin(), unknown.end());  // UTF-8 bytes sort as Python's code points
+    if (!unknown.empty()) return fail(where, where + " has unknown key(s) " + list_repr(unknown));
     auto bad = [&](const std::string& key, const std::string& why) { return fail(where + "." + key, where + ": " + why); };
     const Json* size = data->get("image_size");
+    if (size->type == Json::Dict) {
+      std::string problem = image_size_problem(size->get("width"), size->get("height"));
+      if (!problem.empty()) return fail(where + ".image_size", where + "." + problem);
+    }
     if (size->type != Json::Dict || size->fields.size() != 2 || !size->get("width") || !size->get("height"))
       return bad("image_size", "image_size must be {width: W, height: H}");
     std::vector<std::size_t> kshape, dshape;
@@ -2405,9 +2667,6 @@ struct Loader {
     for (const char* k : {"width", "height"}) {
       const Json* v = size->get(k);
       if (!positive_int(v)) return bad("image_size", std::string(k) + " must be a positive integer, got " + detail::repr(*v));
-      if (v->num > opt.max_image_side_px)
-        return bad("image_size", std::string(k) + " of " + v->text + " px is beyond this runtime's limit of " +
-                                     std::to_string(opt.max_image_side_px) + " px");
     }
     if (kshape != std::vector<std::size_t>{3, 3} || !detail::all_finite(K))
       return bad("camera_matrix", "camera_matrix must be a finite 3x3 matrix, got " + tolist(K, kshape));
@@ -2448,8 +2707,8 @@ struct Loader {
     return s + "]";
   }
 
-  bool from_data(const Json& data, Rig& rig, const LoadOptions& opt) {
-    if (!check_plain(data, "")) return false;
+  bool from_data(const Json& data, Rig& rig) {
+    if (!check_plain(data)) return false;
     static const char* required[] = {"schema", "rig", "created_utc", "generator", "cameras", "H_wide_from_narrow", "R0", "fusion"};
     static const char* optional[] = {"wide_from_narrow", "depth_range_m", "quality"};
     const Json* schema = data.get("schema");
@@ -2478,8 +2737,8 @@ struct Loader {
     const Json* cams = data.get("cameras");
     if (cams->type != Json::Dict || cams->fields.size() != 2 || !cams->get("narrow") || !cams->get("wide"))
       return fail("cameras", "cameras must have exactly the keys narrow and wide");
-    if (!camera(cams->get("narrow"), "narrow", rig.narrow, opt)) return false;
-    if (!camera(cams->get("wide"), "wide", rig.wide, opt)) return false;
+    if (!camera(cams->get("narrow"), "narrow", rig.narrow)) return false;
+    if (!camera(cams->get("wide"), "wide", rig.wide)) return false;
     std::vector<double> H;
     if (!matrix(*data.get("H_wide_from_narrow"), {3, 3}, "H_wide_from_narrow", H)) return false;
     for (int i = 0; i < 3; ++i)
@@ -2525,8 +2784,24 @@ struct Loader {
       rig.depth_range_m[0] = dr->items[0].num;
       rig.depth_range_m[1] = dr->items[1].num;
     }
-    if (const Json* q = data.get("quality"))
+    if (const Json* q = data.get("quality")) {
       if (q->type != Json::Dict) return fail("quality", "quality must be a mapping");
+      // the calibration's own verdict (files before it have none) and the checks it failed
+      if (const Json* v = q->get("verdict")) {
+        static const char* const verdicts[] = {"pass", "warn", "fail"};
+        bool known = false;
+        for (const char* k : verdicts) known = known || (v->type == Json::String && v->text == k);
+        if (!known)
+          return fail("quality.verdict", "quality.verdict must be one of ['pass', 'warn', 'fail'], got " + detail::repr(*v));
+        rig.verdict = v->text;
+      }
+      if (const Json* f = q->get("failed_checks")) {
+        bool ok = f->type == Json::List;
+        for (std::size_t i = 0; ok && i < f->items.size(); ++i) ok = f->items[i].type == Json::String;
+        if (!ok) return fail("quality.failed_checks", "quality.failed_checks must be a list of check names");
+        for (const Json& c : f->items) rig.failed_checks.push_back(c.text);
+      }
+    }
     return true;
   }
 
@@ -2561,40 +2836,56 @@ struct Loader {
   }
 };
 
+// calibfile.read_text: a regular file only, checked before it is opened (a FIFO would block the
+// open, /dev/zero never end), of at most max_bytes, in the Python reader's words. The standard
+// library cannot open without blocking nor check the file it opened, as Python's reader does
+// (O_NONBLOCK, fstat): a file replaced by a FIFO between the check and the open is the one case
+// left to the operating system.
 inline Error read_text_file(const std::string& path, std::size_t max_bytes, std::string& text) {
   namespace fs = std::filesystem;
   Error e;
   e.file = path;
-  std::error_code ec;
-  fs::file_status st = fs::status(path, ec);
-  if (ec || !fs::exists(st)) {
-    int code = ec ? ec.value() : ENOENT;
+  auto os_error = [&](int code) {
     if (code == ENOENT) e.reason = "file not found";
     else if (code == ENOTDIR) e.reason = "cannot read file (NotADirectoryError: Not a directory)";
     else if (code == EACCES || code == EPERM) e.reason = "cannot read file (PermissionError: Permission denied)";
     else e.reason = "cannot read file (OSError: " + std::string(std::strerror(code)) + ")";
     return e;
-  }
-  if (fs::is_directory(st)) {
+  };
+  std::error_code ec;
+  fs::file_status st = fs::status(path, ec);
+  if (ec || !fs::exists(st)) return os_error(ec ? ec.value() : ENOENT);
+  if (fs::is_directory(st)) {  // the words reading a folder always gave
     e.reason = "cannot read file (IsADirectoryError: Is a directory)";
+    return e;
+  }
+  if (!fs::is_regular_file(st)) {
+    const char* kind = fs::is_fifo(st)              ? "a FIFO"
+                       : fs::is_character_file(st) ? "a character device"
+                       : fs::is_block_file(st)     ? "a block device"
+                       : fs::is_socket(st)         ? "a socket"
+                                                   : "not a file";
+    e.reason = std::string("cannot read file (not a regular file: ") + kind + ")";
+    return e;
+  }
+  std::uintmax_t size = fs::file_size(path, ec);
+  if (ec) return os_error(ec.value());
+  if (size > max_bytes) {
+    e.reason = "is " + std::to_string(size) + " bytes, larger than this file can be (" + std::to_string(max_bytes) +
+               " bytes at most)";
     return e;
   }
   errno = 0;
   std::FILE* f = std::fopen(path.c_str(), "rb");
-  if (!f) {
-    int code = errno;
-    if (code == EACCES || code == EPERM) e.reason = "cannot read file (PermissionError: Permission denied)";
-    else e.reason = "cannot read file (OSError: " + std::string(std::strerror(code ? code : EIO)) + ")";
-    return e;
-  }
+  if (!f) return os_error(errno ? errno : EIO);
   text.clear();
   char buf[65536];
   std::size_t got;
   while ((got = std::fread(buf, 1, sizeof buf, f)) > 0) {
     text.append(buf, got);
-    if (text.size() > max_bytes) {
+    if (text.size() > max_bytes) {  // grown since it was checked
       std::fclose(f);
-      e.reason = "file is larger than " + std::to_string(max_bytes) + " bytes: not a calibration file";
+      e.reason = "is larger than " + std::to_string(max_bytes) + " bytes";
       return e;
     }
   }
@@ -2609,7 +2900,7 @@ inline Error read_text_file(const std::string& path, std::size_t max_bytes, std:
 inline Rig Rig::load(const std::string& path, Error& err, const LoadOptions& options) {
   err = Error();
   std::string bytes;
-  if (Error e = detail::read_text_file(path, options.max_file_bytes, bytes)) {
+  if (Error e = detail::read_text_file(path, kMaxFileBytes, bytes)) {
     err = e;
     return Rig();
   }
@@ -2627,7 +2918,7 @@ inline Rig Rig::load(const std::string& path, Error& err, const LoadOptions& opt
   detail::Loader loader;
   loader.file = path;
   Rig rig;
-  if (!loader.from_data(data, rig, options)) {
+  if (!loader.from_data(data, rig)) {
     err = loader.err;
     return Rig();
   }
