@@ -910,17 +910,25 @@ def _detections(rng: np.random.Generator, cal: RigCalibration, n: int) -> tuple[
     return narrow, np.concatenate([lo, hi], axis=1)
 
 
+def _detection_frames(rng: np.random.Generator, cal: RigCalibration, count: int
+                      ) -> list[tuple[np.ndarray, ...]]:
+    """``count`` frame pairs of 1 to 30 detections (_detections) with scores and classes 0..4:
+    (narrow boxes, scores, classes, wide boxes, scores, classes)."""
+    frames = []
+    for _ in range(count):
+        nb, wb = _detections(rng, cal, int(rng.integers(1, 31)))
+        frames.append((nb, rng.random(nb.shape[0]), rng.integers(0, 5, nb.shape[0]),
+                       wb, rng.random(wb.shape[0]), rng.integers(0, 5, wb.shape[0])))
+    return frames
+
+
 @pytest.mark.parametrize("mode", ["exact", "lut"])
 def test_map_and_fuse_as_the_python_runtime(cpp: Driver, calibs: dict[str, Path], mode: str) -> None:
     """``Rig::fuse`` (map the narrow boxes, then Algorithm 1) with scores and classes carried."""
     for k, (name, path) in enumerate(calibs.items()):
         cal = RigCalibration.load(path, lookup_table=mode == "lut")
         rng = np.random.default_rng(700 + k)
-        frames = []
-        for _ in range(60):
-            nb, wb = _detections(rng, cal, int(rng.integers(1, 31)))
-            frames.append((nb, rng.random(nb.shape[0]), rng.integers(0, 5, nb.shape[0]),
-                           wb, rng.random(wb.shape[0]), rng.integers(0, 5, wb.shape[0])))
+        frames = _detection_frames(rng, cal, 60)
         err, out = cpp.run("fuse", path, _fuse_input(frames), mode)
         assert err is None
         pos = 0
@@ -960,11 +968,7 @@ def test_fuse_with_class_heights_as_the_python_runtime(cpp: Driver, calibs: dict
     for k, name in enumerate(names):
         cal = _exact(calibs[name])
         rng = np.random.default_rng(40 + k)
-        frames = []
-        for _ in range(20):
-            nb, wb = _detections(rng, cal, int(rng.integers(1, 31)))
-            frames.append((nb, rng.random(nb.shape[0]), rng.integers(0, 5, nb.shape[0]),
-                           wb, rng.random(wb.shape[0]), rng.integers(0, 5, wb.shape[0])))
+        frames = _detection_frames(rng, cal, 20)
         err, out = cpp.run("fuse", calibs[name], _fuse_input(frames), "exact", table)
         assert err is None
         pos = 0
@@ -1044,11 +1048,7 @@ def test_sanitizers_find_nothing(driver_asan: Path, cpp: Driver, calibs: dict[st
     big_fused = np.concatenate([np.concatenate([[nb.shape[0], wb.shape[0], z], nb.ravel(), wb.ravel()])
                                 for nb, wb, z in big])
     cal = _exact(path)
-    dets = []
-    for _ in range(10):
-        nb, wb = _detections(rng, cal, 20)
-        dets.append((nb, rng.random(nb.shape[0]), rng.integers(0, 5, nb.shape[0]),
-                     wb, rng.random(wb.shape[0]), rng.integers(0, 5, wb.shape[0])))
+    dets = _detection_frames(rng, cal, 10)
     bad = [a.copy() for a in dets[0]]
     bad[2] = bad[2] + 0.5  # no whole class ids: a thrown Failure, caught
     heights = tmp_path / "heights.f64"
