@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+from conftest import checkout_env
 from typer.testing import CliRunner
 
 from dualcam_calib import __version__
@@ -26,10 +28,11 @@ def test_version_and_help() -> None:
 
 def test_python_dash_m_runs_the_same_cli() -> None:
     out = subprocess.run([sys.executable, "-m", "dualcam_calib", "--version"],
-                         capture_output=True, text=True, check=True)
+                         capture_output=True, text=True, check=True, env=checkout_env())
     assert out.stdout.strip() == f"dualcam-calib {__version__}"
 
 
+@pytest.mark.slow  # renders and writes a capture
 def test_simulate_then_inspect(tmp_path: Path) -> None:
     out = tmp_path / "cap"
     args = ["simulate", str(out), "--seed", "9", "--n-boards", "1", "--n-scenes", "1",
