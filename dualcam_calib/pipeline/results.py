@@ -27,8 +27,8 @@ class HomographyStage:
     summary: dict[str, Any]
 
     @property
-    def result(self) -> HomographyResult:
-        """The SIFT homography of the scene pairs and its matches."""
+    def result(self) -> HomographyResult | None:
+        """The SIFT homography of the scene pairs and its matches (None: boards only)."""
         return self.mapping.fit
 
     @property
@@ -51,8 +51,8 @@ class RigCalibrationRun:
     """The whole-rig calibration: every stage's result and the calibration file.
 
     ``timings``: wall seconds per stage as :func:`.calibrate.run_calibration` measured them
-    (``scene_features`` runs beside the intrinsics, so the stages overlap; ``total`` is the
-    whole call). Not part of any output file.
+    (``scene_features``, absent for a capture of boards only, runs beside the intrinsics, so
+    the stages overlap; ``total`` is the whole call). Not part of any output file.
     """
 
     capture: Capture
