@@ -303,6 +303,15 @@ def scene_stem_in_one_camera(root: Path) -> Case:
                 re.escape("scene stem 's1' has no partner in scene/wide"))
 
 
+def no_scene_and_no_shared_board(root: Path) -> Case:
+    # boards only is a calibration (the extrinsics' plane) when both cameras saw some boards
+    cap = _capture(root / "cap", boards=(), scene=())
+    for k, (cam, stem) in enumerate((("narrow", "n0"), ("narrow", "n1"), ("wide", "w0"))):
+        _texture(cap / "boards" / cam / f"{stem}.jpg", 10 * k)
+    return Case(_calibrate(root, cap), cap / "scene",
+                re.escape("no scene pairs (scene/narrow, scene/wide) and no board view both cameras saw"))
+
+
 def target_typo_in_rig(root: Path) -> Case:
     cap = _capture(root / "cap", target="target.yaml")
     shutil.copyfile(CORPUS / "target_typo.yaml", cap / "target.yaml")
@@ -666,6 +675,8 @@ CASES: list[Callable[[Path], Case]] = [
     extract_one_video_for_both, latest_is_a_folder, latest_is_a_file, report_without_capture,
     report_incomplete_metrics, simulate_negative_seed, validate_a_failed_calibration,
     validate_a_failed_calibration_by_its_metrics,
+    # issue 28
+    no_scene_and_no_shared_board,
 ]
 
 # the renderer's lens options (issue 26)
