@@ -163,7 +163,7 @@ class PageServer:
 
     ``host`` is the loopback unless given (a tablet beside the board: the machine's address on
     that network; never a wildcard, whose Host header could not be checked). ``token``: the
-    secret every request needs (:attr:`url` carries it).
+    secret every request needs (the ``url`` attribute carries it).
     """
 
     def __init__(self, backend: PageBackend, port: int = 8765, host: str = "127.0.0.1",
