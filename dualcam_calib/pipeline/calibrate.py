@@ -20,13 +20,13 @@ from typing import Any
 
 import numpy as np
 
+from .. import __version__
 from ..calib.detect import BLANK_CONTRAST_DN, Detection, detect_images, local_contrast, refuse_unusable
 from ..calib.features import Features, features_cached
 from ..calib.homography import HomographyOptions, PairImages
 from ..calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
 from ..calib.rig import Extrinsics, JointOutcome, refine_jointly
 from ..calib.rig_mapping import solve_rig_mapping
-from ..calib.workers import SubprocessWorker, WorkerError, parallel_map, worker_count
 from ..errors import CalibrationError, CaptureError, DualcamError, EstimationError
 from ..export.formats import export_files
 from ..geometry.camera import CameraModel
@@ -36,6 +36,7 @@ from ..io.images import read_grey
 from ..report.calibration import render_report
 from ..runtime.calibfile import CalibrationFile
 from ..runtime.fusion import DEFAULT_ZETA
+from ..workers import SubprocessWorker, WorkerError, parallel_map, worker_count
 from .metrics import (
     build_metrics,
     calibration_quality,
@@ -80,13 +81,8 @@ def solve_intrinsics(capture: Capture, camera: str, dets: list[Detection],
     try:
         if worker is not None:
             try:
-                return worker.call("dualcam_calib.calib.intrinsics", "calibrate_intrinsics",
-                                   dets, size, opt)
-            except WorkerError as exc:
-                kind, detail = exc.args[0]
-                if kind == "CalibrationError":
-                    raise CalibrationError(detail) from None
-            except (OSError, EOFError, ValueError):
+                return worker.call(calibrate_intrinsics, dets, size, opt)
+            except WorkerError:
                 pass  # no worker after all: solved here
         return calibrate_intrinsics(dets, size, opt)
     except CalibrationError as exc:  # named by its folder, boards/<camera>
@@ -150,7 +146,7 @@ def read_scene_pairs(capture: Capture) -> tuple[list[PairImages], dict[str, str]
     """The capture's usable scene pairs, decoded, and the skipped ones (stem -> reason).
 
     An unreadable or blank image skips its pair (reported); the stage is refused by
-    :func:`.detect.refuse_unusable`'s rule: no usable pair, or most of them blank.
+    :func:`..calib.detect.refuse_unusable`'s rule: no usable pair, or most of them blank.
     """
     pairs, skipped = [], {}
     for p in capture.scene:
@@ -276,8 +272,6 @@ def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
     ``progress(stage, message, fraction)`` reports what is running; ``depth_range_m``
     defaults to the capture's rig.yaml.
     """
-    from .. import __version__
-
     start = time.perf_counter()
     timings: dict[str, float] = {}
     say = progress or (lambda _s, _m, _f: None)
@@ -387,7 +381,7 @@ def run_files(run: RigCalibrationRun, progress: Callable[[str], None] | None = N
     """Every output file of ``run`` as text: (files, metrics, export warnings).
 
     calib.yaml comes last: its presence means "complete". ``cache_dir`` keeps the report's
-    figures (:func:`.report.calibration.render_report`).
+    figures (:func:`..report.calibration.render_report`).
     """
     files = {
         "intrinsics_narrow.json": json.dumps(camera_report(run.intrinsics["narrow"]), allow_nan=False),

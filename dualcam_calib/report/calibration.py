@@ -9,6 +9,8 @@ plotting functions.
 
 from __future__ import annotations
 
+import hashlib
+import pickle
 import re
 import threading
 from collections import deque
@@ -18,9 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from ..calib.workers import SubprocessWorker, worker_count
+from .. import __version__
 from ..io.cache import write_cache
 from ..verdict import Check
+from ..workers import SubprocessWorker, worker_count
 from . import calibration_plots as plots
 from . import html as hp
 
@@ -219,12 +222,7 @@ FIGURES_VERSION = "1"
 
 
 def _figure_key(name: str, args: tuple[Any, ...]) -> str:
-    import hashlib
-    import pickle
-
-    import matplotlib
-
-    from .. import __version__
+    import matplotlib  # here: only the figure cache needs it, and it is slow to import
 
     h = hashlib.sha256(pickle.dumps((name, args), protocol=4))
     h.update(f"{FIGURES_VERSION} {__version__} matplotlib {matplotlib.__version__}".encode())
@@ -237,7 +235,7 @@ def render_figures(jobs: Sequence[tuple[str, tuple[Any, ...]]],
     """PNGs of the figure jobs ``(builder name, args)``, in order, on both cores.
 
     matplotlib holds the interpreter lock while it draws, so a second core needs a second
-    process (:class:`..calib.workers.SubprocessWorker`), fed by a helper thread. This process
+    process (:class:`..workers.SubprocessWorker`), fed by a helper thread. This process
     draws from the front of the list while the worker starts, the worker from the back.
     Without a worker (one core, or it fails) everything is drawn here.
     """
@@ -265,7 +263,7 @@ def render_figures(jobs: Sequence[tuple[str, tuple[Any, ...]]],
                     return
                 k = todo.pop()
             try:
-                out[k] = worker.call(__name__, "_render_job", *jobs[k])
+                out[k] = worker.call(_render_job, *jobs[k])
             except Exception:  # a broken worker: this process draws the rest
                 with lock:
                     todo.append(k)
