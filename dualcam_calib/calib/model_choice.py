@@ -27,6 +27,7 @@ import numpy as np
 
 from ..errors import CalibrationError
 from ..geometry.camera import Monotonicity, check_monotonic
+from ..workers import parallel_map
 from .bundle import BundleResult, Observations, bundle_adjust, free_intrinsics
 from .lens_fit import (
     EXTENDS,
@@ -39,7 +40,6 @@ from .lens_fit import (
     pnp_poses,
     residual_rms,
 )
-from .workers import parallel_map
 
 #: Candidate models of ``auto``, in tie-break order (see ``parsimony``): the textbook families
 #: first, then the lenses outside them (a windshield's thin prism, a tilted sensor, a

@@ -1,15 +1,20 @@
-"""The whole rig: calibrate, and report (re-render a calibration's report)."""
+"""The whole rig: calibrate, and report (re-render a calibration's report).
+
+Imports inside the commands: start-up time (see :mod:`dualcam_calib.cli`).
+"""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Annotated
 
 import typer
 from rich.table import Table
 
-from ..errors import DualcamError, OutputExistsError
-from ..runtime.fusion import DEFAULT_ZETA
+from ..errors import DualcamError, EstimationError, OptionError, OutputExistsError, SchemaError
+from ..io.fileio import atomic_write_files, check_link, lock_outputs, read_text
+from ..runtime.fusion import DEFAULT_ZETA, zeta_problem
 from .common import (
     _cache_dir,
     _default_capture,
@@ -41,21 +46,25 @@ def calibrate(
 ) -> None:
     """Calibrate the whole rig: intrinsics, extrinsics, homography, R0 -> calib.yaml.
 
+    scene/ is optional: without it the homography is the plane at the best depth from the
+    extrinsics (the board views both cameras saw), unchecked by SIFT (a WARN in the verdict).
+
     Exits 0 when the verdict is PASS or WARN, 1 when it is FAIL (the files are written all the
     same, to be looked at), 2 on bad input.
     """
-    from ..errors import OptionError
     from ..io.capture import load_capture
-    from ..io.fileio import check_link, lock_outputs
-    from ..pipeline.calibrate import run_calibration, write_run
+    from ..pipeline.calibrate import mapping_problem, run_calibration, write_run
     from ..report.summary import summary_rows
-    from ..runtime.fusion import zeta_problem
 
     try:
         if problem := zeta_problem(zeta):  # the rule calib.yaml's reader applies
             raise OptionError(problem, "--zeta")
         cap_path = capture if capture is not None else _default_capture()
-        cap = load_capture(cap_path, require_scene=True)
+        # scene/ is optional (boards only map through the extrinsics), but one that is there
+        # must hold pairs: an empty one is a mistake, not a choice
+        cap = load_capture(cap_path, require_scene=(cap_path / "scene").exists())
+        if problem := mapping_problem(cap):
+            raise EstimationError(problem, cap.root / "scene")
         for cam in ("narrow", "wide"):
             cap.image_size(cam)  # a bad image header: one line now, not after a progress bar
         created, stamp = _utc_stamp()
@@ -120,10 +129,6 @@ def report(
     force: Annotated[bool, typer.Option("--force", help="Replace an existing HTML file.")] = False,
 ) -> None:
     """Re-render the HTML report of a calibration from its metrics.json."""
-    import json
-
-    from ..errors import SchemaError
-    from ..io.fileio import atomic_write_files, lock_outputs, read_text
     from ..pipeline.metrics import check_metrics, overall_status
     from ..report.calibration import render_report
 

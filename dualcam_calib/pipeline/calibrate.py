@@ -20,13 +20,13 @@ from typing import Any
 
 import numpy as np
 
+from .. import __version__
 from ..calib.detect import BLANK_CONTRAST_DN, Detection, detect_images, local_contrast, refuse_unusable
 from ..calib.features import Features, features_cached
 from ..calib.homography import HomographyOptions, PairImages
 from ..calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
 from ..calib.rig import BoardBend, Extrinsics, JointOutcome, refine_jointly
 from ..calib.rig_mapping import solve_rig_mapping
-from ..calib.workers import SubprocessWorker, WorkerError, parallel_map, worker_count
 from ..errors import CalibrationError, CaptureError, DualcamError, EstimationError
 from ..export.formats import export_files
 from ..geometry.camera import CameraModel
@@ -36,6 +36,7 @@ from ..io.images import read_grey
 from ..report.calibration import render_report
 from ..runtime.calibfile import CalibrationFile
 from ..runtime.fusion import DEFAULT_ZETA
+from ..workers import SubprocessWorker, WorkerError, parallel_map, worker_count
 from .metrics import (
     build_metrics,
     calibration_quality,
@@ -88,13 +89,8 @@ def solve_intrinsics(capture: Capture, camera: str, dets: list[Detection],
     try:
         if worker is not None:
             try:
-                return worker.call("dualcam_calib.calib.intrinsics", "calibrate_intrinsics",
-                                   dets, size, opt)
-            except WorkerError as exc:
-                kind, detail = exc.args[0]
-                if kind == "CalibrationError":
-                    raise CalibrationError(detail) from None
-            except (OSError, EOFError, ValueError):
+                return worker.call(calibrate_intrinsics, dets, size, opt)
+            except WorkerError:
                 pass  # no worker after all: solved here
         return calibrate_intrinsics(dets, size, opt)
     except CalibrationError as exc:  # named by its folder, boards/<camera>
@@ -158,7 +154,7 @@ def read_scene_pairs(capture: Capture) -> tuple[list[PairImages], dict[str, str]
     """The capture's usable scene pairs, decoded, and the skipped ones (stem -> reason).
 
     An unreadable or blank image skips its pair (reported); the stage is refused by
-    :func:`.detect.refuse_unusable`'s rule: no usable pair, or most of them blank.
+    :func:`..calib.detect.refuse_unusable`'s rule: no usable pair, or most of them blank.
     """
     pairs, skipped = [], {}
     for p in capture.scene:
@@ -213,13 +209,15 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
 
     Extrinsics are solved from the board views both cameras saw (intrinsics fixed) unless
     given; without shared boards the stage still fits H but reports no plane or depth budget.
-    ``scene``: the pairs and their features when already read (:func:`scene_features`);
-    ``detections``: the board detections when already made. ``depth_range_m`` defaults to the
-    capture's rig.yaml.
+    Without scene pairs (boards only) the written homography is the extrinsics' plane at the
+    best depth, with nothing to cross-check it; without either it is refused
+    (:func:`mapping_problem`). ``scene``: the pairs and their features when already read
+    (:func:`scene_features`); ``detections``: the board detections when already made.
+    ``depth_range_m`` defaults to the capture's rig.yaml.
     """
     say = progress or (lambda _msg: None)
-    if not capture.scene:
-        raise EstimationError("no scene pairs (scene/narrow, scene/wide)", capture.root / "scene")
+    if problem := mapping_problem(capture, extrinsics is not None):
+        raise EstimationError(problem, capture.root / "scene")
     for cam, model in (("narrow", narrow), ("wide", wide)):
         if capture.image_size(cam) != model.image_size:
             raise EstimationError(
@@ -234,16 +232,36 @@ def run_homography(capture: Capture, narrow: CameraModel, wide: CameraModel,
                       dets.get("wide") or detect_boards(capture, "wide", cache_dir))
         except CalibrationError as exc:
             say(f"no extrinsics: {exc.detail}")
-    if scene is None:
+    if scene is not None:
+        pairs, skipped, features = scene.pairs, scene.skipped, scene.features
+    elif capture.scene:
         pairs, skipped = read_scene_pairs(capture)
         features = None
     else:
-        pairs, skipped, features = scene.pairs, scene.skipped, scene.features
-    mapping = solve_rig_mapping(narrow, wide, pairs,
-                                capture.rig.depth_range_m if depth_range_m is None else depth_range_m,
-                                opt, extrinsics, boards, covariances, features, cache_dir, skipped, say,
-                                board)
+        pairs, skipped, features = [], {}, None
+    try:
+        mapping = solve_rig_mapping(narrow, wide, pairs,
+                                    capture.rig.depth_range_m if depth_range_m is None else depth_range_m,
+                                    opt, extrinsics, boards, covariances, features, cache_dir, skipped,
+                                    say, board)
+    except CalibrationError as exc:
+        if pairs:
+            raise
+        # boards only, and the board views both cameras saw gave no extrinsics: named by the
+        # missing folder, with what would help
+        raise EstimationError(f"{exc.detail}; add scene/ pairs (extract --kind scene) or more board "
+                              "views both cameras see", capture.root / "scene") from None
     return HomographyStage(mapping, homography_summary(mapping))
+
+
+def mapping_problem(capture: Capture, have_extrinsics: bool = False) -> str:
+    """Why the capture cannot give the narrow -> wide mapping, or "": it needs scene pairs (the
+    SIFT homography) or board views both cameras saw (the extrinsics' plane), or both."""
+    if capture.scene or have_extrinsics or capture.board_pairs():
+        return ""
+    return ("no scene pairs (scene/narrow, scene/wide) and no board view both cameras saw: "
+            "nothing maps the narrow camera to the wide one (add scene/ pairs, or board views "
+            "with the same stem in boards/narrow and boards/wide)")
 
 
 def headline_covariance(result: IntrinsicsResult) -> np.ndarray:
@@ -263,11 +281,11 @@ def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
     ``progress(stage, message, fraction)`` reports what is running; ``depth_range_m``
     defaults to the capture's rig.yaml.
     """
-    from .. import __version__
-
     start = time.perf_counter()
     timings: dict[str, float] = {}
     say = progress or (lambda _s, _m, _f: None)
+    if problem := mapping_problem(capture):  # before minutes of solving, not after
+        raise EstimationError(problem, capture.root / "scene")
     n_boards = {cam: len(capture.boards[cam]) for cam in ("narrow", "wide")}
     done = {"narrow": 0, "wide": 0}
 
@@ -281,8 +299,9 @@ def run_calibration(capture: Capture, cache_dir: Path | None, created_utc: str,
     # interpreter lock) runs beside the solves (which hold it much of the time)
     stop = threading.Event()
     pre = ThreadPoolExecutor(max_workers=1)
-    scene = pre.submit(_timed, timings, "scene_features", scene_features, capture, cache_dir,
-                       homography_options, stop.is_set)
+    scene = (pre.submit(_timed, timings, "scene_features", scene_features, capture, cache_dir,
+                        homography_options, stop.is_set)
+             if capture.scene else None)
     try:
         dets: dict[str, list[Detection]] = {}
         joint = run_rig_intrinsics(capture, cache_dir, detected, detections=dets, timings=timings)
@@ -325,7 +344,10 @@ def _timed(timings: dict[str, float], name: str, fn: Callable[..., Any], *args: 
 
 def _scene_or_none(future: Any) -> ScenePairs | None:
     """The prefetched scene pairs; an error there (a missing or unreadable scene) is raised
-    again by :func:`run_homography` itself, with its own message and order of checks."""
+    again by :func:`run_homography` itself, with its own message and order of checks. None
+    (a capture of boards only): None."""
+    if future is None:
+        return None
     try:
         return future.result()
     except DualcamError:
@@ -369,7 +391,7 @@ def run_files(run: RigCalibrationRun, progress: Callable[[str], None] | None = N
     """Every output file of ``run`` as text: (files, metrics, export warnings).
 
     calib.yaml comes last: its presence means "complete". ``cache_dir`` keeps the report's
-    figures (:func:`.report.calibration.render_report`).
+    figures (:func:`..report.calibration.render_report`).
     """
     files = {
         "intrinsics_narrow.json": json.dumps(camera_report(run.intrinsics["narrow"]), allow_nan=False),

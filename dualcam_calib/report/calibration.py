@@ -9,6 +9,8 @@ plotting functions.
 
 from __future__ import annotations
 
+import hashlib
+import pickle
 import re
 import threading
 from collections import deque
@@ -18,9 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from ..calib.workers import SubprocessWorker, worker_count
+from .. import __version__
 from ..io.cache import write_cache
 from ..verdict import Check
+from ..workers import SubprocessWorker, worker_count
 from . import calibration_plots as plots
 from . import html as hp
 
@@ -159,7 +162,12 @@ def _misfit_figures(fig: Figure, cam: str, data: dict[str, Any]) -> list[str]:
 def _written_text(w: dict[str, Any]) -> str:
     """Which homography calib.yaml carries, why, and the worst cases the choice compared."""
     text = f"calib.yaml carries the {w['source'].replace('_', ' ')} homography: {w['reason']}."
-    if w["plane_depth_m"] is not None:
+    if w["plane_depth_m"] is not None and w["worst_px_sift"] is None:  # boards only
+        z0, z1 = w["depth_range_m"]
+        text += (f" Worst mapping error over {z0:g}-{z1:g} m and the whole narrow frame: "
+                 f"{w['worst_px_written']:.3f} px. The capture has no scene pairs, so no SIFT "
+                 "homography checks the extrinsics' rotation.")
+    elif w["plane_depth_m"] is not None:
         z0, z1 = w["depth_range_m"]
         text += (f" Worst mapping error over {z0:g}-{z1:g} m and the whole narrow frame: written "
                  f"{w['worst_px_written']:.3f} px, SIFT {w['worst_px_sift']:.3f} px, plane at the best "
@@ -175,21 +183,28 @@ def _homography_section(fig: Figure, metrics: dict[str, Any], stem: str, img_n: 
     h = metrics["homography"]
     cal = metrics["calibration"]
     sizes = {c: cal["cameras"][c]["image_size"] for c in ("narrow", "wide")}
-    missing = ("" if img_n is not None and img_w is not None else
-               hp.paragraph(f"The scene images of the capture ({metrics['capture']}) were not found: "
-                            "plots are drawn without them."))
     m = h["matching"]
-    rows = [["estimator", m["estimator"]], ["threshold (px)", m["threshold_px"]],
-            ["matches / inliers", f"{m['matches']} / {m['inliers']}"],
-            ["inlier transfer RMS (px)", m["inlier_rms_px"]],
-            [f"mapping uncertainty RMS / max (px), {h['mapping_uncertainty']['homography']} homography",
-             f"{h['mapping_uncertainty']['rms_px']:.4f} / {h['mapping_uncertainty']['max_px']:.4f}"]]
-    rows += [[f"pair {k}", f"{v['inliers']} of {v['matches']}"] for k, v in m["pairs"].items()]
+    if m is None:
+        missing = hp.paragraph("Boards only: the capture has no scene pairs, so there are no SIFT "
+                               "matches (and no figures of them).")
+    else:
+        missing = ("" if img_n is not None and img_w is not None else
+                   hp.paragraph(f"The scene images of the capture ({metrics['capture']}) were not "
+                                "found: plots are drawn without them."))
+    rows = [] if m is None else [
+        ["estimator", m["estimator"]], ["threshold (px)", m["threshold_px"]],
+        ["matches / inliers", f"{m['matches']} / {m['inliers']}"],
+        ["inlier transfer RMS (px)", m["inlier_rms_px"]]]
+    rows.append([f"mapping uncertainty RMS / max (px), {h['mapping_uncertainty']['homography']} homography",
+                 f"{h['mapping_uncertainty']['rms_px']:.4f} / {h['mapping_uncertainty']['max_px']:.4f}"])
+    if m is not None:
+        rows += [[f"pair {k}", f"{v['inliers']} of {v['matches']}"] for k, v in m["pairs"].items()]
     rows += [[f"pair {v['name']}", f"skipped: {v['reason']}"] for v in h.get("skipped_pairs", [])]
     parts = [hp.paragraph(_written_text(h["written"])), missing, hp.table(["quantity", "value"], rows)]
     if stem:
         parts.append(fig(plots.plot_matches, (h, stem, img_n, img_w, sizes), "SIFT inliers on a scene pair"))
-    parts.append(fig(plots.plot_transfer, (h, sizes["narrow"]), "transfer residuals"))
+    if m is not None:
+        parts.append(fig(plots.plot_transfer, (h, sizes["narrow"]), "transfer residuals"))
     if h["mapping_uncertainty"].get("map"):
         parts.append(fig(plots.plot_mapping_uncertainty, (h, sizes["narrow"], metrics["cameras"]["narrow"]),
                          "mapping uncertainty over the narrow frame"))
@@ -233,12 +248,7 @@ FIGURES_VERSION = "1"
 
 
 def _figure_key(name: str, args: tuple[Any, ...]) -> str:
-    import hashlib
-    import pickle
-
-    import matplotlib
-
-    from .. import __version__
+    import matplotlib  # here: only the figure cache needs it, and it is slow to import
 
     h = hashlib.sha256(pickle.dumps((name, args), protocol=4))
     h.update(f"{FIGURES_VERSION} {__version__} matplotlib {matplotlib.__version__}".encode())
@@ -251,7 +261,7 @@ def render_figures(jobs: Sequence[tuple[str, tuple[Any, ...]]],
     """PNGs of the figure jobs ``(builder name, args)``, in order, on both cores.
 
     matplotlib holds the interpreter lock while it draws, so a second core needs a second
-    process (:class:`..calib.workers.SubprocessWorker`), fed by a helper thread. This process
+    process (:class:`..workers.SubprocessWorker`), fed by a helper thread. This process
     draws from the front of the list while the worker starts, the worker from the back.
     Without a worker (one core, or it fails) everything is drawn here.
     """
@@ -279,7 +289,7 @@ def render_figures(jobs: Sequence[tuple[str, tuple[Any, ...]]],
                     return
                 k = todo.pop()
             try:
-                out[k] = worker.call(__name__, "_render_job", *jobs[k])
+                out[k] = worker.call(_render_job, *jobs[k])
             except Exception:  # a broken worker: this process draws the rest
                 with lock:
                     todo.append(k)

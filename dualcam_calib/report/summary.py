@@ -24,9 +24,9 @@ def summary_rows(metrics: dict[str, Any]) -> list[tuple[str, str]]:
     if (e := h.get("wide_from_narrow")) is not None:
         rows.append(("extrinsics", f"baseline {1000 * e['baseline_m']:.2f} mm from "
                      f"{e['shared_instants']} shared board views"))
-    rows.append(("homography", f"{q['homography_inliers']} inliers, rms "
-                 f"{q['homography_inlier_rms_px']:.3f} px, mapping uncertainty "
-                 f"{q['mapping_uncertainty_rms_px']:.4f} px"))
+    sift = (f"{q['homography_inliers']} inliers, rms {q['homography_inlier_rms_px']:.3f} px"
+            if "homography_inliers" in q else "no scene pairs (boards only): no SIFT fit")
+    rows.append(("homography", f"{sift}, mapping uncertainty {q['mapping_uncertainty_rms_px']:.4f} px"))
     if "plane_distance_m" in q:
         rows.append(("scene plane", f"{q['plane_distance_m']:.1f} m (the SIFT homography's, "
                      "through the extrinsics)"))
@@ -34,9 +34,9 @@ def summary_rows(metrics: dict[str, Any]) -> list[tuple[str, str]]:
     worst = ""
     if w["worst_px_plane_at_best_depth"] is not None:
         z0, z1 = w["depth_range_m"]
-        worst = (f"; worst over {z0:g}-{z1:g} m: written {w['worst_px_written']:.3f} px, SIFT "
-                 f"{w['worst_px_sift']:.3f} px, plane at best depth "
-                 f"{w['worst_px_plane_at_best_depth']:.3f} px")
+        sift = f", SIFT {w['worst_px_sift']:.3f} px" if w["worst_px_sift"] is not None else ""
+        worst = (f"; worst over {z0:g}-{z1:g} m: written {w['worst_px_written']:.3f} px{sift}, "
+                 f"plane at best depth {w['worst_px_plane_at_best_depth']:.3f} px")
     rows.append(("H written", f"{w['source']}{worst}"))
     rows.append(("R0", "bbox " + " ".join(f"{v:.1f}" for v in metrics["calibration"]["R0"]["bbox_px"])))
     return rows
