@@ -188,3 +188,20 @@ def test_target_flat_is_read_and_written_only_when_true() -> None:
     assert "flat" not in target_to_dict(SPEC)
     with pytest.raises(TargetError, match="flat must be true or false"):
         target_from_dict({**target_to_dict(SPEC), "flat": "yes"})
+
+
+@pytest.mark.slow
+def test_a_lens_outside_the_families_is_chosen_on_the_bent_board() -> None:
+    """A decentred fisheye seen on a board bent by 2.3 mm: compared on a flat board every
+    model keeps the bend's misfit and KB4 wins (0.75 px off on a rigsim capture); chosen again
+    on the board as found, the decentred model wins and both the lens and the bend are right."""
+    cams, _ = sample_truth()
+    w = cams["wide"]
+    lens = CameraModel("fisheye-radtan-thinprism", w.width, w.height, w.camera_matrix,
+                       np.concatenate([w.distortion, [6e-4, -4e-4, 0.0, 0.0, 0.0, 0.0]]))
+    _, dets = sample_detections("wide", (1.5, 0.8), SIGMA, 5, lens=lens)
+    dets = dets[::2][:12]  # few views, as a real wide camera's near boards
+    res = calibrate_intrinsics(dets, (1920, 1080), IntrinsicsOptions(board_size_m=SPEC.size_m))
+    assert res.board_shape.kept and res.camera.model == "fisheye-radtan-thinprism", res.board_shape.reason
+    assert np.allclose(res.board_shape.sag_mm, (1.5, 0.8), atol=0.05)
+    assert _error(res, lens) < 0.01

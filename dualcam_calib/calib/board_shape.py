@@ -12,7 +12,8 @@ lens-model choice, :func:`.model_choice.significantly_worse`), so a flat board c
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -20,7 +21,7 @@ import numpy as np
 from ..errors import CalibrationError
 from .bundle import Observations
 from .lens_fit import Fit, IntrinsicsOptions, fit_model, sag_covariance
-from .model_choice import ByView, ModelChoice, heldout_by_view, significantly_worse
+from .model_choice import ByView, ModelChoice, choose_model, heldout_by_view, significantly_worse
 
 
 @dataclass(frozen=True)
@@ -101,3 +102,34 @@ def decide_board_shape(obs: Observations, size: tuple[int, int], opt: Intrinsics
         True, f"bent: held-out error {bent_px:.4f} px against {flat_px:.4f} px for a plane",
         sag_mm=found[0], std_mm=found[1], fitted_mm=found[0], heldout_flat_px=flat_px,
         heldout_bent_px=bent_px)
+
+
+def choose_on_the_bent_board(obs: Observations, size: tuple[int, int], opt: IntrinsicsOptions,
+                             choice: ModelChoice, fit: Fit, shape: BoardShape,
+                             check_first_fit: Callable[[Fit], object] | None = None
+                             ) -> tuple[ModelChoice, Fit, BoardShape]:
+    """The lens model chosen again on the board as it was found, when it was found bent.
+
+    The models are compared on a flat board first: a bend of millimetres then leaves every
+    candidate the same misfit (0.25 px held-out on a 2.3 mm sag, measured), which hides the
+    extra terms of a lens outside the families (a decentred fisheye read as KB4 at 0.75 px
+    off). So with ``auto`` and a kept shape, the candidates compete again on the board bent
+    as found (held fixed: one shape for all of them), and a different winner is refitted with
+    the shape free. Without a bend this costs nothing.
+    """
+    if not shape.kept or opt.model != "auto" or fit.sag_m is None:
+        return choice, fit, shape
+    sagged = replace(obs, object_points=obs.board_points(fit.sag_m), sag_basis=None)
+    again = choose_model(sagged, size, opt, check_first_fit)
+    if again.model == choice.model:
+        return again, fit, shape
+    try:
+        bent = fit_model(again.model, obs, size, opt, initial=replace(again.fit, sag_m=fit.sag_m),
+                         fit_sag=True)
+    except (CalibrationError, np.linalg.LinAlgError, ValueError):
+        return choice, fit, shape
+    found = sag_mm_of(bent)
+    if found is None:
+        return choice, fit, shape
+    return again, bent, replace(shape, sag_mm=found[0], std_mm=found[1], fitted_mm=found[0],
+                                reason=f"{shape.reason}; {again.model} chosen on the bent board")

@@ -33,7 +33,7 @@ from .analysis import (
     projection_uncertainty,
     uncertainty_summary,
 )
-from .board_shape import FLAT, BoardShape, decide_board_shape
+from .board_shape import FLAT, BoardShape, choose_on_the_bent_board, decide_board_shape
 from .bundle import Observations, intrinsic_names, rotation_from_rotvec
 from .detect import MIN_VIEW_CORNERS, Detection, refuse_unusable, view_problem
 from .lens_fit import Fit, IntrinsicsOptions, fit_covariance, refit_subset
@@ -300,6 +300,7 @@ def calibrate_intrinsics(detections: Sequence[Detection], image_size: tuple[int,
     choice = choose_model(obs, image_size, opt,
                           check_first_fit=lambda fit: check_tilt(fit, opt.min_tilt_deg))
     fit, shape = decide_board_shape(obs, image_size, opt, choice)
+    choice, fit, shape = choose_on_the_bent_board(obs, image_size, opt, choice, fit, shape)
     cov = fit_covariance(fit)
     counts = coverage_grid(fit.camera, obs.image_points[fit.inlier])
     mono = choice.monotonic if fit is choice.fit else check_monotonic(fit.camera)
