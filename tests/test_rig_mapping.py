@@ -61,6 +61,7 @@ SAME = [
      "homography.depth_budget.plane_at_best_depth.worst_px"),
     ("quality.rotation_check_px", "homography.sift_vs_extrinsics_plane.max_px"),
     ("quality.plane_distance_m", "homography.plane.distance_m"),
+    ("quality.board_sag_mm", "board_sag_mm.sag_mm"),
     ("quality.plane_distance_m", "homography.depth_budget.sift.plane_depth_m"),
 ] + [(f"cameras.{cam}.{key}", f"cameras.{cam}.camera.{key}") for cam in ("narrow", "wide")
      for key in ("rms_px", "heldout_rms_px", "projection_uncertainty_rms_px", "views_used", "outlier_share")

@@ -44,7 +44,7 @@ def camera_block(result: IntrinsicsResult, misfit: Misfit | None = None) -> dict
     The projection uncertainty is the headline one (:attr:`.IntrinsicsResult.headline_uncertainty_px`)
     with, where the misfit check fails, the systematic part the model cannot absorb added in
     quadrature (``projection_uncertainty_parts_px`` states the three); ``misfit``: the
-    camera's :func:`.misfit.compute_misfit`, computed here when not given.
+    camera's :func:`..calib.misfit.compute_misfit`, computed here when not given.
     """
     misfit = misfit or compute_misfit(result)
     statistical = result.headline_uncertainty_px
@@ -100,7 +100,7 @@ def _median_sigma(result: IntrinsicsResult) -> float | None:
 
 def camera_report(result: IntrinsicsResult, misfit: Misfit | None = None) -> dict[str, Any]:
     """``intrinsics_<camera>.json``: the block, every view and corner, coverage, uncertainty,
-    the misfit fields (``misfit``: the camera's :func:`.misfit.compute_misfit`, computed here
+    the misfit fields (``misfit``: the camera's :func:`..calib.misfit.compute_misfit`, computed here
     when not given)."""
     misfit = misfit or compute_misfit(result)
     obs, fit = result.observations, result.fit
