@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from jacobians import assert_block_jacobian
 from mc import SAMPLE_SPEC, sample_detections, sample_truth
 
 from dualcam_calib.calib import bundle
@@ -67,17 +68,7 @@ def _capture(monkeypatch: pytest.MonkeyPatch) -> dict:
 
 
 def _check_jacobian(captured: dict) -> None:
-    fun, x0 = captured["fun"], captured["x0"]
-    J = captured["jac"](x0)
-    dense = np.zeros(J.shape)
-    dense[:, :J.globals_.shape[1]] = J.globals_
-    dense[np.arange(J.shape[0])[:, None], J.cols[J.row_block]] = J.blocks
-    for j in range(x0.size):
-        h = 1e-5 * max(abs(x0[j]), 1e-2)
-        e = np.zeros_like(x0)
-        e[j] = h
-        col = (fun(x0 + e) - fun(x0 - e)) / (2 * h)
-        assert np.abs(col - dense[:, j]).max() <= 1e-6 * np.abs(col).max() + 1e-10 / h, j
+    assert_block_jacobian(captured["fun"], captured["jac"], captured["x0"])
 
 
 def _views(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from jacobians import assert_block_jacobian
 from test_camera import CAMERAS as OLD_CAMERAS
 from test_lens_models import NEW_CAMERAS
 
@@ -157,15 +158,4 @@ def test_rig_jacobian_equals_central_differences(monkeypatch: pytest.MonkeyPatch
     sigma = (0.1, np.full(n_inst * len(obj), 0.25))  # a number and one per corner
     rig_bundle_adjust(cams, (obs[0], obs[1]), (np.arange(n_inst), np.arange(n_inst)), pr, pt,
                       rig_r, rig_t, sigma, max_nfev=0)
-    fun, x0 = captured["fun"], captured["x0"]
-    J = captured["jac"](x0)
-    dense = np.zeros(J.shape)
-    dense[:, :J.globals_.shape[1]] = J.globals_
-    dense[np.arange(J.shape[0])[:, None], J.cols[J.row_block]] = J.blocks
-    for j in range(x0.size):
-        h = 1e-5 * max(abs(x0[j]), 1e-2)
-        e = np.zeros_like(x0)
-        e[j] = h
-        col = (fun(x0 + e) - fun(x0 - e)) / (2 * h)
-        # central differences carry ~1e-16 |r| / h of rounding (|r| ~ 1e3 weighted)
-        assert np.abs(col - dense[:, j]).max() <= 1e-6 * np.abs(col).max() + 1e-13 * 1e3 / h, j
+    assert_block_jacobian(captured["fun"], captured["jac"], captured["x0"])

@@ -69,7 +69,13 @@ def draws(case: str, seed: int = 31) -> tuple[list[float], list[float], str]:
     return measured, reported, truth.model
 
 
-@pytest.mark.parametrize("case", sorted(CASES))
+#: the case of the fast tier: the weights wrong in pattern, where the weights' own covariance
+#: fails (about 90 s for its 60 draws); the others are slow (each ~90 s)
+FAST = "narrow-radtan-far-flat-2x"
+
+
+@pytest.mark.parametrize("case", [pytest.param(c, marks=() if c == FAST else pytest.mark.slow)
+                                  for c in sorted(CASES)])
 def test_reported_uncertainty_is_a_one_sigma(case: str) -> None:
     measured, reported, model = draws(case)
     ratio, above_2 = rms_ratio(measured, reported)

@@ -25,7 +25,9 @@ from dualcam_calib.pipeline.calibrate import headline_covariance
 from dualcam_calib.runtime.mapping import map_at_depth
 from dualcam_calib.sim.render import make_rig
 
-SEED, DRAWS, SIGMA = 41, 40, 0.02
+#: 50 draws of two cameras' calibrations and the joint solve: minutes, so the slow tier
+pytestmark = pytest.mark.slow
+SEED, DRAWS, SIGMA = 41, 50, 0.02
 
 
 @pytest.fixture(scope="module")
