@@ -14,11 +14,18 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from jacobians import assert_block_jacobian
 from test_camera import CAMERAS as OLD_CAMERAS
 from test_lens_models import NEW_CAMERAS
 
 from dualcam_calib.calib import bundle
-from dualcam_calib.calib.bundle import Observations, bundle_adjust, project_views, rig_bundle_adjust
+from dualcam_calib.calib.bundle import (
+    Observations,
+    bundle_adjust,
+    free_intrinsics,
+    project_views,
+    rig_bundle_adjust,
+)
 from dualcam_calib.geometry.camera import CameraModel
 from dualcam_calib.geometry.poses import rotated_jacobian, rotation_from_rotvec
 
@@ -110,7 +117,6 @@ def test_bundle_jacobian_equals_opencv(name: str) -> None:
     rv, tv, obs = _views(cam, rng)
     res = bundle_adjust(cam, rv, tv, obs, max_nfev=0)  # the Jacobian at the start
     J = res.jac
-    n_int = J.globals_.shape[1]
     for v in range(obs.n_views):
         sel = obs.view == v
         rows = np.repeat(sel, 2)
@@ -120,7 +126,8 @@ def test_bundle_jacobian_equals_opencv(name: str) -> None:
             intr, pose = Jcv[:, :8], Jcv[:, 8:14]
         else:  # columns rvec(3), tvec(3), f(2), c(2), distortion
             _, Jcv = cv2.projectPoints(X, rv[v], tv[v], cam.camera_matrix, cam.distortion)
-            intr, pose = Jcv[:, 6:6 + n_int], Jcv[:, :6]
+            intr, pose = Jcv[:, 6:6 + 4 + cam.distortion.size], Jcv[:, :6]
+        intr = intr[:, free_intrinsics(cam.model)]  # the columns a fit of the model solves
         np.testing.assert_allclose(J.globals_[rows], intr, rtol=1e-6, atol=1e-6 * np.abs(intr).max())
         np.testing.assert_allclose(J.blocks[rows], pose, rtol=1e-6, atol=1e-6 * np.abs(pose).max())
 
@@ -151,15 +158,4 @@ def test_rig_jacobian_equals_central_differences(monkeypatch: pytest.MonkeyPatch
     sigma = (0.1, np.full(n_inst * len(obj), 0.25))  # a number and one per corner
     rig_bundle_adjust(cams, (obs[0], obs[1]), (np.arange(n_inst), np.arange(n_inst)), pr, pt,
                       rig_r, rig_t, sigma, max_nfev=0)
-    fun, x0 = captured["fun"], captured["x0"]
-    J = captured["jac"](x0)
-    dense = np.zeros(J.shape)
-    dense[:, :J.globals_.shape[1]] = J.globals_
-    dense[np.arange(J.shape[0])[:, None], J.cols[J.row_block]] = J.blocks
-    for j in range(x0.size):
-        h = 1e-5 * max(abs(x0[j]), 1e-2)
-        e = np.zeros_like(x0)
-        e[j] = h
-        col = (fun(x0 + e) - fun(x0 - e)) / (2 * h)
-        # central differences carry ~1e-16 |r| / h of rounding (|r| ~ 1e3 weighted)
-        assert np.abs(col - dense[:, j]).max() <= 1e-6 * np.abs(col).max() + 1e-13 * 1e3 / h, j
+    assert_block_jacobian(captured["fun"], captured["jac"], captured["x0"])

@@ -26,15 +26,34 @@ from typing import Any
 import numpy as np
 
 from ..errors import CalibrationError
-from ..geometry.camera import MODEL_N_COEFFS, Monotonicity, check_monotonic
+from ..geometry.camera import Monotonicity, check_monotonic
 from ..workers import parallel_map
-from .bundle import BundleResult, Observations, bundle_adjust
-from .lens_fit import Fit, IntrinsicsOptions, best_start, corner_weights, fit_model, pnp_poses, residual_rms
+from .bundle import BundleResult, Observations, bundle_adjust, free_intrinsics
+from .lens_fit import (
+    EXTENDS,
+    Fit,
+    IntrinsicsOptions,
+    best_start,
+    corner_weights,
+    extended,
+    fit_model,
+    pnp_poses,
+    residual_rms,
+)
 
-#: Candidate models of ``auto``, in tie-break order (see ``parsimony``).
-AUTO_MODELS = ("opencv-radtan", "opencv-fisheye", "opencv-rational")
-#: the order the quick costs of ``auto`` are taken in (see _quick_costs)
-_QUICK_ORDER = {"opencv-fisheye": 0, "opencv-rational": 1, "opencv-radtan": 2}
+#: Candidate models of ``auto``, in tie-break order (see ``parsimony``): the textbook families
+#: first, then the lenses outside them (a windshield's thin prism, a tilted sensor, a
+#: decentred fisheye)
+AUTO_MODELS = ("opencv-radtan", "opencv-fisheye", "opencv-rational", "opencv-thinprism",
+               "opencv-tilted", "fisheye-radtan-thinprism")
+#: an extension of another model (:data:`.lens_fit.EXTENDS`) starts from the other's quick
+#: solve and is solved only when its extra terms fit more than noise there
+#: (:func:`_extension_idle`): a lens inside the smaller family costs no time
+EXTENSION_F = 4.0
+#: the order the quick costs of ``auto`` are taken in (see _quick_costs); an extension after
+#: the model it extends
+_QUICK_ORDER = {"opencv-fisheye": 0, "opencv-rational": 1, "opencv-radtan": 2, "opencv-thinprism": 3,
+                "opencv-tilted": 4, "fisheye-radtan-thinprism": 5}
 #: held-out error per view: view index -> (sum of squared corner errors, px^2; corners)
 ByView = dict[int, tuple[float, int]]
 
@@ -94,6 +113,10 @@ class ModelChoice:
     fit: Fit
     candidates: Mapping[str, Candidate]
     monotonic: Monotonicity
+    #: the chosen fit's held-out error per view (:func:`heldout_by_view`) on the corners
+    #: ``tested`` (M,) every candidate was scored on
+    heldout: ByView | None = None
+    tested: np.ndarray | None = None
 
 
 # ------------------------------------------------------------------ held-out error
@@ -123,12 +146,14 @@ def heldout_by_view(obs: Observations, opt: IntrinsicsOptions, full_fit: Fit,
         try:
             res = bundle_adjust(full_fit.camera, full_fit.rvecs[train_views],
                                 full_fit.tvecs[train_views], obs.subset(train_keep),
-                                weights=full_fit.weights[train_keep], max_nfev=max_iter)
+                                weights=full_fit.weights[train_keep], max_nfev=max_iter,
+                                sag_m=full_fit.sag_m, fit_sag=full_fit.sag_m is not None)
             test_keep = is_test & tested
             test = obs.subset(test_keep)
             rv, tv = pnp_poses(res.camera, test)
             held = bundle_adjust(res.camera, rv, tv, test, fix_intrinsics=True,
-                                 weights=corner_weights(obs, opt.sigma_floor_px)[test_keep])
+                                 weights=corner_weights(obs, opt.sigma_floor_px)[test_keep],
+                                 sag_m=res.sag_m)
         except (CalibrationError, np.linalg.LinAlgError, ValueError):
             return None
         views = obs.view[test_keep]
@@ -202,7 +227,8 @@ def choose_model(obs: Observations, size: tuple[int, int], opt: IntrinsicsOption
             f"its distortion folds inside the image (near {mono.to_dict()['fold_at_px']} px): "
             "no lens does"))
         fitted.remove(chosen)
-    return ModelChoice(chosen, fits[chosen], selection, mono)
+    return ModelChoice(chosen, fits[chosen], selection, mono, contest.by_view.get(chosen),
+                       fits[contest.least].inlier)
 
 
 def _quick_costs(models: Sequence[str], obs: Observations, size: tuple[int, int], opt: IntrinsicsOptions
@@ -218,10 +244,14 @@ def _quick_costs(models: Sequence[str], obs: Observations, size: tuple[int, int]
     failed: dict[str, Candidate] = {}
     for model in sorted(models, key=lambda m: _QUICK_ORDER.get(m, len(_QUICK_ORDER))):
         best_so_far = min((c for c, _ in quick.values()), default=float("inf"))
+        base = EXTENDS.get(model) if len(models) > 1 else None
+        if base is not None and base not in quick:
+            continue  # the model it extends could not even start: nor can it
         try:
-            quick[model] = best_start(model, obs, size,
-                                      others=tuple(r.camera for _, r in quick.values()),
-                                      give_up_above=opt.drop_factor * best_so_far)
+            quick[model] = best_start(
+                model, obs, size, others=tuple(r.camera for _, r in quick.values()),
+                give_up_above=opt.drop_factor * best_so_far,
+                start=None if base is None else extended(quick[base][1].camera, model))
         except CalibrationError as exc:
             if len(models) == 1:
                 raise
@@ -248,11 +278,15 @@ def _fit_contenders(models: Sequence[str], quick: Mapping[str, tuple[float, Bund
     entries: dict[str, Candidate] = {}
     for model in [lead] + [m for m in models if m in quick and m != lead]:
         cost, start = quick[model]
-        entry = Candidate(quick_p90_px=cost, n_params=4 + MODEL_N_COEFFS[model])
+        entry = Candidate(quick_p90_px=cost, n_params=int(free_intrinsics(model).size))
         if cost > opt.drop_factor * q_best:
             entries[model] = replace(entry, skipped=(
                 f"dropped before its solve: quick 90th-percentile error {cost:.3g} px, above "
                 f"{opt.drop_factor:g}x the best ({q_best:.3g} px)"))
+            continue
+        base = EXTENDS.get(model) if len(models) > 1 else None
+        if base is not None and model != lead and (why := _extension_idle(model, base, quick)):
+            entries[model] = replace(entry, skipped=f"dropped before its solve: {why}")
             continue
         try:
             fits[model] = fit_model(model, obs, size, opt, initial=start,
@@ -267,6 +301,36 @@ def _fit_contenders(models: Sequence[str], quick: Mapping[str, tuple[float, Bund
         if len(fits) == 1 and check_first_fit is not None:
             check_first_fit(fits[model])
     return lead, fits, entries
+
+
+def _extension_idle(model: str, base: str, quick: Mapping[str, tuple[float, BundleResult]]) -> str:
+    """Why the extra terms of ``model`` over ``base`` are not worth a solve, or "".
+
+    The nested models' F statistic over their quick solves, ``((S_base - S_model) / dp) /
+    (S_model / (n - p))`` (S the residual sums of squares, n the residuals, p and dp the
+    parameters and the extra ones; ~1 when the extra terms fit only noise), must exceed
+    :data:`EXTENSION_F`: a screen for the held-out test, which decides. A p90 error cannot
+    tell: a thin prism the radtan model misses moves the projection 0.05 px while the noise
+    leaves the error's tail as it was. And it must beat the best model of the families too
+    (a fisheye's extension against radtan on a perspective lens).
+    """
+    def rss(name: str) -> tuple[float, int]:
+        r = quick[name][1].residuals
+        r = r[np.all(np.isfinite(r), axis=1)]
+        return float(np.sum(r * r)), r.size
+
+    s_b, _ = rss(base)
+    s_m, n = rss(model)
+    rival = min((m for m in quick if m not in EXTENDS), key=lambda m: rss(m)[0])
+    dp = int(free_intrinsics(model).size - free_intrinsics(base).size)
+    p = int(quick[model][1].jac.shape[1])
+    f = (s_b - s_m) / dp / max(s_m / max(n - p, 1), 1e-300)
+    if f < EXTENSION_F:
+        return (f"its {dp} terms beyond {base} fit nothing but noise in the quick solve "
+                f"(F = {f:.2f} < {EXTENSION_F:g})")
+    if rival != base and s_m >= rss(rival)[0]:
+        return f"it fits no better than {rival} in the quick solve"
+    return ""
 
 
 class _Contest:

@@ -33,7 +33,7 @@ from .features import Features
 from .homography import HomographyOptions, HomographyResult, PairImages, fit_rig_homography
 from .mapping_uncertainty import chain_mapping_uncertainty, mapping_uncertainty, plane_mapping_uncertainty
 from .region import region_r0
-from .rig import Extrinsics, solve_extrinsics
+from .rig import BoardBend, Extrinsics, solve_extrinsics
 
 #: the step (px) of the grid over the narrow frame every figure of the stage is taken on
 GRID_STEP_PX = 40.0
@@ -82,7 +82,8 @@ def solve_rig_mapping(narrow: CameraModel, wide: CameraModel, pairs: Sequence[Pa
                       covariances: tuple[np.ndarray, np.ndarray] | None = None,
                       features: Sequence[tuple[Features, Features]] | None = None,
                       cache_dir: Path | None = None, skipped: Mapping[str, str] | None = None,
-                      progress: Callable[[str], None] | None = None) -> RigMapping:
+                      progress: Callable[[str], None] | None = None,
+                      board: BoardBend | None = None) -> RigMapping:
     """The stage (see the module docstring) over the usable scene ``pairs``.
 
     ``boards`` (narrow, wide detections): solve the extrinsics from them when ``extrinsics``
@@ -90,13 +91,14 @@ def solve_rig_mapping(narrow: CameraModel, wide: CameraModel, pairs: Sequence[Pa
     homography and reports no plane or depth budget). ``covariances``: both cameras' intrinsics
     covariances (headline-scaled), for the uncertainty; without them the matches' part alone.
     ``features``: the pairs' keypoints when already found; ``skipped``: pairs left out, reported.
+    ``board``: the board's bend the intrinsics found (the extrinsics' solve holds it).
     No ``pairs``: boards only (see the module docstring); CalibrationError without extrinsics
     then, or without the cameras' ``covariances`` (the mapping's uncertainty is theirs).
     """
     say = progress or (lambda _msg: None)
     if extrinsics is None and boards is not None:
         try:
-            extrinsics = solve_extrinsics(narrow, wide, *boards)
+            extrinsics = solve_extrinsics(narrow, wide, *boards, board=board)
         except CalibrationError as exc:
             say(f"no extrinsics: {exc.detail}")
     R = None if extrinsics is None else extrinsics.R_wide_from_narrow
@@ -130,15 +132,24 @@ def _uncertainty(narrow: CameraModel, wide: CameraModel, fit: HomographyResult |
                                "mapping's uncertainty is unknown")
     if covariances is not None and choice.source == PLANE_AT_BEST_DEPTH and plane_known:
         # the written homography is the extrinsics' plane: its uncertainty is theirs
-        return PLANE_AT_BEST_DEPTH, plane_mapping_uncertainty(
-            narrow, covariances[0], wide, covariances[1], ext.R_wide_from_narrow,
-            ext.t_wide_from_narrow_m, ext.covariance, choice.plane_depth_m, grid,
-            _scaled_joint(ext, covariances))
+        return PLANE_AT_BEST_DEPTH, plane_uncertainty(narrow, wide, ext, covariances,
+                                                      choice.plane_depth_m, grid)
     if covariances is not None:
         return SIFT, chain_mapping_uncertainty(narrow, covariances[0], wide, covariances[1], fit, grid)
     # cameras without their covariance (a camera block file): the SIFT homography's match noise
     matches = mapping_uncertainty(narrow, wide, fit.refinement, grid)
     return SIFT, {"matches": matches, "total": matches}
+
+
+def plane_uncertainty(narrow: CameraModel, wide: CameraModel, ext: Extrinsics,
+                      covariances: tuple[np.ndarray, np.ndarray], depth_m: float, grid: np.ndarray
+                      ) -> dict[str, np.ndarray]:
+    """1-sigma (wide px) on ``grid`` of the mapping through the extrinsics' plane at ``depth_m``
+    (the homography written when it is the plane at the best depth), ``total`` and its parts,
+    from both cameras' (headline) covariances and the rig's, the joint one when there is."""
+    return plane_mapping_uncertainty(narrow, covariances[0], wide, covariances[1], ext.R_wide_from_narrow,
+                                     ext.t_wide_from_narrow_m, ext.covariance, depth_m, grid,
+                                     _scaled_joint(ext, covariances))
 
 
 def _scaled_joint(ext: Extrinsics, covariances: tuple[np.ndarray, np.ndarray]) -> np.ndarray | None:

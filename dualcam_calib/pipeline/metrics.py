@@ -25,6 +25,7 @@ import numpy as np
 from ..calib.analysis import projection_uncertainty
 from ..calib.depth import PLANE_AT_BEST_DEPTH, SIFT
 from ..calib.intrinsics import IntrinsicsResult
+from ..calib.misfit import FAIL_PX, FAIL_SIGMA, Misfit, compute_misfit, misfit_fields
 from ..calib.model_choice import selection_to_dict
 from ..calib.rig_mapping import RigMapping
 from ..errors import SchemaError
@@ -37,8 +38,17 @@ from .results import HomographyStage, RigCalibrationRun
 
 
 # ------------------------------------------------------------------ cameras
-def camera_block(result: IntrinsicsResult) -> dict[str, Any]:
-    """A camera's block: the intrinsics CLI's YAML and the head of intrinsics_<camera>.json."""
+def camera_block(result: IntrinsicsResult, misfit: Misfit | None = None) -> dict[str, Any]:
+    """A camera's block: the intrinsics CLI's YAML and the head of intrinsics_<camera>.json.
+
+    The projection uncertainty is the headline one (:attr:`.IntrinsicsResult.headline_uncertainty_px`)
+    with, where the misfit check fails, the systematic part the model cannot absorb added in
+    quadrature (``projection_uncertainty_parts_px`` states the three); ``misfit``: the
+    camera's :func:`..calib.misfit.compute_misfit`, computed here when not given.
+    """
+    misfit = misfit or compute_misfit(result)
+    statistical = result.headline_uncertainty_px
+    total = misfit.total_uncertainty_px(statistical)
     block = result.camera.to_dict()
     block.update({
         "rms_px": result.rms_px,
@@ -49,8 +59,10 @@ def camera_block(result: IntrinsicsResult) -> dict[str, Any]:
         "outlier_share": result.outlier_share,
         "std": result.std(),
         "heldout_rms_px": float(result.model_selection[result.camera.model].heldout_rms_px),
-        "projection_uncertainty_rms_px": result.headline_uncertainty_px,
+        "projection_uncertainty_rms_px": total,
         "projection_uncertainty_source": result.headline_source,
+        "projection_uncertainty_parts_px": {"statistical": statistical,
+                                            "systematic": misfit.systematic_px, "total": total},
         "propagated_uncertainty_rms_px": float(result.uncertainty.rms_px),
         "cross_validation": None if result.cross_validation is None else result.cross_validation.to_dict(),
         "noise_scale": float(result.fit.scale),
@@ -58,9 +70,26 @@ def camera_block(result: IntrinsicsResult) -> dict[str, Any]:
         "corners_covered": bool(result.corners_covered),
         "distortion_monotonic": bool(result.monotonic.ok),
         "joint_refinement": result.joint,
+        "board_shape": result.board_shape.to_dict(),
+        "misfit": misfit.to_dict(),
         "warnings": list(result.warnings),
     })
     return block
+
+
+def board_sag(intr: dict[str, IntrinsicsResult]) -> dict[str, Any]:
+    """The board's shape the calibration used (``board_sag_mm`` of metrics.json): the two
+    parabolas' coefficients (mm, [0, 0] for a plane) and their 1-sigma, the displacement of the
+    board's centre, and each camera's own decision. The joint solve finds one shape for both
+    cameras; separate solves each their own (the mean is the board's)."""
+    shapes = {cam: res.board_shape for cam, res in intr.items()}
+    bent = [sh for sh in shapes.values() if sh.kept]
+    sag = np.mean([sh.sag_mm for sh in bent], axis=0) if bent else np.zeros(2)
+    std = (np.sqrt(np.mean([np.square(sh.std_mm) for sh in bent], axis=0)) if bent
+           else np.full(2, np.nan))
+    return {"kept": bool(bent), "sag_mm": [float(v) for v in sag], "std_mm": [float(v) for v in std],
+            "centre_mm": float(sag.sum()), "centre_std_mm": float(np.hypot(*std)),
+            "cameras": {cam: sh.to_dict() for cam, sh in shapes.items()}}
 
 
 def _median_sigma(result: IntrinsicsResult) -> float | None:
@@ -69,8 +98,11 @@ def _median_sigma(result: IntrinsicsResult) -> float | None:
     return None if sigma is None else float(np.median(sigma[result.fit.inlier]))
 
 
-def camera_report(result: IntrinsicsResult) -> dict[str, Any]:
-    """``intrinsics_<camera>.json``: the block, every view and corner, coverage, uncertainty."""
+def camera_report(result: IntrinsicsResult, misfit: Misfit | None = None) -> dict[str, Any]:
+    """``intrinsics_<camera>.json``: the block, every view and corner, coverage, uncertainty,
+    the misfit fields (``misfit``: the camera's :func:`..calib.misfit.compute_misfit`, computed here
+    when not given)."""
+    misfit = misfit or compute_misfit(result)
     obs, fit = result.observations, result.fit
     views = []
     for v, name in enumerate(result.view_names):
@@ -93,7 +125,7 @@ def camera_report(result: IntrinsicsResult) -> dict[str, Any]:
         "inlier": [bool(b) for b in fit.inlier],
     }
     return {
-        "camera": camera_block(result),
+        "camera": camera_block(result, misfit),
         "model_selection": selection_to_dict(result.model_selection),
         "views": views,
         "undetected": list(result.undetected),
@@ -103,6 +135,7 @@ def camera_report(result: IntrinsicsResult) -> dict[str, Any]:
         "monotonic": result.monotonic.to_dict(),
         "uncertainty": result.uncertainty.to_dict(),
         "covariance": {"names": list(result.param_names), "matrix": result.covariance.tolist()},
+        "misfit_fields": misfit_fields(misfit),
     }
 
 
@@ -206,6 +239,7 @@ def calibration_quality(intr: dict[str, IntrinsicsResult], summary: dict[str, An
             quality["rotation_check_px"] = written["rotation_check_px"]
     if "plane" in summary:
         quality["plane_distance_m"] = summary["plane"]["distance_m"]
+    quality["board_sag_mm"] = board_sag(intr)["sag_mm"]
     return extra, quality
 
 
@@ -240,6 +274,9 @@ class ReportThresholds:
     # metres makes the baseline 1000x), not the calibration
     baseline_m: tuple[float, float] = (0.002, 2.0)
     board_size_m: tuple[float, float] = (0.02, 5.0)
+    #: the board's fitted bend at its centre, mm: modelled, so no failure, but above this a
+    #: stiffer backing is worth its cost (a bend the model misses costs pixels)
+    board_sag_mm: float = 1.0
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ReportThresholds:
@@ -247,7 +284,7 @@ class ReportThresholds:
         unknown = set(data) - known
         if unknown:
             raise SchemaError(f"unknown thresholds {sorted(unknown)}")
-        return cls(**{k: tuple(v) for k, v in data.items()})
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
 # ------------------------------------------------------------------ data
@@ -317,6 +354,7 @@ def build_metrics(run: RigCalibrationRun, thresholds: ReportThresholds | None = 
         "joint_reason": run.joint.reason,
         "homography": _homography_metrics(run, capture),
         "target": target_to_dict(capture.rig.target),
+        "board_sag_mm": board_sag(run.intrinsics),
         "thresholds": asdict(th),
         "files": dict(files or {}),
     }
@@ -358,6 +396,33 @@ def _plausible(name: str, value: float, limits: tuple[float, float], unit: str, 
                  "pass" if ok else "fail", "" if ok else note)
 
 
+def _sag_check(sag: dict[str, Any], limit_mm: float) -> Check:
+    """The board's flatness: its fitted bend at the centre (a WARN with advice when large)."""
+    centre = sag["centre_mm"]
+    if not sag["kept"]:
+        why = "; ".join(f"{cam}: {c['reason']}" for cam, c in sag["cameras"].items())
+        return Check("target: board bend at its centre", 0.0, "mm", f"<= {limit_mm:g} mm", "pass",
+                     f"modelled as a plane ({why})")
+    note = (f"two parabolas {sag['sag_mm'][0]:+.2f}, {sag['sag_mm'][1]:+.2f} mm "
+            f"(+- {sag['std_mm'][0]:.2f}, {sag['std_mm'][1]:.2f}), estimated with the cameras")
+    if abs(centre) > limit_mm:
+        note += ("; the board bends more than a millimetre: mount it on a stiffer backing "
+                 "(aluminium composite, glass) - the model corrects a smooth bend, not a warp")
+    return Check("target: board bend at its centre", centre, "mm", f"<= {limit_mm:g} mm",
+                 "pass" if abs(centre) <= limit_mm else "warn", note)
+
+
+def _misfit_check(cam: str, mf: dict[str, Any]) -> Check:
+    """The residuals binned over the image and the board (:mod:`..calib.misfit`): no cell past
+    both limits; a failure names the likely cause and the systematic part it adds."""
+    note = mf["note"]
+    if mf["status"] == "fail":
+        note += (f"; its systematic part, {mf['systematic_px']:.3f} px RMS, is in the projection "
+                 "uncertainty (a lower bound where the fit absorbed the cause)")
+    return Check(f"{cam}: model fits the data", mf["worst_px"], "px",
+                 f"no cell mean above {FAIL_SIGMA:g} sigma and {FAIL_PX:g} px", mf["status"], note)
+
+
 def evaluate(metrics: dict[str, Any], th: ReportThresholds) -> list[Check]:
     """The verdict table: each check, its number, its threshold and pass / warn / fail."""
     checks: list[Check] = []
@@ -366,6 +431,8 @@ def evaluate(metrics: dict[str, Any], th: ReportThresholds) -> list[Check]:
         side = max(target["squares_x"], target["squares_y"]) * target["square_size_m"]
         checks.append(_plausible("target: board size", side, th.board_size_m, "m", 1.0,
                                  "implausible for a printed target: is square_size_m in metres?"))
+    if (sag := metrics.get("board_sag_mm")) is not None:
+        checks.append(_sag_check(sag, th.board_sag_mm))
     for cam in ("narrow", "wide"):
         s = metrics["cameras"][cam]["camera"]
         rms, held = s["rms_px"], s.get("heldout_rms_px")
@@ -389,6 +456,8 @@ def evaluate(metrics: dict[str, Any], th: ReportThresholds) -> list[Check]:
                             grade(unc, *th.projection_uncertainty_rms_px),
                             "1-sigma where the target was seen, rotation compensated: the larger of "
                             "the propagated one and half the two halves' difference"))
+        if (mf := s.get("misfit")) is not None:
+            checks.append(_misfit_check(cam, mf))
         share = s["outlier_share"]
         checks.append(Check(f"{cam}: outlier corners", share, "",
                             _rule(th.outlier_share, ""), grade(share, *th.outlier_share),
