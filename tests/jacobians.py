@@ -8,7 +8,7 @@ import numpy as np
 
 
 def assert_block_jacobian(fun: Callable[[np.ndarray], np.ndarray], jac: Callable, x0: np.ndarray) -> None:
-    """Every column of ``jac(x0)`` (a bundle.BlockJacobian) within 1e-6 of the largest entry of
+    """Every column of ``jac(x0)`` (a block_solver.BlockJacobian) within 1e-6 of the largest entry of
     the central difference of ``fun`` at ``x0``; central differences carry ~1e-16 |r| / h of
     rounding (|r| ~ 1e3 weighted), hence the 1e-10 / h."""
     J = jac(x0)

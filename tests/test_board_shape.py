@@ -13,12 +13,13 @@ import pytest
 from jacobians import assert_block_jacobian
 from mc import SAMPLE_SPEC, sample_detections, sample_truth
 
-from dualcam_calib.calib import bundle
+from dualcam_calib.calib import block_solver, bundle, rig_bundle
 from dualcam_calib.calib.analysis import observed_pixels, projection_diff
-from dualcam_calib.calib.bundle import Observations, bundle_adjust, rig_bundle_adjust
+from dualcam_calib.calib.bundle import Observations, bundle_adjust
 from dualcam_calib.calib.detect import Detection
 from dualcam_calib.calib.intrinsics import IntrinsicsOptions, calibrate_intrinsics
 from dualcam_calib.calib.rig import refine_jointly
+from dualcam_calib.calib.rig_bundle import rig_bundle_adjust
 from dualcam_calib.errors import CalibrationError, TargetError
 from dualcam_calib.geometry.board import sag_basis, sagged_points
 from dualcam_calib.geometry.camera import CameraModel
@@ -57,13 +58,14 @@ def test_sag_basis_is_zero_at_the_edges_and_the_sum_at_the_centre() -> None:
 
 def _capture(monkeypatch: pytest.MonkeyPatch) -> dict:
     captured = {}
-    original = bundle.levenberg_marquardt
+    original = block_solver.levenberg_marquardt
 
     def capture(fun, jac, x0, max_iter=100, rtol=1e-12):
         captured.update(fun=fun, jac=jac, x0=x0)
         return original(fun, jac, x0, max_iter=0)
 
-    monkeypatch.setattr(bundle, "levenberg_marquardt", capture)
+    for module in (bundle, rig_bundle):  # the solves call it by the name they import
+        monkeypatch.setattr(module, "levenberg_marquardt", capture)
     return captured
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dualcam_calib.calib.bundle import BlockJacobian, _damped_solver, levenberg_marquardt
+from dualcam_calib.calib.block_solver import BlockJacobian, _damped_solver, levenberg_marquardt
 
 
 def _random_block(rng: np.random.Generator, n_g: int, n_b: int, rows_per_block: int) -> BlockJacobian:

@@ -21,7 +21,7 @@ from dualcam_calib.calib.analysis import (
     projection_diff,
     projection_uncertainty,
 )
-from dualcam_calib.calib.bundle import intrinsics_covariance
+from dualcam_calib.calib.covariance import intrinsics_covariance
 from dualcam_calib.calib.detect import Detection
 from dualcam_calib.calib.intrinsics import (
     IntrinsicsOptions,

@@ -18,14 +18,9 @@ from jacobians import assert_block_jacobian
 from test_camera import CAMERAS as OLD_CAMERAS
 from test_lens_models import NEW_CAMERAS
 
-from dualcam_calib.calib import bundle
-from dualcam_calib.calib.bundle import (
-    Observations,
-    bundle_adjust,
-    free_intrinsics,
-    project_views,
-    rig_bundle_adjust,
-)
+from dualcam_calib.calib import block_solver, rig_bundle
+from dualcam_calib.calib.bundle import Observations, bundle_adjust, free_intrinsics, project_views
+from dualcam_calib.calib.rig_bundle import rig_bundle_adjust
 from dualcam_calib.geometry.camera import CameraModel
 from dualcam_calib.geometry.poses import rotated_jacobian, rotation_from_rotvec
 
@@ -153,8 +148,8 @@ def test_rig_jacobian_equals_central_differences(monkeypatch: pytest.MonkeyPatch
         captured.update(fun=fun, jac=jac, x0=x0)
         return original(fun, jac, x0, max_iter=0)
 
-    original = bundle.levenberg_marquardt
-    monkeypatch.setattr(bundle, "levenberg_marquardt", capture)
+    original = block_solver.levenberg_marquardt
+    monkeypatch.setattr(rig_bundle, "levenberg_marquardt", capture)
     sigma = (0.1, np.full(n_inst * len(obj), 0.25))  # a number and one per corner
     rig_bundle_adjust(cams, (obs[0], obs[1]), (np.arange(n_inst), np.arange(n_inst)), pr, pt,
                       rig_r, rig_t, sigma, max_nfev=0)

@@ -26,13 +26,8 @@ import numpy as np
 import pytest
 
 from dualcam_calib.calib.analysis import observed_pixels, projection_diff, uncertainty_summary
-from dualcam_calib.calib.bundle import (
-    Observations,
-    bundle_adjust,
-    intrinsic_names,
-    intrinsics_covariance,
-    rotation_from_rotvec,
-)
+from dualcam_calib.calib.bundle import Observations, bundle_adjust, intrinsic_names, rotation_from_rotvec
+from dualcam_calib.calib.covariance import intrinsics_covariance
 from dualcam_calib.calib.detect import Detection, detect_images, detect_in_image
 from dualcam_calib.calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, calibrate_intrinsics
 from dualcam_calib.calib.lens_fit import fit_model, model_covariance, pnp_poses

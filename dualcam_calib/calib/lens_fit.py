@@ -29,17 +29,8 @@ import numpy as np
 from ..errors import CalibrationError, CameraModelError
 from ..geometry.camera import FISHEYE_MODELS, MODEL_N_COEFFS, CameraModel
 from .analysis import convert_model
-from .bundle import (
-    BundleResult,
-    Observations,
-    bundle_adjust,
-    embed_covariance,
-    free_intrinsics,
-    intrinsics_covariance,
-    project_views,
-    scaled_inverse,
-    solve_covariance,
-)
+from .bundle import BundleResult, Observations, bundle_adjust, free_intrinsics, project_views
+from .covariance import embed_covariance, intrinsics_covariance, scaled_inverse, solve_covariance
 
 _FOV_SEEDS_DEG = (90.0, 125.0, 60.0, 160.0, 40.0, 190.0)
 _START_MAX_VIEWS = 20
@@ -441,8 +432,8 @@ def fit_covariance(fit: Fit) -> np.ndarray:
     not so: their scatter is flatter than the detector's sigmas (the weights favour corners
     that are not that much better), and with wrong weights an estimator's covariance is the
     sandwich, not the inverse information [White, Econometrica 1980]. So the views' own spread
-    (:func:`.bundle.cluster_covariance`, each view a unit) is taken, shrunk towards the weights'
-    prediction as views are few (:func:`.bundle.solve_covariance`). Measured on exact corners
+    (:func:`.covariance.cluster_covariance`, each view a unit) is taken, shrunk towards the weights'
+    prediction as views are few (:func:`.covariance.solve_covariance`). Measured on exact corners
     whose true scatter is flat while the detector's sigmas spread by 2x (tests/mc.py, 60
     draws): the weights' prediction is 1.30x too small in RMS projection error.
     """
@@ -475,7 +466,7 @@ def _intrinsics_block(fit: Fit, cov: np.ndarray) -> np.ndarray:
 
 def model_covariance(fit: Fit) -> np.ndarray:
     """The covariance the weights predict: ``scale^2 (J^T W J)^-1`` with the poses marginalised
-    (:func:`.bundle.intrinsics_covariance`; ``fit.scale`` the weighted residuals' standard
+    (:func:`.covariance.intrinsics_covariance`; ``fit.scale`` the weighted residuals' standard
     deviation, :func:`_noise_scale`). Reported beside :func:`fit_covariance` for comparison."""
     return _intrinsics_block(fit, intrinsics_covariance(fit.bundle, fit.scale))
 

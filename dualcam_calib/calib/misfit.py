@@ -13,7 +13,7 @@ fit both ways (cheap: one projection of the corners and sums per cell, no refit)
 
 Views are the independent units (a view's corners share its pose and its frame). Each cell's
 covariance is the cluster-robust one over its views [Liang & Zeger, Biometrika 1986] shrunk
-towards the corners' noise model as the views are few, as :func:`.bundle.solve_covariance`
+towards the corners' noise model as the views are few, as :func:`.covariance.solve_covariance`
 does: ``w C_views + (1 - w) C_noise``, ``w = (G - p) / G`` for G views (their effective number,
 ``(sum n_v)^2 / sum n_v^2`` for n_v corners each) and p parameters. A cell's significance is
 the normal deviate with the two-sided tail probability of ``m^T C^-1 m`` (``m`` its mean, p

@@ -6,7 +6,7 @@ type (:class:`Extrinsics`):
 
 * :func:`solve_extrinsics`: intrinsics fixed, each view's board pose by PnP, the rig started
   from the chordal mean of the per-instant estimates, and one bundle adjustment of the rig and
-  every instant's pose (:func:`.bundle.rig_bundle_adjust`), mixed lens models included;
+  every instant's pose (:func:`.rig_bundle.rig_bundle_adjust`), mixed lens models included;
 * :func:`refine_jointly`: both cameras' intrinsics, the rig and the instants' poses together;
   kept only when it fits about as well as the separate calibrations (:class:`JointOutcome`
   says which, and why).
@@ -25,18 +25,12 @@ from ..geometry.camera import CameraModel, check_monotonic
 from ..geometry.poses import Pose, mean_rotation, rotation_from_rotvec, rotvec_from_rotation
 from .analysis import observed_pixels, projection_diff, uncertainty_summary
 from .board_shape import BoardShape
-from .bundle import (
-    Observations,
-    RigBundleResult,
-    bundle_adjust,
-    embed_covariance,
-    free_intrinsics,
-    project_views,
-    rig_bundle_adjust,
-)
+from .bundle import Observations, bundle_adjust, free_intrinsics, project_views
+from .covariance import embed_covariance
 from .detect import Detection, view_problem
 from .intrinsics import IntrinsicsResult
 from .lens_fit import pnp_poses, residual_rms
+from .rig_bundle import RigBundleResult, rig_bundle_adjust
 
 
 def initial_rig(poses_ref: dict[str, Pose], poses_other: dict[str, Pose]) -> tuple[Pose, list[str]]:
