@@ -1,6 +1,6 @@
 """The verdict model: a check (a measured number against its threshold), its grade, the verdict.
 
-Plain data below the pipeline (which judges: :mod:`.pipeline.metrics`, :mod:`.pipeline.validate`)
+Plain data below the pipeline (which judges: :mod:`.pipeline.checks`, :mod:`.pipeline.validate`)
 and the report (which draws the tables: :mod:`.report.html`); it imports nothing of the package.
 """
 

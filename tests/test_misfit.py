@@ -22,7 +22,8 @@ from dualcam_calib.calib.intrinsics import IntrinsicsOptions, IntrinsicsResult, 
 from dualcam_calib.calib.misfit import FAIL_PX, FAIL_SIGMA, compute_misfit, misfit_fields
 from dualcam_calib.errors import CalibrationError
 from dualcam_calib.geometry.camera import CameraModel
-from dualcam_calib.pipeline.metrics import _misfit_check, camera_block
+from dualcam_calib.pipeline.checks import _misfit_check
+from dualcam_calib.pipeline.metrics import camera_block
 
 
 def _calibrated(camera: str, sag_mm: tuple[float, float] = (0.0, 0.0), sigma_px: float = 0.01,

@@ -19,7 +19,8 @@ from browser import images_in_browser
 from typer.testing import CliRunner
 
 from dualcam_calib.cli import app
-from dualcam_calib.pipeline.metrics import METRICS_SCHEMA, ReportThresholds, distortion_displacement, evaluate
+from dualcam_calib.pipeline.checks import ReportThresholds, evaluate
+from dualcam_calib.pipeline.metrics import METRICS_SCHEMA, distortion_displacement
 from dualcam_calib.report.calibration import render_report
 from dualcam_calib.runtime.calibfile import read_calibration
 from dualcam_calib.verdict import Check, grade, worst

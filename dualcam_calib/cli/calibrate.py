@@ -129,7 +129,8 @@ def report(
     force: Annotated[bool, typer.Option("--force", help="Replace an existing HTML file.")] = False,
 ) -> None:
     """Re-render the HTML report of a calibration from its metrics.json."""
-    from ..pipeline.metrics import check_metrics, overall_status
+    from ..pipeline.checks import overall_status
+    from ..pipeline.metrics import check_metrics
     from ..report.calibration import render_report
 
     try:

@@ -37,15 +37,8 @@ from ..report.calibration import render_report
 from ..runtime.calibfile import CalibrationFile
 from ..runtime.fusion import DEFAULT_ZETA
 from ..workers import SubprocessWorker, WorkerError, parallel_map, worker_count
-from .metrics import (
-    build_metrics,
-    calibration_quality,
-    camera_report,
-    homography_json,
-    homography_summary,
-    overall_status,
-    with_verdict,
-)
+from .checks import overall_status, with_verdict
+from .metrics import build_metrics, calibration_quality, camera_report, homography_json, homography_summary
 from .results import HomographyStage, RigCalibrationRun
 
 

@@ -40,7 +40,7 @@ from ..report.validation import render_validation_html
 from ..runtime.calibfile import CalibrationFile
 from ..verdict import Check, grade, worst
 from .calibrate import detect_boards, read_scene_pairs
-from .metrics import ReportThresholds
+from .checks import ReportThresholds
 
 SCHEMA = "dualcam-calib-validation/1"
 
@@ -190,7 +190,7 @@ def _planned_parallax_px(cal: CalibrationFile) -> float:
 
 
 def _baseline_check(cal: CalibrationFile) -> Check | None:
-    """The file's own baseline, plausible for a two-camera rig (metrics.ReportThresholds'
+    """The file's own baseline, plausible for a two-camera rig (checks.ReportThresholds'
     range): a target spec in millimetres given as metres makes it 1000x."""
     if cal.t_wide_from_narrow_m is None:
         return None
