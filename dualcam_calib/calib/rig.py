@@ -307,24 +307,7 @@ def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared:
                             f"cameras (need {min_shared}): separate calibrations")
     instants = sorted(used[0] | used[1])
     index = {s: i for i, s in enumerate(instants)}
-    poses = [{stems[c][v]: (rotation_from_rotvec(r.fit.rvecs[v])[0], r.fit.tvecs[v])
-              for v in np.nonzero(r.fit.view_used)[0]} for c, r in enumerate(results)]
-    (R_rig, t_rig), _ = initial_rig(poses[0], poses[1])
-    pose_r, pose_t = instant_poses(poses[0], poses[1], (R_rig, t_rig), instants)
-    subs, inst_of_view = [], []
-    for c, r in enumerate(results):
-        keep = r.fit.inlier & r.fit.view_used[r.observations.view]
-        subs.append(r.observations.subset(keep))
-        kept_views = np.unique(r.observations.view[keep])
-        inst_of_view.append(np.array([index[stems[c][v]] for v in kept_views]))
-    # one physical board: bent for both when either camera's own fit found it bent
-    bent = [np.array(r.board_shape.sag_mm) * 1e-3 for r in results if r.board_shape.kept]
-    fit_sag = bool(bent) and all(sub.sag_basis is not None for sub in subs)
-    sol = rig_bundle_adjust((narrow.camera, wide.camera), (subs[0], subs[1]),
-                            (inst_of_view[0], inst_of_view[1]), pose_r, pose_t,
-                            rotvec_from_rotation(R_rig), t_rig,
-                            tuple(_corner_sigmas(r) for r in results),
-                            sag_m=np.mean(bent, axis=0) if fit_sag else None, fit_sag=fit_sag)
+    sol, fit_sag = _solve_jointly(results, stems, instants, index)
     shape = _joint_shape(sol, results) if fit_sag else None
     joint_rms = {n: residual_rms(sol.residuals[c]) for c, n in enumerate(("narrow", "wide"))}
     indiv_rms = {n: r.rms_px for n, r in zip(("narrow", "wide"), results, strict=True)}
@@ -333,22 +316,8 @@ def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared:
         return JointOutcome(narrow, wide, None, "the joint solution fits worse (" + ", ".join(
             f"{n} {joint_rms[n]:.3f} px against {indiv_rms[n]:.3f} px alone" for n in worse)
             + "): unsynchronised images or a loose mount? separate calibrations")
-    R_rig = rotation_from_rotvec(sol.rig_rvec)[0]
-    out = []
-    for c, r in enumerate(results):
-        rv = np.full_like(r.fit.rvecs, np.nan)
-        tv = np.full_like(r.fit.tvecs, np.nan)
-        for v in np.nonzero(r.fit.view_used)[0]:
-            i = index[stems[c][v]]
-            R = rotation_from_rotvec(sol.pose_rvecs[i])[0]
-            t = sol.pose_tvecs[i]
-            if c == 1:
-                R, t = R_rig @ R, R_rig @ t + sol.rig_t
-            rv[v] = rotvec_from_rotation(R)
-            tv[v] = t
-        cov = sol.covariance[sol.layout[f"cam{c}"], sol.layout[f"cam{c}"]]
-        cov = embed_covariance(cov, free_intrinsics(r.camera.model), r.covariance.shape[0])
-        out.append(_with_camera(r, sol.cameras[c], rv, tv, cov, (), shape, sol.sag_m))
+    out = [_with_joint_solution(r, c, sol, stems[c], index, shape)
+           for c, r in enumerate(results)]
     checks = {n: joint_consistency(sep, jnt) for n, sep, jnt in zip(("narrow", "wide"), results, out,
                                                                       strict=True)}
     for c, (r, n) in enumerate(zip(results, ("narrow", "wide"), strict=True)):
@@ -363,18 +332,74 @@ def refine_jointly(narrow: IntrinsicsResult, wide: IntrinsicsResult, min_shared:
             f"{n} projection by {checks[n]['moved_rms_px']:.3f} px (allowed "
             f"{checks[n]['allowed_rms_px']:.3f} px)" for n in moved)
             + ": it would carry one camera's error into the other; separate calibrations")
+    rig = _joint_extrinsics(results, sol, len(shared), joint_rms, indiv_rms)
+    return JointOutcome(out[0], out[1], rig, f"joint: {len(shared)} shared board instants; each "
+                        "camera's projection within 2x its uncertainty of its own solution ("
+                        + ", ".join(f"{n} {checks[n]['moved_rms_px']:.3f} <= "
+                                    f"{checks[n]['allowed_rms_px']:.3f} px" for n in checks) + ")")
+
+
+def _solve_jointly(results: tuple[IntrinsicsResult, IntrinsicsResult], stems: list[list[str]],
+                   instants: list[str], index: dict[str, int]) -> tuple[RigBundleResult, bool]:
+    """The joint problem built from the two separate solutions (the rig and each instant's pose
+    started from them, each camera's inliers of its used views) and solved; with whether the
+    board's shape was fitted."""
+    poses = [{stems[c][v]: (rotation_from_rotvec(r.fit.rvecs[v])[0], r.fit.tvecs[v])
+              for v in np.nonzero(r.fit.view_used)[0]} for c, r in enumerate(results)]
+    (R_rig, t_rig), _ = initial_rig(poses[0], poses[1])
+    pose_r, pose_t = instant_poses(poses[0], poses[1], (R_rig, t_rig), instants)
+    subs, inst_of_view = [], []
+    for c, r in enumerate(results):
+        keep = r.fit.inlier & r.fit.view_used[r.observations.view]
+        subs.append(r.observations.subset(keep))
+        kept_views = np.unique(r.observations.view[keep])
+        inst_of_view.append(np.array([index[stems[c][v]] for v in kept_views]))
+    # one physical board: bent for both when either camera's own fit found it bent
+    bent = [np.array(r.board_shape.sag_mm) * 1e-3 for r in results if r.board_shape.kept]
+    fit_sag = bool(bent) and all(sub.sag_basis is not None for sub in subs)
+    sol = rig_bundle_adjust((results[0].camera, results[1].camera), (subs[0], subs[1]),
+                            (inst_of_view[0], inst_of_view[1]), pose_r, pose_t,
+                            rotvec_from_rotation(R_rig), t_rig,
+                            tuple(_corner_sigmas(r) for r in results),
+                            sag_m=np.mean(bent, axis=0) if fit_sag else None, fit_sag=fit_sag)
+    return sol, fit_sag
+
+
+def _with_joint_solution(r: IntrinsicsResult, c: int, sol: RigBundleResult, stems: list[str],
+                         index: dict[str, int], shape: BoardShape | None) -> IntrinsicsResult:
+    """Camera ``c``'s result from the joint solution: its intrinsics and their covariance, each
+    used view's pose through its instant (``index`` of the view's stem) and the rig."""
+    R_rig = rotation_from_rotvec(sol.rig_rvec)[0]
+    rv = np.full_like(r.fit.rvecs, np.nan)
+    tv = np.full_like(r.fit.tvecs, np.nan)
+    for v in np.nonzero(r.fit.view_used)[0]:
+        i = index[stems[v]]
+        R = rotation_from_rotvec(sol.pose_rvecs[i])[0]
+        t = sol.pose_tvecs[i]
+        if c == 1:
+            R, t = R_rig @ R, R_rig @ t + sol.rig_t
+        rv[v] = rotvec_from_rotation(R)
+        tv[v] = t
+    cov = sol.covariance[sol.layout[f"cam{c}"], sol.layout[f"cam{c}"]]
+    cov = embed_covariance(cov, free_intrinsics(r.camera.model), r.covariance.shape[0])
+    return _with_camera(r, sol.cameras[c], rv, tv, cov, (), shape, sol.sag_m)
+
+
+def _joint_extrinsics(results: tuple[IntrinsicsResult, IntrinsicsResult], sol: RigBundleResult,
+                      n_shared: int, joint_rms: dict[str, float], indiv_rms: dict[str, float]
+                      ) -> Extrinsics:
+    """The rig of the joint solution, with its covariance and the joint one of both cameras'
+    intrinsics and the rig."""
+    narrow, wide = results
+    R_rig = rotation_from_rotvec(sol.rig_rvec)[0]
     idx = np.concatenate([np.arange(sol.covariance.shape[0])[sol.layout[k]] for k in ("cam0", "cam1", "rig")])
     # over every intrinsic parameter of both cameras and the rig's 6 (held ones: zeros)
     kn, kw = (r.covariance.shape[0] for r in results)
     into = np.concatenate([free_intrinsics(narrow.camera.model), kn + free_intrinsics(wide.camera.model),
                            kn + kw + np.arange(6)])
-    rig = Extrinsics(R_rig, sol.rig_t.copy(), sol.covariance[sol.layout["rig"], sol.layout["rig"]],
-                     len(shared), joint_rms, joint=True, separate_rms_px=indiv_rms,
-                     joint_covariance=embed_covariance(sol.covariance[np.ix_(idx, idx)], into, kn + kw + 6))
-    return JointOutcome(out[0], out[1], rig, f"joint: {len(shared)} shared board instants; each "
-                        "camera's projection within 2x its uncertainty of its own solution ("
-                        + ", ".join(f"{n} {checks[n]['moved_rms_px']:.3f} <= "
-                                    f"{checks[n]['allowed_rms_px']:.3f} px" for n in checks) + ")")
+    return Extrinsics(R_rig, sol.rig_t.copy(), sol.covariance[sol.layout["rig"], sol.layout["rig"]],
+                      n_shared, joint_rms, joint=True, separate_rms_px=indiv_rms,
+                      joint_covariance=embed_covariance(sol.covariance[np.ix_(idx, idx)], into, kn + kw + 6))
 
 
 def _joint_shape(sol: RigBundleResult, results: Sequence[IntrinsicsResult]) -> BoardShape:
