@@ -176,7 +176,7 @@ def test_accuracy_against_ground_truth(explicit_fits: dict, name: str) -> None:
 
 
 # ------------------------------------------------------------------ 2. Monte-Carlo honesty
-MC_TRIALS = 12
+MC_TRIALS = 50
 
 
 @pytest.mark.parametrize("name", ["narrow", "wide"])
@@ -207,7 +207,7 @@ def test_predicted_uncertainty_matches_monte_carlo(name: str) -> None:
     msg = (f"{name}: measured RMS projection error {meas_rms:.4f} px over {MC_TRIALS} trials, "
            f"mean predicted {pred_mean:.4f} px, ratio {ratio:.3f}")
     print(msg)
-    assert 1 / 1.5 < ratio < 1.5, msg
+    assert 0.85 <= ratio <= 1.15, msg
     # the prediction itself is stable from trial to trial
     assert np.std(predicted) < 0.1 * pred_mean, msg
 
