@@ -74,9 +74,8 @@ def draws(case: str, seed: int = 31) -> tuple[list[float], list[float], str]:
 FAST = "narrow-radtan-far-flat-2x"
 
 
-@pytest.mark.parametrize("case", [pytest.param(c, marks=() if c == FAST else pytest.mark.slow)
-                                  for c in sorted(CASES)])
-def test_reported_uncertainty_is_a_one_sigma(case: str) -> None:
+def check_case(case: str) -> None:
+    """The case's draws: RMS of measured / reported within its band, at most 10% above 2."""
     measured, reported, model = draws(case)
     ratio, above_2 = rms_ratio(measured, reported)
     msg = (f"{case} ({model}): RMS measured / reported {ratio:.3f} over {len(measured)} draws, "
@@ -85,3 +84,15 @@ def test_reported_uncertainty_is_a_one_sigma(case: str) -> None:
     print(msg)
     lo, hi = BAND.get(case, (0.85, 1.15))
     assert lo <= ratio <= hi and above_2 <= 0.1, msg
+
+
+def params(camera: str) -> list:
+    """The cases of ``camera`` (the wide ones run from test_uncertainty_mc_wide.py, so that the
+    two files share the cores), the fast one unmarked, the others slow."""
+    return [pytest.param(c, marks=() if c == FAST else pytest.mark.slow)
+            for c in sorted(CASES) if CASES[c][1] == camera]
+
+
+@pytest.mark.parametrize("case", params("narrow"))
+def test_reported_uncertainty_is_a_one_sigma(case: str) -> None:
+    check_case(case)
