@@ -1073,6 +1073,7 @@ def test_sanitizers_find_nothing(driver_asan: Path, cpp: Driver, calibs: dict[st
 
 
 # ------------------------------------------------------------------ the examples
+@pytest.mark.slow  # the fast tier's budget: seconds of CPU each
 def test_example_map_points_prints_what_python_maps(build: Path, calibs: dict[str, Path]) -> None:
     exe = _compile(ROOT / "docs" / "cpp" / "map_points.cpp", build / "map_points", ["-O2"])
     for k, path in enumerate(calibs.values()):
@@ -1096,6 +1097,7 @@ def test_example_map_points_prints_what_python_maps(build: Path, calibs: dict[st
     assert res.returncode == 2 and "line 2" in res.stderr
 
 
+@pytest.mark.slow  # the fast tier's budget: seconds of CPU each
 def test_example_fuse_prints_the_python_fusion(build: Path, calibs: dict[str, Path], tmp_path: Path) -> None:
     exe = _compile(ROOT / "docs" / "cpp" / "fuse_example.cpp", build / "fuse_example", ["-O2"])
     path = calibs["sample"]

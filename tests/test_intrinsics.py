@@ -413,6 +413,7 @@ def test_selection_entries_keep_the_files_layout() -> None:
 
 
 # ------------------------------------------------------------------ 9. weights and the joint rule
+@pytest.mark.slow  # the fast tier's budget: seconds of CPU each
 def test_per_corner_sigmas_weight_the_solve(full_detections: dict) -> None:
     """Corners of known, unequal noise (half 0.1 px, half 0.6 px): weighting each by its sigma
     beats the plain least squares that treats all alike, as the theory says (for this mixture

@@ -204,6 +204,7 @@ def opencv_baseline(a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
     return H_ab
 
 
+@pytest.mark.slow  # the fast tier's budget: seconds of CPU each
 def test_fit_plane_pair_against_the_opencv_baseline(photo: np.ndarray, canvas: np.ndarray) -> None:
     rows, missed = [], []
     t_ours = t_base = 0.0

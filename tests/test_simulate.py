@@ -117,6 +117,7 @@ def test_board_poses_cover_the_image_corners() -> None:
         assert max(tilts) > 30 and min(tilts) < 30, f"{camera}: tilts {min(tilts):.0f}..{max(tilts):.0f}"
 
 
+@pytest.mark.slow  # the fast tier's budget: seconds of CPU each
 def test_render_is_deterministic_for_a_seed() -> None:
     opt = SimOptions(seed=3, n_boards=1, n_scenes=0, supersample=1)
     a = dict(render_capture(opt))

@@ -69,9 +69,9 @@ def draws(case: str, seed: int = 31) -> tuple[list[float], list[float], str]:
     return measured, reported, truth.model
 
 
-#: the case of the fast tier: the weights wrong in pattern, where the weights' own covariance
-#: fails (about 90 s for its 60 draws); the others are slow (each ~90 s)
-FAST = "narrow-radtan-far-flat-2x"
+#: every case is slow (25-90 s each on one core: 50-60 calibrations with their cross-validation),
+#: too much for the fast tier's 3 minutes; the fast tier keeps test_intrinsics' Monte Carlo of
+#: the weights' covariance (50 refits, 10 s)
 
 
 def check_case(case: str) -> None:
@@ -88,9 +88,8 @@ def check_case(case: str) -> None:
 
 def params(camera: str) -> list:
     """The cases of ``camera`` (the wide ones run from test_uncertainty_mc_wide.py, so that the
-    two files share the cores), the fast one unmarked, the others slow."""
-    return [pytest.param(c, marks=() if c == FAST else pytest.mark.slow)
-            for c in sorted(CASES) if CASES[c][1] == camera]
+    two files share the cores), slow."""
+    return [pytest.param(c, marks=pytest.mark.slow) for c in sorted(CASES) if CASES[c][1] == camera]
 
 
 @pytest.mark.parametrize("case", params("narrow"))
