@@ -18,8 +18,9 @@ import cv2
 import numpy as np
 
 from dualcam_calib.calib.region import region_r0
-from dualcam_calib.geometry.camera import CameraModel, check_monotonic
+from dualcam_calib.geometry.camera import CameraModel
 from dualcam_calib.geometry.homography import best_plane_depth
+from dualcam_calib.geometry.monotonic import check_monotonic
 from dualcam_calib.runtime.calibfile import CalibrationFile
 from dualcam_calib.sim.render import RigTruth, make_rig
 

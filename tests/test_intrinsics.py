@@ -32,7 +32,8 @@ from dualcam_calib.calib.intrinsics import (
 from dualcam_calib.calib.lens_fit import fit_model
 from dualcam_calib.calib.model_choice import AUTO_MODELS, Candidate
 from dualcam_calib.errors import CalibrationError
-from dualcam_calib.geometry.camera import CameraModel, check_monotonic
+from dualcam_calib.geometry.camera import CameraModel
+from dualcam_calib.geometry.monotonic import check_monotonic
 from dualcam_calib.pipeline.metrics import camera_block, camera_report
 from dualcam_calib.sim.render import DEFAULT_TARGET, board_poses, make_rig
 

@@ -135,7 +135,7 @@ RUNTIME_MODULES = {
     "dualcam_calib", "dualcam_calib.errors",
     "dualcam_calib.geometry", "dualcam_calib.geometry.camera", "dualcam_calib.geometry.homography",
     "dualcam_calib.geometry.polygon", "dualcam_calib.geometry.boxes", "dualcam_calib.geometry.poses",
-    "dualcam_calib.geometry.predicates",
+    "dualcam_calib.geometry.predicates", "dualcam_calib.geometry.distortion_terms",
     "dualcam_calib.runtime", "dualcam_calib.runtime.calibfile", "dualcam_calib.runtime.mapping",
     "dualcam_calib.runtime.fusion", "dualcam_calib.runtime.rig",
 }

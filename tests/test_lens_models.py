@@ -28,13 +28,9 @@ from test_camera import CORNERS, H, W, make_K
 
 from dualcam_calib.calib.bundle import intrinsic_names
 from dualcam_calib.errors import CameraModelError
-from dualcam_calib.geometry.camera import (
-    DISTORTION_NAMES,
-    MODEL_N_COEFFS,
-    CameraModel,
-    check_monotonic,
-    tilt_matrices,
-)
+from dualcam_calib.geometry.camera import DISTORTION_NAMES, MODEL_N_COEFFS, CameraModel
+from dualcam_calib.geometry.distortion_terms import tilt_matrices
+from dualcam_calib.geometry.monotonic import check_monotonic
 
 TOL_PX = 1e-9
 PRISM = [3e-3, -1.5e-3, -2e-3, 1e-3]

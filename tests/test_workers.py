@@ -21,7 +21,8 @@ import pytest
 
 from dualcam_calib.calib.features import SiftOptions, detect_features, features_cached
 from dualcam_calib.errors import CameraModelError
-from dualcam_calib.geometry.camera import CameraModel, check_monotonic
+from dualcam_calib.geometry.camera import CameraModel
+from dualcam_calib.geometry.monotonic import check_monotonic
 from dualcam_calib.workers import SubprocessWorker, WorkerError, _reply, parallel_map
 
 

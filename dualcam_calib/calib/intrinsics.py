@@ -22,7 +22,8 @@ import cv2
 import numpy as np
 
 from ..errors import CalibrationError, CaptureError
-from ..geometry.camera import CameraModel, Monotonicity, check_monotonic
+from ..geometry.camera import CameraModel
+from ..geometry.monotonic import Monotonicity, check_monotonic
 from ..workers import parallel_map
 from .analysis import (
     ProjectionUncertainty,

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import CalibrationError
-from ..geometry.camera import Monotonicity, check_monotonic
+from ..geometry.monotonic import Monotonicity, check_monotonic
 from ..workers import parallel_map
 from .bundle import BundleResult, Observations, bundle_adjust, free_intrinsics
 from .lens_fit import (

@@ -21,7 +21,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import CalibrationError
-from ..geometry.camera import CameraModel, check_monotonic
+from ..geometry.camera import CameraModel
+from ..geometry.monotonic import check_monotonic
 from ..geometry.poses import Pose, mean_rotation, rotation_from_rotvec, rotvec_from_rotation
 from .analysis import observed_pixels, projection_diff, uncertainty_summary
 from .board_shape import BoardShape

@@ -34,7 +34,8 @@ import cv2
 import numpy as np
 
 from ..errors import DualcamError, SchemaError
-from ..geometry.camera import CameraModel, check_monotonic
+from ..geometry.camera import CameraModel
+from ..geometry.monotonic import check_monotonic
 from ..geometry.poses import rotation_from_rotvec
 from ..io.fileio import atomic_write_bytes, dump_yaml
 from ..io.targets import CharucoSpec, TargetSpec, target_to_dict
