@@ -42,17 +42,27 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 
 # ----------------------------------------------------------------------------- lens models
+#: the models OpenCV projects itself (``cv2.projectPoints`` takes 5, 8, 12 and 14 coefficients)
+OPENCV_MODELS = ("opencv-radtan", "opencv-rational", "opencv-thinprism", "opencv-tilted", "opencv-fisheye")
+
+
 class Lens:
-    """A camera in OpenCV terms: ``opencv-radtan`` / ``opencv-rational`` (``cv2.projectPoints``,
-    5 or 8 coefficients) or ``opencv-fisheye`` (``cv2.fisheye``, Kannala-Brandt k1..k4)."""
+    """A camera in OpenCV terms: ``opencv-radtan`` / ``-rational`` / ``-thinprism`` /
+    ``-tilted`` (``cv2.projectPoints``, 5, 8, 12 or 14 coefficients) or ``opencv-fisheye``
+    (``cv2.fisheye``, Kannala-Brandt k1..k4); ``fisheye-radtan-thinprism``, which OpenCV has
+    not, through the package's model (checked against pycolmap in tests/test_lens_models.py)."""
 
     def __init__(self, model: str, K: Any, D: Any) -> None:
-        if model not in ("opencv-radtan", "opencv-rational", "opencv-fisheye"):
+        if model not in (*OPENCV_MODELS, "fisheye-radtan-thinprism"):
             raise ValueError(f"unknown lens model {model!r}")
         self.model = model
         self.K = np.asarray(K, dtype=np.float64).reshape(3, 3)
         self.D = np.asarray(D, dtype=np.float64).ravel()
-        self.fisheye = model == "opencv-fisheye"
+        self.fisheye = model in ("opencv-fisheye", "fisheye-radtan-thinprism")
+        self._ours = None
+        if model not in OPENCV_MODELS:
+            from dualcam_calib.geometry.camera import CameraModel  # only for the model OpenCV lacks
+            self._ours = CameraModel(model, 1920, 1080, self.K, self.D)
 
     @classmethod
     def from_block(cls, block: dict[str, Any]) -> Lens:
@@ -65,6 +75,8 @@ class Lens:
 
     def project(self, X: np.ndarray) -> np.ndarray:
         """Camera-frame points (N, 3) -> distorted pixels (N, 2)."""
+        if self._ours is not None:
+            return self._ours.project(np.asarray(X, dtype=np.float64).reshape(-1, 3))
         X = np.asarray(X, dtype=np.float64).reshape(-1, 1, 3)
         z = np.zeros((3, 1))
         if self.fisheye:
@@ -86,7 +98,8 @@ class Lens:
         p = np.asarray(px, dtype=np.float64).reshape(-1, 1, 2)
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10)
         if self.fisheye:
-            xy = cv2.fisheye.undistortPoints(p, self.K, self.D, criteria=crit).reshape(-1, 2)
+            # the Kannala-Brandt part (a start for the decentred fisheye; the polish below ends it)
+            xy = cv2.fisheye.undistortPoints(p, self.K, self.D[:4], criteria=crit).reshape(-1, 2)
         else:
             xy = cv2.undistortPoints(p, self.K, self.D, None, None, None, crit).reshape(-1, 2)
         target = p.reshape(-1, 2)
