@@ -692,22 +692,22 @@ def simulate_folding_lens(root: Path) -> Case:
 
 
 # the sagging board (issue 26): two finite numbers of at most 50 mm
-def simulate_sag_count(root: Path) -> Case:
+def _sag_case(root: Path, value: str, message: str) -> Case:
+    """``simulate --board-sag-mm=VALUE`` (nothing rendered) refused with ``message``."""
     return Case(["simulate", str(root / "sim"), "--n-boards", "0", "--n-scenes", "0",
-                 "--board-sag-mm=1.5"], Path("--board-sag-mm"),
-                re.escape("expected 2 comma-separated finite numbers, got '1.5'"))
+                 f"--board-sag-mm={value}"], Path("--board-sag-mm"), re.escape(message))
+
+
+def simulate_sag_count(root: Path) -> Case:
+    return _sag_case(root, "1.5", "expected 2 comma-separated finite numbers, got '1.5'")
 
 
 def simulate_sag_nan(root: Path) -> Case:
-    return Case(["simulate", str(root / "sim"), "--n-boards", "0", "--n-scenes", "0",
-                 "--board-sag-mm=1.5,nan"], Path("--board-sag-mm"),
-                re.escape("expected 2 comma-separated finite numbers, got '1.5,nan'"))
+    return _sag_case(root, "1.5,nan", "expected 2 comma-separated finite numbers, got '1.5,nan'")
 
 
 def simulate_sag_huge(root: Path) -> Case:
-    return Case(["simulate", str(root / "sim"), "--n-boards", "0", "--n-scenes", "0",
-                 "--board-sag-mm=0,-80"], Path("--board-sag-mm"),
-                re.escape("the sag must be at most 50 mm on each axis, got '0,-80'"))
+    return _sag_case(root, "0,-80", "the sag must be at most 50 mm on each axis, got '0,-80'")
 
 
 CASES += [simulate_distortion_count, simulate_folding_lens, simulate_sag_count, simulate_sag_nan,
