@@ -12,6 +12,8 @@ mapping (RMS over the whole narrow frame, the detector's domain).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
 from mc import DEFAULT_TARGET, exact_views, far_near_poses, noisy_detections, projection_error, rms_ratio
@@ -30,8 +32,17 @@ pytestmark = pytest.mark.slow
 SEED, DRAWS, SIGMA = 41, 50, 0.02
 
 
+@dataclass(frozen=True)
+class Draws:
+    """Per quantity (narrow, wide, mapping) the draws' (measured, reported) px, over the draws
+    whose joint solve stood; ``refused`` the reasons of those where it did not."""
+
+    pairs: dict[str, tuple[list[float], list[float]]]
+    refused: tuple[str, ...]
+
+
 @pytest.fixture(scope="module")
-def draws() -> dict[str, tuple[list[float], list[float]]]:
+def draws() -> Draws:
     rig = make_rig(SEED)
     rng = np.random.default_rng(SEED)
     poses = far_near_poses(rig, DEFAULT_TARGET, 20, 16, rng)
@@ -63,27 +74,25 @@ def draws() -> dict[str, tuple[list[float], list[float]]]:
         err = np.linalg.norm(mapped - truth_map, axis=1)
         out["mapping"][0].append(float(np.sqrt(np.mean(err**2))))
         out["mapping"][1].append(float(np.sqrt(np.mean(unc**2))))
-    out["refused"] = (refused, [])
-    return out
+    return Draws(out, tuple(refused))
 
 
-def test_the_joint_solve_is_rarely_refused_on_a_rigid_rig(draws: dict) -> None:
+def test_the_joint_solve_is_rarely_refused_on_a_rigid_rig(draws: Draws) -> None:
     """A rigid, synchronised rig: the joint solve stands in (nearly) every draw; the refusal
     (a camera moved by over 2x the combined 1-sigma) is a tail event of the separate solve."""
-    refused = draws["refused"][0]
-    assert len(refused) <= 0.1 * DRAWS, refused
+    assert len(draws.refused) <= 0.1 * DRAWS, draws.refused
 
 
 @pytest.mark.parametrize("what", ["narrow", "wide", "mapping"])
-def test_joint_and_mapping_uncertainty_are_one_sigma(draws: dict, what: str) -> None:
-    measured, reported = draws[what]
+def test_joint_and_mapping_uncertainty_are_one_sigma(draws: Draws, what: str) -> None:
+    measured, reported = draws.pairs[what]
     ratio, above_2 = rms_ratio(measured, reported)
     msg = (f"{what}: RMS measured / reported {ratio:.3f} over {len(measured)} draws, {above_2:.0%} "
            f"above 2; measured RMS {np.sqrt(np.mean(np.square(measured))):.4f} px, reported mean "
            f"{np.mean(reported):.4f} px")
     print(msg)
     # the wide camera's evidence comes from few views, as in test_uncertainty_mc's far-near
-    # cases (its BAND): measured 1.17, 10% of draws above 2; the narrow one, refined with it,
+    # cases (its BAND): measured 1.24, 10% of draws above 2; the narrow one, refined with it,
     # measured 1.17 and 10% above 2 over 50 draws (in 0.85-1.15 over the first 40): both above
     # the issue's 1.15, bounded here at what was measured, not at what was asked
     hi, share = (1.3, 0.15) if what in ("wide", "narrow") else (1.15, 0.1)
